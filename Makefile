@@ -1,0 +1,53 @@
+# llm-ppo-driver: `make rollout label retrain` runs the main job on the embedded rules
+# teacher; `make test` runs the tests. Every target creates .venv on first use.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+LLMPPO := $(BIN)/llmppo
+
+ENV ?= highway-fast-v0
+TIMESTEPS ?= 6000
+EPISODES ?= 40
+EVAL_EPISODES ?= 50
+METHODS ?= il rs
+SEED ?= 0
+JOBS ?= 2
+LLMPPO_HOME ?= artifacts
+export LLMPPO_HOME
+
+.PHONY: setup rollout label retrain evaluate test test-slow bench clean
+
+$(VENV)/.installed: pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[test]'
+	touch $@
+
+setup: $(VENV)/.installed
+
+rollout: setup
+	$(LLMPPO) rollout --env $(ENV) --timesteps $(TIMESTEPS) --episodes $(EPISODES) --seed $(SEED)
+
+label: setup
+	$(LLMPPO) label
+
+retrain: setup
+	$(LLMPPO) retrain $(foreach m,$(METHODS),--method $(m)) --env $(ENV) --timesteps $(TIMESTEPS) --seed $(SEED) --jobs $(JOBS)
+	$(LLMPPO) evaluate --env $(ENV) --episodes $(EVAL_EPISODES) --jobs $(JOBS)
+
+evaluate: setup
+	$(LLMPPO) evaluate --env $(ENV) --episodes $(EVAL_EPISODES) --jobs $(JOBS)
+
+test: setup
+	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(BIN)/python -m pytest -q
+
+test-slow: setup
+	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(BIN)/python -m pytest -q -m slow
+
+bench: setup
+	$(BIN)/python benchmarks/bench.py --env $(ENV)
+
+clean:
+	rm -rf $(LLMPPO_HOME)

@@ -1,0 +1,429 @@
+"""The label store: one DuckDB file that owns every table, and the only module with SQL.
+
+Schema changes are numbered migrations applied in a transaction each, recorded in
+``schema_migrations``. Labels are keyed by ``(state_key, teacher, prompt_version)`` plus
+their own columns; inserts never overwrite (``ON CONFLICT DO NOTHING``), so re-running a
+stage is harmless. Batches go in as Arrow tables: row-by-row ``executemany`` costs ~2 ms a
+row on this machine, an Arrow insert of 100k rows ~31 ms.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import uuid
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import duckdb
+import numpy as np
+import pyarrow as pa
+
+from labels.teacher import TeacherAnswer
+
+MIGRATIONS: list[tuple[int, str, str]] = [
+    (
+        1,
+        "pipeline tables: states, expert and critic labels, teacher calls, runs, evaluations",
+        """
+        CREATE TABLE states (
+            state_key VARCHAR PRIMARY KEY,
+            captioner VARCHAR NOT NULL,
+            caption VARCHAR NOT NULL,
+            features JSON,
+            first_seen TIMESTAMPTZ NOT NULL
+        );
+        CREATE TABLE expert_actions (
+            state_key VARCHAR NOT NULL,
+            teacher VARCHAR NOT NULL,
+            prompt_version VARCHAR NOT NULL,
+            action TINYINT NOT NULL CHECK (action BETWEEN 0 AND 4),
+            action_name VARCHAR NOT NULL,
+            created_at TIMESTAMPTZ NOT NULL,
+            PRIMARY KEY (state_key, teacher, prompt_version)
+        );
+        CREATE TABLE critic_scores (
+            state_key VARCHAR NOT NULL,
+            teacher VARCHAR NOT NULL,
+            prompt_version VARCHAR NOT NULL,
+            action TINYINT NOT NULL CHECK (action BETWEEN 0 AND 4),
+            score DOUBLE NOT NULL CHECK (score BETWEEN -1 AND 1),
+            created_at TIMESTAMPTZ NOT NULL,
+            PRIMARY KEY (state_key, teacher, prompt_version, action)
+        );
+        CREATE TABLE teacher_calls (
+            call_id VARCHAR PRIMARY KEY,
+            state_key VARCHAR NOT NULL,
+            task VARCHAR NOT NULL,
+            teacher VARCHAR NOT NULL,
+            model VARCHAR,
+            prompt_version VARCHAR NOT NULL,
+            prompt VARCHAR,
+            response VARCHAR,
+            status VARCHAR NOT NULL CHECK (status IN ('ok', 'failed')),
+            error VARCHAR,
+            attempts INTEGER NOT NULL,
+            latency_ms DOUBLE,
+            prompt_tokens INTEGER,
+            completion_tokens INTEGER,
+            created_at TIMESTAMPTZ NOT NULL
+        );
+        CREATE TABLE runs (
+            run_id VARCHAR NOT NULL,
+            stage VARCHAR NOT NULL,
+            config JSON,
+            started_at TIMESTAMPTZ NOT NULL,
+            finished_at TIMESTAMPTZ,
+            status VARCHAR NOT NULL,
+            teacher_calls INTEGER NOT NULL DEFAULT 0
+        );
+        CREATE TABLE evaluations (
+            run_id VARCHAR NOT NULL,
+            policy VARCHAR NOT NULL,
+            episode INTEGER NOT NULL,
+            seed BIGINT NOT NULL,
+            survival_steps INTEGER NOT NULL,
+            crashed BOOLEAN NOT NULL,
+            mean_speed DOUBLE NOT NULL,
+            total_reward DOUBLE NOT NULL,
+            env_id VARCHAR NOT NULL,
+            max_steps INTEGER NOT NULL,
+            created_at TIMESTAMPTZ NOT NULL,
+            PRIMARY KEY (run_id, policy, episode)
+        );
+        """,
+    ),
+]
+
+SCHEMA_VERSION = MIGRATIONS[-1][0]
+ACTION_NAMES = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
+TASK_TABLES = {"expert": "expert_actions", "critic": "critic_scores"}
+
+
+class StoreError(Exception):
+    """A problem with the label store that the user can act on."""
+
+
+class StoreBusyError(StoreError):
+    """Another process holds the store file."""
+
+
+class ReadOnlyQueryError(StoreError):
+    """A statement given to ``LabelStore.query`` would write."""
+
+
+def _now() -> datetime:
+    return datetime.now(timezone.utc)
+
+
+def _sql_str(text: str) -> str:
+    return "'" + text.replace("'", "''") + "'"
+
+
+class LabelStore:
+    """Owns ``labels.duckdb``: schema, migrations, inserts, lookups and read-only SQL.
+
+    :param path: the DuckDB file (created on first writable open)
+    :param read_only: open without a write lock; writes then fail
+    """
+
+    def __init__(self, path: str | Path, read_only: bool = False) -> None:
+        self.path = Path(path)
+        self.read_only = read_only
+        if read_only and not self.path.exists():
+            raise StoreError(f"no label store at {self.path}; run `llmppo label` first")
+        if not read_only:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.con = duckdb.connect(str(self.path), read_only=read_only)
+        except duckdb.IOException as exc:
+            if "lock" in str(exc).lower():
+                raise StoreBusyError(
+                    f"store is busy: another process holds {self.path} (wait for it to finish)"
+                ) from None
+            raise StoreError(f"cannot open the label store {self.path}: {exc}") from None
+        except duckdb.Error as exc:
+            raise StoreError(f"cannot open the label store {self.path}: {exc}") from None
+        if not read_only:
+            self.migrate()
+
+    # ------------------------------------------------------------ lifecycle
+    def close(self) -> None:
+        self.con.close()
+
+    def __enter__(self) -> "LabelStore":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def schema_version(self) -> int:
+        exists = self.con.execute(
+            "SELECT count(*) FROM information_schema.tables WHERE table_name = 'schema_migrations'"
+        ).fetchone()[0]
+        if not exists:
+            return 0
+        return self.con.execute("SELECT coalesce(max(version), 0) FROM schema_migrations").fetchone()[0]
+
+    def migrate(self) -> list[int]:
+        """Apply the migrations this file lacks, each in its own transaction."""
+        self.con.execute(
+            "CREATE TABLE IF NOT EXISTS schema_migrations ("
+            "version INTEGER PRIMARY KEY, description VARCHAR, applied_at TIMESTAMPTZ)"
+        )
+        current = self.schema_version()
+        if current > SCHEMA_VERSION:
+            raise StoreError(
+                f"{self.path} has schema version {current}, newer than this program's {SCHEMA_VERSION}"
+            )
+        applied = []
+        for version, description, sql in MIGRATIONS:
+            if version <= current:
+                continue
+            self.con.execute("BEGIN TRANSACTION")
+            try:
+                self.con.execute(sql)
+                self.con.execute(
+                    "INSERT INTO schema_migrations VALUES (?, ?, ?)", [version, description, _now()]
+                )
+                self.con.execute("COMMIT")
+            except Exception:
+                self.con.execute("ROLLBACK")
+                raise
+            applied.append(version)
+        return applied
+
+    # ------------------------------------------------------------ trajectories
+    def attach_trajectories(self, trajectories_dir: Path) -> bool:
+        """(Re)create the ``trajectories`` view over the Parquet files; False if there are none."""
+        files = sorted(Path(trajectories_dir).glob("run=*/part-*.parquet"))
+        if not files:
+            return False
+        pattern = str(Path(trajectories_dir).resolve() / "run=*" / "part-*.parquet")
+        try:
+            self.con.execute(
+                "CREATE OR REPLACE VIEW trajectories AS SELECT * FROM "
+                f"read_parquet({_sql_str(pattern)}, hive_partitioning = true, union_by_name = true)"
+            )
+        except duckdb.Error as exc:
+            raise StoreError(f"cannot read the trajectories under {trajectories_dir}: {exc}") from None
+        return True
+
+    def pending_states(
+        self, task: str, teacher: str, prompt_version: str, retry_failed: bool = False
+    ) -> list[tuple[str, np.ndarray]]:
+        """Distinct state keys in ``trajectories`` with no label for this task and teacher.
+
+        Returns one observation per key (the earliest step seen) so the caller can caption
+        it. Keys whose last call failed are skipped unless ``retry_failed``.
+        """
+        table = TASK_TABLES[task]
+        failed_filter = (
+            ""
+            if retry_failed
+            else f"""AND t.state_key NOT IN (
+                SELECT state_key FROM teacher_calls
+                WHERE task = {_sql_str(task)} AND teacher = $teacher AND prompt_version = $pv
+                  AND status = 'failed')"""
+        )
+        rows = self.con.execute(
+            f"""
+            SELECT t.state_key, arg_min(t.obs, (t.run_id, t.episode, t.step)) AS obs
+            FROM trajectories t
+            WHERE t.state_key NOT IN (
+                SELECT state_key FROM {table} WHERE teacher = $teacher AND prompt_version = $pv)
+            {failed_filter}
+            GROUP BY t.state_key
+            ORDER BY t.state_key
+            """,
+            {"teacher": teacher, "pv": prompt_version},
+        ).fetchall()
+        return [(key, np.asarray(obs, dtype=np.float32)) for key, obs in rows]
+
+    def distinct_trajectory_keys(self) -> int:
+        return self.con.execute("SELECT count(DISTINCT state_key) FROM trajectories").fetchone()[0]
+
+    # ------------------------------------------------------------ writes
+    def add_states(self, rows: Sequence[tuple[str, str, str, dict]]) -> None:
+        """Insert (state_key, captioner, caption, features) rows; existing keys are kept."""
+        if not rows:
+            return
+        now = _now()
+        tbl = pa.table(
+            {
+                "state_key": [r[0] for r in rows],
+                "captioner": [r[1] for r in rows],
+                "caption": [r[2] for r in rows],
+                "features": [json.dumps(r[3], sort_keys=True) for r in rows],
+                "first_seen": pa.array([now] * len(rows), pa.timestamp("us", tz="UTC")),
+            }
+        )
+        self.con.register("_new_states", tbl)
+        try:
+            self.con.execute(
+                "INSERT INTO states SELECT state_key, captioner, caption, features::JSON, first_seen "
+                "FROM _new_states ON CONFLICT DO NOTHING"
+            )
+        finally:
+            self.con.unregister("_new_states")
+
+    def add_answers(self, teacher: str, model: str, prompt_version: str, answers: Sequence[TeacherAnswer]) -> dict:
+        """Store one batch atomically: every call in ``teacher_calls``, valid answers as labels."""
+        now = _now()
+        calls, experts, critics = [], [], []
+        for a in answers:
+            key, task = a.request.state_key, a.request.task
+            calls.append(
+                (str(uuid.uuid4()), key, task, teacher, model, prompt_version, a.prompt, a.response,
+                 "ok" if a.ok else "failed", a.error, a.attempts, a.latency_ms, a.prompt_tokens,
+                 a.completion_tokens, now)
+            )
+            if not a.ok:
+                continue
+            if task == "expert":
+                experts.append((key, teacher, prompt_version, int(a.value), ACTION_NAMES[int(a.value)], now))
+            elif task == "critic":
+                critics.extend((key, teacher, prompt_version, i, float(s), now) for i, s in enumerate(a.value))
+        self.con.execute("BEGIN TRANSACTION")
+        try:
+            self._insert("teacher_calls", calls, on_conflict=False)
+            self._insert("expert_actions", experts)
+            self._insert("critic_scores", critics)
+            self.con.execute("COMMIT")
+        except Exception:
+            self.con.execute("ROLLBACK")
+            raise
+        return {"calls": len(calls), "failed": sum(not a.ok for a in answers)}
+
+    def _insert(self, table: str, rows: list[tuple], on_conflict: bool = True) -> None:
+        if not rows:
+            return
+        names = [c[0] for c in self.con.execute(f"DESCRIBE {table}").fetchall()]
+        tbl = pa.Table.from_pylist([dict(zip(names, r)) for r in rows])
+        self.con.register("_batch", tbl)
+        try:
+            cols = ", ".join(names)
+            suffix = " ON CONFLICT DO NOTHING" if on_conflict else ""
+            self.con.execute(f"INSERT INTO {table} ({cols}) SELECT {cols} FROM _batch{suffix}")
+        finally:
+            self.con.unregister("_batch")
+
+    def start_run(self, run_id: str, stage: str, config: dict) -> datetime:
+        started = _now()
+        self.con.execute(
+            "INSERT INTO runs VALUES (?, ?, ?, ?, NULL, 'running', 0)",
+            [run_id, stage, json.dumps(config, sort_keys=True), started],
+        )
+        return started
+
+    def finish_run(self, run_id: str, stage: str, status: str, teacher_calls: int = 0) -> None:
+        self.con.execute(
+            "UPDATE runs SET finished_at = ?, status = ?, teacher_calls = ? "
+            "WHERE run_id = ? AND stage = ? AND status = 'running'",
+            [_now(), status, teacher_calls, run_id, stage],
+        )
+
+    def record_run(self, run_id: str, stage: str, config: dict, started_at: datetime, status: str, teacher_calls: int = 0) -> None:
+        """Insert a finished run in one go (for stages that only open the store at the end)."""
+        self.con.execute(
+            "INSERT INTO runs VALUES (?, ?, ?, ?, ?, ?, ?)",
+            [run_id, stage, json.dumps(config, sort_keys=True), started_at, _now(), status, teacher_calls],
+        )
+
+    def add_evaluations(self, rows: Iterable[dict]) -> None:
+        rows = [dict(r, created_at=_now()) for r in rows]
+        self.con.execute("BEGIN TRANSACTION")
+        try:
+            self._insert("evaluations", [tuple(r[c] for c in (
+                "run_id", "policy", "episode", "seed", "survival_steps", "crashed", "mean_speed",
+                "total_reward", "env_id", "max_steps", "created_at")) for r in rows])
+            self.con.execute("COMMIT")
+        except Exception:
+            self.con.execute("ROLLBACK")
+            raise
+
+    # ------------------------------------------------------------ reads
+    def has_evaluation(self, run_id: str, policy: str, episodes: int) -> bool:
+        n = self.con.execute(
+            "SELECT count(*) FROM evaluations WHERE run_id = ? AND policy = ?", [run_id, policy]
+        ).fetchone()[0]
+        return n >= episodes
+
+    def evaluation_summary(self, run_ids: Sequence[str]) -> list[dict]:
+        """Per policy: episodes, SS_min, SS_mean, SR%, mean speed, mean return."""
+        if not run_ids:
+            return []
+        ids = ", ".join(_sql_str(r) for r in run_ids)
+        cur = self.con.execute(
+            f"""
+            SELECT policy, count(*) AS episodes, min(survival_steps) AS ss_min,
+                   avg(survival_steps) AS ss_mean, 100 * avg(CASE WHEN crashed THEN 0 ELSE 1 END) AS sr,
+                   avg(mean_speed) AS mean_speed, avg(total_reward) AS mean_return,
+                   any_value(env_id) AS env_id, any_value(max_steps) AS max_steps
+            FROM evaluations WHERE run_id IN ({ids})
+            GROUP BY policy
+            """
+        )
+        names = [d[0] for d in cur.description]
+        return [dict(zip(names, r)) for r in cur.fetchall()]
+
+    def label_counts(self) -> dict:
+        return {
+            t: self.con.execute(f"SELECT count(*) FROM {t}").fetchone()[0]
+            for t in ("states", "expert_actions", "critic_scores", "teacher_calls")
+        }
+
+    def teacher_call_count(self) -> int:
+        return self.con.execute("SELECT count(*) FROM teacher_calls").fetchone()[0]
+
+    def load_expert(self, teacher: str, prompt_version: str) -> dict[str, int]:
+        rows = self.con.execute(
+            "SELECT state_key, action FROM expert_actions WHERE teacher = ? AND prompt_version = ? ORDER BY state_key",
+            [teacher, prompt_version],
+        ).fetchall()
+        return {k: int(a) for k, a in rows}
+
+    def load_critic(self, teacher: str, prompt_version: str) -> dict[str, np.ndarray]:
+        rows = self.con.execute(
+            "SELECT state_key, list(score ORDER BY action), count(*) FROM critic_scores "
+            "WHERE teacher = ? AND prompt_version = ? GROUP BY state_key ORDER BY state_key",
+            [teacher, prompt_version],
+        ).fetchall()
+        return {k: np.asarray(s, dtype=np.float32) for k, s, n in rows if n == 5}
+
+    # ------------------------------------------------------------ user SQL
+    def query(self, sql: str) -> tuple[list[str], list[tuple]]:
+        """Run one read-only statement; anything that would write raises ReadOnlyQueryError."""
+        stripped = sql.strip().rstrip(";").strip()
+        if not stripped:
+            raise ReadOnlyQueryError("empty query")
+        try:
+            statements = self.con.extract_statements(stripped)
+        except duckdb.Error as exc:
+            raise StoreError(f"SQL error: {exc}") from None
+        if len(statements) != 1:
+            raise ReadOnlyQueryError("give exactly one SQL statement")
+        kind = statements[0].type
+        # DESCRIBE, SHOW and SUMMARIZE parse as SELECT; everything else (COPY, SET, ATTACH...) is refused
+        if kind not in (duckdb.StatementType.SELECT, duckdb.StatementType.EXPLAIN):
+            raise ReadOnlyQueryError(f"the label store is read-only here: {kind.name} statements are refused")
+        try:
+            cur = self.con.execute(stripped)
+        except duckdb.Error as exc:
+            msg = str(exc)
+            if "read-only" in msg or "read only" in msg:
+                raise ReadOnlyQueryError(f"the label store is read-only here: {msg}") from None
+            raise StoreError(f"SQL error: {msg}") from None
+        names = [d[0] for d in cur.description] if cur.description else []
+        return names, cur.fetchall()
+
+
+def labels_digest(expert: dict[str, int], critic: dict[str, np.ndarray]) -> str:
+    """Content hash of the labels a model was trained with (canonical JSON, sorted keys)."""
+    payload = {
+        "expert": expert,
+        "critic": {k: [round(float(x), 6) for x in v] for k, v in critic.items()},
+    }
+    text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()

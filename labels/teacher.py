@@ -1,0 +1,75 @@
+"""The teacher interface: a batch of (state_key, caption, task) in, validated answers out.
+
+Every backend (the embedded rules teacher, an OpenAI-compatible HTTP server) implements
+``Teacher.answer``. An answer is either a validated value or a failure with a reason; a
+failure is recorded in ``teacher_calls`` and never becomes a label.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, Sequence
+
+TASKS = ("expert", "critic")
+N_ACTIONS = 5
+
+
+@dataclass(frozen=True)
+class LabelRequest:
+    """One question to the teacher about one state."""
+
+    state_key: str
+    caption: str
+    task: str
+
+
+@dataclass
+class TeacherAnswer:
+    """The outcome of one request: ``value`` is set iff ``ok``.
+
+    ``value`` is an action index for ``expert`` and a list of five scores in [-1, 1] for
+    ``critic``. ``prompt`` and ``response`` are kept verbatim for ``teacher_calls``.
+    """
+
+    request: LabelRequest
+    ok: bool
+    value: object = None
+    prompt: str = ""
+    response: str = ""
+    error: str | None = None
+    attempts: int = 1
+    latency_ms: float = 0.0
+    prompt_tokens: int | None = None
+    completion_tokens: int | None = None
+    extra: dict = field(default_factory=dict)
+
+
+class Teacher(Protocol):
+    name: str
+    """The label key's ``teacher`` column, e.g. ``rules`` or ``http:qwen2.5-7b``."""
+    model: str
+    prompt_version: str
+
+    def answer(self, requests: Sequence[LabelRequest]) -> list[TeacherAnswer]: ...
+
+
+class AnswerError(ValueError):
+    """A teacher's answer failed validation."""
+
+
+def validate(task: str, value: object) -> object:
+    """Strictly validate an answer value for a task; raise AnswerError otherwise."""
+    if task == "expert":
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < N_ACTIONS:
+            raise AnswerError(f"expert action must be an integer in 0..{N_ACTIONS - 1}, got {value!r}")
+        return value
+    if task == "critic":
+        if not isinstance(value, (list, tuple)) or len(value) != N_ACTIONS:
+            raise AnswerError(f"critic answer must be {N_ACTIONS} scores, got {value!r}")
+        out = []
+        for s in value:
+            if isinstance(s, bool) or not isinstance(s, (int, float)) or not -1.0 <= float(s) <= 1.0:
+                raise AnswerError(f"critic scores must be numbers in [-1, 1], got {s!r}")
+            out.append(float(s))
+        return out
+    raise AnswerError(f"unknown task {task!r}")

@@ -1,0 +1,198 @@
+"""``llmppo``: a thin typer CLI over the stage functions (each stage is ``pipeline.<stage>.run``).
+
+Every option can also be set from an ``LLMPPO_*`` environment variable. Exit codes: 0 ok,
+1 the run failed, 2 bad usage or bad input (a one-line message, no traceback unless --debug).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from pipeline.common import BadInput
+
+app = typer.Typer(
+    help="LLM-guided PPO for highway-env: rollout -> label -> retrain -> evaluate, with a DuckDB label cache.",
+    no_args_is_help=True,
+    pretty_exceptions_show_locals=False,
+    add_completion=False,
+)
+STATE = {"debug": False}
+
+Home = Annotated[Path, typer.Option("--home", envvar="LLMPPO_HOME", help="Artifacts folder.")]
+EnvId = Annotated[str, typer.Option("--env", envvar="LLMPPO_ENV", help="highway-fast-v0 (default) or highway-v0 (the paper's).")]
+Seed = Annotated[int, typer.Option("--seed", envvar="LLMPPO_SEED", help="Training seed.")]
+Timesteps = Annotated[int, typer.Option("--timesteps", envvar="LLMPPO_TIMESTEPS", help="PPO training budget in env steps.")]
+Granularity = Annotated[str, typer.Option("--granularity", envvar="LLMPPO_GRANULARITY", help="Captioner granularity: coarse or fine.")]
+MaxSteps = Annotated[int, typer.Option("--max-steps", envvar="LLMPPO_MAX_STEPS", help="Policy steps per episode at most (paper: 30).")]
+
+
+@app.callback()
+def main(debug: Annotated[bool, typer.Option("--debug", envvar="LLMPPO_DEBUG", help="Show tracebacks on errors.")] = False) -> None:
+    STATE["debug"] = debug
+
+
+def err(msg: str) -> None:
+    print(msg, file=sys.stderr)
+
+
+@app.command()
+def rollout(
+    home: Home = Path("artifacts"),
+    env: EnvId = "highway-fast-v0",
+    timesteps: Timesteps = 6000,
+    episodes: Annotated[int, typer.Option(envvar="LLMPPO_EPISODES", help="Episodes to roll out and write to Parquet.")] = 40,
+    seed: Seed = 0,
+    max_steps: MaxSteps = 30,
+    deterministic: Annotated[bool, typer.Option(help="Greedy actions instead of sampled ones.")] = False,
+    granularity: Granularity = "coarse",
+) -> None:
+    """Train (or reuse) the baseline PPO, roll it out, write trajectories/run=<id>/part-<n>.parquet."""
+    from pipeline.rollout import RolloutConfig, run
+
+    run(RolloutConfig(home=str(home), env_id=env, timesteps=timesteps, episodes=episodes, seed=seed,
+                      max_steps=max_steps, deterministic=deterministic, granularity=granularity), log=err)
+
+
+@app.command()
+def label(
+    home: Home = Path("artifacts"),
+    teacher: Annotated[str, typer.Option(envvar="LLMPPO_TEACHER", help="Teacher backend: rules (embedded, not an LLM).")] = "rules",
+    tasks: Annotated[str, typer.Option(envvar="LLMPPO_TASKS", help="Comma-separated tasks: expert,critic.")] = "expert,critic",
+    batch_size: Annotated[int, typer.Option(envvar="LLMPPO_BATCH_SIZE", help="Requests per committed batch.")] = 64,
+    retry_failed: Annotated[bool, typer.Option(help="Ask again for states whose earlier call failed.")] = False,
+) -> None:
+    """Ask the teacher once per state key that has no label yet; a second run asks nothing."""
+    from pipeline.label import LabelConfig, run
+
+    run(LabelConfig(home=str(home), teacher=teacher, tasks=[t.strip() for t in tasks.split(",") if t.strip()],
+                    batch_size=batch_size, retry_failed=retry_failed), log=err)
+
+
+@app.command()
+def retrain(
+    method: Annotated[list[str], typer.Option("--method", "-m", envvar="LLMPPO_METHOD",
+                                              help="baseline | il | rs | il+rs; repeat for several.")] = ["il"],
+    home: Home = Path("artifacts"),
+    env: EnvId = "highway-fast-v0",
+    timesteps: Timesteps = 6000,
+    seed: Seed = 0,
+    max_steps: MaxSteps = 30,
+    teacher: Annotated[str, typer.Option(envvar="LLMPPO_TEACHER", help="Whose labels to use.")] = "rules",
+    beta: Annotated[float, typer.Option(help="Imitation weight beta (eq. 1).")] = 0.3,
+    alpha: Annotated[float, typer.Option(help="Imitation penalty ratio alpha (eq. 1).")] = 0.2,
+    beta_schedule: Annotated[str, typer.Option(help="constant | linear | exponential decay of beta.")] = "linear",
+    shaping_gamma: Annotated[float, typer.Option(help="Reward-shaping weight gamma (eq. 2).")] = 0.3,
+    granularity: Granularity = "coarse",
+    name: Annotated[Optional[str], typer.Option(help="Model name under models/ (one method only).")] = None,
+    jobs: Annotated[int, typer.Option(envvar="LLMPPO_JOBS", help="Methods trained side by side (processes).")] = 1,
+    force: Annotated[bool, typer.Option(help="Train even if an up-to-date model exists.")] = False,
+) -> None:
+    """Train PPO with guidance looked up in the label store; the teacher is never called."""
+    from pipeline.retrain import RetrainConfig, run
+
+    methods = [m for item in method for m in item.replace(",", " ").split()]
+    if name and len(methods) > 1:
+        raise BadInput("--name works with one --method only")
+    cfg = RetrainConfig(home=str(home), method=methods[0] if methods else "", env_id=env, timesteps=timesteps,
+                        seed=seed, max_steps=max_steps, teacher=teacher, beta=beta, alpha=alpha,
+                        beta_schedule=beta_schedule, shaping_gamma=shaping_gamma, granularity=granularity,
+                        name=name, force=force)
+    run(cfg, methods=methods, jobs=jobs, log=err)
+
+
+@app.command()
+def evaluate(
+    home: Home = Path("artifacts"),
+    env: EnvId = "highway-fast-v0",
+    episodes: Annotated[int, typer.Option("--episodes", envvar="LLMPPO_EVAL_EPISODES", help="Episodes per policy (seeds 10000+i).")] = 50,
+    max_steps: MaxSteps = 30,
+    policy: Annotated[Optional[list[str]], typer.Option("--policy", help="Model name or rules-teacher; repeat; default all.")] = None,
+    granularity: Granularity = "coarse",
+    jobs: Annotated[int, typer.Option(envvar="LLMPPO_JOBS", help="Policies evaluated side by side (processes).")] = 1,
+) -> None:
+    """Evaluate every policy on the same seeds and print the paper's Table 1."""
+    from pipeline.evaluate import EvaluateConfig, run
+
+    result = run(EvaluateConfig(home=str(home), env_id=env, episodes=episodes, max_steps=max_steps,
+                                policies=list(policy or []), granularity=granularity), jobs=jobs, log=err)
+    typer.echo(result["table"])
+
+
+@app.command()
+def sql(
+    query: Annotated[str, typer.Argument(help="One read-only SQL statement.")],
+    home: Home = Path("artifacts"),
+    format: Annotated[str, typer.Option("--format", "-f", help="table | csv | json.")] = "table",
+) -> None:
+    """Run a read-only SQL query on the label store (tables: states, expert_actions, ...)."""
+    from labels.store import LabelStore
+
+    if format not in ("table", "csv", "json"):
+        raise BadInput(f"unknown format {format!r}; use table, csv or json")
+    with LabelStore(Path(home) / "labels.duckdb", read_only=True) as store:
+        names, rows = store.query(query)
+    typer.echo(render(names, rows, format))
+
+
+def render(names: list[str], rows: list[tuple], fmt: str) -> str:
+    if fmt == "json":
+        return json.dumps([dict(zip(names, r)) for r in rows], default=str, indent=1)
+    if fmt == "csv":
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(names)
+        w.writerows(rows)
+        return buf.getvalue().rstrip("\n")
+    cells = [[str(c) for c in names]] + [["NULL" if v is None else str(v) for v in r] for r in rows]
+    widths = [max(len(row[i]) for row in cells) for i in range(len(names))]
+    fmt_row = lambda r: "  ".join(v.ljust(w) for v, w in zip(r, widths)).rstrip()  # noqa: E731
+    out = [fmt_row(cells[0]), "  ".join("-" * w for w in widths)] + [fmt_row(r) for r in cells[1:]]
+    out.append(f"({len(rows)} row{'s' if len(rows) != 1 else ''})")
+    return "\n".join(out)
+
+
+def run() -> None:
+    """Console entry point: map our errors to exit codes 2 (bad input) and 1 (failed run)."""
+    from labels.store import ReadOnlyQueryError, StoreBusyError, StoreError
+
+    try:
+        app(standalone_mode=False)
+    except (BadInput, StoreBusyError, ReadOnlyQueryError) as exc:
+        if STATE["debug"]:
+            raise
+        err(f"error: {exc}")
+        sys.exit(2)
+    except (typer.Exit, SystemExit) as exc:
+        code = getattr(exc, "exit_code", getattr(exc, "code", 0))
+        sys.exit(code)
+    except typer.Abort:
+        err("aborted")
+        sys.exit(1)
+    except Exception as exc:  # noqa: BLE001  (the CLI's last line of defence)
+        import click
+
+        if isinstance(exc, click.exceptions.UsageError):
+            exc.show()
+            sys.exit(2)
+        if isinstance(exc, click.exceptions.ClickException):
+            exc.show()
+            sys.exit(exc.exit_code)
+        if STATE["debug"]:
+            raise
+        kind = "error" if isinstance(exc, StoreError) else f"error ({type(exc).__name__})"
+        err(f"{kind}: {exc}")
+        sys.exit(1)
+    except KeyboardInterrupt:
+        err("interrupted")
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    run()

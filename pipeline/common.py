@@ -1,0 +1,109 @@
+"""What every stage shares: the artifacts layout, atomic writes, config hashing, versions, errors."""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.metadata
+import json
+import os
+import tempfile
+from dataclasses import asdict, is_dataclass
+from pathlib import Path
+
+PACKAGES = ("llm-ppo-driver", "highway-env", "gymnasium", "stable-baselines3", "torch", "duckdb", "pyarrow", "numpy")
+
+
+class BadInput(Exception):
+    """Bad usage or bad input: the CLI prints the message and exits with code 2."""
+
+
+class Artifacts:
+    """The folder layout under ``LLMPPO_HOME`` (design.md, Artifacts)."""
+
+    def __init__(self, home: str | Path) -> None:
+        self.home = Path(home)
+
+    @property
+    def trajectories(self) -> Path:
+        return self.home / "trajectories"
+
+    @property
+    def store(self) -> Path:
+        return self.home / "labels.duckdb"
+
+    @property
+    def models(self) -> Path:
+        return self.home / "models"
+
+    @property
+    def runs(self) -> Path:
+        return self.home / "runs"
+
+    @property
+    def reports(self) -> Path:
+        return self.home / "reports"
+
+    def model(self, name: str) -> Path:
+        return self.models / f"{name}.zip"
+
+    def model_card(self, name: str) -> Path:
+        return self.models / f"{name}.json"
+
+
+def versions() -> dict[str, str]:
+    out = {}
+    for name in PACKAGES:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = "unknown"
+    return out
+
+
+def to_jsonable(obj) -> dict:
+    d = asdict(obj) if is_dataclass(obj) else dict(obj)
+    return json.loads(json.dumps(d, default=str))
+
+
+def config_hash(obj, n: int = 10) -> str:
+    """Short content hash of a config: canonical JSON (sorted keys, fixed separators)."""
+    text = json.dumps(to_jsonable(obj) if not isinstance(obj, (str, bytes)) else obj, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:n]
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write via a temp file in the same folder and rename: readers never see half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_json(path: Path, obj) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n").encode())
+
+
+def temp_path_for(path: Path) -> Path:
+    """A hidden sibling name for writers that need a path (Parquet, SB3 zip); rename when done."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path.parent / f".{path.name}.{os.getpid()}.tmp"
+
+
+def check_positive(name: str, value: int) -> None:
+    if value is None or value <= 0:
+        raise BadInput(f"{name} must be a positive integer, got {value}")

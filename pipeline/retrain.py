@@ -1,0 +1,224 @@
+"""Stage 3, retrain: PPO with guidance looked up from the label store; no teacher in the loop.
+
+The labels of one teacher are loaded into memory once (the store is opened read-only and
+closed again before training), every step looks up the key of its observation, and a miss
+gets no guidance term and is counted. The model is saved with a card (config, versions,
+label digest, teacher, hit rate). A model whose card matches the config and the labels
+is not trained again.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field, replace
+from datetime import datetime, timezone
+import multiprocessing
+
+from labels.captioner import Captioner, CaptionerConfig
+from labels.rules import RULES_VERSION
+from labels.store import LabelStore, StoreBusyError, labels_digest
+from pipeline.common import Artifacts, BadInput, atomic_write_json, check_positive, file_sha256, temp_path_for, to_jsonable, versions
+from trainer.env import DEFAULT_ENV, EPISODE_STEPS, SUPPORTED_ENVS, lanes_count, make_vec_env
+from trainer.guidance import SCHEDULES, CriticShaping, ImitationBonus, LabelTable
+from trainer.ppo import PPOConfig
+
+METHODS = ("baseline", "il", "rs", "il+rs")
+PROMPT_VERSIONS = {"rules": RULES_VERSION}
+
+
+@dataclass
+class RetrainConfig:
+    """Settings of the retrain stage (one method)."""
+
+    home: str = "artifacts"
+    """Artifacts folder (LLMPPO_HOME)."""
+    method: str = "il"
+    """baseline | il (imitation, eq. 1) | rs (reward shaping, eq. 2) | il+rs."""
+    env_id: str = DEFAULT_ENV
+    timesteps: int = 6000
+    """Env steps of PPO training."""
+    seed: int = 0
+    max_steps: int = EPISODE_STEPS
+    teacher: str = "rules"
+    """Whose labels to use (the label key's teacher column)."""
+    prompt_version: str | None = None
+    """Label prompt version; default: the teacher's current one."""
+    granularity: str = "coarse"
+    """Captioner granularity; must match the one the trajectories were labelled with."""
+    beta: float = 0.3
+    """Imitation weight beta (eq. 1)."""
+    alpha: float = 0.2
+    """Imitation penalty ratio alpha: a non-expert action costs beta*alpha (eq. 1)."""
+    beta_schedule: str = "linear"
+    """How beta decays over training: constant | linear (to 0) | exponential (to e^-5)."""
+    shaping_gamma: float = 0.3
+    """Reward-shaping weight gamma (eq. 2)."""
+    name: str | None = None
+    """Model name under models/; default: the method."""
+    force: bool = False
+    """Train even if an up-to-date model exists."""
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+    def validate(self) -> None:
+        if self.method not in METHODS:
+            raise BadInput(f"unknown method {self.method!r}; use one of {', '.join(METHODS)}")
+        if self.env_id not in SUPPORTED_ENVS:
+            raise BadInput(f"unknown env {self.env_id!r}; use one of {', '.join(SUPPORTED_ENVS)}")
+        check_positive("timesteps", self.timesteps)
+        check_positive("max_steps", self.max_steps)
+        if self.beta_schedule not in SCHEDULES:
+            raise BadInput(f"unknown beta schedule {self.beta_schedule!r}; use one of {', '.join(SCHEDULES)}")
+        for name in ("beta", "alpha", "shaping_gamma"):
+            if getattr(self, name) < 0:
+                raise BadInput(f"{name} must be >= 0")
+        if self.granularity not in ("coarse", "fine"):
+            raise BadInput(f"unknown granularity {self.granularity!r}; use coarse or fine")
+
+    @property
+    def model_name(self) -> str:
+        return self.name or self.method
+
+    @property
+    def uses_labels(self) -> bool:
+        return self.method != "baseline"
+
+    def training_config(self) -> dict:
+        d = to_jsonable(self)
+        for k in ("home", "name", "force"):
+            d.pop(k)
+        d["prompt_version"] = self.prompt_version or PROMPT_VERSIONS.get(self.teacher)
+        return d
+
+
+def load_labels(cfg: RetrainConfig, art: Artifacts) -> LabelTable:
+    """Read the teacher's labels once, read-only, and close the store again."""
+    captioner = Captioner(CaptionerConfig(lanes_count(cfg.env_id), cfg.granularity))
+    if not cfg.uses_labels:
+        return LabelTable(captioner)
+    prompt_version = cfg.prompt_version or PROMPT_VERSIONS.get(cfg.teacher)
+    with LabelStore(art.store, read_only=True) as store:
+        expert = store.load_expert(cfg.teacher, prompt_version)
+        critic = store.load_critic(cfg.teacher, prompt_version)
+    if not expert and not critic:
+        raise BadInput(f"the store has no labels of teacher {cfg.teacher!r} (prompt {prompt_version}); "
+                       "run `llmppo label` first")
+    return LabelTable(captioner, expert, critic, labels_digest(expert, critic))
+
+
+def _wrapper(cfg: RetrainConfig, table: LabelTable):
+    def wrap(env):
+        if cfg.method in ("il", "il+rs"):
+            env = ImitationBonus(env, table, cfg.timesteps, cfg.beta, cfg.alpha, cfg.beta_schedule)
+        if cfg.method in ("rs", "il+rs"):
+            env = CriticShaping(env, table, cfg.timesteps, cfg.shaping_gamma)
+        return env
+
+    return wrap if cfg.uses_labels else None
+
+
+def train(cfg: RetrainConfig, position: int = 0, log=print) -> dict:
+    """Train one method and save ``models/<name>.zip`` + card; skip if already up to date."""
+    from trainer.callbacks import GuidanceLogger
+    from trainer.ppo import make_ppo
+    from pipeline.progress import TrainingProgress
+
+    cfg.validate()
+    art = Artifacts(cfg.home)
+    table = load_labels(cfg, art)
+    path, card_path = art.model(cfg.model_name), art.model_card(cfg.model_name)
+    wanted = cfg.training_config()
+    if not cfg.force and path.exists() and card_path.exists():
+        card = json.loads(card_path.read_text())
+        if card.get("training") == wanted and card.get("labels_digest") == (table.digest or None):
+            log(f"retrain: {path} is up to date (same config and labels); use --force to train again")
+            return {"name": cfg.model_name, "skipped": True, "card": card}
+    started_at = datetime.now(timezone.utc)
+    started = time.time()
+    venv = make_vec_env(cfg.env_id, n_envs=1, seed=cfg.seed, max_steps=cfg.max_steps, wrap=_wrapper(cfg, table))
+    model = make_ppo(venv, seed=cfg.seed, config=cfg.ppo)
+    stats = GuidanceLogger()
+    model.learn(cfg.timesteps, callback=[stats, TrainingProgress(cfg.timesteps, f"retrain {cfg.model_name}", position)])
+    venv.close()
+    seconds = time.time() - started
+    tmp = temp_path_for(path)
+    model.save(str(tmp))
+    os.replace(tmp, path)
+    guidance = stats.summary()
+    card = {
+        "name": cfg.model_name,
+        "training": wanted,
+        "versions": versions(),
+        "teacher": cfg.teacher if cfg.uses_labels else None,
+        "labels_digest": table.digest or None,
+        "labels_loaded": {"expert": len(table.expert), "critic": len(table.critic)},
+        "captioner": table.captioner.version,
+        "guidance": guidance,
+        "train_seconds": round(seconds, 1),
+        "steps_per_second": round(cfg.timesteps / seconds, 2),
+        "model_sha256": file_sha256(path),
+        "started_at": started_at.isoformat(),
+    }
+    atomic_write_json(card_path, card)
+    return {"name": cfg.model_name, "skipped": False, "card": card}
+
+
+def describe(result: dict) -> str:
+    card = result["card"]
+    g = card.get("guidance") or {}
+    head = f"retrain: {card['name']}: {card['training']['timesteps']} steps in {card['train_seconds']} s"
+    if result["skipped"]:
+        head = f"retrain: {card['name']}: up to date"
+    if not card.get("teacher"):
+        return head + " (no labels used)"
+    rate = g.get("hit_rate")
+    return (f"{head}; label hit rate {100 * rate:.1f}% ({sum(g['hits'].values())} hits, "
+            f"{sum(g['misses'].values())} misses) over {g['distinct_keys_seen']} distinct state keys seen; "
+            f"{card['labels_loaded']['expert']} labelled keys loaded")
+
+
+def _record(art: Artifacts, results: list[dict], log) -> None:
+    """Write one ``runs`` row per trained model (teacher_calls is 0 by construction)."""
+    fresh = [r for r in results if not r["skipped"]]
+    if not fresh:
+        return
+    try:
+        with LabelStore(art.store) as store:
+            for r in fresh:
+                card = r["card"]
+                started = datetime.fromisoformat(card["started_at"])
+                store.record_run(f"retrain-{card['model_sha256'][:10]}", "retrain",
+                                 card["training"] | {"name": card["name"], "guidance": card["guidance"]},
+                                 started, "ok", 0)
+    except StoreBusyError as exc:
+        log(f"retrain: warning: runs not recorded ({exc})")
+
+
+def _train_in_worker(args):
+    cfg, position = args
+    return train(cfg, position=position, log=lambda msg: None)
+
+
+def run(cfg: RetrainConfig, methods: list[str] | None = None, jobs: int = 1, log=print) -> list[dict]:
+    """Train each method (the config's own, or ``methods``), ``jobs`` at a time in processes.
+
+    Two trainings side by side use both cores of this machine; one training is single-threaded.
+    """
+    configs = [replace(cfg, method=m, name=None if len(methods or []) > 1 else cfg.name) for m in (methods or [cfg.method])]
+    for c in configs:
+        c.validate()
+    art = Artifacts(cfg.home)
+    if any(c.uses_labels for c in configs):
+        load_labels(next(c for c in configs if c.uses_labels), art)  # fail fast, before any worker starts
+    if jobs <= 1 or len(configs) == 1:
+        results = [train(c, log=log) for c in configs]
+    else:
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=min(jobs, len(configs)), mp_context=ctx) as pool:
+            results = list(pool.map(_train_in_worker, [(c, i) for i, c in enumerate(configs)]))
+    for r in results:
+        log(describe(r))
+    _record(art, results, log)
+    return results

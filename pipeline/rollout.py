@@ -1,0 +1,240 @@
+"""Stage 1, rollout: train (or reuse) a baseline PPO, roll it out, write steps to Parquet.
+
+Output: ``trajectories/run=<run_id>/part-<n>.parquet``, one row per env step with the
+columns of design.md and the ``state_key`` of the observation the action was taken in.
+The run id is a hash of the config and the baseline model's bytes, so a second run with
+the same inputs finds its parts and writes nothing; a killed run resumes at the first
+missing part (each part is written to a hidden temp file and renamed).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from tqdm import tqdm
+
+from labels.captioner import Captioner, CaptionerConfig
+from pipeline.common import (
+    Artifacts,
+    BadInput,
+    atomic_write_json,
+    check_positive,
+    config_hash,
+    file_sha256,
+    temp_path_for,
+    to_jsonable,
+    versions,
+)
+from trainer.env import DEFAULT_ENV, EPISODE_STEPS, SUPPORTED_ENVS, env_config, lanes_count, make_env, make_vec_env
+from trainer.ppo import PPOConfig, make_ppo
+
+ROLLOUT_SEED_BASE = 20_000  # rollout episode i uses seed ROLLOUT_SEED_BASE + i (evaluation uses 10_000 + i)
+
+SCHEMA = pa.schema(
+    [
+        ("run_id", pa.string()),
+        ("episode", pa.int32()),
+        ("step", pa.int32()),
+        ("seed", pa.int64()),
+        ("obs", pa.list_(pa.float32())),
+        ("action", pa.int8()),
+        ("reward", pa.float32()),
+        ("terminated", pa.bool_()),
+        ("truncated", pa.bool_()),
+        ("crashed", pa.bool_()),
+        ("speed", pa.float32()),
+        ("lane", pa.int8()),
+        ("state_key", pa.string()),
+    ]
+)
+
+
+@dataclass
+class RolloutConfig:
+    """Settings of the rollout stage."""
+
+    home: str = "artifacts"
+    """Artifacts folder (LLMPPO_HOME)."""
+    env_id: str = DEFAULT_ENV
+    """highway-fast-v0 (default, fast) or highway-v0 (the paper's env)."""
+    timesteps: int = 6000
+    """Env steps to train the baseline PPO for (when models/baseline.zip is missing or stale)."""
+    episodes: int = 40
+    """Episodes to roll out and write."""
+    seed: int = 0
+    """Training seed of the baseline PPO."""
+    max_steps: int = EPISODE_STEPS
+    """Policy steps per episode at most (the paper: 30)."""
+    episodes_per_part: int = 10
+    """Episodes per Parquet part file (the unit of resume)."""
+    deterministic: bool = False
+    """Roll out the baseline's greedy action; sampling (the default) covers more states to label."""
+    granularity: str = "coarse"
+    """Captioner granularity for the state keys: coarse | fine."""
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+    def validate(self) -> None:
+        if self.env_id not in SUPPORTED_ENVS:
+            raise BadInput(f"unknown env {self.env_id!r}; use one of {', '.join(SUPPORTED_ENVS)}")
+        for name in ("timesteps", "episodes", "max_steps", "episodes_per_part"):
+            check_positive(name, getattr(self, name))
+        if self.granularity not in ("coarse", "fine"):
+            raise BadInput(f"unknown granularity {self.granularity!r}; use coarse or fine")
+
+
+def baseline_training_config(cfg: RolloutConfig) -> dict:
+    return {
+        "method": "baseline",
+        "env_id": cfg.env_id,
+        "timesteps": cfg.timesteps,
+        "seed": cfg.seed,
+        "max_steps": cfg.max_steps,
+        "ppo": cfg.ppo.to_dict(),
+    }
+
+
+def ensure_baseline(cfg: RolloutConfig, art: Artifacts, log=print):
+    """Load models/baseline.zip if it was trained with this config, else train and save it."""
+    from stable_baselines3 import PPO
+
+    from trainer.callbacks import GuidanceLogger
+    from pipeline.progress import TrainingProgress
+
+    wanted = baseline_training_config(cfg)
+    path, card_path = art.model("baseline"), art.model_card("baseline")
+    if path.exists() and card_path.exists():
+        card = json.loads(card_path.read_text())
+        if card.get("training") == wanted:
+            log(f"rollout: reusing {path} (trained with the same config)")
+            return PPO.load(str(path), device="cpu"), card
+        log(f"rollout: {path} was trained with another config; training a new baseline")
+    started = time.time()
+    venv = make_vec_env(cfg.env_id, n_envs=1, seed=cfg.seed, max_steps=cfg.max_steps)
+    model = make_ppo(venv, seed=cfg.seed, config=cfg.ppo)
+    stats = GuidanceLogger()
+    model.learn(cfg.timesteps, callback=[stats, TrainingProgress(cfg.timesteps, "baseline PPO")])
+    venv.close()
+    tmp = temp_path_for(path)
+    model.save(str(tmp))
+    os.replace(tmp, path)  # the temp name ends in .tmp, so SB3 does not append .zip
+    card = {
+        "name": "baseline",
+        "training": wanted,
+        "versions": versions(),
+        "teacher": None,
+        "labels_digest": None,
+        "train_seconds": round(time.time() - started, 1),
+        "model_sha256": file_sha256(path),
+    }
+    atomic_write_json(card_path, card)
+    log(f"rollout: trained baseline PPO for {cfg.timesteps} steps in {card['train_seconds']} s -> {path}")
+    return model, card
+
+
+def _part_table(rows: dict, metadata: dict) -> pa.Table:
+    return pa.Table.from_pydict(rows, schema=SCHEMA.with_metadata({k: json.dumps(v) for k, v in metadata.items()}))
+
+
+def roll_out_part(model, cfg: RolloutConfig, run_id: str, episodes: range, captioner: Captioner) -> dict:
+    """Roll out the given episodes; return Parquet columns. Seeds make it repeatable."""
+    env = make_env(cfg.env_id, cfg.max_steps)
+    model.set_random_seed(cfg.seed * 1_000_003 + episodes.start)  # sampled actions repeat per part
+    cols = {name: [] for name in SCHEMA.names}
+    lanes = captioner.config.lanes_count
+    for episode in episodes:
+        seed = ROLLOUT_SEED_BASE + episode
+        obs, _ = env.reset(seed=seed)
+        done, step = False, 0
+        while not done:
+            key = captioner.key(obs)
+            action, _ = model.predict(obs, deterministic=cfg.deterministic)
+            next_obs, reward, terminated, truncated, info = env.step(int(action))
+            ego_lane = int(min(max(round(float(obs[0][2]) * lanes), 0), lanes - 1))
+            for name, value in (
+                ("run_id", run_id), ("episode", episode), ("step", step), ("seed", seed),
+                ("obs", obs.reshape(-1)), ("action", int(action)), ("reward", float(reward)),
+                ("terminated", bool(terminated)), ("truncated", bool(truncated)),
+                ("crashed", bool(info.get("crashed", False))), ("speed", float(info.get("speed", 0.0))),
+                ("lane", ego_lane), ("state_key", key),
+            ):
+                cols[name].append(value)
+            obs, step, done = next_obs, step + 1, terminated or truncated
+    env.close()
+    cols["obs"] = [np.asarray(o, dtype=np.float32) for o in cols["obs"]]
+    return cols
+
+
+def run(cfg: RolloutConfig, log=print) -> dict:
+    """Train or reuse the baseline, then write every missing Parquet part of this run."""
+    cfg.validate()
+    art = Artifacts(cfg.home)
+    model, card = ensure_baseline(cfg, art, log)
+    captioner = Captioner(CaptionerConfig(lanes_count(cfg.env_id), cfg.granularity))
+    run_id = "rollout-" + config_hash(
+        {"config": to_jsonable(cfg) | {"home": None}, "model": card["model_sha256"], "captioner": captioner.version}
+    )
+    out_dir = art.trajectories / f"run={run_id}"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    metadata = {
+        "env_id": cfg.env_id,
+        "env_config": env_config(cfg.env_id, cfg.max_steps),
+        "captioner_version": captioner.version,
+        "versions": versions(),
+        "policy": "baseline",
+        "model_sha256": card["model_sha256"],
+    }
+    atomic_write_json(out_dir / "_config.json", {"run_id": run_id, "config": to_jsonable(cfg), **metadata})
+    parts = [range(s, min(s + cfg.episodes_per_part, cfg.episodes)) for s in range(0, cfg.episodes, cfg.episodes_per_part)]
+    written = skipped = steps = 0
+    started = time.time()
+    bar = tqdm(total=cfg.episodes, desc="rollout episodes", unit="ep", file=sys.stderr, disable=None)
+    for n, episodes in enumerate(parts):
+        path = out_dir / f"part-{n:05d}.parquet"
+        if path.exists():
+            skipped += 1
+            bar.update(len(episodes))
+            continue
+        cols = roll_out_part(model, cfg, run_id, episodes, captioner)
+        tmp = temp_path_for(path)
+        pq.write_table(_part_table(cols, metadata), tmp)
+        os.replace(tmp, path)
+        written += 1
+        steps += len(cols["step"])
+        bar.update(len(episodes))
+    bar.close()
+    seconds = time.time() - started
+    summary = {
+        "run_id": run_id,
+        "parts_written": written,
+        "parts_skipped": skipped,
+        "steps_written": steps,
+        "seconds": round(seconds, 1),
+        "path": str(out_dir),
+    }
+    atomic_write_json(out_dir / "_summary.json", summary)
+    if written == 0:
+        log(f"rollout: {run_id} is complete ({skipped} parts); nothing to do")
+    else:
+        log(f"rollout: wrote {written} parts ({steps} steps, {steps / max(seconds, 1e-9):.1f} steps/s) to {out_dir}")
+    _record_run(art, run_id, cfg, summary, log)
+    return summary
+
+
+def _record_run(art: Artifacts, run_id: str, cfg: RolloutConfig, summary: dict, log) -> None:
+    from labels.store import LabelStore, StoreBusyError
+    from datetime import datetime, timezone
+
+    try:
+        with LabelStore(art.store) as store:
+            store.record_run(run_id, "rollout", to_jsonable(cfg) | {"summary": summary},
+                             datetime.now(timezone.utc), "ok")
+    except StoreBusyError as exc:
+        log(f"rollout: warning: run not recorded in the store ({exc})")

@@ -1,0 +1,82 @@
+"""Env factory: the one place that builds highway-env environments and their config.
+
+Every stage (rollout, retrain, evaluate) asks this module for its envs, so the paper's
+protocol (episodes of at most 30 policy steps) holds everywhere.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import gymnasium as gym
+import highway_env  # noqa: F401  (registers the highway-* envs)
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
+
+SUPPORTED_ENVS = ("highway-fast-v0", "highway-v0")
+DEFAULT_ENV = "highway-fast-v0"
+EPISODE_STEPS = 30
+HIGHWAY_ENV_VERSION = "1.12.1"
+
+
+def env_config(env_id: str, max_steps: int = EPISODE_STEPS) -> dict:
+    """The highway-env config we run with, on top of the env's own defaults.
+
+    Only the episode length is changed; everything else (lanes, traffic, reward weights)
+    is the stock env so results stay comparable with the papers.
+    """
+    if env_id not in SUPPORTED_ENVS:
+        raise ValueError(f"unknown env {env_id!r}; use one of {', '.join(SUPPORTED_ENVS)}")
+    return {
+        "duration": max_steps,  # [s]; policy_frequency is 1 Hz, so also [policy steps]
+        "policy_frequency": 1,  # [Hz]
+    }
+
+
+def lanes_count(env_id: str) -> int:
+    """Lanes of the env's road (the captioner needs it to read the observation)."""
+    return {"highway-fast-v0": 3, "highway-v0": 4}[env_id]
+
+
+def make_env(env_id: str, max_steps: int = EPISODE_STEPS, wrap: Callable[[gym.Env], gym.Env] | None = None) -> gym.Env:
+    """One env with the config above, an explicit step limit and optional guidance wrappers.
+
+    ``max_episode_steps`` duplicates highway-env's own ``duration`` check on purpose: it
+    makes the limit hold in policy steps even if a config sets another policy frequency.
+    """
+    env = gym.make(env_id, config=env_config(env_id, max_steps), max_episode_steps=max_steps)
+    if wrap is not None:
+        env = wrap(env)
+    return env
+
+
+def make_vec_env(
+    env_id: str,
+    n_envs: int = 1,
+    seed: int = 0,
+    max_steps: int = EPISODE_STEPS,
+    wrap: Callable[[gym.Env], gym.Env] | None = None,
+    subproc: bool = False,
+) -> VecEnv:
+    """A seeded VecEnv of ``n_envs`` monitored envs; SubprocVecEnv only when asked.
+
+    On this 2-core machine two envs in subprocesses gained almost nothing (CPU steal):
+    running two trainings side by side is the better use of the cores.
+    """
+
+    def factory(rank: int) -> Callable[[], gym.Env]:
+        def _init() -> gym.Env:
+            return Monitor(make_env(env_id, max_steps, wrap), info_keywords=("crashed",))
+
+        return _init
+
+    fns = [factory(i) for i in range(n_envs)]
+    venv = SubprocVecEnv(fns, start_method="spawn") if subproc and n_envs > 1 else DummyVecEnv(fns)
+    venv.seed(seed)
+    return venv
+
+
+def check_highway_version() -> str:
+    import importlib.metadata
+
+    return importlib.metadata.version("highway-env")

@@ -1,0 +1,126 @@
+"""Guidance wrappers: labels looked up by state key, added to the reward as named terms.
+
+No teacher is ever constructed here. A ``LabelTable`` is loaded from the store once; each
+step the wrapper captions the observation the action was taken in, looks its key up, and
+adds one term. A miss adds nothing and is counted. Each wrapper writes its term under
+``info["guidance"][name]`` and its hit under ``info["label_hit"][name]``, so the terms are
+visible in tests and in the logger (``guidance/imitation``, ``guidance/shaping``).
+
+Example::
+
+    env = ImitationBonus(make_env("highway-fast-v0"), table, total_steps=5000)
+    obs, _ = env.reset(seed=0)
+    obs, reward, terminated, truncated, info = env.step(1)
+    info["guidance"]["imitation"]  # +beta_t if 1 was the expert action, -beta_t*alpha if not
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+
+from labels.captioner import Captioner
+
+SCHEDULES = ("constant", "linear", "exponential")
+
+
+def decay(schedule: str, progress: float) -> float:
+    """Weight multiplier at training progress in [0, 1]: constant 1, linear 1 -> 0, exponential 1 -> e^-5."""
+    p = min(max(progress, 0.0), 1.0)
+    if schedule == "constant":
+        return 1.0
+    if schedule == "linear":
+        return 1.0 - p
+    if schedule == "exponential":
+        return math.exp(-5.0 * p)
+    raise ValueError(f"unknown schedule {schedule!r}; use one of {SCHEDULES}")
+
+
+@dataclass
+class LabelTable:
+    """The labels of one teacher, in memory: expert action and critic scores per state key."""
+
+    captioner: Captioner
+    expert: dict[str, int] = field(default_factory=dict)
+    critic: dict[str, np.ndarray] = field(default_factory=dict)
+    digest: str = ""
+
+
+class LabelGuidance(gym.Wrapper):
+    """Base wrapper: remembers the key of the current observation, adds ``term(key, action)``.
+
+    Subclasses set ``name`` and implement ``term``; it returns None on a label miss.
+    """
+
+    name = "guidance"
+
+    def __init__(self, env: gym.Env, table: LabelTable, total_steps: int) -> None:
+        super().__init__(env)
+        self.table = table
+        self.total_steps = max(int(total_steps), 1)
+        self.steps = 0
+        self.hits = 0
+        self.misses = 0
+        self._key: str | None = None
+
+    def term(self, key: str, action: int) -> float | None:
+        raise NotImplementedError
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self._key = self.table.captioner.key(obs)
+        return obs, info
+
+    def step(self, action):
+        key = self._key
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        value = self.term(key, int(action))
+        hit = value is not None
+        self.hits += hit
+        self.misses += not hit
+        self.steps += 1
+        info.setdefault("guidance", {})[self.name] = value if hit else 0.0
+        info.setdefault("label_hit", {})[self.name] = hit
+        info["state_key"] = key
+        self._key = self.table.captioner.key(obs)
+        return obs, reward + (value if hit else 0.0), terminated, truncated, info
+
+
+class ImitationBonus(LabelGuidance):
+    """LLM-PPO Driver eq. 1: ``r + beta_t * 1[a = a*] - beta_t * alpha * 1[a != a*]``."""
+
+    name = "imitation"
+
+    def __init__(self, env, table, total_steps, beta: float = 0.3, alpha: float = 0.2, schedule: str = "linear"):
+        super().__init__(env, table, total_steps)
+        decay(schedule, 0.0)  # fail now on an unknown schedule, not at the first step
+        self.beta, self.alpha, self.schedule = beta, alpha, schedule
+
+    def beta_t(self) -> float:
+        return self.beta * decay(self.schedule, self.steps / self.total_steps)
+
+    def term(self, key, action):
+        expert = self.table.expert.get(key)
+        if expert is None:
+            return None
+        beta = self.beta_t()
+        return beta if action == expert else -beta * self.alpha
+
+
+class CriticShaping(LabelGuidance):
+    """LLM-PPO Driver eq. 2: ``r + gamma * score(s, a)`` with the teacher's score in [-1, 1]."""
+
+    name = "shaping"
+
+    def __init__(self, env, table, total_steps, gamma: float = 0.3):
+        super().__init__(env, table, total_steps)
+        self.gamma = gamma
+
+    def term(self, key, action):
+        scores = self.table.critic.get(key)
+        if scores is None:
+            return None
+        return self.gamma * float(scores[action])
