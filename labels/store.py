@@ -20,7 +20,7 @@ import duckdb
 import numpy as np
 import pyarrow as pa
 
-from labels.teacher import TeacherAnswer
+from labels.teacher import TeacherAnswer, validate
 
 MIGRATIONS: list[tuple[int, str, str]] = [
     (
@@ -269,7 +269,14 @@ class LabelStore:
             self.con.unregister("_new_states")
 
     def add_answers(self, teacher: str, model: str, prompt_version: str, answers: Sequence[TeacherAnswer]) -> dict:
-        """Store one batch atomically: every call in ``teacher_calls``, valid answers as labels."""
+        """Store one batch atomically: every call in ``teacher_calls``, valid answers as labels.
+
+        Answers marked ok are validated again here (``AnswerError``) before anything is written,
+        so a teacher bug cannot put a half batch or an impossible label in the store.
+        """
+        for a in answers:
+            if a.ok:
+                validate(a.request.task, a.value)
         now = _now()
         calls, experts, critics = [], [], []
         for a in answers:

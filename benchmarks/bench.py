@@ -1,0 +1,129 @@
+"""Pipeline overhead benchmarks: ratios measured in one run, never bare times.
+
+(a) rollout stage (caption + key per step, Parquet write) steps/s / a bare env + predict loop
+(b) retrain with guidance (il + rs wrappers and the guidance logger) steps/s / plain SB3 PPO
+    on the same env config. Both runs use learning_rate 0 and the same seeds, so they take
+    exactly the same actions in exactly the same states: the ratio is the guidance overhead
+    alone, not a difference in how often the two policies crash and reset.
+(c) label hit rate during a retrain after a small rollout + label.
+
+Rounds alternate A, B, A, B... so drift in the machine's load hits both sides alike.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import pyarrow.parquet as pq  # noqa: E402
+import torch  # noqa: E402
+
+from labels.captioner import Captioner, CaptionerConfig  # noqa: E402
+from pipeline import label, retrain, rollout  # noqa: E402
+from trainer.callbacks import GuidanceLogger  # noqa: E402
+from trainer.env import lanes_count, make_env, make_vec_env  # noqa: E402
+from trainer.guidance import CriticShaping, ImitationBonus  # noqa: E402
+from trainer.ppo import PPOConfig, make_ppo  # noqa: E402
+
+
+def bare_loop(model, env_id: str, episodes: range) -> int:
+    env = make_env(env_id)
+    steps = 0
+    for ep in episodes:
+        obs, _ = env.reset(seed=rollout.ROLLOUT_SEED_BASE + ep)
+        done = False
+        while not done:
+            action, _ = model.predict(obs, deterministic=False)
+            obs, _, term, trunc, _ = env.step(int(action))
+            steps += 1
+            done = term or trunc
+    return steps
+
+
+def rollout_stage(model, cfg: rollout.RolloutConfig, episodes: range, out: Path) -> int:
+    cap = Captioner(CaptionerConfig(lanes_count(cfg.env_id), cfg.granularity))
+    cols = rollout.roll_out_part(model, cfg, "bench", episodes, cap)
+    pq.write_table(rollout._part_table(cols, {"bench": True}), out / f"part-{episodes.start}.parquet")
+    return len(cols["step"])
+
+
+def bench_rollout(env_id: str, rounds: int, episodes: int) -> float:
+    cfg = rollout.RolloutConfig(env_id=env_id, episodes=episodes)
+    venv = make_vec_env(env_id, seed=0)
+    model = make_ppo(venv, seed=0)
+    t_bare = t_stage = 0.0
+    n_bare = n_stage = 0
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(rounds):
+            eps = range(r * episodes, (r + 1) * episodes)
+            model.set_random_seed(r)
+            t = time.perf_counter()
+            n_bare += bare_loop(model, env_id, eps)
+            t_bare += time.perf_counter() - t
+            t = time.perf_counter()
+            n_stage += rollout_stage(model, cfg, eps, Path(tmp))
+            t_stage += time.perf_counter() - t
+    return (n_stage / t_stage) / (n_bare / t_bare)
+
+
+def train_steps_per_s(env_id: str, steps: int, wrap, table_steps: int) -> float:
+    ppo = replace(PPOConfig(), learning_rate=0.0)
+    venv = make_vec_env(env_id, seed=0, wrap=wrap)
+    model = make_ppo(venv, seed=0, config=ppo)
+    cb = [GuidanceLogger()] if wrap else []
+    t = time.perf_counter()
+    model.learn(steps, callback=cb)
+    return steps / (time.perf_counter() - t)
+
+
+def bench_retrain(env_id: str, home: Path, rounds: int, steps: int) -> float:
+    cfg = retrain.RetrainConfig(home=str(home), method="il+rs", env_id=env_id, timesteps=steps)
+    table = retrain.load_labels(cfg, retrain.Artifacts(str(home)))
+
+    def wrap(env):
+        return CriticShaping(ImitationBonus(env, table, steps), table, steps)
+
+    plain = guided = 0.0
+    for _ in range(rounds):
+        plain += 1 / train_steps_per_s(env_id, steps, None, steps)
+        guided += 1 / train_steps_per_s(env_id, steps, wrap, steps)
+    return plain / guided
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default="highway-fast-v0")
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--rollout-episodes", type=int, default=6)
+    p.add_argument("--train-steps", type=int, default=512)
+    p.add_argument("--hit-timesteps", type=int, default=2048)
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    quiet = lambda m: None  # noqa: E731
+
+    with tempfile.TemporaryDirectory() as tmp:
+        home = Path(tmp)
+        print(f"bench: small pipeline in {home} ({args.hit_timesteps} training steps)", flush=True)
+        rollout.run(rollout.RolloutConfig(home=tmp, env_id=args.env, timesteps=args.hit_timesteps, episodes=40), log=quiet)
+        label.run(label.LabelConfig(home=tmp), log=quiet)
+        res = retrain.train(retrain.RetrainConfig(home=tmp, method="il", env_id=args.env,
+                                                  timesteps=args.hit_timesteps), log=quiet)
+        g = res["card"]["guidance"]
+        hit_rate = g["hit_rate"]
+
+        a = bench_rollout(args.env, args.rounds, args.rollout_episodes)
+        print(f"(a) rollout stage / bare env+predict loop, steps/s:  {a:.3f}  (target >= 0.90)", flush=True)
+        b = bench_retrain(args.env, home, args.rounds, args.train_steps)
+        print(f"(b) retrain with il+rs guidance / plain SB3 PPO, steps/s:  {b:.3f}  (target >= 0.95)", flush=True)
+        print(f"(c) label hit rate during an il retrain:  {100 * hit_rate:.1f}%  over {g['distinct_keys_seen']} "
+              f"distinct keys seen, {res['card']['labels_loaded']['expert']} keys labelled  (target >= 90%)")
+
+
+if __name__ == "__main__":
+    main()

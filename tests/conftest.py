@@ -1,0 +1,53 @@
+"""Shared fixtures: a fresh store, real highway-env observations, and a tiny pipeline run."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MPLCONFIGDIR", "/tmp/llmppo-mpl")
+REPO = Path(__file__).resolve().parents[1]
+LLMPPO = [sys.executable, "-m", "pipeline.cli"]
+
+
+@pytest.fixture
+def store(tmp_path):
+    from labels.store import LabelStore
+
+    s = LabelStore(tmp_path / "labels.duckdb")
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="session")
+def env_observations() -> list[np.ndarray]:
+    """Observations from real highway-fast-v0 episodes under a fixed random action sequence."""
+    from trainer.env import make_env
+
+    env = make_env("highway-fast-v0")
+    rng = np.random.default_rng(0)
+    out = []
+    for seed in range(3):
+        obs, _ = env.reset(seed=seed)
+        done = False
+        while not done:
+            out.append(obs.copy())
+            obs, _, term, trunc, _ = env.step(int(rng.integers(5)))
+            done = term or trunc
+    env.close()
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_home(tmp_path_factory) -> Path:
+    """A home with a tiny baseline, its rollout and rules labels (shared, treat as read-only)."""
+    from pipeline import label, rollout
+
+    home = tmp_path_factory.mktemp("home")
+    rollout.run(rollout.RolloutConfig(home=str(home), timesteps=256, episodes=4, episodes_per_part=2), log=lambda m: None)
+    label.run(label.LabelConfig(home=str(home)), log=lambda m: None)
+    return home

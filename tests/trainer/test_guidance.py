@@ -1,0 +1,82 @@
+import numpy as np
+import pytest
+
+from labels.captioner import Captioner
+from trainer.env import make_env
+from trainer.guidance import CriticShaping, ImitationBonus, LabelTable, decay
+
+ACTIONS = [3, 1, 0, 4, 2, 1, 1, 3, 2, 0]
+
+
+def plain_rewards(seed=3):
+    env = make_env("highway-fast-v0")
+    env.reset(seed=seed)
+    out = []
+    for a in ACTIONS:
+        _, r, term, trunc, _ = env.step(a)
+        out.append(r)
+        if term or trunc:
+            break
+    return out
+
+
+def keys_along(seed=3):
+    env, cap = make_env("highway-fast-v0"), Captioner()
+    obs, _ = env.reset(seed=seed)
+    keys = []
+    for a in ACTIONS:
+        keys.append(cap.key(obs))
+        obs, _, term, trunc, _ = env.step(a)
+        if term or trunc:
+            break
+    return keys
+
+
+def test_shaping_arithmetic():
+    keys = keys_along()
+    scores = {k: np.array([-1.0, -0.5, 0.0, 0.5, 1.0], dtype=np.float32) for k in keys[::2]}  # every other key known
+    env = CriticShaping(make_env("highway-fast-v0"), LabelTable(Captioner(), critic=scores), total_steps=100, gamma=0.3)
+    env.reset(seed=3)
+    base = plain_rewards()
+    for i, (a, r0) in enumerate(zip(ACTIONS, base)):
+        _, r, _, _, info = env.step(a)
+        hit = keys[i] in scores
+        expected = 0.3 * scores[keys[i]][a] if hit else 0.0
+        assert info["state_key"] == keys[i]
+        assert info["label_hit"]["shaping"] is hit
+        assert info["guidance"]["shaping"] == pytest.approx(expected)
+        assert r == pytest.approx(r0 + expected)
+    assert env.hits == len([k for k in keys if k in scores]) and env.hits + env.misses == len(base)
+
+
+def test_imitation_bonus_and_linear_decay():
+    keys = keys_along()
+    expert = {k: 1 for k in keys}  # the expert always says IDLE
+    env = ImitationBonus(make_env("highway-fast-v0"), LabelTable(Captioner(), expert=expert), total_steps=10,
+                         beta=0.3, alpha=0.2, schedule="linear")
+    env.reset(seed=3)
+    for i, a in enumerate(ACTIONS[: len(keys)]):
+        beta_t = 0.3 * (1 - i / 10)
+        _, _, _, _, info = env.step(a)
+        assert info["guidance"]["imitation"] == pytest.approx(beta_t if a == 1 else -beta_t * 0.2)
+
+
+def test_a_miss_adds_nothing_and_is_counted():
+    env = ImitationBonus(make_env("highway-fast-v0"), LabelTable(Captioner()), total_steps=10)
+    env.reset(seed=3)
+    base = plain_rewards()
+    for a, r0 in zip(ACTIONS, base):
+        _, r, _, _, info = env.step(a)
+        assert r == r0 and info["guidance"]["imitation"] == 0.0 and info["label_hit"]["imitation"] is False
+    assert env.misses == len(base) and env.hits == 0
+
+
+@pytest.mark.parametrize("schedule,p,expected", [("constant", 0.7, 1.0), ("linear", 0.25, 0.75), ("linear", 2.0, 0.0),
+                                                 ("exponential", 0.0, 1.0), ("exponential", 1.0, np.exp(-5))])
+def test_decay(schedule, p, expected):
+    assert decay(schedule, p) == pytest.approx(expected)
+
+
+def test_unknown_schedule_fails_at_construction():
+    with pytest.raises(ValueError, match="schedule"):
+        ImitationBonus(make_env("highway-fast-v0"), LabelTable(Captioner()), 10, schedule="cosine")
