@@ -88,6 +88,7 @@ def retrain(
     beta: Annotated[float, typer.Option(help="Imitation weight beta (eq. 1).")] = 0.3,
     alpha: Annotated[float, typer.Option(help="Imitation penalty ratio alpha (eq. 1).")] = 0.2,
     beta_schedule: Annotated[str, typer.Option(help="constant | linear | exponential decay of beta.")] = "linear",
+    beta_final: Annotated[float, typer.Option(help="beta at the end of training, as a fraction of beta.")] = 0.5,
     shaping_gamma: Annotated[float, typer.Option(help="Reward-shaping weight gamma (eq. 2).")] = 0.3,
     granularity: Granularity = "coarse",
     name: Annotated[Optional[str], typer.Option(help="Model name under models/ (one method only).")] = None,
@@ -102,7 +103,7 @@ def retrain(
         raise BadInput("--name works with one --method only")
     cfg = RetrainConfig(home=str(home), method=methods[0] if methods else "", env_id=env, timesteps=timesteps,
                         seed=seed, max_steps=max_steps, teacher=teacher, beta=beta, alpha=alpha,
-                        beta_schedule=beta_schedule, shaping_gamma=shaping_gamma, granularity=granularity,
+                        beta_schedule=beta_schedule, beta_final=beta_final, shaping_gamma=shaping_gamma, granularity=granularity,
                         name=name, force=force)
     run(cfg, methods=methods, jobs=jobs, log=err)
 

@@ -53,7 +53,9 @@ class RetrainConfig:
     alpha: float = 0.2
     """Imitation penalty ratio alpha: a non-expert action costs beta*alpha (eq. 1)."""
     beta_schedule: str = "linear"
-    """How beta decays over training: constant | linear (to 0) | exponential (to e^-5)."""
+    """How beta decays over training: constant | linear | exponential (from beta to beta * beta_final)."""
+    beta_final: float = 0.5
+    """beta at the end of training, as a fraction of beta (0 decays it away completely)."""
     shaping_gamma: float = 0.3
     """Reward-shaping weight gamma (eq. 2)."""
     name: str | None = None
@@ -74,6 +76,8 @@ class RetrainConfig:
         for name in ("beta", "alpha", "shaping_gamma"):
             if getattr(self, name) < 0:
                 raise BadInput(f"{name} must be >= 0")
+        if not 0 <= self.beta_final <= 1:
+            raise BadInput("beta_final must be in [0, 1]")
         if self.granularity not in ("coarse", "fine"):
             raise BadInput(f"unknown granularity {self.granularity!r}; use coarse or fine")
 
@@ -111,7 +115,7 @@ def load_labels(cfg: RetrainConfig, art: Artifacts) -> LabelTable:
 def _wrapper(cfg: RetrainConfig, table: LabelTable):
     def wrap(env):
         if cfg.method in ("il", "il+rs"):
-            env = ImitationBonus(env, table, cfg.timesteps, cfg.beta, cfg.alpha, cfg.beta_schedule)
+            env = ImitationBonus(env, table, cfg.timesteps, cfg.beta, cfg.alpha, cfg.beta_schedule, cfg.beta_final)
         if cfg.method in ("rs", "il+rs"):
             env = CriticShaping(env, table, cfg.timesteps, cfg.shaping_gamma)
         return env

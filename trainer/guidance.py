@@ -16,7 +16,6 @@ Example::
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import gymnasium as gym
@@ -27,15 +26,22 @@ from labels.captioner import Captioner
 SCHEDULES = ("constant", "linear", "exponential")
 
 
-def decay(schedule: str, progress: float) -> float:
-    """Weight multiplier at training progress in [0, 1]: constant 1, linear 1 -> 0, exponential 1 -> e^-5."""
+def decay(schedule: str, progress: float, final: float = 0.5) -> float:
+    """Weight multiplier at training progress p in [0, 1], going from 1 to ``final``.
+
+    constant: 1 throughout; linear: 1 - (1 - final) * p; exponential: final ** p (geometric).
+    Decaying to 0 undid most of the imitation at our small budgets (SR 40% against 62%
+    with a constant beta at 6000 steps, see the README), hence the default floor of 0.5.
+    """
     p = min(max(progress, 0.0), 1.0)
+    if not 0.0 <= final <= 1.0:
+        raise ValueError(f"the final decay ratio must be in [0, 1], got {final}")
     if schedule == "constant":
         return 1.0
     if schedule == "linear":
-        return 1.0 - p
+        return 1.0 - (1.0 - final) * p
     if schedule == "exponential":
-        return math.exp(-5.0 * p)
+        return final**p if final > 0 else (1.0 if p == 0 else 0.0)
     raise ValueError(f"unknown schedule {schedule!r}; use one of {SCHEDULES}")
 
 
@@ -94,13 +100,14 @@ class ImitationBonus(LabelGuidance):
 
     name = "imitation"
 
-    def __init__(self, env, table, total_steps, beta: float = 0.3, alpha: float = 0.2, schedule: str = "linear"):
+    def __init__(self, env, table, total_steps, beta: float = 0.3, alpha: float = 0.2, schedule: str = "linear",
+                 final: float = 0.5):
         super().__init__(env, table, total_steps)
-        decay(schedule, 0.0)  # fail now on an unknown schedule, not at the first step
-        self.beta, self.alpha, self.schedule = beta, alpha, schedule
+        decay(schedule, 0.0, final)  # fail now on a bad schedule, not at the first step
+        self.beta, self.alpha, self.schedule, self.final = beta, alpha, schedule, final
 
     def beta_t(self) -> float:
-        return self.beta * decay(self.schedule, self.steps / self.total_steps)
+        return self.beta * decay(self.schedule, self.steps / self.total_steps, self.final)
 
     def term(self, key, action):
         expert = self.table.expert.get(key)

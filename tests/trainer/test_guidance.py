@@ -53,7 +53,7 @@ def test_imitation_bonus_and_linear_decay():
     keys = keys_along()
     expert = {k: 1 for k in keys}  # the expert always says IDLE
     env = ImitationBonus(make_env("highway-fast-v0"), LabelTable(Captioner(), expert=expert), total_steps=10,
-                         beta=0.3, alpha=0.2, schedule="linear")
+                         beta=0.3, alpha=0.2, schedule="linear", final=0.0)
     env.reset(seed=3)
     for i, a in enumerate(ACTIONS[: len(keys)]):
         beta_t = 0.3 * (1 - i / 10)
@@ -71,10 +71,12 @@ def test_a_miss_adds_nothing_and_is_counted():
     assert env.misses == len(base) and env.hits == 0
 
 
-@pytest.mark.parametrize("schedule,p,expected", [("constant", 0.7, 1.0), ("linear", 0.25, 0.75), ("linear", 2.0, 0.0),
-                                                 ("exponential", 0.0, 1.0), ("exponential", 1.0, np.exp(-5))])
-def test_decay(schedule, p, expected):
-    assert decay(schedule, p) == pytest.approx(expected)
+@pytest.mark.parametrize("schedule,p,final,expected", [
+    ("constant", 0.7, 0.5, 1.0), ("linear", 0.25, 0.0, 0.75), ("linear", 2.0, 0.0, 0.0), ("linear", 1.0, 0.5, 0.5),
+    ("linear", 0.5, 0.5, 0.75), ("exponential", 0.0, 0.5, 1.0), ("exponential", 1.0, 0.5, 0.5),
+    ("exponential", 0.5, 0.25, 0.5)], ids=lambda v: str(v))
+def test_decay(schedule, p, final, expected):
+    assert decay(schedule, p, final) == pytest.approx(expected)
 
 
 def test_unknown_schedule_fails_at_construction():
