@@ -84,7 +84,7 @@ def train_steps_per_s(env_id: str, steps: int, wrap, table_steps: int) -> float:
 
 def bench_retrain(env_id: str, home: Path, rounds: int, steps: int) -> float:
     cfg = retrain.RetrainConfig(home=str(home), method="il+rs", env_id=env_id, timesteps=steps)
-    table = retrain.load_labels(cfg, retrain.Artifacts(str(home)))
+    table, _ = retrain.load_labels(cfg, retrain.Artifacts(str(home)))
 
     def wrap(env):
         return CriticShaping(ImitationBonus(env, table, steps), table, steps)

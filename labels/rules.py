@@ -53,7 +53,9 @@ class RulesTeacher:
 
     name = "rules"
     model = "rules"
-    prompt_version = RULES_VERSION
+
+    def prompt_version(self, task: str) -> str:
+        return RULES_VERSION  # no prompt: the version of the rules themselves
 
     def act(self, caption: str) -> int:
         return expert_action(parse_caption(caption))
@@ -73,8 +75,9 @@ class RulesTeacher:
                 else:
                     raise ValueError(f"the rules teacher does not answer task {req.task!r}")
             except (CaptionParseError, ValueError) as exc:
-                out.append(TeacherAnswer(req, ok=False, prompt=req.caption, error=str(exc)))
+                out.append(TeacherAnswer(req, ok=False, prompt=req.caption, error=str(exc), prompt_version=RULES_VERSION))
                 continue
             ms = (time.perf_counter() - start) * 1000
-            out.append(TeacherAnswer(req, ok=True, value=value, prompt=req.caption, response=response, latency_ms=ms))
+            out.append(TeacherAnswer(req, ok=True, value=value, prompt=req.caption, response=response, latency_ms=ms,
+                                     prompt_version=RULES_VERSION))
         return out

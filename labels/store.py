@@ -161,10 +161,10 @@ class LabelStore:
     def schema_version(self) -> int:
         exists = self.con.execute(
             "SELECT count(*) FROM information_schema.tables WHERE table_name = 'schema_migrations'"
-        ).fetchone()[0]
+        ).fetchall()[0][0]
         if not exists:
             return 0
-        return self.con.execute("SELECT coalesce(max(version), 0) FROM schema_migrations").fetchone()[0]
+        return self.con.execute("SELECT coalesce(max(version), 0) FROM schema_migrations").fetchall()[0][0]
 
     def migrate(self) -> list[int]:
         """Apply the migrations this file lacks, each in its own transaction."""
@@ -211,28 +211,36 @@ class LabelStore:
         return True
 
     def pending_states(
-        self, task: str, teacher: str, prompt_version: str, retry_failed: bool = False
+        self, tasks: Sequence[str], teacher: str, prompt_version: str, retry_failed: bool = False,
+        call_task: str | None = None,
     ) -> list[tuple[str, np.ndarray]]:
-        """Distinct state keys in ``trajectories`` with no label for this task and teacher.
+        """Distinct state keys in ``trajectories`` that lack a label of any of ``tasks``.
 
         Returns one observation per key (the earliest step seen) so the caller can caption
-        it. Keys whose last call failed are skipped unless ``retry_failed``.
+        it. Keys whose call for ``call_task`` (default: the one task) failed are skipped
+        unless ``retry_failed``; once the failure is recorded, only --retry-failed asks again.
         """
-        table = TASK_TABLES[task]
+        call_task = call_task or tasks[0]
+        missing = " OR ".join(
+            f"t.state_key NOT IN (SELECT state_key FROM {TASK_TABLES[t]} WHERE teacher = $teacher AND prompt_version = $pv)"
+            for t in tasks
+        )
         failed_filter = (
             ""
             if retry_failed
             else f"""AND t.state_key NOT IN (
                 SELECT state_key FROM teacher_calls
-                WHERE task = {_sql_str(task)} AND teacher = $teacher AND prompt_version = $pv
-                  AND status = 'failed')"""
+                WHERE task = {_sql_str(call_task)} AND teacher = $teacher AND prompt_version = $pv
+                  AND status = 'failed'
+                  AND state_key NOT IN (SELECT state_key FROM teacher_calls
+                                        WHERE task = {_sql_str(call_task)} AND teacher = $teacher
+                                          AND prompt_version = $pv AND status = 'ok'))"""
         )
         rows = self.con.execute(
             f"""
             SELECT t.state_key, arg_min(t.obs, (t.run_id, t.episode, t.step)) AS obs
             FROM trajectories t
-            WHERE t.state_key NOT IN (
-                SELECT state_key FROM {table} WHERE teacher = $teacher AND prompt_version = $pv)
+            WHERE ({missing})
             {failed_filter}
             GROUP BY t.state_key
             ORDER BY t.state_key
@@ -242,7 +250,7 @@ class LabelStore:
         return [(key, np.asarray(obs, dtype=np.float32)) for key, obs in rows]
 
     def distinct_trajectory_keys(self) -> int:
-        return self.con.execute("SELECT count(DISTINCT state_key) FROM trajectories").fetchone()[0]
+        return self.con.execute("SELECT count(DISTINCT state_key) FROM trajectories").fetchall()[0][0]
 
     # ------------------------------------------------------------ writes
     def add_states(self, rows: Sequence[tuple[str, str, str, dict]]) -> None:
@@ -268,40 +276,44 @@ class LabelStore:
         finally:
             self.con.unregister("_new_states")
 
-    def add_answers(self, teacher: str, model: str, prompt_version: str, answers: Sequence[TeacherAnswer]) -> dict:
-        """Store one batch atomically: every call in ``teacher_calls``, valid answers as labels.
+    def add_answers(self, teacher: str, model: str, answers: Sequence[TeacherAnswer]) -> dict:
+        """Store one batch atomically: one ``teacher_calls`` row per call, valid answers as labels.
 
         Answers marked ok are validated again here (``AnswerError``) before anything is written,
-        so a teacher bug cannot put a half batch or an impossible label in the store.
+        so a teacher bug cannot put a half batch or an impossible label in the store. Calls are
+        keyed by ``call_id``, so storing the same answers twice (a journal replay) is harmless.
+        A joint call's answers share one call row (task ``joint``).
         """
         for a in answers:
             if a.ok:
                 validate(a.request.task, a.value)
         now = _now()
-        calls, experts, critics = [], [], []
+        calls: dict[str, tuple] = {}
+        experts, critics = [], []
         for a in answers:
-            key, task = a.request.state_key, a.request.task
-            calls.append(
-                (str(uuid.uuid4()), key, task, teacher, model, prompt_version, a.prompt, a.response,
-                 "ok" if a.ok else "failed", a.error, a.attempts, a.latency_ms, a.prompt_tokens,
-                 a.completion_tokens, now)
-            )
+            key, task, pv = a.request.state_key, a.request.task, a.prompt_version
+            if a.call_id not in calls:
+                calls[a.call_id] = (
+                    a.call_id, key, a.wire_task or task, teacher, model, pv, a.prompt, a.response,
+                    "ok" if a.ok else "failed", a.error, a.attempts, a.latency_ms, a.prompt_tokens,
+                    a.completion_tokens, now)
             if not a.ok:
                 continue
             if task == "expert":
-                experts.append((key, teacher, prompt_version, int(a.value), ACTION_NAMES[int(a.value)], now))
+                experts.append((key, teacher, pv, int(a.value), ACTION_NAMES[int(a.value)], now))
             elif task == "critic":
-                critics.extend((key, teacher, prompt_version, i, float(s), now) for i, s in enumerate(a.value))
+                critics.extend((key, teacher, pv, i, float(s), now) for i, s in enumerate(a.value))
         self.con.execute("BEGIN TRANSACTION")
         try:
-            self._insert("teacher_calls", calls, on_conflict=False)
+            self._insert("teacher_calls", list(calls.values()))
             self._insert("expert_actions", experts)
             self._insert("critic_scores", critics)
             self.con.execute("COMMIT")
         except Exception:
             self.con.execute("ROLLBACK")
             raise
-        return {"calls": len(calls), "failed": sum(not a.ok for a in answers)}
+        return {"calls": len(calls), "failed": sum(1 for c in calls.values() if c[8] == "failed"),
+                "answers": len(answers), "labelled": sum(a.ok for a in answers)}
 
     def _insert(self, table: str, rows: list[tuple], on_conflict: bool = True) -> None:
         if not rows:
@@ -354,7 +366,7 @@ class LabelStore:
     def has_evaluation(self, run_id: str, policy: str, episodes: int) -> bool:
         n = self.con.execute(
             "SELECT count(*) FROM evaluations WHERE run_id = ? AND policy = ?", [run_id, policy]
-        ).fetchone()[0]
+        ).fetchall()[0][0]
         return n >= episodes
 
     def evaluation_summary(self, run_ids: Sequence[str]) -> list[dict]:
@@ -375,14 +387,43 @@ class LabelStore:
         names = [d[0] for d in cur.description]
         return [dict(zip(names, r)) for r in cur.fetchall()]
 
+    def captions(self, keys: Sequence[str]) -> dict[str, str]:
+        if not keys:
+            return {}
+        tbl = pa.table({"state_key": list(set(keys))})
+        self.con.register("_keys", tbl)
+        try:
+            rows = self.con.execute("SELECT s.state_key, s.caption FROM states s JOIN _keys USING (state_key)").fetchall()
+        finally:
+            self.con.unregister("_keys")
+        return dict(rows)
+
+    def existing_call_keys(self, teacher: str, keys: Sequence[tuple[str, str, str]],
+                           ok_only: bool = False) -> set[tuple[str, str, str]]:
+        """Which (task, prompt_version, state_key) already have a recorded call (batch re-imports)."""
+        status = " AND status = 'ok'" if ok_only else ""
+        rows = self.con.execute(
+            f"SELECT task, prompt_version, state_key FROM teacher_calls WHERE teacher = ?{status}", [teacher]
+        ).fetchall()
+        return set(rows) & set(keys)
+
     def label_counts(self) -> dict:
         return {
-            t: self.con.execute(f"SELECT count(*) FROM {t}").fetchone()[0]
+            t: self.con.execute(f"SELECT count(*) FROM {t}").fetchall()[0][0]
             for t in ("states", "expert_actions", "critic_scores", "teacher_calls")
         }
 
     def teacher_call_count(self) -> int:
-        return self.con.execute("SELECT count(*) FROM teacher_calls").fetchone()[0]
+        return self.con.execute("SELECT count(*) FROM teacher_calls").fetchall()[0][0]
+
+    def prompt_versions(self, task: str, teacher: str) -> list[str]:
+        rows = self.con.execute(
+            f"SELECT DISTINCT prompt_version FROM {TASK_TABLES[task]} WHERE teacher = ? ORDER BY 1", [teacher]
+        ).fetchall()
+        return [r[0] for r in rows]
+
+    def teachers(self, task: str) -> list[str]:
+        return [r[0] for r in self.con.execute(f"SELECT DISTINCT teacher FROM {TASK_TABLES[task]} ORDER BY 1").fetchall()]
 
     def load_expert(self, teacher: str, prompt_version: str) -> dict[str, int]:
         rows = self.con.execute(

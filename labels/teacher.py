@@ -7,6 +7,7 @@ failure is recorded in ``teacher_calls`` and never becomes a label.
 
 from __future__ import annotations
 
+import uuid
 from dataclasses import dataclass, field
 from typing import Protocol, Sequence
 
@@ -41,14 +42,21 @@ class TeacherAnswer:
     latency_ms: float = 0.0
     prompt_tokens: int | None = None
     completion_tokens: int | None = None
-    extra: dict = field(default_factory=dict)
+    prompt_version: str = ""
+    call_id: str = field(default_factory=lambda: str(uuid.uuid4()))
+    """One id per request sent; the answers of a joint call share it (one ``teacher_calls`` row)."""
+    wire_task: str | None = None
+    """The task as asked (``joint`` for a joint call); default: the request's task."""
 
 
 class Teacher(Protocol):
     name: str
     """The label key's ``teacher`` column, e.g. ``rules`` or ``http:qwen2.5-7b``."""
     model: str
-    prompt_version: str
+
+    def prompt_version(self, task: str) -> str:
+        """The label key's prompt version for answers to ``task``."""
+        ...
 
     def answer(self, requests: Sequence[LabelRequest]) -> list[TeacherAnswer]: ...
 

@@ -63,16 +63,34 @@ def rollout(
 @app.command()
 def label(
     home: Home = Path("artifacts"),
-    teacher: Annotated[str, typer.Option(envvar="LLMPPO_TEACHER", help="Teacher backend: rules (embedded, not an LLM).")] = "rules",
+    teacher: Annotated[str, typer.Option(envvar="LLMPPO_TEACHER", help="rules (embedded, not an LLM) or http (an OpenAI-compatible server).")] = "rules",
     tasks: Annotated[str, typer.Option(envvar="LLMPPO_TASKS", help="Comma-separated tasks: expert,critic.")] = "expert,critic",
-    batch_size: Annotated[int, typer.Option(envvar="LLMPPO_BATCH_SIZE", help="Requests per committed batch.")] = 64,
+    base_url: Annotated[str, typer.Option(envvar="LLMPPO_BASE_URL", help="http teacher: server root with /v1, e.g. http://localhost:8000/v1.")] = "http://127.0.0.1:8000/v1",
+    model: Annotated[str, typer.Option(envvar="LLMPPO_MODEL", help="http teacher: the model name the server serves.")] = "default",
+    concurrency: Annotated[int, typer.Option(envvar="LLMPPO_CONCURRENCY", help="http teacher: requests in flight at once.")] = 8,
+    deadline: Annotated[float, typer.Option(envvar="LLMPPO_DEADLINE", help="http teacher: seconds one attempt may take in all.")] = 60.0,
+    max_attempts: Annotated[int, typer.Option(envvar="LLMPPO_MAX_ATTEMPTS", help="http teacher: attempts per request (retries on 408/409/429/5xx, timeouts, resets).")] = 4,
+    structured: Annotated[str, typer.Option(envvar="LLMPPO_STRUCTURED", help="http teacher: auto | schema | off (JSON-schema response_format).")] = "auto",
+    joint: Annotated[bool, typer.Option(envvar="LLMPPO_JOINT", help="http teacher: ask every task in one call per state.")] = False,
+    batch_size: Annotated[int, typer.Option(envvar="LLMPPO_BATCH_SIZE", help="Answers per committed transaction.")] = 64,
     retry_failed: Annotated[bool, typer.Option(help="Ask again for states whose earlier call failed.")] = False,
+    dry_run: Annotated[bool, typer.Option(help="Print the calls and prompt tokens a run would make; send nothing.")] = False,
+    export_batch: Annotated[Optional[Path], typer.Option(help="Write pending requests as OpenAI Batch JSONL instead of calling.")] = None,
+    import_batch: Annotated[Optional[Path], typer.Option(help="Store the results of an OpenAI Batch / vllm run-batch output file.")] = None,
 ) -> None:
-    """Ask the teacher once per state key that has no label yet; a second run asks nothing."""
+    """Ask the teacher once per state key that has no label yet; a second run asks nothing.
+
+    The API key of the http teacher comes from LLMPPO_API_KEY (or OPENAI_API_KEY) only.
+    """
+    from labels.http_teacher import HttpTeacherConfig
     from pipeline.label import LabelConfig, run
 
+    http = HttpTeacherConfig(base_url=base_url, model=model, concurrency=concurrency, deadline_s=deadline,
+                             max_attempts=max_attempts, structured=structured, joint=joint)
     run(LabelConfig(home=str(home), teacher=teacher, tasks=[t.strip() for t in tasks.split(",") if t.strip()],
-                    batch_size=batch_size, retry_failed=retry_failed), log=err)
+                    batch_size=batch_size, retry_failed=retry_failed, dry_run=dry_run,
+                    export_batch=str(export_batch) if export_batch else None,
+                    import_batch=str(import_batch) if import_batch else None, http=http), log=err)
 
 
 @app.command()
@@ -84,7 +102,8 @@ def retrain(
     timesteps: Timesteps = 6000,
     seed: Seed = 0,
     max_steps: MaxSteps = 30,
-    teacher: Annotated[str, typer.Option(envvar="LLMPPO_TEACHER", help="Whose labels to use.")] = "rules",
+    teacher: Annotated[str, typer.Option("--teacher", help="Whose labels to use: rules, or http:<model>.")] = "rules",
+    prompt_version: Annotated[Optional[str], typer.Option(help="Label prompt version (default: the only one stored).")] = None,
     beta: Annotated[float, typer.Option(help="Imitation weight beta (eq. 1).")] = 0.3,
     alpha: Annotated[float, typer.Option(help="Imitation penalty ratio alpha (eq. 1).")] = 0.2,
     beta_schedule: Annotated[str, typer.Option(help="constant | linear | exponential decay of beta.")] = "linear",
@@ -102,7 +121,7 @@ def retrain(
     if name and len(methods) > 1:
         raise BadInput("--name works with one --method only")
     cfg = RetrainConfig(home=str(home), method=methods[0] if methods else "", env_id=env, timesteps=timesteps,
-                        seed=seed, max_steps=max_steps, teacher=teacher, beta=beta, alpha=alpha,
+                        seed=seed, max_steps=max_steps, teacher=teacher, prompt_version=prompt_version, beta=beta, alpha=alpha,
                         beta_schedule=beta_schedule, beta_final=beta_final, shaping_gamma=shaping_gamma, granularity=granularity,
                         name=name, force=force)
     run(cfg, methods=methods, jobs=jobs, log=err)

@@ -1,31 +1,41 @@
 """Stage 2, label: ask the teacher once for every state key that has no label yet.
 
-The pending keys come from SQL over the Parquet trajectories (anti-join against the label
-tables for this teacher and prompt version). Each key's observation is captioned again
-(the captioner is a pure function, so the key must match; a mismatch means the Parquet
-was written by another captioner version and is refused). Answers are committed one
-batch per transaction, every call recorded in ``teacher_calls``; a second run asks nothing.
+The pending keys come from SQL over the Parquet trajectories (an anti-join against the
+label tables for this teacher and prompt version). Each key's observation is captioned
+again (the captioner is a pure function, so the key must match; a mismatch means the
+Parquet came from another captioner version and is refused).
+
+Nothing paid for is lost: the stage holds the store's write lock for its whole run (a
+second label run gets "store is busy"), appends every answer to a journal the moment it
+arrives, commits answers in batches (one transaction each) and first replays whatever an
+interrupted run left in the journal. Every call is recorded in ``teacher_calls``; a failed
+call is not a label and is asked again only with ``--retry-failed``.
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
 import sys
 import time
 import uuid
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from labels.captioner import Captioner, CaptionerConfig
+from labels.http_teacher import HttpTeacher, HttpTeacherConfig
+from labels.journal import AnswerJournal
+from labels.prompts import SYSTEM, estimate_tokens, user_prompt
 from labels.rules import RulesTeacher
 from labels.store import LabelStore, StoreError
 from labels.teacher import TASKS, LabelRequest
-from pipeline.common import Artifacts, BadInput, atomic_write_json, check_positive, to_jsonable
+from pipeline.common import Artifacts, BadInput, atomic_write_bytes, atomic_write_json, check_positive, to_jsonable
 from trainer.env import lanes_count
 
-TEACHERS = ("rules",)
+TEACHERS = ("rules", "http")
 
 
 @dataclass
@@ -35,13 +45,20 @@ class LabelConfig:
     home: str = "artifacts"
     """Artifacts folder (LLMPPO_HOME)."""
     teacher: str = "rules"
-    """Teacher backend: rules (embedded, deterministic, not an LLM)."""
+    """Teacher backend: rules (embedded, deterministic, not an LLM) or http (an OpenAI-compatible server)."""
     tasks: list[str] = field(default_factory=lambda: ["expert", "critic"])
     """Tasks to label: expert (one action per state), critic (a score per action)."""
     batch_size: int = 64
-    """Requests per teacher batch; each batch is committed in one transaction."""
+    """Answers per committed transaction."""
     retry_failed: bool = False
     """Ask again for states whose earlier call failed."""
+    dry_run: bool = False
+    """Print how many calls and prompt tokens the run would make; call nothing."""
+    export_batch: str | None = None
+    """Write the pending requests as OpenAI Batch JSONL to this file instead of calling."""
+    import_batch: str | None = None
+    """Store the results of a batch run (OpenAI Batch / vllm run-batch output JSONL)."""
+    http: HttpTeacherConfig = field(default_factory=HttpTeacherConfig)
 
     def validate(self) -> None:
         if self.teacher not in TEACHERS:
@@ -50,12 +67,21 @@ class LabelConfig:
         if bad or not self.tasks:
             raise BadInput(f"unknown task(s) {bad or self.tasks}; use one or more of {', '.join(TASKS)}")
         check_positive("batch_size", self.batch_size)
+        if self.teacher == "http":
+            try:
+                self.http.validate()
+            except ValueError as exc:
+                raise BadInput(str(exc)) from None
+            if self.http.joint and sorted(self.tasks) != sorted(TASKS):
+                raise BadInput("--joint asks every task in one call; use it with --tasks expert,critic")
+        if (self.export_batch or self.import_batch) and self.teacher != "http":
+            raise BadInput("batch files are for the http teacher (--teacher http --model NAME)")
 
 
 def make_teacher(cfg: LabelConfig):
     if cfg.teacher == "rules":
         return RulesTeacher()
-    raise BadInput(f"unknown teacher {cfg.teacher!r}")
+    return HttpTeacher(cfg.http)
 
 
 def read_trajectory_metadata(art: Artifacts) -> list[dict]:
@@ -78,13 +104,11 @@ def read_trajectory_metadata(art: Artifacts) -> list[dict]:
     return list(runs.values())
 
 
-def run(cfg: LabelConfig, log=print) -> dict:
-    cfg.validate()
-    art = Artifacts(cfg.home)
+def captioner_for(art: Artifacts) -> Captioner:
     runs = read_trajectory_metadata(art)
-    captioners = {m.get("captioner_version") for m in runs}
-    if len(captioners) != 1:
-        raise BadInput(f"trajectories were written with several captioners {sorted(map(str, captioners))}; "
+    versions = {m.get("captioner_version") for m in runs}
+    if len(versions) != 1:
+        raise BadInput(f"trajectories were written with several captioners {sorted(map(str, versions))}; "
                        "label one LLMPPO_HOME per captioner")
     meta = runs[0]
     granularity = str(meta["captioner_version"]).split("-")[1]
@@ -92,55 +116,200 @@ def run(cfg: LabelConfig, log=print) -> dict:
     if captioner.version != meta["captioner_version"]:
         raise BadInput(f"trajectories use captioner {meta['captioner_version']}, this program writes "
                        f"{captioner.version}; roll out again")
+    return captioner
+
+
+def plan_requests(store: LabelStore, teacher, captioner: Captioner, cfg: LabelConfig) -> list[LabelRequest]:
+    """The requests this run would send: one per (state, task), or one per state in joint mode."""
+    joint = isinstance(teacher, HttpTeacher) and teacher.config.joint
+    groups = [("joint", list(cfg.tasks))] if joint else [(t, [t]) for t in cfg.tasks]
+    requests, states = [], {}
+    for wire_task, tasks in groups:
+        pv = teacher.prompt_version(wire_task)
+        for key, obs in store.pending_states(tasks, teacher.name, pv, cfg.retry_failed, call_task=wire_task):
+            if key not in states:
+                k, text, features = captioner.describe(obs)
+                if k != key:
+                    raise StoreError(f"state key {key} does not match its observation's caption; the trajectories "
+                                     "were written by another captioner; roll out again")
+                states[key] = (key, captioner.version, text, features.to_dict())
+            requests.append(LabelRequest(key, states[key][2], wire_task))
+    store.add_states(list(states.values()))
+    return requests
+
+
+def run(cfg: LabelConfig, log=print) -> dict:
+    cfg.validate()
+    art = Artifacts(cfg.home)
+    if cfg.import_batch:
+        return import_batch(cfg, art, log)
+    captioner = captioner_for(art)
     teacher = make_teacher(cfg)
-    run_id = "label-" + uuid.uuid4().hex[:10]
     started = time.time()
-    totals = {"calls": 0, "failed": 0, "labelled": 0}
+    totals = {"calls": 0, "failed": 0, "labelled": 0, "prompt_tokens": 0, "completion_tokens": 0}
     with LabelStore(art.store) as store:
+        journal = AnswerJournal(art.home / "labels.journal.jsonl")
+        replayed = journal.replay(store)
+        if replayed:
+            log(f"label: recovered {replayed} answers an interrupted run had received but not committed")
         if not store.attach_trajectories(art.trajectories):
             raise BadInput(f"no trajectories under {art.trajectories}")
-        store.start_run(run_id, "label", to_jsonable(cfg))
+        requests = plan_requests(store, teacher, captioner, cfg)
+        if cfg.dry_run:
+            return dry_run_report(requests, teacher, log)
+        if cfg.export_batch:
+            return export_batch(requests, teacher, Path(cfg.export_batch), log)
+        run_id = "label-" + uuid.uuid4().hex[:10]
+        store.start_run(run_id, "label", to_jsonable(cfg) | {"teacher_name": teacher.name})
         try:
-            for task in cfg.tasks:
-                done = _label_task(store, teacher, captioner, task, cfg, totals, log)
-                log(f"label: {task}: {done} new states asked" if done else
-                    f"label: {task}: every state already has a {teacher.name} label; 0 teacher calls")
+            if not requests:
+                log(f"label: every state already has a {teacher.name} label for {', '.join(cfg.tasks)}; "
+                    "0 teacher calls")
+            elif isinstance(teacher, HttpTeacher):
+                asyncio.run(_ask_streaming(store, journal, teacher, requests, cfg, totals))
+            else:
+                _ask_in_batches(store, teacher, requests, cfg, totals)
             store.finish_run(run_id, "label", "ok", totals["calls"])
         except BaseException:
             store.finish_run(run_id, "label", "failed", totals["calls"])
             raise
+        finally:
+            journal.close()
         counts = store.label_counts()
         distinct = store.distinct_trajectory_keys()
     seconds = time.time() - started
-    summary = {"run_id": run_id, **totals, "distinct_state_keys": distinct, "store": counts, "seconds": round(seconds, 2)}
+    summary = {"run_id": run_id, "teacher": teacher.name, **totals, "distinct_state_keys": distinct,
+               "store": counts, "seconds": round(seconds, 2)}
     atomic_write_json(art.runs / f"{run_id}.json", {"config": to_jsonable(cfg), "summary": summary})
-    log(f"label: {totals['calls']} teacher calls ({totals['failed']} failed) in {seconds:.1f} s; "
-        f"{distinct} distinct state keys in the trajectories; store has {counts['expert_actions']} expert "
-        f"and {counts['critic_scores'] // 5} critic labels")
+    tokens = totals["prompt_tokens"] + totals["completion_tokens"]
+    log(f"label: {totals['calls']} teacher calls ({totals['failed']} failed), {tokens} tokens "
+        f"({totals['prompt_tokens']} prompt), {seconds:.1f} s; {distinct} distinct state keys in the trajectories; "
+        f"store has {counts['expert_actions']} expert and {counts['critic_scores'] // 5} critic labels")
     return summary
 
 
-def _label_task(store: LabelStore, teacher, captioner: Captioner, task: str, cfg: LabelConfig, totals: dict, log) -> int:
-    pending = store.pending_states(task, teacher.name, teacher.prompt_version, cfg.retry_failed)
-    if not pending:
-        return 0
-    requests, states = [], []
-    for key, obs in pending:
-        k, text, features = captioner.describe(obs)
-        if k != key:
-            raise StoreError(f"state key {key} does not match its observation's caption; the trajectories "
-                             "were written by another captioner; roll out again")
-        requests.append(LabelRequest(key, text, task))
-        states.append((key, captioner.version, text, features.to_dict()))
-    store.add_states(states)
-    bar = tqdm(total=len(requests), desc=f"label {task}", unit="state", file=sys.stderr, disable=None)
+def _count(totals: dict, result: dict, answers) -> None:
+    totals["calls"] += result["calls"]
+    totals["failed"] += result["failed"]
+    totals["labelled"] += result["labelled"]
+    seen = set()
+    for a in answers:
+        if a.call_id in seen:
+            continue
+        seen.add(a.call_id)
+        totals["prompt_tokens"] += a.prompt_tokens or 0
+        totals["completion_tokens"] += a.completion_tokens or 0
+
+
+def _ask_in_batches(store, teacher, requests, cfg, totals) -> None:
+    bar = tqdm(total=len(requests), desc=f"label ({teacher.name})", unit="call", file=sys.stderr, disable=None)
     for start in range(0, len(requests), cfg.batch_size):
         batch = requests[start : start + cfg.batch_size]
         answers = teacher.answer(batch)
-        result = store.add_answers(teacher.name, teacher.model, teacher.prompt_version, answers)
-        totals["calls"] += result["calls"]
-        totals["failed"] += result["failed"]
-        totals["labelled"] += result["calls"] - result["failed"]
+        _count(totals, store.add_answers(teacher.name, teacher.model, answers), answers)
         bar.update(len(batch))
     bar.close()
-    return len(requests)
+
+
+async def _ask_streaming(store, journal: AnswerJournal, teacher: HttpTeacher, requests, cfg, totals,
+                         commit_interval_s: float = 1.0) -> None:
+    """Journal each answer on arrival; commit every batch_size answers or every second."""
+    bar = tqdm(total=len(requests), desc=f"label ({teacher.name})", unit="call", file=sys.stderr, disable=None)
+    buffer: list = []
+    last = time.monotonic()
+
+    def commit() -> None:
+        nonlocal buffer, last
+        if buffer:
+            _count(totals, store.add_answers(teacher.name, teacher.model, buffer), buffer)
+            journal.clear()
+            buffer = []
+        last = time.monotonic()
+
+    try:
+        async for answers in teacher.stream(requests):
+            journal.append(teacher.name, teacher.model, answers)
+            buffer.extend(answers)
+            bar.update(1)
+            if len(buffer) >= cfg.batch_size or time.monotonic() - last >= commit_interval_s:
+                commit()
+    finally:
+        commit()  # on Ctrl-C too: what arrived is kept
+        bar.close()
+
+
+def dry_run_report(requests, teacher, log) -> dict:
+    prompt_tokens = 0
+    for r in requests:
+        text = SYSTEM + "\n" + user_prompt(r.task, r.caption) if isinstance(teacher, HttpTeacher) else r.caption
+        prompt_tokens += estimate_tokens(text)
+    by_task: dict[str, int] = {}
+    for r in requests:
+        by_task[r.task] = by_task.get(r.task, 0) + 1
+    detail = ", ".join(f"{n} {t}" for t, n in sorted(by_task.items())) or "nothing to ask"
+    log(f"label --dry-run: {len(requests)} calls to {teacher.name} ({detail}), about {prompt_tokens} prompt tokens; "
+        "nothing was sent")
+    return {"dry_run": True, "calls": len(requests), "by_task": by_task, "prompt_tokens_estimate": prompt_tokens}
+
+
+def custom_id(task: str, prompt_version: str, state_key: str) -> str:
+    return f"{task}|{prompt_version}|{state_key}"
+
+
+def export_batch(requests, teacher: HttpTeacher, path: Path, log) -> dict:
+    """OpenAI Batch JSONL (custom_id, method, url, body): OpenAI's Batch API and `vllm run-batch` take it."""
+    lines = [json.dumps({"custom_id": custom_id(r.task, teacher.prompt_version(r.task), r.state_key),
+                         "method": "POST", "url": "/v1/chat/completions", "body": teacher.body(r.task, r.caption)})
+             for r in requests]
+    atomic_write_bytes(path, ("\n".join(lines) + "\n" if lines else "").encode())
+    log(f"label: wrote {len(lines)} requests to {path} (OpenAI Batch JSONL); store the results with --import-batch")
+    return {"exported": len(lines), "path": str(path)}
+
+
+def import_batch(cfg: LabelConfig, art: Artifacts, log) -> dict:
+    """Validate a whole batch output file, then store its answers (order-independent, by custom_id)."""
+    path = Path(cfg.import_batch)
+    if not path.exists():
+        raise BadInput(f"no such batch output file: {path}")
+    teacher = HttpTeacher(cfg.http)
+    entries = []
+    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            obj = json.loads(line)
+            task, pv, key = obj["custom_id"].split("|")
+        except (json.JSONDecodeError, KeyError, ValueError, AttributeError):
+            raise BadInput(f"{path}:{n}: not a batch output line with a custom_id of ours") from None
+        if task not in ("expert", "critic", "joint"):
+            raise BadInput(f"{path}:{n}: unknown task {task!r} in custom_id")
+        entries.append((task, pv, key, obj))
+    started = time.time()
+    totals = {"calls": 0, "failed": 0, "labelled": 0, "prompt_tokens": 0, "completion_tokens": 0}
+    with LabelStore(art.store) as store:
+        captions = store.captions([key for _, _, key, _ in entries])
+        unknown = sorted({key for _, _, key, _ in entries if key not in captions})
+        if unknown:
+            raise BadInput(f"{len(unknown)} custom_ids name states this store does not have (first: {unknown[0]}); "
+                           "import into the store the batch was exported from")
+        answers = []
+        for task, pv, key, obj in entries:
+            resp = obj.get("response") or {}
+            req = LabelRequest(key, captions[key], task)
+            if obj.get("error") or resp.get("status_code") != 200:
+                err = obj.get("error") or f"HTTP {resp.get('status_code')}"
+                answers += teacher.interpret(req, None, json.dumps(resp.get("body"))[:2000], 1, 0.0,
+                                             error=f"batch request failed: {err}", prompt_version=pv)
+            else:
+                body = resp.get("body")
+                answers += teacher.interpret(req, body, json.dumps(body), 1, 0.0, prompt_version=pv)
+        already = store.existing_call_keys(teacher.name, [(a.wire_task or a.request.task, a.prompt_version,
+                                                           a.request.state_key) for a in answers],
+                                           ok_only=cfg.retry_failed)
+        fresh = [a for a in answers if (a.wire_task or a.request.task, a.prompt_version, a.request.state_key) not in already]
+        for start in range(0, len(fresh), cfg.batch_size):
+            chunk = fresh[start : start + cfg.batch_size]
+            _count(totals, store.add_answers(teacher.name, teacher.model, chunk), chunk)
+    log(f"label --import-batch: {len(entries)} results, {totals['calls']} stored ({totals['failed']} failed, "
+        f"{len(answers) - len(fresh)} answers already stored) in {time.time() - started:.1f} s")
+    return {"imported": totals["calls"], "failed": totals["failed"], "skipped": len(answers) - len(fresh)}

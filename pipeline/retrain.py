@@ -18,7 +18,6 @@ from datetime import datetime, timezone
 import multiprocessing
 
 from labels.captioner import Captioner, CaptionerConfig
-from labels.rules import RULES_VERSION
 from labels.store import LabelStore, StoreBusyError, labels_digest
 from pipeline.common import Artifacts, BadInput, atomic_write_json, check_positive, file_sha256, temp_path_for, to_jsonable, versions
 from trainer.env import DEFAULT_ENV, EPISODE_STEPS, SUPPORTED_ENVS, lanes_count, make_vec_env
@@ -26,7 +25,6 @@ from trainer.guidance import SCHEDULES, CriticShaping, ImitationBonus, LabelTabl
 from trainer.ppo import PPOConfig
 
 METHODS = ("baseline", "il", "rs", "il+rs")
-PROMPT_VERSIONS = {"rules": RULES_VERSION}
 
 
 @dataclass
@@ -45,7 +43,7 @@ class RetrainConfig:
     teacher: str = "rules"
     """Whose labels to use (the label key's teacher column)."""
     prompt_version: str | None = None
-    """Label prompt version; default: the teacher's current one."""
+    """Label prompt version; default: the only one the store has for this teacher (else say which)."""
     granularity: str = "coarse"
     """Captioner granularity; must match the one the trajectories were labelled with."""
     beta: float = 0.3
@@ -89,27 +87,47 @@ class RetrainConfig:
     def uses_labels(self) -> bool:
         return self.method != "baseline"
 
+    @property
+    def label_tasks(self) -> list[str]:
+        return {"baseline": [], "il": ["expert"], "rs": ["critic"], "il+rs": ["expert", "critic"]}[self.method]
+
     def training_config(self) -> dict:
         d = to_jsonable(self)
         for k in ("home", "name", "force"):
             d.pop(k)
-        d["prompt_version"] = self.prompt_version or PROMPT_VERSIONS.get(self.teacher)
         return d
 
 
-def load_labels(cfg: RetrainConfig, art: Artifacts) -> LabelTable:
-    """Read the teacher's labels once, read-only, and close the store again."""
+def load_labels(cfg: RetrainConfig, art: Artifacts) -> tuple[LabelTable, dict[str, str]]:
+    """Read the teacher's labels once, read-only, and close the store again.
+
+    Returns the table and the prompt version used per task.
+    """
     captioner = Captioner(CaptionerConfig(lanes_count(cfg.env_id), cfg.granularity))
     if not cfg.uses_labels:
-        return LabelTable(captioner)
-    prompt_version = cfg.prompt_version or PROMPT_VERSIONS.get(cfg.teacher)
+        return LabelTable(captioner), {}
+    versions_used: dict[str, str] = {}
+    loaded: dict[str, dict] = {"expert": {}, "critic": {}}
     with LabelStore(art.store, read_only=True) as store:
-        expert = store.load_expert(cfg.teacher, prompt_version)
-        critic = store.load_critic(cfg.teacher, prompt_version)
-    if not expert and not critic:
-        raise BadInput(f"the store has no labels of teacher {cfg.teacher!r} (prompt {prompt_version}); "
-                       "run `llmppo label` first")
-    return LabelTable(captioner, expert, critic, labels_digest(expert, critic))
+        for task in cfg.label_tasks:
+            available = store.prompt_versions(task, cfg.teacher)
+            if cfg.prompt_version:
+                pv = cfg.prompt_version
+            elif len(available) == 1:
+                pv = available[0]
+            elif not available:
+                teachers = store.teachers(task)
+                raise BadInput(f"the store has no {task} labels of teacher {cfg.teacher!r} "
+                               f"(it has: {', '.join(teachers) or 'none'}); run `llmppo label` first")
+            else:
+                raise BadInput(f"teacher {cfg.teacher!r} has {task} labels under several prompt versions "
+                               f"({', '.join(available)}); pick one with --prompt-version")
+            versions_used[task] = pv
+            loaded[task] = store.load_expert(cfg.teacher, pv) if task == "expert" else store.load_critic(cfg.teacher, pv)
+            if not loaded[task]:
+                raise BadInput(f"no {task} labels of teacher {cfg.teacher!r} under prompt version {pv!r}")
+    expert, critic = loaded["expert"], loaded["critic"]
+    return LabelTable(captioner, expert, critic, labels_digest(expert, critic)), versions_used
 
 
 def _wrapper(cfg: RetrainConfig, table: LabelTable):
@@ -131,9 +149,9 @@ def train(cfg: RetrainConfig, position: int = 0, log=print) -> dict:
 
     cfg.validate()
     art = Artifacts(cfg.home)
-    table = load_labels(cfg, art)
+    table, prompt_versions = load_labels(cfg, art)
     path, card_path = art.model(cfg.model_name), art.model_card(cfg.model_name)
-    wanted = cfg.training_config()
+    wanted = cfg.training_config() | {"prompt_versions": prompt_versions}
     if not cfg.force and path.exists() and card_path.exists():
         card = json.loads(card_path.read_text())
         if card.get("training") == wanted and card.get("labels_digest") == (table.digest or None):
@@ -158,6 +176,7 @@ def train(cfg: RetrainConfig, position: int = 0, log=print) -> dict:
         "teacher": cfg.teacher if cfg.uses_labels else None,
         "labels_digest": table.digest or None,
         "labels_loaded": {"expert": len(table.expert), "critic": len(table.critic)},
+        "prompt_versions": prompt_versions,
         "captioner": table.captioner.version,
         "guidance": guidance,
         "train_seconds": round(seconds, 1),
@@ -180,7 +199,7 @@ def describe(result: dict) -> str:
     rate = g.get("hit_rate")
     return (f"{head}; label hit rate {100 * rate:.1f}% ({sum(g['hits'].values())} hits, "
             f"{sum(g['misses'].values())} misses) over {g['distinct_keys_seen']} distinct state keys seen; "
-            f"{card['labels_loaded']['expert']} labelled keys loaded")
+            f"{max(card['labels_loaded'].values())} labelled keys loaded")
 
 
 def _record(art: Artifacts, results: list[dict], log) -> None:

@@ -51,3 +51,22 @@ def tiny_home(tmp_path_factory) -> Path:
     rollout.run(rollout.RolloutConfig(home=str(home), timesteps=256, episodes=4, episodes_per_part=2), log=lambda m: None)
     label.run(label.LabelConfig(home=str(home)), log=lambda m: None)
     return home
+
+
+@pytest.fixture
+def teacher_server():
+    """A real OpenAI-compatible server on 127.0.0.1 (ephemeral port), answering with the rules."""
+    from teacher_server import TeacherServer
+
+    with TeacherServer() as server:
+        yield server
+
+
+@pytest.fixture
+def labelled_copy(tiny_home, tmp_path):
+    """A private copy of the tiny home (trajectories + rules labels) that a test may change."""
+    import shutil
+
+    home = tmp_path / "home"
+    shutil.copytree(tiny_home, home)
+    return home

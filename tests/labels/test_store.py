@@ -12,7 +12,8 @@ def answers(keys, task="expert", value=1, ok=True):
     if task == "critic" and value == 1:
         value = [0.1, 0.2, 0.3, 0.4, 0.5]
     return [TeacherAnswer(LabelRequest(k, f"caption {k}", task), ok=ok, value=value if ok else None,
-                          prompt=f"caption {k}", response="{}", error=None if ok else "boom") for k in keys]
+                          prompt=f"caption {k}", response="{}", error=None if ok else "boom", prompt_version="p1")
+            for k in keys]
 
 
 def test_fresh_store_is_migrated(store):
@@ -27,7 +28,7 @@ def test_reopen_applies_nothing(tmp_path):
         assert s.migrate() == []
     with LabelStore(tmp_path / "s.duckdb") as s:
         assert s.migrate() == []
-        assert s.con.execute("SELECT count(*) FROM schema_migrations").fetchone()[0] == SCHEMA_VERSION
+        assert s.con.execute("SELECT count(*) FROM schema_migrations").fetchall()[0][0] == SCHEMA_VERSION
 
 
 def test_newer_schema_is_refused(tmp_path):
@@ -40,9 +41,9 @@ def test_newer_schema_is_refused(tmp_path):
 def test_upserts_are_idempotent(store):
     store.add_states([("a", "cap", "caption a", {"x": 1}), ("b", "cap", "caption b", {})])
     store.add_states([("a", "cap", "changed", {})])
-    assert store.con.execute("SELECT caption FROM states WHERE state_key = 'a'").fetchone()[0] == "caption a"
-    store.add_answers("rules", "rules", "p1", answers(["a", "b"]) + answers(["a"], "critic"))
-    store.add_answers("rules", "rules", "p1", answers(["a", "b"], value=3))
+    assert store.con.execute("SELECT caption FROM states WHERE state_key = 'a'").fetchall()[0][0] == "caption a"
+    store.add_answers("rules", "rules", answers(["a", "b"]) + answers(["a"], "critic"))
+    store.add_answers("rules", "rules", answers(["a", "b"], value=3))
     assert store.load_expert("rules", "p1") == {"a": 1, "b": 1}  # first answer kept
     assert list(store.load_critic("rules", "p1")["a"]) == pytest.approx([0.1, 0.2, 0.3, 0.4, 0.5])
     assert store.teacher_call_count() == 5  # every call is recorded, answered or not
@@ -50,16 +51,16 @@ def test_upserts_are_idempotent(store):
 
 
 def test_failed_answers_are_calls_not_labels(store):
-    store.add_answers("rules", "rules", "p1", answers(["a"], ok=False))
+    store.add_answers("rules", "rules", answers(["a"], ok=False))
     assert store.load_expert("rules", "p1") == {}
-    row = store.con.execute("SELECT status, error, attempts FROM teacher_calls").fetchone()
+    row = store.con.execute("SELECT status, error, attempts FROM teacher_calls").fetchall()[0]
     assert row == ("failed", "boom", 1)
 
 
 def test_bad_batch_is_rolled_back_whole(store):
     bad = answers(["a"]) + answers(["b"], value=9)  # not one of the five actions
     with pytest.raises(AnswerError):
-        store.add_answers("rules", "rules", "p1", bad)
+        store.add_answers("rules", "rules", bad)
     assert store.teacher_call_count() == 0 and store.load_expert("rules", "p1") == {}
 
 

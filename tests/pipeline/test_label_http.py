@@ -1,0 +1,193 @@
+"""The label stage with the http teacher, against a real server on 127.0.0.1."""
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from labels.http_teacher import HttpTeacherConfig
+from labels.store import LabelStore
+from pipeline.label import LabelConfig, run
+
+REPO = Path(__file__).resolve().parents[2]
+QUIET = lambda m: None  # noqa: E731
+
+
+def http_cfg(home, server, **kw):
+    extra = {k: kw.pop(k) for k in list(kw) if k in HttpTeacherConfig.__dataclass_fields__}
+    http = HttpTeacherConfig(base_url=server.base_url, model="test", concurrency=4, deadline_s=2.0,
+                             backoff_base_s=0.01, backoff_max_s=0.05, **extra)
+    return LabelConfig(home=str(home), teacher="http", http=http, **kw)
+
+
+def labels(home, teacher):
+    with LabelStore(Path(home) / "labels.duckdb", read_only=True) as s:
+        expert = s.query(f"select state_key, action from expert_actions where teacher = '{teacher}' order by 1")[1]
+        critic = s.query(f"select state_key, action, score from critic_scores where teacher = '{teacher}' order by 1, 2")[1]
+    return expert, critic
+
+
+def one(home, q):
+    with LabelStore(Path(home) / "labels.duckdb", read_only=True) as s:
+        return s.query(q)[1]
+
+
+def test_http_labels_equal_rules_labels_and_rerun_asks_nothing(labelled_copy, teacher_server):
+    summary = run(http_cfg(labelled_copy, teacher_server), log=QUIET)
+    rules_expert, rules_critic = labels(labelled_copy, "rules")
+    assert labels(labelled_copy, "http:test") == (rules_expert, rules_critic)
+    assert summary["calls"] == 2 * len(rules_expert) == len(teacher_server.requests)
+    assert summary["prompt_tokens"] > 0
+    n = len(teacher_server.requests)
+    again = run(http_cfg(labelled_copy, teacher_server), log=QUIET)
+    assert again["calls"] == 0 and len(teacher_server.requests) == n  # 0 HTTP requests
+    pvs = one(labelled_copy, "select distinct prompt_version from expert_actions where teacher = 'http:test'")
+    assert pvs == [("expert-1",)]
+
+
+def test_failures_are_recorded_and_retried_only_when_asked(labelled_copy, teacher_server):
+    caption = one(labelled_copy, "select caption from states order by state_key limit 1")[0][0]
+    teacher_server.faults[caption].extend(["500"] * 3 + ["bad_action"])
+    run(http_cfg(labelled_copy, teacher_server, tasks=["expert"], max_attempts=3), log=QUIET)
+    row = one(labelled_copy, "select c.status, c.attempts, c.error from teacher_calls c join states s using (state_key)"
+                             f" where s.caption = '{caption}' and c.teacher = 'http:test'")
+    assert row == [("failed", 3, "failed after 3 attempt(s): HTTP 500")]
+    missing = one(labelled_copy, "select count(*) from states where state_key not in "
+                                 "(select state_key from expert_actions where teacher = 'http:test')")
+    assert missing == [(1,)]
+    n = len(teacher_server.requests)
+    assert run(http_cfg(labelled_copy, teacher_server, tasks=["expert"]), log=QUIET)["calls"] == 0
+    assert len(teacher_server.requests) == n
+    retry = run(http_cfg(labelled_copy, teacher_server, tasks=["expert"], retry_failed=True), log=QUIET)
+    assert retry["calls"] == 1 and retry["failed"] == 1  # the bad_action answer: failed again, raw kept
+    raw = one(labelled_copy, "select response from teacher_calls where error like 'bad answer%'")[0][0]
+    assert "FLY" in raw
+    retry = run(http_cfg(labelled_copy, teacher_server, tasks=["expert"], retry_failed=True), log=QUIET)
+    assert retry["calls"] == 1 and retry["failed"] == 0
+    assert labels(labelled_copy, "http:test")[0] == labels(labelled_copy, "rules")[0]
+
+
+def test_dry_run_counts_match_the_real_run(labelled_copy, teacher_server):
+    dry = run(http_cfg(labelled_copy, teacher_server, dry_run=True), log=QUIET)
+    assert len(teacher_server.requests) == 0
+    real = run(http_cfg(labelled_copy, teacher_server), log=QUIET)
+    assert dry["calls"] == real["calls"] == len(teacher_server.requests)
+    assert 0.5 < dry["prompt_tokens_estimate"] / real["prompt_tokens"] < 2
+
+
+def test_joint_mode_saves_calls_and_tokens(labelled_copy, teacher_server, tmp_path):
+    import shutil
+
+    per_task_home = tmp_path / "per-task"
+    shutil.copytree(labelled_copy, per_task_home)
+    per_task = run(http_cfg(per_task_home, teacher_server), log=QUIET)
+    joint = run(http_cfg(labelled_copy, teacher_server, joint=True), log=QUIET)
+    assert joint["calls"] * 2 == per_task["calls"]
+    assert joint["prompt_tokens"] < 0.7 * per_task["prompt_tokens"]
+    expert, critic = labels(labelled_copy, "http:test")
+    assert (expert, critic) == labels(labelled_copy, "rules")
+    assert one(labelled_copy, "select distinct task from teacher_calls where teacher = 'http:test'") == [("joint",)]
+
+
+def test_batch_export_and_import(labelled_copy, teacher_server, tmp_path):
+    batch = tmp_path / "batch.jsonl"
+    out = run(http_cfg(labelled_copy, teacher_server, export_batch=str(batch)), log=QUIET)
+    lines = [json.loads(x) for x in batch.read_text().splitlines()]
+    assert out["exported"] == len(lines) > 0 and len(teacher_server.requests) == 0
+    assert set(lines[0]) == {"custom_id", "method", "url", "body"} and lines[0]["url"] == "/v1/chat/completions"
+    assert len({x["custom_id"] for x in lines}) == len(lines)
+    # play the batch service: send each body, write OpenAI Batch output lines in a shuffled order
+    results = []
+    with httpx.Client() as client:
+        for i, line in enumerate(lines):
+            if i == 0:
+                results.append({"id": "r0", "custom_id": line["custom_id"], "response": None,
+                                "error": {"code": "server_error", "message": "batch worker died"}})
+                continue
+            r = client.post(teacher_server.base_url + "/chat/completions", json=line["body"])
+            results.append({"id": f"r{i}", "custom_id": line["custom_id"],
+                            "response": {"status_code": r.status_code, "body": r.json()}, "error": None})
+    random.Random(0).shuffle(results)
+    output = tmp_path / "output.jsonl"
+    output.write_text("\n".join(json.dumps(r) for r in results) + "\n")
+    imported = run(http_cfg(labelled_copy, teacher_server, import_batch=str(output)), log=QUIET)
+    assert imported["imported"] == len(lines) and imported["failed"] == 1
+    expert, critic = labels(labelled_copy, "http:test")
+    rules_expert, rules_critic = labels(labelled_copy, "rules")
+    assert len(expert) + len(critic) // 5 == len(lines) - 1
+    assert set(expert) <= set(rules_expert) and set(critic) <= set(rules_critic)
+    again = run(http_cfg(labelled_copy, teacher_server, import_batch=str(output)), log=QUIET)
+    assert again["imported"] == 0
+
+
+def test_bad_batch_file_changes_nothing(labelled_copy, teacher_server, tmp_path):
+    from pipeline.common import BadInput
+
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text('{"custom_id": "expert|expert-1|nope", "response": {"status_code": 200, "body": {}}}\n')
+    before = one(labelled_copy, "select count(*) from teacher_calls")
+    with pytest.raises(BadInput, match="states this store does not have"):
+        run(http_cfg(labelled_copy, teacher_server, import_batch=str(bad)), log=QUIET)
+    bad.write_text("not json\n")
+    with pytest.raises(BadInput, match="not a batch output line"):
+        run(http_cfg(labelled_copy, teacher_server, import_batch=str(bad)), log=QUIET)
+    assert one(labelled_copy, "select count(*) from teacher_calls") == before
+
+
+def cli(home, server, *args, **popen):
+    env = dict(os.environ, LLMPPO_HOME=str(home), PYTHONPATH=str(REPO), LLMPPO_API_KEY="sk-test-SECRET-9000")
+    cmd = [sys.executable, "-m", "pipeline.cli", "label", "--teacher", "http", "--model", "test",
+           "--base-url", server.base_url, *args]
+    return subprocess.Popen(cmd, env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **popen)
+
+
+def test_api_key_never_leaves_the_header(labelled_copy, teacher_server):
+    teacher_server.faults[next(iter([]), "x")] = []  # no faults
+    teacher_server.default_fault = None
+    p = cli(labelled_copy, teacher_server, "--max-attempts", "1")
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 0, err
+    assert teacher_server.requests and all(r["auth"] == "Bearer sk-test-SECRET-9000" for r in teacher_server.requests)
+    assert "SECRET" not in out + err
+    for path in Path(labelled_copy).rglob("*"):
+        if path.is_file():
+            assert b"SECRET" not in path.read_bytes(), path
+    # a failing run (server gone) prints no key and no traceback either
+    teacher_server.stop()
+    p = cli(labelled_copy, teacher_server, "--retry-failed", "--max-attempts", "1", "--tasks", "expert")
+    out, err = p.communicate(timeout=120)
+    assert "SECRET" not in out + err
+
+
+def test_sigkill_mid_run_then_resume(labelled_copy, teacher_server):
+    teacher_server.latency_s = 0.15
+    total = 2 * one(labelled_copy, "select count(*) from states")[0][0]
+    p = cli(labelled_copy, teacher_server, "--concurrency", "2", "--batch-size", "1000")
+    deadline = time.time() + 60
+    while len(teacher_server.completed) < total // 3 and time.time() < deadline:
+        time.sleep(0.02)
+    os.kill(p.pid, signal.SIGKILL)
+    killed_at = time.time()
+    p.wait()
+    delivered_before_kill = {(c["caption"], c["task"]) for c in teacher_server.completed if c["time"] < killed_at - 0.05}
+    assert 0 < len(delivered_before_kill) < total
+    teacher_server.latency_s = 0.0
+    n_before = len(teacher_server.requests)
+    p = cli(labelled_copy, teacher_server)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 0, err
+    assert "recovered" in err  # the journal kept what the killed run had received
+    asked_again = [(r["caption"], r["task"]) for r in teacher_server.requests[n_before:]]
+    assert not set(asked_again) & delivered_before_kill  # nothing already paid for is asked again
+    assert len(asked_again) == len(set(asked_again))  # and nothing twice within the run
+    assert labels(labelled_copy, "http:test") == labels(labelled_copy, "rules")  # no duplicates, none missing
+    dup = one(labelled_copy, "select count(*) from (select state_key, task from teacher_calls where teacher = "
+                             "'http:test' and status = 'ok' group by all having count(*) > 1)")
+    assert dup == [(0,)]
