@@ -48,6 +48,7 @@ test-slow: setup
 
 bench: setup
 	$(BIN)/python benchmarks/bench.py --env $(ENV)
+	$(BIN)/python benchmarks/label_throughput.py
 
 clean:
 	rm -rf $(LLMPPO_HOME)

@@ -191,3 +191,23 @@ def test_sigkill_mid_run_then_resume(labelled_copy, teacher_server):
     dup = one(labelled_copy, "select count(*) from (select state_key, task from teacher_calls where teacher = "
                              "'http:test' and status = 'ok' group by all having count(*) > 1)")
     assert dup == [(0,)]
+
+
+def test_retrain_reads_http_labels_by_teacher_and_prompt_version(labelled_copy, teacher_server):
+    from pipeline.common import Artifacts, BadInput
+    from pipeline.retrain import RetrainConfig, load_labels
+
+    run(http_cfg(labelled_copy, teacher_server), log=QUIET)
+    art = Artifacts(str(labelled_copy))
+    http_table, pvs = load_labels(RetrainConfig(home=str(labelled_copy), method="il+rs", teacher="http:test"), art)
+    rules_table, _ = load_labels(RetrainConfig(home=str(labelled_copy), method="il+rs"), art)
+    assert pvs == {"expert": "expert-1", "critic": "critic-1"}
+    assert http_table.expert == rules_table.expert and http_table.digest == rules_table.digest
+    with pytest.raises(BadInput, match="no expert labels of teacher 'http:other'"):
+        load_labels(RetrainConfig(home=str(labelled_copy), method="il", teacher="http:other"), art)
+    run(http_cfg(labelled_copy, teacher_server, joint=True), log=QUIET)  # a second prompt version
+    with pytest.raises(BadInput, match="several prompt versions"):
+        load_labels(RetrainConfig(home=str(labelled_copy), method="il", teacher="http:test"), art)
+    table, pvs = load_labels(RetrainConfig(home=str(labelled_copy), method="il", teacher="http:test",
+                                           prompt_version="joint-1"), art)
+    assert pvs == {"expert": "joint-1"} and table.expert == rules_table.expert

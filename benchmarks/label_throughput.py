@@ -1,0 +1,64 @@
+"""Label throughput of the http teacher against the ideal, measured in one run.
+
+A local OpenAI-compatible server (tests/teacher_server.py, in its own process) answers
+every request after a fixed latency. The label stage's real streaming path (journal on
+arrival, DuckDB commits in batches) sends N requests at concurrency C; the ideal is
+C / latency requests per second. Prints achieved / ideal (target >= 0.80 at C=16, 50 ms).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from labels.http_teacher import HttpTeacher, HttpTeacherConfig  # noqa: E402
+from labels.journal import AnswerJournal  # noqa: E402
+from labels.store import LabelStore  # noqa: E402
+from labels.teacher import LabelRequest  # noqa: E402
+from pipeline.label import LabelConfig, _ask_streaming  # noqa: E402
+
+CAPTION = ("You are in the middle lane of 3 lanes, driving at a fast speed. In your lane a car is dangerously "
+           "close ahead. To your left the lane is free. To your right the lane is occupied.")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--requests", type=int, default=800)
+    p.add_argument("--concurrency", type=int, default=16)
+    p.add_argument("--latency", type=float, default=0.05)
+    args = p.parse_args()
+    server = subprocess.Popen([sys.executable, str(REPO / "tests" / "teacher_server.py"), "--latency", str(args.latency)],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        base_url = server.stdout.readline().strip()
+        teacher = HttpTeacher(HttpTeacherConfig(base_url=base_url, model="bench", concurrency=args.concurrency))
+        requests = [LabelRequest(f"{i:032x}", CAPTION, "expert") for i in range(args.requests)]
+        with tempfile.TemporaryDirectory() as tmp, LabelStore(Path(tmp) / "labels.duckdb") as store:
+            journal = AnswerJournal(Path(tmp) / "journal.jsonl")
+            totals = {"calls": 0, "failed": 0, "labelled": 0, "prompt_tokens": 0, "completion_tokens": 0}
+            warm = [LabelRequest(f"w{i}", CAPTION, "expert") for i in range(args.concurrency)]
+            asyncio.run(_ask_streaming(store, journal, teacher, warm, LabelConfig(), dict(totals)))
+            start = time.perf_counter()
+            asyncio.run(_ask_streaming(store, journal, teacher, requests, LabelConfig(), totals))
+            seconds = time.perf_counter() - start
+            stored = store.load_expert("http:bench", "expert-1")
+        achieved = args.requests / seconds
+        ideal = args.concurrency / args.latency
+        print(f"label throughput: {achieved:.1f} req/s at concurrency {args.concurrency}, {args.latency * 1000:.0f} ms "
+              f"server latency; ideal {ideal:.0f} req/s; achieved / ideal = {achieved / ideal:.3f} (target >= 0.80); "
+              f"{totals['failed']} failed, {len(stored) - args.concurrency} of {args.requests} stored")
+    finally:
+        server.terminate()
+        server.wait()
+
+
+if __name__ == "__main__":
+    main()
