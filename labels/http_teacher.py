@@ -24,6 +24,8 @@ import email.utils
 import json
 import os
 import random
+import socket
+import ssl
 import time
 import uuid
 from dataclasses import dataclass
@@ -258,24 +260,51 @@ class HttpTeacher:
 
     # ------------------------------------------------------------ many requests
     async def stream(self, requests: Sequence[LabelRequest]) -> AsyncIterator[list[TeacherAnswer]]:
-        """Yield each state's answers as soon as they arrive (completion order)."""
-        n = self.config.concurrency
-        limits = httpx.Limits(max_connections=n, max_keepalive_connections=n)
+        """Yield each state's answers as soon as they arrive (completion order).
+
+        ``concurrency`` workers pull requests from one queue, each over its own client with a
+        single keep-alive connection. One shared pool of N connections would do the same job,
+        but httpcore matches queued requests to connections in O(N^2) per event: at N = 16
+        that cost more CPU than the requests themselves (measured in benchmarks/).
+        """
+        queue: asyncio.Queue = asyncio.Queue()
+        for r in requests:
+            queue.put_nowait(r)
+        results: asyncio.Queue = asyncio.Queue()
+        n = min(self.config.concurrency, max(len(requests), 1))
+        limits = httpx.Limits(max_connections=1, max_keepalive_connections=1)
         timeout = httpx.Timeout(self.config.deadline_s)
-        sem = asyncio.Semaphore(n)
-        async with httpx.AsyncClient(limits=limits, timeout=timeout) as client:
 
-            async def one(req):
-                async with sem:
-                    return await self.ask(client, req)
+        # one TLS context for all workers: loading the CA bundle costs ~40 ms per client
+        verify = ssl.create_default_context() if self.url.startswith("https://") else False
 
-            tasks = [asyncio.ensure_future(one(r)) for r in requests]
-            try:
-                for fut in asyncio.as_completed(tasks):
-                    yield await fut
-            finally:
-                for t in tasks:
-                    t.cancel()
+        async def worker() -> None:
+            # TCP_NODELAY: a request goes out as headers + body; Nagle would hold the body for an ACK
+            transport = httpx.AsyncHTTPTransport(verify=verify, limits=limits,
+                                                 socket_options=[(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)])
+            async with httpx.AsyncClient(transport=transport, timeout=timeout) as client:
+                while True:
+                    try:
+                        req = queue.get_nowait()
+                    except asyncio.QueueEmpty:
+                        return
+                    try:
+                        results.put_nowait(await self.ask(client, req))
+                    except BaseException as exc:  # surface a bug instead of hanging the consumer
+                        results.put_nowait(exc)
+                        raise
+
+        workers = [asyncio.ensure_future(worker()) for _ in range(n)]
+        try:
+            for _ in range(len(requests)):
+                item = await results.get()
+                if isinstance(item, BaseException):
+                    raise item
+                yield item
+        finally:
+            for w in workers:
+                w.cancel()
+            await asyncio.gather(*workers, return_exceptions=True)
 
     def answer(self, requests: Sequence[LabelRequest]) -> list[TeacherAnswer]:
         """Synchronous batch interface (the ``Teacher`` protocol)."""

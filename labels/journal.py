@@ -1,16 +1,17 @@
 """An append-only journal of answers that arrived but are not yet committed to the store.
 
-Teacher answers cost money. The label stage appends each answer here the moment it
-arrives (one JSON line, flushed to the OS, so a SIGKILL loses nothing), commits answers
-to DuckDB in batches, and clears the journal after each commit. The next run replays
-whatever a crash left behind before it asks anything; call ids make the replay idempotent.
+Teacher answers cost money. The label stage appends each answer to the journal the moment
+it arrives (one JSON line, flushed to the OS, so a SIGKILL loses nothing) and commits
+answers to DuckDB in batches. The journal is a series of segment files: taking a batch
+to commit closes the current segment, and the segment is deleted once its batch is
+committed, so answers that arrive during a commit are never dropped with it. The next
+run replays whatever segments a crash left behind before it asks anything; call ids make
+the replay idempotent.
 """
 
 from __future__ import annotations
 
 import json
-import os
-from dataclasses import asdict
 from pathlib import Path
 from typing import Sequence
 
@@ -19,52 +20,67 @@ from labels.teacher import LabelRequest, TeacherAnswer
 
 class AnswerJournal:
     def __init__(self, path: str | Path) -> None:
+        """``path`` names the journal, e.g. ``labels.journal.jsonl``; segments go beside it."""
         self.path = Path(path)
+        self._segment = 0
         self._f = None
+
+    def _segments(self) -> list[Path]:
+        stem = self.path.name.removesuffix(".jsonl")
+        return sorted(self.path.parent.glob(f"{stem}.*.jsonl"), key=lambda p: int(p.name.split(".")[-2]))
+
+    def _segment_path(self, n: int) -> Path:
+        return self.path.parent / f"{self.path.name.removesuffix('.jsonl')}.{n}.jsonl"
 
     def append(self, teacher: str, model: str, answers: Sequence[TeacherAnswer]) -> None:
         if self._f is None:
-            self._f = open(self.path, "a", encoding="utf-8")
+            existing = self._segments()
+            self._segment = int(existing[-1].name.split(".")[-2]) + 1 if existing else 0
+            self._f = open(self._segment_path(self._segment), "a", encoding="utf-8")
+        lines = []
         for a in answers:
-            self._f.write(json.dumps({"teacher": teacher, "model": model, **asdict(a)}) + "\n")
+            d = dict(vars(a))  # shallow: dataclasses.asdict deep-copies and costs more than the request
+            d["request"] = vars(a.request)
+            lines.append(json.dumps({"teacher": teacher, "model": model, **d}))
+        self._f.write("\n".join(lines) + "\n")
         self._f.flush()
 
-    def read(self) -> list[tuple[str, str, TeacherAnswer]]:
-        """Every complete line; a torn last line (killed mid-write) is ignored."""
-        if not self.path.exists():
-            return []
+    def rotate(self) -> Path | None:
+        """Close the current segment (its answers are about to be committed) and return it."""
+        if self._f is None:
+            return None
+        self._f.close()
+        self._f = None
+        return self._segment_path(self._segment)
+
+    @staticmethod
+    def _read(path: Path) -> list[tuple[str, str, TeacherAnswer]]:
         out = []
-        for line in self.path.read_text(encoding="utf-8").splitlines():
+        for line in path.read_text(encoding="utf-8").splitlines():
             try:
                 d = json.loads(line)
             except json.JSONDecodeError:
-                continue
+                continue  # a torn last line: the process died mid-write
             teacher, model = d.pop("teacher"), d.pop("model")
             d["request"] = LabelRequest(**d["request"])
             out.append((teacher, model, TeacherAnswer(**d)))
         return out
 
+    def read(self) -> list[tuple[str, str, TeacherAnswer]]:
+        return [entry for seg in self._segments() for entry in self._read(seg)]
+
     def replay(self, store) -> int:
         """Commit what a crashed run left in the journal; return the number of answers."""
-        entries = self.read()
+        segments = self._segments()
+        entries = [entry for seg in segments for entry in self._read(seg)]
         groups: dict[tuple[str, str], list[TeacherAnswer]] = {}
         for teacher, model, answer in entries:
             groups.setdefault((teacher, model), []).append(answer)
         for (teacher, model), answers in groups.items():
             store.add_answers(teacher, model, answers)
-        self.clear()
+        for seg in segments:
+            seg.unlink()
         return len(entries)
 
-    def clear(self) -> None:
-        if self._f is not None:
-            self._f.truncate(0)
-            self._f.seek(0)
-        elif self.path.exists():
-            os.truncate(self.path, 0)
-
     def close(self) -> None:
-        if self._f is not None:
-            self._f.close()
-            self._f = None
-        if self.path.exists() and self.path.stat().st_size == 0:
-            self.path.unlink()
+        self.rotate()

@@ -213,17 +213,33 @@ def _ask_in_batches(store, teacher, requests, cfg, totals) -> None:
 
 async def _ask_streaming(store, journal: AnswerJournal, teacher: HttpTeacher, requests, cfg, totals,
                          commit_interval_s: float = 1.0) -> None:
-    """Journal each answer on arrival; commit every batch_size answers or every second."""
+    """Journal each answer on arrival; commit every batch_size answers or every second.
+
+    Commits run in a worker thread, one at a time and in order, so requests keep flowing
+    while DuckDB writes (~20 ms per 64 answers here); each committed batch's journal
+    segment is deleted only after its transaction commits.
+    """
     bar = tqdm(total=len(requests), desc=f"label ({teacher.name})", unit="call", file=sys.stderr, disable=None)
     buffer: list = []
     last = time.monotonic()
+    inflight: asyncio.Future | None = None
 
-    def commit() -> None:
-        nonlocal buffer, last
+    def store_batch(batch, segment) -> None:
+        _count(totals, store.add_answers(teacher.name, teacher.model, batch), batch)
+        if segment is not None:
+            segment.unlink(missing_ok=True)
+
+    async def commit(wait: bool = False) -> None:
+        nonlocal buffer, last, inflight
+        if inflight is not None and (wait or buffer):
+            await inflight  # one commit at a time, in order
+            inflight = None
         if buffer:
-            _count(totals, store.add_answers(teacher.name, teacher.model, buffer), buffer)
-            journal.clear()
-            buffer = []
+            batch, buffer = buffer, []
+            inflight = asyncio.ensure_future(asyncio.to_thread(store_batch, batch, journal.rotate()))
+        if wait and inflight is not None:
+            await inflight
+            inflight = None
         last = time.monotonic()
 
     try:
@@ -232,9 +248,9 @@ async def _ask_streaming(store, journal: AnswerJournal, teacher: HttpTeacher, re
             buffer.extend(answers)
             bar.update(1)
             if len(buffer) >= cfg.batch_size or time.monotonic() - last >= commit_interval_s:
-                commit()
+                await commit()
     finally:
-        commit()  # on Ctrl-C too: what arrived is kept
+        await commit(wait=True)  # on Ctrl-C too: what arrived is kept
         bar.close()
 
 

@@ -43,6 +43,10 @@ def rules_content(task: str, caption: str) -> str:
     return json.dumps(out)
 
 
+class _Server(ThreadingHTTPServer):
+    request_queue_size = 128  # socketserver's default of 5 drops SYNs when 16 clients connect at once
+
+
 class TeacherServer:
     def __init__(self, latency_s: float = 0.0, port: int = 0) -> None:
         self.latency_s = latency_s
@@ -59,6 +63,7 @@ class TeacherServer:
 
         class Handler(BaseHTTPRequestHandler):
             protocol_version = "HTTP/1.1"
+            disable_nagle_algorithm = True  # headers and body go in two writes: no 40 ms delayed-ACK stalls
 
             def log_message(self, *args):  # quiet
                 pass
@@ -66,7 +71,7 @@ class TeacherServer:
             def do_POST(self):
                 server._handle(self)
 
-        self.httpd = ThreadingHTTPServer(("127.0.0.1", port), Handler)
+        self.httpd = _Server(("127.0.0.1", port), Handler)
         self.httpd.daemon_threads = True
         self.httpd.block_on_close = False
         self.thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
