@@ -7,12 +7,15 @@
     alone, not a difference in how often the two policies crash and reset.
 (c) label hit rate during a retrain after a small rollout + label.
 
-Rounds alternate A, B, A, B... so drift in the machine's load hits both sides alike.
+Rounds alternate A, B, A, B... and each ratio printed is the median of the per-round
+ratios A/B: this shared machine's speed drifts by 20% within a minute, so a ratio of
+two totals would measure the drift as much as our code.
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 import tempfile
 import time
@@ -57,19 +60,19 @@ def bench_rollout(env_id: str, rounds: int, episodes: int) -> float:
     cfg = rollout.RolloutConfig(env_id=env_id, episodes=episodes)
     venv = make_vec_env(env_id, seed=0)
     model = make_ppo(venv, seed=0)
-    t_bare = t_stage = 0.0
-    n_bare = n_stage = 0
+    ratios = []
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(rounds):
             eps = range(r * episodes, (r + 1) * episodes)
-            model.set_random_seed(r)
+            model.set_random_seed(cfg.seed * 1_000_003 + eps.start)  # the same actions as the stage
             t = time.perf_counter()
-            n_bare += bare_loop(model, env_id, eps)
-            t_bare += time.perf_counter() - t
+            n_bare = bare_loop(model, env_id, eps)
+            t_bare = time.perf_counter() - t
             t = time.perf_counter()
-            n_stage += rollout_stage(model, cfg, eps, Path(tmp))
-            t_stage += time.perf_counter() - t
-    return (n_stage / t_stage) / (n_bare / t_bare)
+            n_stage = rollout_stage(model, cfg, eps, Path(tmp))
+            t_stage = time.perf_counter() - t
+            ratios.append((n_stage / t_stage) / (n_bare / t_bare))
+    return ratios
 
 
 def train_steps_per_s(env_id: str, steps: int, wrap, table_steps: int) -> float:
@@ -89,19 +92,51 @@ def bench_retrain(env_id: str, home: Path, rounds: int, steps: int) -> float:
     def wrap(env):
         return CriticShaping(ImitationBonus(env, table, steps), table, steps)
 
-    plain = guided = 0.0
+    ratios = []
     for _ in range(rounds):
-        plain += 1 / train_steps_per_s(env_id, steps, None, steps)
-        guided += 1 / train_steps_per_s(env_id, steps, wrap, steps)
-    return plain / guided
+        plain = train_steps_per_s(env_id, steps, None, steps)
+        guided = train_steps_per_s(env_id, steps, wrap, steps)
+        ratios.append(guided / plain)
+    return ratios
+
+
+def guidance_cost_us(env_id: str, table) -> tuple[float, float]:
+    """Per-step cost of the guidance code (two lookups: il and rs) and of one env step, in µs.
+
+    Timed on the same observations in one loop: an accounting of the overhead that the
+    machine's drift cannot blur, beside the end-to-end ratio.
+    """
+    env = make_env(env_id)
+    wrap = CriticShaping(ImitationBonus(make_env(env_id), table, 10_000), table, 10_000)
+    obs_list, env_s = [], 0.0
+    obs, _ = env.reset(seed=0)
+    for i in range(200):
+        t = time.perf_counter()
+        obs, _, term, trunc, _ = env.step(i % 5)
+        env_s += time.perf_counter() - t
+        obs_list.append(obs)
+        if term or trunc:
+            obs, _ = env.reset(seed=i)
+    imitation, shaping = wrap.env, wrap
+    t = time.perf_counter()
+    for obs in obs_list:
+        for w in (imitation, shaping):
+            key = w.table.captioner.key(obs)
+            w.term(key, 1)
+    guide_s = time.perf_counter() - t
+    return 1e6 * guide_s / len(obs_list), 1e6 * env_s / len(obs_list)
+
+
+def report(ratios: list[float]) -> str:
+    return f"{statistics.median(ratios):.3f}  (median of {len(ratios)} rounds, range {min(ratios):.3f}-{max(ratios):.3f})"
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="highway-fast-v0")
-    p.add_argument("--rounds", type=int, default=3)
-    p.add_argument("--rollout-episodes", type=int, default=6)
-    p.add_argument("--train-steps", type=int, default=512)
+    p.add_argument("--rounds", type=int, default=8)
+    p.add_argument("--rollout-episodes", type=int, default=3)
+    p.add_argument("--train-steps", type=int, default=256)
     p.add_argument("--hit-timesteps", type=int, default=2048)
     args = p.parse_args()
     torch.set_num_threads(1)
@@ -118,9 +153,13 @@ def main() -> None:
         hit_rate = g["hit_rate"]
 
         a = bench_rollout(args.env, args.rounds, args.rollout_episodes)
-        print(f"(a) rollout stage / bare env+predict loop, steps/s:  {a:.3f}  (target >= 0.90)", flush=True)
+        print(f"(a) rollout stage / bare env+predict loop, steps/s:  {report(a)}  (target >= 0.90)", flush=True)
         b = bench_retrain(args.env, home, args.rounds, args.train_steps)
-        print(f"(b) retrain with il+rs guidance / plain SB3 PPO, steps/s:  {b:.3f}  (target >= 0.95)", flush=True)
+        print(f"(b) retrain with il+rs guidance / plain SB3 PPO, steps/s:  {report(b)}  (target >= 0.95)", flush=True)
+        table, _ = retrain.load_labels(retrain.RetrainConfig(home=tmp, method="il+rs", env_id=args.env), retrain.Artifacts(tmp))
+        g_us, env_us = guidance_cost_us(args.env, table)
+        print(f"    accounting: guidance code {g_us:.0f} us per step, env step {env_us / 1000:.1f} ms; "
+              f"implied ratio {env_us / (env_us + g_us):.4f}", flush=True)
         print(f"(c) label hit rate during an il retrain:  {100 * hit_rate:.1f}%  over {g['distinct_keys_seen']} "
               f"distinct keys seen, {res['card']['labels_loaded']['expert']} keys labelled  (target >= 90%)")
 

@@ -29,6 +29,21 @@ CAPTION = ("You are in the middle lane of 3 lanes, driving at a fast speed. In y
            "close ahead. To your left the lane is free. To your right the lane is occupied.")
 
 
+def joint_saving(base_url: str, states: int = 50) -> None:
+    """Calls and prompt tokens (as the server reports them) for per-task against joint labelling."""
+    out = {}
+    for joint in (False, True):
+        t = HttpTeacher(HttpTeacherConfig(base_url=base_url, model="bench", concurrency=8, joint=joint))
+        tasks = ["joint"] if joint else ["expert", "critic"]
+        reqs = [LabelRequest(f"{i:032x}", CAPTION, task) for i in range(states) for task in tasks]
+        answers = t.answer(reqs)
+        calls = {a.call_id: a for a in answers}
+        out[joint] = (len(calls), sum(a.prompt_tokens or 0 for a in calls.values()))
+    (c0, t0), (c1, t1) = out[False], out[True]
+    print(f"joint mode for {states} states: {c1} calls instead of {c0} ({c1 / c0:.2f}x), "
+          f"{t1} prompt tokens instead of {t0} ({t1 / t0:.2f}x)")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--requests", type=int, default=800)
@@ -55,6 +70,7 @@ def main() -> None:
         print(f"label throughput: {achieved:.1f} req/s at concurrency {args.concurrency}, {args.latency * 1000:.0f} ms "
               f"server latency; ideal {ideal:.0f} req/s; achieved / ideal = {achieved / ideal:.3f} (target >= 0.80); "
               f"{totals['failed']} failed, {len(stored) - args.concurrency} of {args.requests} stored")
+        joint_saving(base_url)
     finally:
         server.terminate()
         server.wait()
