@@ -11,6 +11,7 @@ TIMESTEPS ?= 6000
 EPISODES ?= 40
 EVAL_EPISODES ?= 50
 METHODS ?= il rs
+TASKS ?= expert,critic,suggest,prefer
 SEED ?= 0
 JOBS ?= 2
 LLMPPO_HOME ?= artifacts
@@ -31,7 +32,7 @@ rollout: setup
 	$(LLMPPO) rollout --env $(ENV) --timesteps $(TIMESTEPS) --episodes $(EPISODES) --seed $(SEED)
 
 label: setup
-	$(LLMPPO) label
+	$(LLMPPO) label --tasks $(TASKS)
 
 retrain: setup
 	$(LLMPPO) retrain $(foreach m,$(METHODS),--method $(m)) --env $(ENV) --timesteps $(TIMESTEPS) --seed $(SEED) --jobs $(JOBS)

@@ -33,7 +33,7 @@ from typing import AsyncIterator, Sequence
 
 import httpx
 
-from labels.prompts import PROMPT_VERSIONS, ParseError, messages, parse_answer, response_format, user_prompt
+from labels.prompts import PROMPT_VERSIONS, ParseError, messages, parse_answer, prompt_version, response_format, user_prompt
 from labels.teacher import LabelRequest, TeacherAnswer
 
 RETRY_STATUSES = {408, 409, 429} | set(range(500, 600))
@@ -66,6 +66,8 @@ class HttpTeacherConfig:
     seed: int = 0
     joint: bool = False
     """Ask for every task in one call per state (the caption is sent once, not once per task)."""
+    k: int = 3
+    """Suggestions per state for the PRLL suggest task."""
     # No api_key field on purpose: configs are saved (runs table, JSON files), keys must not be.
 
     def validate(self) -> None:
@@ -126,26 +128,28 @@ class HttpTeacher:
         return f"HttpTeacher(base_url={self.config.base_url!r}, model={self.model!r})"
 
     def prompt_version(self, task: str) -> str:
-        return PROMPT_VERSIONS["joint" if self.config.joint else task]
+        if self.config.joint and task in ("expert", "critic", "joint"):
+            return PROMPT_VERSIONS["joint"]
+        return prompt_version(task, self.config.k)
 
     def wire_task(self, task: str) -> str:
-        return "joint" if self.config.joint else task
+        return "joint" if self.config.joint and task in ("expert", "critic") else task
 
     @property
     def url(self) -> str:
         return self.config.base_url.rstrip("/") + "/chat/completions"
 
-    def body(self, task: str, caption: str) -> dict:
-        wire_task = "joint" if (self.config.joint or task == "joint") else task
+    def body(self, task: str, caption: str, preference: str | None = None) -> dict:
+        wire_task = "joint" if task == "joint" else self.wire_task(task)
         body = {
             "model": self.model,
-            "messages": messages(wire_task, caption),
+            "messages": messages(wire_task, caption, self.config.k, preference),
             "temperature": 0,
             "seed": self.config.seed,
             "max_tokens": self.config.max_tokens,
         }
         if self._schema_ok:
-            body["response_format"] = response_format(wire_task)
+            body["response_format"] = response_format(wire_task, self.config.k)
         return body
 
     def _headers(self) -> dict:
@@ -194,7 +198,7 @@ class HttpTeacher:
         while attempts < self.config.max_attempts:
             attempts += 1
             try:
-                payload, raw = await self._attempt(client, self.body(req.task, req.caption))
+                payload, raw = await self._attempt(client, self.body(req.task, req.caption, req.preference))
                 break
             except _SchemaRejected:
                 self._schema_ok = False  # this server takes no JSON schema: plain JSON from now on
@@ -220,18 +224,19 @@ class HttpTeacher:
         Shared by live requests and ``--import-batch`` results. A request whose task is
         ``joint`` (or any request in joint mode) yields one answer per task.
         """
-        wire_task = "joint" if (self.config.joint or req.task == "joint") else req.task
-        prompt = user_prompt(wire_task, req.caption)
+        wire_task = "joint" if req.task == "joint" else self.wire_task(req.task)
+        prompt = user_prompt(wire_task, req.caption, self.config.k, req.preference)
         tasks = ("expert", "critic") if wire_task == "joint" else (req.task,)
 
         call_id, pv = str(uuid.uuid4()), prompt_version or self.prompt_version(wire_task)
+        call_task = f"prefer:{req.preference}" if wire_task == "prefer" else wire_task
 
         def fail(msg: str, response: str = raw, usage: dict | None = None) -> list[TeacherAnswer]:
-            return [TeacherAnswer(LabelRequest(req.state_key, req.caption, t), ok=False, prompt=prompt,
+            return [TeacherAnswer(LabelRequest(req.state_key, req.caption, t, req.preference), ok=False, prompt=prompt,
                                   response=response, error=msg, attempts=attempts, latency_ms=latency,
                                   prompt_tokens=(usage or {}).get("prompt_tokens"),
                                   completion_tokens=(usage or {}).get("completion_tokens"),
-                                  prompt_version=pv, call_id=call_id, wire_task=wire_task) for t in tasks]
+                                  prompt_version=pv, call_id=call_id, wire_task=call_task) for t in tasks]
 
         if payload is None:
             return fail(error or "no reply")
@@ -250,13 +255,13 @@ class HttpTeacher:
         if not isinstance(content, str):
             return fail("the reply has no text content", json.dumps(message), usage)
         try:
-            values = parse_answer(wire_task, content)
+            values = parse_answer(wire_task, content, self.config.k)
         except ParseError as exc:
             return fail(f"bad answer: {exc}", content, usage)
-        return [TeacherAnswer(LabelRequest(req.state_key, req.caption, t), ok=True, value=values[t], prompt=prompt,
-                              response=content, attempts=attempts, latency_ms=latency,
+        return [TeacherAnswer(LabelRequest(req.state_key, req.caption, t, req.preference), ok=True, value=values[t],
+                              prompt=prompt, response=content, attempts=attempts, latency_ms=latency,
                               prompt_tokens=usage.get("prompt_tokens"), completion_tokens=usage.get("completion_tokens"),
-                              prompt_version=pv, call_id=call_id, wire_task=wire_task) for t in tasks]
+                              prompt_version=pv, call_id=call_id, wire_task=call_task) for t in tasks]
 
     # ------------------------------------------------------------ many requests
     async def stream(self, requests: Sequence[LabelRequest]) -> AsyncIterator[list[TeacherAnswer]]:

@@ -12,7 +12,8 @@ import json
 
 from labels.captioner import ACTION_NAMES, ACTION_SENTENCES
 
-PROMPT_VERSIONS = {"expert": "expert-1", "critic": "critic-1", "joint": "joint-1"}
+PROMPT_VERSIONS = {"expert": "expert-1", "critic": "critic-1", "joint": "joint-1", "suggest": "suggest-1",
+                   "prefer": "prefer-1"}
 JOINT_TASKS = ("expert", "critic")
 
 SYSTEM = (
@@ -41,21 +42,49 @@ _TASK_TEXT = {
         'Answer format: {"action": "<one of LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER>", "scores": '
         '{"LANE_LEFT": s, "IDLE": s, "LANE_RIGHT": s, "FASTER": s, "SLOWER": s}} with every s between -1 and 1.'
     ),
+    "suggest": (
+        "Give {k} short, coarse driving suggestions for the next few seconds, best first, each a plain "
+        "sentence of a few words (for example \"slow down and keep your distance\").\n"
+        'Answer format: {{"suggestions": ["<sentence>", ...]}} with exactly {k} sentences.'
+    ),
+    "prefer": (
+        "The driver is {preference_text}. For every action say whether it fits this driver in this "
+        "situation.\n"
+        'Answer format: {{"verdicts": {{"LANE_LEFT": v, "IDLE": v, "LANE_RIGHT": v, "FASTER": v, "SLOWER": v}}}} '
+        'with every v either "yes" or "no".'
+    ),
 }
 
 CAPTION_PREFIX = "Scene: "
 TASK_PREFIX = "Task: "
+PREFERENCE_PREFIX = "Preference: "
+COUNT_PREFIX = "Count: "
 
 
-def user_prompt(task: str, caption: str) -> str:
-    """The user message; the scene and task lines are machine-findable (the test server reads them)."""
-    return (
-        f"{TASK_PREFIX}{task}\n{CAPTION_PREFIX}{caption}\n\nLegal actions:\n{_ACTIONS}\n\n{_TASK_TEXT[task]}"
-    )
+def prompt_version(task: str, k: int = 3) -> str:
+    """Label prompt version; k is part of what a suggest answer is, so it is part of the version."""
+    base = PROMPT_VERSIONS[task]
+    return f"{base}-k{k}" if task == "suggest" else base
 
 
-def messages(task: str, caption: str) -> list[dict]:
-    return [{"role": "system", "content": SYSTEM}, {"role": "user", "content": user_prompt(task, caption)}]
+def user_prompt(task: str, caption: str, k: int = 3, preference: str | None = None) -> str:
+    """The user message; the task, scene, count and preference lines are machine-findable."""
+    from labels.preferences import PREFERENCES
+
+    head = f"{TASK_PREFIX}{task}\n{CAPTION_PREFIX}{caption}\n"
+    text = _TASK_TEXT[task]
+    if task == "suggest":
+        head += f"{COUNT_PREFIX}{k}\n"
+        text = text.format(k=k)
+    elif task == "prefer":
+        head += f"{PREFERENCE_PREFIX}{preference}\n"
+        text = text.format(preference_text=PREFERENCES[preference])
+    return f"{head}\nLegal actions:\n{_ACTIONS}\n\n{text}"
+
+
+def messages(task: str, caption: str, k: int = 3, preference: str | None = None) -> list[dict]:
+    return [{"role": "system", "content": SYSTEM},
+            {"role": "user", "content": user_prompt(task, caption, k, preference)}]
 
 
 def _scores_schema() -> dict:
@@ -67,9 +96,15 @@ def _scores_schema() -> dict:
     }
 
 
-def answer_schema(task: str) -> dict:
+def answer_schema(task: str, k: int = 3) -> dict:
     """JSON schema of the answer, sent as ``response_format`` where the server supports it."""
     props: dict = {}
+    if task == "suggest":
+        props["suggestions"] = {"type": "array", "items": {"type": "string", "minLength": 1, "maxLength": 300},
+                                "minItems": k, "maxItems": k}
+    if task == "prefer":
+        props["verdicts"] = {"type": "object", "additionalProperties": False, "required": list(ACTION_NAMES),
+                             "properties": {n: {"type": "string", "enum": ["yes", "no"]} for n in ACTION_NAMES}}
     if task in ("expert", "joint"):
         props["action"] = {"type": "string", "enum": list(ACTION_NAMES)}
     if task in ("critic", "joint"):
@@ -77,8 +112,9 @@ def answer_schema(task: str) -> dict:
     return {"type": "object", "properties": props, "required": list(props), "additionalProperties": False}
 
 
-def response_format(task: str) -> dict:
-    return {"type": "json_schema", "json_schema": {"name": f"{task}_answer", "strict": True, "schema": answer_schema(task)}}
+def response_format(task: str, k: int = 3) -> dict:
+    return {"type": "json_schema",
+            "json_schema": {"name": f"{task}_answer", "strict": True, "schema": answer_schema(task, k)}}
 
 
 class ParseError(ValueError):
@@ -106,10 +142,31 @@ def _scores(value) -> list[float]:
     return out
 
 
-def parse_answer(task: str, text: str) -> dict[str, object]:
+def _suggestions(value, k: int) -> list[str]:
+    if not isinstance(value, list) or len(value) != k:
+        raise ParseError(f"suggestions must be a list of exactly {k} sentences, got {value!r}")
+    if not all(isinstance(t, str) and t.strip() and len(t) <= 300 for t in value):
+        raise ParseError("every suggestion must be a non-empty sentence of at most 300 characters")
+    return [t.strip() for t in value]
+
+
+def _verdicts(value) -> list[bool]:
+    if not isinstance(value, dict) or set(value) != set(ACTION_NAMES):
+        raise ParseError(f"verdicts must be an object with exactly the five actions, got {value!r}")
+    out = []
+    for name in ACTION_NAMES:
+        v = value[name]
+        if v not in ("yes", "no"):
+            raise ParseError(f"verdict of {name} must be \"yes\" or \"no\", got {v!r}")
+        out.append(v == "yes")
+    return out
+
+
+def parse_answer(task: str, text: str, k: int = 3) -> dict[str, object]:
     """Strictly parse an answer: one JSON object, exactly the schema's fields.
 
-    Returns ``{"expert": action}``, ``{"critic": scores}`` or both (joint).
+    Returns ``{"expert": action}``, ``{"critic": scores}``, both (joint),
+    ``{"suggest": sentences}`` or ``{"prefer": verdicts}``.
     """
     try:
         obj = json.loads(text)
@@ -125,6 +182,10 @@ def parse_answer(task: str, text: str) -> dict[str, object]:
         out["expert"] = _action(obj["action"])
     if "scores" in wanted:
         out["critic"] = _scores(obj["scores"])
+    if "suggestions" in wanted:
+        out["suggest"] = _suggestions(obj["suggestions"], k)
+    if "verdicts" in wanted:
+        out["prefer"] = _verdicts(obj["verdicts"])
     return out
 
 

@@ -48,14 +48,61 @@ def critic_scores(slots: dict) -> list[float]:
     return scores
 
 
+PARAPHRASES = {  # coarse suggestions per expert action, best first, none a copy of the action sentence
+    LANE_LEFT: ["change to the left lane to overtake", "move over into the left lane", "pass on the left side"],
+    IDLE: ["keep your lane and your speed", "stay in this lane at this speed", "hold your current lane"],
+    LANE_RIGHT: ["change to the right lane", "move over into the right lane", "go back to the right lane"],
+    FASTER: ["accelerate on the clear road", "speed up to drive faster", "drive faster while it is clear"],
+    SLOWER: ["brake to drive slower behind the car", "slow down to keep a safe distance", "brake and slow down"],
+}
+
+
+def suggestions(slots: dict, k: int = 3) -> list[str]:
+    """k coarse suggestions in plain words, best first (PRLL's "suggest" task).
+
+    They paraphrase the rules' own choice, so the expert action's sentence is the nearest to
+    them in MiniLM space (tests/labels/test_similarity.py checks it for every coarse state).
+    """
+    return (PARAPHRASES[expert_action(slots)] * k)[:k] if k > 3 else PARAPHRASES[expert_action(slots)][:k]
+
+
+def preference_verdicts(slots: dict, preference: str) -> list[bool]:
+    """Yes/no per action: does it fit the preference (PRLL's "prefer" task)?"""
+    scores = critic_scores(slots)
+    safe = [sc > -0.5 for sc in scores]
+    kind = preference.rsplit("-", 1)[0]
+    if kind == "cautious":
+        yes = [safe[a] and a != FASTER for a in range(5)]
+        yes[FASTER] = safe[FASTER] and slots["ahead"] == "clear" and slots["speed"] == "slow"
+        yes[SLOWER] = True
+        if slots["ahead"] == "clear":
+            yes[LANE_LEFT] = False  # no needless lane changes
+        return yes
+    if kind == "urgent":
+        yes = [safe[a] and a != SLOWER for a in range(5)]
+        yes[SLOWER] = slots["ahead"] == "close" and "free" not in (slots["left"], slots["right"])
+        yes[IDLE] = safe[IDLE] and slots["speed"] == "fast"
+        return yes
+    raise ValueError(f"the rules teacher knows no preference {preference!r}")
+
+
 class RulesTeacher:
     """Answers ``expert`` and ``critic`` requests from the caption alone."""
 
     name = "rules"
     model = "rules"
 
+    def __init__(self, k: int = 3) -> None:
+        self.k = k
+
     def prompt_version(self, task: str) -> str:
-        return RULES_VERSION  # no prompt: the version of the rules themselves
+        # no prompt: the version of the rules themselves (k is part of what suggest answers)
+        return f"{RULES_VERSION}-k{self.k}" if task == "suggest" else RULES_VERSION
+
+    @staticmethod
+    def call_task(req: LabelRequest) -> str:
+        """``teacher_calls.task``: the preference is part of a prefer call's task."""
+        return f"prefer:{req.preference}" if req.task == "prefer" else req.task
 
     def act(self, caption: str) -> int:
         return expert_action(parse_caption(caption))
@@ -72,12 +119,19 @@ class RulesTeacher:
                 elif req.task == "critic":
                     value = validate("critic", critic_scores(slots))
                     response = json.dumps({"scores": value})
+                elif req.task == "suggest":
+                    value = validate("suggest", suggestions(slots, self.k))
+                    response = json.dumps({"suggestions": value})
+                elif req.task == "prefer":
+                    value = validate("prefer", preference_verdicts(slots, req.preference or ""))
+                    response = json.dumps({"verdicts": value})
                 else:
                     raise ValueError(f"the rules teacher does not answer task {req.task!r}")
             except (CaptionParseError, ValueError) as exc:
-                out.append(TeacherAnswer(req, ok=False, prompt=req.caption, error=str(exc), prompt_version=RULES_VERSION))
+                out.append(TeacherAnswer(req, ok=False, prompt=req.caption, error=str(exc),
+                                         prompt_version=self.prompt_version(req.task), wire_task=self.call_task(req)))
                 continue
             ms = (time.perf_counter() - start) * 1000
             out.append(TeacherAnswer(req, ok=True, value=value, prompt=req.caption, response=response, latency_ms=ms,
-                                     prompt_version=RULES_VERSION))
+                                     prompt_version=self.prompt_version(req.task), wire_task=self.call_task(req)))
         return out

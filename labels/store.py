@@ -94,11 +94,53 @@ MIGRATIONS: list[tuple[int, str, str]] = [
         );
         """,
     ),
+    (
+        2,
+        "PRLL tables: suggestions, action similarity, preference verdicts, sentence embeddings",
+        """
+        CREATE TABLE suggestions (
+            state_key VARCHAR NOT NULL,
+            teacher VARCHAR NOT NULL,
+            prompt_version VARCHAR NOT NULL,
+            rank TINYINT NOT NULL,
+            text VARCHAR NOT NULL,
+            created_at TIMESTAMPTZ NOT NULL,
+            PRIMARY KEY (state_key, teacher, prompt_version, rank)
+        );
+        CREATE TABLE action_similarity (
+            state_key VARCHAR NOT NULL,
+            teacher VARCHAR NOT NULL,
+            prompt_version VARCHAR NOT NULL,
+            action TINYINT NOT NULL CHECK (action BETWEEN 0 AND 4),
+            similarity DOUBLE NOT NULL,
+            encoder VARCHAR NOT NULL,
+            created_at TIMESTAMPTZ NOT NULL,
+            PRIMARY KEY (state_key, teacher, prompt_version, action)
+        );
+        CREATE TABLE preferences (
+            state_key VARCHAR NOT NULL,
+            teacher VARCHAR NOT NULL,
+            prompt_version VARCHAR NOT NULL,
+            preference VARCHAR NOT NULL,
+            action TINYINT NOT NULL CHECK (action BETWEEN 0 AND 4),
+            verdict BOOLEAN NOT NULL,
+            created_at TIMESTAMPTZ NOT NULL,
+            PRIMARY KEY (state_key, teacher, prompt_version, preference, action)
+        );
+        CREATE TABLE sentence_embeddings (
+            encoder VARCHAR NOT NULL,
+            text VARCHAR NOT NULL,
+            embedding FLOAT[] NOT NULL,
+            created_at TIMESTAMPTZ NOT NULL,
+            PRIMARY KEY (encoder, text)
+        );
+        """,
+    ),
 ]
 
 SCHEMA_VERSION = MIGRATIONS[-1][0]
 ACTION_NAMES = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
-TASK_TABLES = {"expert": "expert_actions", "critic": "critic_scores"}
+TASK_TABLES = {"expert": "expert_actions", "critic": "critic_scores", "suggest": "suggestions", "prefer": "preferences"}
 
 
 class StoreError(Exception):
@@ -212,7 +254,7 @@ class LabelStore:
 
     def pending_states(
         self, tasks: Sequence[str], teacher: str, prompt_version: str, retry_failed: bool = False,
-        call_task: str | None = None,
+        call_task: str | None = None, preference: str | None = None,
     ) -> list[tuple[str, np.ndarray]]:
         """Distinct state keys in ``trajectories`` that lack a label of any of ``tasks``.
 
@@ -221,8 +263,10 @@ class LabelStore:
         unless ``retry_failed``; once the failure is recorded, only --retry-failed asks again.
         """
         call_task = call_task or tasks[0]
+        pref = f" AND preference = {_sql_str(preference)}" if preference else ""
         missing = " OR ".join(
-            f"t.state_key NOT IN (SELECT state_key FROM {TASK_TABLES[t]} WHERE teacher = $teacher AND prompt_version = $pv)"
+            f"t.state_key NOT IN (SELECT state_key FROM {TASK_TABLES[t]} WHERE teacher = $teacher "
+            f"AND prompt_version = $pv{pref if t == 'prefer' else ''})"
             for t in tasks
         )
         failed_filter = (
@@ -289,7 +333,7 @@ class LabelStore:
                 validate(a.request.task, a.value)
         now = _now()
         calls: dict[str, tuple] = {}
-        experts, critics = [], []
+        experts, critics, suggestions, verdicts = [], [], [], []
         for a in answers:
             key, task, pv = a.request.state_key, a.request.task, a.prompt_version
             if a.call_id not in calls:
@@ -303,11 +347,17 @@ class LabelStore:
                 experts.append((key, teacher, pv, int(a.value), ACTION_NAMES[int(a.value)], now))
             elif task == "critic":
                 critics.extend((key, teacher, pv, i, float(s), now) for i, s in enumerate(a.value))
+            elif task == "suggest":
+                suggestions.extend((key, teacher, pv, i, text, now) for i, text in enumerate(a.value))
+            elif task == "prefer":
+                verdicts.extend((key, teacher, pv, a.request.preference, i, bool(v), now) for i, v in enumerate(a.value))
         self.con.execute("BEGIN TRANSACTION")
         try:
             self._insert("teacher_calls", list(calls.values()))
             self._insert("expert_actions", experts)
             self._insert("critic_scores", critics)
+            self._insert("suggestions", suggestions)
+            self._insert("preferences", verdicts)
             self.con.execute("COMMIT")
         except Exception:
             self.con.execute("ROLLBACK")
@@ -410,11 +460,71 @@ class LabelStore:
     def label_counts(self) -> dict:
         return {
             t: self.con.execute(f"SELECT count(*) FROM {t}").fetchall()[0][0]
-            for t in ("states", "expert_actions", "critic_scores", "teacher_calls")
+            for t in ("states", "expert_actions", "critic_scores", "suggestions", "action_similarity", "preferences",
+                      "teacher_calls")
         }
 
     def teacher_call_count(self) -> int:
         return self.con.execute("SELECT count(*) FROM teacher_calls").fetchall()[0][0]
+
+    # ------------------------------------------------------------ PRLL
+    def states_without_similarity(self, teacher: str, prompt_version: str) -> dict[str, list[str]]:
+        """Suggestions (in rank order) of every state that has them but no similarity rows yet."""
+        rows = self.con.execute(
+            """
+            SELECT state_key, list(text ORDER BY rank) FROM suggestions
+            WHERE teacher = $t AND prompt_version = $pv AND state_key NOT IN (
+                SELECT state_key FROM action_similarity WHERE teacher = $t AND prompt_version = $pv)
+            GROUP BY state_key ORDER BY state_key
+            """,
+            {"t": teacher, "pv": prompt_version},
+        ).fetchall()
+        return dict(rows)
+
+    def embeddings(self, encoder: str, texts: Sequence[str]) -> dict[str, np.ndarray]:
+        if not texts:
+            return {}
+        self.con.register("_texts", pa.table({"text": list(set(texts))}))
+        try:
+            rows = self.con.execute(
+                "SELECT e.text, e.embedding FROM sentence_embeddings e JOIN _texts USING (text) WHERE e.encoder = ?",
+                [encoder],
+            ).fetchall()
+        finally:
+            self.con.unregister("_texts")
+        return {t: np.asarray(e, dtype=np.float32) for t, e in rows}
+
+    def add_embeddings(self, encoder: str, vectors: dict[str, np.ndarray]) -> None:
+        now = _now()
+        self._insert("sentence_embeddings", [(encoder, t, [float(x) for x in v], now) for t, v in vectors.items()])
+
+    def add_similarities(self, teacher: str, prompt_version: str, encoder: str, rows: dict[str, np.ndarray]) -> None:
+        """Max cosine over the k suggestions per (state, action), one transaction."""
+        now = _now()
+        flat = [(k, teacher, prompt_version, a, float(v[a]), encoder, now) for k, v in rows.items() for a in range(5)]
+        self.con.execute("BEGIN TRANSACTION")
+        try:
+            self._insert("action_similarity", flat)
+            self.con.execute("COMMIT")
+        except Exception:
+            self.con.execute("ROLLBACK")
+            raise
+
+    def load_similarity(self, teacher: str, prompt_version: str) -> dict[str, np.ndarray]:
+        rows = self.con.execute(
+            "SELECT state_key, list(similarity ORDER BY action), count(*) FROM action_similarity "
+            "WHERE teacher = ? AND prompt_version = ? GROUP BY state_key ORDER BY state_key",
+            [teacher, prompt_version],
+        ).fetchall()
+        return {k: np.asarray(s, dtype=np.float32) for k, s, n in rows if n == 5}
+
+    def load_verdicts(self, teacher: str, prompt_version: str, preference: str) -> dict[str, np.ndarray]:
+        rows = self.con.execute(
+            "SELECT state_key, list(verdict ORDER BY action), count(*) FROM preferences "
+            "WHERE teacher = ? AND prompt_version = ? AND preference = ? GROUP BY state_key ORDER BY state_key",
+            [teacher, prompt_version, preference],
+        ).fetchall()
+        return {k: np.asarray(v, dtype=bool) for k, v, n in rows if n == 5}
 
     def prompt_versions(self, task: str, teacher: str) -> list[str]:
         rows = self.con.execute(
@@ -467,11 +577,16 @@ class LabelStore:
         return names, cur.fetchall()
 
 
-def labels_digest(expert: dict[str, int], critic: dict[str, np.ndarray]) -> str:
+def labels_digest(expert: dict[str, int], critic: dict[str, np.ndarray], similarity: dict | None = None,
+                  verdicts: dict | None = None) -> str:
     """Content hash of the labels a model was trained with (canonical JSON, sorted keys)."""
     payload = {
         "expert": expert,
         "critic": {k: [round(float(x), 6) for x in v] for k, v in critic.items()},
     }
+    if similarity:
+        payload["similarity"] = {k: [round(float(x), 6) for x in v] for k, v in similarity.items()}
+    if verdicts:
+        payload["verdicts"] = {k: [bool(x) for x in v] for k, v in verdicts.items()}
     text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()

@@ -11,8 +11,10 @@ import uuid
 from dataclasses import dataclass, field
 from typing import Protocol, Sequence
 
-TASKS = ("expert", "critic")
+TASKS = ("expert", "critic", "suggest", "prefer")
+PRLL_TASKS = ("suggest", "prefer")
 N_ACTIONS = 5
+MAX_SUGGESTIONS = 10
 
 
 @dataclass(frozen=True)
@@ -22,14 +24,16 @@ class LabelRequest:
     state_key: str
     caption: str
     task: str
+    preference: str | None = None
+    """``prefer`` only: the preference id (e.g. ``cautious-1``, see labels/preferences.py)."""
 
 
 @dataclass
 class TeacherAnswer:
     """The outcome of one request: ``value`` is set iff ``ok``.
 
-    ``value`` is an action index for ``expert`` and a list of five scores in [-1, 1] for
-    ``critic``. ``prompt`` and ``response`` are kept verbatim for ``teacher_calls``.
+    ``value`` is an action index for ``expert``, a list of five scores in [-1, 1] for
+    ``critic``, a list of k sentences for ``suggest`` and five yes/no booleans for ``prefer``. ``prompt`` and ``response`` are kept verbatim for ``teacher_calls``.
     """
 
     request: LabelRequest
@@ -80,4 +84,14 @@ def validate(task: str, value: object) -> object:
                 raise AnswerError(f"critic scores must be numbers in [-1, 1], got {s!r}")
             out.append(float(s))
         return out
+    if task == "suggest":
+        if not isinstance(value, (list, tuple)) or not 1 <= len(value) <= MAX_SUGGESTIONS:
+            raise AnswerError(f"suggestions must be a list of 1..{MAX_SUGGESTIONS} sentences, got {value!r}")
+        if not all(isinstance(t, str) and t.strip() and len(t) <= 300 for t in value):
+            raise AnswerError("every suggestion must be a non-empty sentence of at most 300 characters")
+        return [t.strip() for t in value]
+    if task == "prefer":
+        if not isinstance(value, (list, tuple)) or len(value) != N_ACTIONS or not all(isinstance(v, bool) for v in value):
+            raise AnswerError(f"preference verdicts must be {N_ACTIONS} booleans, got {value!r}")
+        return list(value)
     raise AnswerError(f"unknown task {task!r}")

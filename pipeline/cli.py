@@ -64,7 +64,10 @@ def rollout(
 def label(
     home: Home = Path("artifacts"),
     teacher: Annotated[str, typer.Option(envvar="LLMPPO_TEACHER", help="rules (embedded, not an LLM) or http (an OpenAI-compatible server).")] = "rules",
-    tasks: Annotated[str, typer.Option(envvar="LLMPPO_TASKS", help="Comma-separated tasks: expert,critic.")] = "expert,critic",
+    tasks: Annotated[str, typer.Option(envvar="LLMPPO_TASKS", help="Comma-separated tasks: expert,critic,suggest,prefer (the last two are PRLL's).")] = "expert,critic",
+    k: Annotated[int, typer.Option("--k", envvar="LLMPPO_K", help="PRLL: suggestions per state.")] = 3,
+    preference: Annotated[list[str], typer.Option("--preference", envvar="LLMPPO_PREFERENCE", help="PRLL: preference(s) to ask about (cautious, urgent); repeat for several.")] = ["cautious-1"],
+    gate: Annotated[str, typer.Option(envvar="LLMPPO_GATE", help="PRLL: which states get suggest/prefer: critical | danger-ahead | all.")] = "critical",
     base_url: Annotated[str, typer.Option(envvar="LLMPPO_BASE_URL", help="http teacher: server root with /v1, e.g. http://localhost:8000/v1.")] = "http://127.0.0.1:8000/v1",
     model: Annotated[str, typer.Option(envvar="LLMPPO_MODEL", help="http teacher: the model name the server serves.")] = "default",
     concurrency: Annotated[int, typer.Option(envvar="LLMPPO_CONCURRENCY", help="http teacher: requests in flight at once.")] = 8,
@@ -88,6 +91,7 @@ def label(
     http = HttpTeacherConfig(base_url=base_url, model=model, concurrency=concurrency, deadline_s=deadline,
                              max_attempts=max_attempts, structured=structured, joint=joint)
     run(LabelConfig(home=str(home), teacher=teacher, tasks=[t.strip() for t in tasks.split(",") if t.strip()],
+                    k=k, preferences=[p for item in preference for p in item.replace(",", " ").split()], gate=gate,
                     batch_size=batch_size, retry_failed=retry_failed, dry_run=dry_run,
                     export_batch=str(export_batch) if export_batch else None,
                     import_batch=str(import_batch) if import_batch else None, http=http), log=err)
@@ -96,7 +100,7 @@ def label(
 @app.command()
 def retrain(
     method: Annotated[list[str], typer.Option("--method", "-m", envvar="LLMPPO_METHOD",
-                                              help="baseline | il | rs | il+rs; repeat for several.")] = ["il"],
+                                              help="baseline | il | rs | il+rs | prll-pr | prll-rs | prll; repeat for several.")] = ["il"],
     home: Home = Path("artifacts"),
     env: EnvId = "highway-fast-v0",
     timesteps: Timesteps = 6000,
@@ -109,6 +113,9 @@ def retrain(
     beta_schedule: Annotated[str, typer.Option(help="constant | linear | exponential decay of beta.")] = "linear",
     beta_final: Annotated[float, typer.Option(help="beta at the end of training, as a fraction of beta.")] = 0.5,
     shaping_gamma: Annotated[float, typer.Option(help="Reward-shaping weight gamma (eq. 2).")] = 0.3,
+    prll_alpha: Annotated[float, typer.Option(help="PRLL regulariser weight alpha.")] = 0.1,
+    sigma: Annotated[float, typer.Option(help="PRLL preference reward weight sigma in [0, 1].")] = 0.5,
+    preference: Annotated[str, typer.Option(help="PRLL preference rewarded by prll-rs (cautious, urgent).")] = "cautious-1",
     granularity: Granularity = "coarse",
     name: Annotated[Optional[str], typer.Option(help="Model name under models/ (one method only).")] = None,
     jobs: Annotated[int, typer.Option(envvar="LLMPPO_JOBS", help="Methods trained side by side (processes).")] = 1,
@@ -122,7 +129,8 @@ def retrain(
         raise BadInput("--name works with one --method only")
     cfg = RetrainConfig(home=str(home), method=methods[0] if methods else "", env_id=env, timesteps=timesteps,
                         seed=seed, max_steps=max_steps, teacher=teacher, prompt_version=prompt_version, beta=beta, alpha=alpha,
-                        beta_schedule=beta_schedule, beta_final=beta_final, shaping_gamma=shaping_gamma, granularity=granularity,
+                        beta_schedule=beta_schedule, beta_final=beta_final, shaping_gamma=shaping_gamma, prll_alpha=prll_alpha, sigma=sigma, preference=preference,
+                        granularity=granularity,
                         name=name, force=force)
     run(cfg, methods=methods, jobs=jobs, log=err)
 

@@ -30,6 +30,9 @@ POLICY_LABELS = {
     "il": "PPO + imitation (il)",
     "rs": "PPO + reward shaping (rs)",
     "il+rs": "PPO + imitation + shaping",
+    "prll-pr": "PRLL policy regulariser",
+    "prll-rs": "PRLL preference reward",
+    "prll": "PRLL (regulariser + reward)",
     RULES_POLICY: "rules teacher as a policy",
 }
 
@@ -55,7 +58,7 @@ class EvaluateConfig:
         check_positive("max_steps", self.max_steps)
 
 
-ORDER = ["baseline", "rs", "il", "il+rs", RULES_POLICY]
+ORDER = ["baseline", "rs", "il", "il+rs", "prll-pr", "prll-rs", "prll", RULES_POLICY]
 
 
 def discover_policies(cfg: EvaluateConfig, art: Artifacts) -> list[str]:

@@ -31,7 +31,12 @@ from labels.journal import AnswerJournal
 from labels.prompts import SYSTEM, estimate_tokens, user_prompt
 from labels.rules import RulesTeacher
 from labels.store import LabelStore, StoreError
-from labels.teacher import TASKS, LabelRequest
+from labels.gates import DEFAULT_GATE, GATES
+from labels.gates import passes as gate_passes
+from labels.preferences import DEFAULT_PREFERENCE
+from labels.preferences import resolve as resolve_preference
+from labels.similarity import fill_similarities
+from labels.teacher import MAX_SUGGESTIONS, PRLL_TASKS, TASKS, LabelRequest
 from pipeline.common import Artifacts, BadInput, atomic_write_bytes, atomic_write_json, check_positive, to_jsonable
 from trainer.env import lanes_count
 
@@ -47,7 +52,14 @@ class LabelConfig:
     teacher: str = "rules"
     """Teacher backend: rules (embedded, deterministic, not an LLM) or http (an OpenAI-compatible server)."""
     tasks: list[str] = field(default_factory=lambda: ["expert", "critic"])
-    """Tasks to label: expert (one action per state), critic (a score per action)."""
+    """Tasks to label: expert (one action per state), critic (a score per action), and for PRLL
+    suggest (k suggestions, then their similarity to each action) and prefer (yes/no per action)."""
+    k: int = 3
+    """Suggestions per state (suggest)."""
+    preferences: list[str] = field(default_factory=lambda: [DEFAULT_PREFERENCE])
+    """Preferences to ask about (prefer), e.g. cautious-1, urgent-1."""
+    gate: str = DEFAULT_GATE
+    """Which states get the PRLL tasks: critical (default), danger-ahead or all."""
     batch_size: int = 64
     """Answers per committed transaction."""
     retry_failed: bool = False
@@ -67,7 +79,16 @@ class LabelConfig:
         if bad or not self.tasks:
             raise BadInput(f"unknown task(s) {bad or self.tasks}; use one or more of {', '.join(TASKS)}")
         check_positive("batch_size", self.batch_size)
+        if not 1 <= self.k <= MAX_SUGGESTIONS:
+            raise BadInput(f"k must be between 1 and {MAX_SUGGESTIONS}")
+        if self.gate not in GATES:
+            raise BadInput(f"unknown gate {self.gate!r}; use one of {', '.join(GATES)}")
+        try:
+            self.preferences = [resolve_preference(p) for p in self.preferences]
+        except ValueError as exc:
+            raise BadInput(str(exc)) from None
         if self.teacher == "http":
+            self.http.k = self.k
             try:
                 self.http.validate()
             except ValueError as exc:
@@ -80,7 +101,7 @@ class LabelConfig:
 
 def make_teacher(cfg: LabelConfig):
     if cfg.teacher == "rules":
-        return RulesTeacher()
+        return RulesTeacher(k=cfg.k)
     return HttpTeacher(cfg.http)
 
 
@@ -119,21 +140,36 @@ def captioner_for(art: Artifacts) -> Captioner:
     return captioner
 
 
-def plan_requests(store: LabelStore, teacher, captioner: Captioner, cfg: LabelConfig) -> list[LabelRequest]:
-    """The requests this run would send: one per (state, task), or one per state in joint mode."""
+def plan_requests(store: LabelStore, teacher, captioner: Captioner, cfg: LabelConfig,
+                  gate_stats: dict | None = None) -> list[LabelRequest]:
+    """The requests this run would send: one per (state, task), or one per state in joint mode.
+
+    The PRLL tasks (suggest, prefer) are asked only for states inside the critical-step gate.
+    """
     joint = isinstance(teacher, HttpTeacher) and teacher.config.joint
-    groups = [("joint", list(cfg.tasks))] if joint else [(t, [t]) for t in cfg.tasks]
+    base = [t for t in cfg.tasks if t in ("expert", "critic")]
+    groups = [("joint", base, None)] if joint and base else [(t, [t], None) for t in base]
+    if "suggest" in cfg.tasks:
+        groups.append(("suggest", ["suggest"], None))
+    if "prefer" in cfg.tasks:
+        groups += [("prefer", ["prefer"], p) for p in cfg.preferences]
     requests, states = [], {}
-    for wire_task, tasks in groups:
+    gate_stats = gate_stats if gate_stats is not None else {}
+    for wire_task, tasks, preference in groups:
         pv = teacher.prompt_version(wire_task)
-        for key, obs in store.pending_states(tasks, teacher.name, pv, cfg.retry_failed, call_task=wire_task):
+        call_task = f"prefer:{preference}" if preference else wire_task
+        for key, obs in store.pending_states(tasks, teacher.name, pv, cfg.retry_failed, call_task=call_task,
+                                             preference=preference):
             if key not in states:
                 k, text, features = captioner.describe(obs)
                 if k != key:
                     raise StoreError(f"state key {key} does not match its observation's caption; the trajectories "
                                      "were written by another captioner; roll out again")
                 states[key] = (key, captioner.version, text, features.to_dict())
-            requests.append(LabelRequest(key, states[key][2], wire_task))
+            if wire_task in PRLL_TASKS and not gate_passes(cfg.gate, states[key][2]):
+                gate_stats[call_task] = gate_stats.get(call_task, 0) + 1
+                continue
+            requests.append(LabelRequest(key, states[key][2], wire_task, preference))
     store.add_states(list(states.values()))
     return requests
 
@@ -154,7 +190,11 @@ def run(cfg: LabelConfig, log=print) -> dict:
             log(f"label: recovered {replayed} answers an interrupted run had received but not committed")
         if not store.attach_trajectories(art.trajectories):
             raise BadInput(f"no trajectories under {art.trajectories}")
-        requests = plan_requests(store, teacher, captioner, cfg)
+        gated_out: dict[str, int] = {}
+        requests = plan_requests(store, teacher, captioner, cfg, gated_out)
+        if gated_out:
+            log(f"label: the {cfg.gate!r} gate keeps the PRLL tasks to critical steps: "
+                + ", ".join(f"{n} {t} calls saved" for t, n in sorted(gated_out.items())))
         if cfg.dry_run:
             return dry_run_report(requests, teacher, log)
         if cfg.export_batch:
@@ -169,6 +209,11 @@ def run(cfg: LabelConfig, log=print) -> dict:
                 asyncio.run(_ask_streaming(store, journal, teacher, requests, cfg, totals))
             else:
                 _ask_in_batches(store, teacher, requests, cfg, totals)
+            if "suggest" in cfg.tasks:
+                sim = fill_similarities(store, teacher.name, teacher.prompt_version("suggest"), log=log)
+                if sim["states"]:
+                    log(f"label: similarity of the 5 actions to the suggestions for {sim['states']} states "
+                        f"({sim['embedded']} sentences embedded)")
             store.finish_run(run_id, "label", "ok", totals["calls"])
         except BaseException:
             store.finish_run(run_id, "label", "failed", totals["calls"])
@@ -178,13 +223,15 @@ def run(cfg: LabelConfig, log=print) -> dict:
         counts = store.label_counts()
         distinct = store.distinct_trajectory_keys()
     seconds = time.time() - started
-    summary = {"run_id": run_id, "teacher": teacher.name, **totals, "distinct_state_keys": distinct,
+    summary = {"run_id": run_id, "teacher": teacher.name, **totals, "gated_out": gated_out,
+               "distinct_state_keys": distinct,
                "store": counts, "seconds": round(seconds, 2)}
     atomic_write_json(art.runs / f"{run_id}.json", {"config": to_jsonable(cfg), "summary": summary})
     tokens = totals["prompt_tokens"] + totals["completion_tokens"]
     log(f"label: {totals['calls']} teacher calls ({totals['failed']} failed), {tokens} tokens "
         f"({totals['prompt_tokens']} prompt), {seconds:.1f} s; {distinct} distinct state keys in the trajectories; "
-        f"store has {counts['expert_actions']} expert and {counts['critic_scores'] // 5} critic labels")
+        f"store has {counts['expert_actions']} expert, {counts['critic_scores'] // 5} critic, "
+        f"{counts['action_similarity'] // 5} similarity and {counts['preferences'] // 5} preference labels")
     return summary
 
 
@@ -257,7 +304,8 @@ async def _ask_streaming(store, journal: AnswerJournal, teacher: HttpTeacher, re
 def dry_run_report(requests, teacher, log) -> dict:
     prompt_tokens = 0
     for r in requests:
-        text = SYSTEM + "\n" + user_prompt(r.task, r.caption) if isinstance(teacher, HttpTeacher) else r.caption
+        text = (SYSTEM + "\n" + user_prompt(r.task, r.caption, teacher.config.k, r.preference)
+                if isinstance(teacher, HttpTeacher) else r.caption)
         prompt_tokens += estimate_tokens(text)
     by_task: dict[str, int] = {}
     for r in requests:
@@ -274,8 +322,10 @@ def custom_id(task: str, prompt_version: str, state_key: str) -> str:
 
 def export_batch(requests, teacher: HttpTeacher, path: Path, log) -> dict:
     """OpenAI Batch JSONL (custom_id, method, url, body): OpenAI's Batch API and `vllm run-batch` take it."""
-    lines = [json.dumps({"custom_id": custom_id(r.task, teacher.prompt_version(r.task), r.state_key),
-                         "method": "POST", "url": "/v1/chat/completions", "body": teacher.body(r.task, r.caption)})
+    lines = [json.dumps({"custom_id": custom_id(f"prefer:{r.preference}" if r.preference else r.task,
+                                                 teacher.prompt_version(r.task), r.state_key),
+                         "method": "POST", "url": "/v1/chat/completions",
+                         "body": teacher.body(r.task, r.caption, r.preference)})
              for r in requests]
     atomic_write_bytes(path, ("\n".join(lines) + "\n" if lines else "").encode())
     log(f"label: wrote {len(lines)} requests to {path} (OpenAI Batch JSONL); store the results with --import-batch")
@@ -297,7 +347,7 @@ def import_batch(cfg: LabelConfig, art: Artifacts, log) -> dict:
             task, pv, key = obj["custom_id"].split("|")
         except (json.JSONDecodeError, KeyError, ValueError, AttributeError):
             raise BadInput(f"{path}:{n}: not a batch output line with a custom_id of ours") from None
-        if task not in ("expert", "critic", "joint"):
+        if task not in ("expert", "critic", "joint", "suggest") and not task.startswith("prefer:"):
             raise BadInput(f"{path}:{n}: unknown task {task!r} in custom_id")
         entries.append((task, pv, key, obj))
     started = time.time()
@@ -311,7 +361,8 @@ def import_batch(cfg: LabelConfig, art: Artifacts, log) -> dict:
         answers = []
         for task, pv, key, obj in entries:
             resp = obj.get("response") or {}
-            req = LabelRequest(key, captions[key], task)
+            pref = task.split(":", 1)[1] if task.startswith("prefer:") else None
+            req = LabelRequest(key, captions[key], "prefer" if pref else task, pref)
             if obj.get("error") or resp.get("status_code") != 200:
                 err = obj.get("error") or f"HTTP {resp.get('status_code')}"
                 answers += teacher.interpret(req, None, json.dumps(resp.get("body"))[:2000], 1, 0.0,
@@ -326,6 +377,8 @@ def import_batch(cfg: LabelConfig, art: Artifacts, log) -> dict:
         for start in range(0, len(fresh), cfg.batch_size):
             chunk = fresh[start : start + cfg.batch_size]
             _count(totals, store.add_answers(teacher.name, teacher.model, chunk), chunk)
+        for pv in sorted({pv for t, pv, _, _ in entries if t == "suggest"}):
+            fill_similarities(store, teacher.name, pv, log=log)
     log(f"label --import-batch: {len(entries)} results, {totals['calls']} stored ({totals['failed']} failed, "
         f"{len(answers) - len(fresh)} answers already stored) in {time.time() - started:.1f} s")
     return {"imported": totals["calls"], "failed": totals["failed"], "skipped": len(answers) - len(fresh)}

@@ -21,10 +21,16 @@ from labels.captioner import Captioner, CaptionerConfig
 from labels.store import LabelStore, StoreBusyError, labels_digest
 from pipeline.common import Artifacts, BadInput, atomic_write_json, check_positive, file_sha256, temp_path_for, to_jsonable, versions
 from trainer.env import DEFAULT_ENV, EPISODE_STEPS, SUPPORTED_ENVS, lanes_count, make_vec_env
+from labels.preferences import resolve as resolve_preference
 from trainer.guidance import SCHEDULES, CriticShaping, ImitationBonus, LabelTable
+from trainer.prll import PreferenceReward, PRLLPPO, SimilarityLookup
 from trainer.ppo import PPOConfig
 
-METHODS = ("baseline", "il", "rs", "il+rs")
+METHODS = ("baseline", "il", "rs", "il+rs", "prll-pr", "prll-rs", "prll")
+LABEL_TASKS = {  # which label tasks each method reads
+    "baseline": [], "il": ["expert"], "rs": ["critic"], "il+rs": ["expert", "critic"],
+    "prll-pr": ["suggest"], "prll-rs": ["prefer"], "prll": ["suggest", "prefer"],
+}
 
 
 @dataclass
@@ -34,7 +40,8 @@ class RetrainConfig:
     home: str = "artifacts"
     """Artifacts folder (LLMPPO_HOME)."""
     method: str = "il"
-    """baseline | il (imitation, eq. 1) | rs (reward shaping, eq. 2) | il+rs."""
+    """baseline | il (imitation, eq. 1) | rs (reward shaping, eq. 2) | il+rs |
+    prll-pr (PRLL similarity regulariser) | prll-rs (PRLL preference reward) | prll (both)."""
     env_id: str = DEFAULT_ENV
     timesteps: int = 6000
     """Env steps of PPO training."""
@@ -56,6 +63,12 @@ class RetrainConfig:
     """beta at the end of training, as a fraction of beta (0 decays it away completely)."""
     shaping_gamma: float = 0.3
     """Reward-shaping weight gamma (eq. 2)."""
+    prll_alpha: float = 0.1
+    """PRLL regulariser weight alpha: loss - alpha * sum_a pi(a|s) T(s, a)."""
+    sigma: float = 0.5
+    """PRLL preference reward weight sigma in [0, 1]: r + sigma * 1[verdict = yes]."""
+    preference: str = "cautious-1"
+    """PRLL preference whose verdicts prll-rs rewards (cautious, urgent)."""
     name: str | None = None
     """Model name under models/; default: the method."""
     force: bool = False
@@ -71,9 +84,15 @@ class RetrainConfig:
         check_positive("max_steps", self.max_steps)
         if self.beta_schedule not in SCHEDULES:
             raise BadInput(f"unknown beta schedule {self.beta_schedule!r}; use one of {', '.join(SCHEDULES)}")
-        for name in ("beta", "alpha", "shaping_gamma"):
+        for name in ("beta", "alpha", "shaping_gamma", "prll_alpha"):
             if getattr(self, name) < 0:
                 raise BadInput(f"{name} must be >= 0")
+        if not 0 <= self.sigma <= 1:
+            raise BadInput("sigma must be in [0, 1]")
+        try:
+            self.preference = resolve_preference(self.preference)
+        except ValueError as exc:
+            raise BadInput(str(exc)) from None
         if not 0 <= self.beta_final <= 1:
             raise BadInput("beta_final must be in [0, 1]")
         if self.granularity not in ("coarse", "fine"):
@@ -89,9 +108,12 @@ class RetrainConfig:
 
     @property
     def label_tasks(self) -> list[str]:
-        return {"baseline": [], "il": ["expert"], "rs": ["critic"], "il+rs": ["expert", "critic"]}[self.method]
+        return LABEL_TASKS[self.method]
 
     def training_config(self) -> dict:
+        if self.method == "baseline":  # the same card as the rollout's baseline, so it is reused, not redone
+            return {"method": "baseline", "env_id": self.env_id, "timesteps": self.timesteps, "seed": self.seed,
+                    "max_steps": self.max_steps, "ppo": self.ppo.to_dict()}
         d = to_jsonable(self)
         for k in ("home", "name", "force"):
             d.pop(k)
@@ -107,7 +129,7 @@ def load_labels(cfg: RetrainConfig, art: Artifacts) -> tuple[LabelTable, dict[st
     if not cfg.uses_labels:
         return LabelTable(captioner), {}
     versions_used: dict[str, str] = {}
-    loaded: dict[str, dict] = {"expert": {}, "critic": {}}
+    loaded: dict[str, dict] = {"expert": {}, "critic": {}, "suggest": {}, "prefer": {}}
     with LabelStore(art.store, read_only=True) as store:
         for task in cfg.label_tasks:
             available = store.prompt_versions(task, cfg.teacher)
@@ -123,22 +145,35 @@ def load_labels(cfg: RetrainConfig, art: Artifacts) -> tuple[LabelTable, dict[st
                 raise BadInput(f"teacher {cfg.teacher!r} has {task} labels under several prompt versions "
                                f"({', '.join(available)}); pick one with --prompt-version")
             versions_used[task] = pv
-            loaded[task] = store.load_expert(cfg.teacher, pv) if task == "expert" else store.load_critic(cfg.teacher, pv)
+            loaded[task] = {
+                "expert": lambda: store.load_expert(cfg.teacher, pv),
+                "critic": lambda: store.load_critic(cfg.teacher, pv),
+                "suggest": lambda: store.load_similarity(cfg.teacher, pv),
+                "prefer": lambda: store.load_verdicts(cfg.teacher, pv, cfg.preference),
+            }[task]()
             if not loaded[task]:
-                raise BadInput(f"no {task} labels of teacher {cfg.teacher!r} under prompt version {pv!r}")
+                what = {"suggest": "similarity (run label with --tasks suggest)",
+                        "prefer": f"{cfg.preference} preference"}.get(task, task)
+                raise BadInput(f"no {what} labels of teacher {cfg.teacher!r} under prompt version {pv!r}")
     expert, critic = loaded["expert"], loaded["critic"]
-    return LabelTable(captioner, expert, critic, labels_digest(expert, critic)), versions_used
+    similarity, verdicts = loaded["suggest"], loaded["prefer"]
+    digest = labels_digest(expert, critic, similarity, verdicts)
+    return LabelTable(captioner, expert, critic, similarity, verdicts, digest), versions_used
 
 
 def _wrapper(cfg: RetrainConfig, table: LabelTable):
+    """The reward-side guidance as env wrappers (the PRLL regulariser lives in the loss instead)."""
+
     def wrap(env):
         if cfg.method in ("il", "il+rs"):
             env = ImitationBonus(env, table, cfg.timesteps, cfg.beta, cfg.alpha, cfg.beta_schedule, cfg.beta_final)
         if cfg.method in ("rs", "il+rs"):
             env = CriticShaping(env, table, cfg.timesteps, cfg.shaping_gamma)
+        if cfg.method in ("prll-rs", "prll"):
+            env = PreferenceReward(env, table, cfg.timesteps, cfg.sigma)
         return env
 
-    return wrap if cfg.uses_labels else None
+    return wrap if cfg.method not in ("baseline", "prll-pr") else None
 
 
 def train(cfg: RetrainConfig, position: int = 0, log=print) -> dict:
@@ -160,10 +195,19 @@ def train(cfg: RetrainConfig, position: int = 0, log=print) -> dict:
     started_at = datetime.now(timezone.utc)
     started = time.time()
     venv = make_vec_env(cfg.env_id, n_envs=1, seed=cfg.seed, max_steps=cfg.max_steps, wrap=_wrapper(cfg, table))
-    model = make_ppo(venv, seed=cfg.seed, config=cfg.ppo)
+    lookup = None
+    if cfg.method in ("prll-pr", "prll"):
+        lookup = SimilarityLookup(table)
+        model = make_ppo(venv, seed=cfg.seed, config=cfg.ppo, algo=PRLLPPO, prll_alpha=cfg.prll_alpha,
+                         similarity_fn=lookup)
+    else:
+        model = make_ppo(venv, seed=cfg.seed, config=cfg.ppo)
     stats = GuidanceLogger()
     model.learn(cfg.timesteps, callback=[stats, TrainingProgress(cfg.timesteps, f"retrain {cfg.model_name}", position)])
     venv.close()
+    if lookup is not None:  # the regulariser's lookups, beside the wrappers' ones
+        stats.hits["prll_reg"] += lookup.hits
+        stats.misses["prll_reg"] += lookup.misses
     seconds = time.time() - started
     tmp = temp_path_for(path)
     model.save(str(tmp))
@@ -175,7 +219,8 @@ def train(cfg: RetrainConfig, position: int = 0, log=print) -> dict:
         "versions": versions(),
         "teacher": cfg.teacher if cfg.uses_labels else None,
         "labels_digest": table.digest or None,
-        "labels_loaded": {"expert": len(table.expert), "critic": len(table.critic)},
+        "labels_loaded": {"expert": len(table.expert), "critic": len(table.critic),
+                          "similarity": len(table.similarity), "verdicts": len(table.verdicts)},
         "prompt_versions": prompt_versions,
         "captioner": table.captioner.version,
         "guidance": guidance,
@@ -196,10 +241,14 @@ def describe(result: dict) -> str:
         head = f"retrain: {card['name']}: up to date"
     if not card.get("teacher"):
         return head + " (no labels used)"
-    rate = g.get("hit_rate")
-    return (f"{head}; label hit rate {100 * rate:.1f}% ({sum(g['hits'].values())} hits, "
-            f"{sum(g['misses'].values())} misses) over {g['distinct_keys_seen']} distinct state keys seen; "
-            f"{max(card['labels_loaded'].values())} labelled keys loaded")
+    terms = sorted(set(g["hits"]) | set(g["misses"]))
+    rates = []
+    for t in terms:
+        h, m = g["hits"].get(t, 0), g["misses"].get(t, 0)
+        rates.append(f"{t} {100 * h / max(h + m, 1):.1f}% ({h} hits, {m} misses)")
+    seen = f" over {g['distinct_keys_seen']} distinct state keys seen" if g.get("distinct_keys_seen") else ""
+    loaded = ", ".join(f"{n} {k}" for k, n in card["labels_loaded"].items() if n)
+    return f"{head}; label hit rate {'; '.join(rates)}{seen}; labelled keys loaded: {loaded}"
 
 
 def _record(art: Artifacts, results: list[dict], log) -> None:

@@ -29,13 +29,17 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from labels.captioner import ACTION_NAMES, parse_caption  # noqa: E402
-from labels.prompts import CAPTION_PREFIX, TASK_PREFIX  # noqa: E402
-from labels.rules import critic_scores, expert_action  # noqa: E402
+from labels.prompts import CAPTION_PREFIX, COUNT_PREFIX, PREFERENCE_PREFIX, TASK_PREFIX  # noqa: E402
+from labels.rules import critic_scores, expert_action, preference_verdicts, suggestions  # noqa: E402
 
 
-def rules_content(task: str, caption: str) -> str:
+def rules_content(task: str, caption: str, k: int = 3, preference: str = "") -> str:
     slots = parse_caption(caption)
     out = {}
+    if task == "suggest":
+        out["suggestions"] = suggestions(slots, k)
+    if task == "prefer":
+        out["verdicts"] = {n: "yes" if v else "no" for n, v in zip(ACTION_NAMES, preference_verdicts(slots, preference))}
     if task in ("expert", "joint"):
         out["action"] = ACTION_NAMES[expert_action(slots)]
     if task in ("critic", "joint"):
@@ -110,12 +114,17 @@ class TeacherServer:
         if h.path.rstrip("/") != "/v1/chat/completions":
             return self._send(h, 404, {"error": {"message": "not found"}})
         user = next((m["content"] for m in body.get("messages", []) if m.get("role") == "user"), "")
-        task = caption = ""
+        task = caption = preference = ""
+        k = 3
         for line in user.splitlines():
             if line.startswith(TASK_PREFIX):
                 task = line[len(TASK_PREFIX):].strip()
             elif line.startswith(CAPTION_PREFIX):
                 caption = line[len(CAPTION_PREFIX):].strip()
+            elif line.startswith(COUNT_PREFIX):
+                k = int(line[len(COUNT_PREFIX):])
+            elif line.startswith(PREFERENCE_PREFIX):
+                preference = line[len(PREFERENCE_PREFIX):].strip()
         with self.lock:
             queue = self.faults.get(caption)
             fault = queue.popleft() if queue else self.default_fault
@@ -126,12 +135,12 @@ class TeacherServer:
         try:
             if self.latency_s:
                 time.sleep(self.latency_s)
-            self._respond(h, body, task, caption, fault)
+            self._respond(h, body, task, caption, fault, k, preference)
         finally:
             with self.lock:
                 self.in_flight -= 1
 
-    def _respond(self, h, body, task, caption, fault) -> None:
+    def _respond(self, h, body, task, caption, fault, k=3, preference="") -> None:
         if fault == "hang":
             self.stopping.wait(120)
             return
@@ -150,7 +159,7 @@ class TeacherServer:
             when = email.utils.formatdate(time.time() + float(self.retry_after), usegmt=True)
             return self._send(h, 429, {"error": {"message": "slow down"}}, {"Retry-After": when})
         try:
-            content = rules_content(task, caption)
+            content = rules_content(task, caption, k, preference)
         except Exception as exc:  # noqa: BLE001
             return self._send(h, 400, {"error": {"message": f"cannot answer: {exc}"}})
         finish, message = "stop", {"role": "assistant", "content": content}

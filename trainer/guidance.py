@@ -52,6 +52,10 @@ class LabelTable:
     captioner: Captioner
     expert: dict[str, int] = field(default_factory=dict)
     critic: dict[str, np.ndarray] = field(default_factory=dict)
+    similarity: dict[str, np.ndarray] = field(default_factory=dict)
+    """PRLL: T(s, .) per key, the max cosine of each action's sentence to the suggestions."""
+    verdicts: dict[str, np.ndarray] = field(default_factory=dict)
+    """PRLL: yes/no per action under one preference."""
     digest: str = ""
 
 

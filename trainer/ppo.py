@@ -35,11 +35,13 @@ class PPOConfig:
         return d
 
 
-def make_ppo(env: VecEnv, seed: int, config: PPOConfig | None = None, verbose: int = 0, tensorboard_log: str | None = None) -> PPO:
-    """A seeded CPU PPO; one torch thread was faster than two for these small nets here."""
+def make_ppo(env: VecEnv, seed: int, config: PPOConfig | None = None, verbose: int = 0,
+             tensorboard_log: str | None = None, algo: type[PPO] = PPO, **extra) -> PPO:
+    """A seeded CPU PPO (or subclass, with its ``extra`` arguments); one torch thread was
+    faster than two for these small nets here."""
     config = config or PPOConfig()
     torch.set_num_threads(1)
-    return PPO(
+    return algo(
         "MlpPolicy",
         env,
         n_steps=config.n_steps,
@@ -54,4 +56,5 @@ def make_ppo(env: VecEnv, seed: int, config: PPOConfig | None = None, verbose: i
         device="cpu",
         verbose=verbose,
         tensorboard_log=tensorboard_log,
+        **extra,
     )

@@ -1,0 +1,69 @@
+"""The PRLL label tasks (suggest, prefer) and the offline similarity, on real stores."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from labels.captioner import ACTION_SENTENCES
+from labels.gates import passes
+from labels.http_teacher import HttpTeacherConfig
+from labels.similarity import SentenceEncoder, max_cosine
+from labels.store import LabelStore
+from pipeline.label import LabelConfig, run
+
+QUIET = lambda m: None  # noqa: E731
+
+
+def q(home, sql):
+    with LabelStore(Path(home) / "labels.duckdb", read_only=True) as s:
+        return s.query(sql)[1]
+
+
+def test_rules_prll_labels_for_gated_states_only(labelled_copy):
+    cfg = LabelConfig(home=str(labelled_copy), tasks=["suggest", "prefer"], preferences=["cautious", "urgent"])
+    first = run(cfg, log=QUIET)
+    captions = dict(q(labelled_copy, "select state_key, caption from states"))
+    gated = {k for k, c in captions.items() if passes("critical", c)}
+    assert 0 < len(gated) < len(captions)  # the gate saves calls on this rollout
+    assert first["gated_out"]["suggest"] == len(captions) - len(gated)
+    assert first["calls"] == 3 * len(gated)  # suggest + two preferences, gated states only
+    for table in ("suggestions", "action_similarity", "preferences"):
+        keys = {r[0] for r in q(labelled_copy, f"select distinct state_key from {table}")}
+        assert keys == gated, table
+    assert q(labelled_copy, "select count(*) from suggestions")[0][0] == 3 * len(gated)  # k = 3
+    assert q(labelled_copy, "select count(distinct preference) from preferences")[0][0] == 2
+    n = q(labelled_copy, "select count(*) from teacher_calls")[0][0]
+    again = run(cfg, log=QUIET)
+    assert again["calls"] == 0 and q(labelled_copy, "select count(*) from teacher_calls")[0][0] == n
+
+    # the stored similarities equal a direct computation with the same model
+    encoder = SentenceEncoder()
+    actions = encoder.encode(ACTION_SENTENCES)
+    stored = q(labelled_copy, "select state_key, list(similarity order by action) from action_similarity group by 1")
+    for key, sims in stored[:10]:
+        texts = [r[0] for r in q(labelled_copy, f"select text from suggestions where state_key = '{key}' order by rank")]
+        assert np.allclose(sims, max_cosine(actions, encoder.encode(texts)), atol=1e-5)
+    # each distinct sentence was embedded once
+    sentences = {r[0] for r in q(labelled_copy, "select distinct text from suggestions")} | set(ACTION_SENTENCES)
+    assert q(labelled_copy, "select count(*) from sentence_embeddings")[0][0] == len(sentences)
+
+
+def test_http_prll_labels_equal_rules(labelled_copy, teacher_server):
+    tasks = ["suggest", "prefer"]
+    run(LabelConfig(home=str(labelled_copy), tasks=tasks), log=QUIET)
+    http = HttpTeacherConfig(base_url=teacher_server.base_url, model="test", concurrency=4)
+    summary = run(LabelConfig(home=str(labelled_copy), teacher="http", tasks=tasks, http=http), log=QUIET)
+    assert summary["calls"] == len(teacher_server.requests) > 0 and summary["failed"] == 0
+
+    def table(sql, teacher):
+        return q(labelled_copy, sql.format(t=teacher))
+
+    sugg = "select state_key, rank, text from suggestions where teacher = '{t}' order by 1, 2"
+    pref = "select state_key, preference, action, verdict from preferences where teacher = '{t}' order by 1, 2, 3"
+    sim = "select state_key, action, similarity from action_similarity where teacher = '{t}' order by 1, 2"
+    assert table(sugg, "http:test") == table(sugg, "rules")
+    assert table(pref, "http:test") == table(pref, "rules")
+    assert table(sim, "http:test") == table(sim, "rules")
+    assert q(labelled_copy, "select distinct prompt_version from suggestions where teacher = 'http:test'") == [
+        ("suggest-1-k3",)]
