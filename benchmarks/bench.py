@@ -6,6 +6,7 @@
     exactly the same actions in exactly the same states: the ratio is the guidance overhead
     alone, not a difference in how often the two policies crash and reset.
 (c) label hit rate during a retrain after a small rollout + label.
+(d) retrain with prll-pr (PRLLPPO: similarity lookup per step, extra loss term) / plain PPO.
 
 Rounds alternate A, B, A, B... and each ratio printed is the median of the per-round
 ratios A/B: this shared machine's speed drifts by 20% within a minute, so a ratio of
@@ -32,6 +33,7 @@ from pipeline import label, retrain, rollout  # noqa: E402
 from trainer.callbacks import GuidanceLogger  # noqa: E402
 from trainer.env import lanes_count, make_env, make_vec_env  # noqa: E402
 from trainer.guidance import CriticShaping, ImitationBonus  # noqa: E402
+from trainer.prll import PRLLPPO, SimilarityLookup  # noqa: E402
 from trainer.ppo import PPOConfig, make_ppo  # noqa: E402
 
 
@@ -75,10 +77,14 @@ def bench_rollout(env_id: str, rounds: int, episodes: int) -> float:
     return ratios
 
 
-def train_steps_per_s(env_id: str, steps: int, wrap, table_steps: int) -> float:
+def train_steps_per_s(env_id: str, steps: int, wrap, table_steps: int, table=None) -> float:
+    """Steps/s of one short training; with ``table`` it is PRLLPPO with the similarity lookup."""
     ppo = replace(PPOConfig(), learning_rate=0.0)
     venv = make_vec_env(env_id, seed=0, wrap=wrap)
-    model = make_ppo(venv, seed=0, config=ppo)
+    if table is not None:
+        model = make_ppo(venv, seed=0, config=ppo, algo=PRLLPPO, prll_alpha=0.1, similarity_fn=SimilarityLookup(table))
+    else:
+        model = make_ppo(venv, seed=0, config=ppo)
     cb = [GuidanceLogger()] if wrap else []
     t = time.perf_counter()
     model.learn(steps, callback=cb)
@@ -97,6 +103,18 @@ def bench_retrain(env_id: str, home: Path, rounds: int, steps: int) -> float:
         plain = train_steps_per_s(env_id, steps, None, steps)
         guided = train_steps_per_s(env_id, steps, wrap, steps)
         ratios.append(guided / plain)
+    return ratios
+
+
+def bench_prll(env_id: str, home: Path, rounds: int, steps: int) -> list[float]:
+    """prll-pr (PRLLPPO: lookup per step in the buffer, extra loss term) against plain PPO."""
+    table, _ = retrain.load_labels(retrain.RetrainConfig(home=str(home), method="prll-pr", env_id=env_id,
+                                                         timesteps=steps), retrain.Artifacts(str(home)))
+    ratios = []
+    for _ in range(rounds):
+        plain = train_steps_per_s(env_id, steps, None, steps)
+        prll = train_steps_per_s(env_id, steps, None, steps, table=table)
+        ratios.append(prll / plain)
     return ratios
 
 
@@ -146,7 +164,7 @@ def main() -> None:
         home = Path(tmp)
         print(f"bench: small pipeline in {home} ({args.hit_timesteps} training steps)", flush=True)
         rollout.run(rollout.RolloutConfig(home=tmp, env_id=args.env, timesteps=args.hit_timesteps, episodes=40), log=quiet)
-        label.run(label.LabelConfig(home=tmp), log=quiet)
+        label.run(label.LabelConfig(home=tmp, tasks=["expert", "critic", "suggest"]), log=quiet)
         res = retrain.train(retrain.RetrainConfig(home=tmp, method="il", env_id=args.env,
                                                   timesteps=args.hit_timesteps), log=quiet)
         g = res["card"]["guidance"]
@@ -160,6 +178,8 @@ def main() -> None:
         g_us, env_us = guidance_cost_us(args.env, table)
         print(f"    accounting: guidance code {g_us:.0f} us per step, env step {env_us / 1000:.1f} ms; "
               f"implied ratio {env_us / (env_us + g_us):.4f}", flush=True)
+        d = bench_prll(args.env, home, args.rounds, args.train_steps)
+        print(f"(d) retrain prll-pr / plain SB3 PPO, steps/s:  {report(d)}  (target >= 0.90)", flush=True)
         print(f"(c) label hit rate during an il retrain:  {100 * hit_rate:.1f}%  over {g['distinct_keys_seen']} "
               f"distinct keys seen, {res['card']['labels_loaded']['expert']} keys labelled  (target >= 90%)")
 

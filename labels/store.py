@@ -510,21 +510,23 @@ class LabelStore:
             self.con.execute("ROLLBACK")
             raise
 
-    def load_similarity(self, teacher: str, prompt_version: str) -> dict[str, np.ndarray]:
+    def _per_action(self, table: str, column: str, teacher: str, prompt_version: str, dtype,
+                    preference: str | None = None) -> dict[str, np.ndarray]:
+        """One value per action for every state key; keys without all five rows are left out."""
+        where, params = "teacher = ? AND prompt_version = ?", [teacher, prompt_version]
+        if preference is not None:
+            where, params = where + " AND preference = ?", params + [preference]
         rows = self.con.execute(
-            "SELECT state_key, list(similarity ORDER BY action), count(*) FROM action_similarity "
-            "WHERE teacher = ? AND prompt_version = ? GROUP BY state_key ORDER BY state_key",
-            [teacher, prompt_version],
+            f"SELECT state_key, list({column} ORDER BY action), count(*) FROM {table} "
+            f"WHERE {where} GROUP BY state_key ORDER BY state_key", params,
         ).fetchall()
-        return {k: np.asarray(s, dtype=np.float32) for k, s, n in rows if n == 5}
+        return {k: np.asarray(v, dtype=dtype) for k, v, n in rows if n == 5}
+
+    def load_similarity(self, teacher: str, prompt_version: str) -> dict[str, np.ndarray]:
+        return self._per_action("action_similarity", "similarity", teacher, prompt_version, np.float32)
 
     def load_verdicts(self, teacher: str, prompt_version: str, preference: str) -> dict[str, np.ndarray]:
-        rows = self.con.execute(
-            "SELECT state_key, list(verdict ORDER BY action), count(*) FROM preferences "
-            "WHERE teacher = ? AND prompt_version = ? AND preference = ? GROUP BY state_key ORDER BY state_key",
-            [teacher, prompt_version, preference],
-        ).fetchall()
-        return {k: np.asarray(v, dtype=bool) for k, v, n in rows if n == 5}
+        return self._per_action("preferences", "verdict", teacher, prompt_version, bool, preference)
 
     def prompt_versions(self, task: str, teacher: str) -> list[str]:
         rows = self.con.execute(
@@ -543,12 +545,7 @@ class LabelStore:
         return {k: int(a) for k, a in rows}
 
     def load_critic(self, teacher: str, prompt_version: str) -> dict[str, np.ndarray]:
-        rows = self.con.execute(
-            "SELECT state_key, list(score ORDER BY action), count(*) FROM critic_scores "
-            "WHERE teacher = ? AND prompt_version = ? GROUP BY state_key ORDER BY state_key",
-            [teacher, prompt_version],
-        ).fetchall()
-        return {k: np.asarray(s, dtype=np.float32) for k, s, n in rows if n == 5}
+        return self._per_action("critic_scores", "score", teacher, prompt_version, np.float32)
 
     # ------------------------------------------------------------ user SQL
     def query(self, sql: str) -> tuple[list[str], list[tuple]]:

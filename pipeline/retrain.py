@@ -117,6 +117,14 @@ class RetrainConfig:
         d = to_jsonable(self)
         for k in ("home", "name", "force"):
             d.pop(k)
+        # keep only the weights this method uses, so a new setting elsewhere does not make
+        # every saved model look stale
+        used = {"il": ["beta", "alpha", "beta_schedule", "beta_final"], "rs": ["shaping_gamma"],
+                "prll-pr": ["prll_alpha"], "prll-rs": ["sigma", "preference"]}
+        parts = {"il+rs": ["il", "rs"], "prll": ["prll-pr", "prll-rs"]}.get(self.method, [self.method])
+        keep = {f for p in parts for f in used.get(p, [])}
+        for f in {f for fs in used.values() for f in fs} - keep:
+            d.pop(f)
         return d
 
 
@@ -186,7 +194,7 @@ def train(cfg: RetrainConfig, position: int = 0, log=print) -> dict:
     art = Artifacts(cfg.home)
     table, prompt_versions = load_labels(cfg, art)
     path, card_path = art.model(cfg.model_name), art.model_card(cfg.model_name)
-    wanted = cfg.training_config() | {"prompt_versions": prompt_versions}
+    wanted = cfg.training_config() | ({"prompt_versions": prompt_versions} if cfg.uses_labels else {})
     if not cfg.force and path.exists() and card_path.exists():
         card = json.loads(card_path.read_text())
         if card.get("training") == wanted and card.get("labels_digest") == (table.digest or None):

@@ -53,6 +53,9 @@ def test_end_to_end(home):
     assert g["lookups"] == 256 and sum(g["hits"].values()) + sum(g["misses"].values()) == 256
     assert card["labels_digest"] and card["teacher"] == "rules" and card["versions"]["highway-env"] == "1.12.1"
 
+    r = llmppo(home, "retrain", "--method", "baseline", "--timesteps", "256")
+    assert "baseline: up to date" in r.stderr  # the rollout's baseline is reused, not retrained
+
     r = llmppo(home, "evaluate", "--episodes", "2")
     table = r.stdout
     for row in ("PPO baseline", "PPO + imitation (il)", "PPO + reward shaping (rs)", "rules teacher as a policy"):
@@ -102,6 +105,20 @@ def test_bad_inputs_exit_2_and_change_nothing(home, tmp_path):
         holder.kill()
         holder.wait()
     assert sql(home, "select (select count(*) from teacher_calls) c, (select count(*) from expert_actions) e") == before
+
+
+def test_prll_through_the_cli(home):
+    if not (home / "labels.duckdb").exists():
+        pytest.skip("needs the end-to-end run")
+    llmppo(home, "label", "--tasks", "suggest,prefer")
+    calls = sql(home, "select count(*) as n from teacher_calls")[0]["n"]
+    r = llmppo(home, "retrain", "-m", "prll", "--timesteps", "256")
+    assert "prll_reg" in r.stderr and "preference" in r.stderr
+    assert sql(home, "select count(*) as n from teacher_calls")[0]["n"] == calls  # zero teacher calls in retraining
+    card = json.loads((home / "models" / "prll.json").read_text())
+    assert card["labels_loaded"]["similarity"] > 0 and card["prompt_versions"]["suggest"] == "rules-1-k3"
+    r = llmppo(home, "evaluate", "--episodes", "2", "--policy", "prll", "--policy", "baseline")
+    assert "PRLL (regulariser + reward)" in r.stdout and "PPO baseline" in r.stdout
 
 
 def test_help_explains_every_command(home):
