@@ -93,8 +93,8 @@ class LabelConfig:
                 self.http.validate()
             except ValueError as exc:
                 raise BadInput(str(exc)) from None
-            if self.http.joint and sorted(self.tasks) != sorted(TASKS):
-                raise BadInput("--joint asks every task in one call; use it with --tasks expert,critic")
+            if self.http.joint and not {"expert", "critic"} <= set(self.tasks):
+                raise BadInput("--joint asks expert and critic in one call; use it with --tasks expert,critic")
         if (self.export_batch or self.import_batch) and self.teacher != "http":
             raise BadInput("batch files are for the http teacher (--teacher http --model NAME)")
 
