@@ -149,8 +149,6 @@ def cli(home, server, *args, **popen):
 
 
 def test_api_key_never_leaves_the_header(labelled_copy, teacher_server):
-    teacher_server.faults[next(iter([]), "x")] = []  # no faults
-    teacher_server.default_fault = None
     p = cli(labelled_copy, teacher_server, "--max-attempts", "1")
     out, err = p.communicate(timeout=120)
     assert p.returncode == 0, err
