@@ -77,7 +77,7 @@ def bench_rollout(env_id: str, rounds: int, episodes: int) -> float:
     return ratios
 
 
-def train_steps_per_s(env_id: str, steps: int, wrap, table_steps: int, table=None) -> float:
+def train_steps_per_s(env_id: str, steps: int, wrap, table=None) -> float:
     """Steps/s of one short training; with ``table`` it is PRLLPPO with the similarity lookup."""
     ppo = replace(PPOConfig(), learning_rate=0.0)
     venv = make_vec_env(env_id, seed=0, wrap=wrap)
@@ -100,8 +100,8 @@ def bench_retrain(env_id: str, home: Path, rounds: int, steps: int) -> float:
 
     ratios = []
     for _ in range(rounds):
-        plain = train_steps_per_s(env_id, steps, None, steps)
-        guided = train_steps_per_s(env_id, steps, wrap, steps)
+        plain = train_steps_per_s(env_id, steps, None)
+        guided = train_steps_per_s(env_id, steps, wrap)
         ratios.append(guided / plain)
     return ratios
 
@@ -112,8 +112,8 @@ def bench_prll(env_id: str, home: Path, rounds: int, steps: int) -> list[float]:
                                                          timesteps=steps), retrain.Artifacts(str(home)))
     ratios = []
     for _ in range(rounds):
-        plain = train_steps_per_s(env_id, steps, None, steps)
-        prll = train_steps_per_s(env_id, steps, None, steps, table=table)
+        plain = train_steps_per_s(env_id, steps, None)
+        prll = train_steps_per_s(env_id, steps, None, table=table)
         ratios.append(prll / plain)
     return ratios
 

@@ -274,9 +274,14 @@ def state_key(version: str, caption_text: str) -> str:
 class Captioner:
     """Observation -> (caption, state key), configured once per road."""
 
+    CACHE_SIZE = 256
+
     def __init__(self, config: CaptionerConfig | None = None) -> None:
         self.config = config or CaptionerConfig()
         self.version = self.config.version
+        # In training every step's observation is keyed by each guidance wrapper and again by
+        # the PRLL buffer; a small cache on the raw bytes makes that one caption per state.
+        self._keys: dict[bytes, str] = {}
 
     def features(self, obs: np.ndarray) -> SceneFeatures:
         return extract_features(obs, self.config.lanes_count)
@@ -285,7 +290,14 @@ class Captioner:
         return caption(self.features(obs), self.config.granularity)
 
     def key(self, obs: np.ndarray) -> str:
-        return state_key(self.version, self.caption(obs))
+        arr = np.ascontiguousarray(obs, dtype=np.float32)  # observations are float32 (env, Parquet)
+        raw = arr.tobytes()
+        key = self._keys.get(raw)
+        if key is None:
+            if len(self._keys) >= self.CACHE_SIZE:
+                self._keys.clear()
+            key = self._keys[raw] = state_key(self.version, self.caption(arr))
+        return key
 
     def describe(self, obs: np.ndarray) -> tuple[str, str, SceneFeatures]:
         f = self.features(obs)

@@ -122,7 +122,6 @@ class HttpTeacher:
         self.model = config.model
         self.mode = "joint" if config.joint else "per-task"
         self._schema_ok = config.structured != "off"
-        self.stats = {"requests": 0, "retries": 0}
 
     def __repr__(self) -> str:
         return f"HttpTeacher(base_url={self.config.base_url!r}, model={self.model!r})"
@@ -160,7 +159,6 @@ class HttpTeacher:
 
     # ------------------------------------------------------------ one request
     async def _attempt(self, client: httpx.AsyncClient, body: dict) -> tuple[dict, str]:
-        self.stats["requests"] += 1
         try:
             async with asyncio.timeout(self.config.deadline_s):
                 resp = await client.post(self.url, json=body, headers=self._headers())
@@ -207,7 +205,6 @@ class HttpTeacher:
             except RetryableError as exc:
                 error = str(exc)
                 if attempts < self.config.max_attempts:
-                    self.stats["retries"] += 1
                     await asyncio.sleep(self._backoff(attempts, exc.retry_after))
             except FinalError as exc:
                 error, raw = str(exc), exc.response_text

@@ -66,9 +66,6 @@ class AnswerJournal:
             out.append((teacher, model, TeacherAnswer(**d)))
         return out
 
-    def read(self) -> list[tuple[str, str, TeacherAnswer]]:
-        return [entry for seg in self._segments() for entry in self._read(seg)]
-
     def replay(self, store) -> int:
         """Commit what a crashed run left in the journal; return the number of answers."""
         segments = self._segments()

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import uuid
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -173,6 +172,7 @@ class LabelStore:
     def __init__(self, path: str | Path, read_only: bool = False) -> None:
         self.path = Path(path)
         self.read_only = read_only
+        self._columns: dict[str, list[str]] = {}
         if read_only and not self.path.exists():
             raise StoreError(f"no label store at {self.path}; run `llmppo label` first")
         if not read_only:
@@ -368,7 +368,9 @@ class LabelStore:
     def _insert(self, table: str, rows: list[tuple], on_conflict: bool = True) -> None:
         if not rows:
             return
-        names = [c[0] for c in self.con.execute(f"DESCRIBE {table}").fetchall()]
+        if table not in self._columns:
+            self._columns[table] = [c[0] for c in self.con.execute(f"DESCRIBE {table}").fetchall()]
+        names = self._columns[table]
         tbl = pa.Table.from_pylist([dict(zip(names, r)) for r in rows])
         self.con.register("_batch", tbl)
         try:

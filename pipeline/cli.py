@@ -76,6 +76,7 @@ def label(
     structured: Annotated[str, typer.Option(envvar="LLMPPO_STRUCTURED", help="http teacher: auto | schema | off (JSON-schema response_format).")] = "auto",
     joint: Annotated[bool, typer.Option(envvar="LLMPPO_JOINT", help="http teacher: ask every task in one call per state.")] = False,
     batch_size: Annotated[int, typer.Option(envvar="LLMPPO_BATCH_SIZE", help="Answers per committed transaction.")] = 64,
+    commit_seconds: Annotated[float, typer.Option(envvar="LLMPPO_COMMIT_SECONDS", help="http teacher: commit what has arrived at least this often.")] = 1.0,
     retry_failed: Annotated[bool, typer.Option(help="Ask again for states whose earlier call failed.")] = False,
     dry_run: Annotated[bool, typer.Option(help="Print the calls and prompt tokens a run would make; send nothing.")] = False,
     export_batch: Annotated[Optional[Path], typer.Option(help="Write pending requests as OpenAI Batch JSONL instead of calling.")] = None,
@@ -92,7 +93,7 @@ def label(
                              max_attempts=max_attempts, structured=structured, joint=joint)
     run(LabelConfig(home=str(home), teacher=teacher, tasks=[t.strip() for t in tasks.split(",") if t.strip()],
                     k=k, preferences=[p for item in preference for p in item.replace(",", " ").split()], gate=gate,
-                    batch_size=batch_size, retry_failed=retry_failed, dry_run=dry_run,
+                    batch_size=batch_size, commit_seconds=commit_seconds, retry_failed=retry_failed, dry_run=dry_run,
                     export_batch=str(export_batch) if export_batch else None,
                     import_batch=str(import_batch) if import_batch else None, http=http), log=err)
 

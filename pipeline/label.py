@@ -62,6 +62,8 @@ class LabelConfig:
     """Which states get the PRLL tasks: critical (default), danger-ahead or all."""
     batch_size: int = 64
     """Answers per committed transaction."""
+    commit_seconds: float = 1.0
+    """http teacher: commit what has arrived at least this often (the journal keeps it meanwhile)."""
     retry_failed: bool = False
     """Ask again for states whose earlier call failed."""
     dry_run: bool = False
@@ -79,6 +81,8 @@ class LabelConfig:
         if bad or not self.tasks:
             raise BadInput(f"unknown task(s) {bad or self.tasks}; use one or more of {', '.join(TASKS)}")
         check_positive("batch_size", self.batch_size)
+        if self.commit_seconds <= 0:
+            raise BadInput("commit_seconds must be > 0")
         if not 1 <= self.k <= MAX_SUGGESTIONS:
             raise BadInput(f"k must be between 1 and {MAX_SUGGESTIONS}")
         if self.gate not in GATES:
@@ -258,8 +262,7 @@ def _ask_in_batches(store, teacher, requests, cfg, totals) -> None:
     bar.close()
 
 
-async def _ask_streaming(store, journal: AnswerJournal, teacher: HttpTeacher, requests, cfg, totals,
-                         commit_interval_s: float = 1.0) -> None:
+async def _ask_streaming(store, journal: AnswerJournal, teacher: HttpTeacher, requests, cfg, totals) -> None:
     """Journal each answer on arrival; commit every batch_size answers or every second.
 
     Commits run in a worker thread, one at a time and in order, so requests keep flowing
@@ -294,7 +297,7 @@ async def _ask_streaming(store, journal: AnswerJournal, teacher: HttpTeacher, re
             journal.append(teacher.name, teacher.model, answers)
             buffer.extend(answers)
             bar.update(1)
-            if len(buffer) >= cfg.batch_size or time.monotonic() - last >= commit_interval_s:
+            if len(buffer) >= cfg.batch_size or time.monotonic() - last >= cfg.commit_seconds:
                 await commit()
     finally:
         await commit(wait=True)  # on Ctrl-C too: what arrived is kept

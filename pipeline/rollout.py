@@ -14,7 +14,6 @@ import os
 import sys
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -148,22 +147,20 @@ def roll_out_part(model, cfg: RolloutConfig, run_id: str, episodes: range, capti
     env = make_env(cfg.env_id, cfg.max_steps)
     model.set_random_seed(cfg.seed * 1_000_003 + episodes.start)  # sampled actions repeat per part
     cols = {name: [] for name in SCHEMA.names}
-    lanes = captioner.config.lanes_count
     for episode in episodes:
         seed = ROLLOUT_SEED_BASE + episode
         obs, _ = env.reset(seed=seed)
         done, step = False, 0
         while not done:
-            key = captioner.key(obs)
+            key, _, features = captioner.describe(obs)
             action, _ = model.predict(obs, deterministic=cfg.deterministic)
             next_obs, reward, terminated, truncated, info = env.step(int(action))
-            ego_lane = int(min(max(round(float(obs[0][2]) * lanes), 0), lanes - 1))
             for name, value in (
                 ("run_id", run_id), ("episode", episode), ("step", step), ("seed", seed),
                 ("obs", obs.reshape(-1)), ("action", int(action)), ("reward", float(reward)),
                 ("terminated", bool(terminated)), ("truncated", bool(truncated)),
                 ("crashed", bool(info.get("crashed", False))), ("speed", float(info.get("speed", 0.0))),
-                ("lane", ego_lane), ("state_key", key),
+                ("lane", features.lane), ("state_key", key),
             ):
                 cols[name].append(value)
             obs, step, done = next_obs, step + 1, terminated or truncated

@@ -16,7 +16,6 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 SUPPORTED_ENVS = ("highway-fast-v0", "highway-v0")
 DEFAULT_ENV = "highway-fast-v0"
 EPISODE_STEPS = 30
-HIGHWAY_ENV_VERSION = "1.12.1"
 
 
 def env_config(env_id: str, max_steps: int = EPISODE_STEPS) -> dict:
@@ -64,19 +63,11 @@ def make_vec_env(
     running two trainings side by side is the better use of the cores.
     """
 
-    def factory(rank: int) -> Callable[[], gym.Env]:
-        def _init() -> gym.Env:
-            return Monitor(make_env(env_id, max_steps, wrap), info_keywords=("crashed",))
+    def _init() -> gym.Env:
+        return Monitor(make_env(env_id, max_steps, wrap), info_keywords=("crashed",))
 
-        return _init
-
-    fns = [factory(i) for i in range(n_envs)]
+    fns = [_init] * n_envs
     venv = SubprocVecEnv(fns, start_method="spawn") if subproc and n_envs > 1 else DummyVecEnv(fns)
     venv.seed(seed)
     return venv
 
-
-def check_highway_version() -> str:
-    import importlib.metadata
-
-    return importlib.metadata.version("highway-env")

@@ -1,4 +1,5 @@
-"""The paper's metrics: survival steps (SS_min, SS_mean) and success rate (SR%)."""
+"""One evaluation episode with what the paper measures (survival steps, crash); the
+SS_min / SS_mean / SR% aggregation is SQL over ``evaluations`` (LabelStore.evaluation_summary)."""
 
 from __future__ import annotations
 
@@ -31,15 +32,3 @@ def run_episode(env, policy, seed: int, episode: int = 0, deterministic: bool = 
         crashed = crashed or bool(info.get("crashed", False))
         done = terminated or truncated
     return EpisodeResult(episode, seed, steps, crashed, float(np.mean(speeds)), total)
-
-
-def summarize(results: list[EpisodeResult]) -> dict:
-    """SS_min, SS_mean, SR% (episodes without a crash), mean speed."""
-    steps = np.array([r.survival_steps for r in results])
-    return {
-        "episodes": len(results),
-        "ss_min": int(steps.min()),
-        "ss_mean": float(steps.mean()),
-        "sr": 100.0 * float(np.mean([not r.crashed for r in results])),
-        "mean_speed": float(np.mean([r.mean_speed for r in results])),
-    }

@@ -101,9 +101,6 @@ class PRLLPPO(PPO):
         self.prll_alpha = prll_alpha
         self.rollout_buffer.similarity_fn = similarity_fn
 
-    def _excluded_save_params(self) -> list[str]:
-        return super()._excluded_save_params() + ["prll_alpha"]
-
     def train(self) -> None:
         """SB3 2.x ``PPO.train`` with the PRLL term; changed lines are marked ``# PRLL``."""
         self.policy.set_training_mode(True)

@@ -167,7 +167,8 @@ def test_api_key_never_leaves_the_header(labelled_copy, teacher_server):
 def test_sigkill_mid_run_then_resume(labelled_copy, teacher_server):
     teacher_server.latency_s = 0.15
     total = 2 * one(labelled_copy, "select count(*) from states")[0][0]
-    p = cli(labelled_copy, teacher_server, "--concurrency", "2", "--batch-size", "1000")
+    # nothing is committed before the kill: what the killed run received lives in the journal only
+    p = cli(labelled_copy, teacher_server, "--concurrency", "2", "--batch-size", "1000", "--commit-seconds", "1000")
     deadline = time.time() + 60
     while len(teacher_server.completed) < total // 3 and time.time() < deadline:
         time.sleep(0.02)

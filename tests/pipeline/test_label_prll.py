@@ -3,7 +3,6 @@
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from labels.captioner import ACTION_SENTENCES
 from labels.gates import passes
