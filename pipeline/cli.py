@@ -30,6 +30,7 @@ EnvId = Annotated[str, typer.Option("--env", envvar="LLMPPO_ENV", help="highway-
 Seed = Annotated[int, typer.Option("--seed", envvar="LLMPPO_SEED", help="Training seed.")]
 Timesteps = Annotated[int, typer.Option("--timesteps", envvar="LLMPPO_TIMESTEPS", help="PPO training budget in env steps.")]
 Granularity = Annotated[str, typer.Option("--granularity", envvar="LLMPPO_GRANULARITY", help="Captioner granularity: coarse or fine.")]
+Sim = Annotated[str, typer.Option("--sim", envvar="LLMPPO_SIM", help="Simulator: fast (exact fast core, same trajectories) or stock (highway-env's own code).")]
 MaxSteps = Annotated[int, typer.Option("--max-steps", envvar="LLMPPO_MAX_STEPS", help="Policy steps per episode at most (paper: 30).")]
 
 
@@ -52,12 +53,13 @@ def rollout(
     max_steps: MaxSteps = 30,
     deterministic: Annotated[bool, typer.Option(help="Greedy actions instead of sampled ones.")] = False,
     granularity: Granularity = "coarse",
+    sim: Sim = "fast",
 ) -> None:
     """Train (or reuse) the baseline PPO, roll it out, write trajectories/run=<id>/part-<n>.parquet."""
     from pipeline.rollout import RolloutConfig, run
 
     run(RolloutConfig(home=str(home), env_id=env, timesteps=timesteps, episodes=episodes, seed=seed,
-                      max_steps=max_steps, deterministic=deterministic, granularity=granularity), log=err)
+                      max_steps=max_steps, deterministic=deterministic, granularity=granularity, sim=sim), log=err)
 
 
 @app.command()
@@ -121,6 +123,7 @@ def retrain(
     name: Annotated[Optional[str], typer.Option(help="Model name under models/ (one method only).")] = None,
     jobs: Annotated[int, typer.Option(envvar="LLMPPO_JOBS", help="Methods trained side by side (processes).")] = 1,
     force: Annotated[bool, typer.Option(help="Train even if an up-to-date model exists.")] = False,
+    sim: Sim = "fast",
 ) -> None:
     """Train PPO with guidance looked up in the label store; the teacher is never called."""
     from pipeline.retrain import RetrainConfig, run
@@ -131,8 +134,7 @@ def retrain(
     cfg = RetrainConfig(home=str(home), method=methods[0] if methods else "", env_id=env, timesteps=timesteps,
                         seed=seed, max_steps=max_steps, teacher=teacher, prompt_version=prompt_version, beta=beta, alpha=alpha,
                         beta_schedule=beta_schedule, beta_final=beta_final, shaping_gamma=shaping_gamma, prll_alpha=prll_alpha, sigma=sigma, preference=preference,
-                        granularity=granularity,
-                        name=name, force=force)
+                        granularity=granularity, name=name, force=force, sim=sim)
     run(cfg, methods=methods, jobs=jobs, log=err)
 
 
@@ -145,12 +147,13 @@ def evaluate(
     policy: Annotated[Optional[list[str]], typer.Option("--policy", help="Model name or rules-teacher; repeat; default all.")] = None,
     granularity: Granularity = "coarse",
     jobs: Annotated[int, typer.Option(envvar="LLMPPO_JOBS", help="Policies evaluated side by side (processes).")] = 1,
+    sim: Sim = "fast",
 ) -> None:
     """Evaluate every policy on the same seeds and print the paper's Table 1."""
     from pipeline.evaluate import EvaluateConfig, run
 
     result = run(EvaluateConfig(home=str(home), env_id=env, episodes=episodes, max_steps=max_steps,
-                                policies=list(policy or []), granularity=granularity), jobs=jobs, log=err)
+                                policies=list(policy or []), granularity=granularity, sim=sim), jobs=jobs, log=err)
     typer.echo(result["table"])
 
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from labels.captioner import Captioner, CaptionerConfig
 from labels.store import LabelStore
 from pipeline.common import Artifacts, BadInput, check_positive, config_hash, file_sha256
-from trainer.env import DEFAULT_ENV, EPISODE_STEPS, SUPPORTED_ENVS, lanes_count, make_env
+from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, SIMS, SUPPORTED_ENVS, lanes_count, make_env
 from trainer.metrics import run_episode
 
 EVAL_SEED_BASE = 10_000  # episode i is seeded EVAL_SEED_BASE + i for every policy
@@ -50,12 +50,17 @@ class EvaluateConfig:
     """Policies to evaluate: model names under models/ and/or rules-teacher; default: all."""
     granularity: str = "coarse"
     """Captioner granularity the rules-teacher policy reads."""
+    sim: str = DEFAULT_SIM
+    """Simulator: fast (exact fast core, the default) or stock (highway-env's own code).
+    Both give the same trajectories, so the choice is not part of any run's identity."""
 
     def validate(self) -> None:
         if self.env_id not in SUPPORTED_ENVS:
             raise BadInput(f"unknown env {self.env_id!r}; use one of {', '.join(SUPPORTED_ENVS)}")
         check_positive("episodes", self.episodes)
         check_positive("max_steps", self.max_steps)
+        if self.sim not in SIMS:
+            raise BadInput(f"unknown simulator {self.sim!r}; use one of {', '.join(SIMS)}")
 
 
 ORDER = ["baseline", "rs", "il", "il+rs", "prll-pr", "prll-rs", "prll", RULES_POLICY]
@@ -91,7 +96,7 @@ def evaluate_policy(cfg: EvaluateConfig, policy: str, run_id: str) -> list[dict]
         from stable_baselines3 import PPO
 
         agent = PPO.load(str(art.model(policy)), device="cpu")
-    env = make_env(cfg.env_id, cfg.max_steps)
+    env = make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim)
     rows = []
     for i in range(cfg.episodes):
         r = run_episode(env, agent, seed=EVAL_SEED_BASE + i, episode=i)

@@ -20,7 +20,7 @@ import multiprocessing
 from labels.captioner import Captioner, CaptionerConfig
 from labels.store import LabelStore, StoreBusyError, labels_digest
 from pipeline.common import Artifacts, BadInput, atomic_write_json, check_positive, file_sha256, temp_path_for, to_jsonable, versions
-from trainer.env import DEFAULT_ENV, EPISODE_STEPS, SUPPORTED_ENVS, lanes_count, make_vec_env
+from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, SIMS, SUPPORTED_ENVS, lanes_count, make_vec_env
 from labels.preferences import resolve as resolve_preference
 from trainer.guidance import SCHEDULES, CriticShaping, ImitationBonus, LabelTable
 from trainer.prll import PreferenceReward, PRLLPPO, SimilarityLookup
@@ -73,6 +73,9 @@ class RetrainConfig:
     """Model name under models/; default: the method."""
     force: bool = False
     """Train even if an up-to-date model exists."""
+    sim: str = DEFAULT_SIM
+    """Simulator: fast (exact fast core, the default) or stock (highway-env's own code).
+    Both give the same trajectories, so the choice is not part of any run's identity."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def validate(self) -> None:
@@ -97,6 +100,8 @@ class RetrainConfig:
             raise BadInput("beta_final must be in [0, 1]")
         if self.granularity not in ("coarse", "fine"):
             raise BadInput(f"unknown granularity {self.granularity!r}; use coarse or fine")
+        if self.sim not in SIMS:
+            raise BadInput(f"unknown simulator {self.sim!r}; use one of {', '.join(SIMS)}")
 
     @property
     def model_name(self) -> str:
@@ -115,7 +120,7 @@ class RetrainConfig:
             return {"method": "baseline", "env_id": self.env_id, "timesteps": self.timesteps, "seed": self.seed,
                     "max_steps": self.max_steps, "ppo": self.ppo.to_dict()}
         d = to_jsonable(self)
-        for k in ("home", "name", "force"):
+        for k in ("home", "name", "force", "sim"):
             d.pop(k)
         # keep only the weights this method uses, so a new setting elsewhere does not make
         # every saved model look stale
@@ -202,7 +207,8 @@ def train(cfg: RetrainConfig, position: int = 0, log=print) -> dict:
             return {"name": cfg.model_name, "skipped": True, "card": card}
     started_at = datetime.now(timezone.utc)
     started = time.time()
-    venv = make_vec_env(cfg.env_id, n_envs=1, seed=cfg.seed, max_steps=cfg.max_steps, wrap=_wrapper(cfg, table))
+    venv = make_vec_env(cfg.env_id, n_envs=1, seed=cfg.seed, max_steps=cfg.max_steps, wrap=_wrapper(cfg, table),
+                         sim=cfg.sim)
     lookup = None
     if cfg.method in ("prll-pr", "prll"):
         lookup = SimilarityLookup(table)
@@ -232,6 +238,7 @@ def train(cfg: RetrainConfig, position: int = 0, log=print) -> dict:
         "prompt_versions": prompt_versions,
         "captioner": table.captioner.version,
         "guidance": guidance,
+        "sim": cfg.sim,
         "train_seconds": round(seconds, 1),
         "steps_per_second": round(cfg.timesteps / seconds, 2),
         "model_sha256": file_sha256(path),

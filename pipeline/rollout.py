@@ -32,7 +32,7 @@ from pipeline.common import (
     to_jsonable,
     versions,
 )
-from trainer.env import DEFAULT_ENV, EPISODE_STEPS, SUPPORTED_ENVS, env_config, lanes_count, make_env, make_vec_env
+from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, SIMS, SUPPORTED_ENVS, env_config, lanes_count, make_env, make_vec_env
 from trainer.ppo import PPOConfig, make_ppo
 
 ROLLOUT_SEED_BASE = 20_000  # rollout episode i uses seed ROLLOUT_SEED_BASE + i (evaluation uses 10_000 + i)
@@ -78,6 +78,9 @@ class RolloutConfig:
     """Roll out the baseline's greedy action; sampling (the default) covers more states to label."""
     granularity: str = "coarse"
     """Captioner granularity for the state keys: coarse | fine."""
+    sim: str = DEFAULT_SIM
+    """Simulator: fast (exact fast core, the default) or stock (highway-env's own code).
+    Both give the same trajectories, so the choice is not part of any run's identity."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def validate(self) -> None:
@@ -87,6 +90,13 @@ class RolloutConfig:
             check_positive(name, getattr(self, name))
         if self.granularity not in ("coarse", "fine"):
             raise BadInput(f"unknown granularity {self.granularity!r}; use coarse or fine")
+        if self.sim not in SIMS:
+            raise BadInput(f"unknown simulator {self.sim!r}; use one of {', '.join(SIMS)}")
+
+
+def identity_config(cfg: RolloutConfig) -> dict:
+    """The settings that make a rollout what it is: not where it is stored, not which simulator."""
+    return {k: v for k, v in to_jsonable(cfg).items() if k != "sim"} | {"home": None}
 
 
 def baseline_training_config(cfg: RolloutConfig) -> dict:
@@ -116,7 +126,7 @@ def ensure_baseline(cfg: RolloutConfig, art: Artifacts, log=print):
             return PPO.load(str(path), device="cpu"), card
         log(f"rollout: {path} was trained with another config; training a new baseline")
     started = time.time()
-    venv = make_vec_env(cfg.env_id, n_envs=1, seed=cfg.seed, max_steps=cfg.max_steps)
+    venv = make_vec_env(cfg.env_id, n_envs=1, seed=cfg.seed, max_steps=cfg.max_steps, sim=cfg.sim)
     model = make_ppo(venv, seed=cfg.seed, config=cfg.ppo)
     stats = GuidanceLogger()
     model.learn(cfg.timesteps, callback=[stats, TrainingProgress(cfg.timesteps, "baseline PPO")])
@@ -144,7 +154,7 @@ def _part_table(rows: dict, metadata: dict) -> pa.Table:
 
 def roll_out_part(model, cfg: RolloutConfig, run_id: str, episodes: range, captioner: Captioner) -> dict:
     """Roll out the given episodes; return Parquet columns. Seeds make it repeatable."""
-    env = make_env(cfg.env_id, cfg.max_steps)
+    env = make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim)
     model.set_random_seed(cfg.seed * 1_000_003 + episodes.start)  # sampled actions repeat per part
     cols = {name: [] for name in SCHEMA.names}
     for episode in episodes:
@@ -176,7 +186,7 @@ def run(cfg: RolloutConfig, log=print) -> dict:
     model, card = ensure_baseline(cfg, art, log)
     captioner = Captioner(CaptionerConfig(lanes_count(cfg.env_id), cfg.granularity))
     run_id = "rollout-" + config_hash(
-        {"config": to_jsonable(cfg) | {"home": None}, "model": card["model_sha256"], "captioner": captioner.version}
+        {"config": identity_config(cfg), "model": card["model_sha256"], "captioner": captioner.version}
     )
     out_dir = art.trajectories / f"run={run_id}"
     out_dir.mkdir(parents=True, exist_ok=True)

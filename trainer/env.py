@@ -16,6 +16,12 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 SUPPORTED_ENVS = ("highway-fast-v0", "highway-v0")
 DEFAULT_ENV = "highway-fast-v0"
 EPISODE_STEPS = 30
+SIMS = ("fast", "stock")
+DEFAULT_SIM = "fast"
+# Our registrations of the fast core (trainer/fast_sim.py): same env, same trajectories.
+FAST_SIM_IDS = {"highway-v0": "llmppo/highway-v0-fastsim", "highway-fast-v0": "llmppo/highway-fast-v0-fastsim"}
+gym.register(FAST_SIM_IDS["highway-v0"], entry_point="trainer.fast_sim:FastHighwayEnv")
+gym.register(FAST_SIM_IDS["highway-fast-v0"], entry_point="trainer.fast_sim:FastHighwayEnvFast")
 
 
 def env_config(env_id: str, max_steps: int = EPISODE_STEPS) -> dict:
@@ -37,13 +43,33 @@ def lanes_count(env_id: str) -> int:
     return {"highway-fast-v0": 3, "highway-v0": 4}[env_id]
 
 
-def make_env(env_id: str, max_steps: int = EPISODE_STEPS, wrap: Callable[[gym.Env], gym.Env] | None = None) -> gym.Env:
+def check_sim(sim: str) -> None:
+    if sim not in SIMS:
+        raise ValueError(f"unknown simulator {sim!r}; use one of {', '.join(SIMS)}")
+    if sim == "fast":
+        from trainer.fast_sim import check_highway_version
+
+        check_highway_version()
+
+
+def make_env(
+    env_id: str,
+    max_steps: int = EPISODE_STEPS,
+    wrap: Callable[[gym.Env], gym.Env] | None = None,
+    sim: str = DEFAULT_SIM,
+) -> gym.Env:
     """One env with the config above, an explicit step limit and optional guidance wrappers.
 
-    ``max_episode_steps`` duplicates highway-env's own ``duration`` check on purpose: it
-    makes the limit hold in policy steps even if a config sets another policy frequency.
+    ``sim="fast"`` runs the exact fast core (trainer/fast_sim.py: the same trajectories as
+    stock highway-env, verified by tests/trainer/test_fast_sim.py); ``"stock"`` runs
+    highway-env's own code. ``max_episode_steps`` duplicates highway-env's own ``duration``
+    check on purpose: it makes the limit hold in policy steps even if a config sets
+    another policy frequency.
     """
-    env = gym.make(env_id, config=env_config(env_id, max_steps), max_episode_steps=max_steps)
+    env_config(env_id, max_steps)  # validates env_id
+    check_sim(sim)
+    registered = FAST_SIM_IDS[env_id] if sim == "fast" else env_id
+    env = gym.make(registered, config=env_config(env_id, max_steps), max_episode_steps=max_steps)
     if wrap is not None:
         env = wrap(env)
     return env
@@ -56,6 +82,7 @@ def make_vec_env(
     max_steps: int = EPISODE_STEPS,
     wrap: Callable[[gym.Env], gym.Env] | None = None,
     subproc: bool = False,
+    sim: str = DEFAULT_SIM,
 ) -> VecEnv:
     """A seeded VecEnv of ``n_envs`` monitored envs; SubprocVecEnv only when asked.
 
@@ -64,8 +91,9 @@ def make_vec_env(
     """
 
     def _init() -> gym.Env:
-        return Monitor(make_env(env_id, max_steps, wrap), info_keywords=("crashed",))
+        return Monitor(make_env(env_id, max_steps, wrap, sim), info_keywords=("crashed",))
 
+    check_sim(sim)  # fail here, not inside a subprocess
     fns = [_init] * n_envs
     venv = SubprocVecEnv(fns, start_method="spawn") if subproc and n_envs > 1 else DummyVecEnv(fns)
     venv.seed(seed)

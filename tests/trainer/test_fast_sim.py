@@ -1,0 +1,148 @@
+"""The fast simulation core gives stock highway-env's trajectories, bit for bit."""
+
+from __future__ import annotations
+
+from concurrent.futures import ProcessPoolExecutor
+import multiprocessing as mp
+
+import gymnasium as gym
+import highway_env
+import numpy as np
+import pytest
+from highway_env.road.road import Road
+from highway_env.vehicle.behavior import IDMVehicle
+
+from trainer import fast_sim
+from trainer.env import make_env
+from trainer.fast_sim import FastRoad, FastRoadNetwork, HighwayVersionError, check_highway_version, scalar_clip
+from trainer.sim_check import first_difference, fixed_actions, record
+
+SEEDS = [0, 1, 2, 3, 4]
+
+
+def _pair(args):
+    env_id, seed, steps = args
+    actions = fixed_actions(seed, steps)
+    return record(env_id, "stock", seed, actions), record(env_id, "fast", seed, actions)
+
+
+def _check_equivalence(env_id: str, steps: int) -> None:
+    with ProcessPoolExecutor(2, mp_context=mp.get_context("spawn")) as pool:  # both cores
+        pairs = list(pool.map(_pair, [(env_id, s, steps) for s in SEEDS]))
+    for seed, (stock, fast) in zip(SEEDS, pairs):
+        assert first_difference(stock, fast) is None, (env_id, seed, first_difference(stock, fast))
+        assert len(stock.rewards) == steps
+    # the sequences must exercise what could diverge: crashes, time limits and resets
+    assert sum(any(p[0].crashed) for p in pairs) >= 3
+    assert sum(p[0].episodes for p in pairs) >= len(SEEDS)
+
+
+def test_fast_equals_stock_highway_fast_v0():
+    _check_equivalence("highway-fast-v0", 300)
+
+
+def test_fast_equals_stock_highway_v0_short():
+    """The default suite's highway-v0 check: 5 seeds x 60 steps (stock runs ~5 steps/s)."""
+    _check_equivalence("highway-v0", 60)
+
+
+@pytest.mark.slow
+def test_fast_equals_stock_highway_v0():
+    """The full check on the paper's env: 5 seeds x 300 steps (about 3 minutes on 2 cores)."""
+    _check_equivalence("highway-v0", 300)
+
+
+def test_fast_env_is_in_use_and_stock_on_request():
+    fast = make_env("highway-v0").unwrapped
+    fast.reset(seed=0)
+    assert isinstance(fast.road, FastRoad) and isinstance(fast.road.network, FastRoadNetwork)
+    assert all(type(v) is fast_sim.FastIDMVehicle for v in fast.road.vehicles[1:])
+    assert type(fast.observation_type) is fast_sim.FastKinematicObservation
+    stock = make_env("highway-v0", sim="stock").unwrapped
+    stock.reset(seed=0)
+    assert type(stock.road) is Road and type(stock.road.vehicles[1]) is IDMVehicle
+    with pytest.raises(ValueError, match="unknown simulator"):
+        make_env("highway-v0", sim="turbo")
+
+
+def test_other_highway_env_version_is_refused(monkeypatch):
+    check_highway_version()  # the pinned one passes
+    with pytest.raises(HighwayVersionError, match="verified against highway-env 1.12.1.*--sim stock"):
+        check_highway_version("1.13.0")
+    monkeypatch.setattr(highway_env, "__version__", "1.12.2")
+    with pytest.raises(HighwayVersionError):
+        make_env("highway-fast-v0")
+    make_env("highway-fast-v0", sim="stock")  # stock needs no check
+
+
+def test_scalar_clip_is_np_clip():
+    values = [-2.0, -1.0, -0.5, -0.0, 0.0, 0.5, 1.0, 2.0, np.inf, -np.inf, np.nan, 1e-300]
+    for x in values:
+        for low, high in [(-1, 1), (0, 30.0), (-np.pi / 4, np.pi / 4), (0.0, 0.0)]:
+            want, got = np.clip(x, low, high), scalar_clip(x, low, high)
+            assert np.float64(want).tobytes() == np.float64(got).tobytes(), (x, low, high)
+
+
+def _scene(seed: int, env_id: str = "highway-v0"):
+    env = make_env(env_id, sim="stock").unwrapped
+    env.reset(seed=seed)
+    for a in fixed_actions(seed, 3):
+        env.step(a)
+    return env.road
+
+
+def test_neighbours_match_stock_on_every_lane_including_ties():
+    for seed in range(3):
+        road = _scene(seed)
+        # ties: put two vehicles at the same longitudinal position as a third one
+        road.vehicles[5].position[0] = road.vehicles[7].position[0]
+        road.vehicles[9].position[0] = road.vehicles[7].position[0]
+        fast = FastRoad(network=road.network, vehicles=road.vehicles, np_random=road.np_random)
+        lanes = road.network.lanes_dict().keys()
+        for v in road.vehicles:
+            for lane_index in [None, *lanes]:
+                assert fast.neighbour_vehicles(v, lane_index) == Road.neighbour_vehicles(road, v, lane_index)
+
+
+def test_closest_lane_matches_stock_on_boundaries():
+    network = _scene(0).network
+    fast = FastRoadNetwork.from_network(network)
+    rng = np.random.default_rng(0)
+    ys = [-6.0, -2.0, 0.0, 1.999999, 2.0, 2.000001, 6.0, 10.0, 14.0, 20.0] + rng.uniform(-8, 20, 200).tolist()
+    for y in ys:
+        for x in (-10.0, 0.0, 500.0, 10004.0, 10010.0):
+            for heading in (None, 0.0, 0.3, -3.0):
+                p = np.array([x, y])
+                assert fast.get_closest_lane_index(p, heading) == network.get_closest_lane_index(p, heading), (x, y, heading)
+
+
+def test_collision_broad_phase_matches_stock():
+    """Pairs around the pre-check radius, closing in: the broad phase must keep every one."""
+    import copy
+
+    for seed in range(2):
+        stock_road = _scene(seed)
+        ego = stock_road.vehicles[0]
+        for k, gap in enumerate(np.linspace(4.5, 7.5, 13)):  # radius ~5.4 m + speed * dt
+            rear, front = stock_road.vehicles[1 + 2 * k], stock_road.vehicles[2 + 2 * k]
+            rear.position[:] = ego.position + np.array([60.0 * (k + 1), 0.0])
+            front.position[:] = rear.position + np.array([gap, 0.3 * (k % 2)])
+            rear.speed, front.speed = 32.0, 18.0
+        fast_road = copy.deepcopy(stock_road)
+        fast_road.__class__ = FastRoad  # same state, fast methods
+        fast_road._lane_cache, fast_road._cache_token, fast_road._positions = {}, None, None
+        crashed_per_step = []
+        for _ in range(3):
+            Road.step(stock_road, 1 / 15)
+            fast_road.step(1 / 15)
+            for a, b in zip(stock_road.vehicles, fast_road.vehicles):
+                assert a.crashed == b.crashed
+                assert a.position.tobytes() == b.position.tobytes()
+                assert np.asarray(a.impact, dtype=float).tobytes() == np.asarray(b.impact, dtype=float).tobytes()
+            crashed_per_step.append(sum(v.crashed for v in fast_road.vehicles))
+        assert 2 <= crashed_per_step[0] < 26 <= crashed_per_step[-1]  # the gaps close one by one
+
+
+def test_registered_ids_are_not_confused_with_stock():
+    assert gym.spec("llmppo/highway-v0-fastsim").entry_point == "trainer.fast_sim:FastHighwayEnv"
+    assert make_env("highway-fast-v0").unwrapped.config["lanes_count"] == 3

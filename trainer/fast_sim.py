@@ -1,0 +1,434 @@
+"""An exact, faster simulation core for highway-env's highway-v0 and highway-fast-v0.
+
+Stock highway-env spends most of a step in two all-pairs loops (profile of 20 highway-v0
+steps: 10.6 s of 21.8 s in ``Road.neighbour_vehicles``, 4.8 s in collision checks):
+
+* every IDM/MOBIL vehicle asks for its front and rear neighbours on a lane, several times
+  per frame, and each question projects *every* vehicle onto that lane;
+* every pair of vehicles gets a Python collision check, even 300 m apart.
+
+``FastRoad`` answers both questions with the same arithmetic on fewer inputs, so the
+trajectories stay bit-for-bit those of stock highway-env:
+
+* Neighbours. Positions only change in ``Road.step``; between two steps each vehicle's
+  lane coordinates are the same number however often they are asked for. The first
+  question about a lane in a frame projects every vehicle onto it *with highway-env's own
+  ``local_coordinates``/``on_lane``* and keeps the on-lane ones sorted; later questions
+  are a bisection. Ties are broken as the stock loop breaks them (front: the last equal
+  vehicle in road order; rear: the first).
+* Collisions. A numpy broad phase computes all pair distances at once and keeps only the
+  pairs that could pass highway-env's own spherical pre-check (with a 1 mm margin, far
+  above rounding error); those pairs go through highway-env's own ``handle_collisions``
+  in the stock iteration order. A pair rejected by the pre-check has no side effects in
+  stock highway-env, so skipping it changes nothing.
+
+Anything this module does not know how to do exactly (connected-lane neighbour search, a
+lane given as an object, collisions with road objects) falls back to the stock code. The
+lane tables are rebuilt at the start of every ``act`` and after every ``step``; code that
+moves vehicles by hand between the two sees stale neighbours.
+
+The equivalence holds for the pinned highway-env version only: ``check_highway_version``
+refuses another one instead of silently diverging (tests/trainer/test_fast_sim.py).
+"""
+
+from __future__ import annotations
+
+from bisect import bisect_left
+
+import highway_env
+import numpy as np
+from highway_env import utils
+from highway_env.envs.common.observation import KinematicObservation
+from highway_env.envs.highway_env import HighwayEnv, HighwayEnvFast
+from highway_env.road.lane import AbstractLane
+from highway_env.road.lane import StraightLane
+from highway_env.road.road import Road, RoadNetwork
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.kinematics import Vehicle
+from highway_env.vehicle.objects import Landmark
+
+VERIFIED_HIGHWAY_ENV = "1.12.1"
+# Broad-phase slack [m]: pairs closer than the pre-check radius plus this go to the exact
+# check. Rounding differences between numpy's vectorised and scalar norms are ~1e-12 m.
+COLLISION_MARGIN = 1e-3
+# Lane-pruning slack [m]: a lane is skipped only if its lateral offset, computed in plain
+# floats, exceeds the best exact distance by more than this.
+LANE_MARGIN = 1e-6
+FAST_IDM_PATH = "trainer.fast_sim.FastIDMVehicle"
+STOCK_IDM_PATH = "highway_env.vehicle.behavior.IDMVehicle"
+
+
+class HighwayVersionError(RuntimeError):
+    """The installed highway-env is not the version the fast core was verified against."""
+
+
+def check_highway_version(installed: str | None = None) -> None:
+    """Refuse to run the fast core on a highway-env it was not verified against."""
+    installed = installed or highway_env.__version__
+    if installed != VERIFIED_HIGHWAY_ENV:
+        raise HighwayVersionError(
+            f"the fast simulator was verified against highway-env {VERIFIED_HIGHWAY_ENV}, "
+            f"but {installed} is installed; install highway-env=={VERIFIED_HIGHWAY_ENV} "
+            "or run with --sim stock"
+        )
+
+
+def scalar_clip(x, low, high):
+    """``np.clip`` for one number, with numpy's own rules, as a Python float.
+
+    ``np.clip`` on a Python float costs ~5 us through numpy's dispatch; IDM calls it ~7
+    times per vehicle per frame. numpy 2.x keeps ``x`` when it equals a bound (so -0.0
+    stays -0.0) and returns NaN if any input is NaN; tests/trainer/test_fast_sim.py
+    compares the bits on the edge cases.
+    """
+    if x != x or low != low or high != high:
+        return float(x if x != x else np.nan)
+    if x < low:
+        x = low
+    if x > high:
+        x = high
+    return float(x)
+
+
+class FastRoadNetwork(RoadNetwork):
+    """``RoadNetwork`` whose closest-lane search skips lanes that cannot be the closest.
+
+    Every vehicle asks for its closest lane after every frame (``on_state_update``), and
+    the stock search computes ``distance_with_heading`` to every lane. That distance is at
+    least the absolute lateral offset, so a straight lane whose offset exceeds the best
+    exact distance found (plus ``LANE_MARGIN``) cannot win; the others are compared with
+    the stock function, in the stock order, and the first minimum wins as in ``np.argmin``.
+    """
+
+    @classmethod
+    def from_network(cls, network: RoadNetwork) -> "FastRoadNetwork":
+        fast = cls()
+        fast.graph = network.graph
+        return fast
+
+    def add_lane(self, _from, _to, lane) -> None:
+        super().add_lane(_from, _to, lane)
+        self.__dict__.pop("_lanes", None)
+
+    def _lane_list(self) -> list | None:
+        """[(index, lane, start_x, start_y, lateral_x, lateral_y)], or None if not all straight."""
+        if "_lanes" not in self.__dict__:
+            lanes = []
+            for _from, to_dict in self.graph.items():
+                for _to, lane_list in to_dict.items():
+                    for _id, lane in enumerate(lane_list):
+                        if type(lane) is not StraightLane:
+                            self._lanes = None
+                            return None
+                        sx, sy = (float(c) for c in lane.start)
+                        lx, ly = (float(c) for c in lane.direction_lateral)
+                        lanes.append(((_from, _to, _id), lane, sx, sy, lx, ly))
+            self._lanes = lanes
+        return self._lanes
+
+    def get_closest_lane_index(self, position, heading=None):
+        lanes = self._lane_list()
+        if not lanes:
+            return super().get_closest_lane_index(position, heading)
+        px, py = float(position[0]), float(position[1])
+        bounds = [abs((px - sx) * lx + (py - sy) * ly) for _, _, sx, sy, lx, ly in lanes]
+        nearest = min(range(len(lanes)), key=bounds.__getitem__)
+        best = lanes[nearest][1].distance_with_heading(position, heading)
+        distances = {}
+        for k, bound in enumerate(bounds):
+            if not (bound - LANE_MARGIN > best):  # NaN stays a candidate
+                distances[k] = best if k == nearest else lanes[k][1].distance_with_heading(position, heading)
+        if any(d != d for d in distances.values()):
+            return super().get_closest_lane_index(position, heading)
+        winner = min(distances, key=lambda k: (distances[k], k))  # first minimum, as argmin
+        return lanes[winner][0]
+
+
+class FastIDMVehicle(IDMVehicle):
+    """``IDMVehicle`` with ``scalar_clip`` for ``np.clip``; otherwise the stock methods verbatim.
+
+    Only ``act``, ``acceleration`` and ``steering_control`` are copied (from highway-env
+    1.12.1); every other line of behaviour is inherited.
+    """
+
+    def act(self, action: dict | str = None):
+        if self.crashed:
+            return
+        action = {}
+        self.follow_road()
+        if self.enable_lane_change:
+            self.change_lane_policy()
+        action["steering"] = self.steering_control(self.target_lane_index)
+        action["steering"] = scalar_clip(action["steering"], -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE)
+        front_vehicle, rear_vehicle = self.road.neighbour_vehicles(self, self.lane_index)
+        action["acceleration"] = self.acceleration(
+            ego_vehicle=self, front_vehicle=front_vehicle, rear_vehicle=rear_vehicle
+        )
+        if self.lane_index != self.target_lane_index:
+            front_vehicle, rear_vehicle = self.road.neighbour_vehicles(self, self.target_lane_index)
+            target_idm_acceleration = self.acceleration(
+                ego_vehicle=self, front_vehicle=front_vehicle, rear_vehicle=rear_vehicle
+            )
+            action["acceleration"] = min(action["acceleration"], target_idm_acceleration)
+        action["acceleration"] = scalar_clip(action["acceleration"], -self.ACC_MAX, self.ACC_MAX)
+        Vehicle.act(self, action)
+
+    def acceleration(self, ego_vehicle, front_vehicle=None, rear_vehicle=None) -> float:
+        if not ego_vehicle or not isinstance(ego_vehicle, Vehicle):
+            return 0
+        ego_target_speed = getattr(ego_vehicle, "target_speed", 0)
+        if ego_vehicle.lane and ego_vehicle.lane.speed_limit is not None:
+            ego_target_speed = scalar_clip(ego_target_speed, 0, ego_vehicle.lane.speed_limit)
+        acceleration = self.COMFORT_ACC_MAX * (
+            1 - np.power(max(ego_vehicle.speed, 0) / abs(utils.not_zero(ego_target_speed)), self.DELTA)
+        )
+        if front_vehicle:
+            d = ego_vehicle.lane_distance_to(front_vehicle)
+            acceleration -= self.COMFORT_ACC_MAX * np.power(
+                self.desired_gap(ego_vehicle, front_vehicle) / utils.not_zero(d), 2
+            )
+        return acceleration
+
+    def steering_control(self, target_lane_index) -> float:
+        target_lane = self.road.network.get_lane(target_lane_index)
+        lane_coords = target_lane.local_coordinates(self.position)
+        lane_next_coords = lane_coords[0] + self.speed * self.TAU_PURSUIT
+        lane_future_heading = target_lane.heading_at(lane_next_coords)
+        lateral_speed_command = -self.KP_LATERAL * lane_coords[1]
+        heading_command = np.arcsin(scalar_clip(lateral_speed_command / utils.not_zero(self.speed), -1, 1))
+        heading_ref = lane_future_heading + scalar_clip(heading_command, -np.pi / 4, np.pi / 4)
+        heading_rate_command = self.KP_HEADING * utils.wrap_to_pi(heading_ref - self.heading)
+        slip_angle = np.arcsin(
+            scalar_clip(self.LENGTH / 2 / utils.not_zero(self.speed) * heading_rate_command, -1, 1)
+        )
+        steering_angle = np.arctan(2 * np.tan(slip_angle))
+        steering_angle = scalar_clip(steering_angle, -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE)
+        return float(steering_angle)
+
+
+class FastRoad(Road):
+    """``Road`` with cached lane projections and a vectorised collision broad phase."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._lane_cache: dict[tuple, tuple[list[float], list]] = {}
+        self._cache_token: tuple[int, int] | None = None
+        self._positions: np.ndarray | None = None
+
+    # -- neighbours ------------------------------------------------------------------
+
+    def _lane_table(self, lane_index: tuple) -> tuple[list[float], list]:
+        """On-lane entities of ``lane_index`` sorted by (s, road order), built once a frame.
+
+        On a straight lane a numpy pass over all positions first drops the entities whose
+        lateral offset is clearly beyond ``on_lane``'s width (by more than ``LANE_MARGIN``);
+        the rest go through the stock ``local_coordinates`` and ``on_lane``.
+        """
+        token = (len(self.vehicles), len(self.objects))
+        if token != self._cache_token:  # a new frame, or entities were added or removed
+            self._lane_cache.clear()
+            self._positions = None
+            self._cache_token = token
+        table = self._lane_cache.get(lane_index)
+        if table is None:
+            lane = self.network.get_lane(lane_index)
+            entities = self.vehicles + self.objects
+            candidates = range(len(entities))
+            if type(lane) is StraightLane and entities:
+                if self._positions is None:
+                    self._positions = np.array([e.position for e in entities], dtype=float)
+                lateral = (self._positions - lane.start) @ lane.direction_lateral
+                reach = lane.width / 2 + 1 + LANE_MARGIN  # on_lane(margin=1)
+                candidates = np.flatnonzero(~(np.abs(lateral) > reach)).tolist()
+            entries = []
+            for order in candidates:
+                v = entities[order]
+                if isinstance(v, Landmark):
+                    continue
+                s_v, lat_v = lane.local_coordinates(v.position)
+                if lane.on_lane(v.position, s_v, lat_v, margin=1):
+                    entries.append((s_v, order, v))
+            entries.sort(key=lambda e: (e[0], e[1]))
+            table = ([e[0] for e in entries], [e[2] for e in entries])
+            self._lane_cache[lane_index] = table
+        return table
+
+    def neighbour_vehicles(self, vehicle, lane_index=None):
+        lane_index = lane_index or vehicle.lane_index
+        if not lane_index:
+            return None, None
+        if self.neighbour_vehicles_connected_lanes or not isinstance(lane_index, tuple):
+            return super().neighbour_vehicles(vehicle, lane_index)
+        s_list, v_list = self._lane_table(lane_index)
+        s = self.network.get_lane(lane_index).local_coordinates(vehicle.position)[0]
+        # Front: the smallest s_v >= s; the stock loop keeps the *last* of equal ones.
+        v_front = None
+        i = bisect_left(s_list, s)
+        while i < len(s_list):
+            j = i
+            while j + 1 < len(s_list) and s_list[j + 1] == s_list[i]:
+                j += 1
+            candidates = [v for v in v_list[i : j + 1] if v is not vehicle]
+            if candidates:
+                v_front = candidates[-1]
+                break
+            i = j + 1
+        # Rear: the largest s_v < s; the stock loop keeps the *first* of equal ones.
+        v_rear = None
+        k = bisect_left(s_list, s) - 1  # s_list[k] < s; the vehicle itself has s_v == s
+        if k >= 0:
+            first = k
+            while first - 1 >= 0 and s_list[first - 1] == s_list[k]:
+                first -= 1
+            v_rear = v_list[first]
+        return v_front, v_rear
+
+    # -- dynamics and collisions -----------------------------------------------------
+
+    def act(self) -> None:
+        self._cache_token = None  # build lane tables from the positions this frame acts on
+        super().act()
+
+    def step(self, dt: float) -> None:
+        self._cache_token = None  # positions move: every lane table is stale
+        if self.objects:  # obstacles interleave with vehicle pairs: keep the stock loop
+            super().step(dt)
+            return
+        for vehicle in self.vehicles:
+            vehicle.step(dt)
+        self._handle_vehicle_collisions(dt)
+
+    def _handle_vehicle_collisions(self, dt: float) -> None:
+        vehicles = self.vehicles
+        n = len(vehicles)
+        if n < 2:
+            return
+        position = np.array([v.position for v in vehicles])
+        diagonal = np.array([v.diagonal for v in vehicles])
+        reach = np.abs(np.array([v.speed for v in vehicles], dtype=float)) * dt
+        checks = np.array([v.check_collisions for v in vehicles])
+        collidable = np.array([v.collidable for v in vehicles])
+        delta = position[None, :, :] - position[:, None, :]
+        distance = np.sqrt((delta**2).sum(axis=-1))
+        radius = (diagonal[:, None] + diagonal[None, :]) / 2 + reach[:, None] + COLLISION_MARGIN
+        maybe = ~(distance > radius)  # NaN distances stay candidates, as in the stock check
+        maybe &= checks[:, None] | checks[None, :]
+        maybe &= collidable[:, None] & collidable[None, :]
+        maybe = np.triu(maybe, k=1)
+        for i, j in zip(*np.nonzero(maybe)):  # row-major: the stock (i, j > i) order
+            vehicles[i].handle_collisions(vehicles[j], dt)
+
+
+class FastKinematicObservation(KinematicObservation):
+    """``KinematicObservation`` without pandas: the same float64 arithmetic on a numpy array.
+
+    Stock ``observe`` builds two DataFrames from full ``to_dict()`` records (13 features,
+    lane offsets included) to keep 5 of them; on highway-fast-v0 that was 38% of a step.
+    Here only the observed features are computed, with the same expressions in the same
+    order (``x - origin_x``, ``utils.lmap``, ``np.clip``, then the float32 cast).
+    """
+
+    COLUMNS = ("presence", "x", "y", "vx", "vy")
+
+    @classmethod
+    def supports(cls, config: dict) -> bool:
+        """Whether a Kinematics observation config is one this class reproduces exactly."""
+        return (
+            config.get("type") == "Kinematics"
+            and tuple(config.get("features") or cls.FEATURES) == cls.COLUMNS
+            and config.get("order", "sorted") == "sorted"
+            and not config.get("absolute", False)
+        )
+
+    def _row(self, v: Vehicle, origin: Vehicle | None) -> list[float]:
+        velocity = v.velocity
+        row = [1, v.position[0], v.position[1], velocity[0], velocity[1]]
+        if origin is not None:
+            origin_velocity = origin.velocity
+            row[1] -= origin.position[0]
+            row[2] -= origin.position[1]
+            row[3] -= origin_velocity[0]
+            row[4] -= origin_velocity[1]
+        return row
+
+    def _ensure_features_range(self) -> None:
+        if not self.features_range:  # the stock normalize_obs default, verbatim
+            side_lanes = self.env.road.network.all_side_lanes(self.observer_vehicle.lane_index)
+            self.features_range = {
+                "x": [-5.0 * Vehicle.MAX_SPEED, 5.0 * Vehicle.MAX_SPEED],
+                "y": [
+                    -AbstractLane.DEFAULT_WIDTH * len(side_lanes),
+                    AbstractLane.DEFAULT_WIDTH * len(side_lanes),
+                ],
+                "vx": [-2 * Vehicle.MAX_SPEED, 2 * Vehicle.MAX_SPEED],
+                "vy": [-2 * Vehicle.MAX_SPEED, 2 * Vehicle.MAX_SPEED],
+            }
+
+    def observe(self) -> np.ndarray:
+        if not self.env.road:
+            return np.zeros(self.space().shape)
+        ego = self.observer_vehicle
+        rows = [self._row(ego, None)]
+        close = self.env.road.close_objects_to(
+            ego,
+            self.env.PERCEPTION_DISTANCE,
+            count=self.vehicles_count - 1,
+            see_behind=self.see_behind,
+            sort=True,
+            vehicles_only=not self.include_obstacles,
+        )
+        rows += [self._row(v, ego) for v in close[-self.vehicles_count + 1 :]]
+        obs = np.array(rows, dtype=np.float64)
+        if self.normalize:
+            self._ensure_features_range()
+            for column, feature in enumerate(self.COLUMNS):
+                if feature in self.features_range:
+                    low, high = self.features_range[feature]
+                    obs[:, column] = utils.lmap(obs[:, column], [low, high], [-1, 1])
+                    if self.clip:
+                        obs[:, column] = np.clip(obs[:, column], -1, 1)
+        if obs.shape[0] < self.vehicles_count:
+            obs = np.vstack([obs, np.zeros((self.vehicles_count - obs.shape[0], len(self.COLUMNS)))])
+        return obs.astype(self.space().dtype)
+
+
+class _FastSimulation:
+    """What both fast envs change: the road, network, IDM vehicle and observation classes."""
+
+    @classmethod
+    def default_config(cls) -> dict:
+        config = super().default_config()
+        if config["other_vehicles_type"] == STOCK_IDM_PATH:
+            config["other_vehicles_type"] = FAST_IDM_PATH
+        return config
+
+    def _create_road(self) -> None:
+        super()._create_road()
+        self.road = _as_fast_road(self.road)
+
+    def define_spaces(self) -> None:
+        super().define_spaces()
+        config = self.config["observation"]
+        if type(self.observation_type) is KinematicObservation and FastKinematicObservation.supports(config):
+            self.observation_type = FastKinematicObservation(self, **config)
+            self.observation_space = self.observation_type.space()
+
+
+class FastHighwayEnv(_FastSimulation, HighwayEnv):
+    """highway-v0 on ``FastRoad`` with ``FastKinematicObservation``."""
+
+
+class FastHighwayEnvFast(_FastSimulation, HighwayEnvFast):
+    """highway-fast-v0 on ``FastRoad`` with ``FastKinematicObservation``."""
+
+
+def _as_fast_road(road: Road) -> FastRoad:
+    """A ``FastRoad`` holding the stock road's network, entities and random generator."""
+    return FastRoad(
+        network=FastRoadNetwork.from_network(road.network),
+        vehicles=road.vehicles,
+        road_objects=road.objects,
+        np_random=road.np_random,
+        record_history=road.record_history,
+        neighbour_vehicles_connected_lanes=road.neighbour_vehicles_connected_lanes,
+    )

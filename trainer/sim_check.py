@@ -1,0 +1,75 @@
+"""Record trajectories under either simulator and compare them, step by step.
+
+Used by the equivalence tests (tests/trainer/test_fast_sim.py) and the long check and
+speed benchmark (benchmarks/sim_speed.py), so "the same trajectory" means one thing.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from trainer.env import EPISODE_STEPS, make_env
+
+
+@dataclass
+class Trajectory:
+    """What an agent sees of a run: every observation, reward, end flag and crash flag."""
+
+    observations: list[np.ndarray] = field(default_factory=list)
+    rewards: list[float] = field(default_factory=list)
+    terminated: list[bool] = field(default_factory=list)
+    truncated: list[bool] = field(default_factory=list)
+    crashed: list[bool] = field(default_factory=list)
+    episodes: int = 0
+    seconds: float = 0.0  # time spent in reset() and step() only
+
+
+def fixed_actions(seed: int, steps: int) -> list[int]:
+    """A reproducible action sequence: random meta-actions, biased to FASTER to provoke crashes."""
+    rng = np.random.default_rng(seed)
+    return rng.choice(5, size=steps, p=[0.15, 0.2, 0.15, 0.35, 0.15]).tolist()
+
+
+def record(env_id: str, sim: str, seed: int, actions: list[int], max_steps: int = EPISODE_STEPS) -> Trajectory:
+    """Play ``actions`` from ``reset(seed=seed)``; after an episode ends, reset with the next seed."""
+    env = make_env(env_id, max_steps, sim=sim)
+    traj = Trajectory()
+    started = time.perf_counter()
+    obs, _ = env.reset(seed=seed)
+    traj.seconds += time.perf_counter() - started
+    traj.observations.append(obs)
+    for action in actions:
+        started = time.perf_counter()
+        obs, reward, terminated, truncated, info = env.step(action)
+        traj.seconds += time.perf_counter() - started
+        traj.observations.append(obs)
+        traj.rewards.append(float(reward))
+        traj.terminated.append(bool(terminated))
+        traj.truncated.append(bool(truncated))
+        traj.crashed.append(bool(info["crashed"]))
+        if terminated or truncated:
+            traj.episodes += 1
+            started = time.perf_counter()
+            obs, _ = env.reset(seed=seed + 1000 * traj.episodes)
+            traj.seconds += time.perf_counter() - started
+            traj.observations.append(obs)
+    env.close()
+    return traj
+
+
+def first_difference(a: Trajectory, b: Trajectory) -> str | None:
+    """None if the two trajectories are identical bit for bit, else where they first differ."""
+    if len(a.observations) != len(b.observations):
+        return f"{len(a.observations)} vs {len(b.observations)} observations (episodes ended at different steps)"
+    for i, (x, y) in enumerate(zip(a.observations, b.observations)):
+        if x.dtype != y.dtype or x.shape != y.shape or x.tobytes() != y.tobytes():
+            return f"observation {i} differs (max abs diff {np.max(np.abs(x.astype(float) - y.astype(float)))})"
+    for name in ("rewards", "terminated", "truncated", "crashed"):
+        xs, ys = getattr(a, name), getattr(b, name)
+        for i, (x, y) in enumerate(zip(xs, ys)):
+            if x != y or (isinstance(x, float) and np.float64(x).tobytes() != np.float64(y).tobytes()):
+                return f"{name}[{i}] differs: {x!r} vs {y!r}"
+    return None
