@@ -14,10 +14,11 @@ METHODS ?= il rs
 TASKS ?= expert,critic,suggest,prefer
 SEED ?= 0
 JOBS ?= 2
+SIM ?= fast
 LLMPPO_HOME ?= artifacts
 export LLMPPO_HOME
 
-.PHONY: setup rollout label retrain evaluate test test-slow bench clean
+.PHONY: setup rollout label retrain evaluate test test-slow bench bench-sim clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -29,17 +30,17 @@ $(VENV)/.installed: pyproject.toml
 setup: $(VENV)/.installed
 
 rollout: setup
-	$(LLMPPO) rollout --env $(ENV) --timesteps $(TIMESTEPS) --episodes $(EPISODES) --seed $(SEED)
+	$(LLMPPO) rollout --env $(ENV) --timesteps $(TIMESTEPS) --episodes $(EPISODES) --seed $(SEED) --sim $(SIM)
 
 label: setup
 	$(LLMPPO) label --tasks $(TASKS)
 
 retrain: setup
-	$(LLMPPO) retrain $(foreach m,$(METHODS),--method $(m)) --env $(ENV) --timesteps $(TIMESTEPS) --seed $(SEED) --jobs $(JOBS)
-	$(LLMPPO) evaluate --env $(ENV) --episodes $(EVAL_EPISODES) --jobs $(JOBS)
+	$(LLMPPO) retrain $(foreach m,$(METHODS),--method $(m)) --env $(ENV) --timesteps $(TIMESTEPS) --seed $(SEED) --jobs $(JOBS) --sim $(SIM)
+	$(LLMPPO) evaluate --env $(ENV) --episodes $(EVAL_EPISODES) --jobs $(JOBS) --sim $(SIM)
 
 evaluate: setup
-	$(LLMPPO) evaluate --env $(ENV) --episodes $(EVAL_EPISODES) --jobs $(JOBS)
+	$(LLMPPO) evaluate --env $(ENV) --episodes $(EVAL_EPISODES) --jobs $(JOBS) --sim $(SIM)
 
 test: setup
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(BIN)/python -m pytest -q
@@ -48,8 +49,12 @@ test-slow: setup
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(BIN)/python -m pytest -q -m slow
 
 bench: setup
+	$(BIN)/python benchmarks/sim_speed.py --episodes 20
 	$(BIN)/python benchmarks/bench.py --env $(ENV)
 	$(BIN)/python benchmarks/label_throughput.py
+
+bench-sim: setup
+	$(BIN)/python benchmarks/sim_speed.py --episodes 20
 
 clean:
 	rm -rf $(LLMPPO_HOME)

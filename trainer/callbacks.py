@@ -69,3 +69,61 @@ class GuidanceLogger(BaseCallback):
             "distinct_keys_seen": len(self.keys_seen),
             "term_means": {k: v / max(self.steps, 1) for k, v in self.term_sums.items()},
         }
+
+
+CURVE_SEED_BASE = 20_000  # learning-curve episodes; apart from the final evaluation's 10000+i
+
+
+class LearningCurve(BaseCallback):
+    """Evaluates the policy every ``every`` env steps on ``episodes`` fixed seeds.
+
+    Each point (SR%, SS_mean, SS_min at an env step count) goes to SB3's logger under
+    ``curve/*`` (so to CSV and TensorBoard when those formats are configured) and stays on
+    ``self.points`` for the ``learning_curves`` table. It uses its own env and greedy
+    actions, which draw no random numbers, so training is the same with or without it.
+    """
+
+    def __init__(self, make_eval_env, every: int, episodes: int, seed_base: int = CURVE_SEED_BASE) -> None:
+        super().__init__()
+        if every <= 0 or episodes <= 0:
+            raise ValueError("learning curve: every and episodes must be > 0")
+        self.make_eval_env, self.every, self.episodes, self.seed_base = make_eval_env, every, episodes, seed_base
+        self.points: list[dict] = []
+        self._env = None
+        self._next = 0
+
+    def _evaluate(self) -> None:
+        from trainer.metrics import run_episode
+
+        if self._env is None:
+            self._env = self.make_eval_env()
+        results = [run_episode(self._env, self.model, seed=self.seed_base + i, episode=i) for i in range(self.episodes)]
+        steps = [r.survival_steps for r in results]
+        point = {
+            "timesteps": int(self.num_timesteps),
+            "episodes": self.episodes,
+            "sr": 100.0 * sum(not r.crashed for r in results) / self.episodes,
+            "ss_mean": sum(steps) / self.episodes,
+            "ss_min": min(steps),
+            "mean_speed": sum(r.mean_speed for r in results) / self.episodes,
+        }
+        self.points.append(point)
+        for name in ("sr", "ss_mean", "ss_min", "mean_speed"):
+            self.logger.record(f"curve/{name}", point[name])
+        self.logger.record("curve/timesteps", point["timesteps"])
+        self.logger.dump(self.num_timesteps)
+        self._next = self.num_timesteps + self.every
+
+    def _on_training_start(self) -> None:
+        self._evaluate()  # the untrained policy: every curve starts at step 0
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self._next:
+            self._evaluate()
+        return True
+
+    def _on_training_end(self) -> None:
+        if not self.points or self.points[-1]["timesteps"] != self.num_timesteps:
+            self._evaluate()
+        if self._env is not None:
+            self._env.close()

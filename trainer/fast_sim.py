@@ -90,6 +90,39 @@ def scalar_clip(x, low, high):
     return float(x)
 
 
+class AxisAlignedLane(StraightLane):
+    """A ``StraightLane`` along +x (every lane of highway-v0), projected in plain floats.
+
+    ``local_coordinates`` is the most called function of the simulation (~400 times a
+    frame). Stock computes ``np.dot(position - start, direction)`` on 2-vectors. With
+    direction exactly (1, 0) and lateral direction exactly (-0, 1) every product is exact
+    (x * 1 = x, x * 0 = +-0), so ``0.0 + dx * d0 + dy * d1`` is the same number whatever
+    the summation order or FMA use; the leading ``0.0 +`` reproduces np.dot's +0.0
+    accumulator, so even the sign of a zero matches (only a NaN's sign bit may differ, for
+    non-finite positions). ~0.5 us instead of ~2.2 us.
+    """
+
+    @classmethod
+    def applies_to(cls, lane) -> bool:
+        return (
+            type(lane) is StraightLane
+            and np.asarray(lane.direction).tobytes() == np.array([1.0, 0.0]).tobytes()
+            and np.asarray(lane.direction_lateral).tobytes() == np.array([-0.0, 1.0]).tobytes()
+        )
+
+    @classmethod
+    def from_lane(cls, lane: StraightLane) -> "AxisAlignedLane":
+        fast = cls.__new__(cls)
+        fast.__dict__.update(lane.__dict__)
+        fast._sx, fast._sy = float(lane.start[0]), float(lane.start[1])
+        return fast
+
+    def local_coordinates(self, position) -> tuple[float, float]:
+        dx = float(position[0]) - self._sx
+        dy = float(position[1]) - self._sy
+        return 0.0 + dx * 1.0 + dy * 0.0, 0.0 + dx * -0.0 + dy * 1.0
+
+
 class FastRoadNetwork(RoadNetwork):
     """``RoadNetwork`` whose closest-lane search skips lanes that cannot be the closest.
 
@@ -102,8 +135,12 @@ class FastRoadNetwork(RoadNetwork):
 
     @classmethod
     def from_network(cls, network: RoadNetwork) -> "FastRoadNetwork":
+        """The same graph, with every +x straight lane as an ``AxisAlignedLane``."""
         fast = cls()
-        fast.graph = network.graph
+        for _from, to_dict in network.graph.items():
+            for _to, lanes in to_dict.items():
+                for lane in lanes:
+                    fast.add_lane(_from, _to, AxisAlignedLane.from_lane(lane) if AxisAlignedLane.applies_to(lane) else lane)
         return fast
 
     def add_lane(self, _from, _to, lane) -> None:
@@ -117,7 +154,7 @@ class FastRoadNetwork(RoadNetwork):
             for _from, to_dict in self.graph.items():
                 for _to, lane_list in to_dict.items():
                     for _id, lane in enumerate(lane_list):
-                        if type(lane) is not StraightLane:
+                        if not isinstance(lane, StraightLane):
                             self._lanes = None
                             return None
                         sx, sy = (float(c) for c in lane.start)
@@ -234,7 +271,7 @@ class FastRoad(Road):
             lane = self.network.get_lane(lane_index)
             entities = self.vehicles + self.objects
             candidates = range(len(entities))
-            if type(lane) is StraightLane and entities:
+            if isinstance(lane, StraightLane) and entities:
                 if self._positions is None:
                     self._positions = np.array([e.position for e in entities], dtype=float)
                 lateral = (self._positions - lane.start) @ lane.direction_lateral

@@ -33,8 +33,13 @@ def fixed_actions(seed: int, steps: int) -> list[int]:
     return rng.choice(5, size=steps, p=[0.15, 0.2, 0.15, 0.35, 0.15]).tolist()
 
 
-def record(env_id: str, sim: str, seed: int, actions: list[int], max_steps: int = EPISODE_STEPS) -> Trajectory:
-    """Play ``actions`` from ``reset(seed=seed)``; after an episode ends, reset with the next seed."""
+def record(
+    env_id: str, sim: str, seed: int, actions: list[int], max_steps: int = EPISODE_STEPS, episodes: int | None = None
+) -> Trajectory:
+    """Play ``actions`` from ``reset(seed=seed)``; after an episode ends, reset with the next seed.
+
+    With ``episodes``, stop once that many episodes have ended.
+    """
     env = make_env(env_id, max_steps, sim=sim)
     traj = Trajectory()
     started = time.perf_counter()
@@ -52,6 +57,8 @@ def record(env_id: str, sim: str, seed: int, actions: list[int], max_steps: int 
         traj.crashed.append(bool(info["crashed"]))
         if terminated or truncated:
             traj.episodes += 1
+            if episodes is not None and traj.episodes >= episodes:
+                break
             started = time.perf_counter()
             obs, _ = env.reset(seed=seed + 1000 * traj.episodes)
             traj.seconds += time.perf_counter() - started

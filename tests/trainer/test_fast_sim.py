@@ -146,3 +146,24 @@ def test_collision_broad_phase_matches_stock():
 def test_registered_ids_are_not_confused_with_stock():
     assert gym.spec("llmppo/highway-v0-fastsim").entry_point == "trainer.fast_sim:FastHighwayEnv"
     assert make_env("highway-fast-v0").unwrapped.config["lanes_count"] == 3
+
+
+def test_axis_aligned_lane_projects_like_stock_bit_for_bit():
+    from highway_env.road.lane import StraightLane
+
+    from trainer.fast_sim import AxisAlignedLane
+
+    rng = np.random.default_rng(1)
+    special = [0.0, -0.0, 4.0, -4.0, 1e-300, -1e-300, 1e300, np.inf, -np.inf, np.nan]
+    points = [(x, y) for x in special for y in special] + rng.normal(0, 500, (300, 2)).tolist()
+    for y0 in (0.0, 4.0, 12.0):
+        stock = StraightLane([0, y0], [10000, y0])
+        fast = AxisAlignedLane.from_lane(stock)
+        assert AxisAlignedLane.applies_to(stock)
+        for p in points:
+            with np.errstate(invalid="ignore"):
+                want = stock.local_coordinates(np.array(p))
+            got = fast.local_coordinates(np.array(p))
+            for w, g in zip(want, got):  # bits equal; a NaN is a NaN in both (its sign bit may differ)
+                assert (np.isnan(w) and np.isnan(g)) or np.float64(w).tobytes() == np.float64(g).tobytes(), (p, want, got)
+    assert not AxisAlignedLane.applies_to(StraightLane([0, 0], [100, 1]))  # not along +x: stock code
