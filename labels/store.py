@@ -135,6 +135,43 @@ MIGRATIONS: list[tuple[int, str, str]] = [
         );
         """,
     ),
+    (
+        3,
+        "Experiments: one row per grid cell, and its learning curve",
+        """
+        CREATE TABLE experiment_cells (
+            experiment VARCHAR NOT NULL,
+            cell VARCHAR NOT NULL,
+            method VARCHAR NOT NULL,
+            seed INTEGER NOT NULL,
+            setting VARCHAR,
+            value DOUBLE,
+            model VARCHAR NOT NULL,
+            model_sha256 VARCHAR NOT NULL,
+            eval_run_id VARCHAR NOT NULL,
+            env_id VARCHAR NOT NULL,
+            timesteps INTEGER NOT NULL,
+            teacher VARCHAR,
+            config JSON NOT NULL,
+            train_seconds DOUBLE,
+            finished_at TIMESTAMPTZ NOT NULL,
+            PRIMARY KEY (experiment, cell)
+        );
+        CREATE TABLE learning_curves (
+            experiment VARCHAR NOT NULL,
+            cell VARCHAR NOT NULL,
+            model_sha256 VARCHAR NOT NULL,
+            timesteps INTEGER NOT NULL,
+            episodes INTEGER NOT NULL,
+            sr DOUBLE NOT NULL,
+            ss_mean DOUBLE NOT NULL,
+            ss_min INTEGER NOT NULL,
+            mean_speed DOUBLE NOT NULL,
+            created_at TIMESTAMPTZ NOT NULL,
+            PRIMARY KEY (experiment, cell, timesteps)
+        );
+        """,
+    ),
 ]
 
 SCHEMA_VERSION = MIGRATIONS[-1][0]
@@ -414,7 +451,48 @@ class LabelStore:
             self.con.execute("ROLLBACK")
             raise
 
+    def record_cell(self, cell: dict, curve: Sequence[dict], evaluations: Sequence[dict]) -> None:
+        """One experiment cell, its learning curve and its evaluation rows, in one transaction.
+
+        A cell that was run before (another config, or a retrained model) is replaced.
+        """
+        now = _now()
+        self.con.execute("BEGIN TRANSACTION")
+        try:
+            key = [cell["experiment"], cell["cell"]]
+            self.con.execute("DELETE FROM learning_curves WHERE experiment = ? AND cell = ?", key)
+            self.con.execute("DELETE FROM experiment_cells WHERE experiment = ? AND cell = ?", key)
+            if evaluations:
+                self._insert("evaluations", [tuple(r[c] for c in (
+                    "run_id", "policy", "episode", "seed", "survival_steps", "crashed", "mean_speed",
+                    "total_reward", "env_id", "max_steps")) + (now,) for r in evaluations])
+            cols = ("experiment", "cell", "method", "seed", "setting", "value", "model", "model_sha256",
+                    "eval_run_id", "env_id", "timesteps", "teacher", "config", "train_seconds")
+            self.con.execute(
+                f"INSERT INTO experiment_cells ({', '.join(cols)}, finished_at) VALUES ({', '.join('?' * len(cols))}, ?)",
+                [json.dumps(cell[c], sort_keys=True) if c == "config" else cell[c] for c in cols] + [now],
+            )
+            for p in curve:
+                self.con.execute(
+                    "INSERT INTO learning_curves VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    key + [cell["model_sha256"], p["timesteps"], p["episodes"], p["sr"], p["ss_mean"],
+                           p["ss_min"], p["mean_speed"], now],
+                )
+            self.con.execute("COMMIT")
+        except Exception:
+            self.con.execute("ROLLBACK")
+            raise
+
     # ------------------------------------------------------------ reads
+    def experiment_cells(self, experiment: str) -> dict[str, dict]:
+        """The recorded cells of an experiment, by cell name (config parsed)."""
+        cur = self.con.execute("SELECT * FROM experiment_cells WHERE experiment = ?", [experiment])
+        names = [d[0] for d in cur.description]
+        rows = [dict(zip(names, r)) for r in cur.fetchall()]
+        for r in rows:
+            r["config"] = json.loads(r["config"])
+        return {r["cell"]: r for r in rows}
+
     def has_evaluation(self, run_id: str, policy: str, episodes: int) -> bool:
         n = self.con.execute(
             "SELECT count(*) FROM evaluations WHERE run_id = ? AND policy = ?", [run_id, policy]

@@ -157,6 +157,62 @@ def evaluate(
     typer.echo(result["table"])
 
 
+def _split(items: list[str] | None) -> list[str]:
+    """Options that take lists accept repeats, commas and spaces: -m il -m rs, "il,rs", "0 1"."""
+    return [x for item in items or [] for x in item.replace(",", " ").split()]
+
+
+@app.command()
+def experiment(
+    home: Home = Path("artifacts"),
+    name: Annotated[str, typer.Option("--name", envvar="LLMPPO_EXPERIMENT", help="Experiment name (models/exp/<name>/, experiment_cells.experiment).")] = "main",
+    methods: Annotated[Optional[list[str]], typer.Option("--methods", "-m", envvar="LLMPPO_METHODS", help="Methods, comma-separated or repeated (default: baseline,il,rs,il+rs,prll-pr,prll-rs,prll).")] = None,
+    seeds: Annotated[str, typer.Option("--seeds", envvar="LLMPPO_SEEDS", help="Training seeds, e.g. 0,1,2.")] = "0,1,2",
+    sweep: Annotated[Optional[list[str]], typer.Option("--sweep", help="A setting to sweep, e.g. alpha=0.1,0.2,0.5 or gamma=0.1,0.3,1.0; repeat for several.")] = None,
+    env: EnvId = "highway-fast-v0",
+    timesteps: Timesteps = 6000,
+    max_steps: MaxSteps = 30,
+    eval_episodes: Annotated[int, typer.Option(envvar="LLMPPO_EVAL_EPISODES", help="Final evaluation episodes per cell (seeds 10000+i).")] = 50,
+    curve_every: Annotated[int, typer.Option(help="Learning-curve interval in env steps (0: timesteps/10).")] = 0,
+    curve_episodes: Annotated[int, typer.Option(help="Episodes per learning-curve point (seeds 20000+i).")] = 10,
+    teacher: Annotated[str, typer.Option("--teacher", help="Whose labels to use: rules, or http:<model>.")] = "rules",
+    granularity: Granularity = "coarse",
+    sim: Sim = "fast",
+    jobs: Annotated[int, typer.Option(envvar="LLMPPO_JOBS", help="Cells trained side by side (processes).")] = 2,
+) -> None:
+    """Train and evaluate a grid of methods x seeds x sweeps on the stored labels; resumable.
+
+    Needs `llmppo rollout` and `llmppo label` first (make experiment runs both). A finished
+    cell is skipped, a killed one trained again. `llmppo report` turns the results into
+    reports/report.md.
+    """
+    from pipeline.experiment import ALL_METHODS, ExperimentConfig, parse_sweep, run
+
+    try:
+        seed_list = [int(s) for s in _split([seeds])]
+    except ValueError:
+        raise BadInput(f"bad --seeds {seeds!r}: use integers, e.g. 0,1,2") from None
+    sweeps = dict(parse_sweep(s) for s in sweep or [])
+    run(ExperimentConfig(home=str(home), name=name, methods=_split(methods) or list(ALL_METHODS), seeds=seed_list,
+                         sweeps=sweeps, env_id=env, timesteps=timesteps, max_steps=max_steps,
+                         eval_episodes=eval_episodes, curve_every=curve_every, curve_episodes=curve_episodes,
+                         teacher=teacher, granularity=granularity, sim=sim, jobs=jobs), log=err)
+
+
+@app.command()
+def report(
+    home: Home = Path("artifacts"),
+    experiment: Annotated[str, typer.Option("--experiment", envvar="LLMPPO_EXPERIMENT", help="Experiment to report on.")] = "main",
+    out: Annotated[Path, typer.Option("--out", help="Folder for report.md and the PNG figures.")] = Path("reports"),
+    readme: Annotated[Optional[Path], typer.Option("--readme", help="Also rewrite this README's results section (between its results markers).")] = None,
+) -> None:
+    """Write reports/report.md and figures from the store: Table 1 beside the paper, learning
+    curves, sample efficiency, sweeps, the PRLL ablation and the teacher cost. Trains nothing."""
+    from pipeline.report import ReportConfig, run
+
+    run(ReportConfig(home=str(home), experiment=experiment, out=str(out), readme=str(readme) if readme else None), log=err)
+
+
 @app.command()
 def sql(
     query: Annotated[str, typer.Argument(help="One read-only SQL statement.")],

@@ -40,6 +40,11 @@ class Artifacts:
         return self.home / "runs"
 
     @property
+    def logs(self) -> Path:
+        """SB3 logger output (progress.csv, TensorBoard events) per model."""
+        return self.home / "logs"
+
+    @property
     def reports(self) -> Path:
         return self.home / "reports"
 
@@ -95,6 +100,10 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode())
 
 
 def atomic_write_json(path: Path, obj) -> None:

@@ -20,7 +20,7 @@ import multiprocessing
 from labels.captioner import Captioner, CaptionerConfig
 from labels.store import LabelStore, StoreBusyError, labels_digest
 from pipeline.common import Artifacts, BadInput, atomic_write_json, check_positive, file_sha256, temp_path_for, to_jsonable, versions
-from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, SIMS, SUPPORTED_ENVS, lanes_count, make_vec_env
+from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, SIMS, SUPPORTED_ENVS, lanes_count, make_env, make_vec_env
 from labels.preferences import resolve as resolve_preference
 from trainer.guidance import SCHEDULES, CriticShaping, ImitationBonus, LabelTable
 from trainer.prll import PreferenceReward, PRLLPPO, SimilarityLookup
@@ -189,20 +189,42 @@ def _wrapper(cfg: RetrainConfig, table: LabelTable):
     return wrap if cfg.method not in ("baseline", "prll-pr") else None
 
 
-def train(cfg: RetrainConfig, position: int = 0, log=print) -> dict:
-    """Train one method and save ``models/<name>.zip`` + card; skip if already up to date."""
-    from trainer.callbacks import GuidanceLogger
+@dataclass(frozen=True)
+class CurveSpec:
+    """Learning-curve evaluation during training: ``episodes`` greedy episodes every ``every`` steps."""
+
+    every: int
+    episodes: int
+
+    def to_dict(self) -> dict:
+        from trainer.callbacks import CURVE_SEED_BASE
+
+        return {"every": self.every, "episodes": self.episodes, "seed_base": CURVE_SEED_BASE}
+
+
+def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | None = None,
+          progress: bool = True, labels: tuple[LabelTable, dict[str, str]] | None = None) -> dict:
+    """Train one method and save ``models/<name>.zip`` + card; skip if already up to date.
+
+    With ``curve``, the policy is also evaluated during training (``LearningCurve``): the
+    points go to the card, and SB3's logger writes them as CSV and TensorBoard events under
+    ``logs/<name>/``. The curve does not change training (greedy actions, their own env).
+    ``labels`` is what ``load_labels`` returns, for callers that already read the store.
+    """
+    from trainer.callbacks import GuidanceLogger, LearningCurve
     from trainer.ppo import make_ppo
     from pipeline.progress import TrainingProgress
 
     cfg.validate()
     art = Artifacts(cfg.home)
-    table, prompt_versions = load_labels(cfg, art)
+    table, prompt_versions = labels or load_labels(cfg, art)
     path, card_path = art.model(cfg.model_name), art.model_card(cfg.model_name)
     wanted = cfg.training_config() | ({"prompt_versions": prompt_versions} if cfg.uses_labels else {})
+    wanted_curve = curve.to_dict() if curve else None
     if not cfg.force and path.exists() and card_path.exists():
         card = json.loads(card_path.read_text())
-        if card.get("training") == wanted and card.get("labels_digest") == (table.digest or None):
+        has_curve = not curve or (card.get("learning_curve") or {}).get("spec") == wanted_curve
+        if card.get("training") == wanted and card.get("labels_digest") == (table.digest or None) and has_curve:
             log(f"retrain: {path} is up to date (same config and labels); use --force to train again")
             return {"name": cfg.model_name, "skipped": True, "card": card}
     started_at = datetime.now(timezone.utc)
@@ -217,7 +239,18 @@ def train(cfg: RetrainConfig, position: int = 0, log=print) -> dict:
     else:
         model = make_ppo(venv, seed=cfg.seed, config=cfg.ppo)
     stats = GuidanceLogger()
-    model.learn(cfg.timesteps, callback=[stats, TrainingProgress(cfg.timesteps, f"retrain {cfg.model_name}", position)])
+    callbacks = [stats]
+    if progress:
+        callbacks.append(TrainingProgress(cfg.timesteps, f"retrain {cfg.model_name}", position))
+    learning_curve = None
+    if curve:
+        from stable_baselines3.common.logger import configure
+
+        model.set_logger(configure(str(art.logs / cfg.model_name), ["csv", "tensorboard"]))
+        learning_curve = LearningCurve(lambda: make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim),
+                                       curve.every, curve.episodes)
+        callbacks.append(learning_curve)
+    model.learn(cfg.timesteps, callback=callbacks)
     venv.close()
     if lookup is not None:  # the regulariser's lookups, beside the wrappers' ones
         stats.hits["prll_reg"] += lookup.hits
@@ -239,6 +272,7 @@ def train(cfg: RetrainConfig, position: int = 0, log=print) -> dict:
         "captioner": table.captioner.version,
         "guidance": guidance,
         "sim": cfg.sim,
+        "learning_curve": {"spec": wanted_curve, "points": learning_curve.points} if learning_curve else None,
         "train_seconds": round(seconds, 1),
         "steps_per_second": round(cfg.timesteps / seconds, 2),
         "model_sha256": file_sha256(path),

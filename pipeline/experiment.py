@@ -1,0 +1,266 @@
+"""Experiment stage: a grid of methods x training seeds x swept settings, on one label store.
+
+Every cell is one retraining (pipeline/retrain.py) with a learning curve, then the same
+final evaluation for all (pipeline/evaluate.py: seeds 10000+i, greedy actions). All cells
+share the baseline rollout and the label store that ``make rollout label`` built, the
+budget and the evaluation seeds, so their numbers are comparable.
+
+Resumable: a cell is finished when ``experiment_cells`` has it with the same config,
+labels and model file; it is then skipped. A killed cell left no model (models are
+renamed into place when complete), so it is trained again. Cells run ``jobs`` at a time
+in worker processes; only this process writes to the store (one transaction per cell).
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field, replace
+
+from tqdm import tqdm
+
+from labels.store import LabelStore
+from pipeline.common import Artifacts, BadInput, check_positive, config_hash, file_sha256
+from pipeline.evaluate import EvaluateConfig, eval_run_id, evaluate_policy
+from pipeline.retrain import METHODS, CurveSpec, RetrainConfig, load_labels, train
+from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, SIMS, SUPPORTED_ENVS
+
+ALL_METHODS = ["baseline", "il", "rs", "il+rs", "prll-pr", "prll-rs", "prll"]
+# sweepable setting -> (RetrainConfig field, the methods that use it)
+SWEEPABLE = {
+    "alpha": ("alpha", {"il", "il+rs"}),
+    "beta": ("beta", {"il", "il+rs"}),
+    "beta_final": ("beta_final", {"il", "il+rs"}),
+    "gamma": ("shaping_gamma", {"rs", "il+rs"}),
+    "prll_alpha": ("prll_alpha", {"prll-pr", "prll"}),
+    "sigma": ("sigma", {"prll-rs", "prll"}),
+}
+
+
+def parse_sweep(text: str) -> tuple[str, list[float]]:
+    """``"alpha=0.1,0.2,0.5"`` -> ("alpha", [0.1, 0.2, 0.5])."""
+    name, sep, values = text.partition("=")
+    name = name.strip()
+    if not sep or name not in SWEEPABLE:
+        raise BadInput(f"bad sweep {text!r}; use <setting>=<v1>,<v2>,... with setting one of {', '.join(SWEEPABLE)}")
+    try:
+        parsed = [float(v) for v in values.replace(" ", ",").split(",") if v.strip()]
+    except ValueError:
+        raise BadInput(f"bad sweep {text!r}: values must be numbers") from None
+    if not parsed:
+        raise BadInput(f"bad sweep {text!r}: no values")
+    return name, parsed
+
+
+@dataclass
+class ExperimentConfig:
+    """Settings of the experiment stage."""
+
+    home: str = "artifacts"
+    name: str = "main"
+    """Experiment name: models go to models/exp/<name>/, rows to experiment_cells."""
+    methods: list[str] = field(default_factory=lambda: list(ALL_METHODS))
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    sweeps: dict[str, list[float]] = field(default_factory=dict)
+    """Setting -> values; each value is a cell per seed for every listed method that uses it."""
+    env_id: str = DEFAULT_ENV
+    timesteps: int = 6000
+    """PPO budget of every cell (env steps)."""
+    max_steps: int = EPISODE_STEPS
+    eval_episodes: int = 50
+    """Final evaluation episodes per cell (seeds 10000+i, the same for every cell)."""
+    curve_every: int = 0
+    """Learning-curve interval in env steps; 0 picks timesteps / 10."""
+    curve_episodes: int = 10
+    """Learning-curve episodes per point (seeds 20000+i)."""
+    teacher: str = "rules"
+    granularity: str = "coarse"
+    sim: str = DEFAULT_SIM
+    jobs: int = 2
+    """Cells trained side by side (processes); 2 uses both cores of this machine."""
+
+    def validate(self) -> None:
+        if not self.name or not self.name.replace("-", "").replace("_", "").isalnum():
+            raise BadInput(f"bad experiment name {self.name!r}: use letters, digits, - and _")
+        unknown = [m for m in self.methods if m not in METHODS]
+        if unknown or not self.methods:
+            raise BadInput(f"unknown method(s) {', '.join(unknown) or '(none)'}; use {', '.join(METHODS)}")
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds) or any(s < 0 for s in self.seeds):
+            raise BadInput(f"seeds must be distinct non-negative integers, got {self.seeds}")
+        if self.env_id not in SUPPORTED_ENVS:
+            raise BadInput(f"unknown env {self.env_id!r}; use one of {', '.join(SUPPORTED_ENVS)}")
+        if self.sim not in SIMS:
+            raise BadInput(f"unknown simulator {self.sim!r}; use one of {', '.join(SIMS)}")
+        for n in ("timesteps", "max_steps", "eval_episodes", "curve_episodes", "jobs"):
+            check_positive(n, getattr(self, n))
+        if self.curve_every < 0:
+            raise BadInput("curve_every must be >= 0")
+        for setting in self.sweeps:
+            if setting not in SWEEPABLE:
+                raise BadInput(f"cannot sweep {setting!r}; use one of {', '.join(SWEEPABLE)}")
+            if not SWEEPABLE[setting][1] & set(self.methods):
+                raise BadInput(f"no method in the grid uses {setting} "
+                               f"(it applies to {', '.join(sorted(SWEEPABLE[setting][1]))})")
+
+    @property
+    def curve(self) -> CurveSpec:
+        return CurveSpec(self.curve_every or max(self.timesteps // 10, 1), self.curve_episodes)
+
+
+@dataclass
+class Cell:
+    name: str
+    method: str
+    seed: int
+    setting: str | None
+    value: float | None
+    retrain: RetrainConfig
+
+
+def plan(cfg: ExperimentConfig) -> list[Cell]:
+    """Every cell of the grid, defaults first; a swept value equal to the default is that cell."""
+    cells: list[Cell] = []
+    base = RetrainConfig(home=cfg.home, env_id=cfg.env_id, timesteps=cfg.timesteps, max_steps=cfg.max_steps,
+                         teacher=cfg.teacher, granularity=cfg.granularity, sim=cfg.sim)
+    for method in cfg.methods:
+        for seed in cfg.seeds:
+            name = f"{method}-s{seed}"
+            cells.append(Cell(name, method, seed, None, None,
+                              replace(base, method=method, seed=seed, name=f"exp/{cfg.name}/{name}")))
+    for setting, values in cfg.sweeps.items():
+        field_name, users = SWEEPABLE[setting]
+        for method in [m for m in cfg.methods if m in users]:
+            for value in values:
+                if value == getattr(base, field_name):
+                    continue  # the default cell already is this point
+                for seed in cfg.seeds:
+                    name = f"{method}-s{seed}-{setting}={value:g}"
+                    rc = replace(base, method=method, seed=seed, name=f"exp/{cfg.name}/{name}", **{field_name: value})
+                    cells.append(Cell(name, method, seed, setting, value, rc))
+    for c in cells:
+        c.retrain.validate()
+    return cells
+
+
+def cell_config(cfg: ExperimentConfig, cell: Cell, labels_digest: str | None) -> dict:
+    """What makes a finished cell reusable: training config, labels, curve and evaluation protocol."""
+    return {
+        "training": cell.retrain.training_config(),
+        "labels_digest": labels_digest,
+        "curve": cfg.curve.to_dict(),
+        "eval": {"episodes": cfg.eval_episodes, "max_steps": cfg.max_steps, "env_id": cfg.env_id},
+    }
+
+
+def _eval_config(cfg: ExperimentConfig, cell: Cell) -> EvaluateConfig:
+    return EvaluateConfig(home=cfg.home, env_id=cfg.env_id, episodes=cfg.eval_episodes, max_steps=cfg.max_steps,
+                          policies=[cell.retrain.model_name], granularity=cfg.granularity, sim=cfg.sim)
+
+
+def run_cell(cfg: ExperimentConfig, cell: Cell, labels) -> dict:
+    """Train (or reuse) the cell's model with its learning curve, then evaluate it.
+
+    It never opens the store: ``labels`` were read by the parent, which also writes the
+    results, so workers and parent never contend for the DuckDB file lock.
+    """
+    import torch
+
+    torch.set_num_threads(1)
+    result = train(cell.retrain, log=lambda msg: None, curve=cfg.curve, progress=False, labels=labels)
+    ev = _eval_config(cfg, cell)
+    art = Artifacts(cfg.home)
+    run_id = eval_run_id(ev, art, cell.retrain.model_name)
+    rows = evaluate_policy(ev, cell.retrain.model_name, run_id)
+    return {"cell": cell.name, "card": result["card"], "trained": not result["skipped"], "eval_run_id": run_id,
+            "evaluations": rows}
+
+
+def _run_cell_in_worker(args):
+    return run_cell(*args)
+
+
+def _labels(cells: list[Cell], art: Artifacts) -> dict[str, tuple]:
+    """The labels each method trains on, read once per method (read-only); fails fast if missing."""
+    labels = {}
+    for cell in cells:
+        if cell.method not in labels:
+            labels[cell.method] = load_labels(cell.retrain, art)
+    return labels
+
+
+def run(cfg: ExperimentConfig, log=print) -> dict:
+    """Run every cell that is not finished yet; return counts and the cells' rows."""
+    cfg.validate()
+    art = Artifacts(cfg.home)
+    cells = plan(cfg)
+    labels = _labels(cells, art)
+    wanted = {c.name: cell_config(cfg, c, labels[c.method][0].digest or None) for c in cells}
+    with LabelStore(art.store) as store:
+        recorded = store.experiment_cells(cfg.name)
+    done = []
+    for c in cells:
+        row, model = recorded.get(c.name), art.model(c.retrain.model_name)
+        if row and row["config"] == wanted[c.name] and model.exists() and file_sha256(model) == row["model_sha256"]:
+            done.append(c.name)
+    todo = [c for c in cells if c.name not in done]
+    log(f"experiment {cfg.name}: {len(cells)} cells ({len(cfg.methods)} methods x {len(cfg.seeds)} seeds"
+        f"{', sweeps ' + ', '.join(cfg.sweeps) if cfg.sweeps else ''}), {len(done)} finished, "
+        f"{len(todo)} to run, {min(cfg.jobs, max(len(todo), 1))} at a time; {cfg.timesteps} steps each on {cfg.env_id}")
+    started = time.time()
+    trained = 0
+    bar = tqdm(total=len(cells), initial=len(done), desc=f"experiment {cfg.name}", unit="cell", file=sys.stderr,
+               disable=None)
+
+    def record(result: dict) -> None:
+        nonlocal trained
+        cell = next(c for c in cells if c.name == result["cell"])
+        card = result["card"]
+        row = {
+            "experiment": cfg.name, "cell": cell.name, "method": cell.method, "seed": cell.seed,
+            "setting": cell.setting, "value": cell.value, "model": cell.retrain.model_name,
+            "model_sha256": card["model_sha256"], "eval_run_id": result["eval_run_id"], "env_id": cfg.env_id,
+            "timesteps": cfg.timesteps, "teacher": card.get("teacher"), "config": wanted[cell.name],
+            "train_seconds": card.get("train_seconds"),
+        }
+        with LabelStore(art.store) as store:
+            store.record_cell(row, card["learning_curve"]["points"], result["evaluations"])
+        trained += result["trained"]
+        bar.update(1)
+        bar.set_postfix_str(cell.name)
+
+    try:
+        if cfg.jobs <= 1 or len(todo) <= 1:
+            for c in todo:
+                record(run_cell(cfg, c, labels[c.method]))
+        else:
+            ctx = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=min(cfg.jobs, len(todo)), mp_context=ctx) as pool:
+                futures = [pool.submit(_run_cell_in_worker, (cfg, c, labels[c.method])) for c in todo]
+                try:
+                    for future in as_completed(futures):
+                        record(future.result())
+                except BaseException:
+                    for f in futures:  # a failed cell or Ctrl-C: start nothing new
+                        f.cancel()
+                    raise
+    finally:
+        bar.close()
+    with LabelStore(art.store) as store:
+        store.record_run("experiment-" + config_hash({"name": cfg.name, "cells": wanted}), "experiment",
+                         {"name": cfg.name, "methods": cfg.methods, "seeds": cfg.seeds, "sweeps": cfg.sweeps,
+                          "timesteps": cfg.timesteps, "env_id": cfg.env_id, "eval_episodes": cfg.eval_episodes,
+                          "curve": cfg.curve.to_dict(), "teacher": cfg.teacher, "cells": len(cells),
+                          "ran": len(todo)},
+                         _utc(started), "ok", 0)
+    seconds = round(time.time() - started, 1)
+    log(f"experiment {cfg.name}: {len(todo)} cells run ({trained} trained) in {seconds} s; "
+        f"`llmppo report --experiment {cfg.name}` writes the report")
+    return {"cells": len(cells), "skipped": len(done), "ran": len(todo), "trained": trained, "seconds": seconds}
+
+
+def _utc(ts: float):
+    from datetime import datetime, timezone
+
+    return datetime.fromtimestamp(ts, timezone.utc)
