@@ -229,6 +229,10 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
         trained += result["trained"]
         bar.update(1)
         bar.set_postfix_str(cell.name)
+        episodes = result["evaluations"]
+        sr = 100 * sum(not r["crashed"] for r in episodes) / max(len(episodes), 1)
+        log(f"experiment {cfg.name}: cell {cell.name} recorded ({'trained' if result['trained'] else 'model reused'}"
+            f", SR {sr:.0f}% over {len(episodes)} episodes)")
 
     try:
         if cfg.jobs <= 1 or len(todo) <= 1:

@@ -1,0 +1,166 @@
+"""llmppo experiment and llmppo report on a real tiny home: grid, resume, curves, report = SQL."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from labels.store import LabelStore
+from pipeline import experiment, report
+from pipeline.common import BadInput
+
+TINY = dict(timesteps=256, curve_every=128, curve_episodes=2, eval_episodes=4)
+
+
+def q(home: Path, sql: str):
+    with LabelStore(home / "labels.duckdb", read_only=True) as store:
+        return store.query(sql)[1]
+
+
+@pytest.fixture(scope="module")
+def experiment_home(tmp_path_factory, tiny_home):
+    """A copy of the tiny home with a finished 6-cell experiment (2 methods x 2 seeds + an alpha sweep)."""
+    import shutil
+
+    home = tmp_path_factory.mktemp("exp") / "home"
+    shutil.copytree(tiny_home, home)
+    cfg = experiment.ExperimentConfig(home=str(home), methods=["baseline", "il"], seeds=[0, 1],
+                                      sweeps={"alpha": [0.2, 0.5]}, jobs=2, **TINY)
+    result = experiment.run(cfg, log=lambda m: None)
+    return home, cfg, result
+
+
+def test_grid_is_recorded_with_curves_evaluations_and_logs(experiment_home):
+    home, cfg, result = experiment_home
+    # alpha=0.2 is il's default, so it is the default cell, not a second one
+    assert result == {**result, "cells": 6, "ran": 6, "trained": 6, "skipped": 0}
+    cells = dict(q(home, "select cell, eval_run_id from experiment_cells where experiment = 'main'"))
+    assert sorted(cells) == ["baseline-s0", "baseline-s1", "il-s0", "il-s0-alpha=0.5", "il-s1", "il-s1-alpha=0.5"]
+    for cell, run_id in cells.items():
+        assert q(home, f"select count(*) from evaluations where run_id = '{run_id}'")[0][0] == 4
+        steps = [r[0] for r in q(home, f"select timesteps from learning_curves where cell = '{cell}' order by 1")]
+        assert steps == [0, 128, 256], cell
+    # the sweep cell really trained with the swept value, and differs from the default cell's model
+    sha = dict(q(home, "select cell, model_sha256 from experiment_cells"))
+    assert sha["il-s0"] != sha["il-s0-alpha=0.5"]
+    assert q(home, "select value from experiment_cells where cell = 'il-s0-alpha=0.5'")[0][0] == 0.5
+    # SB3's logger wrote the curve as CSV and TensorBoard events
+    log_dir = home / "logs" / "exp" / "main" / "il-s0"
+    csv_text = (log_dir / "progress.csv").read_text()
+    assert "curve/sr" in csv_text.splitlines()[0]
+    assert list(log_dir.glob("events.out.tfevents.*"))
+    assert q(home, "select sum(teacher_calls) from runs where stage = 'experiment'")[0][0] == 0
+
+
+def test_second_run_does_nothing(experiment_home):
+    home, cfg, _ = experiment_home
+    again = experiment.run(cfg, log=lambda m: None)
+    assert (again["ran"], again["trained"], again["skipped"]) == (0, 0, 6)
+
+
+def test_report_numbers_equal_sql_and_figures_exist(experiment_home, tmp_path):
+    home, cfg, _ = experiment_home
+    out = tmp_path / "reports"
+    result = report.run(report.ReportConfig(home=str(home), out=str(out)), log=lambda m: None)
+    md = (out / "report.md").read_text()
+    for name in ("learning_curves.png", "sweeps.png"):
+        data = (out / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+    # per-cell SR straight from evaluations, with SQL written here (not the report's)
+    for cell in ("baseline-s0", "il-s1", "il-s0-alpha=0.5"):
+        sr, ss_mean = q(home, f"""select 100 * avg(case when e.crashed then 0 else 1 end), avg(e.survival_steps)
+            from evaluations e join experiment_cells c on e.run_id = c.eval_run_id where c.cell = '{cell}'""")[0]
+        assert f"| {cell} |" in md and f"| {ss_mean:.2f} | {sr:.1f} | 4 |" in md
+    # Table 1: mean and sample std over the two seeds
+    for method, label in (("baseline", "PPO baseline"), ("il", "PPO + imitation (il)")):
+        srs = [r[0] for r in q(home, f"""select 100 * avg(case when e.crashed then 0 else 1 end)
+            from evaluations e join experiment_cells c on e.run_id = c.eval_run_id
+            where c.method = '{method}' and c.setting is null group by c.cell""")]
+        mean, std = np.mean(srs), np.std(srs, ddof=1)
+        row = next(line for line in md.splitlines() if line.startswith(f"| {label} |"))
+        assert f"| {mean:.1f} ± {std:.1f} |" in row and "| highway-fast-v0 | 256 |" in row
+    assert "| paper: imitation | highway-v0 |" in md and "| 82 |" in md
+    assert "llmppo experiment --name main --methods baseline,il --seeds 0,1" in md
+    assert result["data"]["retrain_calls"] == 0
+
+
+def test_readme_section_is_replaced_and_stable(experiment_home, tmp_path):
+    home, _, _ = experiment_home
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# x\n\nbefore\n\n{report.README_BEGIN}\nold\n{report.README_END}\n\nafter\n")
+    cfg = report.ReportConfig(home=str(home), out=str(tmp_path / "reports"), readme=str(readme))
+    report.run(cfg, log=lambda m: None)
+    first = readme.read_text()
+    assert "old" not in first and "before" in first and "after" in first
+    assert "| PPO baseline | highway-fast-v0 | 256 |" in first
+    report.run(cfg, log=lambda m: None)
+    assert readme.read_text() == first
+    readme.write_text("no markers here\n")
+    with pytest.raises(BadInput, match="results markers"):
+        report.run(cfg, log=lambda m: None)
+
+
+def test_ablation_figure_from_prll_methods(tmp_path):
+    """Figures and the ablation table from stored-shape data (PRLL labels need MiniLM; not here)."""
+    methods = [{"method": m, "env_id": "highway-fast-v0", "timesteps": 100, "teacher": "rules", "seeds": 2,
+                "episodes": 4, "ss_min": 3.0, "ss_min_std": 1.0, "ss_mean": 20.0, "ss_mean_std": 2.0,
+                "sr": sr, "sr_std": 5.0, "mean_speed": 22.0}
+               for m, sr in (("baseline", 40.0), ("prll-pr", 60.0), ("prll-rs", 70.0), ("prll", 80.0))]
+    data = {"experiment": "t", "cells": [], "methods": methods, "curves": [], "teacher_calls": [],
+            "retrain_calls": 0, "run": None}
+    figures = report.write_figures(data, tmp_path)
+    assert figures == {"ablation": "prll_ablation.png"}
+    md = report.render(data, figures, None)
+    assert "| without PR (prll-rs) | 70.0 ± 5.0 |" in md and "| without RS (prll-pr) | 60.0 ± 5.0 |" in md
+
+
+def test_sample_efficiency_and_separation():
+    curves = [{"method": m, "seed": s, "timesteps": t, "sr": sr, "ss_mean": 20.0, "episodes": 10}
+              for m, pts in (("baseline", [0, 20, 50]), ("il", [0, 60, 90]))
+              for s in (0, 1) for t, sr in zip((0, 100, 200), pts)]
+    target, reach = report.sample_efficiency(report.mean_curves(curves))
+    assert target == 50 and reach == {"baseline": 200, "il": 100}
+    m = lambda name, sr, std: {"method": name, "sr": sr, "sr_std": std, "seeds": 3}  # noqa: E731
+    assert report.separation([m("baseline", 50, 5), m("il", 80, 5)])[0] is True
+    assert report.separation([m("baseline", 50, 20), m("il", 60, 20)])[0] is False
+
+
+def test_bad_experiment_inputs():
+    with pytest.raises(BadInput, match="bad sweep"):
+        experiment.parse_sweep("temperature=1")
+    with pytest.raises(BadInput, match="no method in the grid uses gamma"):
+        experiment.ExperimentConfig(methods=["il"], sweeps={"gamma": [0.1]}).validate()
+    with pytest.raises(BadInput, match="seeds must be distinct"):
+        experiment.ExperimentConfig(seeds=[0, 0]).validate()
+
+
+def test_kill_midway_then_rerun_finishes_only_the_rest(labelled_copy):
+    """SIGKILL the whole experiment (both processes) after its first recorded cell, then resume."""
+    home = labelled_copy
+    cmd = [sys.executable, "-m", "pipeline.cli", "experiment", "--home", str(home), "-m", "baseline,il",
+           "--seeds", "0,1", "--timesteps", "256", "--curve-every", "128", "--curve-episodes", "2",
+           "--eval-episodes", "4", "--jobs", "2"]
+    env = dict(os.environ, MPLCONFIGDIR=str(home / "mpl"))
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=env, start_new_session=True,
+                            cwd=Path(__file__).resolve().parents[2])
+    deadline = time.time() + 240
+    for line in proc.stderr:
+        if "recorded" in line or time.time() > deadline:
+            break
+    os.killpg(proc.pid, signal.SIGKILL)  # what a closed terminal or an OOM kill does
+    proc.wait()
+    done_before = dict(q(home, "select cell, model_sha256 from experiment_cells"))
+    assert 1 <= len(done_before) < 4
+    again = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=Path(__file__).resolve().parents[2])
+    assert again.returncode == 0, again.stderr
+    assert f"{len(done_before)} finished, {4 - len(done_before)} to run" in again.stderr
+    done_after = dict(q(home, "select cell, model_sha256 from experiment_cells"))
+    assert len(done_after) == 4
+    assert all(done_after[c] == sha for c, sha in done_before.items())  # finished cells were not redone
