@@ -7,7 +7,8 @@ BIN := $(VENV)/bin
 LLMPPO := $(BIN)/llmppo
 
 ENV ?= highway-fast-v0
-TIMESTEPS ?= 6000
+TIMESTEPS ?= 15000
+ROLLOUT_TIMESTEPS ?= 6000
 EPISODES ?= 40
 EVAL_EPISODES ?= 50
 METHODS ?= il rs
@@ -15,10 +16,14 @@ TASKS ?= expert,critic,suggest,prefer
 SEED ?= 0
 JOBS ?= 2
 SIM ?= fast
+EXPERIMENT ?= main
+SEEDS ?= 0 1 2
+EXP_METHODS ?= baseline il rs il+rs prll-pr prll-rs prll
+SWEEPS ?= alpha=0.1,0.2,0.5 gamma=0.1,0.3,1.0
 LLMPPO_HOME ?= artifacts
 export LLMPPO_HOME
 
-.PHONY: setup rollout label retrain evaluate test test-slow bench bench-sim clean
+.PHONY: setup rollout label retrain evaluate experiment report readme test test-slow bench bench-sim clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -30,7 +35,7 @@ $(VENV)/.installed: pyproject.toml
 setup: $(VENV)/.installed
 
 rollout: setup
-	$(LLMPPO) rollout --env $(ENV) --timesteps $(TIMESTEPS) --episodes $(EPISODES) --seed $(SEED) --sim $(SIM)
+	$(LLMPPO) rollout --env $(ENV) --timesteps $(ROLLOUT_TIMESTEPS) --episodes $(EPISODES) --seed $(SEED) --sim $(SIM)
 
 label: setup
 	$(LLMPPO) label --tasks $(TASKS)
@@ -41,6 +46,19 @@ retrain: setup
 
 evaluate: setup
 	$(LLMPPO) evaluate --env $(ENV) --episodes $(EVAL_EPISODES) --jobs $(JOBS) --sim $(SIM)
+
+# the grid: methods x seeds x sweeps on the rollout's labels (rollout and label are no-ops when done)
+experiment: rollout label
+	$(LLMPPO) experiment --name $(EXPERIMENT) --methods "$(EXP_METHODS)" --seeds "$(SEEDS)" \
+		$(foreach s,$(SWEEPS),--sweep $(s)) --env $(ENV) --timesteps $(TIMESTEPS) \
+		--eval-episodes $(EVAL_EPISODES) --jobs $(JOBS) --sim $(SIM)
+
+report: setup
+	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(LLMPPO) report --experiment $(EXPERIMENT) --out reports
+
+# rewrite README.md's results section from the store (what `make report` reports)
+readme: setup
+	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(LLMPPO) report --experiment $(EXPERIMENT) --out reports --readme README.md
 
 test: setup
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(BIN)/python -m pytest -q

@@ -66,7 +66,7 @@ class ExperimentConfig:
     sweeps: dict[str, list[float]] = field(default_factory=dict)
     """Setting -> values; each value is a cell per seed for every listed method that uses it."""
     env_id: str = DEFAULT_ENV
-    timesteps: int = 6000
+    timesteps: int = 15000
     """PPO budget of every cell (env steps)."""
     max_steps: int = EPISODE_STEPS
     eval_episodes: int = 50

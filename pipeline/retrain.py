@@ -43,8 +43,8 @@ class RetrainConfig:
     """baseline | il (imitation, eq. 1) | rs (reward shaping, eq. 2) | il+rs |
     prll-pr (PRLL similarity regulariser) | prll-rs (PRLL preference reward) | prll (both)."""
     env_id: str = DEFAULT_ENV
-    timesteps: int = 6000
-    """Env steps of PPO training."""
+    timesteps: int = 15000
+    """Env steps of PPO training (~2 minutes with the fast simulator)."""
     seed: int = 0
     max_steps: int = EPISODE_STEPS
     teacher: str = "rules"
@@ -244,9 +244,13 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
         callbacks.append(TrainingProgress(cfg.timesteps, f"retrain {cfg.model_name}", position))
     learning_curve = None
     if curve:
+        import shutil
+
         from stable_baselines3.common.logger import configure
 
-        model.set_logger(configure(str(art.logs / cfg.model_name), ["csv", "tensorboard"]))
+        log_dir = art.logs / cfg.model_name
+        shutil.rmtree(log_dir, ignore_errors=True)  # the logs describe the model being trained now
+        model.set_logger(configure(str(log_dir), ["csv", "tensorboard"]))
         learning_curve = LearningCurve(lambda: make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim),
                                        curve.every, curve.episodes)
         callbacks.append(learning_curve)

@@ -75,7 +75,7 @@ CURVE_SEED_BASE = 20_000  # learning-curve episodes; apart from the final evalua
 
 
 class LearningCurve(BaseCallback):
-    """Evaluates the policy every ``every`` env steps on ``episodes`` fixed seeds.
+    """Evaluates the policy every ``every`` env steps (at the next rollout end) on ``episodes`` fixed seeds.
 
     Each point (SR%, SS_mean, SS_min at an env step count) goes to SB3's logger under
     ``curve/*`` (so to CSV and TensorBoard when those formats are configured) and stays on
@@ -117,9 +117,13 @@ class LearningCurve(BaseCallback):
     def _on_training_start(self) -> None:
         self._evaluate()  # the untrained policy: every curve starts at step 0
 
-    def _on_step(self) -> bool:
+    def _on_rollout_start(self) -> None:
+        # between two rollouts the policy has learnt from exactly num_timesteps steps, so a
+        # point at step t measures the policy trained on t steps (points fall on rollout ends)
         if self.num_timesteps >= self._next:
             self._evaluate()
+
+    def _on_step(self) -> bool:
         return True
 
     def _on_training_end(self) -> None:
