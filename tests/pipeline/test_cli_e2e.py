@@ -82,6 +82,14 @@ def test_bad_inputs_exit_2_and_change_nothing(home, tmp_path):
     assert r.returncode == 2 and "unknown method" in r.stderr
     r = llmppo(home, "rollout", "--timesteps", "-5", check=False)
     assert r.returncode == 2 and "timesteps must be a positive" in r.stderr
+    r = llmppo(home, "evaluate", "--sim", "turbo", check=False)
+    assert r.returncode == 2 and "unknown simulator" in r.stderr
+    r = llmppo(home, "experiment", "--sweep", "alpha=x", check=False)
+    assert r.returncode == 2 and "values must be numbers" in r.stderr
+    r = llmppo(home, "experiment", "--seeds", "0,a", check=False)
+    assert r.returncode == 2 and "bad --seeds" in r.stderr
+    r = llmppo(home, "report", "--experiment", "nothing-here", "--out", str(tmp_path / "r"), check=False)
+    assert r.returncode == 2 and "no finished cells" in r.stderr
 
     corrupt = tmp_path / "corrupt"
     shutil.copytree(home, corrupt)
@@ -122,6 +130,8 @@ def test_prll_through_the_cli(home):
 
 
 def test_help_explains_every_command(home):
-    for cmd in ("rollout", "label", "retrain", "evaluate", "sql"):
+    for cmd in ("rollout", "label", "retrain", "evaluate", "experiment", "report", "sql"):
         r = llmppo(home, cmd, "--help")
         assert r.returncode == 0 and "Usage" in r.stdout
+    assert "--sim" in llmppo(home, "retrain", "--help").stdout
+    assert "--sweep" in llmppo(home, "experiment", "--help").stdout
