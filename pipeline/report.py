@@ -59,7 +59,7 @@ FROM cell WHERE setting IS NULL GROUP BY method"""
 
 
 def curves_sql(experiment: str) -> str:
-    return f"""SELECT c.method, c.seed, l.timesteps, l.sr, l.ss_mean, l.episodes
+    return f"""SELECT c.method, c.seed, l.timesteps, l.sr, l.ss_mean, l.mean_speed, l.episodes
 FROM learning_curves l JOIN experiment_cells c USING (experiment, cell)
 WHERE l.experiment = '{experiment}' AND c.setting IS NULL ORDER BY c.method, c.seed, l.timesteps"""
 
@@ -132,7 +132,7 @@ def mean_curves(curves: list[dict]) -> dict[str, dict]:
         seeds = set.intersection(*(set(p) for p in points.values()))
         steps = sorted(t for t, p in points.items() if seeds <= set(p))
         out[method] = {"timesteps": steps, "seeds": len(seeds)}
-        for metric in ("sr", "ss_mean"):
+        for metric in ("sr", "ss_mean", "mean_speed"):
             vals = [[points[t][s][metric] for s in sorted(seeds)] for t in steps]
             out[method][metric] = [sum(v) / len(v) for v in vals]
             out[method][metric + "_lo"] = [min(v) for v in vals]
@@ -218,20 +218,10 @@ def write_figures(data: dict, out: Path) -> dict[str, str]:
     figures: dict[str, str] = {}
     curves = mean_curves(data["curves"])
     if curves:
-        fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-        for method in sorted(curves, key=_method_rank):
-            c = curves[method]
-            for ax, metric in zip(axes, ("sr", "ss_mean")):
-                line, = ax.plot(c["timesteps"], c[metric], marker="o", ms=3, label=f"{method} ({c['seeds']} seeds)")
-                ax.fill_between(c["timesteps"], c[metric + "_lo"], c[metric + "_hi"], color=line.get_color(), alpha=0.15)
-        axes[0].set_ylabel("SR % (learning-curve episodes)")
-        axes[1].set_ylabel("SS_mean (steps survived)")
-        for ax in axes:
-            ax.set_xlabel("environment steps")
-            ax.grid(alpha=0.3)
-        axes[0].legend(fontsize=8)
-        fig.suptitle(f"Learning curves: mean over seeds, band = range over seeds ({data['experiment']})")
-        figures["curves"] = _save(fig, out / "learning_curves.png")
+        for role, metric, label in (("curves", "sr", "SR %"), ("curves_ss", "ss_mean", "SS_mean"),
+                                    ("curves_speed", "mean_speed", "mean speed [m/s]")):
+            figures[role] = _save(_small_multiples(plt, curves, metric, label, data["experiment"]),
+                                  out / f"{role.replace('curves', 'learning_curves')}.png")
     sweeps = sweep_points(data["cells"])
     if sweeps:
         fig, axes = plt.subplots(1, len(sweeps), figsize=(5 * len(sweeps), 4), squeeze=False)
@@ -256,6 +246,37 @@ def write_figures(data: dict, out: Path) -> dict[str, str]:
         ax.grid(axis="y", alpha=0.3)
         figures["ablation"] = _save(fig, out / "prll_ablation.png")
     return figures
+
+
+def _small_multiples(plt, curves: dict[str, dict], metric: str, label: str, experiment: str):
+    """One panel per method: mean over seeds with the range as a band; the baseline dashed in each."""
+    import matplotlib.ticker  # noqa: F401  (matplotlib.ticker below)
+    import matplotlib
+
+    methods = sorted(curves, key=_method_rank)
+    cols = min(4, len(methods))
+    rows = math.ceil(len(methods) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.9 * rows), squeeze=False, sharex=True, sharey=True)
+    base = curves.get("baseline")
+    for ax, method in zip(axes.flat, methods):
+        c = curves[method]
+        ax.fill_between(c["timesteps"], c[metric + "_lo"], c[metric + "_hi"], color="tab:blue", alpha=0.2)
+        ax.plot(c["timesteps"], c[metric], color="tab:blue", marker="o", ms=3)
+        if base is not None and method != "baseline":
+            ax.plot(base["timesteps"], base[metric], color="grey", ls="--", lw=1, label="baseline mean")
+            ax.legend(fontsize=7, loc="lower right")
+        ax.set_title(f"{method} ({c['seeds']} seeds)", fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
+    for ax in axes.flat[len(methods):]:
+        ax.set_visible(False)
+    for ax in axes[-1]:
+        ax.set_xlabel("environment steps")
+    for ax in axes[:, 0]:
+        ax.set_ylabel(label)
+    fig.suptitle(f"Learning curves ({experiment}): {label} on the curve seeds, mean and range over training seeds",
+                 fontsize=10)
+    return fig
 
 
 def _save(fig, path: Path) -> str:
@@ -302,7 +323,11 @@ def render(data: dict, figures: dict[str, str], command: str | None) -> str:
                  "**The difference does not exceed the spread over seeds**: more seeds or a larger budget are "
                  "needed before ranking the methods."), ""]
     if "curves" in figures:
-        lines += ["## Learning curves", "", f"![learning curves]({figures['curves']})", ""]
+        lines += ["## Learning curves", "",
+                  f"Greedy episodes on the curve seeds (20000+i) during training; a point at step t is the policy "
+                  f"trained on t steps.", "", f"![learning curves, SR]({figures['curves']})", "",
+                  f"![learning curves, SS_mean]({figures['curves_ss']})", "",
+                  f"![learning curves, speed]({figures['curves_speed']})", ""]
     target, reach = sample_efficiency(mean_curves(data["curves"]))
     if target is not None:
         lines += ["## Sample efficiency", "",
@@ -310,6 +335,12 @@ def render(data: dict, figures: dict[str, str], command: str | None) -> str:
                   "| method | steps to baseline's final SR |", "|---|---|"]
         for method in sorted(reach, key=_method_rank):
             lines.append(f"| {method} | {reach[method] if reach[method] is not None else 'not reached'} |")
+        base = mean_curves(data["curves"])["baseline"]
+        if reach.get("baseline") is not None and reach["baseline"] < base["timesteps"][-1]:
+            lines += ["", f"SR is not monotonic in training here: the baseline's own mean curve passed its final "
+                      f"SR already at step {reach['baseline']}. Early policies that drive slowly survive; PPO then "
+                      "trades survival for the env reward's speed term (see the speed curves), so read these "
+                      "steps together with the curves."]
         lines.append("")
     sweeps = sweep_points(data["cells"])
     if sweeps:
@@ -331,7 +362,8 @@ def render(data: dict, figures: dict[str, str], command: str | None) -> str:
         lines.append("")
     lines += ["## Teacher cost", "",
               "Calls made once, at labelling, for the tasks each method reads; retraining looks labels up "
-              f"(teacher calls recorded by retrain and experiment runs: {data['retrain_calls']}).", "",
+              f"(teacher calls recorded by retrain and experiment runs: {data['retrain_calls']}). The rules "
+              "teacher is not an LLM and reports no tokens; an http teacher's come from its server.", "",
               "| method | label tasks | teacher calls | ok | tokens |", "|---|---|---|---|---|"]
     for r in teacher_cost(data):
         lines.append(f"| {r['method']} | {r['tasks']} | {r['calls']} | {r['ok']} | {r['tokens']} |")

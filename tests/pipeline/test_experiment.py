@@ -122,7 +122,7 @@ def test_ablation_figure_from_prll_methods(tmp_path):
 
 
 def test_sample_efficiency_and_separation():
-    curves = [{"method": m, "seed": s, "timesteps": t, "sr": sr, "ss_mean": 20.0, "episodes": 10}
+    curves = [{"method": m, "seed": s, "timesteps": t, "sr": sr, "ss_mean": 20.0, "mean_speed": 22.0, "episodes": 10}
               for m, pts in (("baseline", [0, 20, 50]), ("il", [0, 60, 90]))
               for s in (0, 1) for t, sr in zip((0, 100, 200), pts)]
     target, reach = report.sample_efficiency(report.mean_curves(curves))

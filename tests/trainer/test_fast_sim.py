@@ -167,3 +167,20 @@ def test_axis_aligned_lane_projects_like_stock_bit_for_bit():
             for w, g in zip(want, got):  # bits equal; a NaN is a NaN in both (its sign bit may differ)
                 assert (np.isnan(w) and np.isnan(g)) or np.float64(w).tobytes() == np.float64(g).tobytes(), (p, want, got)
     assert not AxisAlignedLane.applies_to(StraightLane([0, 0], [100, 1]))  # not along +x: stock code
+
+
+def test_ppo_trains_the_same_model_on_either_simulator():
+    """Why --sim is not part of a run's identity: same trajectories, so the same weights."""
+    import torch
+
+    from trainer.env import make_vec_env
+    from trainer.ppo import PPOConfig, make_ppo
+
+    weights = []
+    for sim in ("stock", "fast"):
+        venv = make_vec_env("highway-fast-v0", seed=7, sim=sim)
+        model = make_ppo(venv, seed=7, config=PPOConfig(n_steps=64, batch_size=32, n_epochs=2))
+        model.learn(128)
+        venv.close()
+        weights.append(list(model.policy.state_dict().values()))
+    assert all(torch.equal(a, b) for a, b in zip(*weights))
