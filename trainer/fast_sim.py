@@ -33,6 +33,7 @@ refuses another one instead of silently diverging (tests/trainer/test_fast_sim.p
 
 from __future__ import annotations
 
+import functools
 from bisect import bisect_left
 
 import highway_env
@@ -59,11 +60,12 @@ STOCK_IDM_PATH = "highway_env.vehicle.behavior.IDMVehicle"
 
 
 class HighwayVersionError(RuntimeError):
-    """The installed highway-env is not the version the fast core was verified against."""
+    """The fast core cannot vouch for exactness here (another highway-env, or numpy disagrees)."""
 
 
 def check_highway_version(installed: str | None = None) -> None:
-    """Refuse to run the fast core on a highway-env it was not verified against."""
+    """Refuse to run the fast core where it was not verified: another highway-env version,
+    or a numpy whose ``np.clip`` / ``np.dot`` round differently from our scalar versions."""
     installed = installed or highway_env.__version__
     if installed != VERIFIED_HIGHWAY_ENV:
         raise HighwayVersionError(
@@ -71,6 +73,27 @@ def check_highway_version(installed: str | None = None) -> None:
             f"but {installed} is installed; install highway-env=={VERIFIED_HIGHWAY_ENV} "
             "or run with --sim stock"
         )
+    problem = _primitives_problem()
+    if problem:
+        raise HighwayVersionError(f"the fast simulator's scalar arithmetic differs from numpy {np.__version__} "
+                                  f"here ({problem}); run with --sim stock")
+
+
+@functools.lru_cache(maxsize=1)
+def _primitives_problem() -> str | None:
+    """Compare, bit for bit, the two scalar replacements with what they replace (once a process)."""
+    edge = [-2.0, -1.0, -0.5, -0.0, 0.0, 1e-300, 0.5, 1.0, 2.0, np.inf, -np.inf]
+    for x in edge:
+        for low, high in ((-1, 1), (0, 30.0), (-np.pi / 4, np.pi / 4)):
+            if np.float64(np.clip(x, low, high)).tobytes() != np.float64(scalar_clip(x, low, high)).tobytes():
+                return f"clip({x}, {low}, {high})"
+    stock = StraightLane([0.0, 4.0], [10000.0, 4.0])
+    fast = AxisAlignedLane.from_lane(stock)
+    for p in [(x, y) for x in edge[:-2] for y in (-0.0, 0.0, 4.0, 3.999999, -7.5)]:
+        position = np.array(p)
+        if np.array(stock.local_coordinates(position)).tobytes() != np.array(fast.local_coordinates(position)).tobytes():
+            return f"local_coordinates({p})"
+    return None
 
 
 def scalar_clip(x, low, high):

@@ -184,3 +184,13 @@ def test_ppo_trains_the_same_model_on_either_simulator():
         venv.close()
         weights.append(list(model.policy.state_dict().values()))
     assert all(torch.equal(a, b) for a, b in zip(*weights))
+
+
+def test_fast_core_refuses_a_numpy_that_rounds_differently(monkeypatch):
+    fast_sim._primitives_problem.cache_clear()
+    monkeypatch.setattr(fast_sim, "scalar_clip", lambda x, low, high: float(np.clip(x, low, high)) + 0.0)  # -0.0 -> 0.0
+    try:
+        with pytest.raises(HighwayVersionError, match="differs from numpy.*--sim stock"):
+            check_highway_version()
+    finally:
+        fast_sim._primitives_problem.cache_clear()
