@@ -18,6 +18,7 @@ import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field, replace
+from datetime import datetime, timezone
 
 from tqdm import tqdm
 
@@ -257,14 +258,9 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
                           "timesteps": cfg.timesteps, "env_id": cfg.env_id, "eval_episodes": cfg.eval_episodes,
                           "curve": cfg.curve.to_dict(), "teacher": cfg.teacher, "cells": len(cells),
                           "ran": len(todo)},
-                         _utc(started), "ok", 0)
+                         datetime.fromtimestamp(started, timezone.utc), "ok", 0)
     seconds = round(time.time() - started, 1)
     log(f"experiment {cfg.name}: {len(todo)} cells run ({trained} trained) in {seconds} s; "
         f"`llmppo report --experiment {cfg.name}` writes the report")
     return {"cells": len(cells), "skipped": len(done), "ran": len(todo), "trained": trained, "seconds": seconds}
 
-
-def _utc(ts: float):
-    from datetime import datetime, timezone
-
-    return datetime.fromtimestamp(ts, timezone.utc)

@@ -324,8 +324,8 @@ def render(data: dict, figures: dict[str, str], command: str | None) -> str:
                  "needed before ranking the methods."), ""]
     if "curves" in figures:
         lines += ["## Learning curves", "",
-                  f"Greedy episodes on the curve seeds (20000+i) during training; a point at step t is the policy "
-                  f"trained on t steps.", "", f"![learning curves, SR]({figures['curves']})", "",
+                  "Greedy episodes on the curve seeds (20000+i) during training; a point at step t is the policy "
+                  "trained on t steps.", "", f"![learning curves, SR]({figures['curves']})", "",
                   f"![learning curves, SS_mean]({figures['curves_ss']})", "",
                   f"![learning curves, speed]({figures['curves_speed']})", ""]
     target, reach = sample_efficiency(mean_curves(data["curves"]))
