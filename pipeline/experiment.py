@@ -22,7 +22,7 @@ from datetime import datetime, timezone
 
 from tqdm import tqdm
 
-from labels.store import LabelStore
+from labels.store import LabelStore, StoreBusyError
 from pipeline.common import Artifacts, BadInput, check_positive, config_hash, file_sha256
 from pipeline.evaluate import EvaluateConfig, eval_run_id, evaluate_policy
 from pipeline.retrain import METHODS, CurveSpec, RetrainConfig, load_labels, train
@@ -191,6 +191,25 @@ def _labels(cells: list[Cell], art: Artifacts) -> dict[str, tuple]:
     return labels
 
 
+def open_store_waiting(path, log, wait_s: float = 120.0) -> LabelStore:
+    """Open the store for writing, waiting while another process (say `llmppo sql`) holds it.
+
+    An experiment runs for an hour; a reader that peeks at the store meanwhile must not
+    make it lose a finished cell.
+    """
+    deadline = time.time() + wait_s
+    delay = 0.2
+    while True:
+        try:
+            return LabelStore(path)
+        except StoreBusyError:
+            if time.time() > deadline:
+                raise
+            log(f"experiment: the store is busy; retrying in {delay:.1f} s")
+            time.sleep(delay)
+            delay = min(delay * 2, 5.0)
+
+
 def run(cfg: ExperimentConfig, log=print) -> dict:
     """Run every cell that is not finished yet; return counts and the cells' rows."""
     cfg.validate()
@@ -225,7 +244,7 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
             "timesteps": cfg.timesteps, "teacher": card.get("teacher"), "config": wanted[cell.name],
             "train_seconds": card.get("train_seconds"),
         }
-        with LabelStore(art.store) as store:
+        with open_store_waiting(art.store, log) as store:
             store.record_cell(row, card["learning_curve"]["points"], result["evaluations"])
         trained += result["trained"]
         bar.update(1)
@@ -252,7 +271,7 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
                     raise
     finally:
         bar.close()
-    with LabelStore(art.store) as store:
+    with open_store_waiting(art.store, log) as store:
         store.record_run("experiment-" + config_hash({"name": cfg.name, "cells": wanted}), "experiment",
                          {"name": cfg.name, "methods": cfg.methods, "seeds": cfg.seeds, "sweeps": cfg.sweeps,
                           "timesteps": cfg.timesteps, "env_id": cfg.env_id, "eval_episodes": cfg.eval_episodes,

@@ -190,6 +190,17 @@ def teacher_cost(data: dict) -> list[dict]:
     return out
 
 
+def _vs_baseline(m: dict, methods: list[dict]) -> str:
+    base = next((b for b in methods if b["method"] == "baseline"), None)
+    if base is None or m is base:
+        return ""
+    diff = m["sr"] - base["sr"]
+    if m["seeds"] < 2 or base["seeds"] < 2:
+        return f"{diff:+.1f}"
+    beyond = abs(diff) > (m["sr_std"] or 0) + (base["sr_std"] or 0)
+    return f"{diff:+.1f} ({'beyond' if beyond else 'within'} spread)"
+
+
 def separation(methods: list[dict]) -> tuple[bool, str]:
     """Whether the best and the baseline differ by more than their spread over seeds."""
     base = next((m for m in methods if m["method"] == "baseline"), None)
@@ -305,23 +316,27 @@ def render(data: dict, figures: dict[str, str], command: str | None) -> str:
         "",
         "## Table 1: our runs beside the paper",
         "",
-        "| method | env | budget (steps) | teacher | seeds | SS_min | SS_mean | SR % |",
-        "|---|---|---|---|---|---|---|---|",
+        "| method | env | budget (steps) | teacher | seeds | SS_min | SS_mean | SR % | SR vs baseline |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for m in data["methods"]:
         lines.append(
             f"| {POLICY_LABELS.get(m['method'], m['method'])} | {m['env_id']} | {m['timesteps']} | "
             f"{m['teacher'] or 'none'} | {m['seeds']} | {_pm(m['ss_min'], m['ss_min_std'])} | "
-            f"{_pm(m['ss_mean'], m['ss_mean_std'], 2)} | {_pm(m['sr'], m['sr_std'])} |"
+            f"{_pm(m['ss_mean'], m['ss_mean_std'], 2)} | {_pm(m['sr'], m['sr_std'])} | {_vs_baseline(m, data['methods'])} |"
         )
     names = {"baseline": "paper: PPO baseline", "rs": "paper: reward shaping", "il": "paper: imitation"}
     for method, (sr, ss_mean, ss_min) in PAPER_TABLE1.items():
-        lines.append(f"| {names[method]} | highway-v0 | paper's | paper's LLM | 1 | {ss_min} | {ss_mean:.2f} | {sr:.0f} |")
+        diff = f"{sr - PAPER_TABLE1['baseline'][0]:+.0f}" if method != "baseline" else ""
+        lines.append(f"| {names[method]} | highway-v0 | paper's | paper's LLM | 1 | {ss_min} | {ss_mean:.2f} | "
+                     f"{sr:.0f} | {diff} |")
+    lines += ["", "SR vs baseline: difference of the means; *beyond spread* when it exceeds the sum of the two "
+              "standard deviations over seeds, *within spread* otherwise."]
     verdict, text = separation(data["methods"])
     lines += ["", f"Seeds vs differences: {text}. "
               + ("The difference exceeds the spread over seeds." if verdict else
-                 "**The difference does not exceed the spread over seeds**: more seeds or a larger budget are "
-                 "needed before ranking the methods."), ""]
+                 "**The difference does not exceed the spread over seeds**: these seeds cannot rank the "
+                 "methods."), ""]
     if "curves" in figures:
         lines += ["## Learning curves", "",
                   "Greedy episodes on the curve seeds (20000+i) during training; a point at step t is the policy "

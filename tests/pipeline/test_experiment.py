@@ -164,3 +164,20 @@ def test_kill_midway_then_rerun_finishes_only_the_rest(labelled_copy):
     done_after = dict(q(home, "select cell, model_sha256 from experiment_cells"))
     assert len(done_after) == 4
     assert all(done_after[c] == sha for c, sha in done_before.items())  # finished cells were not redone
+
+
+def test_writer_waits_while_a_reader_holds_the_store(tmp_path):
+    path = tmp_path / "labels.duckdb"
+    LabelStore(path).close()
+    holder = subprocess.Popen([sys.executable, "-c", "import duckdb, sys, time; c = duckdb.connect(sys.argv[1], read_only=True);"
+                               " print('ok', flush=True); time.sleep(1.5)", str(path)], stdout=subprocess.PIPE)
+    try:
+        assert holder.stdout.readline().strip() == b"ok"
+        said = []
+        started = time.time()
+        with experiment.open_store_waiting(path, said.append, wait_s=30) as store:
+            assert store.schema_version() > 0
+        assert time.time() - started > 0.5 and any("busy" in m for m in said)
+    finally:
+        holder.kill()
+        holder.wait()
