@@ -22,13 +22,21 @@ trajectories stay bit-for-bit those of stock highway-env:
   in the stock iteration order. A pair rejected by the pre-check has no side effects in
   stock highway-env, so skipping it changes nothing.
 
+Four smaller parts follow the next hot spots of the profile, each exact for its own reason
+(see its docstring): ``FastRoadNetwork`` skips lanes that cannot be the closest,
+``AxisAlignedLane`` projects onto +x lanes in plain floats, ``FastIDMVehicle`` uses
+``scalar_clip`` for ``np.clip``, and ``FastKinematicObservation`` builds the observation
+without pandas. Measured: ``benchmarks/sim_speed.py`` (about 6.5x on highway-v0, 3.8x on
+highway-fast-v0).
+
 Anything this module does not know how to do exactly (connected-lane neighbour search, a
 lane given as an object, collisions with road objects) falls back to the stock code. The
 lane tables are rebuilt at the start of every ``act`` and after every ``step``; code that
 moves vehicles by hand between the two sees stale neighbours.
 
 The equivalence holds for the pinned highway-env version only: ``check_highway_version``
-refuses another one instead of silently diverging (tests/trainer/test_fast_sim.py).
+refuses another one, or a numpy whose rounding the scalar parts do not match, instead of
+silently diverging (tests/trainer/test_fast_sim.py).
 """
 
 from __future__ import annotations
@@ -41,8 +49,7 @@ import numpy as np
 from highway_env import utils
 from highway_env.envs.common.observation import KinematicObservation
 from highway_env.envs.highway_env import HighwayEnv, HighwayEnvFast
-from highway_env.road.lane import AbstractLane
-from highway_env.road.lane import StraightLane
+from highway_env.road.lane import AbstractLane, StraightLane
 from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
