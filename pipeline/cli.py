@@ -202,7 +202,7 @@ def experiment(
 @app.command()
 def report(
     home: Home = Path("artifacts"),
-    experiment: Annotated[str, typer.Option("--experiment", envvar="LLMPPO_EXPERIMENT", help="Experiment to report on.")] = "main",
+    experiment: Annotated[Optional[list[str]], typer.Option("--experiment", envvar="LLMPPO_EXPERIMENT", help="Experiment to report on (default main); repeat for more: the first goes to OUT/report.md, the others to OUT/<name>/report.md.")] = None,
     out: Annotated[Path, typer.Option("--out", help="Folder for report.md and the PNG figures.")] = Path("reports"),
     readme: Annotated[Optional[Path], typer.Option("--readme", help="Also rewrite this README's results section (between its results markers).")] = None,
 ) -> None:
@@ -210,7 +210,9 @@ def report(
     curves, sample efficiency, sweeps, the PRLL ablation and the teacher cost. Trains nothing."""
     from pipeline.report import ReportConfig, run
 
-    run(ReportConfig(home=str(home), experiment=experiment, out=str(out), readme=str(readme) if readme else None), log=err)
+    names = _split(experiment) or ["main"]
+    run(ReportConfig(home=str(home), experiment=names[0], also=names[1:], out=str(out),
+                     readme=str(readme) if readme else None), log=err)
 
 
 @app.command()

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import os
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from labels.store import LabelStore
@@ -36,6 +36,8 @@ class ReportConfig:
     """Folder for report.md and the PNG figures."""
     readme: str | None = None
     """README to update between the results markers (README_BEGIN / README_END)."""
+    also: list[str] = field(default_factory=list)
+    """More experiments: each gets out/<name>/report.md, and its Table 1 in the README section."""
 
 
 def cells_sql(experiment: str) -> str:
@@ -402,16 +404,16 @@ def experiment_command(run: dict | None) -> str | None:
             f"--curve-episodes {run['curve']['episodes']} {sweeps}".rstrip())
 
 
-def readme_section(data: dict, report_md: str, out: Path) -> str:
-    """The README's results: Table 1 and the verdict, pointing at the full report."""
-    table = report_md.split("## Table 1: our runs beside the paper", 1)[1].split("\n## ", 1)[0].strip()
-    rel = out.as_posix().rstrip("/")
-    cmd = experiment_command(data["run"])
+def readme_section(reports: list[dict], readme_command: str) -> str:
+    """The README's results: per experiment, its command, Table 1 and the verdict, and a link."""
     parts = [README_BEGIN, "", "Generated from the label store by:", "", "```",
-             *( [cmd] if cmd else [] ), f"llmppo report --experiment {data['experiment']} --readme README.md", "```",
-             "", table, "", f"Learning curves, sample efficiency, sweeps, the PRLL ablation and the teacher cost: "
-             f"[{rel}/report.md]({rel}/report.md).", "", README_END]
-    return "\n".join(parts)
+             *[r["command"] for r in reports if r["command"]], readme_command, "```", ""]
+    for r in reports:
+        table = r["markdown"].split("## Table 1: our runs beside the paper", 1)[1].split("\n## ", 1)[0].strip()
+        rel = r["path"].as_posix()
+        parts += [f"### Experiment `{r['data']['experiment']}`", "", table, "",
+                  f"Learning curves, sample efficiency, sweeps, the PRLL ablation and the teacher cost: [{rel}]({rel}).", ""]
+    return "\n".join(parts + [README_END])
 
 
 def update_readme(path: Path, section: str) -> None:
@@ -422,19 +424,26 @@ def update_readme(path: Path, section: str) -> None:
     atomic_write_text(path, pattern.sub(lambda _: section, text, count=1))
 
 
+def report_one(store: LabelStore, experiment: str, out: Path, log=print) -> dict:
+    data = collect(store, experiment)
+    figures = write_figures(data, out)
+    command = experiment_command(data["run"])
+    report_md = render(data, figures, "\n".join(filter(None, [command, f"llmppo report --experiment {experiment}"])))
+    atomic_write_text(out / "report.md", report_md)
+    log(f"report: wrote {out / 'report.md'} and {len(figures)} figures ({', '.join(figures.values())})")
+    return {"data": data, "figures": figures, "markdown": report_md, "command": command, "path": out / "report.md"}
+
+
 def run(cfg: ReportConfig, log=print) -> dict:
+    """Report on ``cfg.experiment`` into ``cfg.out``; further experiments go to ``cfg.out/<name>/``."""
     art = Artifacts(cfg.home)
     if not art.store.exists():
         raise BadInput(f"no label store at {art.store}; run the pipeline and `llmppo experiment` first")
+    names = [cfg.experiment, *[e for e in cfg.also if e != cfg.experiment]]
     with LabelStore(art.store, read_only=True) as store:
-        data = collect(store, cfg.experiment)
-    out = Path(cfg.out)
-    figures = write_figures(data, out)
-    command = experiment_command(data["run"])
-    report_md = render(data, figures, "\n".join(filter(None, [command, f"llmppo report --experiment {cfg.experiment}"])))
-    atomic_write_text(out / "report.md", report_md)
-    log(f"report: wrote {out / 'report.md'} and {len(figures)} figures ({', '.join(figures.values())})")
+        reports = [report_one(store, name, Path(cfg.out) / ("" if i == 0 else name), log) for i, name in enumerate(names)]
     if cfg.readme:
-        update_readme(Path(cfg.readme), readme_section(data, report_md, out))
+        flags = " ".join(f"--experiment {n}" for n in names)
+        update_readme(Path(cfg.readme), readme_section(reports, f"llmppo report {flags} --readme {Path(cfg.readme).name}"))
         log(f"report: updated the results section of {cfg.readme}")
-    return {"data": data, "figures": figures, "markdown": report_md}
+    return reports[0] | {"others": reports[1:]}
