@@ -8,7 +8,8 @@ LLMPPO := $(BIN)/llmppo
 
 ENV ?= highway-fast-v0
 TIMESTEPS ?= 15000
-ROLLOUT_TIMESTEPS ?= 6000
+# the rollout's baseline (the states to label, and Table 1's baseline in `make retrain`)
+ROLLOUT_TIMESTEPS ?= $(TIMESTEPS)
 EPISODES ?= 40
 EVAL_EPISODES ?= 50
 METHODS ?= il rs

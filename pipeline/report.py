@@ -94,6 +94,7 @@ def collect(store: LabelStore, experiment: str) -> dict:
         "teacher_calls": _rows(store, TEACHER_SQL),
         "retrain_calls": store.query(RETRAIN_CALLS_SQL)[1][0][0],
         "run": _experiment_run(store, experiment),
+        "pipeline": pipeline_commands(store),
     }
 
 
@@ -108,6 +109,27 @@ def _experiment_run(store: LabelStore, experiment: str) -> dict | None:
         if cfg.get("name") == experiment:
             return cfg
     return None
+
+
+def pipeline_commands(store: LabelStore) -> list[str]:
+    """The rollout and label commands behind the store's trajectories and labels (from ``runs``)."""
+    import json
+
+    commands: list[str] = []
+    _, rows = store.query("SELECT stage, config FROM runs WHERE stage IN ('rollout', 'label') "
+                          "AND status = 'ok' ORDER BY started_at")
+    for stage, config in rows:
+        c = json.loads(config)
+        if stage == "rollout":
+            cmd = (f"llmppo rollout --env {c['env_id']} --timesteps {c['timesteps']} --episodes {c['episodes']} "
+                   f"--seed {c['seed']} --granularity {c['granularity']}")
+        else:
+            if c.get("dry_run") or c.get("export_batch"):
+                continue
+            cmd = f"llmppo label --teacher {c['teacher']} --tasks {','.join(c['tasks'])}"
+        if cmd not in commands:
+            commands.append(cmd)
+    return commands
 
 
 def _method_rank(m: str) -> tuple:
@@ -406,7 +428,8 @@ def experiment_command(run: dict | None) -> str | None:
 
 def readme_section(reports: list[dict], readme_command: str) -> str:
     """The README's results: per experiment, its command, Table 1 and the verdict, and a link."""
-    parts = [README_BEGIN, "", "Generated from the label store by:", "", "```",
+    pipeline = list(dict.fromkeys(c for r in reports for c in r["data"]["pipeline"]))
+    parts = [README_BEGIN, "", "Generated from the label store by:", "", "```", *pipeline,
              *[r["command"] for r in reports if r["command"]], readme_command, "```", ""]
     for r in reports:
         table = r["markdown"].split("## Table 1: our runs beside the paper", 1)[1].split("\n## ", 1)[0].strip()
@@ -428,7 +451,8 @@ def report_one(store: LabelStore, experiment: str, out: Path, log=print) -> dict
     data = collect(store, experiment)
     figures = write_figures(data, out)
     command = experiment_command(data["run"])
-    report_md = render(data, figures, "\n".join(filter(None, [command, f"llmppo report --experiment {experiment}"])))
+    report_md = render(data, figures, "\n".join([*data["pipeline"], *filter(None, [command]),
+                                                  f"llmppo report --experiment {experiment}"]))
     atomic_write_text(out / "report.md", report_md)
     log(f"report: wrote {out / 'report.md'} and {len(figures)} figures ({', '.join(figures.values())})")
     return {"data": data, "figures": figures, "markdown": report_md, "command": command, "path": out / "report.md"}
