@@ -116,6 +116,16 @@ def temp_path_for(path: Path) -> Path:
     return path.parent / f".{path.name}.{os.getpid()}.tmp"
 
 
+def check_env_and_sim(env_id: str, sim: str) -> None:
+    """The env and simulator checks every stage config shares."""
+    from trainer.env import SIMS, SUPPORTED_ENVS
+
+    if env_id not in SUPPORTED_ENVS:
+        raise BadInput(f"unknown env {env_id!r}; use one of {', '.join(SUPPORTED_ENVS)}")
+    if sim not in SIMS:
+        raise BadInput(f"unknown simulator {sim!r}; use one of {', '.join(SIMS)}")
+
+
 def check_positive(name: str, value: int) -> None:
     if value is None or value <= 0:
         raise BadInput(f"{name} must be a positive integer, got {value}")

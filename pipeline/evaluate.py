@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 
 from labels.captioner import Captioner, CaptionerConfig
 from labels.store import LabelStore
-from pipeline.common import Artifacts, BadInput, check_positive, config_hash, file_sha256
-from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, SIMS, SUPPORTED_ENVS, lanes_count, make_env
+from pipeline.common import check_env_and_sim, Artifacts, BadInput, check_positive, config_hash, file_sha256
+from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, lanes_count, make_env
 from trainer.metrics import run_episode
 
 EVAL_SEED_BASE = 10_000  # episode i is seeded EVAL_SEED_BASE + i for every policy
@@ -55,12 +55,9 @@ class EvaluateConfig:
     Both give the same trajectories, so the choice is not part of any run's identity."""
 
     def validate(self) -> None:
-        if self.env_id not in SUPPORTED_ENVS:
-            raise BadInput(f"unknown env {self.env_id!r}; use one of {', '.join(SUPPORTED_ENVS)}")
+        check_env_and_sim(self.env_id, self.sim)
         check_positive("episodes", self.episodes)
         check_positive("max_steps", self.max_steps)
-        if self.sim not in SIMS:
-            raise BadInput(f"unknown simulator {self.sim!r}; use one of {', '.join(SIMS)}")
 
 
 ORDER = ["baseline", "rs", "il", "il+rs", "prll-pr", "prll-rs", "prll", RULES_POLICY]

@@ -23,10 +23,10 @@ from datetime import datetime, timezone
 from tqdm import tqdm
 
 from labels.store import LabelStore, StoreBusyError
-from pipeline.common import Artifacts, BadInput, check_positive, config_hash, file_sha256
+from pipeline.common import check_env_and_sim, Artifacts, BadInput, check_positive, config_hash, file_sha256
 from pipeline.evaluate import EvaluateConfig, eval_run_id, evaluate_policy
 from pipeline.retrain import METHODS, CurveSpec, RetrainConfig, load_labels, train
-from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, SIMS, SUPPORTED_ENVS
+from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS
 
 ALL_METHODS = ["baseline", "il", "rs", "il+rs", "prll-pr", "prll-rs", "prll"]
 # sweepable setting -> (RetrainConfig field, the methods that use it)
@@ -90,10 +90,7 @@ class ExperimentConfig:
             raise BadInput(f"unknown method(s) {', '.join(unknown) or '(none)'}; use {', '.join(METHODS)}")
         if not self.seeds or len(set(self.seeds)) != len(self.seeds) or any(s < 0 for s in self.seeds):
             raise BadInput(f"seeds must be distinct non-negative integers, got {self.seeds}")
-        if self.env_id not in SUPPORTED_ENVS:
-            raise BadInput(f"unknown env {self.env_id!r}; use one of {', '.join(SUPPORTED_ENVS)}")
-        if self.sim not in SIMS:
-            raise BadInput(f"unknown simulator {self.sim!r}; use one of {', '.join(SIMS)}")
+        check_env_and_sim(self.env_id, self.sim)
         for n in ("timesteps", "max_steps", "eval_episodes", "curve_episodes", "jobs"):
             check_positive(n, getattr(self, n))
         if self.curve_every < 0:
@@ -225,6 +222,7 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
         if row and row["config"] == wanted[c.name] and model.exists() and file_sha256(model) == row["model_sha256"]:
             done.append(c.name)
     todo = [c for c in cells if c.name not in done]
+    by_name = {c.name: c for c in cells}
     log(f"experiment {cfg.name}: {len(cells)} cells ({len(cfg.methods)} methods x {len(cfg.seeds)} seeds"
         f"{', sweeps ' + ', '.join(cfg.sweeps) if cfg.sweeps else ''}), {len(done)} finished, "
         f"{len(todo)} to run, {min(cfg.jobs, max(len(todo), 1))} at a time; {cfg.timesteps} steps each on {cfg.env_id}")
@@ -235,7 +233,7 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
 
     def record(result: dict) -> None:
         nonlocal trained
-        cell = next(c for c in cells if c.name == result["cell"])
+        cell = by_name[result["cell"]]
         card = result["card"]
         row = {
             "experiment": cfg.name, "cell": cell.name, "method": cell.method, "seed": cell.seed,

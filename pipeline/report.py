@@ -7,6 +7,7 @@ gives the same numbers. Figures use matplotlib's headless Agg backend.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import re
@@ -86,11 +87,14 @@ def collect(store: LabelStore, experiment: str) -> dict:
     for c in cells:
         c["config"] = recorded[c["cell"]]["config"]
     methods = {r["method"]: r for r in _rows(store, methods_sql(experiment))}
+    curves = _rows(store, curves_sql(experiment))
     return {
         "experiment": experiment,
         "cells": cells,
         "methods": [methods[m] for m in sorted(methods, key=_method_rank)],
-        "curves": _rows(store, curves_sql(experiment)),
+        "curves": curves,
+        "mean_curves": mean_curves(curves),
+        "sweeps": sweep_points(cells),
         "teacher_calls": _rows(store, TEACHER_SQL),
         "retrain_calls": store.query(RETRAIN_CALLS_SQL)[1][0][0],
         "run": _experiment_run(store, experiment),
@@ -99,22 +103,14 @@ def collect(store: LabelStore, experiment: str) -> dict:
 
 
 def _experiment_run(store: LabelStore, experiment: str) -> dict | None:
-    import json
-
-    names, rows = store.query(
-        "SELECT config FROM runs WHERE stage = 'experiment' ORDER BY finished_at DESC"
-    )
-    for (config,) in rows:
-        cfg = json.loads(config)
-        if cfg.get("name") == experiment:
-            return cfg
-    return None
+    """The config of the experiment's latest run (what the report's command line shows)."""
+    _, rows = store.query(f"SELECT config FROM runs WHERE stage = 'experiment' AND config->>'name' = '{experiment}' "
+                          "ORDER BY finished_at DESC LIMIT 1")
+    return json.loads(rows[0][0]) if rows else None
 
 
 def pipeline_commands(store: LabelStore) -> list[str]:
     """The rollout and label commands behind the store's trajectories and labels (from ``runs``)."""
-    import json
-
     commands: list[str] = []
     _, rows = store.query("SELECT stage, config FROM runs WHERE stage IN ('rollout', 'label') "
                           "AND status = 'ok' ORDER BY started_at")
@@ -251,13 +247,15 @@ def write_figures(data: dict, out: Path) -> dict[str, str]:
     import matplotlib.pyplot as plt
 
     figures: dict[str, str] = {}
-    curves = mean_curves(data["curves"])
+    curves = data["mean_curves"]
     if curves:
-        for role, metric, label in (("curves", "sr", "SR %"), ("curves_ss", "ss_mean", "SS_mean"),
-                                    ("curves_speed", "mean_speed", "mean speed [m/s]")):
-            figures[role] = _save(_small_multiples(plt, curves, metric, label, data["experiment"]),
-                                  out / f"{role.replace('curves', 'learning_curves')}.png")
-    sweeps = sweep_points(data["cells"])
+        for role, metric, label, name in (
+            ("curves", "sr", "SR %", "learning_curves.png"),
+            ("curves_ss", "ss_mean", "SS_mean", "learning_curves_ss.png"),
+            ("curves_speed", "mean_speed", "mean speed [m/s]", "learning_curves_speed.png"),
+        ):
+            figures[role] = _save(_small_multiples(plt, curves, metric, label, data["experiment"]), out / name)
+    sweeps = data["sweeps"]
     if sweeps:
         fig, axes = plt.subplots(1, len(sweeps), figsize=(5 * len(sweeps), 4), squeeze=False)
         for ax, (setting, by_method) in zip(axes[0], sweeps.items()):
@@ -285,8 +283,7 @@ def write_figures(data: dict, out: Path) -> dict[str, str]:
 
 def _small_multiples(plt, curves: dict[str, dict], metric: str, label: str, experiment: str):
     """One panel per method: mean over seeds with the range as a band; the baseline dashed in each."""
-    import matplotlib.ticker  # noqa: F401  (matplotlib.ticker below)
-    import matplotlib
+    from matplotlib.ticker import FuncFormatter
 
     methods = sorted(curves, key=_method_rank)
     cols = min(4, len(methods))
@@ -302,7 +299,7 @@ def _small_multiples(plt, curves: dict[str, dict], metric: str, label: str, expe
             ax.legend(fontsize=7, loc="lower right")
         ax.set_title(f"{method} ({c['seeds']} seeds)", fontsize=9)
         ax.grid(alpha=0.3)
-        ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
     for ax in axes.flat[len(methods):]:
         ax.set_visible(False)
     for ax in axes[-1]:
@@ -367,21 +364,21 @@ def render(data: dict, figures: dict[str, str], command: str | None) -> str:
                   "trained on t steps.", "", f"![learning curves, SR]({figures['curves']})", "",
                   f"![learning curves, SS_mean]({figures['curves_ss']})", "",
                   f"![learning curves, speed]({figures['curves_speed']})", ""]
-    target, reach = sample_efficiency(mean_curves(data["curves"]))
+    target, reach = sample_efficiency(data["mean_curves"])
     if target is not None:
         lines += ["## Sample efficiency", "",
                   f"Environment steps until the mean learning curve reaches the baseline's final SR ({target:.1f}%):", "",
                   "| method | steps to baseline's final SR |", "|---|---|"]
         for method in sorted(reach, key=_method_rank):
             lines.append(f"| {method} | {reach[method] if reach[method] is not None else 'not reached'} |")
-        base = mean_curves(data["curves"])["baseline"]
+        base = data["mean_curves"]["baseline"]
         if reach.get("baseline") is not None and reach["baseline"] < base["timesteps"][-1]:
             lines += ["", f"SR is not monotonic in training here: the baseline's own mean curve passed its final "
                       f"SR already at step {reach['baseline']}. Early policies that drive slowly survive; PPO then "
                       "trades survival for the env reward's speed term (see the speed curves), so read these "
                       "steps together with the curves."]
         lines.append("")
-    sweeps = sweep_points(data["cells"])
+    sweeps = data["sweeps"]
     if sweeps:
         lines += ["## Sweeps", "", f"![sweeps]({figures['sweeps']})", "",
                   "| setting | method | value | SR % (mean ± std) | seeds |", "|---|---|---|---|---|"]

@@ -19,8 +19,8 @@ import multiprocessing
 
 from labels.captioner import Captioner, CaptionerConfig
 from labels.store import LabelStore, StoreBusyError, labels_digest
-from pipeline.common import Artifacts, BadInput, atomic_write_json, check_positive, file_sha256, temp_path_for, to_jsonable, versions
-from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, SIMS, SUPPORTED_ENVS, lanes_count, make_env, make_vec_env
+from pipeline.common import check_env_and_sim, Artifacts, BadInput, atomic_write_json, check_positive, file_sha256, temp_path_for, to_jsonable, versions
+from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, lanes_count, make_env, make_vec_env
 from labels.preferences import resolve as resolve_preference
 from trainer.guidance import SCHEDULES, CriticShaping, ImitationBonus, LabelTable
 from trainer.prll import PreferenceReward, PRLLPPO, SimilarityLookup
@@ -81,8 +81,7 @@ class RetrainConfig:
     def validate(self) -> None:
         if self.method not in METHODS:
             raise BadInput(f"unknown method {self.method!r}; use one of {', '.join(METHODS)}")
-        if self.env_id not in SUPPORTED_ENVS:
-            raise BadInput(f"unknown env {self.env_id!r}; use one of {', '.join(SUPPORTED_ENVS)}")
+        check_env_and_sim(self.env_id, self.sim)
         check_positive("timesteps", self.timesteps)
         check_positive("max_steps", self.max_steps)
         if self.beta_schedule not in SCHEDULES:
@@ -100,8 +99,6 @@ class RetrainConfig:
             raise BadInput("beta_final must be in [0, 1]")
         if self.granularity not in ("coarse", "fine"):
             raise BadInput(f"unknown granularity {self.granularity!r}; use coarse or fine")
-        if self.sim not in SIMS:
-            raise BadInput(f"unknown simulator {self.sim!r}; use one of {', '.join(SIMS)}")
 
     @property
     def model_name(self) -> str:

@@ -25,6 +25,7 @@ from pipeline.common import (
     Artifacts,
     BadInput,
     atomic_write_json,
+    check_env_and_sim,
     check_positive,
     config_hash,
     file_sha256,
@@ -32,7 +33,7 @@ from pipeline.common import (
     to_jsonable,
     versions,
 )
-from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, SIMS, SUPPORTED_ENVS, env_config, lanes_count, make_env, make_vec_env
+from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, env_config, lanes_count, make_env, make_vec_env
 from trainer.ppo import PPOConfig, make_ppo
 
 ROLLOUT_SEED_BASE = 20_000  # rollout episode i uses seed ROLLOUT_SEED_BASE + i (evaluation uses 10_000 + i)
@@ -84,14 +85,11 @@ class RolloutConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def validate(self) -> None:
-        if self.env_id not in SUPPORTED_ENVS:
-            raise BadInput(f"unknown env {self.env_id!r}; use one of {', '.join(SUPPORTED_ENVS)}")
+        check_env_and_sim(self.env_id, self.sim)
         for name in ("timesteps", "episodes", "max_steps", "episodes_per_part"):
             check_positive(name, getattr(self, name))
         if self.granularity not in ("coarse", "fine"):
             raise BadInput(f"unknown granularity {self.granularity!r}; use coarse or fine")
-        if self.sim not in SIMS:
-            raise BadInput(f"unknown simulator {self.sim!r}; use one of {', '.join(SIMS)}")
 
 
 def identity_config(cfg: RolloutConfig) -> dict:

@@ -66,10 +66,10 @@ def make_env(
     check on purpose: it makes the limit hold in policy steps even if a config sets
     another policy frequency.
     """
-    env_config(env_id, max_steps)  # validates env_id
+    config = env_config(env_id, max_steps)  # also validates env_id
     check_sim(sim)
     registered = FAST_SIM_IDS[env_id] if sim == "fast" else env_id
-    env = gym.make(registered, config=env_config(env_id, max_steps), max_episode_steps=max_steps)
+    env = gym.make(registered, config=config, max_episode_steps=max_steps)
     if wrap is not None:
         env = wrap(env)
     return env

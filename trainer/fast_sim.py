@@ -42,7 +42,7 @@ silently diverging (tests/trainer/test_fast_sim.py).
 from __future__ import annotations
 
 import functools
-from bisect import bisect_left
+from bisect import bisect_left, bisect_right
 
 import highway_env
 import numpy as np
@@ -328,26 +328,18 @@ class FastRoad(Road):
             return super().neighbour_vehicles(vehicle, lane_index)
         s_list, v_list = self._lane_table(lane_index)
         s = self.network.get_lane(lane_index).local_coordinates(vehicle.position)[0]
-        # Front: the smallest s_v >= s; the stock loop keeps the *last* of equal ones.
+        start = bisect_left(s_list, s)  # entries before it have s_v < s
+        # Front: the smallest s_v >= s, the *last* of equal ones (as the stock loop keeps).
+        # The vehicle itself has s_v == s exactly, so it can only sit in the first group.
         v_front = None
-        i = bisect_left(s_list, s)
-        while i < len(s_list):
-            j = i
-            while j + 1 < len(s_list) and s_list[j + 1] == s_list[i]:
-                j += 1
-            candidates = [v for v in v_list[i : j + 1] if v is not vehicle]
-            if candidates:
-                v_front = candidates[-1]
-                break
-            i = j + 1
-        # Rear: the largest s_v < s; the stock loop keeps the *first* of equal ones.
-        v_rear = None
-        k = bisect_left(s_list, s) - 1  # s_list[k] < s; the vehicle itself has s_v == s
-        if k >= 0:
-            first = k
-            while first - 1 >= 0 and s_list[first - 1] == s_list[k]:
-                first -= 1
-            v_rear = v_list[first]
+        j = start
+        while j < len(s_list) and v_list[j] is vehicle:
+            j += 1
+        if j < len(s_list):
+            last = bisect_right(s_list, s_list[j]) - 1
+            v_front = v_list[last] if v_list[last] is not vehicle else v_list[last - 1]
+        # Rear: the largest s_v < s, the *first* of equal ones.
+        v_rear = v_list[bisect_left(s_list, s_list[start - 1])] if start > 0 else None
         return v_front, v_rear
 
     # -- dynamics and collisions -----------------------------------------------------

@@ -113,8 +113,8 @@ def test_ablation_figure_from_prll_methods(tmp_path):
                 "episodes": 4, "ss_min": 3.0, "ss_min_std": 1.0, "ss_mean": 20.0, "ss_mean_std": 2.0,
                 "sr": sr, "sr_std": 5.0, "mean_speed": 22.0}
                for m, sr in (("baseline", 40.0), ("prll-pr", 60.0), ("prll-rs", 70.0), ("prll", 80.0))]
-    data = {"experiment": "t", "cells": [], "methods": methods, "curves": [], "teacher_calls": [],
-            "retrain_calls": 0, "run": None}
+    data = {"experiment": "t", "cells": [], "methods": methods, "curves": [], "mean_curves": {}, "sweeps": {},
+            "teacher_calls": [], "retrain_calls": 0, "run": None, "pipeline": []}
     figures = report.write_figures(data, tmp_path)
     assert figures == {"ablation": "prll_ablation.png"}
     md = report.render(data, figures, None)
