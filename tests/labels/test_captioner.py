@@ -81,9 +81,19 @@ def test_keys_identical_across_processes(env_observations):
 
 
 def test_pure_function_of_observation(env_observations):
-    cap = Captioner()
+    """Same values, same key, however the array is held. Each variant gets a fresh captioner:
+    the key cache answers by raw bytes, so one captioner would hand back its first answer."""
     for obs in env_observations[:50]:
-        assert cap.key(obs) == cap.key(obs.copy()) == cap.key(obs.reshape(-1))
+        uncached = state_key(Captioner().version, Captioner().caption(obs))
+        variants = [obs, obs.copy(), obs.reshape(-1), obs.astype(np.float64), np.asfortranarray(obs)]
+        assert [Captioner().key(v) for v in variants] == [uncached] * len(variants)
+
+
+def test_key_cache_returns_what_a_fresh_captioner_computes(env_observations):
+    cached = Captioner()
+    sequence = env_observations[:60] + env_observations[:60]  # the second pass is all cache hits
+    assert [cached.key(o) for o in sequence] == [Captioner().key(o) for o in sequence]
+    assert len({cached.key(o) for o in env_observations[:60]}) > 1  # distinct states, distinct keys
 
 
 @pytest.mark.parametrize("granularity", ["coarse", "fine"])

@@ -1,13 +1,17 @@
-"""A tiny end-to-end run through the real CLI (subprocesses, real exit codes)."""
+"""The pipeline end to end through the real CLI; each test builds its own home.
+
+test_end_to_end runs rollout -> label -> retrain -> evaluate -> sql in subprocesses (the
+real process boundary and exit codes); validation, exit codes and --help are tested
+in-process in tests/pipeline/test_cli.py.
+"""
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
-import pytest
+from cli_runner import llmppo as llmppo_here
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -21,16 +25,14 @@ def llmppo(home, *args, check=True):
 
 
 def sql(home, query):
-    out = llmppo(home, "sql", query, "--format", "json").stdout
-    return json.loads(out)
+    """Checks read the store in-process: the same ``llmppo sql``, without a process start each."""
+    r = llmppo_here(home, "sql", query, "--format", "json")
+    assert r.exit_code == 0, r.stderr
+    return json.loads(r.stdout)
 
 
-@pytest.fixture(scope="module")
-def home(tmp_path_factory):
-    return tmp_path_factory.mktemp("e2e")
-
-
-def test_end_to_end(home):
+def test_end_to_end(tmp_path):
+    home = tmp_path
     r = llmppo(home, "rollout", "--timesteps", "256", "--episodes", "3")
     assert "wrote 1 parts" in r.stderr
     assert len(list((home / "trajectories").glob("run=*/part-*.parquet"))) == 1
@@ -68,70 +70,28 @@ def test_end_to_end(home):
 
     out = llmppo(home, "sql", "select count(*) from states").stdout
     assert str(keys) in out
-    bad = llmppo(home, "sql", "drop table states", check=False)
-    assert bad.returncode == 2 and "read-only" in bad.stderr and "Traceback" not in bad.stderr
-    assert sql(home, "select count(*) as n from states")[0]["n"] == keys
 
 
-def test_bad_inputs_exit_2_and_change_nothing(home, tmp_path):
-    if not (home / "labels.duckdb").exists():
-        pytest.skip("needs the end-to-end run")
-    before = sql(home, "select (select count(*) from teacher_calls) c, (select count(*) from expert_actions) e")
+def test_prll_through_the_cli(labelled_copy):
+    """PRLL's tasks, training and evaluation through the CLI, in-process, on a private labelled home."""
+    home = labelled_copy
 
-    r = llmppo(home, "retrain", "--method", "dagger", check=False)
-    assert r.returncode == 2 and "unknown method" in r.stderr
-    r = llmppo(home, "rollout", "--timesteps", "-5", check=False)
-    assert r.returncode == 2 and "timesteps must be a positive" in r.stderr
-    r = llmppo(home, "evaluate", "--sim", "turbo", check=False)
-    assert r.returncode == 2 and "unknown simulator" in r.stderr
-    r = llmppo(home, "experiment", "--sweep", "alpha=x", check=False)
-    assert r.returncode == 2 and "values must be numbers" in r.stderr
-    r = llmppo(home, "experiment", "--seeds", "0,a", check=False)
-    assert r.returncode == 2 and "bad --seeds" in r.stderr
-    r = llmppo(home, "report", "--experiment", "nothing-here", "--out", str(tmp_path / "r"), check=False)
-    assert r.returncode == 2 and "no finished cells" in r.stderr
+    def ok(*args):
+        r = llmppo_here(home, *args)
+        assert r.exit_code == 0, f"llmppo {' '.join(args)} exited {r.exit_code}:\n{r.stderr}"
+        return r
 
-    corrupt = tmp_path / "corrupt"
-    shutil.copytree(home, corrupt)
-    part = next((corrupt / "trajectories").glob("run=*/part-*.parquet"))
-    part.write_bytes(b"PAR1 this is not parquet")
-    r = llmppo(corrupt, "label", check=False)
-    assert r.returncode == 2 and "corrupt Parquet" in r.stderr and "Traceback" not in r.stderr
+    def calls():
+        return json.loads(ok("sql", "select count(*) as n from teacher_calls", "--format", "json").stdout)[0]["n"]
 
-    empty = tmp_path / "empty"
-    r = llmppo(empty, "label", check=False)
-    assert r.returncode == 2 and "no trajectories" in r.stderr
-
-    holder = subprocess.Popen([sys.executable, "-c", "import duckdb, sys, time; c = duckdb.connect(sys.argv[1]);"
-                               " print('ok', flush=True); time.sleep(60)", str(home / "labels.duckdb")],
-                              stdout=subprocess.PIPE)
-    try:
-        assert holder.stdout.readline().strip() == b"ok"
-        r = llmppo(home, "label", check=False)
-        assert r.returncode == 2 and "store is busy" in r.stderr
-    finally:
-        holder.kill()
-        holder.wait()
-    assert sql(home, "select (select count(*) from teacher_calls) c, (select count(*) from expert_actions) e") == before
-
-
-def test_prll_through_the_cli(home):
-    if not (home / "labels.duckdb").exists():
-        pytest.skip("needs the end-to-end run")
-    llmppo(home, "label", "--tasks", "suggest,prefer")
-    calls = sql(home, "select count(*) as n from teacher_calls")[0]["n"]
-    r = llmppo(home, "retrain", "-m", "prll", "--timesteps", "256")
+    ok("label", "--tasks", "suggest,prefer")
+    before = calls()
+    r = ok("retrain", "-m", "prll", "--timesteps", "256")
     assert "prll_reg" in r.stderr and "preference" in r.stderr
-    assert sql(home, "select count(*) as n from teacher_calls")[0]["n"] == calls  # zero teacher calls in retraining
+    assert calls() == before  # zero teacher calls in retraining
     card = json.loads((home / "models" / "prll.json").read_text())
-    assert card["labels_loaded"]["similarity"] > 0 and card["prompt_versions"]["suggest"] == "rules-1-k3"
-    r = llmppo(home, "evaluate", "--episodes", "2", "--policy", "prll", "--policy", "baseline")
+    stored = json.loads(ok("sql", "select distinct prompt_version as v from suggestions", "--format", "json").stdout)
+    assert card["labels_loaded"]["similarity"] > 0 and [{"v": card["prompt_versions"]["suggest"]}] == stored
+    assert card["prompt_versions"]["suggest"].endswith("-k3")  # the default k
+    r = ok("evaluate", "--episodes", "2", "--policy", "prll", "--policy", "baseline")
     assert "PRLL (regulariser + reward)" in r.stdout and "PPO baseline" in r.stdout
-
-
-def test_help_explains_every_command(home):
-    for cmd in ("rollout", "label", "retrain", "evaluate", "experiment", "report", "sql"):
-        r = llmppo(home, cmd, "--help")
-        assert r.returncode == 0 and "Usage" in r.stdout
-    assert "--sim" in llmppo(home, "retrain", "--help").stdout
-    assert "--sweep" in llmppo(home, "experiment", "--help").stdout
