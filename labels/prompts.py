@@ -112,9 +112,26 @@ def answer_schema(task: str, k: int = 3) -> dict:
     return {"type": "object", "properties": props, "required": list(props), "additionalProperties": False}
 
 
-def response_format(task: str, k: int = 3) -> dict:
-    return {"type": "json_schema",
-            "json_schema": {"name": f"{task}_answer", "strict": True, "schema": answer_schema(task, k)}}
+STRUCTURED_MODES = ("json_schema", "json_object", "off")
+"""How the answer schema is sent, most constrained first (``--structured auto`` tries them in this order)."""
+
+
+def response_format(task: str, k: int = 3, mode: str = "json_schema") -> dict | None:
+    """The ``response_format`` of a request, or None (mode ``off``: the prompt alone asks for JSON).
+
+    ``json_schema`` is OpenAI's shape (vLLM, Ollama, llama-server and OpenAI take it);
+    ``json_object`` carries the schema beside the type, the shape llama-cpp-python's server
+    turns into a grammar (its 0.3.36 answers HTTP 500 to ``json_schema``). A grammar does
+    not enforce number bounds, so the parser below still checks every value.
+    """
+    if mode == "off":
+        return None
+    if mode == "json_object":
+        return {"type": "json_object", "schema": answer_schema(task, k)}
+    if mode == "json_schema":
+        return {"type": "json_schema",
+                "json_schema": {"name": f"{task}_answer", "strict": True, "schema": answer_schema(task, k)}}
+    raise ValueError(f"unknown structured-output mode {mode!r}; use one of {', '.join(STRUCTURED_MODES)}")
 
 
 class ParseError(ValueError):

@@ -51,6 +51,12 @@ class TeacherAnswer:
     """One id per request sent; the answers of a joint call share it (one ``teacher_calls`` row)."""
     wire_task: str | None = None
     """The task as asked (``joint`` for a joint call); default: the request's task."""
+    structured: str | None = None
+    """How the answer schema was sent (json_schema, json_object, off); None for the rules teacher."""
+    reason: str | None = None
+    """A failure's kind, for summaries and the circuit breaker: ``connection``, ``timeout``,
+    ``HTTP <status>``, ``structured output rejected``, ``bad answer``, ``bad reply``, ``cut off``,
+    ``refused``, ``batch``."""
 
 
 class Teacher(Protocol):

@@ -10,6 +10,12 @@ second label run gets "store is busy"), appends every answer to a journal the mo
 arrives, commits answers in batches (one transaction each) and first replays whatever an
 interrupted run left in the journal. Every call is recorded in ``teacher_calls``; a failed
 call is not a label and is asked again only with ``--retry-failed``.
+
+With the http teacher a preflight goes first (``HttpTeacher.preflight``): a server that is not
+there, refuses the key or does not know the model stops the run before any state is sent.
+The run's summary says whether every requested label now exists (``complete``); the CLI
+exits 1 when one is missing, with the missing labels counted by the reason of their last
+failed call.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ import json
 import sys
 import time
 import uuid
+from datetime import datetime, timezone
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,7 +33,8 @@ import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from labels.captioner import Captioner, CaptionerConfig
-from labels.http_teacher import HttpTeacher, HttpTeacherConfig
+from labels.http_errors import error_message
+from labels.http_teacher import HttpTeacher, HttpTeacherConfig, TeacherUnavailable
 from labels.journal import AnswerJournal
 from labels.prompts import SYSTEM, estimate_tokens, user_prompt
 from labels.rules import RulesTeacher
@@ -38,7 +46,6 @@ from labels.preferences import resolve as resolve_preference
 from labels.similarity import fill_similarities
 from labels.teacher import MAX_SUGGESTIONS, PRLL_TASKS, TASKS, LabelRequest
 from pipeline.common import Artifacts, BadInput, atomic_write_bytes, atomic_write_json, check_positive, to_jsonable
-from trainer.env import lanes_count
 
 TEACHERS = ("rules", "http")
 
@@ -129,13 +136,18 @@ def read_trajectory_metadata(art: Artifacts) -> list[dict]:
     return list(runs.values())
 
 
-def captioner_for(art: Artifacts) -> Captioner:
-    runs = read_trajectory_metadata(art)
+def check_one_captioner(runs: list[dict]) -> dict:
     versions = {m.get("captioner_version") for m in runs}
     if len(versions) != 1:
         raise BadInput(f"trajectories were written with several captioners {sorted(map(str, versions))}; "
                        "label one LLMPPO_HOME per captioner")
-    meta = runs[0]
+    return runs[0]
+
+
+def captioner_for(art: Artifacts, runs: list[dict] | None = None) -> Captioner:
+    from trainer.env import lanes_count  # imports torch (~3 s here): only once a caption is needed
+
+    meta = check_one_captioner(runs if runs is not None else read_trajectory_metadata(art))
     granularity = str(meta["captioner_version"]).split("-")[1]
     captioner = Captioner(CaptionerConfig(lanes_count(meta["env_id"]), granularity))
     if captioner.version != meta["captioner_version"]:
@@ -144,12 +156,32 @@ def captioner_for(art: Artifacts) -> Captioner:
     return captioner
 
 
-def plan_requests(store: LabelStore, teacher, captioner: Captioner, cfg: LabelConfig,
-                  gate_stats: dict | None = None) -> list[LabelRequest]:
-    """The requests this run would send: one per (state, task), or one per state in joint mode.
+class LazyCaptioner:
+    """The trajectories' captioner, built on first use: a run with nothing new to caption, or
+    whose server is not there, stops before paying for torch's import (nothing listening must
+    exit within seconds)."""
 
-    The PRLL tasks (suggest, prefer) are asked only for states inside the critical-step gate.
-    """
+    def __init__(self, art: Artifacts, runs: list[dict]) -> None:
+        check_one_captioner(runs)
+        self.art, self.runs = art, runs
+        self._captioner: Captioner | None = None
+
+    def _get(self) -> Captioner:
+        if self._captioner is None:
+            self._captioner = captioner_for(self.art, self.runs)
+        return self._captioner
+
+    @property
+    def version(self) -> str:
+        return self._get().version
+
+    def describe(self, obs):
+        return self._get().describe(obs)
+
+
+def pending_groups(store: LabelStore, teacher, cfg: LabelConfig, retry_failed: bool) -> list[tuple]:
+    """``(wire_task, preference, [(state_key, obs), ...])`` for each kind of call the run makes:
+    the states without a label for it (SQL only, nothing captioned yet)."""
     joint = isinstance(teacher, HttpTeacher) and teacher.config.joint
     base = [t for t in cfg.tasks if t in ("expert", "critic")]
     groups = [("joint", base, None)] if joint and base else [(t, [t], None) for t in base]
@@ -157,13 +189,27 @@ def plan_requests(store: LabelStore, teacher, captioner: Captioner, cfg: LabelCo
         groups.append(("suggest", ["suggest"], None))
     if "prefer" in cfg.tasks:
         groups += [("prefer", ["prefer"], p) for p in cfg.preferences]
+    out = []
+    for wire_task, tasks, preference in groups:
+        call_task = f"prefer:{preference}" if preference else wire_task
+        out.append((wire_task, preference, store.pending_states(tasks, teacher.name, teacher.prompt_version(wire_task),
+                                                                retry_failed, call_task=call_task,
+                                                                preference=preference)))
+    return out
+
+
+def plan_requests(store: LabelStore, teacher, captioner, cfg: LabelConfig,
+                  gate_stats: dict | None = None, groups: list[tuple] | None = None) -> list[LabelRequest]:
+    """The requests this run would send: one per (state, task), or one per state in joint mode.
+
+    The PRLL tasks (suggest, prefer) are asked only for states inside the critical-step gate.
+    """
+    groups = groups if groups is not None else pending_groups(store, teacher, cfg, cfg.retry_failed)
     requests, states = [], {}
     gate_stats = gate_stats if gate_stats is not None else {}
-    for wire_task, tasks, preference in groups:
-        pv = teacher.prompt_version(wire_task)
+    for wire_task, preference, pending in groups:
         call_task = f"prefer:{preference}" if preference else wire_task
-        for key, obs in store.pending_states(tasks, teacher.name, pv, cfg.retry_failed, call_task=call_task,
-                                             preference=preference):
+        for key, obs in pending:
             if key not in states:
                 k, text, features = captioner.describe(obs)
                 if k != key:
@@ -178,12 +224,29 @@ def plan_requests(store: LabelStore, teacher, captioner: Captioner, cfg: LabelCo
     return requests
 
 
+def missing_requests(store: LabelStore, teacher, cfg: LabelConfig) -> list[LabelRequest]:
+    """The requested labels that do not exist (failed calls included), gated as the plan gates.
+
+    Every pending state was captioned into ``states`` by the plan, so the stored captions do.
+    """
+    groups = pending_groups(store, teacher, cfg, retry_failed=True)
+    captions = store.captions(list({key for _, _, pending in groups for key, _ in pending}))
+    out = []
+    for wire_task, preference, pending in groups:
+        for key, _ in pending:
+            text = captions.get(key, "")
+            if wire_task in PRLL_TASKS and not gate_passes(cfg.gate, text):
+                continue
+            out.append(LabelRequest(key, text, wire_task, preference))
+    return out
+
+
 def run(cfg: LabelConfig, log=print) -> dict:
     cfg.validate()
     art = Artifacts(cfg.home)
     if cfg.import_batch:
         return import_batch(cfg, art, log)
-    captioner = captioner_for(art)
+    captioner = LazyCaptioner(art, read_trajectory_metadata(art))
     teacher = make_teacher(cfg)
     started = time.time()
     totals = {"calls": 0, "failed": 0, "labelled": 0, "prompt_tokens": 0, "completion_tokens": 0}
@@ -195,7 +258,16 @@ def run(cfg: LabelConfig, log=print) -> dict:
         if not store.attach_trajectories(art.trajectories):
             raise BadInput(f"no trajectories under {art.trajectories}")
         gated_out: dict[str, int] = {}
-        requests = plan_requests(store, teacher, captioner, cfg, gated_out)
+        groups = pending_groups(store, teacher, cfg, cfg.retry_failed)
+        live = isinstance(teacher, HttpTeacher) and not (cfg.dry_run or cfg.export_batch)
+        if live and any(pending for _, _, pending in groups):
+            try:
+                asyncio.run(teacher.list_models())  # a server that is not there stops the run here, in seconds
+            except TeacherUnavailable:
+                store.record_run("label-" + uuid.uuid4().hex[:10], "label", to_jsonable(cfg) | {"teacher_name": teacher.name},
+                                 datetime.now(timezone.utc), "failed")
+                raise
+        requests = plan_requests(store, teacher, captioner, cfg, gated_out, groups)
         if gated_out:
             log(f"label: the {cfg.gate!r} gate keeps the PRLL tasks to critical steps: "
                 + ", ".join(f"{n} {t} calls saved" for t, n in sorted(gated_out.items())))
@@ -204,21 +276,23 @@ def run(cfg: LabelConfig, log=print) -> dict:
         if cfg.export_batch:
             return export_batch(requests, teacher, Path(cfg.export_batch), log)
         run_id = "label-" + uuid.uuid4().hex[:10]
+        abandoned = store.abandon_stale_runs("label")
+        if abandoned:
+            log(f"label: marked {abandoned} earlier label run(s) that never finished (killed) as abandoned in `runs`")
         store.start_run(run_id, "label", to_jsonable(cfg) | {"teacher_name": teacher.name})
         try:
-            if not requests:
-                log(f"label: every state already has a {teacher.name} label for {', '.join(cfg.tasks)}; "
-                    "0 teacher calls")
-            elif isinstance(teacher, HttpTeacher):
-                asyncio.run(_ask_streaming(store, journal, teacher, requests, cfg, totals))
-            else:
+            if requests and isinstance(teacher, HttpTeacher):
+                _preflight(store, teacher, requests[0], totals, log)
+                asyncio.run(_ask_streaming(store, journal, teacher, requests[1:], cfg, totals))
+            elif requests:
                 _ask_in_batches(store, teacher, requests, cfg, totals)
             if "suggest" in cfg.tasks:
                 sim = fill_similarities(store, teacher.name, teacher.prompt_version("suggest"), log=log)
                 if sim["states"]:
                     log(f"label: similarity of the 5 actions to the suggestions for {sim['states']} states "
                         f"({sim['embedded']} sentences embedded)")
-            store.finish_run(run_id, "label", "ok", totals["calls"])
+            missing = missing_by_reason(store, teacher, missing_requests(store, teacher, cfg))
+            store.finish_run(run_id, "label", "incomplete" if missing else "ok", totals["calls"])
         except BaseException:
             store.finish_run(run_id, "label", "failed", totals["calls"])
             raise
@@ -227,16 +301,75 @@ def run(cfg: LabelConfig, log=print) -> dict:
         counts = store.label_counts()
         distinct = store.distinct_trajectory_keys()
     seconds = time.time() - started
+    structured = teacher.structured if isinstance(teacher, HttpTeacher) else None
     summary = {"run_id": run_id, "teacher": teacher.name, **totals, "gated_out": gated_out,
-               "distinct_state_keys": distinct,
+               "distinct_state_keys": distinct, "structured": structured,
+               "complete": not missing, "missing": missing,
                "store": counts, "seconds": round(seconds, 2)}
     atomic_write_json(art.runs / f"{run_id}.json", {"config": to_jsonable(cfg), "summary": summary})
-    tokens = totals["prompt_tokens"] + totals["completion_tokens"]
-    log(f"label: {totals['calls']} teacher calls ({totals['failed']} failed), {tokens} tokens "
-        f"({totals['prompt_tokens']} prompt), {seconds:.1f} s; {distinct} distinct state keys in the trajectories; "
-        f"store has {counts['expert_actions']} expert, {counts['critic_scores'] // 5} critic, "
-        f"{counts['action_similarity'] // 5} similarity and {counts['preferences'] // 5} preference labels")
+    if not requests:
+        if missing:
+            log(f"label: 0 teacher calls: no state is new to {teacher.name}, but {_n_missing(missing)} requested "
+                "labels are missing because their earlier calls failed (below); --retry-failed asks them again")
+        else:
+            log(f"label: every state already has a {teacher.name} label for {', '.join(cfg.tasks)}; 0 teacher calls")
+    else:
+        tokens = totals["prompt_tokens"] + totals["completion_tokens"]
+        log(f"label: {totals['calls']} teacher calls ({totals['failed']} failed), {tokens} tokens "
+            f"({totals['prompt_tokens']} prompt), {seconds:.1f} s; {distinct} distinct state keys in the trajectories; "
+            f"store has {counts['expert_actions']} expert, {counts['critic_scores'] // 5} critic, "
+            f"{counts['action_similarity'] // 5} similarity and {counts['preferences'] // 5} preference labels")
+    if missing:
+        log_missing(missing, log)
     return summary
+
+
+def _preflight(store, teacher: HttpTeacher, first: LabelRequest, totals: dict, log) -> None:
+    """Check the server with the run's first request; keep that request's answer."""
+    pre = asyncio.run(teacher.preflight(first))
+    for note in pre.notes:
+        log(f"label: note: {note}")
+    how = f" (auto; refused {', '.join(teacher.rejected)})" if teacher.rejected else \
+        " (auto)" if teacher.config.structured == "auto" else ""
+    log(f"label: {teacher.config.base_url} answers; structured output: {pre.structured}{how}")
+    _count(totals, store.add_answers(teacher.name, teacher.model, pre.answers), pre.answers)
+
+
+NOT_ASKED = "not asked"
+"""The reason of a missing label no call was made for (a run stopped before it)."""
+
+
+def missing_by_reason(store: LabelStore, teacher, missing: list[LabelRequest]) -> dict[str, dict]:
+    """Missing labels by the reason of their last failed call: ``{reason: {"count", "first"}}``,
+    most frequent first; ``first`` is the first such call's error (the server's words, truncated)."""
+    def call_task(r: LabelRequest) -> str:
+        return f"prefer:{r.preference}" if r.task == "prefer" else r.task
+
+    items = [(call_task(r), teacher.prompt_version(r.task), r.state_key) for r in missing]
+    last = store.last_failures(teacher.name, items)
+    out: dict[str, dict] = {}
+    for item in items:
+        reason, error = last.get(item, (NOT_ASKED, None))
+        entry = out.setdefault(reason or "failed", {"count": 0, "first": error})
+        entry["count"] += 1
+    return dict(sorted(out.items(), key=lambda kv: -kv[1]["count"]))
+
+
+def _n_missing(missing: dict[str, dict]) -> int:
+    return sum(e["count"] for e in missing.values())
+
+
+def log_missing(missing: dict[str, dict], log) -> None:
+    failed = sum(e["count"] for r, e in missing.items() if r != NOT_ASKED)
+    parts = []
+    if failed:
+        parts.append(f"{failed} after failed calls (--retry-failed asks them again)")
+    if NOT_ASKED in missing:
+        parts.append(f"{missing[NOT_ASKED]['count']} not asked yet (run again)")
+    log(f"label: {_n_missing(missing)} requested labels are missing: {', '.join(parts)}")
+    for reason, e in missing.items():
+        first = f": first {error_message(e['first'], 200)}" if e["first"] else ""
+        log(f"label:   {e['count']} {reason}{first}")
 
 
 def _count(totals: dict, result: dict, answers) -> None:
@@ -367,9 +500,11 @@ def import_batch(cfg: LabelConfig, art: Artifacts, log) -> dict:
             pref = task.split(":", 1)[1] if task.startswith("prefer:") else None
             req = LabelRequest(key, captions[key], "prefer" if pref else task, pref)
             if obj.get("error") or resp.get("status_code") != 200:
-                err = obj.get("error") or f"HTTP {resp.get('status_code')}"
-                answers += teacher.interpret(req, None, json.dumps(resp.get("body"))[:2000], 1, 0.0,
-                                             error=f"batch request failed: {err}", prompt_version=pv)
+                body_text = json.dumps(resp.get("body"))
+                err = obj.get("error") or f"HTTP {resp.get('status_code')}: {error_message(body_text)}"
+                answers += teacher.interpret(req, None, body_text[:2000], 1, 0.0,
+                                             error=f"batch request failed: {err}", prompt_version=pv,
+                                             reason="batch" if obj.get("error") else f"HTTP {resp.get('status_code')}")
             else:
                 body = resp.get("body")
                 answers += teacher.interpret(req, body, json.dumps(body), 1, 0.0, prompt_version=pv)

@@ -58,7 +58,7 @@ def test_failures_are_recorded_and_retried_only_when_asked(labelled_copy, teache
     run(http_cfg(labelled_copy, teacher_server, tasks=["expert"], max_attempts=3), log=QUIET)
     row = one(labelled_copy, "select c.status, c.attempts, c.error from teacher_calls c join states s using (state_key)"
                              f" where s.caption = '{caption}' and c.teacher = 'http:test'")
-    assert row == [("failed", 3, "failed after 3 attempt(s): HTTP 500")]
+    assert row == [("failed", 3, "failed after 3 attempt(s): HTTP 500: injected 500")]  # the server's words kept
     missing = one(labelled_copy, "select count(*) from states where state_key not in "
                                  "(select state_key from expert_actions where teacher = 'http:test')")
     assert missing == [(1,)]
