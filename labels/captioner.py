@@ -20,37 +20,41 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-CAPTIONER_REVISION = 1
+from labels import vocab
+
+CAPTIONER_REVISION = 2
+"""2: time-to-collision and headway bands, cars approaching from behind in side lanes, cars
+cutting in (issue 10: revision 1's bands merged states that need different actions)."""
 GRANULARITIES = ("coarse", "fine")
 
 # Normalisation of highway-env's Kinematics observation (normalize=True, absolute=False):
 # x in [-5 * MAX_SPEED, 5 * MAX_SPEED] m, y in [-W * lanes, W * lanes] m and
-# vx, vy in [-2 * MAX_SPEED, 2 * MAX_SPEED] m/s, all mapped to [-1, 1]
-# (highway_env/envs/common/observation.py, KinematicObservation.normalize_obs).
+# vx, vy in [-2 * MAX_SPEED, 2 * MAX_SPEED] m/s, all mapped to [-1, 1]; the other cars'
+# rows are relative to the ego's (highway_env/envs/common/observation.py, normalize_obs).
 X_RANGE_M = 200.0
 VX_RANGE_MPS = 80.0
 LANE_WIDTH_M = 4.0
 VEHICLE_LENGTH_M = 5.0
 
-# Band edges, in metres of bumper-to-bumper gap and m/s of closing speed.
-GAP_CLOSE_M = 12.0
-GAP_NEAR_M = 30.0
-GAP_MEDIUM_M = 60.0
+# Band edges. Gaps are bumper to bumper [m]; times are [s]; speeds [m/s].
+GAP_CLOSE_M = 10.0
+GAP_NEAR_M = 25.0
+GAP_MEDIUM_M = 50.0
+TTC_IMMINENT_S = 3.0  # time to collision at today's closing speed: act now
+TTC_SHORT_S = 8.0  # ... catching up: do not accelerate into it
+CLOSING_MIN_MPS = 0.5  # below this a car is "at our speed", no time to collision
+HEADWAY_MIN_S = 0.8  # gap / own speed below this is tailgating, whatever the closing speed
+REAR_TTC_S = 3.0  # a car behind in a side lane that would reach us within this is "approaching fast"
 BESIDE_BEHIND_M = -10.0  # a car whose centre is up to 10 m behind ours is "beside"
-BESIDE_AHEAD_M = 8.0  # ... and up to 8 m ahead (centre to centre)
-CLOSING_FAST_MPS = 4.0
-CLOSING_MPS = 1.0
-SPEED_SLOW_MPS = 22.5
+BESIDE_AHEAD_M = 10.0  # ... and up to 10 m ahead (centre to centre)
+CUT_IN_AHEAD_M = 25.0  # a side-lane car up to this far ahead ...
+CUT_IN_LATERAL_MPS = 1.0  # ... moving towards our lane faster than this is cutting in
+CHANGING_LATERAL_MPS = 1.0  # our own lateral speed above this: a lane change is under way
+SPEED_SLOW_MPS = 22.5  # DiscreteMetaAction's target speeds are 20, 25 and 30 m/s
 SPEED_FAST_MPS = 27.5
 
-ACTION_NAMES = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
-ACTION_SENTENCES = (
-    "change to the left lane",
-    "keep the current lane and speed",
-    "change to the right lane",
-    "accelerate to drive faster",
-    "brake to drive slower",
-)
+# The action vocabulary lives in labels/vocab.py; re-exported for the captioner's users.
+ACTION_NAMES, ACTION_SENTENCES = vocab.ACTION_NAMES, vocab.ACTION_SENTENCES
 
 
 def action_sentence(action: int) -> str:
@@ -64,8 +68,12 @@ class LaneView:
 
     exists: bool
     ahead_gap: str = "none"  # none | far | medium | near | close
-    ahead_closing: str = "none"  # none | opening | steady | closing | closing fast
+    ahead_ttc: str = "none"  # none (not closing in) | long | short | imminent
+    headway_short: bool = False  # own lane: the gap ahead is under HEADWAY_MIN_S at our speed
+    rear: str = "none"  # side lanes: none | clear | approaching (a car behind would reach us soon)
     beside: bool = False  # a car next to us (or just behind), so a lane change would hit it
+    cut_in: bool = False  # side lanes: a car just ahead is moving into our lane
+    merging: bool = False  # side lanes: a car from the lane beyond, or the one just ahead of us, is moving into it
 
 
 @dataclass(frozen=True)
@@ -76,6 +84,7 @@ class SceneFeatures:
     lane: int  # 0 is the leftmost lane
     speed_band: str  # slow | moderate | fast
     speed_mps: int  # rounded to 5 m/s, only shown in the fine caption
+    changing_lanes: bool  # we are already moving sideways (a lane change is under way)
     own: LaneView
     left: LaneView
     right: LaneView
@@ -114,14 +123,15 @@ def _gap_band(gap_m: float) -> str:
     return "far"
 
 
-def _closing_band(closing_mps: float) -> str:
-    if closing_mps > CLOSING_FAST_MPS:
-        return "closing fast"
-    if closing_mps > CLOSING_MPS:
-        return "closing"
-    if closing_mps < -CLOSING_MPS:
-        return "opening"
-    return "steady"
+def _ttc_band(gap_m: float, closing_mps: float) -> str:
+    if closing_mps < CLOSING_MIN_MPS:
+        return "none"
+    ttc = max(gap_m, 0.0) / closing_mps
+    if ttc < TTC_IMMINENT_S:
+        return "imminent"
+    if ttc < TTC_SHORT_S:
+        return "short"
+    return "long"
 
 
 def extract_features(obs: np.ndarray, lanes_count: int) -> SceneFeatures:
@@ -134,38 +144,62 @@ def extract_features(obs: np.ndarray, lanes_count: int) -> SceneFeatures:
     speed = float(ego[3] * VX_RANGE_MPS)
     speed_band = "slow" if speed < SPEED_SLOW_MPS else ("moderate" if speed < SPEED_FAST_MPS else "fast")
 
-    # nearest car ahead per relative lane: (gap, closing); beside flags per relative lane
+    # per relative lane: nearest car ahead (gap, closing), nearest behind (gap, closing), flags
     ahead: dict[int, tuple[float, float]] = {}
+    behind: dict[int, tuple[float, float]] = {}
     beside: set[int] = set()
+    cut_in: set[int] = set()
+    merging: set[int] = set()
     for row in rows[1:]:
         if row[0] < 0.5:
             continue
         dx = float(row[1] * X_RANGE_M)
         other_lane = round((ego_y_m + row[2] * y_range_m) / LANE_WIDTH_M)
         rel = other_lane - lane
+        closing = -float(row[3] * VX_RANGE_MPS)  # positive when we are catching up
+        lateral = float((row[4] + ego[4]) * VX_RANGE_MPS)  # its own lateral speed, + towards the right
+        if rel in (-2, 2):
+            if BESIDE_BEHIND_M < dx < CUT_IN_AHEAD_M and -np.sign(rel) * lateral > CUT_IN_LATERAL_MPS:
+                merging.add(rel // 2)
+            continue
         if rel not in (-1, 0, 1):
             continue
-        closing = -float(row[3] * VX_RANGE_MPS)  # positive when we are catching up
+        if rel == 0 and 0 < dx < CUT_IN_AHEAD_M and abs(lateral) > CUT_IN_LATERAL_MPS:
+            merging.add(int(np.sign(lateral)))  # the car ahead is leaving into that side lane
         if rel != 0 and BESIDE_BEHIND_M < dx < BESIDE_AHEAD_M:
             beside.add(rel)
         elif dx > 0:
             gap = dx - VEHICLE_LENGTH_M
             if rel not in ahead or gap < ahead[rel][0]:
                 ahead[rel] = (gap, closing)
+            if rel != 0 and dx < CUT_IN_AHEAD_M and -rel * lateral > CUT_IN_LATERAL_MPS:
+                cut_in.add(rel)
+        elif rel != 0:
+            gap = -dx - VEHICLE_LENGTH_M
+            if rel not in behind or gap < behind[rel][0]:
+                behind[rel] = (gap, -closing)  # positive when it is catching up with us
 
     def view(rel: int) -> LaneView:
         if not 0 <= lane + rel < lanes_count:
             return LaneView(exists=False)
+        gap_band = ttc = "none"
+        short = False
         if rel in ahead:
             gap, closing = ahead[rel]
-            return LaneView(True, _gap_band(gap), _closing_band(closing), rel in beside)
-        return LaneView(True, beside=rel in beside)
+            gap_band, ttc = _gap_band(gap), _ttc_band(gap, closing)
+            short = rel == 0 and gap < HEADWAY_MIN_S * max(speed, 0.0)
+        rear = "none"
+        if rel != 0 and rel in behind:
+            gap, closing = behind[rel]
+            rear = "approaching" if _ttc_band(gap, closing) == "imminent" else "clear"
+        return LaneView(True, gap_band, ttc, short, rear, rel in beside, rel in cut_in, rel in merging)
 
     return SceneFeatures(
         lanes_count=lanes_count,
         lane=lane,
         speed_band=speed_band,
         speed_mps=int(5 * round(speed / 5)),
+        changing_lanes=abs(float(ego[4] * VX_RANGE_MPS)) > CHANGING_LATERAL_MPS,
         own=view(0),
         left=view(-1),
         right=view(1),
@@ -173,22 +207,31 @@ def extract_features(obs: np.ndarray, lanes_count: int) -> SceneFeatures:
 
 
 # ---------------------------------------------------------------- coarse view
-def ahead_state(v: LaneView) -> str:
-    """Danger in a lane ahead of us: clear | closing | close."""
-    if v.ahead_gap == "close":
+def ahead_state(own: LaneView, cut_in: bool = False) -> str:
+    """What our own lane allows: close (act now) | closing (do not speed up) | clear.
+
+    ``close``: under 10 m, a collision within 3 s, tailgating (under 0.8 s of headway) or a
+    car cutting in. ``clear``: nobody within 50 m and nobody we would reach within 8 s.
+    """
+    if own.ahead_gap == "close" or own.ahead_ttc == "imminent" or own.headway_short or cut_in:
         return "close"
-    if v.ahead_gap == "near" and v.ahead_closing in ("closing", "closing fast"):
-        return "closing"
-    if v.ahead_gap == "medium" and v.ahead_closing == "closing fast":
-        return "closing"
-    return "clear"
+    if own.ahead_gap in ("none", "far") and own.ahead_ttc in ("none", "long"):
+        return "clear"
+    return "closing"
 
 
 def side_state(v: LaneView) -> str:
-    """Whether a side lane can take us now: none | free | blocked."""
+    """Whether a side lane can take us now: none | free | blocked.
+
+    Blocked by a car beside us, one moving into it from the lane beyond or from just ahead
+    of us (two cars changing into the same lane collide), one approaching fast from behind, one under 10 m ahead,
+    one we would reach within 3 s, or one 10-25 m ahead that we are catching up with.
+    """
     if not v.exists:
         return "none"
-    if v.beside or ahead_state(v) != "clear":
+    if v.beside or v.merging or v.rear == "approaching" or v.ahead_gap == "close" or v.ahead_ttc == "imminent":
+        return "blocked"
+    if v.ahead_gap == "near" and v.ahead_ttc == "short":
         return "blocked"
     return "free"
 
@@ -199,7 +242,8 @@ def coarse_slots(f: SceneFeatures) -> dict:
         "lanes_count": f.lanes_count,
         "lane": f.lane,
         "speed": f.speed_band,
-        "ahead": ahead_state(f.own),
+        "changing": f.changing_lanes,
+        "ahead": ahead_state(f.own, f.left.cut_in or f.right.cut_in),
         "left": side_state(f.left),
         "right": side_state(f.right),
     }
@@ -219,28 +263,44 @@ def lane_phrase(lane: int, lanes_count: int) -> str:
 
 AHEAD_PHRASES = {
     "clear": "the road ahead is clear",
-    "closing": "you are catching up with a slower car",
+    "closing": "you are following a slower or nearby car",
     "close": "a car is dangerously close ahead",
 }
 SIDE_PHRASES = {"none": "there is no lane", "free": "the lane is free", "blocked": "the lane is occupied"}
-GAP_PHRASES = {"far": "more than 60 m ahead", "medium": "30 to 60 m ahead", "near": "12 to 30 m ahead", "close": "less than 12 m ahead"}
-CLOSING_PHRASES = {
-    "closing fast": "we close in fast (over 4 m/s)",
-    "closing": "we close in slowly (1 to 4 m/s)",
-    "steady": "at about our speed",
-    "opening": "pulling away",
+GAP_PHRASES = {"far": "more than 50 m ahead", "medium": "25 to 50 m ahead", "near": "10 to 25 m ahead",
+               "close": "less than 10 m ahead"}
+TTC_PHRASES = {
+    "imminent": "we would hit it within 3 s",
+    "short": "we would reach it in 3 to 8 s",
+    "long": "we close in slowly (over 8 s)",
+    "none": "not closing in",
 }
+HEADWAY_PHRASE = "; we are tailgating (under 0.8 s)"
+REAR_PHRASES = {"approaching": "; a faster car approaches from behind", "clear": "; a car behind, not close"}
+BESIDE_PHRASE = "; a car right beside us"
+MERGING_PHRASE = "; another car is moving into it"
+CHANGING_PHRASES = {True: ", changing lanes", False: ""}
+CUT_IN_PHRASE = "; it is cutting into our lane"
 
 
 def _lane_sentence(name: str, v: LaneView) -> str:
     if not v.exists:
         return f"{name}: there is no lane."
     if v.ahead_gap == "none":
-        ahead = "no car ahead"
+        text = "no car ahead"
     else:
-        ahead = f"a car {GAP_PHRASES[v.ahead_gap]}, {CLOSING_PHRASES[v.ahead_closing]}"
-    beside = "; a car right beside us" if v.beside else ""
-    return f"{name}: {ahead}{beside}."
+        text = f"a car {GAP_PHRASES[v.ahead_gap]}, {TTC_PHRASES[v.ahead_ttc]}"
+    if v.cut_in:
+        text += CUT_IN_PHRASE
+    if v.headway_short:
+        text += HEADWAY_PHRASE
+    if v.rear != "none":
+        text += REAR_PHRASES[v.rear]
+    if v.beside:
+        text += BESIDE_PHRASE
+    if v.merging:
+        text += MERGING_PHRASE
+    return f"{name}: {text}."
 
 
 def caption(f: SceneFeatures, granularity: str = "coarse") -> str:
@@ -249,7 +309,7 @@ def caption(f: SceneFeatures, granularity: str = "coarse") -> str:
     if granularity == "coarse":
         s = coarse_slots(f)
         return (
-            f"{where}, driving at a {s['speed']} speed. "
+            f"{where}, driving at a {s['speed']} speed{CHANGING_PHRASES[s['changing']]}. "
             f"In your lane {AHEAD_PHRASES[s['ahead']]}. "
             f"To your left {SIDE_PHRASES[s['left']]}. "
             f"To your right {SIDE_PHRASES[s['right']]}."
@@ -257,7 +317,7 @@ def caption(f: SceneFeatures, granularity: str = "coarse") -> str:
     if granularity == "fine":
         return " ".join(
             [
-                f"{where}, driving at about {f.speed_mps} m/s ({f.speed_band}).",
+                f"{where}, driving at about {f.speed_mps} m/s ({f.speed_band}){CHANGING_PHRASES[f.changing_lanes]}.",
                 _lane_sentence("Your lane", f.own),
                 _lane_sentence("Left lane", f.left),
                 _lane_sentence("Right lane", f.right),
@@ -312,12 +372,12 @@ class CaptionParseError(ValueError):
 
 
 _COARSE_RE = re.compile(
-    r"You are in the (?P<lane>.+?) of (?P<n>\d+) lanes, driving at a (?P<speed>\w+) speed\. "
+    r"You are in the (?P<lane>.+?) of (?P<n>\d+) lanes, driving at a (?P<speed>\w+) speed(?P<changing>, changing lanes)?\. "
     r"In your lane (?P<ahead>.+?)\. To your left (?P<left>.+?)\. To your right (?P<right>.+?)\.$"
 )
 _FINE_RE = re.compile(
     r"You are in the (?P<lane>.+?) of (?P<n>\d+) lanes, driving at about (?P<mps>-?\d+) m/s "
-    r"\((?P<speed>\w+)\)\. Your lane: (?P<own>.+?)\. Left lane: (?P<left>.+?)\. "
+    r"\((?P<speed>\w+)\)(?P<changing>, changing lanes)?\. Your lane: (?P<own>.+?)\. Left lane: (?P<left>.+?)\. "
     r"Right lane: (?P<right>.+?)\.$"
 )
 
@@ -329,20 +389,29 @@ def _reverse(table: dict, phrase: str, what: str):
     raise CaptionParseError(f"unknown {what} phrase {phrase!r}")
 
 
+def _strip(text: str, suffix: str) -> tuple[str, bool]:
+    return (text[: -len(suffix)], True) if text.endswith(suffix) else (text, False)
+
+
 def _parse_lane(text: str) -> LaneView:
     if text == "there is no lane":
         return LaneView(exists=False)
-    beside = text.endswith("; a car right beside us")
-    if beside:
-        text = text[: -len("; a car right beside us")]
+    text, merging = _strip(text, MERGING_PHRASE)
+    text, beside = _strip(text, BESIDE_PHRASE)
+    rear = "none"
+    for value, phrase in REAR_PHRASES.items():
+        text, found = _strip(text, phrase)
+        rear = value if found else rear
+    text, headway = _strip(text, HEADWAY_PHRASE)
+    text, cut_in = _strip(text, CUT_IN_PHRASE)
     if text == "no car ahead":
-        return LaneView(True, beside=beside)
+        return LaneView(True, rear=rear, beside=beside, cut_in=cut_in, headway_short=headway, merging=merging)
     if not text.startswith("a car ") or ", " not in text:
         raise CaptionParseError(f"unknown lane description {text!r}")
-    gap_text, closing_text = text[len("a car ") :].split(", ", 1)
+    gap_text, ttc_text = text[len("a car ") :].split(", ", 1)
     gap = _reverse(GAP_PHRASES, gap_text, "gap")
-    closing = _reverse(CLOSING_PHRASES, closing_text, "closing speed")
-    return LaneView(True, gap, closing, beside)
+    ttc = _reverse(TTC_PHRASES, ttc_text, "time to collision")
+    return LaneView(True, gap, ttc, headway, rear, beside, cut_in, merging)
 
 
 def parse_caption(text: str) -> dict:
@@ -360,11 +429,12 @@ def parse_caption(text: str) -> dict:
             raise CaptionParseError(f"unknown lane {m['lane']!r}")
         if m["speed"] not in ("slow", "moderate", "fast"):
             raise CaptionParseError(f"unknown speed band {m['speed']!r}")
-        slots = {"lanes_count": n, "lane": lanes[m["lane"]], "speed": m["speed"]}
+        slots = {"lanes_count": n, "lane": lanes[m["lane"]], "speed": m["speed"], "changing": bool(m["changing"])}
         if fine:
-            slots["ahead"] = ahead_state(_parse_lane(m["own"]))
-            slots["left"] = side_state(_parse_lane(m["left"]))
-            slots["right"] = side_state(_parse_lane(m["right"]))
+            own, left, right = (_parse_lane(m[k]) for k in ("own", "left", "right"))
+            slots["ahead"] = ahead_state(own, left.cut_in or right.cut_in)
+            slots["left"] = side_state(left)
+            slots["right"] = side_state(right)
         else:
             slots["ahead"] = _reverse(AHEAD_PHRASES, m["ahead"], "ahead")
             slots["left"] = _reverse(SIDE_PHRASES, m["left"], "side lane")

@@ -15,35 +15,43 @@ from typing import Sequence
 
 from labels.captioner import CaptionParseError, parse_caption
 from labels.teacher import LabelRequest, TeacherAnswer, validate
+from labels.vocab import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, SLOWER, prefer_task
 
-LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
-RULES_VERSION = "rules-1"
+RULES_VERSION = "rules-2"
+"""2: reads captioner revision 2 (time to collision, headway, cars behind and cutting in);
+speeds up only on a clear road and keeps following a slower car instead of swerving."""
 
 
 def expert_action(slots: dict) -> int:
-    """The rules' action for the coarse slots of a caption."""
-    if slots["ahead"] != "clear":
-        if slots["right"] == "free":
+    """The rules' action for the coarse slots of a caption.
+
+    Danger ahead: leave it for a free side lane (right first), else brake. Otherwise move
+    right where the lane is free (highway-env rewards the rightmost lane), speed up only
+    on a clear road, and keep the lane and speed behind a car we are following.
+    """
+    can_change = not slots["changing"]  # one lane change at a time
+    if slots["ahead"] == "close":
+        if can_change and slots["right"] == "free":
             return LANE_RIGHT
-        if slots["left"] == "free":
+        if can_change and slots["left"] == "free":
             return LANE_LEFT
         return SLOWER
-    if slots["right"] == "free":
+    if can_change and slots["right"] == "free":
         return LANE_RIGHT
-    if slots["speed"] != "fast":
+    if slots["ahead"] == "clear" and slots["speed"] != "fast":
         return FASTER
     return IDLE
 
 
 def critic_scores(slots: dict) -> list[float]:
     """A score in [-1, 1] for each of the five actions; the expert action scores 1."""
-    ahead, danger = slots["ahead"], slots["ahead"] != "clear"
+    ahead, danger = slots["ahead"], slots["ahead"] == "close"
     scores = [0.0] * 5
     for action, side in ((LANE_LEFT, slots["left"]), (LANE_RIGHT, slots["right"])):
         scores[action] = {"blocked": -1.0, "none": -0.5, "free": 0.5 if danger else 0.2}[side]
-    scores[FASTER] = {"close": -1.0, "closing": -0.8, "clear": 0.0 if slots["speed"] == "fast" else 0.6}[ahead]
-    scores[IDLE] = {"close": -0.8, "closing": -0.4, "clear": 0.3}[ahead]
-    scores[SLOWER] = 0.5 if danger else -0.3
+    scores[FASTER] = {"close": -1.0, "closing": -0.6, "clear": 0.0 if slots["speed"] == "fast" else 0.6}[ahead]
+    scores[IDLE] = {"close": -0.8, "closing": 0.3, "clear": 0.3}[ahead]
+    scores[SLOWER] = {"close": 0.5, "closing": 0.0, "clear": -0.3}[ahead]
     scores[expert_action(slots)] = 1.0
     return scores
 
@@ -102,7 +110,7 @@ class RulesTeacher:
     @staticmethod
     def call_task(req: LabelRequest) -> str:
         """``teacher_calls.task``: the preference is part of a prefer call's task."""
-        return f"prefer:{req.preference}" if req.task == "prefer" else req.task
+        return prefer_task(req.preference) if req.task == "prefer" else req.task
 
     def act(self, caption: str) -> int:
         return expert_action(parse_caption(caption))

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -20,6 +21,7 @@ import numpy as np
 import pyarrow as pa
 
 from labels.teacher import TeacherAnswer, validate
+from labels.vocab import ACTION_NAMES
 
 MIGRATIONS: list[tuple[int, str, str]] = [
     (
@@ -174,8 +176,25 @@ MIGRATIONS: list[tuple[int, str, str]] = [
     ),
 ]
 
+ACTION_COUNT_COLUMNS = tuple(f"n_{name.lower()}" for name in ACTION_NAMES)
+"""``evaluations``: how often each of the five actions was taken in the episode."""
+MIGRATIONS.append((
+    4,
+    "Ungameable evaluation: distance travelled and the action mix per episode; env return on curve points",
+    "ALTER TABLE evaluations ADD COLUMN distance DOUBLE;\n"
+    + "".join(f"ALTER TABLE evaluations ADD COLUMN {c} INTEGER;\n" for c in ACTION_COUNT_COLUMNS)
+    + "ALTER TABLE learning_curves ADD COLUMN mean_return DOUBLE;\n",
+))
+MIGRATIONS.append((
+    5,
+    "Teacher calls: the structured-output mode each was sent with, and a failed call's reason",
+    "ALTER TABLE teacher_calls ADD COLUMN structured VARCHAR;\n"
+    "ALTER TABLE teacher_calls ADD COLUMN reason VARCHAR;\n",
+))
+
 SCHEMA_VERSION = MIGRATIONS[-1][0]
-ACTION_NAMES = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
+EVALUATION_COLUMNS = ("run_id", "policy", "episode", "seed", "survival_steps", "crashed", "mean_speed", "total_reward",
+                      "env_id", "max_steps", "distance") + ACTION_COUNT_COLUMNS
 TASK_TABLES = {"expert": "expert_actions", "critic": "critic_scores", "suggest": "suggestions", "prefer": "preferences"}
 
 
@@ -236,6 +255,17 @@ class LabelStore:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+    @contextmanager
+    def transaction(self):
+        """``with store.transaction():`` commits on success and rolls back on any error."""
+        self.con.execute("BEGIN TRANSACTION")
+        try:
+            yield self.con
+        except BaseException:
+            self.con.execute("ROLLBACK")
+            raise
+        self.con.execute("COMMIT")
 
     def schema_version(self) -> int:
         exists = self.con.execute(
@@ -377,7 +407,7 @@ class LabelStore:
                 calls[a.call_id] = (
                     a.call_id, key, a.wire_task or task, teacher, model, pv, a.prompt, a.response,
                     "ok" if a.ok else "failed", a.error, a.attempts, a.latency_ms, a.prompt_tokens,
-                    a.completion_tokens, now)
+                    a.completion_tokens, now, a.structured, None if a.ok else a.reason)
             if not a.ok:
                 continue
             if task == "expert":
@@ -417,6 +447,35 @@ class LabelStore:
         finally:
             self.con.unregister("_batch")
 
+    def abandon_stale_runs(self, stage: str) -> int:
+        """Mark ``running`` rows of ``stage`` as ``abandoned``; the number marked.
+
+        Call it holding the write lock for the whole run (the label stage does): no other
+        process can be running the stage then, so such a row is a killed run's.
+        """
+        n = self.con.execute("SELECT count(*) FROM runs WHERE stage = ? AND status = 'running'", [stage]).fetchall()[0][0]
+        if n:
+            self.con.execute("UPDATE runs SET status = 'abandoned' WHERE stage = ? AND status = 'running'", [stage])
+        return n
+
+    def last_failures(self, teacher: str, items: Sequence[tuple[str, str, str]]) -> dict[tuple[str, str, str], tuple]:
+        """For each (task, prompt_version, state_key) with a failed call: its latest (reason, error)."""
+        if not items:
+            return {}
+        tbl = pa.table({"task": [i[0] for i in items], "prompt_version": [i[1] for i in items],
+                        "state_key": [i[2] for i in items]})
+        self.con.register("_items", tbl)
+        try:
+            rows = self.con.execute(
+                "SELECT c.task, c.prompt_version, c.state_key, arg_max(c.reason, c.created_at), "
+                "arg_max(c.error, c.created_at) FROM teacher_calls c JOIN (SELECT DISTINCT * FROM _items) "
+                "USING (task, prompt_version, state_key) WHERE c.teacher = ? AND c.status = 'failed' GROUP BY ALL",
+                [teacher],
+            ).fetchall()
+        finally:
+            self.con.unregister("_items")
+        return {(t, pv, k): (reason, error) for t, pv, k, reason, error in rows}
+
     def start_run(self, run_id: str, stage: str, config: dict) -> datetime:
         started = _now()
         self.con.execute(
@@ -439,17 +498,20 @@ class LabelStore:
             [run_id, stage, json.dumps(config, sort_keys=True), started_at, _now(), status, teacher_calls],
         )
 
-    def add_evaluations(self, rows: Iterable[dict]) -> None:
-        rows = [dict(r, created_at=_now()) for r in rows]
-        self.con.execute("BEGIN TRANSACTION")
+    def _insert_evaluations(self, rows: Iterable[dict], now: datetime) -> None:
+        rows = [{c: r.get(c) for c in EVALUATION_COLUMNS} | {"created_at": now} for r in rows]
+        if not rows:
+            return
+        self.con.register("_batch", pa.Table.from_pylist(rows))
         try:
-            self._insert("evaluations", [tuple(r[c] for c in (
-                "run_id", "policy", "episode", "seed", "survival_steps", "crashed", "mean_speed",
-                "total_reward", "env_id", "max_steps", "created_at")) for r in rows])
-            self.con.execute("COMMIT")
-        except Exception:
-            self.con.execute("ROLLBACK")
-            raise
+            cols = ", ".join(rows[0])
+            self.con.execute(f"INSERT INTO evaluations ({cols}) SELECT {cols} FROM _batch ON CONFLICT DO NOTHING")
+        finally:
+            self.con.unregister("_batch")
+
+    def add_evaluations(self, rows: Iterable[dict]) -> None:
+        with self.transaction():
+            self._insert_evaluations(rows, _now())
 
     def record_cell(self, cell: dict, curve: Sequence[dict], evaluations: Sequence[dict]) -> None:
         """One experiment cell, its learning curve and its evaluation rows, in one transaction.
@@ -463,9 +525,7 @@ class LabelStore:
             self.con.execute("DELETE FROM learning_curves WHERE experiment = ? AND cell = ?", key)
             self.con.execute("DELETE FROM experiment_cells WHERE experiment = ? AND cell = ?", key)
             if evaluations:
-                self._insert("evaluations", [tuple(r[c] for c in (
-                    "run_id", "policy", "episode", "seed", "survival_steps", "crashed", "mean_speed",
-                    "total_reward", "env_id", "max_steps")) + (now,) for r in evaluations])
+                self._insert_evaluations(evaluations, now)
             cols = ("experiment", "cell", "method", "seed", "setting", "value", "model", "model_sha256",
                     "eval_run_id", "env_id", "timesteps", "teacher", "config", "train_seconds")
             self.con.execute(
@@ -474,9 +534,10 @@ class LabelStore:
             )
             for p in curve:
                 self.con.execute(
-                    "INSERT INTO learning_curves VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    "INSERT INTO learning_curves (experiment, cell, model_sha256, timesteps, episodes, sr, ss_mean, "
+                    "ss_min, mean_speed, created_at, mean_return) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                     key + [cell["model_sha256"], p["timesteps"], p["episodes"], p["sr"], p["ss_mean"],
-                           p["ss_min"], p["mean_speed"], now],
+                           p["ss_min"], p["mean_speed"], now, p.get("mean_return")],
                 )
             self.con.execute("COMMIT")
         except Exception:

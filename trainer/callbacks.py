@@ -71,7 +71,9 @@ class GuidanceLogger(BaseCallback):
         }
 
 
-CURVE_SEED_BASE = 20_000  # learning-curve episodes; apart from the final evaluation's 10000+i
+from labels.vocab import CURVE
+
+CURVE_SEED_BASE = CURVE.base  # learning-curve episodes (labels/vocab.py: disjoint from rollout and evaluation)
 
 
 class LearningCurve(BaseCallback):
@@ -106,9 +108,10 @@ class LearningCurve(BaseCallback):
             "ss_mean": sum(steps) / self.episodes,
             "ss_min": min(steps),
             "mean_speed": sum(r.mean_speed for r in results) / self.episodes,
+            "mean_return": sum(r.total_reward for r in results) / self.episodes,
         }
         self.points.append(point)
-        for name in ("sr", "ss_mean", "ss_min", "mean_speed"):
+        for name in ("sr", "ss_mean", "ss_min", "mean_speed", "mean_return"):
             self.logger.record(f"curve/{name}", point[name])
         self.logger.record("curve/timesteps", point["timesteps"])
         self.logger.dump(self.num_timesteps)

@@ -1,0 +1,71 @@
+"""Shared vocabulary: the facts every package reads, defined once.
+
+It lives in ``labels`` (the bottom layer) so that ``trainer`` and ``pipeline`` can import
+it without breaking the one-way layering. Nothing here imports anything of ours.
+
+- The five highway-env ``DiscreteMetaAction`` actions, their names and sentences.
+- The seed ranges of the protocol. They are disjoint, checked at import time: the
+  learning-curve seeds once equalled the rollout's, so curves were measured on the
+  very episodes that had been labelled (issue 10). Any setting chosen by comparing
+  runs must be chosen on ``VALIDATION`` seeds, never on ``EVALUATION`` ones.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+ACTION_NAMES = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
+"""highway-env DiscreteMetaAction order (design.md, The five actions)."""
+N_ACTIONS = len(ACTION_NAMES)
+LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(N_ACTIONS)
+ACTION_SENTENCES = (
+    "change to the left lane",
+    "keep the current lane and speed",
+    "change to the right lane",
+    "accelerate to drive faster",
+    "brake to drive slower",
+)
+"""The action captioner: one sentence per action, used in prompts and in PRLL similarity."""
+
+
+def prefer_task(preference: str) -> str:
+    """``teacher_calls.task`` of a prefer call: the preference is part of the task."""
+    return f"prefer:{preference}"
+
+
+@dataclass(frozen=True)
+class SeedRange:
+    """Episode i of a stage is seeded ``base + i``, for i below ``size``."""
+
+    name: str
+    base: int
+    size: int = 10_000
+
+    def seed(self, i: int) -> int:
+        if not 0 <= i < self.size:
+            raise ValueError(f"{self.name} episode {i} is outside its seed range (0..{self.size - 1})")
+        return self.base + i
+
+    def seeds(self, n: int) -> list[int]:
+        return [self.seed(i) for i in range(n)]
+
+
+EVALUATION = SeedRange("evaluation", 10_000)
+"""Final evaluation of every policy (the numbers that are reported)."""
+ROLLOUT = SeedRange("rollout", 20_000)
+"""Episodes rolled out to be labelled."""
+VALIDATION = SeedRange("validation", 30_000)
+"""Where settings (budgets, weights) are chosen by comparing runs."""
+CURVE = SeedRange("curve", 40_000)
+"""Learning-curve points during training."""
+SEED_RANGES = (EVALUATION, ROLLOUT, VALIDATION, CURVE)
+
+
+def _check_disjoint() -> None:
+    spans = sorted((r.base, r.base + r.size, r.name) for r in SEED_RANGES)
+    for (_, end, a), (start, _, b) in zip(spans, spans[1:]):
+        if start < end:
+            raise AssertionError(f"seed ranges {a} and {b} overlap")
+
+
+_check_disjoint()
