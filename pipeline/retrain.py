@@ -22,8 +22,8 @@ from labels.store import LabelStore, StoreBusyError, labels_digest
 from pipeline.common import check_env_and_sim, Artifacts, BadInput, atomic_write_json, check_positive, file_sha256, temp_path_for, to_jsonable, versions
 from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, lanes_count, make_env, make_vec_env
 from labels.preferences import resolve as resolve_preference
-from trainer.guidance import SCHEDULES, CriticShaping, ImitationBonus, LabelTable
-from trainer.prll import PreferenceReward, PRLLPPO, SimilarityLookup
+from trainer.guidance import SCHEDULES, CriticShaping, ImitationBonus, LabelTable, PreferenceReward
+from trainer.prll import PRLLPPO, SimilarityLookup
 from trainer.ppo import PPOConfig
 
 METHODS = ("baseline", "il", "rs", "il+rs", "prll-pr", "prll-rs", "prll")

@@ -135,3 +135,21 @@ class CriticShaping(LabelGuidance):
         if scores is None:
             return None
         return self.gamma * float(scores[action])
+
+
+class PreferenceReward(LabelGuidance):
+    """PRLL eq. 8-10: ``r + sigma * 1[verdict(s, a) = yes]`` for the chosen preference."""
+
+    name = "preference"
+
+    def __init__(self, env, table: LabelTable, total_steps: int, sigma: float = 0.5) -> None:
+        super().__init__(env, table, total_steps)
+        if not 0.0 <= sigma <= 1.0:
+            raise ValueError("sigma must be in [0, 1]")
+        self.sigma = sigma
+
+    def term(self, key, action):
+        verdicts = self.table.verdicts.get(key)
+        if verdicts is None:
+            return None
+        return self.sigma * float(verdicts[action])

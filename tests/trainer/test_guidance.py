@@ -3,7 +3,7 @@ import pytest
 
 from labels.captioner import Captioner
 from trainer.env import make_env
-from trainer.guidance import CriticShaping, ImitationBonus, LabelTable, decay
+from trainer.guidance import CriticShaping, ImitationBonus, LabelTable, PreferenceReward, decay
 
 ACTIONS = [3, 1, 0, 4, 2, 1, 1, 3, 2, 0]
 
@@ -82,3 +82,16 @@ def test_decay(schedule, p, final, expected):
 def test_unknown_schedule_fails_at_construction():
     with pytest.raises(ValueError, match="schedule"):
         ImitationBonus(make_env("highway-fast-v0"), LabelTable(Captioner()), 10, schedule="cosine")
+
+
+def test_preference_reward_arithmetic():
+    env, cap = make_env("highway-fast-v0"), Captioner()
+    obs, _ = env.reset(seed=1)
+    verdicts = {cap.key(obs): np.array([False, True, False, False, True])}
+    wrapped = PreferenceReward(make_env("highway-fast-v0"), LabelTable(cap, verdicts=verdicts), 10, sigma=0.5)
+    wrapped.reset(seed=1)
+    _, r0, *_ = env.step(1)
+    _, r, _, _, info = wrapped.step(1)
+    assert info["guidance"]["preference"] == 0.5 and r == pytest.approx(r0 + 0.5)
+    with pytest.raises(ValueError):
+        PreferenceReward(make_env("highway-fast-v0"), LabelTable(cap), 10, sigma=2.0)

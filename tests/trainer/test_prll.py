@@ -1,21 +1,26 @@
+import difflib
+import inspect
+
 import numpy as np
 import pytest
 import torch as th
+from stable_baselines3 import PPO
 
 from labels.captioner import Captioner
+from labels.vocab import LANE_RIGHT, N_ACTIONS
 from trainer.env import make_env, make_vec_env
 from trainer.guidance import LabelTable
 from trainer.ppo import PPOConfig, make_ppo
-from trainer.prll import PreferenceReward, PRLLPPO, PRLLRolloutBuffer, SimilarityLookup
+from trainer.prll import PRLLPPO, PRLLRolloutBuffer, SimilarityLookup
 
-FAVOURED = 2  # LANE_RIGHT
+FAVOURED = LANE_RIGHT
 
 
 class FavourOne:
     """Every state gets a similarity row that favours one action."""
 
     def __call__(self, obs):
-        sims = np.full((len(obs), 5), 0.2, dtype=np.float32)
+        sims = np.full((len(obs), N_ACTIONS), 0.2, dtype=np.float32)
         sims[:, FAVOURED] = 1.0
         return sims, np.ones(len(obs), dtype=np.float32)
 
@@ -58,7 +63,7 @@ def test_one_update_raises_the_favoured_action():
 def test_unlabelled_samples_contribute_nothing():
     class Nothing:
         def __call__(self, obs):
-            return np.ones((len(obs), 5), dtype=np.float32), np.zeros(len(obs), dtype=np.float32)
+            return np.ones((len(obs), N_ACTIONS), dtype=np.float32), np.zeros(len(obs), dtype=np.float32)
 
     venv = make_vec_env("highway-fast-v0", seed=0)
     model = make_ppo(venv, seed=0, config=PPOConfig(n_steps=32, batch_size=32, n_epochs=1), algo=PRLLPPO,
@@ -79,14 +84,50 @@ def test_similarity_lookup_counts_hits_and_misses():
     assert (lookup.hits, lookup.misses) == (1, 1)
 
 
-def test_preference_reward_arithmetic():
-    env, cap = make_env("highway-fast-v0"), Captioner()
-    obs, _ = env.reset(seed=1)
-    verdicts = {cap.key(obs): np.array([False, True, False, False, True])}
-    wrapped = PreferenceReward(make_env("highway-fast-v0"), LabelTable(cap, verdicts=verdicts), 10, sigma=0.5)
-    wrapped.reset(seed=1)
-    _, r0, *_ = env.step(1)
-    _, r, _, _, info = wrapped.step(1)
-    assert info["guidance"]["preference"] == 0.5 and r == pytest.approx(r0 + 0.5)
-    with pytest.raises(ValueError):
-        PreferenceReward(make_env("highway-fast-v0"), LabelTable(cap), 10, sigma=2.0)
+def test_train_is_upstream_ppo_train_plus_marked_prll_lines():
+    """PRLLPPO.train is SB3's PPO.train verbatim; every added line is marked, nothing is changed.
+
+    Fails when an SB3 upgrade changes PPO.train: re-copy it then (sb3-contrib's
+    ppo_mask.py does the same by hand).
+    """
+    upstream = inspect.getsource(PPO.train).splitlines()
+    ours = inspect.getsource(PRLLPPO.train).splitlines()
+    ops = difflib.SequenceMatcher(a=upstream, b=ours, autojunk=False).get_opcodes()
+    changed = [(tag, upstream[i1:i2], ours[j1:j2]) for tag, i1, i2, j1, j2 in ops if tag != "equal"]
+    assert all(tag == "insert" for tag, _, _ in changed), f"upstream lines changed or dropped: {changed}"
+    added = [line for _, _, lines in changed for line in lines]
+    unmarked = [line for line in added if "# PRLL" not in line]
+    assert not unmarked, f"added lines without a # PRLL mark: {unmarked}"
+    assert 0 < len(added) <= 12  # the regulariser and its two log lines, nothing else
+
+
+def test_buffer_is_sized_from_the_action_space():
+    venv = make_vec_env("highway-fast-v0", seed=0)
+    model = make_ppo(venv, seed=0, config=PPOConfig(n_steps=8, batch_size=8, n_epochs=1), algo=PRLLPPO)
+    assert model.rollout_buffer.similarity.shape == (8, 1, venv.action_space.n)
+
+
+@pytest.mark.parametrize("n_envs,timesteps", [
+    pytest.param(1, 384, id="1env-384"),
+    pytest.param(2, 2048, id="2envs-2048", marks=pytest.mark.slow),
+])
+def test_alpha_zero_trains_the_same_weights_as_plain_ppo(n_envs, timesteps):
+    """prll_alpha = 0 with a similarity row on every sample: bit-identical to SB3's PPO."""
+    cfg = PPOConfig(n_steps=128, batch_size=64, n_epochs=4)
+
+    def trained(algo, **extra):
+        venv = make_vec_env("highway-fast-v0", n_envs=n_envs, seed=0, sim="fast")
+        model = make_ppo(venv, seed=0, config=cfg, algo=algo, **extra)
+        init = {k: v.clone() for k, v in model.policy.state_dict().items()}
+        model.learn(timesteps)
+        return model, init
+
+    plain, init = trained(PPO)
+    prll, prll_init = trained(PRLLPPO, prll_alpha=0.0, similarity_fn=FavourOne())
+    assert prll.logger.name_to_value["train/prll_coverage"] == 1.0  # the term was computed on every sample
+    weights, prll_weights = plain.policy.state_dict(), prll.policy.state_dict()
+    assert weights.keys() == prll_weights.keys()
+    assert all(th.equal(init[k], prll_init[k]) for k in init)  # same start ...
+    assert not all(th.equal(init[k], weights[k]) for k in init)  # ... training moved the weights ...
+    different = [k for k in weights if not th.equal(weights[k], prll_weights[k])]
+    assert not different, f"alpha = 0 changed {different}"  # ... to exactly the same place
