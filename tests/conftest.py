@@ -3,15 +3,12 @@
 from __future__ import annotations
 
 import os
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 os.environ.setdefault("MPLCONFIGDIR", "/tmp/llmppo-mpl")
-REPO = Path(__file__).resolve().parents[1]
-LLMPPO = [sys.executable, "-m", "pipeline.cli"]
 
 
 @pytest.fixture
