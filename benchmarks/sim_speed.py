@@ -1,10 +1,20 @@
-"""Speed-up of the fast simulation core over stock highway-env, and the long equivalence check.
+"""Speed-up of the fast simulation core over stock highway-env, with its equivalence check.
 
-For each env, plays the same episodes (fixed action sequences, seeds 0..N-1) under both
-simulators, alternating stock and fast episode by episode so that machine drift hits both
-alike, and checks that every observation, reward and end flag is identical bit for bit.
-Prints the ratio stock time / fast time, measured in this one run (time inside reset() and
-step() only). Exit code 1 if any trajectory differs or a ratio is under its floor.
+Every figure is a ratio measured in this one run, stock and fast alternating so that the
+machine's drift hits both alike (absolute times here are noisy, +-50%):
+
+1. PPO training (highway-v0): plain SB3 PPO on stock highway-env against our trainer
+   (``trainer.ppo.make_ppo`` on ``make_vec_env(sim="fast")``), same hyperparameters and
+   seed, ``--ppo-rounds`` rounds of ``--ppo-steps`` steps each, alternating. Both train
+   exactly the same weights (checked after every round), so the ratio is pure speed.
+2. The fast model trains on to ``--policy-steps`` (untimed): the trained policy below.
+3. Simulator (highway-v0): ``--episodes`` full episodes driven by that policy
+   (deterministic actions), stock and fast alternating, every observation, action, reward
+   and end flag compared bit for bit; time inside reset() and step() only.
+4. The cProfile of ``--profile-episodes`` such fast episodes: top entries by own time.
+5. highway-fast-v0: the fixed random action sequences of issue #5 (episodes crash early).
+
+Exit code 1 if any trajectory or weight differs or a ratio is under its floor.
 
     .venv/bin/python benchmarks/sim_speed.py --episodes 20
 """
@@ -12,18 +22,82 @@ step() only). Exit code 1 if any trajectory differs or a ratio is under its floo
 from __future__ import annotations
 
 import argparse
+import cProfile
+import io
+import pstats
 import sys
+import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from trainer.env import EPISODE_STEPS  # noqa: E402
-from trainer.sim_check import first_difference, fixed_actions, record  # noqa: E402
+from trainer.sim_check import first_difference, fixed_actions, record, record_policy, sb3_policy  # noqa: E402
 
-FLOORS = {"highway-v0": 3.0, "highway-fast-v0": 1.5}  # issue #5: at least 3x and 1.5x
+PAPER_ENV = "highway-v0"
+FLOORS = {"highway-v0": 10.0, "highway-fast-v0": 1.5, "ppo": 8.0}  # issue #17 (highway-v0, PPO); issue #5
+POLICY_SEED_BASE = 10_000  # the evaluation seeds' range: episodes the policy never trained on
 
 
-def measure(env_id: str, episodes: int) -> tuple[float, int, int, list[str]]:
+def measure_ppo(rounds: int, steps: int):
+    """Alternating PPO rounds; returns (stock s, fast s, steps each, weights identical, fast model)."""
+    import torch
+
+    from trainer.env import make_vec_env
+    from trainer.ppo import make_ppo
+
+    models, envs, seconds = {}, {}, {"stock": 0.0, "fast": 0.0}
+    for sim in ("stock", "fast"):
+        envs[sim] = make_vec_env(PAPER_ENV, seed=0, sim=sim)
+        models[sim] = make_ppo(envs[sim], seed=0)
+    same = True
+    for r in range(rounds):
+        for sim in ("stock", "fast"):
+            started = time.perf_counter()
+            models[sim].learn(steps, reset_num_timesteps=(r == 0))
+            seconds[sim] += time.perf_counter() - started
+        pairs = zip(models["stock"].policy.state_dict().values(), models["fast"].policy.state_dict().values())
+        same &= all(torch.equal(a, b) for a, b in pairs)
+        print(f"  ppo round {r + 1}: stock {steps / seconds['stock'] * (r + 1):.1f} steps/s, "
+              f"fast {steps / seconds['fast'] * (r + 1):.1f} steps/s (cumulative)", flush=True)
+    envs["stock"].close()
+    return seconds["stock"], seconds["fast"], steps * rounds, same, models["fast"]
+
+
+def measure_policy_episodes(policy, episodes: int):
+    stock_s = fast_s = 0.0
+    steps = crashes = 0
+    problems = []
+    for k in range(episodes):
+        seed = POLICY_SEED_BASE + k
+        stock = record_policy(PAPER_ENV, "stock", seed, policy)
+        fast = record_policy(PAPER_ENV, "fast", seed, policy)
+        stock_s += stock.seconds
+        fast_s += fast.seconds
+        steps += len(stock.rewards)
+        crashes += any(stock.crashed)
+        diff = first_difference(stock, fast)
+        if diff:
+            problems.append(f"{PAPER_ENV} seed {seed}: {diff}")
+    return stock_s, fast_s, steps, crashes, problems
+
+
+def profile_fast(policy, episodes: int, top: int = 15) -> str:
+    profiler = cProfile.Profile()
+    profiler.enable()
+    for k in range(episodes):
+        record_policy(PAPER_ENV, "fast", POLICY_SEED_BASE + k, policy)
+    profiler.disable()
+    out = io.StringIO()
+    stats = pstats.Stats(profiler, stream=out).sort_stats("tottime")
+    stats.print_stats(top)
+    root = str(Path(__file__).resolve().parents[1]) + "/"
+    lines = [line.replace(root, "") for line in out.getvalue().splitlines() if line.strip()]
+    start = next(i for i, line in enumerate(lines) if line.lstrip().startswith("ncalls"))
+    return "\n".join("  " + line for line in [lines[0].strip()] + lines[start:])
+
+
+def measure_fixed(env_id: str, episodes: int):
     stock_s = fast_s = 0.0
     steps = crashes = 0
     problems = []
@@ -38,20 +112,59 @@ def measure(env_id: str, episodes: int) -> tuple[float, int, int, list[str]]:
         diff = first_difference(stock, fast)
         if diff:
             problems.append(f"{env_id} seed {seed}: {diff}")
-    return stock_s / fast_s, steps, crashes, problems
+    return stock_s, fast_s, steps, crashes, problems
+
+
+def _verdict(ratio: float, floor: float) -> str:
+    return f"(floor {floor}x{'' if ratio >= floor else ', UNDER IT'})"
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--episodes", type=int, default=20, help="episodes per env (default 20)")
-    ap.add_argument("--env", action="append", choices=sorted(FLOORS), help="env(s) to measure (default both)")
+    ap.add_argument("--episodes", type=int, default=20, help="policy-driven highway-v0 episodes, and fixed-action "
+                    "highway-fast-v0 episodes (default 20)")
+    ap.add_argument("--ppo-steps", type=int, default=512, help="PPO steps per round and simulator (default 512)")
+    ap.add_argument("--ppo-rounds", type=int, default=2, help="alternating PPO rounds (default 2)")
+    ap.add_argument("--policy-steps", type=int, default=3072, help="total PPO steps of the policy (default 3072)")
+    ap.add_argument("--profile-episodes", type=int, default=3, help="fast episodes to profile (default 3)")
+    ap.add_argument("--skip-fast-env", action="store_true", help="measure highway-v0 only")
     args = ap.parse_args()
     failed = False
-    for env_id in args.env or ["highway-v0", "highway-fast-v0"]:
-        ratio, steps, crashes, problems = measure(env_id, args.episodes)
-        same = "identical" if not problems else f"{len(problems)} DIFFER"
-        print(f"{env_id}: fast / stock speed-up {ratio:.2f}x over {args.episodes} episodes "
-              f"({steps} steps, {crashes} crashed), trajectories {same} (floor {FLOORS[env_id]}x)")
+
+    stock_s, fast_s, steps, same, model = measure_ppo(args.ppo_rounds, args.ppo_steps)
+    ratio = stock_s / fast_s
+    print(f"PPO training, {PAPER_ENV}: our trainer on the fast core / plain SB3 PPO on stock highway-env "
+          f"{ratio:.2f}x ({steps} steps each: stock {steps / stock_s:.1f}, fast {steps / fast_s:.1f} steps/s), "
+          f"weights {'identical' if same else 'DIFFER'} {_verdict(ratio, FLOORS['ppo'])}", flush=True)
+    failed |= not same or ratio < FLOORS["ppo"]
+
+    remaining = args.policy_steps - steps
+    if remaining > 0:
+        model.learn(remaining, reset_num_timesteps=False)
+    policy = sb3_policy(model)
+
+    stock_s, fast_s, steps, crashes, problems = measure_policy_episodes(policy, args.episodes)
+    ratio = stock_s / fast_s
+    print(f"{PAPER_ENV}: simulator fast / stock {ratio:.2f}x over {args.episodes} episodes of a PPO policy trained "
+          f"{max(args.policy_steps, steps)} steps ({steps} steps, {crashes} crashed; stock {steps / stock_s:.1f}, "
+          f"fast {steps / fast_s:.1f} steps/s), trajectories "
+          f"{'identical' if not problems else f'{len(problems)} DIFFER'} {_verdict(ratio, FLOORS[PAPER_ENV])}",
+          flush=True)
+    for p in problems:
+        print("  " + p)
+    failed |= bool(problems) or ratio < FLOORS[PAPER_ENV]
+
+    if args.profile_episodes:
+        print(f"profile of {args.profile_episodes} fast {PAPER_ENV} episodes of that policy, top 15 by own time:")
+        print(profile_fast(policy, args.profile_episodes), flush=True)
+
+    if not args.skip_fast_env:
+        env_id = "highway-fast-v0"
+        stock_s, fast_s, steps, crashes, problems = measure_fixed(env_id, args.episodes)
+        ratio = stock_s / fast_s
+        print(f"{env_id}: simulator fast / stock {ratio:.2f}x over {args.episodes} fixed-action episodes "
+              f"({steps} steps, {crashes} crashed), trajectories "
+              f"{'identical' if not problems else f'{len(problems)} DIFFER'} {_verdict(ratio, FLOORS[env_id])}")
         for p in problems:
             print("  " + p)
         failed |= bool(problems) or ratio < FLOORS[env_id]

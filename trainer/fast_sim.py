@@ -53,7 +53,9 @@ from highway_env.road.lane import AbstractLane, StraightLane
 from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
-from highway_env.vehicle.objects import Landmark
+from highway_env.vehicle.objects import Landmark, RoadObject
+
+from trainer import fast_kernels
 
 VERIFIED_HIGHWAY_ENV = "1.12.1"
 # Broad-phase slack [m]: pairs closer than the pre-check radius plus this go to the exact
@@ -176,6 +178,17 @@ class FastRoadNetwork(RoadNetwork):
     def add_lane(self, _from, _to, lane) -> None:
         super().add_lane(_from, _to, lane)
         self.__dict__.pop("_lanes", None)
+        self.__dict__.pop("_axis", None)
+
+    def axis_lanes(self) -> list | None:
+        """[(index, lane, start_x, start_y, length, heading)] in the stock search order, or
+        None unless every lane is an ``AxisAlignedLane`` (what the whole-frame batch needs)."""
+        if "_axis" not in self.__dict__:
+            lanes = self._lane_list() or []
+            self._axis = None
+            if lanes and all(type(lane) is AxisAlignedLane for _, lane, *_ in lanes):
+                self._axis = [(index, lane, lane._sx, lane._sy, lane.length, lane.heading) for index, lane, *_ in lanes]
+        return self._axis
 
     def _lane_list(self) -> list | None:
         """[(index, lane, start_x, start_y, lateral_x, lateral_y)], or None if not all straight."""
@@ -215,8 +228,17 @@ class FastIDMVehicle(IDMVehicle):
     """``IDMVehicle`` with ``scalar_clip`` for ``np.clip``; otherwise the stock methods verbatim.
 
     Only ``act``, ``acceleration`` and ``steering_control`` are copied (from highway-env
-    1.12.1); every other line of behaviour is inherited.
+    1.12.1); every other line of behaviour is inherited. ``mobil`` answers from the
+    frame's batch (trainer/fast_frame.py) when its road computed one for this lane.
     """
+
+    def mobil(self, lane_index) -> bool:
+        decided = getattr(self.road, "_mobil", None)
+        if decided:
+            answer = decided.get((id(self), lane_index))
+            if answer is not None:
+                return answer
+        return super().mobil(lane_index)
 
     def act(self, action: dict | str = None):
         if self.crashed:
@@ -281,6 +303,8 @@ class FastRoad(Road):
         self._lane_cache: dict[tuple, tuple[list[float], list]] = {}
         self._cache_token: tuple[int, int] | None = None
         self._positions: np.ndarray | None = None
+        self._mobil: dict | None = None  # MOBIL answers of the frame being acted (fast_frame.py)
+        self._frame = None  # that frame's shared arrays (fast_frame.Frame), while it acts
 
     # -- neighbours ------------------------------------------------------------------
 
@@ -307,6 +331,10 @@ class FastRoad(Road):
                 lateral = (self._positions - lane.start) @ lane.direction_lateral
                 reach = lane.width / 2 + 1 + LANE_MARGIN  # on_lane(margin=1)
                 candidates = np.flatnonzero(~(np.abs(lateral) > reach)).tolist()
+            if type(lane) is AxisAlignedLane and not self.objects and entities:
+                table = self._axis_lane_table(lane_index, lane, entities)
+                self._lane_cache[lane_index] = table
+                return table
             entries = []
             for order in candidates:
                 v = entities[order]
@@ -320,6 +348,25 @@ class FastRoad(Road):
             self._lane_cache[lane_index] = table
         return table
 
+    def _axis_lane_table(self, lane_index, lane: "AxisAlignedLane", vehicles: list) -> tuple[list[float], list]:
+        """``_lane_table`` for an axis-aligned lane and vehicles only, in numpy: the same
+        coordinates (``fast_kernels.axis_lane_coordinates``), ``on_lane``'s comparisons
+        (margin 1) and the (s, road order) sort (``lexsort`` is stable; -0.0 ties 0.0 as in
+        Python)."""
+        frame = self._frame
+        if frame is not None and frame.lanes[frame.column.get(lane_index, 0)][1] is lane and lane_index in frame.column:
+            s, lateral = frame.s[:, frame.column[lane_index]], frame.lateral[:, frame.column[lane_index]]
+        else:
+            if self._positions is None:
+                self._positions = np.array([v.position for v in vehicles], dtype=float)
+            s, lateral = fast_kernels.axis_lane_coordinates(self._positions[:, 0], self._positions[:, 1], lane._sx, lane._sy)
+        with np.errstate(invalid="ignore"):
+            on = (np.abs(lateral) <= lane.width_at(0) / 2 + 1) & (-lane.VEHICLE_LENGTH <= s)
+            on &= s < lane.length + lane.VEHICLE_LENGTH
+        rows = np.flatnonzero(on)
+        rows = rows[np.lexsort((rows, s[rows]))]
+        return s[rows].tolist(), [vehicles[k] for k in rows.tolist()]
+
     def neighbour_vehicles(self, vehicle, lane_index=None):
         lane_index = lane_index or vehicle.lane_index
         if not lane_index:
@@ -327,7 +374,12 @@ class FastRoad(Road):
         if self.neighbour_vehicles_connected_lanes or not isinstance(lane_index, tuple):
             return super().neighbour_vehicles(vehicle, lane_index)
         s_list, v_list = self._lane_table(lane_index)
-        s = self.network.get_lane(lane_index).local_coordinates(vehicle.position)[0]
+        frame = self._frame
+        row = frame.row_of.get(id(vehicle)) if frame is not None else None
+        if row is not None and lane_index in frame.column:
+            s = frame.s_rows[row][frame.column[lane_index]]  # the same expression, batched
+        else:
+            s = self.network.get_lane(lane_index).local_coordinates(vehicle.position)[0]
         start = bisect_left(s_list, s)  # entries before it have s_v < s
         # Front: the smallest s_v >= s, the *last* of equal ones (as the stock loop keeps).
         # The vehicle itself has s_v == s exactly, so it can only sit in the first group.
@@ -346,25 +398,90 @@ class FastRoad(Road):
 
     def act(self) -> None:
         self._cache_token = None  # build lane tables from the positions this frame acts on
-        super().act()
+        if not self._frame_batchable():
+            super().act()
+            return
+        # IDM/MOBIL in two passes. The decisions (follow_road, MOBIL) stay sequential in
+        # road order: a vehicle's abort check reads the target lanes chosen before it this
+        # frame. Steering and IDM acceleration read only positions, speeds, headings and
+        # the vehicle's own target lane, none of which any act() changes, so they can wait
+        # for the whole frame and run as one batch.
+        frame = self._start_frame()
+        self._mobil = frame_batch.mobil_decisions(self, frame)
+        s_rows, column, ends = frame.s_rows, frame.column, self._lane_ends
+        deferred = []
+        for row, v in enumerate(self.vehicles):
+            if type(v) is FastIDMVehicle:
+                if v.crashed:
+                    continue
+                target = column[v.target_lane_index]
+                if s_rows[row][target] > ends[target]:  # follow_road's after_end, else it does nothing
+                    v.follow_road()
+                if v.enable_lane_change:
+                    v.change_lane_policy()
+                deferred.append(v)
+            else:
+                v.act()
+        self._mobil = None
+        if deferred:
+            frame_batch.act(self, deferred, frame)
+        self._frame = None
+
+    def _start_frame(self):
+        """The frame's shared arrays (fast_frame.Frame); lane tables and neighbour queries
+        read its coordinates until act() ends."""
+        frame = frame_batch.Frame(self)
+        self._lane_cache.clear()
+        self._cache_token = (len(self.vehicles), len(self.objects))
+        self._positions = frame.position
+        self._frame = frame
+        self._lane_ends = [lane.length - lane.VEHICLE_LENGTH / 2 for _, lane, *_ in frame.lanes]
+        return frame
 
     def step(self, dt: float) -> None:
         self._cache_token = None  # positions move: every lane table is stale
         if self.objects:  # obstacles interleave with vehicle pairs: keep the stock loop
             super().step(dt)
             return
+        if self._frame_batchable():
+            position, speed = frame_batch.step(self, dt)
+            self._handle_vehicle_collisions(dt, position, speed)
+            return
         for vehicle in self.vehicles:
             vehicle.step(dt)
         self._handle_vehicle_collisions(dt)
 
-    def _handle_vehicle_collisions(self, dt: float) -> None:
+    def _frame_batchable(self) -> bool:
+        """Whether this frame can run as whole-frame batches (trainer/fast_frame.py): only
+        vehicle kinds whose act/step it reproduces, axis-aligned lanes, no history, and
+        kernels that pass ``fast_kernels.batch_problem`` on this machine."""
+        if self.objects or self.record_history or self.neighbour_vehicles_connected_lanes:
+            return False
+        if not isinstance(self.network, FastRoadNetwork) or self.network.axis_lanes() is None:
+            return False
+        if fast_kernels.batch_problem() is not None:
+            return False
+        for v in self.vehicles:
+            kind = type(v)
+            if v.road is not self:
+                return False
+            if kind is FastIDMVehicle:
+                if not frame_batch.IDM_CONSTANTS.isdisjoint(v.__dict__):
+                    return False
+            elif kind not in frame_batch.PLAIN_KINDS:
+                return False
+        return True
+
+    def _handle_vehicle_collisions(self, dt: float, position=None, speed=None) -> None:
         vehicles = self.vehicles
         n = len(vehicles)
         if n < 2:
             return
-        position = np.array([v.position for v in vehicles])
+        if position is None:
+            position = np.array([v.position for v in vehicles])
+            speed = np.array([v.speed for v in vehicles], dtype=float)
         diagonal = np.array([v.diagonal for v in vehicles])
-        reach = np.abs(np.array([v.speed for v in vehicles], dtype=float)) * dt
+        reach = np.abs(speed) * dt
         checks = np.array([v.check_collisions for v in vehicles])
         collidable = np.array([v.collidable for v in vehicles])
         delta = position[None, :, :] - position[:, None, :]
@@ -374,7 +491,16 @@ class FastRoad(Road):
         maybe &= checks[:, None] | checks[None, :]
         maybe &= collidable[:, None] & collidable[None, :]
         maybe = np.triu(maybe, k=1)
-        for i, j in zip(*np.nonzero(maybe)):  # row-major: the stock (i, j > i) order
+        first, second = np.nonzero(maybe)  # row-major: the stock (i, j > i) order
+        if len(first) and all(type(v)._is_colliding is RoadObject._is_colliding
+                              and type(v).polygon is RoadObject.polygon for v in vehicles):
+            heading = np.array([v.heading for v in vehicles], dtype=float)
+            half_length = np.array([v.LENGTH / 2 for v in vehicles], dtype=float)
+            half_width = np.array([v.WIDTH / 2 for v in vehicles], dtype=float)
+            apart = fast_kernels.clearly_apart(position, heading, speed, half_length, half_width,
+                                               first, second, dt, COLLISION_MARGIN)
+            first, second = first[~apart], second[~apart]
+        for i, j in zip(first.tolist(), second.tolist()):
             vehicles[i].handle_collisions(vehicles[j], dt)
 
 
@@ -479,6 +605,9 @@ class FastHighwayEnv(_FastSimulation, HighwayEnv):
 
 class FastHighwayEnvFast(_FastSimulation, HighwayEnvFast):
     """highway-fast-v0 on ``FastRoad`` with ``FastKinematicObservation``."""
+
+
+from trainer import fast_frame as frame_batch  # noqa: E402  (needs FastIDMVehicle above)
 
 
 def _as_fast_road(road: Road) -> FastRoad:

@@ -23,6 +23,7 @@ class Trajectory:
     terminated: list[bool] = field(default_factory=list)
     truncated: list[bool] = field(default_factory=list)
     crashed: list[bool] = field(default_factory=list)
+    actions: list[int] = field(default_factory=list)
     episodes: int = 0
     seconds: float = 0.0  # time spent in reset() and step() only
 
@@ -31,6 +32,46 @@ def fixed_actions(seed: int, steps: int) -> list[int]:
     """A reproducible action sequence: random meta-actions, biased to FASTER to provoke crashes."""
     rng = np.random.default_rng(seed)
     return rng.choice(5, size=steps, p=[0.15, 0.2, 0.15, 0.35, 0.15]).tolist()
+
+
+def cautious_policy(obs: np.ndarray) -> int:
+    """A closed-loop stand-in for a trained policy that survives most full episodes: SLOWER
+    when a vehicle is close ahead in the ego's lane, IDLE otherwise (an observation-driven
+    rule, so the action sequence depends on the simulated states)."""
+    ego, others = obs[0], obs[1:]
+    ahead = (others[:, 0] > 0) & (others[:, 1] > 0) & (others[:, 1] < 0.15) & (np.abs(others[:, 2]) < 0.1)
+    return 4 if ahead.any() else 1
+
+
+def record_policy(env_id: str, sim: str, seed: int, policy, max_steps: int = EPISODE_STEPS) -> Trajectory:
+    """One episode from ``reset(seed=seed)`` driven by ``policy(obs) -> action``, to its end."""
+    env = make_env(env_id, max_steps, sim=sim)
+    traj = Trajectory()
+    started = time.perf_counter()
+    obs, _ = env.reset(seed=seed)
+    traj.seconds += time.perf_counter() - started
+    traj.observations.append(obs)
+    done = False
+    while not done:
+        action = int(policy(obs))
+        started = time.perf_counter()
+        obs, reward, terminated, truncated, info = env.step(action)
+        traj.seconds += time.perf_counter() - started
+        traj.observations.append(obs)
+        traj.actions.append(action)
+        traj.rewards.append(float(reward))
+        traj.terminated.append(bool(terminated))
+        traj.truncated.append(bool(truncated))
+        traj.crashed.append(bool(info["crashed"]))
+        done = terminated or truncated
+    traj.episodes = 1
+    env.close()
+    return traj
+
+
+def sb3_policy(model):
+    """``policy(obs)`` for an SB3 model: its deterministic action."""
+    return lambda obs: int(model.predict(obs, deterministic=True)[0])
 
 
 def record(
@@ -74,7 +115,7 @@ def first_difference(a: Trajectory, b: Trajectory) -> str | None:
     for i, (x, y) in enumerate(zip(a.observations, b.observations)):
         if x.dtype != y.dtype or x.shape != y.shape or x.tobytes() != y.tobytes():
             return f"observation {i} differs (max abs diff {np.max(np.abs(x.astype(float) - y.astype(float)))})"
-    for name in ("rewards", "terminated", "truncated", "crashed"):
+    for name in ("actions", "rewards", "terminated", "truncated", "crashed"):
         xs, ys = getattr(a, name), getattr(b, name)
         for i, (x, y) in enumerate(zip(xs, ys)):
             if x != y or (isinstance(x, float) and np.float64(x).tobytes() != np.float64(y).tobytes()):
