@@ -4,17 +4,23 @@ import json
 import os
 import random
 import signal
+import socket
 import subprocess
 import sys
 import time
+import traceback
 from pathlib import Path
 
 import httpx
 import pytest
 
+from click.testing import CliRunner
+from cli_runner import EntryPoint
+
 from labels.http_teacher import HttpTeacherConfig
 from labels.store import LabelStore
 from pipeline.label import LabelConfig, run
+from teacher_server import TeacherServer
 
 REPO = Path(__file__).resolve().parents[2]
 QUIET = lambda m: None  # noqa: E731
@@ -144,8 +150,121 @@ def test_bad_batch_file_changes_nothing(labelled_copy, teacher_server, tmp_path)
 def cli(home, server, *args, **popen):
     env = dict(os.environ, LLMPPO_HOME=str(home), PYTHONPATH=str(REPO), LLMPPO_API_KEY="sk-test-SECRET-9000")
     cmd = [sys.executable, "-m", "pipeline.cli", "label", "--teacher", "http", "--model", "test",
-           "--base-url", server.base_url, *args]
+           "--base-url", getattr(server, "base_url", server), *args]
     return subprocess.Popen(cmd, env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **popen)
+
+
+def label_in_process(home, base_url, *args, key=None):
+    """``llmppo label --teacher http ...`` in this process: (exit code, stderr)."""
+    env = {"LLMPPO_HOME": str(home), "LLMPPO_API_KEY": key, "OPENAI_API_KEY": None}
+    r = CliRunner().invoke(EntryPoint(), ["label", "--teacher", "http", "--model", "test", "--base-url", base_url,
+                                          "--concurrency", "2", *args], env=env, catch_exceptions=False)
+    return r.exit_code, r.stderr
+
+
+@pytest.fixture
+def server_as():
+    servers = []
+
+    def make(profile: str, **attrs) -> TeacherServer:
+        srv = TeacherServer(profile=profile)
+        for name, value in attrs.items():
+            setattr(srv, name, value)
+        servers.append(srv.start())
+        return srv
+
+    yield make
+    for srv in servers:
+        srv.stop()
+
+
+def test_llama_cpp_python_auto_json_object_exit_1_by_reason_then_retry(labelled_copy, server_as):
+    """llama-cpp-python 0.3.36: json_schema gets HTTP 500, json_object + schema works, numbers can break bounds."""
+    srv = server_as("llama-cpp-python", models=["tiny.gguf"])
+    captions = [c for (c,) in one(labelled_copy, "select caption from states order by state_key")]
+    for c in captions[-3:]:
+        srv.faults[c].append("huge_score")  # grammar-valid JSON, a score of 3030303030303030.5
+    for c in captions[-5:-3]:
+        srv.faults[c].extend(["500", "500"])
+    code, err = label_in_process(labelled_copy, srv.base_url, "--max-attempts", "2")
+    assert code == 1, err
+    assert "structured output: json_object (auto; refused json_schema)" in err
+    assert "5 requested labels are missing: 5 after failed calls (--retry-failed asks them again)" in err
+    assert "3 bad answer: first bad answer: " in err and "2 HTTP 500: first failed after 2 attempt(s): HTTP 500: " \
+        "injected 500" in err
+    assert srv.formats().count("json_schema") == 1  # probed once, never sent again
+    calls = one(labelled_copy, "select structured, status, reason, count(*) from teacher_calls "
+                               "where teacher = 'http:test' group by all order by all")
+    assert calls == [("json_object", "failed", "HTTP 500", 2), ("json_object", "failed", "bad answer", 3),
+                     ("json_object", "ok", None, 2 * len(captions) - 5)]
+    assert one(labelled_copy, "select max(abs(score)) from critic_scores")[0][0] <= 1  # only valid labels stored
+    run_status = one(labelled_copy, "select status from runs where stage = 'label' order by started_at desc limit 1")
+    assert run_status == [("incomplete",)]
+
+    n = len(srv.requests)
+    code, err = label_in_process(labelled_copy, srv.base_url)  # nothing new: says so, and why it is not done
+    assert code == 1 and len(srv.requests) == n
+    assert "0 teacher calls: no state is new to http:test, but 5 requested labels are missing because their " \
+           "earlier calls failed (below); --retry-failed asks them again" in err
+
+    code, err = label_in_process(labelled_copy, srv.base_url, "--retry-failed")
+    assert code == 0, err
+    assert labels(labelled_copy, "http:test") == labels(labelled_copy, "rules")
+
+
+@pytest.mark.parametrize("profile,attrs,args,message", [
+    ("vllm", {"models": ["Qwen/Qwen2.5-7B-Instruct"]}, (), "error: the server does not serve model 'test'"),
+    ("ollama", {"models": ["qwen2.5:7b"]}, (), "try pulling it first"),
+    ("vllm", {"api_key": "sk-right"}, (), "this server wants an API key: set LLMPPO_API_KEY"),
+    ("llama-cpp-python", {}, ("--structured", "json_schema"), "does not take response_format json_schema"),
+], ids=["vllm-unknown-model", "ollama-unknown-model", "vllm-key-missing", "llama-cpp-python-json-schema"])
+def test_preflight_failure_exits_1_with_one_line(labelled_copy, server_as, profile, attrs, args, message):
+    srv = server_as(profile, **attrs)
+    before = one(labelled_copy, "select count(*) from teacher_calls")
+    code, err = label_in_process(labelled_copy, srv.base_url, *args)
+    assert code == 1 and err.count("\n") == 1 and err.startswith("error: ") and message in err, err
+    assert srv.count() <= 1  # the probe call at most
+    assert one(labelled_copy, "select count(*) from teacher_calls") == before  # a probe that stops the run is no label
+    assert one(labelled_copy, "select status from runs where stage = 'label' order by started_at desc limit 1") == [
+        ("failed",)]
+
+
+def test_nothing_listening_exits_1_within_10_s(labelled_copy):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    start = time.monotonic()
+    p = cli(labelled_copy, f"http://127.0.0.1:{port}/v1")
+    out, err = p.communicate(timeout=60)
+    elapsed = time.monotonic() - start
+    assert p.returncode == 1 and elapsed < 10, (p.returncode, elapsed, err)
+    assert err.count("\n") == 1 and err.startswith("error: cannot reach the teacher server at http://127.0.0.1:")
+    assert "connection refused" in err and "--base-url" in err and "Traceback" not in err
+    assert one(labelled_copy, "select count(*) from teacher_calls where teacher = 'http:test'") == [(0,)]
+
+
+def test_breaker_stops_the_run_and_the_next_run_finishes_the_job(labelled_copy, teacher_server):
+    teacher_server.healthy_for = 6  # then HTTP 500 to everything
+    code, err = label_in_process(labelled_copy, teacher_server.base_url, "--max-attempts", "1", "--breaker", "3")
+    assert code == 1 and "error: stopped after " in err and " calls in a row failed with HTTP 500" in err, err
+    failed = one(labelled_copy, "select count(*) from teacher_calls where status = 'failed'")[0][0]
+    assert 3 <= failed <= 3 + 2 and len(teacher_server.requests) == 6 + failed  # nothing after the stop
+    assert one(labelled_copy, "select status from runs where stage = 'label' order by started_at desc limit 1") == [
+        ("failed",)]
+    teacher_server.healthy_for = None  # the server is mended
+    code, err = label_in_process(labelled_copy, teacher_server.base_url)
+    assert code == 1 and f"{failed} requested labels are missing: {failed} after failed calls (--retry-failed" in err
+    code, err = label_in_process(labelled_copy, teacher_server.base_url, "--retry-failed")
+    assert code == 0, err
+    assert labels(labelled_copy, "http:test") == labels(labelled_copy, "rules")
+
+
+def test_bad_structured_or_breaker_is_bad_usage(labelled_copy, teacher_server):
+    for args, message in ((("--structured", "grammar"), "structured must be one of auto, json_schema"),
+                          (("--breaker", "-1"), "breaker must be >= 0")):
+        code, err = label_in_process(labelled_copy, teacher_server.base_url, *args)
+        assert code == 2 and message in err, err
+    assert teacher_server.count() == 0
 
 
 def test_api_key_never_leaves_the_header(labelled_copy, teacher_server):
@@ -162,6 +281,19 @@ def test_api_key_never_leaves_the_header(labelled_copy, teacher_server):
     p = cli(labelled_copy, teacher_server, "--retry-failed", "--max-attempts", "1", "--tasks", "expert")
     out, err = p.communicate(timeout=120)
     assert "SECRET" not in out + err
+    # a server that echoes the key it refused (in its 401 body), with tracebacks on: redacted everywhere
+    with TeacherServer(profile="openai") as echo:
+        echo.api_key, echo.echo_key, echo.healthy_for, echo.broken_fault = "sk-other", True, 0, "500"
+        code, err = label_in_process(labelled_copy, echo.base_url, "--model", "echo", key="sk-test-SECRET-9000")
+        assert code == 1 and "[API key]" in err and "SECRET" not in err
+        r = CliRunner().invoke(EntryPoint(), ["--debug", "label", "--teacher", "http", "--base-url", echo.base_url],
+                               env={"LLMPPO_HOME": str(labelled_copy), "LLMPPO_API_KEY": "sk-test-SECRET-9000"})
+        trace = "".join(traceback.format_exception(r.exception))
+        assert r.exit_code == 1 and "TeacherUnavailable" in trace and "[API key]" in trace
+        assert "SECRET" not in r.stderr + r.stdout + trace
+    for path in Path(labelled_copy).rglob("*"):
+        if path.is_file():
+            assert b"SECRET" not in path.read_bytes(), path
 
 
 def test_sigkill_mid_run_then_resume(labelled_copy, teacher_server):
@@ -187,6 +319,10 @@ def test_sigkill_mid_run_then_resume(labelled_copy, teacher_server):
     assert not set(asked_again) & delivered_before_kill  # nothing already paid for is asked again
     assert len(asked_again) == len(set(asked_again))  # and nothing twice within the run
     assert labels(labelled_copy, "http:test") == labels(labelled_copy, "rules")  # no duplicates, none missing
+    assert one(labelled_copy, "select status, count(*) from runs where stage = 'label' group by 1 order by 1") == [
+        ("abandoned", 1), ("ok", 2)]  # the killed run's row (and the fixture's rules run)
+    assert one(labelled_copy, "select distinct structured from teacher_calls where teacher = 'http:test'") == [
+        ("json_schema",)]  # the mode survives the journal's replay
     dup = one(labelled_copy, "select count(*) from (select state_key, task from teacher_calls where teacher = "
                              "'http:test' and status = 'ok' group by all having count(*) > 1)")
     assert dup == [(0,)]
