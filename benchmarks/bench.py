@@ -26,6 +26,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import pyarrow.parquet as pq  # noqa: E402
+
+from labels.vocab import ROLLOUT  # noqa: E402
 import torch  # noqa: E402
 
 from labels.captioner import Captioner, CaptionerConfig  # noqa: E402
@@ -41,7 +43,7 @@ def bare_loop(model, env_id: str, episodes: range) -> int:
     env = make_env(env_id)
     steps = 0
     for ep in episodes:
-        obs, _ = env.reset(seed=rollout.ROLLOUT_SEED_BASE + ep)
+        obs, _ = env.reset(seed=ROLLOUT.seed(ep))
         done = False
         while not done:
             action, _ = model.predict(obs, deterministic=False)

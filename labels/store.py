@@ -561,22 +561,40 @@ class LabelStore:
         return n >= episodes
 
     def evaluation_summary(self, run_ids: Sequence[str]) -> list[dict]:
-        """Per policy: episodes, SS_min, SS_mean, SR%, mean speed, mean return."""
+        """Per policy: episodes, SS_min, SS_mean, SR%, mean speed, env return, distance, action mix.
+
+        ``action_mix`` is each action's share of all steps (labels/vocab.py order); episodes
+        stored before the action counts existed give NULL shares.
+        """
         if not run_ids:
             return []
         ids = ", ".join(_sql_str(r) for r in run_ids)
+        counts = ", ".join(f"sum({c}) AS {c}" for c in ACTION_COUNT_COLUMNS)
         cur = self.con.execute(
             f"""
             SELECT policy, count(*) AS episodes, min(survival_steps) AS ss_min,
                    avg(survival_steps) AS ss_mean, 100 * avg(CASE WHEN crashed THEN 0 ELSE 1 END) AS sr,
-                   avg(mean_speed) AS mean_speed, avg(total_reward) AS mean_return,
-                   any_value(env_id) AS env_id, any_value(max_steps) AS max_steps
+                   avg(mean_speed) AS mean_speed, avg(total_reward) AS mean_return, avg(distance) AS distance,
+                   {counts}, any_value(env_id) AS env_id, any_value(max_steps) AS max_steps
             FROM evaluations WHERE run_id IN ({ids})
             GROUP BY policy
             """
         )
         names = [d[0] for d in cur.description]
-        return [dict(zip(names, r)) for r in cur.fetchall()]
+        out = []
+        for r in cur.fetchall():
+            row = dict(zip(names, r))
+            n = [row.pop(c) for c in ACTION_COUNT_COLUMNS]
+            total = sum(x or 0 for x in n)
+            row["action_mix"] = [x / total if total and x is not None else float("nan") for x in n]
+            out.append(row)
+        return out
+
+    def expert_teachers(self, captioner: str) -> list[str]:
+        """Teachers with expert labels on states of this captioner version."""
+        return [r[0] for r in self.con.execute(
+            "SELECT DISTINCT e.teacher FROM expert_actions e JOIN states s USING (state_key) "
+            "WHERE s.captioner = ? ORDER BY 1", [captioner]).fetchall()]
 
     def captions(self, keys: Sequence[str]) -> dict[str, str]:
         if not keys:
@@ -674,6 +692,12 @@ class LabelStore:
             f"SELECT DISTINCT prompt_version FROM {TASK_TABLES[task]} WHERE teacher = ? ORDER BY 1", [teacher]
         ).fetchall()
         return [r[0] for r in rows]
+
+    def label_captioners(self, task: str, teacher: str, prompt_version: str) -> list[str]:
+        """Captioner versions of the states that have ``task`` labels of this teacher and prompt version."""
+        return [r[0] for r in self.con.execute(
+            f"SELECT DISTINCT s.captioner FROM {TASK_TABLES[task]} t JOIN states s USING (state_key) "
+            "WHERE t.teacher = ? AND t.prompt_version = ? ORDER BY 1", [teacher, prompt_version]).fetchall()]
 
     def teachers(self, task: str) -> list[str]:
         return [r[0] for r in self.con.execute(f"SELECT DISTINCT teacher FROM {TASK_TABLES[task]} ORDER BY 1").fetchall()]

@@ -69,3 +69,14 @@ def _check_disjoint() -> None:
 
 
 _check_disjoint()
+
+
+# ---------------------------------------------------------------- the protocol's envs
+SUPPORTED_ENVS = ("highway-v0", "highway-fast-v0")
+DEFAULT_ENV = "highway-v0"
+"""The paper's env, for every stage and for the results (issue 10); highway-fast-v0 stays available."""
+EPISODE_STEPS = 30
+"""Policy steps per episode at most: the paper's protocol."""
+SIMS = ("fast", "stock")
+DEFAULT_SIM = "fast"
+GRANULARITIES = ("coarse", "fine")

@@ -15,6 +15,8 @@ from typing import Annotated, Optional
 
 import typer
 
+from labels.vocab import CURVE, DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, EVALUATION, SUPPORTED_ENVS
+from pipeline import defaults
 from pipeline.common import BadInput
 
 app = typer.Typer(
@@ -26,7 +28,7 @@ app = typer.Typer(
 STATE = {"debug": False}
 
 Home = Annotated[Path, typer.Option("--home", envvar="LLMPPO_HOME", help="Artifacts folder.")]
-EnvId = Annotated[str, typer.Option("--env", envvar="LLMPPO_ENV", help="highway-fast-v0 (default) or highway-v0 (the paper's).")]
+EnvId = Annotated[str, typer.Option("--env", envvar="LLMPPO_ENV", help=f"{' or '.join(SUPPORTED_ENVS)} (default {DEFAULT_ENV}, the paper's).")]
 Seed = Annotated[int, typer.Option("--seed", envvar="LLMPPO_SEED", help="Training seed.")]
 Timesteps = Annotated[int, typer.Option("--timesteps", envvar="LLMPPO_TIMESTEPS", help="PPO training budget in env steps.")]
 Granularity = Annotated[str, typer.Option("--granularity", envvar="LLMPPO_GRANULARITY", help="Captioner granularity: coarse or fine.")]
@@ -46,14 +48,14 @@ def err(msg: str) -> None:
 @app.command()
 def rollout(
     home: Home = Path("artifacts"),
-    env: EnvId = "highway-fast-v0",
-    timesteps: Timesteps = 6000,
-    episodes: Annotated[int, typer.Option(envvar="LLMPPO_EPISODES", help="Episodes to roll out and write to Parquet.")] = 40,
+    env: EnvId = DEFAULT_ENV,
+    timesteps: Timesteps = defaults.ROLLOUT_TIMESTEPS,
+    episodes: Annotated[int, typer.Option(envvar="LLMPPO_EPISODES", help="Episodes to roll out and write to Parquet.")] = defaults.ROLLOUT_EPISODES,
     seed: Seed = 0,
-    max_steps: MaxSteps = 30,
+    max_steps: MaxSteps = EPISODE_STEPS,
     deterministic: Annotated[bool, typer.Option(help="Greedy actions instead of sampled ones.")] = False,
     granularity: Granularity = "coarse",
-    sim: Sim = "fast",
+    sim: Sim = DEFAULT_SIM,
 ) -> None:
     """Train (or reuse) the baseline PPO, roll it out, write trajectories/run=<id>/part-<n>.parquet."""
     from pipeline.rollout import RolloutConfig, run
@@ -75,7 +77,8 @@ def label(
     concurrency: Annotated[int, typer.Option(envvar="LLMPPO_CONCURRENCY", help="http teacher: requests in flight at once.")] = 8,
     deadline: Annotated[float, typer.Option(envvar="LLMPPO_DEADLINE", help="http teacher: seconds one attempt may take in all.")] = 60.0,
     max_attempts: Annotated[int, typer.Option(envvar="LLMPPO_MAX_ATTEMPTS", help="http teacher: attempts per request (retries on 408/409/429/5xx, timeouts, resets).")] = 4,
-    structured: Annotated[str, typer.Option(envvar="LLMPPO_STRUCTURED", help="http teacher: auto | schema | off (JSON-schema response_format).")] = "auto",
+    structured: Annotated[str, typer.Option(envvar="LLMPPO_STRUCTURED", help="http teacher: how to send the answer schema: auto (the first the server accepts) | json_schema (vLLM, Ollama, OpenAI, llama-server) | json_object (llama-cpp-python's server) | off.")] = "auto",
+    breaker: Annotated[int, typer.Option(envvar="LLMPPO_BREAKER", help="http teacher: stop after this many calls in a row fail the same way (unreachable, timeout, one HTTP status; not bad answers); 0: never.")] = 10,
     joint: Annotated[bool, typer.Option(envvar="LLMPPO_JOINT", help="http teacher: ask every task in one call per state.")] = False,
     batch_size: Annotated[int, typer.Option(envvar="LLMPPO_BATCH_SIZE", help="Answers per committed transaction.")] = 64,
     commit_seconds: Annotated[float, typer.Option(envvar="LLMPPO_COMMIT_SECONDS", help="http teacher: commit what has arrived at least this often.")] = 1.0,
@@ -86,18 +89,30 @@ def label(
 ) -> None:
     """Ask the teacher once per state key that has no label yet; a second run asks nothing.
 
+    Exits 0 only when every requested label exists; 1 when some are missing (counted by
+    the reason of their last failed call), or when the server cannot do the job (unreachable,
+    key refused, unknown model, a run of failures): one line with the cause and what to do.
     The API key of the http teacher comes from LLMPPO_API_KEY (or OPENAI_API_KEY) only.
     """
-    from labels.http_teacher import HttpTeacherConfig
+    from labels.http_teacher import HttpTeacherConfig, TeacherUnavailable
     from pipeline.label import LabelConfig, run
 
     http = HttpTeacherConfig(base_url=base_url, model=model, concurrency=concurrency, deadline_s=deadline,
-                             max_attempts=max_attempts, structured=structured, joint=joint)
-    run(LabelConfig(home=str(home), teacher=teacher, tasks=[t.strip() for t in tasks.split(",") if t.strip()],
-                    k=k, preferences=[p for item in preference for p in item.replace(",", " ").split()], gate=gate,
-                    batch_size=batch_size, commit_seconds=commit_seconds, retry_failed=retry_failed, dry_run=dry_run,
-                    export_batch=str(export_batch) if export_batch else None,
-                    import_batch=str(import_batch) if import_batch else None, http=http), log=err)
+                             max_attempts=max_attempts, structured=structured, joint=joint, breaker=breaker)
+    try:
+        summary = run(LabelConfig(home=str(home), teacher=teacher, tasks=[t.strip() for t in tasks.split(",") if t.strip()],
+                                  k=k, preferences=[p for item in preference for p in item.replace(",", " ").split()],
+                                  gate=gate, batch_size=batch_size, commit_seconds=commit_seconds,
+                                  retry_failed=retry_failed, dry_run=dry_run,
+                                  export_batch=str(export_batch) if export_batch else None,
+                                  import_batch=str(import_batch) if import_batch else None, http=http), log=err)
+    except TeacherUnavailable as exc:
+        if STATE["debug"]:
+            raise
+        err(f"error: {exc}")
+        sys.exit(1)
+    if summary.get("complete") is False:
+        sys.exit(1)  # the missing labels, by reason, are printed above
 
 
 @app.command()
@@ -105,10 +120,10 @@ def retrain(
     method: Annotated[list[str], typer.Option("--method", "-m", envvar="LLMPPO_METHOD",
                                               help="baseline | il | rs | il+rs | prll-pr | prll-rs | prll; repeat for several.")] = ["il"],
     home: Home = Path("artifacts"),
-    env: EnvId = "highway-fast-v0",
-    timesteps: Timesteps = 15000,
+    env: EnvId = DEFAULT_ENV,
+    timesteps: Timesteps = defaults.TIMESTEPS,
     seed: Seed = 0,
-    max_steps: MaxSteps = 30,
+    max_steps: MaxSteps = EPISODE_STEPS,
     teacher: Annotated[str, typer.Option("--teacher", help="Whose labels to use: rules, or http:<model>.")] = "rules",
     prompt_version: Annotated[Optional[str], typer.Option(help="Label prompt version (default: the only one stored).")] = None,
     beta: Annotated[float, typer.Option(help="Imitation weight beta (eq. 1).")] = 0.3,
@@ -123,7 +138,7 @@ def retrain(
     name: Annotated[Optional[str], typer.Option(help="Model name under models/ (one method only).")] = None,
     jobs: Annotated[int, typer.Option(envvar="LLMPPO_JOBS", help="Methods trained side by side (processes).")] = 1,
     force: Annotated[bool, typer.Option(help="Train even if an up-to-date model exists.")] = False,
-    sim: Sim = "fast",
+    sim: Sim = DEFAULT_SIM,
 ) -> None:
     """Train PPO with guidance looked up in the label store; the teacher is never called."""
     from pipeline.retrain import RetrainConfig, run
@@ -141,15 +156,15 @@ def retrain(
 @app.command()
 def evaluate(
     home: Home = Path("artifacts"),
-    env: EnvId = "highway-fast-v0",
-    episodes: Annotated[int, typer.Option("--episodes", envvar="LLMPPO_EVAL_EPISODES", help="Episodes per policy (seeds 10000+i).")] = 50,
-    max_steps: MaxSteps = 30,
-    policy: Annotated[Optional[list[str]], typer.Option("--policy", help="Model name or rules-teacher; repeat; default all.")] = None,
+    env: EnvId = DEFAULT_ENV,
+    episodes: Annotated[int, typer.Option("--episodes", envvar="LLMPPO_EVAL_EPISODES", help=f"Episodes per policy (seeds {EVALUATION.base}+i).")] = defaults.EVAL_EPISODES,
+    max_steps: MaxSteps = EPISODE_STEPS,
+    policy: Annotated[Optional[list[str]], typer.Option("--policy", help="Model name, teacher:rules (teacher:<name> for stored teachers) or ref:always-slower / ref:always-idle / ref:random; repeat; default: all of them.")] = None,
     granularity: Granularity = "coarse",
     jobs: Annotated[int, typer.Option(envvar="LLMPPO_JOBS", help="Policies evaluated side by side (processes).")] = 1,
-    sim: Sim = "fast",
+    sim: Sim = DEFAULT_SIM,
 ) -> None:
-    """Evaluate every policy on the same seeds and print the paper's Table 1."""
+    """Evaluate every policy, the teachers and the reference drivers on the same seeds; rank by env return."""
     from pipeline.evaluate import EvaluateConfig, run
 
     result = run(EvaluateConfig(home=str(home), env_id=env, episodes=episodes, max_steps=max_steps,
@@ -167,18 +182,18 @@ def experiment(
     home: Home = Path("artifacts"),
     name: Annotated[str, typer.Option("--name", envvar="LLMPPO_EXPERIMENT", help="Experiment name (models/exp/<name>/, experiment_cells.experiment).")] = "main",
     methods: Annotated[Optional[list[str]], typer.Option("--methods", "-m", envvar="LLMPPO_METHODS", help="Methods, comma-separated or repeated (default: baseline,il,rs,il+rs,prll-pr,prll-rs,prll).")] = None,
-    seeds: Annotated[str, typer.Option("--seeds", envvar="LLMPPO_SEEDS", help="Training seeds, e.g. 0,1,2.")] = "0,1,2",
+    seeds: Annotated[str, typer.Option("--seeds", envvar="LLMPPO_SEEDS", help="Training seeds, e.g. 0,1,2,3,4.")] = ",".join(map(str, defaults.EXPERIMENT_SEEDS)),
     sweep: Annotated[Optional[list[str]], typer.Option("--sweep", help="A setting to sweep, e.g. alpha=0.1,0.2,0.5 or gamma=0.1,0.3,1.0; repeat for several.")] = None,
-    env: EnvId = "highway-fast-v0",
-    timesteps: Timesteps = 15000,
-    max_steps: MaxSteps = 30,
-    eval_episodes: Annotated[int, typer.Option(envvar="LLMPPO_EVAL_EPISODES", help="Final evaluation episodes per cell (seeds 10000+i).")] = 50,
+    env: EnvId = DEFAULT_ENV,
+    timesteps: Timesteps = defaults.TIMESTEPS,
+    max_steps: MaxSteps = EPISODE_STEPS,
+    eval_episodes: Annotated[int, typer.Option(envvar="LLMPPO_EVAL_EPISODES", help=f"Final evaluation episodes per cell (seeds {EVALUATION.base}+i).")] = defaults.EVAL_EPISODES,
     curve_every: Annotated[int, typer.Option(help="Learning-curve interval in env steps (0: timesteps/10).")] = 0,
-    curve_episodes: Annotated[int, typer.Option(help="Episodes per learning-curve point (seeds 20000+i).")] = 10,
+    curve_episodes: Annotated[int, typer.Option(help=f"Episodes per learning-curve point (seeds {CURVE.base}+i).")] = defaults.CURVE_EPISODES,
     teacher: Annotated[str, typer.Option("--teacher", help="Whose labels to use: rules, or http:<model>.")] = "rules",
     granularity: Granularity = "coarse",
-    sim: Sim = "fast",
-    jobs: Annotated[int, typer.Option(envvar="LLMPPO_JOBS", help="Cells trained side by side (processes).")] = 2,
+    sim: Sim = DEFAULT_SIM,
+    jobs: Annotated[int, typer.Option(envvar="LLMPPO_JOBS", help="Cells trained side by side (processes).")] = defaults.JOBS,
 ) -> None:
     """Train and evaluate a grid of methods x seeds x sweeps on the stored labels; resumable.
 
@@ -186,14 +201,15 @@ def experiment(
     cell is skipped, a killed one trained again. `llmppo report` turns the results into
     reports/report.md.
     """
-    from pipeline.experiment import ALL_METHODS, ExperimentConfig, parse_sweep, run
+    from pipeline.experiment import ExperimentConfig, parse_sweep, run
+    from pipeline.methods import METHOD_NAMES
 
     try:
         seed_list = [int(s) for s in _split([seeds])]
     except ValueError:
         raise BadInput(f"bad --seeds {seeds!r}: use integers, e.g. 0,1,2") from None
     sweeps = dict(parse_sweep(s) for s in sweep or [])
-    run(ExperimentConfig(home=str(home), name=name, methods=_split(methods) or list(ALL_METHODS), seeds=seed_list,
+    run(ExperimentConfig(home=str(home), name=name, methods=_split(methods) or list(METHOD_NAMES), seeds=seed_list,
                          sweeps=sweeps, env_id=env, timesteps=timesteps, max_steps=max_steps,
                          eval_episodes=eval_episodes, curve_every=curve_every, curve_episodes=curve_episodes,
                          teacher=teacher, granularity=granularity, sim=sim, jobs=jobs), log=err)

@@ -1,40 +1,62 @@
-"""Stage 4, evaluate: every policy on the same fixed seeds, the paper's metrics, Table 1.
+"""Stage 4, evaluate: every policy on the same fixed seeds, with what a braking policy cannot game.
 
-Policies: the PPO models under ``models/`` (baseline, il, rs, ...) and the rules teacher
-followed directly. Each (policy, model bytes, protocol) gets a run id; its episodes are
-stored in ``evaluations`` and never recomputed, so re-running only prints the table.
+Policies: the PPO models under ``models/`` (baseline, il, rs, ...), each teacher followed
+through its labels (``teacher:rules``, ``teacher:http:...``) and the reference drivers
+(``ref:always-slower``, ``ref:always-idle``, ``ref:random``). The references run every
+time: on highway-v0 always-SLOWER scores SR 100% and SS_mean 30, so the paper's columns
+alone would rank a brake pedal first. Every row also shows the env's own return (the
+objective highway-env defines: speed, right lane, no crash), mean speed, distance and the
+action mix; tables rank by env return.
+
+Each (policy, identity, protocol) gets a run id; its episodes are stored in
+``evaluations`` and never recomputed, so re-running only prints the table.
 """
 
 from __future__ import annotations
 
 import multiprocessing
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 
 from labels.captioner import Captioner, CaptionerConfig
-from labels.store import LabelStore
+from labels.rules import RULES_VERSION
+from labels.store import LabelStore, StoreError
+from labels.vocab import ACTION_NAMES, EVALUATION
+from pipeline import defaults, methods
 from pipeline.common import check_env_and_sim, Artifacts, BadInput, check_positive, config_hash, file_sha256
 from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, lanes_count, make_env
 from trainer.metrics import run_episode
+from trainer.policies import REFERENCE_POLICIES
 
-EVAL_SEED_BASE = 10_000  # episode i is seeded EVAL_SEED_BASE + i for every policy
-RULES_POLICY = "rules-teacher"
+RULES_POLICY = "teacher:rules"
+TEACHER_PREFIX = "teacher:"
+REFERENCE_PREFIX = "ref:"
+REFERENCES = [REFERENCE_PREFIX + name for name in REFERENCE_POLICIES]
 PAPER_TABLE1 = {  # LLM-PPO Driver, Table 1 (highway-v0): SR %, SS_mean, SS_min
     "baseline": (70.0, 25.16, 2),
     "rs": (76.0, 27.22, 6),
     "il": (82.0, 27.85, 8),
 }
-POLICY_LABELS = {
-    "baseline": "PPO baseline",
-    "il": "PPO + imitation (il)",
-    "rs": "PPO + reward shaping (rs)",
-    "il+rs": "PPO + imitation + shaping",
-    "prll-pr": "PRLL policy regulariser",
-    "prll-rs": "PRLL preference reward",
-    "prll": "PRLL (regulariser + reward)",
-    RULES_POLICY: "rules teacher as a policy",
+REFERENCE_LABELS = {
+    "ref:always-slower": "reference: always SLOWER",
+    "ref:always-idle": "reference: always IDLE",
+    "ref:random": "reference: uniform random",
 }
+
+
+def policy_label(policy: str) -> str:
+    """A policy's row name in tables and figures."""
+    if policy in REFERENCE_LABELS:
+        return REFERENCE_LABELS[policy]
+    if policy.startswith(TEACHER_PREFIX):
+        return f"teacher {policy[len(TEACHER_PREFIX):]} via its labels"
+    return methods.display(policy)
+
+
+def is_reference(policy: str) -> bool:
+    """References and teachers: the rows a trained policy is read against."""
+    return policy.startswith((REFERENCE_PREFIX, TEACHER_PREFIX))
 
 
 @dataclass
@@ -43,40 +65,101 @@ class EvaluateConfig:
 
     home: str = "artifacts"
     env_id: str = DEFAULT_ENV
-    episodes: int = 50
-    """Evaluation episodes per policy, seeded 10000 + i (the same list for every policy)."""
+    episodes: int = defaults.EVAL_EPISODES
+    """Evaluation episodes per policy, on the evaluation seeds 10000 + i (labels/vocab.py), the same for all."""
     max_steps: int = EPISODE_STEPS
     policies: list[str] = field(default_factory=list)
-    """Policies to evaluate: model names under models/ and/or rules-teacher; default: all."""
+    """Policies: model names under models/, teacher:<name>, ref:<name>; default: every model, teacher and reference."""
     granularity: str = "coarse"
-    """Captioner granularity the rules-teacher policy reads."""
+    """Captioner granularity the teacher policies read."""
     sim: str = DEFAULT_SIM
     """Simulator: fast (exact fast core, the default) or stock (highway-env's own code).
     Both give the same trajectories, so the choice is not part of any run's identity."""
+    references: bool = True
+    """Evaluate the reference drivers and teachers too (the experiment stage turns this off per cell)."""
 
     def validate(self) -> None:
         check_env_and_sim(self.env_id, self.sim)
         check_positive("episodes", self.episodes)
         check_positive("max_steps", self.max_steps)
+        if self.episodes > EVALUATION.size:
+            raise BadInput(f"episodes must be at most {EVALUATION.size} (the evaluation seed range)")
+        if self.granularity not in ("coarse", "fine"):
+            raise BadInput(f"unknown granularity {self.granularity!r}; use coarse or fine")
+
+    @property
+    def captioner(self) -> Captioner:
+        return Captioner(CaptionerConfig(lanes_count(self.env_id), self.granularity))
 
 
-ORDER = ["baseline", "rs", "il", "il+rs", "prll-pr", "prll-rs", "prll", RULES_POLICY]
+def store_teachers(cfg: EvaluateConfig, art: Artifacts) -> list[str]:
+    """Teachers with expert labels under this env's captioner, besides the rules (always there)."""
+    if not art.store.exists():
+        return []
+    try:
+        with LabelStore(art.store, read_only=True) as store:
+            found = store.expert_teachers(cfg.captioner.version)
+    except StoreError:
+        return []
+    return [TEACHER_PREFIX + t for t in found if t != "rules"]
 
 
 def discover_policies(cfg: EvaluateConfig, art: Artifacts) -> list[str]:
     if cfg.policies:
+        known = set(REFERENCES) | {RULES_POLICY} | set(store_teachers(cfg, art))
         for p in cfg.policies:
-            if p != RULES_POLICY and not art.model(p).exists():
+            if p.startswith((REFERENCE_PREFIX, TEACHER_PREFIX)):
+                if p not in known:
+                    raise BadInput(f"unknown policy {p!r}; references and teachers here: {', '.join(sorted(known))}")
+            elif not art.model(p).exists():
                 raise BadInput(f"no model {art.model(p)}; train it with `llmppo retrain` or drop it from --policy")
         return list(cfg.policies)
     found = sorted(p.stem for p in art.models.glob("*.zip")) if art.models.exists() else []
-    return sorted(found, key=lambda p: (ORDER.index(p) if p in ORDER else len(ORDER), p)) + [RULES_POLICY]
+    extra = [RULES_POLICY, *store_teachers(cfg, art), *REFERENCES] if cfg.references else []
+    return sorted(found, key=methods.rank) + extra
 
 
 def eval_run_id(cfg: EvaluateConfig, art: Artifacts, policy: str) -> str:
-    identity = file_sha256(art.model(policy)) if policy != RULES_POLICY else f"rules:{cfg.granularity}"
-    return "eval-" + config_hash({"policy": policy, "identity": identity, "env": cfg.env_id,
-                                  "episodes": cfg.episodes, "max_steps": cfg.max_steps, "seed_base": EVAL_SEED_BASE})
+    if policy == RULES_POLICY:
+        identity = f"rules:{RULES_VERSION}:{cfg.captioner.version}"
+    elif policy.startswith(TEACHER_PREFIX):
+        identity = f"labels:{policy}:{cfg.captioner.version}:{_teacher_labels(cfg, art, policy)[1]}"
+    elif policy.startswith(REFERENCE_PREFIX):
+        identity = policy
+    else:
+        identity = file_sha256(art.model(policy))
+    return "eval-" + config_hash({"policy": policy, "identity": identity, "env": cfg.env_id, "episodes": cfg.episodes,
+                                  "max_steps": cfg.max_steps, "seed_base": EVALUATION.base})
+
+
+def _teacher_labels(cfg: EvaluateConfig, art: Artifacts, policy: str) -> tuple[dict[str, int], str]:
+    """A stored teacher's expert labels (its only prompt version) and their digest."""
+    from labels.store import labels_digest
+
+    teacher = policy[len(TEACHER_PREFIX):]
+    with LabelStore(art.store, read_only=True) as store:
+        pvs = store.prompt_versions("expert", teacher)
+        if len(pvs) != 1:
+            raise BadInput(f"teacher {teacher!r} has expert labels under {len(pvs)} prompt versions; cannot pick one")
+        expert = store.load_expert(teacher, pvs[0])
+    return expert, labels_digest(expert, {})
+
+
+def make_agent(cfg: EvaluateConfig, policy: str):
+    """The object with ``predict`` that drives ``policy``."""
+    if policy == RULES_POLICY:
+        from trainer.policies import RulesPolicy
+
+        return RulesPolicy(cfg.captioner)
+    if policy.startswith(TEACHER_PREFIX):
+        from trainer.policies import LabelPolicy
+
+        return LabelPolicy(cfg.captioner, _teacher_labels(cfg, Artifacts(cfg.home), policy)[0])
+    if policy.startswith(REFERENCE_PREFIX):
+        return REFERENCE_POLICIES[policy[len(REFERENCE_PREFIX):]]()
+    from stable_baselines3 import PPO
+
+    return PPO.load(str(Artifacts(cfg.home).model(policy)), device="cpu")
 
 
 def evaluate_policy(cfg: EvaluateConfig, policy: str, run_id: str) -> list[dict]:
@@ -84,22 +167,12 @@ def evaluate_policy(cfg: EvaluateConfig, policy: str, run_id: str) -> list[dict]
     import torch
 
     torch.set_num_threads(1)
-    art = Artifacts(cfg.home)
-    if policy == RULES_POLICY:
-        from trainer.policies import RulesPolicy
-
-        agent = RulesPolicy(Captioner(CaptionerConfig(lanes_count(cfg.env_id), cfg.granularity)))
-    else:
-        from stable_baselines3 import PPO
-
-        agent = PPO.load(str(art.model(policy)), device="cpu")
+    agent = make_agent(cfg, policy)
     env = make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim)
     rows = []
     for i in range(cfg.episodes):
-        r = run_episode(env, agent, seed=EVAL_SEED_BASE + i, episode=i)
-        rows.append({"run_id": run_id, "policy": policy, "episode": r.episode, "seed": r.seed,
-                     "survival_steps": r.survival_steps, "crashed": r.crashed, "mean_speed": r.mean_speed,
-                     "total_reward": r.total_reward, "env_id": cfg.env_id, "max_steps": cfg.max_steps})
+        r = run_episode(env, agent, seed=EVALUATION.seed(i), episode=i)
+        rows.append({"run_id": run_id, "policy": policy, "env_id": cfg.env_id, "max_steps": cfg.max_steps} | r.row())
     env.close()
     return rows
 
@@ -108,21 +181,33 @@ def _worker(args):
     return evaluate_policy(*args)
 
 
+TABLE_HEADER = (f"{'policy':<34} {'return':>7} {'SR%':>6} {'speed':>6} {'dist m':>7} {'SS_min':>6} {'SS_mean':>7}  "
+                f"action mix % ({'/'.join(a[:4] for a in ACTION_NAMES)})")
+
+
+def format_row(label: str, r: dict) -> str:
+    mix = "/".join(f"{100 * x:.0f}" for x in r["action_mix"])
+    return (f"{label:<34} {r['mean_return']:>7.2f} {r['sr']:>6.1f} {r['mean_speed']:>6.2f} {r['distance']:>7.1f} "
+            f"{r['ss_min']:>6} {r['ss_mean']:>7.2f}  {mix}")
+
+
 def format_table(rows: list[dict], env_id: str, max_steps: int) -> str:
-    """The paper's Table 1 shape: one row per policy, SS_min, SS_mean, SR%, plus mean speed."""
+    """Trained policies ranked by env return, then the references and teachers on the same seeds."""
+    trained = sorted((r for r in rows if not is_reference(r["policy"])), key=lambda r: -r["mean_return"])
+    refs = sorted((r for r in rows if is_reference(r["policy"])), key=lambda r: -r["mean_return"])
+    episodes = sorted({r["episodes"] for r in rows})
     lines = [
-        f"Evaluation on {env_id}, episodes of at most {max_steps} steps, same seeds for every policy",
-        f"{'policy':<30} {'episodes':>8} {'SS_min':>7} {'SS_mean':>8} {'SR%':>6} {'speed m/s':>9} {'return':>7}"
-        f"   paper SR% / SS_mean / SS_min",
+        f"Evaluation on {env_id}: {'/'.join(map(str, episodes))} episodes of at most {max_steps} steps, seeds "
+        f"{EVALUATION.base}+i for every policy; ranked by env return (highway-env's own reward, no guidance term)",
+        TABLE_HEADER,
     ]
-    for r in rows:
-        paper = PAPER_TABLE1.get(r["policy"])
-        paper_txt = f"   {paper[0]:.0f} / {paper[1]:.2f} / {paper[2]}" if paper else ""
-        lines.append(
-            f"{POLICY_LABELS.get(r['policy'], r['policy']):<30} {r['episodes']:>8} {r['ss_min']:>7} "
-            f"{r['ss_mean']:>8.2f} {r['sr']:>6.1f} {r['mean_speed']:>9.2f} {r['mean_return']:>7.2f}{paper_txt}"
-        )
-    lines.append("(paper: LLM-PPO Driver Table 1, highway-v0; SR% = episodes without a crash)")
+    lines += [format_row(policy_label(r["policy"]), r) for r in trained]
+    if refs:
+        lines.append("-- on the same seeds:")
+        lines += [format_row(policy_label(r["policy"]), r) for r in refs]
+    paper = "; ".join(f"{m} SR {sr:.0f}% SS_mean {ss:.2f} SS_min {mn}" for m, (sr, ss, mn) in PAPER_TABLE1.items())
+    lines.append(f"(paper, LLM-PPO Driver Table 1, highway-v0: {paper}. SR% = episodes without a crash; "
+                 "always SLOWER reaches SR 100% there, so read SR beside return and speed)")
     return "\n".join(lines)
 
 
@@ -137,15 +222,20 @@ def run(cfg: EvaluateConfig, jobs: int = 1, log=print) -> dict:
     if todo:
         log(f"evaluate: {len(todo)} of {len(policies)} policies x {cfg.episodes} episodes on {cfg.env_id}")
         args = [(cfg, p, run_ids[p]) for p in todo]
+
+        def record(rows: list[dict]) -> None:  # each policy as it finishes: a crash loses only the unfinished
+            with LabelStore(art.store) as store:
+                store.add_evaluations(rows)
+            log(f"evaluate: {rows[0]['policy']} done")
+
         if jobs > 1 and len(todo) > 1:
             ctx = multiprocessing.get_context("spawn")
             with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=ctx) as pool:
-                results = list(pool.map(_worker, args))
+                for future in as_completed([pool.submit(_worker, a) for a in args]):
+                    record(future.result())
         else:
-            results = [_worker(a) for a in args]
-        with LabelStore(art.store) as store:
-            for rows in results:
-                store.add_evaluations(rows)
+            for a in args:
+                record(_worker(a))
     else:
         log("evaluate: every policy already evaluated with this protocol; printing the stored results")
     with LabelStore(art.store) as store:

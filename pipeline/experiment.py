@@ -24,20 +24,13 @@ from tqdm import tqdm
 
 from labels.store import LabelStore, StoreBusyError
 from pipeline.common import check_env_and_sim, Artifacts, BadInput, check_positive, config_hash, file_sha256
+from pipeline import defaults, methods
+from pipeline import evaluate
 from pipeline.evaluate import EvaluateConfig, eval_run_id, evaluate_policy
-from pipeline.retrain import METHODS, CurveSpec, RetrainConfig, load_labels, train
+from pipeline.retrain import CurveSpec, RetrainConfig, load_labels, train
 from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS
 
-ALL_METHODS = ["baseline", "il", "rs", "il+rs", "prll-pr", "prll-rs", "prll"]
-# sweepable setting -> (RetrainConfig field, the methods that use it)
-SWEEPABLE = {
-    "alpha": ("alpha", {"il", "il+rs"}),
-    "beta": ("beta", {"il", "il+rs"}),
-    "beta_final": ("beta_final", {"il", "il+rs"}),
-    "gamma": ("shaping_gamma", {"rs", "il+rs"}),
-    "prll_alpha": ("prll_alpha", {"prll-pr", "prll"}),
-    "sigma": ("sigma", {"prll-rs", "prll"}),
-}
+SWEEPABLE = methods.sweepable()
 
 
 def parse_sweep(text: str) -> tuple[str, list[float]]:
@@ -62,32 +55,32 @@ class ExperimentConfig:
     home: str = "artifacts"
     name: str = "main"
     """Experiment name: models go to models/exp/<name>/, rows to experiment_cells."""
-    methods: list[str] = field(default_factory=lambda: list(ALL_METHODS))
-    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    methods: list[str] = field(default_factory=lambda: list(methods.METHOD_NAMES))
+    seeds: list[int] = field(default_factory=lambda: list(defaults.EXPERIMENT_SEEDS))
     sweeps: dict[str, list[float]] = field(default_factory=dict)
     """Setting -> values; each value is a cell per seed for every listed method that uses it."""
     env_id: str = DEFAULT_ENV
-    timesteps: int = 15000
+    timesteps: int = defaults.TIMESTEPS
     """PPO budget of every cell (env steps)."""
     max_steps: int = EPISODE_STEPS
-    eval_episodes: int = 50
-    """Final evaluation episodes per cell (seeds 10000+i, the same for every cell)."""
+    eval_episodes: int = defaults.EVAL_EPISODES
+    """Final evaluation episodes per cell (the evaluation seeds 10000+i, the same for every cell and reference)."""
     curve_every: int = 0
     """Learning-curve interval in env steps; 0 picks timesteps / 10."""
-    curve_episodes: int = 10
-    """Learning-curve episodes per point (seeds 20000+i)."""
+    curve_episodes: int = defaults.CURVE_EPISODES
+    """Learning-curve episodes per point (the curve seeds 40000+i, labels/vocab.py)."""
     teacher: str = "rules"
     granularity: str = "coarse"
     sim: str = DEFAULT_SIM
-    jobs: int = 2
+    jobs: int = defaults.JOBS
     """Cells trained side by side (processes); 2 uses both cores of this machine."""
 
     def validate(self) -> None:
         if not self.name or not self.name.replace("-", "").replace("_", "").isalnum():
             raise BadInput(f"bad experiment name {self.name!r}: use letters, digits, - and _")
-        unknown = [m for m in self.methods if m not in METHODS]
+        unknown = [m for m in self.methods if m not in methods.METHODS]
         if unknown or not self.methods:
-            raise BadInput(f"unknown method(s) {', '.join(unknown) or '(none)'}; use {', '.join(METHODS)}")
+            raise BadInput(f"unknown method(s) {', '.join(unknown) or '(none)'}; use {', '.join(methods.METHODS)}")
         if not self.seeds or len(set(self.seeds)) != len(self.seeds) or any(s < 0 for s in self.seeds):
             raise BadInput(f"seeds must be distinct non-negative integers, got {self.seeds}")
         check_env_and_sim(self.env_id, self.sim)
@@ -207,6 +200,19 @@ def open_store_waiting(path, log, wait_s: float = 120.0) -> LabelStore:
             delay = min(delay * 2, 5.0)
 
 
+def evaluate_references(cfg: ExperimentConfig, log) -> dict[str, str]:
+    """The teachers and reference drivers on the cells' evaluation seeds; policy -> eval run id.
+
+    Stored like any evaluation (a second run finds them and runs nothing); the report reads
+    the run ids from the experiment's ``runs`` row, so every table shows them beside the cells.
+    """
+    ev = EvaluateConfig(home=cfg.home, env_id=cfg.env_id, episodes=cfg.eval_episodes, max_steps=cfg.max_steps,
+                        granularity=cfg.granularity, sim=cfg.sim)
+    art = Artifacts(cfg.home)
+    ev.policies = [evaluate.RULES_POLICY, *evaluate.store_teachers(ev, art), *evaluate.REFERENCES]
+    return evaluate.run(ev, jobs=cfg.jobs, log=log)["run_ids"]
+
+
 def run(cfg: ExperimentConfig, log=print) -> dict:
     """Run every cell that is not finished yet; return counts and the cells' rows."""
     cfg.validate()
@@ -269,12 +275,13 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
                     raise
     finally:
         bar.close()
+    references = evaluate_references(cfg, log)
     with open_store_waiting(art.store, log) as store:
         store.record_run("experiment-" + config_hash({"name": cfg.name, "cells": wanted}), "experiment",
                          {"name": cfg.name, "methods": cfg.methods, "seeds": cfg.seeds, "sweeps": cfg.sweeps,
                           "timesteps": cfg.timesteps, "env_id": cfg.env_id, "eval_episodes": cfg.eval_episodes,
                           "curve": cfg.curve.to_dict(), "teacher": cfg.teacher, "cells": len(cells),
-                          "ran": len(todo)},
+                          "ran": len(todo), "references": references},
                          datetime.fromtimestamp(started, timezone.utc), "ok", 0)
     seconds = round(time.time() - started, 1)
     log(f"experiment {cfg.name}: {len(todo)} cells run ({trained} trained) in {seconds} s; "

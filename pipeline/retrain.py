@@ -10,6 +10,7 @@ is not trained again.
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -18,19 +19,16 @@ from datetime import datetime, timezone
 import multiprocessing
 
 from labels.captioner import Captioner, CaptionerConfig
+from labels.vocab import CURVE
+from pipeline import defaults, methods
 from labels.store import LabelStore, StoreBusyError, labels_digest
 from pipeline.common import check_env_and_sim, Artifacts, BadInput, atomic_write_json, check_positive, file_sha256, temp_path_for, to_jsonable, versions
 from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, lanes_count, make_env, make_vec_env
 from labels.preferences import resolve as resolve_preference
-from trainer.guidance import SCHEDULES, CriticShaping, ImitationBonus, LabelTable, PreferenceReward
+from trainer.guidance import SCHEDULES, LabelTable
 from trainer.prll import PRLLPPO, SimilarityLookup
 from trainer.ppo import PPOConfig
 
-METHODS = ("baseline", "il", "rs", "il+rs", "prll-pr", "prll-rs", "prll")
-LABEL_TASKS = {  # which label tasks each method reads
-    "baseline": [], "il": ["expert"], "rs": ["critic"], "il+rs": ["expert", "critic"],
-    "prll-pr": ["suggest"], "prll-rs": ["prefer"], "prll": ["suggest", "prefer"],
-}
 
 
 @dataclass
@@ -40,10 +38,9 @@ class RetrainConfig:
     home: str = "artifacts"
     """Artifacts folder (LLMPPO_HOME)."""
     method: str = "il"
-    """baseline | il (imitation, eq. 1) | rs (reward shaping, eq. 2) | il+rs |
-    prll-pr (PRLL similarity regulariser) | prll-rs (PRLL preference reward) | prll (both)."""
+    """A method of the registry (pipeline/methods.py): baseline, il, rs, il+rs, prll-pr, prll-rs, prll."""
     env_id: str = DEFAULT_ENV
-    timesteps: int = 15000
+    timesteps: int = defaults.TIMESTEPS
     """Env steps of PPO training (~2 minutes with the fast simulator)."""
     seed: int = 0
     max_steps: int = EPISODE_STEPS
@@ -79,13 +76,15 @@ class RetrainConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def validate(self) -> None:
-        if self.method not in METHODS:
-            raise BadInput(f"unknown method {self.method!r}; use one of {', '.join(METHODS)}")
+        methods.get(self.method)
         check_env_and_sim(self.env_id, self.sim)
         check_positive("timesteps", self.timesteps)
         check_positive("max_steps", self.max_steps)
         if self.beta_schedule not in SCHEDULES:
             raise BadInput(f"unknown beta schedule {self.beta_schedule!r}; use one of {', '.join(SCHEDULES)}")
+        for name in ("beta", "alpha", "shaping_gamma", "prll_alpha", "sigma", "beta_final"):
+            if not math.isfinite(getattr(self, name)):
+                raise BadInput(f"{name} must be a finite number, got {getattr(self, name)}")
         for name in ("beta", "alpha", "shaping_gamma", "prll_alpha"):
             if getattr(self, name) < 0:
                 raise BadInput(f"{name} must be >= 0")
@@ -105,12 +104,16 @@ class RetrainConfig:
         return self.name or self.method
 
     @property
+    def spec(self) -> methods.Method:
+        return methods.get(self.method)
+
+    @property
     def uses_labels(self) -> bool:
-        return self.method != "baseline"
+        return self.spec.uses_labels
 
     @property
     def label_tasks(self) -> list[str]:
-        return LABEL_TASKS[self.method]
+        return self.spec.tasks
 
     def training_config(self) -> dict:
         if self.method == "baseline":  # the same card as the rollout's baseline, so it is reused, not redone
@@ -121,11 +124,7 @@ class RetrainConfig:
             d.pop(k)
         # keep only the weights this method uses, so a new setting elsewhere does not make
         # every saved model look stale
-        used = {"il": ["beta", "alpha", "beta_schedule", "beta_final"], "rs": ["shaping_gamma"],
-                "prll-pr": ["prll_alpha"], "prll-rs": ["sigma", "preference"]}
-        parts = {"il+rs": ["il", "rs"], "prll": ["prll-pr", "prll-rs"]}.get(self.method, [self.method])
-        keep = {f for p in parts for f in used.get(p, [])}
-        for f in {f for fs in used.values() for f in fs} - keep:
+        for f in set(methods.ALL_SETTINGS) - set(self.spec.settings):
             d.pop(f)
         return d
 
@@ -155,6 +154,12 @@ def load_labels(cfg: RetrainConfig, art: Artifacts) -> tuple[LabelTable, dict[st
                 raise BadInput(f"teacher {cfg.teacher!r} has {task} labels under several prompt versions "
                                f"({', '.join(available)}); pick one with --prompt-version")
             versions_used[task] = pv
+            made_with = store.label_captioners(task, cfg.teacher, pv)
+            if captioner.version not in made_with:
+                raise BadInput(f"the {task} labels of teacher {cfg.teacher!r} were captioned with "
+                               f"{', '.join(made_with) or 'no known captioner'}, but retraining on {cfg.env_id} "
+                               f"at {cfg.granularity} granularity captions with {captioner.version}: "
+                               "roll out and label with the same --env and --granularity")
             loaded[task] = {
                 "expert": lambda: store.load_expert(cfg.teacher, pv),
                 "critic": lambda: store.load_critic(cfg.teacher, pv),
@@ -171,21 +176,6 @@ def load_labels(cfg: RetrainConfig, art: Artifacts) -> tuple[LabelTable, dict[st
     return LabelTable(captioner, expert, critic, similarity, verdicts, digest), versions_used
 
 
-def _wrapper(cfg: RetrainConfig, table: LabelTable):
-    """The reward-side guidance as env wrappers (the PRLL regulariser lives in the loss instead)."""
-
-    def wrap(env):
-        if cfg.method in ("il", "il+rs"):
-            env = ImitationBonus(env, table, cfg.timesteps, cfg.beta, cfg.alpha, cfg.beta_schedule, cfg.beta_final)
-        if cfg.method in ("rs", "il+rs"):
-            env = CriticShaping(env, table, cfg.timesteps, cfg.shaping_gamma)
-        if cfg.method in ("prll-rs", "prll"):
-            env = PreferenceReward(env, table, cfg.timesteps, cfg.sigma)
-        return env
-
-    return wrap if cfg.method not in ("baseline", "prll-pr") else None
-
-
 @dataclass(frozen=True)
 class CurveSpec:
     """Learning-curve evaluation during training: ``episodes`` greedy episodes every ``every`` steps."""
@@ -194,9 +184,7 @@ class CurveSpec:
     episodes: int
 
     def to_dict(self) -> dict:
-        from trainer.callbacks import CURVE_SEED_BASE
-
-        return {"every": self.every, "episodes": self.episodes, "seed_base": CURVE_SEED_BASE}
+        return {"every": self.every, "episodes": self.episodes, "seed_base": CURVE.base}
 
 
 def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | None = None,
@@ -226,10 +214,10 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
             return {"name": cfg.model_name, "skipped": True, "card": card}
     started_at = datetime.now(timezone.utc)
     started = time.time()
-    venv = make_vec_env(cfg.env_id, n_envs=1, seed=cfg.seed, max_steps=cfg.max_steps, wrap=_wrapper(cfg, table),
+    venv = make_vec_env(cfg.env_id, n_envs=1, seed=cfg.seed, max_steps=cfg.max_steps, wrap=cfg.spec.wrapper(cfg, table),
                          sim=cfg.sim)
     lookup = None
-    if cfg.method in ("prll-pr", "prll"):
+    if cfg.spec.uses_prll_loss:
         lookup = SimilarityLookup(table)
         model = make_ppo(venv, seed=cfg.seed, config=cfg.ppo, algo=PRLLPPO, prll_alpha=cfg.prll_alpha,
                          similarity_fn=lookup)

@@ -21,6 +21,8 @@ import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from labels.captioner import Captioner, CaptionerConfig
+from labels.vocab import ROLLOUT
+from pipeline import defaults
 from pipeline.common import (
     Artifacts,
     BadInput,
@@ -36,7 +38,6 @@ from pipeline.common import (
 from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, env_config, lanes_count, make_env, make_vec_env
 from trainer.ppo import PPOConfig, make_ppo
 
-ROLLOUT_SEED_BASE = 20_000  # rollout episode i uses seed ROLLOUT_SEED_BASE + i (evaluation uses 10_000 + i)
 
 SCHEMA = pa.schema(
     [
@@ -64,10 +65,10 @@ class RolloutConfig:
     home: str = "artifacts"
     """Artifacts folder (LLMPPO_HOME)."""
     env_id: str = DEFAULT_ENV
-    """highway-fast-v0 (default, fast) or highway-v0 (the paper's env)."""
-    timesteps: int = 6000
+    """highway-v0 (default, the paper's env) or highway-fast-v0."""
+    timesteps: int = defaults.ROLLOUT_TIMESTEPS
     """Env steps to train the baseline PPO for (when models/baseline.zip is missing or stale)."""
-    episodes: int = 40
+    episodes: int = defaults.ROLLOUT_EPISODES
     """Episodes to roll out and write."""
     seed: int = 0
     """Training seed of the baseline PPO."""
@@ -156,7 +157,7 @@ def roll_out_part(model, cfg: RolloutConfig, run_id: str, episodes: range, capti
     model.set_random_seed(cfg.seed * 1_000_003 + episodes.start)  # sampled actions repeat per part
     cols = {name: [] for name in SCHEMA.names}
     for episode in episodes:
-        seed = ROLLOUT_SEED_BASE + episode
+        seed = ROLLOUT.seed(episode)
         obs, _ = env.reset(seed=seed)
         done, step = False, 0
         while not done:

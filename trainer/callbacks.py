@@ -73,7 +73,6 @@ class GuidanceLogger(BaseCallback):
 
 from labels.vocab import CURVE
 
-CURVE_SEED_BASE = CURVE.base  # learning-curve episodes (labels/vocab.py: disjoint from rollout and evaluation)
 
 
 class LearningCurve(BaseCallback):
@@ -85,7 +84,7 @@ class LearningCurve(BaseCallback):
     actions, which draw no random numbers, so training is the same with or without it.
     """
 
-    def __init__(self, make_eval_env, every: int, episodes: int, seed_base: int = CURVE_SEED_BASE) -> None:
+    def __init__(self, make_eval_env, every: int, episodes: int, seed_base: int = CURVE.base) -> None:
         super().__init__()
         if every <= 0 or episodes <= 0:
             raise ValueError("learning curve: every and episodes must be > 0")

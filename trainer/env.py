@@ -13,11 +13,8 @@ import highway_env  # noqa: F401  (registers the highway-* envs)
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
-SUPPORTED_ENVS = ("highway-fast-v0", "highway-v0")
-DEFAULT_ENV = "highway-fast-v0"
-EPISODE_STEPS = 30
-SIMS = ("fast", "stock")
-DEFAULT_SIM = "fast"
+from labels.vocab import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, SIMS, SUPPORTED_ENVS  # noqa: F401 (re-exported)
+
 # Our registrations of the fast core (trainer/fast_sim.py): same env, same trajectories.
 FAST_SIM_IDS = {"highway-v0": "llmppo/highway-v0-fastsim", "highway-fast-v0": "llmppo/highway-fast-v0-fastsim"}
 gym.register(FAST_SIM_IDS["highway-v0"], entry_point="trainer.fast_sim:FastHighwayEnv")
