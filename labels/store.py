@@ -554,6 +554,68 @@ class LabelStore:
             r["config"] = json.loads(r["config"])
         return {r["cell"]: r for r in rows}
 
+    # ------------------------------------------------------------ results files
+    RESULT_TABLES = ("experiment_cells", "learning_curves", "evaluations", "runs")
+
+    def export_experiment(self, experiment: str) -> dict:
+        """An experiment's results as plain JSON-able rows: its cells, their curves and evaluations,
+        the reference evaluations its latest run names, and its ``runs`` rows (no models, no labels).
+
+        Small enough to commit, so results accumulate across sessions and machines.
+        """
+        def rows(sql: str, params: list) -> list[dict]:
+            cur = self.con.execute(sql, params)
+            names = [d[0] for d in cur.description]
+            return [{k: (v.isoformat() if isinstance(v, datetime) else v) for k, v in zip(names, r)}
+                    for r in cur.fetchall()]
+
+        runs = rows("SELECT * FROM runs WHERE stage = 'experiment' AND config->>'name' = ? ORDER BY finished_at",
+                    [experiment])
+        refs = sorted({rid for r in runs for rid in (json.loads(r["config"]).get("references") or {}).values()})
+        # the rollout and label runs behind the labels: the report names their commands
+        runs += rows("SELECT * FROM runs WHERE stage IN ('rollout', 'label') AND status = 'ok' ORDER BY started_at", [])
+        return {
+            "format": "llmppo-results-1",
+            "experiment": experiment,
+            "schema_version": self.schema_version(),
+            "experiment_cells": rows("SELECT * FROM experiment_cells WHERE experiment = ? ORDER BY cell", [experiment]),
+            "learning_curves": rows("SELECT * FROM learning_curves WHERE experiment = ? ORDER BY cell, timesteps",
+                                    [experiment]),
+            "evaluations": rows(
+                "SELECT * FROM evaluations WHERE run_id IN (SELECT eval_run_id FROM experiment_cells WHERE experiment = ?) "
+                "OR run_id IN (SELECT unnest(?::VARCHAR[])) ORDER BY run_id, policy, episode", [experiment, refs]),
+            "runs": runs,
+        }
+
+    def import_experiment(self, data: dict) -> dict[str, int]:
+        """Add an exported experiment's rows, in one transaction; rows already here are kept.
+
+        A cell recorded here already (same experiment and cell name) wins over the file's, so
+        importing never overwrites a result of this home.
+        """
+        if data.get("format") != "llmppo-results-1":
+            raise StoreError("not an llmppo results file (format llmppo-results-1)")
+        added = {}
+        with self.transaction():
+            for table in self.RESULT_TABLES:
+                rows = data.get(table) or []
+                before = self.con.execute(f"SELECT count(*) FROM {table}").fetchall()[0][0]
+                if rows:
+                    if table == "runs":  # no key: add only runs not here yet
+                        rows = [r for r in rows if not self.con.execute(
+                            "SELECT count(*) FROM runs WHERE run_id = ? AND stage = ?",
+                            [r["run_id"], r["stage"]]).fetchall()[0][0]]
+                    if rows:
+                        self.con.register("_import", pa.Table.from_pylist(rows))
+                        try:
+                            cols = ", ".join(rows[0])
+                            conflict = "" if table == "runs" else " ON CONFLICT DO NOTHING"
+                            self.con.execute(f"INSERT INTO {table} ({cols}) SELECT {cols} FROM _import{conflict}")
+                        finally:
+                            self.con.unregister("_import")
+                added[table] = self.con.execute(f"SELECT count(*) FROM {table}").fetchall()[0][0] - before
+        return added
+
     def has_evaluation(self, run_id: str, policy: str, episodes: int) -> bool:
         n = self.con.execute(
             "SELECT count(*) FROM evaluations WHERE run_id = ? AND policy = ?", [run_id, policy]

@@ -231,6 +231,34 @@ def report(
                      readme=str(readme) if readme else None), log=err)
 
 
+results_app = typer.Typer(help="Move an experiment's finished results between homes (a small JSON file).",
+                          no_args_is_help=True)
+app.add_typer(results_app, name="results")
+
+
+@results_app.command("export")
+def results_export(
+    home: Home = Path("artifacts"),
+    experiment: Annotated[str, typer.Option("--experiment", envvar="LLMPPO_EXPERIMENT", help="Experiment to export.")] = "main",
+    out: Annotated[Path, typer.Option("--out", help="Results file to write.")] = Path("results/main.json"),
+) -> None:
+    """Write an experiment's cells, learning curves and evaluations (no models) to a JSON file."""
+    from pipeline.results import ResultsConfig, export
+
+    export(ResultsConfig(home=str(home), experiment=experiment, path=str(out)), log=err)
+
+
+@results_app.command("import")
+def results_import(
+    path: Annotated[Path, typer.Argument(help="Results file written by `llmppo results export`.")],
+    home: Home = Path("artifacts"),
+) -> None:
+    """Add an exported experiment to this home; `llmppo experiment` then skips its finished cells."""
+    from pipeline.results import ResultsConfig, import_
+
+    import_(ResultsConfig(home=str(home), path=str(path)), log=err)
+
+
 @app.command()
 def sql(
     query: Annotated[str, typer.Argument(help="One read-only SQL statement.")],

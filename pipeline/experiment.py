@@ -225,7 +225,9 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
     done = []
     for c in cells:
         row, model = recorded.get(c.name), art.model(c.retrain.model_name)
-        if row and row["config"] == wanted[c.name] and model.exists() and file_sha256(model) == row["model_sha256"]:
+        # a model that is not here was trained elsewhere and imported (pipeline/results.py); a
+        # killed cell leaves no row, so only a row without its model means "imported"
+        if row and row["config"] == wanted[c.name] and (not model.exists() or file_sha256(model) == row["model_sha256"]):
             done.append(c.name)
     todo = [c for c in cells if c.name not in done]
     by_name = {c.name: c for c in cells}
