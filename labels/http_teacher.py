@@ -440,7 +440,9 @@ class HttpTeacher:
                             req = queue.get_nowait()
                         except asyncio.QueueEmpty:
                             break
-                        results.put_nowait(await self.ask(client, req))
+                        answers = await self.ask(client, req)
+                        self.breaker.record(answers)  # here, not in the consumer: it may be busy committing
+                        results.put_nowait(answers)
             except BaseException as exc:  # surface a bug instead of hanging the consumer
                 results.put_nowait(exc)
                 raise
@@ -456,7 +458,6 @@ class HttpTeacher:
                     continue
                 if isinstance(item, BaseException):
                     raise item
-                self.breaker.record(item)
                 yield item
         finally:
             for w in workers:

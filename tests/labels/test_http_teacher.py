@@ -314,7 +314,7 @@ def test_breaker_stops_the_stream(teacher_server):
                                                  r"failed after 2 attempt\(s\): HTTP 500: injected 500\); \d+ calls "
                                                  "were not sent.*--retry-failed"):
         asyncio.run(consume())
-    assert sum(a.ok for a in got) == 2 and 4 <= len(got) - 2 <= 4 + 2  # the calls in flight still finish
+    assert sum(a.ok for a in got) == 2 and 4 <= len(got) - 2 <= 4 + 1  # the call in flight still finishes
     assert teacher_server.count() == 2 + 2 * (len(got) - 2)
 
 

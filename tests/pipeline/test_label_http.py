@@ -248,7 +248,7 @@ def test_breaker_stops_the_run_and_the_next_run_finishes_the_job(labelled_copy, 
     code, err = label_in_process(labelled_copy, teacher_server.base_url, "--max-attempts", "1", "--breaker", "3")
     assert code == 1 and "error: stopped after " in err and " calls in a row failed with HTTP 500" in err, err
     failed = one(labelled_copy, "select count(*) from teacher_calls where status = 'failed'")[0][0]
-    assert 3 <= failed <= 3 + 2 and len(teacher_server.requests) == 6 + failed  # nothing after the stop
+    assert 3 <= failed <= 3 + 1 and len(teacher_server.requests) == 6 + failed  # only calls in flight after the stop
     assert one(labelled_copy, "select status from runs where stage = 'label' order by started_at desc limit 1") == [
         ("failed",)]
     teacher_server.healthy_for = None  # the server is mended
@@ -257,6 +257,31 @@ def test_breaker_stops_the_run_and_the_next_run_finishes_the_job(labelled_copy, 
     code, err = label_in_process(labelled_copy, teacher_server.base_url, "--retry-failed")
     assert code == 0, err
     assert labels(labelled_copy, "http:test") == labels(labelled_copy, "rules")
+
+
+# docs_http_recipes.md, one recipe per server: the llmppo flags as written there, against that server's profile
+RECIPES = [
+    ("vllm", ["Qwen/Qwen2.5-7B-Instruct"], "local-key",
+     ["--model", "Qwen/Qwen2.5-7B-Instruct", "--concurrency", "16"], "json_schema"),
+    ("ollama", ["qwen2.5:7b"], None, ["--model", "qwen2.5:7b", "--concurrency", "4"], "json_schema"),
+    ("llama-cpp-python", ["qwen2.5-7b"], None,
+     ["--model", "qwen2.5-7b", "--structured", "json_object", "--concurrency", "1"], "json_object"),
+    ("llama-server", ["qwen2.5-7b-instruct-q4_k_m.gguf"], None, ["--model", "qwen2.5-7b", "--concurrency", "4"],
+     "json_schema"),
+    ("openai", ["gpt-4o-mini"], "sk-test-key",
+     ["--model", "gpt-4o-mini", "--structured", "json_schema", "--concurrency", "8"], "json_schema"),
+]
+
+
+@pytest.mark.parametrize("profile,models,key,args,mode", RECIPES, ids=[r[0] for r in RECIPES])
+def test_recipes(labelled_copy, server_as, profile, models, key, args, mode):
+    srv = server_as(profile, models=models, api_key=key)
+    code, err = label_in_process(labelled_copy, srv.base_url, *args, key=key)
+    assert code == 0, err
+    assert f"structured output: {mode}" in err
+    teacher = "http:" + args[1]
+    assert labels(labelled_copy, teacher) == labels(labelled_copy, "rules")
+    assert one(labelled_copy, f"select distinct structured from teacher_calls where teacher = '{teacher}'") == [(mode,)]
 
 
 def test_bad_structured_or_breaker_is_bad_usage(labelled_copy, teacher_server):
