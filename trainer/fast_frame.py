@@ -59,20 +59,56 @@ class Frame:
         self.position = np.array([v.position for v in vehicles], dtype=float)
         self.lanes = road.network.axis_lanes()
         self.column = {index: k for k, (index, *_) in enumerate(self.lanes)}
-        self.s = np.empty((len(vehicles), len(self.lanes)))
-        self.lateral = np.empty_like(self.s)
-        for k, (_, _, sx, sy, _, _) in enumerate(self.lanes):
-            self.s[:, k], self.lateral[:, k] = fast_kernels.axis_lane_coordinates(
-                self.position[:, 0], self.position[:, 1], sx, sy)
+        starts = np.array([(sx, sy) for _, _, sx, sy, _, _ in self.lanes], dtype=float)
+        self.s, self.lateral = fast_kernels.axis_lane_coordinates(  # (vehicle, lane) tables
+            self.position[:, :1], self.position[:, 1:], starts[None, :, 0], starts[None, :, 1])
         self.s_rows = self.s.tolist()
-        self.lateral_rows = self.lateral.tolist()
-        self._ratio: dict[int, float] = {}
+        self.lane_heading = np.array([heading for *_, heading in self.lanes], dtype=float)
+        self._tables: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.ratio = self._free_ratios(vehicles)
+
+    @staticmethod
+    def _free_ratios(vehicles) -> list:
+        """``_free_ratio`` of every vehicle; in numpy when all lanes share one speed limit."""
+        limits = {v.lane.speed_limit if v.lane else None for v in vehicles}
+        if len(limits) != 1 or None in limits:
+            return [_free_ratio(v, fast_sim.scalar_clip) for v in vehicles]
+        target = np.array([getattr(v, "target_speed", 0) for v in vehicles], dtype=float)
+        speed = np.array([v.speed for v in vehicles], dtype=float)
+        limit = limits.pop()
+        with np.errstate(all="ignore"):
+            clipped = np.clip(target, 0, limit)
+            return (np.where(0 > speed, 0.0, speed) / np.abs(fast_kernels.not_zero(clipped))).tolist()
 
     def free_ratio(self, ego) -> float:
-        ratio = self._ratio.get(id(ego))
-        if ratio is None:
-            ratio = self._ratio[id(ego)] = _free_ratio(ego, fast_sim.scalar_clip)
-        return ratio
+        return self.ratio[self.row_of[id(ego)]]
+
+    def table(self, column: int) -> tuple[np.ndarray, np.ndarray]:
+        """The lane's on-lane vehicles as (s, row), sorted by (s, row): ``_lane_table``."""
+        table = self._tables.get(column)
+        if table is None:
+            rows = fast_sim.on_lane_sorted(self.lanes[column][1], self.s[:, column], self.lateral[:, column])
+            table = self._tables[column] = (self.s[rows, column], rows)
+        return table
+
+    def fronts(self, column: int, rows: np.ndarray) -> np.ndarray:
+        """``FastRoad.neighbour_vehicles(v, lane)[0]`` as a row (-1 for None) for the vehicles
+        at ``rows``: the same bisections, ties broken alike (the last of equal s, skipping the
+        vehicle itself), for all of them at once."""
+        s_sorted, on = self.table(column)
+        m = len(on)
+        if m == 0:
+            return np.full(len(rows), -1)
+        s = self.s[rows, column]
+        start = np.searchsorted(s_sorted, s, side="left")
+        itself = np.zeros(len(rows), dtype=bool)
+        inside = start < m
+        itself[inside] = on[start[inside]] == rows[inside]
+        j = start + itself
+        found = j < m
+        last = np.searchsorted(s_sorted, s_sorted[np.minimum(j, m - 1)], side="right") - 1
+        front = np.where(on[last] != rows, on[last], on[np.maximum(last - 1, 0)])
+        return np.where(found, front, -1)
 
     def lane_distance(self, ego, other) -> float:
         """``ego.lane_distance_to(other)``: along the ego's lane."""
@@ -162,63 +198,54 @@ def mobil_decisions(road, frame: Frame) -> dict:
 
 def act(road, deferred: list, frame: Frame) -> None:
     """Steering and IDM acceleration of the IDM vehicles in ``deferred`` (not crashed, their
-    follow_road and MOBIL already run), as ``IDMVehicle.act`` computes them."""
-    idm = fast_sim.FastIDMVehicle
-    clip = fast_sim.scalar_clip
-    heading, speed, direction, velocity, row_of = frame.heading, frame.speed, frame.direction, frame.velocity, frame.row_of
-    s_rows, lateral_rows, column, lanes = frame.s_rows, frame.lateral_rows, frame.column, frame.lanes
+    follow_road and MOBIL already run), as ``IDMVehicle.act`` computes them, all at once.
 
-    rows = [row_of[id(v)] for v in deferred]
-    lateral, future_heading = [], []
-    ratio, delta = [], []
-    pair_ego, pair_front, pair_distance = [], [], []
-    slots = []  # per vehicle: pair index on its lane, on its target lane (or None)
-    tau = idm.TAU_PURSUIT
-    for v, row in zip(deferred, rows):
-        target = column[v.target_lane_index]  # steering_control
-        future_heading.append(lanes[target][1].heading_at(s_rows[row][target] + v.speed * tau))
-        lateral.append(lateral_rows[row][target])
-        ratio.append(frame.free_ratio(v))  # acceleration(): free-road part
-        delta.append(v.DELTA)
-        own = column[v.lane_index]  # lane_distance_to measures along the ego's lane
-        own_s = s_rows[row][own]
-        slot = []
-        for lane_index in ((v.lane_index, v.target_lane_index) if v.lane_index != v.target_lane_index else (v.lane_index,)):
-            front, _ = road.neighbour_vehicles(v, lane_index)
-            if front:
-                slot.append(len(pair_ego))
-                f = row_of[id(front)]
-                pair_ego.append(row)
-                pair_front.append(f)
-                pair_distance.append(s_rows[f][own] - own_s)
-            else:
-                slot.append(None)
-        slots.append(slot)
+    Lanes are axis-aligned ``StraightLane``s, so ``heading_at`` is the lane's heading
+    whatever its argument. ``min(a, b)`` keeps a unless ``b < a``: ``np.where(b < a, b, a)``.
+    """
+    idm = fast_sim.FastIDMVehicle
+    row_of, column = frame.row_of, frame.column
+    rows = np.array([row_of[id(v)] for v in deferred])
+    own = np.array([column[v.lane_index] for v in deferred])
+    target = np.array([column[v.target_lane_index] for v in deferred])
+    changing = own != target
+    delta = np.array([v.DELTA for v in deferred], dtype=float)
+    ratio = np.array(frame.ratio, dtype=float)[rows]
+
+    front = np.empty(len(rows), dtype=int)
+    front_target = np.full(len(rows), -1)
+    for c in np.unique(own).tolist():
+        at = np.flatnonzero(own == c)
+        front[at] = frame.fronts(c, rows[at])
+    for c in np.unique(target[changing]).tolist():
+        at = np.flatnonzero(changing & (target == c))
+        front_target[at] = frame.fronts(c, rows[at])
 
     with np.errstate(all="ignore"):  # stock numpy scalars warn, and go on, alike
         steering = fast_kernels.steering_angles(
-            np.array(lateral, dtype=float), np.array(future_heading, dtype=float), speed[rows], heading[rows],
+            frame.lateral[rows, target], frame.lane_heading[target], frame.speed[rows], frame.heading[rows],
             idm.KP_LATERAL, idm.KP_HEADING, idm.LENGTH / 2, idm.MAX_STEERING_ANGLE,
-        ).tolist()
-        free = fast_kernels.free_road_accelerations(
-            np.array(ratio, dtype=float), np.array(delta, dtype=float), idm.COMFORT_ACC_MAX
-        ).tolist()
-        terms = []
-        if pair_ego:
-            e, f = np.array(pair_ego), np.array(pair_front)
-            terms = fast_kernels.interaction_terms(
-                speed[e], np.array(pair_distance, dtype=float), velocity[e], velocity[f], direction[e],
-                idm.COMFORT_ACC_MAX, idm.DISTANCE_WANTED, idm.TIME_WANTED, idm.COMFORT_ACC_MIN,
-            ).tolist()
+        )
+        steering = np.clip(steering, -idm.MAX_STEERING_ANGLE, idm.MAX_STEERING_ANGLE)  # act()'s own clip
+        free = fast_kernels.free_road_accelerations(ratio, delta, idm.COMFORT_ACC_MAX)
+        own_s = frame.s[rows, own]
+        accelerations = []
+        for fronts in (front, front_target):
+            has = fronts >= 0
+            acceleration = free.copy()
+            if has.any():
+                e, f = rows[has], fronts[has]
+                acceleration[has] = free[has] - fast_kernels.interaction_terms(
+                    frame.speed[e], frame.s[f, own[has]] - own_s[has], frame.velocity[e], frame.velocity[f],
+                    frame.direction[e], idm.COMFORT_ACC_MAX, idm.DISTANCE_WANTED, idm.TIME_WANTED, idm.COMFORT_ACC_MIN,
+                )
+            accelerations.append(acceleration)
+        on_lane, on_target = accelerations
+        acceleration = np.where(changing & (on_target < on_lane), on_target, on_lane)
+        acceleration = np.clip(acceleration, -idm.ACC_MAX, idm.ACC_MAX)
 
-    max_steering = idm.MAX_STEERING_ANGLE
-    for k, v in enumerate(deferred):
-        accelerations = [free[k] if slot is None else free[k] - terms[slot] for slot in slots[k]]
-        acceleration = accelerations[0] if len(accelerations) == 1 else min(accelerations[0], accelerations[1])
-        v.action = {
-            "steering": clip(steering[k], -max_steering, max_steering),
-            "acceleration": clip(acceleration, -idm.ACC_MAX, idm.ACC_MAX),
-        }
+    for v, steer, acc in zip(deferred, steering.tolist(), acceleration.tolist()):
+        v.action = {"steering": steer, "acceleration": acc}
 
 
 def step(road, dt: float) -> tuple[np.ndarray, np.ndarray]:

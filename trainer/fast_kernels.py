@@ -32,6 +32,7 @@ Only a NaN's sign bit is not compared: nothing in highway-env can observe it.
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
 from highway_env import utils
@@ -114,32 +115,32 @@ def closest_axis_lanes(px, py, heading, lanes):
     return np.argmin(distances, axis=1)
 
 
-def clearly_apart(position, heading, speed, half_length, half_width, i, j, dt, margin):
-    """For vehicle pairs (i, j): True where one of vehicle i's two axes separates the two
-    rectangles by more than ``margin``, even after i moves by its displacement relative to j.
+def rectangles_apart(a, b, dt, margin) -> bool:
+    """Whether one of vehicle a's two axes separates the rectangles of a and b by more
+    than ``margin``, even after a moves by its displacement relative to b; ``a`` and ``b``
+    are (x, y, heading, speed, half_length, half_width).
 
-    ``utils.are_polygons_intersecting`` tests the edge normals of both polygons, i's among
+    ``utils.are_polygons_intersecting`` tests the edge normals of both polygons, a's among
     them; on an axis where both the static and the swept intervals are apart, it clears
-    both ``intersecting`` and ``will_intersect``, for good, so ``handle_collisions`` does
-    nothing. Here the same projections are computed in closed form (B's half-extent on i's
-    axes is ``l |sin dh| + w |cos dh|`` and ``l |cos dh| + w |sin dh|``) and the sweep is
-    bounded by the whole relative displacement; the stock polygons differ from the exact
-    rectangles by rounding (~1e-11 m at 10 km), far below ``margin``. Not a shortcut of
-    the stock arithmetic, only of a test whose answer is then certain; NaN stays False.
+    both ``intersecting`` and ``will_intersect`` for good, so ``handle_collisions`` does
+    nothing. Here the same projections are computed in closed form (b's half-extent on
+    a's axes is ``l |cos dh| + w |sin dh|`` and ``l |sin dh| + w |cos dh|``) and the sweep
+    is bounded by the whole relative displacement. The stock polygons differ from these
+    exact rectangles by rounding (~1e-11 m at 10 km), far below ``margin``: this decides
+    only a test whose stock answer is then certain, so libm's rounding cannot matter.
+    NaN gives False (the pair keeps the stock check).
     """
-    h_i = heading[i]
-    cos_i, sin_i = np.cos(h_i), np.sin(h_i)
-    dh = heading[j] - h_i
-    abs_cos, abs_sin = np.abs(np.cos(dh)), np.abs(np.sin(dh))
-    rel = position[j] - position[i]
-    velocity = speed[:, None] * np.stack([np.cos(heading), np.sin(heading)], axis=1)
-    sweep = (velocity[i] - velocity[j]) * dt
-    along = np.abs(rel[:, 0] * cos_i + rel[:, 1] * sin_i) - np.abs(sweep[:, 0] * cos_i + sweep[:, 1] * sin_i)
-    across = np.abs(rel[:, 1] * cos_i - rel[:, 0] * sin_i) - np.abs(sweep[:, 1] * cos_i - sweep[:, 0] * sin_i)
-    along -= half_length[i] + half_length[j] * abs_cos + half_width[j] * abs_sin
-    across -= half_width[i] + half_length[j] * abs_sin + half_width[j] * abs_cos
-    with np.errstate(invalid="ignore"):
-        return (along > margin) | (across > margin)
+    xa, ya, ha, va, la, wa = a
+    xb, yb, hb, vb, lb, wb = b
+    cos_a, sin_a = math.cos(ha), math.sin(ha)
+    cos_b, sin_b = math.cos(hb), math.sin(hb)
+    dh = hb - ha
+    abs_cos, abs_sin = abs(math.cos(dh)), abs(math.sin(dh))
+    rx, ry = xb - xa, yb - ya
+    sx, sy = (va * cos_a - vb * cos_b) * dt, (va * sin_a - vb * sin_b) * dt
+    along = abs(rx * cos_a + ry * sin_a) - abs(sx * cos_a + sy * sin_a) - (la + lb * abs_cos + wb * abs_sin)
+    across = abs(ry * cos_a - rx * sin_a) - abs(sy * cos_a - sx * sin_a) - (wa + lb * abs_sin + wb * abs_cos)
+    return along > margin or across > margin
 
 
 # -- the start-up check ----------------------------------------------------------------
@@ -181,7 +182,7 @@ def batch_problem() -> str | None:
     unit = sample(rng.uniform(-1, 1, n), rng.normal(0, 0.01, n))
     base = sample(rng.uniform(0, 1.5, n), rng.uniform(0, 40, 64))
     delta = np.resize(np.concatenate([[4.0, 3.5, 4.5, 2.0, 3.0], rng.uniform(3.5, 4.5, n)]), n)
-    ratio = sample(rng.normal(0, 3, n), rng.uniform(-1e3, 1e3, 64))
+    ratio = sample(rng.normal(0, 3, n), rng.uniform(-1e3, 1e3, 64), rng.uniform(-10, 40, 64))
     vec = rng.normal(0, 10, (n, 2))
     vec[: len(edge) // 2, 0] = edge[: len(edge) // 2]
     head = np.stack([np.cos(angle[::-1]), np.sin(angle[::-1])], axis=1)
@@ -194,9 +195,11 @@ def batch_problem() -> str | None:
         "sin": (np.sin, lambda x: np.sin(float(x)), (angle,)),
         "power(x, delta)": (np.power, lambda x, d: np.power(float(x), float(d)), (base, delta)),
         "power(x, 2)": (lambda x: np.power(x, 2), lambda x: np.power(float(x), 2), (ratio,)),
-        "clip(x, -1, 1)": (lambda x: np.clip(x, -1, 1), lambda x: np.clip(float(x), -1, 1), (ratio,)),
-        "clip(x, -pi/4, pi/4)": (lambda x: np.clip(x, -np.pi / 4, np.pi / 4),
-                                 lambda x: np.clip(np.float64(x), -np.pi / 4, np.pi / 4), (angle,)),
+        "clip(x, -1, 1)": (lambda x: np.clip(x, -1, 1), lambda x: np.clip(np.float64(x), -1, 1), (ratio,)),
+        "clip(x, -np.pi / 4, np.pi / 4)": (lambda x: np.clip(x, -np.pi / 4, np.pi / 4), lambda x: np.clip(np.float64(x), -np.pi / 4, np.pi / 4), (ratio,)),
+        "clip(x, -np.pi / 3, np.pi / 3)": (lambda x: np.clip(x, -np.pi / 3, np.pi / 3), lambda x: np.clip(np.float64(x), -np.pi / 3, np.pi / 3), (ratio,)),
+        "clip(x, -6.0, 6.0)": (lambda x: np.clip(x, -6.0, 6.0), lambda x: np.clip(np.float64(x), -6.0, 6.0), (ratio,)),
+        "clip(x, 0, 30)": (lambda x: np.clip(x, 0, 30), lambda x: np.clip(np.float64(x), 0, 30), (ratio,)),
         "wrap_to_pi": (wrap_to_pi, lambda x: utils.wrap_to_pi(np.float64(x)), (angle,)),
         "not_zero": (not_zero, lambda x: utils.not_zero(float(x)), (sample(rng.normal(0, 0.02, n)),)),
         "dot": (lambda a, b: np.vecdot(a, b), lambda a, b: np.dot(a, b), (vec, head)),

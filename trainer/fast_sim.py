@@ -42,6 +42,7 @@ silently diverging (tests/trainer/test_fast_sim.py).
 from __future__ import annotations
 
 import functools
+import math
 from bisect import bisect_left, bisect_right
 
 import highway_env
@@ -295,6 +296,17 @@ class FastIDMVehicle(IDMVehicle):
         return float(steering_angle)
 
 
+def on_lane_sorted(lane: AbstractLane, s: np.ndarray, lateral: np.ndarray) -> np.ndarray:
+    """Rows whose coordinates pass ``lane.on_lane(..., margin=1)``, sorted by (s, row):
+    ``on_lane``'s own comparisons, and ``lexsort`` is stable with -0.0 tying 0.0 as in
+    Python's sort."""
+    with np.errstate(invalid="ignore"):
+        on = (np.abs(lateral) <= lane.width_at(0) / 2 + 1) & (-lane.VEHICLE_LENGTH <= s)
+        on &= s < lane.length + lane.VEHICLE_LENGTH
+    rows = np.flatnonzero(on)
+    return rows[np.lexsort((rows, s[rows]))]
+
+
 class FastRoad(Road):
     """``Road`` with cached lane projections and a vectorised collision broad phase."""
 
@@ -354,17 +366,14 @@ class FastRoad(Road):
         (margin 1) and the (s, road order) sort (``lexsort`` is stable; -0.0 ties 0.0 as in
         Python)."""
         frame = self._frame
-        if frame is not None and frame.lanes[frame.column.get(lane_index, 0)][1] is lane and lane_index in frame.column:
-            s, lateral = frame.s[:, frame.column[lane_index]], frame.lateral[:, frame.column[lane_index]]
-        else:
-            if self._positions is None:
-                self._positions = np.array([v.position for v in vehicles], dtype=float)
-            s, lateral = fast_kernels.axis_lane_coordinates(self._positions[:, 0], self._positions[:, 1], lane._sx, lane._sy)
-        with np.errstate(invalid="ignore"):
-            on = (np.abs(lateral) <= lane.width_at(0) / 2 + 1) & (-lane.VEHICLE_LENGTH <= s)
-            on &= s < lane.length + lane.VEHICLE_LENGTH
-        rows = np.flatnonzero(on)
-        rows = rows[np.lexsort((rows, s[rows]))]
+        column = frame.column.get(lane_index) if frame is not None else None
+        if column is not None and frame.lanes[column][1] is lane:
+            s_sorted, rows = frame.table(column)
+            return s_sorted.tolist(), [vehicles[k] for k in rows.tolist()]
+        if self._positions is None:
+            self._positions = np.array([v.position for v in vehicles], dtype=float)
+        s, lateral = fast_kernels.axis_lane_coordinates(self._positions[:, 0], self._positions[:, 1], lane._sx, lane._sy)
+        rows = on_lane_sorted(lane, s, lateral)
         return s[rows].tolist(), [vehicles[k] for k in rows.tolist()]
 
     def neighbour_vehicles(self, vehicle, lane_index=None):
@@ -409,6 +418,7 @@ class FastRoad(Road):
         frame = self._start_frame()
         self._mobil = frame_batch.mobil_decisions(self, frame)
         s_rows, column, ends = frame.s_rows, frame.column, self._lane_ends
+        delay = FastIDMVehicle.LANE_CHANGE_DELAY
         deferred = []
         for row, v in enumerate(self.vehicles):
             if type(v) is FastIDMVehicle:
@@ -417,7 +427,9 @@ class FastRoad(Road):
                 target = column[v.target_lane_index]
                 if s_rows[row][target] > ends[target]:  # follow_road's after_end, else it does nothing
                     v.follow_road()
-                if v.enable_lane_change:
+                # change_lane_policy returns at once, changing nothing, unless a lane change
+                # is under way or the timer is due (utils.do_every)
+                if v.enable_lane_change and (v.lane_index != v.target_lane_index or delay < v.timer):
                     v.change_lane_policy()
                 deferred.append(v)
             else:
@@ -474,12 +486,22 @@ class FastRoad(Road):
 
     def _handle_vehicle_collisions(self, dt: float, position=None, speed=None) -> None:
         vehicles = self.vehicles
-        n = len(vehicles)
-        if n < 2:
+        if len(vehicles) < 2:
             return
         if position is None:
             position = np.array([v.position for v in vehicles])
             speed = np.array([v.speed for v in vehicles], dtype=float)
+        if np.isfinite(position).all() and all(type(v)._is_colliding is RoadObject._is_colliding
+                                               and type(v).polygon is RoadObject.polygon for v in vehicles):
+            pairs = self._close_pairs(dt, position, speed)
+        else:
+            pairs = self._all_candidate_pairs(dt, position, speed)
+        for i, j in pairs:  # (i, j > i) row-major: the stock order
+            vehicles[i].handle_collisions(vehicles[j], dt)
+
+    def _all_candidate_pairs(self, dt: float, position: np.ndarray, speed: np.ndarray) -> list:
+        """The pairs that may pass the stock spherical pre-check, from all pair distances."""
+        vehicles = self.vehicles
         diagonal = np.array([v.diagonal for v in vehicles])
         reach = np.abs(speed) * dt
         checks = np.array([v.check_collisions for v in vehicles])
@@ -491,17 +513,44 @@ class FastRoad(Road):
         maybe &= checks[:, None] | checks[None, :]
         maybe &= collidable[:, None] & collidable[None, :]
         maybe = np.triu(maybe, k=1)
-        first, second = np.nonzero(maybe)  # row-major: the stock (i, j > i) order
-        if len(first) and all(type(v)._is_colliding is RoadObject._is_colliding
-                              and type(v).polygon is RoadObject.polygon for v in vehicles):
-            heading = np.array([v.heading for v in vehicles], dtype=float)
-            half_length = np.array([v.LENGTH / 2 for v in vehicles], dtype=float)
-            half_width = np.array([v.WIDTH / 2 for v in vehicles], dtype=float)
-            apart = fast_kernels.clearly_apart(position, heading, speed, half_length, half_width,
-                                               first, second, dt, COLLISION_MARGIN)
-            first, second = first[~apart], second[~apart]
-        for i, j in zip(first.tolist(), second.tolist()):
-            vehicles[i].handle_collisions(vehicles[j], dt)
+        return list(zip(*(index.tolist() for index in np.nonzero(maybe))))
+
+    def _close_pairs(self, dt: float, position: np.ndarray, speed: np.ndarray) -> list:
+        """The pairs that may pass the stock pre-check *and* its rectangle test, sorted.
+
+        Finite positions only. A pair more than the largest pre-check radius apart in x
+        is further apart than that in distance: the sweep over the x-sorted vehicles
+        stops there. The rest get the pre-check with ``COLLISION_MARGIN`` in plain floats
+        (conservative, so libm's rounding does not matter), then
+        ``fast_kernels.clearly_apart``'s separating-axis bound.
+        """
+        vehicles = self.vehicles
+        xs, ys = position[:, 0].tolist(), position[:, 1].tolist()
+        speeds = speed.tolist()
+        diagonal = [v.diagonal for v in vehicles]
+        window = max(diagonal) + max(abs(s) for s in speeds) * dt + COLLISION_MARGIN
+        order = sorted(range(len(vehicles)), key=xs.__getitem__)
+        pairs = []
+        for rank, a in enumerate(order):
+            xa = xs[a]
+            for b in order[rank + 1:]:
+                if xs[b] - xa > window:
+                    break
+                i, j = (a, b) if a < b else (b, a)
+                vi, vj = vehicles[i], vehicles[j]
+                if not ((vi.check_collisions or vj.check_collisions) and vi.collidable and vj.collidable):
+                    continue
+                reach = (diagonal[i] + diagonal[j]) / 2 + abs(speeds[i]) * dt + COLLISION_MARGIN
+                if math.hypot(xs[j] - xs[i], ys[j] - ys[i]) > reach:
+                    continue
+                if fast_kernels.rectangles_apart(
+                    (xs[i], ys[i], float(vi.heading), speeds[i], vi.LENGTH / 2, vi.WIDTH / 2),
+                    (xs[j], ys[j], float(vj.heading), speeds[j], vj.LENGTH / 2, vj.WIDTH / 2), dt, COLLISION_MARGIN,
+                ):
+                    continue
+                pairs.append((i, j))
+        pairs.sort()
+        return pairs
 
 
 class FastKinematicObservation(KinematicObservation):

@@ -131,6 +131,7 @@ def test_collision_broad_phase_matches_stock():
         fast_road = copy.deepcopy(stock_road)
         fast_road.__class__ = FastRoad  # same state, fast methods
         fast_road._lane_cache, fast_road._cache_token, fast_road._positions = {}, None, None
+        fast_road._frame = fast_road._mobil = None
         crashed_per_step = []
         for _ in range(3):
             Road.step(stock_road, 1 / 15)
