@@ -255,6 +255,9 @@ def run(cfg: LabelConfig, log=print) -> dict:
         replayed = journal.replay(store)
         if replayed:
             log(f"label: recovered {replayed} answers an interrupted run had received but not committed")
+        abandoned = store.abandon_stale_runs("label")  # we hold the write lock: no other label run is alive
+        if abandoned:
+            log(f"label: marked {abandoned} earlier label run(s) that never finished (killed) as abandoned in `runs`")
         if not store.attach_trajectories(art.trajectories):
             raise BadInput(f"no trajectories under {art.trajectories}")
         gated_out: dict[str, int] = {}
@@ -264,8 +267,8 @@ def run(cfg: LabelConfig, log=print) -> dict:
             try:
                 asyncio.run(teacher.list_models())  # a server that is not there stops the run here, in seconds
             except TeacherUnavailable:
-                store.record_run("label-" + uuid.uuid4().hex[:10], "label", to_jsonable(cfg) | {"teacher_name": teacher.name},
-                                 datetime.now(timezone.utc), "failed")
+                store.record_run("label-" + uuid.uuid4().hex[:10], "label",
+                                 to_jsonable(cfg) | {"teacher_name": teacher.name}, datetime.now(timezone.utc), "failed")
                 raise
         requests = plan_requests(store, teacher, captioner, cfg, gated_out, groups)
         if gated_out:
@@ -276,9 +279,6 @@ def run(cfg: LabelConfig, log=print) -> dict:
         if cfg.export_batch:
             return export_batch(requests, teacher, Path(cfg.export_batch), log)
         run_id = "label-" + uuid.uuid4().hex[:10]
-        abandoned = store.abandon_stale_runs("label")
-        if abandoned:
-            log(f"label: marked {abandoned} earlier label run(s) that never finished (killed) as abandoned in `runs`")
         store.start_run(run_id, "label", to_jsonable(cfg) | {"teacher_name": teacher.name})
         try:
             if requests and isinstance(teacher, HttpTeacher):
