@@ -174,9 +174,9 @@ def batch_problem() -> str | None:
     edge = np.array([0.0, -0.0, 1e-300, -1e-300, 0.5, -0.5, 1.0, -1.0, 2.0, np.pi / 4, -np.pi / 4,
                      np.pi / 3, -np.pi / 3, np.pi, -np.pi, 3.5, 4.5, 30.0, np.inf, -np.inf, np.nan])
 
-    def sample(*parts):
-        x = np.concatenate([edge, *parts])
-        return np.resize(rng.permutation(x), n)
+    def sample(*parts):  # every edge value, the rest random, shuffled
+        rest = rng.permutation(np.concatenate(parts))[: n - len(edge)]
+        return rng.permutation(np.concatenate([edge, rest]))
 
     angle = sample(rng.normal(0, 0.05, n), rng.uniform(-np.pi, np.pi, n), rng.uniform(-1e3, 1e3, 64))
     unit = sample(rng.uniform(-1, 1, n), rng.normal(0, 0.01, n))
@@ -185,7 +185,8 @@ def batch_problem() -> str | None:
     ratio = sample(rng.normal(0, 3, n), rng.uniform(-1e3, 1e3, 64), rng.uniform(-10, 40, 64))
     vec = rng.normal(0, 10, (n, 2))
     vec[: len(edge) // 2, 0] = edge[: len(edge) // 2]
-    head = np.stack([np.cos(angle[::-1]), np.sin(angle[::-1])], axis=1)
+    with np.errstate(invalid="ignore"):
+        head = np.stack([np.cos(angle[::-1]), np.sin(angle[::-1])], axis=1)
     head[~np.isfinite(head)] = 0.0
     checks = {
         "tan": (np.tan, lambda x: np.tan(float(x)), (angle,)),

@@ -195,3 +195,37 @@ def test_fast_core_refuses_a_numpy_that_rounds_differently(monkeypatch):
             check_highway_version()
     finally:
         fast_sim._primitives_problem.cache_clear()
+
+
+def _policy_pair(args):
+    seed, policy = args
+    from trainer.sim_check import record_policy
+
+    return record_policy("highway-v0", "stock", seed, policy), record_policy("highway-v0", "fast", seed, policy)
+
+
+@pytest.mark.slow
+def test_fast_equals_stock_on_full_policy_driven_highway_v0_episodes():
+    """Full-length closed-loop episodes (issue #17): 6 seeds under an observation-driven rule,
+    then 3 under a PPO trained 512 steps on the fast core (about 4 minutes on 2 cores)."""
+    from trainer.env import make_vec_env
+    from trainer.ppo import PPOConfig, make_ppo
+    from trainer.sim_check import cautious_policy, record_policy, sb3_policy
+
+    seeds = [10_000 + k for k in range(6)]
+    with ProcessPoolExecutor(2, mp_context=mp.get_context("spawn")) as pool:
+        pairs = list(pool.map(_policy_pair, [(s, cautious_policy) for s in seeds]))
+    for seed, (stock, fast) in zip(seeds, pairs):
+        assert first_difference(stock, fast) is None, (seed, first_difference(stock, fast))
+    assert sum(len(p[0].actions) == 30 for p in pairs) >= 4  # mostly full length
+
+    venv = make_vec_env("highway-v0", seed=3, sim="fast")
+    model = make_ppo(venv, seed=3, config=PPOConfig(n_steps=256, n_epochs=4))
+    model.learn(512)
+    policy = sb3_policy(model)
+    steps = 0
+    for seed in seeds[:3]:
+        stock, fast = record_policy("highway-v0", "stock", seed, policy), record_policy("highway-v0", "fast", seed, policy)
+        assert first_difference(stock, fast) is None, (seed, first_difference(stock, fast))
+        steps += len(stock.actions)
+    assert steps >= 30

@@ -1,0 +1,133 @@
+"""The whole-frame kernels (trainer/fast_kernels.py, fast_frame.py) against highway-env's own code."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+from highway_env import utils
+from highway_env.road.road import Road
+from highway_env.vehicle.behavior import IDMVehicle
+
+from trainer import fast_frame, fast_kernels
+from trainer.env import make_env
+from trainer.fast_sim import FastRoad
+from trainer.sim_check import cautious_policy, first_difference, fixed_actions, record, record_policy
+
+
+def _fast_scene(seed: int, steps: int = 4):
+    env = make_env("highway-v0").unwrapped
+    obs, _ = env.reset(seed=seed)
+    for a in fixed_actions(seed, steps):
+        env.step(a)
+    return env
+
+
+def test_batched_kernels_pass_their_start_up_check_here():
+    assert fast_kernels.batch_problem() is None
+    assert _fast_scene(0, 1).road._frame_batchable()
+
+
+def test_start_up_check_catches_a_kernel_that_rounds_differently(monkeypatch):
+    fast_kernels.batch_problem.cache_clear()
+    # NaN to +eps instead of -eps: a difference only the edge cases show
+    monkeypatch.setattr(fast_kernels, "not_zero", lambda x: np.where(np.abs(x) > 1e-2, x, np.where(x < 0, -1e-2, 1e-2)))
+    try:
+        assert fast_kernels.batch_problem() == "batched not_zero"
+        assert not _fast_scene(0, 1).road._frame_batchable()
+    finally:
+        fast_kernels.batch_problem.cache_clear()
+
+
+def test_failed_check_falls_back_to_the_per_vehicle_path_and_stays_exact(monkeypatch):
+    monkeypatch.setattr(fast_kernels, "batch_problem", lambda: "pretend")
+    actions = fixed_actions(3, 8)
+    stock, fast = record("highway-v0", "stock", 3, actions), record("highway-v0", "fast", 3, actions)
+    assert first_difference(stock, fast) is None
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_batched_fronts_match_stock_neighbours_including_ties(seed):
+    env = _fast_scene(seed)
+    road = env.road
+    vehicles = road.vehicles
+    vehicles[5].position[0] = vehicles[7].position[0]  # ties: equal longitudinal positions
+    vehicles[9].position[0] = vehicles[7].position[0]
+    vehicles[11].position[:] = vehicles[12].position  # and a pair at the very same place
+    frame = fast_frame.Frame(road)
+    rows = np.arange(len(vehicles))
+    for column, (lane_index, *_) in enumerate(frame.lanes):
+        fronts = frame.fronts(column, rows)
+        for v, front in zip(vehicles, fronts.tolist()):
+            want, _ = Road.neighbour_vehicles(road, v, lane_index)
+            assert (vehicles[front] if front >= 0 else None) is want, (seed, lane_index)
+
+
+def test_batched_mobil_matches_stock_mobil():
+    answers = []
+    for seed in (0, 1, 4):
+        env = _fast_scene(seed, steps=6)
+        road = env.road
+        for v in road.vehicles[1:]:
+            v.timer = 2.0  # every vehicle due to decide this frame
+        decisions = fast_frame.mobil_decisions(road, road._start_frame())
+        road._frame = None
+        assert len(decisions) > 20
+        for v in road.vehicles[1:]:
+            for lane_index in road.network.side_lanes(v.lane_index):
+                if (id(v), lane_index) in decisions:
+                    assert decisions[(id(v), lane_index)] == IDMVehicle.mobil(v, lane_index), (seed, lane_index)
+        answers += decisions.values()
+    assert True in answers and False in answers
+
+
+def test_batched_act_gives_the_stock_actions():
+    for seed in range(3):
+        env = _fast_scene(seed, steps=5)
+        road = env.road
+        twin = copy.deepcopy(road)
+        road.act()
+        for v in twin.vehicles:  # the stock loop, stock methods
+            type(v).__mro__[1].act(v) if type(v).__name__ == "FastIDMVehicle" else v.act()
+        for a, b in zip(road.vehicles, twin.vehicles):
+            for key in ("steering", "acceleration"):
+                assert np.float64(a.action[key]).tobytes() == np.float64(b.action[key]).tobytes(), (seed, key)
+            assert a.target_lane_index == b.target_lane_index
+
+
+def test_rectangles_apart_only_where_the_stock_test_is_certain():
+    """Random pairs around contact: wherever the bound says apart, SAT finds neither an
+    intersection nor a coming one."""
+    from highway_env.vehicle.kinematics import Vehicle
+
+    env = _fast_scene(0, 1)
+    rng = np.random.default_rng(0)
+    a, b = Vehicle(env.road, [0.0, 0.0]), Vehicle(env.road, [0.0, 0.0])
+    apart = 0
+    for _ in range(3000):
+        a.position = np.array([rng.uniform(0, 1000), rng.uniform(0, 12)])
+        b.position = a.position + rng.uniform(-8, 8, 2)
+        a.heading, b.heading = rng.normal(0, 0.3, 2)
+        a.speed, b.speed = rng.uniform(-5, 40, 2)
+        dt = 1 / 15
+        said = fast_kernels.rectangles_apart(
+            (*a.position, a.heading, a.speed, a.LENGTH / 2, a.WIDTH / 2),
+            (*b.position, b.heading, b.speed, b.LENGTH / 2, b.WIDTH / 2), dt, 1e-3,
+        )
+        if said:
+            apart += 1
+            intersecting, will_intersect, _ = utils.are_polygons_intersecting(
+                a.polygon(), b.polygon(), a.velocity * dt, b.velocity * dt)
+            assert not intersecting and not will_intersect
+    assert 500 < apart < 2900  # it decides many pairs, not all
+
+
+def test_policy_driven_full_episode_is_identical_on_highway_v0():
+    """One full 30-step episode driven by an observation-based policy (the default suite's
+    closed-loop check; the slow suite runs more, and a trained PPO)."""
+    stock = record_policy("highway-v0", "stock", 10_000, cautious_policy)
+    fast = record_policy("highway-v0", "fast", 10_000, cautious_policy)
+    assert len(stock.actions) == 30 and not any(stock.crashed)
+    assert {1, 4} <= set(stock.actions)
+    assert first_difference(stock, fast) is None
