@@ -60,13 +60,16 @@ def test_end_to_end(tmp_path):
 
     r = llmppo(home, "evaluate", "--episodes", "2")
     table = r.stdout
-    for row in ("PPO baseline", "PPO + imitation (il)", "PPO + reward shaping (rs)", "rules teacher as a policy"):
+    for row in ("PPO baseline", "PPO + imitation (il)", "PPO + reward shaping (rs)", "teacher rules via its labels",
+                "reference: always SLOWER"):
         assert row in table
-    n = sql(home, "select count(*) as n from evaluations")[0]["n"]
-    assert n == 8
+    per_policy = sql(home, "select policy, count(*) as n from evaluations group by policy")
+    assert {"baseline", "il", "rs", "teacher:rules"} <= {p["policy"] for p in per_policy}
+    assert all(p["n"] == 2 for p in per_policy)  # every policy on the same 2 seeds
+    n = sum(p["n"] for p in per_policy)
     again = llmppo(home, "evaluate", "--episodes", "2")
     assert "already evaluated" in again.stderr and again.stdout == table
-    assert sql(home, "select count(*) as n from evaluations")[0]["n"] == 8
+    assert sql(home, "select count(*) as n from evaluations")[0]["n"] == n
 
     out = llmppo(home, "sql", "select count(*) from states").stdout
     assert str(keys) in out
