@@ -27,12 +27,6 @@ def counts(home: Path) -> list[dict]:
     return json.loads(r.stdout)
 
 
-# Typer 0.29 vendors click as typer._click, so pipeline.cli.run's
-# isinstance(exc, click.exceptions.UsageError) no longer matches the parser's errors: they fall
-# through to "error (UsageError): ..." and exit 1, where design.md says bad usage exits 2.
-PARSER_EXITS_1 = pytest.mark.xfail(strict=True, reason="pipeline.cli.run checks click's UsageError, typer raises "
-                                   "typer._click's: parser errors exit 1, not 2")
-
 # Bad usage and bad input on a labelled home: exit 2, a one-line message, no traceback, nothing stored.
 BAD_INPUT = [
     pytest.param(("retrain", "--method", "dagger"), "unknown method", id="retrain-unknown-method"),
@@ -44,12 +38,11 @@ BAD_INPUT = [
                  id="report-unknown-experiment"),
     pytest.param(("sql", "drop table states"), "read-only", id="sql-writing-statement"),
     pytest.param(("sql", "select 1", "--format", "xml"), "unknown format", id="sql-unknown-format"),
-    # Usage errors found by the parser itself (typer's vendored click).
-    pytest.param(("retrain", "--timesteps", "many"), "valid integer", id="retrain-timesteps-not-a-number",
-                 marks=PARSER_EXITS_1),
-    pytest.param(("retrain", "--no-such-option"), "No such option", id="retrain-unknown-option", marks=PARSER_EXITS_1),
-    pytest.param(("sql",), "Missing parameter", id="sql-no-query", marks=PARSER_EXITS_1),
-    pytest.param(("frobnicate",), "No such command", id="unknown-command", marks=PARSER_EXITS_1),
+    # Usage errors found by the parser itself (typer 0.29 raises its vendored click's classes).
+    pytest.param(("retrain", "--timesteps", "many"), "valid integer", id="retrain-timesteps-not-a-number"),
+    pytest.param(("retrain", "--no-such-option"), "No such option", id="retrain-unknown-option"),
+    pytest.param(("sql",), "Missing argument 'query'", id="sql-no-query"),
+    pytest.param(("frobnicate",), "No such command", id="unknown-command"),
 ]
 
 
