@@ -6,7 +6,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 LLMPPO := $(BIN)/llmppo
 
-ENV ?= highway-fast-v0
+ENV ?= highway-v0
 TIMESTEPS ?= 15000
 # the rollout's baseline (the states to label, and Table 1's baseline in `make retrain`)
 ROLLOUT_TIMESTEPS ?= $(TIMESTEPS)
@@ -18,13 +18,13 @@ SEED ?= 0
 JOBS ?= 2
 SIM ?= fast
 EXPERIMENT ?= main
-SEEDS ?= 0 1 2
+SEEDS ?= 0 1 2 3 4
 EXP_METHODS ?= baseline il rs il+rs prll-pr prll-rs prll
 SWEEPS ?= alpha=0.1,0.2,0.5 gamma=0.1,0.3,1.0
 LLMPPO_HOME ?= artifacts
 export LLMPPO_HOME
 
-.PHONY: setup rollout label retrain evaluate experiment report readme test test-slow bench bench-sim clean
+.PHONY: setup rollout label retrain evaluate experiment report readme test test-slow test-llamacpp bench bench-sim clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -66,6 +66,11 @@ test: setup
 
 test-slow: setup
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(BIN)/python -m pytest -q -m slow
+
+# opt-in: label against a real llama.cpp server (builds llama-cpp-python[server] from its sdist
+# on first use, ~25 min on 2 cores; a tiny random-weight GGUF, no download)
+test-llamacpp: setup
+	bash tests/llamacpp/run.sh
 
 bench: setup
 	$(BIN)/python benchmarks/sim_speed.py --episodes 20

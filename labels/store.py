@@ -192,6 +192,12 @@ MIGRATIONS.append((
     "ALTER TABLE teacher_calls ADD COLUMN reason VARCHAR;\n",
 ))
 
+MIGRATIONS.append((
+    6,
+    "The trajectories view is registered per connection (a stored view kept the home's absolute path)",
+    "DROP VIEW IF EXISTS trajectories;\n",
+))
+
 SCHEMA_VERSION = MIGRATIONS[-1][0]
 EVALUATION_COLUMNS = ("run_id", "policy", "episode", "seed", "survival_steps", "crashed", "mean_speed", "total_reward",
                       "env_id", "max_steps", "distance") + ACTION_COUNT_COLUMNS
@@ -210,6 +216,26 @@ class ReadOnlyQueryError(StoreError):
     """A statement given to ``LabelStore.query`` would write."""
 
 
+class BadQueryError(StoreError):
+    """User SQL that DuckDB rejects (a syntax or catalog error): bad input, exit 2."""
+
+
+class BadStoreError(StoreError):
+    """No store, or a file that is not a label store (bad input: the CLI exits 2)."""
+
+
+SANDBOX = {
+    "enable_external_access": False,  # no file, URL or database beyond this one: not read, not written
+    "autoinstall_known_extensions": False,
+    "autoload_known_extensions": False,
+    "allow_community_extensions": False,
+    "lock_configuration": True,  # and no statement can turn any of it back on
+}
+"""DuckDB's own protections for user SQL (``llmppo sql``): a statement filter can be walked
+around (issue 12); the engine's switches cannot. Trajectories reach such a connection as an
+Arrow dataset that Python scans, so DuckDB needs no file access for them."""
+
+
 def _now() -> datetime:
     return datetime.now(timezone.utc)
 
@@ -223,28 +249,48 @@ class LabelStore:
 
     :param path: the DuckDB file (created on first writable open)
     :param read_only: open without a write lock; writes then fail
+    :param sandbox: read-only with DuckDB's external access off (``SANDBOX``), for user SQL
     """
 
-    def __init__(self, path: str | Path, read_only: bool = False) -> None:
+    def __init__(self, path: str | Path, read_only: bool = False, sandbox: bool = False) -> None:
         self.path = Path(path)
-        self.read_only = read_only
+        self.read_only = read_only = read_only or sandbox
         self._columns: dict[str, list[str]] = {}
+        if self.path.is_dir():
+            raise BadStoreError(f"{self.path} is a folder, not a label store")
         if read_only and not self.path.exists():
-            raise StoreError(f"no label store at {self.path}; run `llmppo label` first")
+            raise BadStoreError(f"no label store at {self.path}; run `llmppo rollout` and `llmppo label` first")
         if not read_only:
+            if self.path.parent.exists() and not self.path.parent.is_dir():
+                raise BadStoreError(f"the home {self.path.parent} is a file, not a folder")
             self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
-            self.con = duckdb.connect(str(self.path), read_only=read_only)
+            self.con = duckdb.connect(str(self.path), read_only=read_only, config=SANDBOX if sandbox else {})
         except duckdb.IOException as exc:
             if "lock" in str(exc).lower():
                 raise StoreBusyError(
                     f"store is busy: another process holds {self.path} (wait for it to finish)"
                 ) from None
             raise StoreError(f"cannot open the label store {self.path}: {exc}") from None
+            raise BadStoreError(f"{self.path} is not a label store (DuckDB cannot open it: {exc})") from None
         except duckdb.Error as exc:
-            raise StoreError(f"cannot open the label store {self.path}: {exc}") from None
-        if not read_only:
-            self.migrate()
+            raise BadStoreError(f"{self.path} is not a label store (DuckDB cannot open it: {exc})") from None
+        try:
+            self._check_ours()
+            if not read_only:
+                self.migrate()
+        except BaseException:
+            self.con.close()
+            raise
+
+    def _check_ours(self) -> None:
+        """Refuse another program's DuckDB file: never migrate someone else's database."""
+        tables = {r[0] for r in self.con.execute(
+            "SELECT table_name FROM information_schema.tables WHERE table_schema = 'main'").fetchall()}
+        if tables and "schema_migrations" not in tables:
+            shown = ", ".join(sorted(tables)[:5]) + (", ..." if len(tables) > 5 else "")
+            raise BadStoreError(f"{self.path} is a DuckDB file of another program (tables: {shown}), not a label "
+                                "store; it was left as it is")
 
     # ------------------------------------------------------------ lifecycle
     def close(self) -> None:
@@ -305,18 +351,22 @@ class LabelStore:
 
     # ------------------------------------------------------------ trajectories
     def attach_trajectories(self, trajectories_dir: Path) -> bool:
-        """(Re)create the ``trajectories`` view over the Parquet files; False if there are none."""
-        files = sorted(Path(trajectories_dir).glob("run=*/part-*.parquet"))
+        """Make ``trajectories`` this home's Parquet parts, for this connection only; False if there are none.
+
+        Resolved at open time and never stored in the file, so a moved or copied home reads
+        its own files (issue 12). The parts are an Arrow dataset that Python scans: a
+        sandboxed connection reads them without any file access of DuckDB's own.
+        """
+        import pyarrow.dataset as ds
+
+        files = sorted(str(p) for p in Path(trajectories_dir).glob("run=*/part-*.parquet"))
         if not files:
             return False
-        pattern = str(Path(trajectories_dir).resolve() / "run=*" / "part-*.parquet")
         try:
-            self.con.execute(
-                "CREATE OR REPLACE VIEW trajectories AS SELECT * FROM "
-                f"read_parquet({_sql_str(pattern)}, hive_partitioning = true, union_by_name = true)"
-            )
-        except duckdb.Error as exc:
-            raise StoreError(f"cannot read the trajectories under {trajectories_dir}: {exc}") from None
+            dataset = ds.dataset(files, format="parquet", partitioning="hive", partition_base_dir=str(trajectories_dir))
+        except (pa.ArrowException, OSError) as exc:
+            raise BadStoreError(f"cannot read the trajectories under {trajectories_dir}: {exc}") from None
+        self.con.register("trajectories", dataset)
         return True
 
     def pending_states(
@@ -783,7 +833,7 @@ class LabelStore:
         try:
             statements = self.con.extract_statements(stripped)
         except duckdb.Error as exc:
-            raise StoreError(f"SQL error: {exc}") from None
+            raise BadQueryError("SQL error: " + " ".join(str(exc).split())) from None
         if len(statements) != 1:
             raise ReadOnlyQueryError("give exactly one SQL statement")
         kind = statements[0].type
@@ -792,11 +842,14 @@ class LabelStore:
             raise ReadOnlyQueryError(f"the label store is read-only here: {kind.name} statements are refused")
         try:
             cur = self.con.execute(stripped)
+        except duckdb.PermissionException as exc:
+            raise ReadOnlyQueryError("the query may not touch files, URLs, other databases or extensions: "
+                                     + " ".join(str(exc).split())) from None
         except duckdb.Error as exc:
-            msg = str(exc)
+            msg = " ".join(str(exc).split())  # one line, whatever DuckDB's layout
             if "read-only" in msg or "read only" in msg:
                 raise ReadOnlyQueryError(f"the label store is read-only here: {msg}") from None
-            raise StoreError(f"SQL error: {msg}") from None
+            raise BadQueryError(f"SQL error: {msg}") from None
         names = [d[0] for d in cur.description] if cur.description else []
         return names, cur.fetchall()
 

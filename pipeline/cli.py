@@ -265,12 +265,21 @@ def sql(
     home: Home = Path("artifacts"),
     format: Annotated[str, typer.Option("--format", "-f", help="table | csv | json.")] = "table",
 ) -> None:
-    """Run a read-only SQL query on the label store (tables: states, expert_actions, ...)."""
+    """Run one read-only SQL query on the label store (tables: states, expert_actions, ..., view trajectories).
+
+    The query runs in DuckDB's own sandbox: the store opened read-only, no file, URL or other
+    database reachable, no extensions, settings locked; whatever the statement, it can neither
+    write nor read anything outside the store and this home's trajectories.
+    """
     from labels.store import LabelStore
 
     if format not in ("table", "csv", "json"):
         raise BadInput(f"unknown format {format!r}; use table, csv or json")
-    with LabelStore(Path(home) / "labels.duckdb", read_only=True) as store:
+    from pipeline.common import Artifacts
+
+    art = Artifacts(home)
+    with LabelStore(art.store, sandbox=True) as store:
+        store.attach_trajectories(art.trajectories)
         names, rows = store.query(query)
     typer.echo(render(names, rows, format))
 
@@ -292,40 +301,63 @@ def render(names: list[str], rows: list[tuple], fmt: str) -> str:
     return "\n".join(out)
 
 
-def run() -> None:
-    """Console entry point: map our errors to exit codes 2 (bad input) and 1 (failed run)."""
-    from labels.store import ReadOnlyQueryError, StoreBusyError, StoreError
+def _click_errors() -> tuple[tuple[type, ...], tuple[type, ...]]:
+    """(UsageError, ClickException) classes of every click the parser may raise.
 
+    Typer 0.29 vendors click as ``typer._click``; its parser raises that copy's classes, which
+    are not the installed click's, so both are checked.
+    """
+    import click
+
+    usage, other = [click.exceptions.UsageError], [click.exceptions.ClickException]
+    try:
+        from typer import _click as vendored
+
+        usage.append(vendored.exceptions.UsageError)
+        other.append(vendored.exceptions.ClickException)
+    except ImportError:
+        pass
+    return tuple(usage), tuple(other)
+
+
+def _fail(code: int, message: str) -> None:
+    """One line on stderr (the traceback first with --debug), then exit with ``code``."""
+    if STATE["debug"]:
+        import traceback
+
+        traceback.print_exc()
+    err(message)
+    sys.exit(code)
+
+
+def run() -> None:
+    """Console entry point: map our errors to exit codes 2 (bad usage or input) and 1 (failed run).
+
+    Every error is one line on stderr; ``--debug`` adds the traceback and keeps the code.
+    """
+    from labels.store import BadQueryError, BadStoreError, ReadOnlyQueryError, StoreBusyError, StoreError
+
+    usage_errors, click_errors = _click_errors()
     try:
         app(standalone_mode=False)
-    except (BadInput, StoreBusyError, ReadOnlyQueryError) as exc:
-        if STATE["debug"]:
-            raise
-        err(f"error: {exc}")
-        sys.exit(2)
+    except (BadInput, BadQueryError, BadStoreError, StoreBusyError, ReadOnlyQueryError) as exc:
+        _fail(2, f"error: {exc}")
     except (typer.Exit, SystemExit) as exc:
         code = getattr(exc, "exit_code", getattr(exc, "code", 0))
         sys.exit(code)
     except typer.Abort:
-        err("aborted")
-        sys.exit(1)
-    except Exception as exc:  # noqa: BLE001  (the CLI's last line of defence)
-        import click
-
-        if isinstance(exc, click.exceptions.UsageError):
-            exc.show()
-            sys.exit(2)
-        if isinstance(exc, click.exceptions.ClickException):
-            exc.show()
-            sys.exit(exc.exit_code)
-        if STATE["debug"]:
-            raise
-        kind = "error" if isinstance(exc, StoreError) else f"error ({type(exc).__name__})"
-        err(f"{kind}: {exc}")
-        sys.exit(1)
+        _fail(1, "aborted")
+    except usage_errors as exc:
+        command = exc.ctx.command_path if getattr(exc, "ctx", None) else "llmppo"
+        _fail(2, f"error: {exc.format_message()} (see `{command} --help`)")
+    except click_errors as exc:
+        _fail(exc.exit_code, f"error: {exc.format_message()}")
     except KeyboardInterrupt:
         err("interrupted")
         sys.exit(130)
+    except Exception as exc:  # noqa: BLE001  (the CLI's last line of defence)
+        kind = "error" if isinstance(exc, StoreError) else f"error ({type(exc).__name__})"
+        _fail(1, f"{kind}: " + " ".join(str(exc).split()))
 
 
 if __name__ == "__main__":

@@ -84,6 +84,20 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def model_identity(art: Artifacts, name: str) -> str:
+    """What a saved model is, repeatably: its weights' hash (from its card) when the card
+    describes this very file, else the file's own hash. Two identical trainings share it."""
+    path, card_path = art.model(name), art.model_card(name)
+    sha = file_sha256(path)
+    try:
+        card = json.loads(card_path.read_text())
+    except (OSError, ValueError):
+        return sha
+    if card.get("model_sha256") == sha and card.get("weights_sha256"):
+        return "weights:" + card["weights_sha256"]
+    return sha
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write via a temp file in the same folder and rename: readers never see half a file."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -129,3 +143,29 @@ def check_env_and_sim(env_id: str, sim: str) -> None:
 def check_positive(name: str, value: int) -> None:
     if value is None or value <= 0:
         raise BadInput(f"{name} must be a positive integer, got {value}")
+
+
+MAX_EPISODE_STEPS = 1000
+"""An upper bound on --max-steps: the paper's episodes have 30; a typo should not run for hours."""
+
+
+def check_protocol(max_steps: int, seed: int | None = None, granularity: str | None = None) -> None:
+    """The checks every stage shares beyond the env: episode length, seed, captioner granularity."""
+    from labels.vocab import GRANULARITIES
+
+    check_positive("max_steps", max_steps)
+    if max_steps > MAX_EPISODE_STEPS:
+        raise BadInput(f"max_steps must be at most {MAX_EPISODE_STEPS}, got {max_steps}")
+    if seed is not None and seed < 0:
+        raise BadInput(f"seed must be a non-negative integer, got {seed}")
+    if granularity is not None and granularity not in GRANULARITIES:
+        raise BadInput(f"unknown granularity {granularity!r}; use one of {', '.join(GRANULARITIES)}")
+
+
+def check_model_name(name: str) -> None:
+    """A model name is a relative path under models/: letters, digits, . _ - and / between parts."""
+    parts = name.split("/")
+    if not name or any(not p or p in (".", "..") or not p.replace("-", "").replace("_", "").replace(".", "").isalnum()
+                       for p in parts):
+        raise BadInput(f"bad model name {name!r}: use letters, digits, '.', '_' and '-' (and '/' between parts); "
+                       "models are written under models/ only")

@@ -24,7 +24,7 @@ from labels.rules import RULES_VERSION
 from labels.store import LabelStore, StoreError
 from labels.vocab import ACTION_NAMES, EVALUATION
 from pipeline import defaults, methods
-from pipeline.common import check_env_and_sim, Artifacts, BadInput, check_positive, config_hash, file_sha256
+from pipeline.common import check_env_and_sim, Artifacts, BadInput, check_positive, check_protocol, config_hash, model_identity
 from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, lanes_count, make_env
 from trainer.metrics import run_episode
 from trainer.policies import REFERENCE_POLICIES
@@ -81,11 +81,9 @@ class EvaluateConfig:
     def validate(self) -> None:
         check_env_and_sim(self.env_id, self.sim)
         check_positive("episodes", self.episodes)
-        check_positive("max_steps", self.max_steps)
+        check_protocol(self.max_steps, granularity=self.granularity)
         if self.episodes > EVALUATION.size:
             raise BadInput(f"episodes must be at most {EVALUATION.size} (the evaluation seed range)")
-        if self.granularity not in ("coarse", "fine"):
-            raise BadInput(f"unknown granularity {self.granularity!r}; use coarse or fine")
 
     @property
     def captioner(self) -> Captioner:
@@ -127,7 +125,7 @@ def eval_run_id(cfg: EvaluateConfig, art: Artifacts, policy: str) -> str:
     elif policy.startswith(REFERENCE_PREFIX):
         identity = policy
     else:
-        identity = file_sha256(art.model(policy))
+        identity = model_identity(art, policy)
     return "eval-" + config_hash({"policy": policy, "identity": identity, "env": cfg.env_id, "episodes": cfg.episodes,
                                   "max_steps": cfg.max_steps, "seed_base": EVALUATION.base})
 
@@ -213,6 +211,7 @@ def format_table(rows: list[dict], env_id: str, max_steps: int) -> str:
 
 def run(cfg: EvaluateConfig, jobs: int = 1, log=print) -> dict:
     cfg.validate()
+    check_positive("jobs", jobs)
     art = Artifacts(cfg.home)
     policies = discover_policies(cfg, art)
     run_ids = {p: eval_run_id(cfg, art, p) for p in policies}

@@ -13,6 +13,7 @@ in worker processes; only this process writes to the store (one transaction per 
 
 from __future__ import annotations
 
+import math
 import multiprocessing
 import sys
 import time
@@ -23,7 +24,7 @@ from datetime import datetime, timezone
 from tqdm import tqdm
 
 from labels.store import LabelStore, StoreBusyError
-from pipeline.common import check_env_and_sim, Artifacts, BadInput, check_positive, config_hash, file_sha256
+from pipeline.common import check_env_and_sim, Artifacts, BadInput, check_positive, check_protocol, config_hash, file_sha256
 from pipeline import defaults, methods
 from pipeline import evaluate
 from pipeline.evaluate import EvaluateConfig, eval_run_id, evaluate_policy
@@ -45,6 +46,8 @@ def parse_sweep(text: str) -> tuple[str, list[float]]:
         raise BadInput(f"bad sweep {text!r}: values must be numbers") from None
     if not parsed:
         raise BadInput(f"bad sweep {text!r}: no values")
+    if not all(math.isfinite(v) for v in parsed):
+        raise BadInput(f"bad sweep {text!r}: values must be finite numbers")
     return name, parsed
 
 
@@ -84,8 +87,9 @@ class ExperimentConfig:
         if not self.seeds or len(set(self.seeds)) != len(self.seeds) or any(s < 0 for s in self.seeds):
             raise BadInput(f"seeds must be distinct non-negative integers, got {self.seeds}")
         check_env_and_sim(self.env_id, self.sim)
-        for n in ("timesteps", "max_steps", "eval_episodes", "curve_episodes", "jobs"):
+        for n in ("timesteps", "eval_episodes", "curve_episodes", "jobs"):
             check_positive(n, getattr(self, n))
+        check_protocol(self.max_steps, granularity=self.granularity)
         if self.curve_every < 0:
             raise BadInput("curve_every must be >= 0")
         for setting in self.sweeps:

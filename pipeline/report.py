@@ -127,6 +127,12 @@ def collect(store: LabelStore, experiment: str) -> dict:
     }
 
 
+def collect_for(home: str, experiment: str) -> dict:
+    """``collect`` on a home's store, opened read-only."""
+    with LabelStore(Artifacts(home).store, read_only=True) as store:
+        return collect(store, experiment)
+
+
 def _experiment_run(store: LabelStore, experiment: str) -> dict | None:
     """The config of the experiment's latest run (what the report's command line shows)."""
     _, rows = store.query(f"SELECT config FROM runs WHERE stage = 'experiment' AND config->>'name' = '{experiment}' "

@@ -22,7 +22,7 @@ from labels.captioner import Captioner, CaptionerConfig
 from labels.vocab import CURVE
 from pipeline import defaults, methods
 from labels.store import LabelStore, StoreBusyError, labels_digest
-from pipeline.common import check_env_and_sim, Artifacts, BadInput, atomic_write_json, check_positive, file_sha256, temp_path_for, to_jsonable, versions
+from pipeline.common import check_env_and_sim, Artifacts, BadInput, atomic_write_json, check_model_name, check_positive, check_protocol, file_sha256, temp_path_for, to_jsonable, versions
 from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, lanes_count, make_env, make_vec_env
 from labels.preferences import resolve as resolve_preference
 from trainer.guidance import SCHEDULES, LabelTable
@@ -79,7 +79,9 @@ class RetrainConfig:
         methods.get(self.method)
         check_env_and_sim(self.env_id, self.sim)
         check_positive("timesteps", self.timesteps)
-        check_positive("max_steps", self.max_steps)
+        check_protocol(self.max_steps, self.seed, self.granularity)
+        if self.name is not None:
+            check_model_name(self.name)
         if self.beta_schedule not in SCHEDULES:
             raise BadInput(f"unknown beta schedule {self.beta_schedule!r}; use one of {', '.join(SCHEDULES)}")
         for name in ("beta", "alpha", "shaping_gamma", "prll_alpha", "sigma", "beta_final"):
@@ -96,8 +98,6 @@ class RetrainConfig:
             raise BadInput(str(exc)) from None
         if not 0 <= self.beta_final <= 1:
             raise BadInput("beta_final must be in [0, 1]")
-        if self.granularity not in ("coarse", "fine"):
-            raise BadInput(f"unknown granularity {self.granularity!r}; use coarse or fine")
 
     @property
     def model_name(self) -> str:
@@ -197,7 +197,7 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
     ``labels`` is what ``load_labels`` returns, for callers that already read the store.
     """
     from trainer.callbacks import GuidanceLogger, LearningCurve
-    from trainer.ppo import make_ppo
+    from trainer.ppo import make_ppo, weights_sha256
     from pipeline.progress import TrainingProgress
 
     cfg.validate()
@@ -210,6 +210,9 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
         card = json.loads(card_path.read_text())
         has_curve = not curve or (card.get("learning_curve") or {}).get("spec") == wanted_curve
         if card.get("training") == wanted and card.get("labels_digest") == (table.digest or None) and has_curve:
+            if file_sha256(path) != card.get("model_sha256"):
+                raise BadInput(f"{path} does not match the sha256 its card {card_path.name} records (changed or "
+                               "corrupt); train it again with --force")
             log(f"retrain: {path} is up to date (same config and labels); use --force to train again")
             return {"name": cfg.model_name, "skipped": True, "card": card}
     started_at = datetime.now(timezone.utc)
@@ -265,6 +268,7 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
         "train_seconds": round(seconds, 1),
         "steps_per_second": round(cfg.timesteps / seconds, 2),
         "model_sha256": file_sha256(path),
+        "weights_sha256": weights_sha256(model),
         "started_at": started_at.isoformat(),
     }
     atomic_write_json(card_path, card)
@@ -299,7 +303,7 @@ def _record(art: Artifacts, results: list[dict], log) -> None:
             for r in fresh:
                 card = r["card"]
                 started = datetime.fromisoformat(card["started_at"])
-                store.record_run(f"retrain-{card['model_sha256'][:10]}", "retrain",
+                store.record_run(f"retrain-{card.get('weights_sha256', card['model_sha256'])[:10]}", "retrain",
                                  card["training"] | {"name": card["name"], "guidance": card["guidance"]},
                                  started, "ok", 0)
     except StoreBusyError as exc:
@@ -316,6 +320,7 @@ def run(cfg: RetrainConfig, methods: list[str] | None = None, jobs: int = 1, log
 
     Two trainings side by side use both cores of this machine; one training is single-threaded.
     """
+    check_positive("jobs", jobs)
     configs = [replace(cfg, method=m, name=None if len(methods or []) > 1 else cfg.name) for m in (methods or [cfg.method])]
     for c in configs:
         c.validate()

@@ -29,6 +29,7 @@ from pipeline.common import (
     atomic_write_json,
     check_env_and_sim,
     check_positive,
+    check_protocol,
     config_hash,
     file_sha256,
     temp_path_for,
@@ -36,7 +37,7 @@ from pipeline.common import (
     versions,
 )
 from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, env_config, lanes_count, make_env, make_vec_env
-from trainer.ppo import PPOConfig, make_ppo
+from trainer.ppo import PPOConfig, make_ppo, weights_sha256
 
 
 SCHEMA = pa.schema(
@@ -87,10 +88,11 @@ class RolloutConfig:
 
     def validate(self) -> None:
         check_env_and_sim(self.env_id, self.sim)
-        for name in ("timesteps", "episodes", "max_steps", "episodes_per_part"):
+        for name in ("timesteps", "episodes", "episodes_per_part"):
             check_positive(name, getattr(self, name))
-        if self.granularity not in ("coarse", "fine"):
-            raise BadInput(f"unknown granularity {self.granularity!r}; use coarse or fine")
+        check_protocol(self.max_steps, self.seed, self.granularity)
+        if self.episodes > ROLLOUT.size:
+            raise BadInput(f"episodes must be at most {ROLLOUT.size} (the rollout seed range)")
 
 
 def identity_config(cfg: RolloutConfig) -> dict:
@@ -121,8 +123,13 @@ def ensure_baseline(cfg: RolloutConfig, art: Artifacts, log=print):
     if path.exists() and card_path.exists():
         card = json.loads(card_path.read_text())
         if card.get("training") == wanted:
+            if file_sha256(path) != card.get("model_sha256"):
+                raise BadInput(f"{path} does not match the sha256 its card {card_path.name} records (changed or "
+                               "corrupt); delete both files to train the baseline again")
             log(f"rollout: reusing {path} (trained with the same config)")
-            return PPO.load(str(path), device="cpu"), card
+            model = PPO.load(str(path), device="cpu")
+            card.setdefault("weights_sha256", weights_sha256(model))
+            return model, card
         log(f"rollout: {path} was trained with another config; training a new baseline")
     started = time.time()
     venv = make_vec_env(cfg.env_id, n_envs=1, seed=cfg.seed, max_steps=cfg.max_steps, sim=cfg.sim)
@@ -141,6 +148,7 @@ def ensure_baseline(cfg: RolloutConfig, art: Artifacts, log=print):
         "labels_digest": None,
         "train_seconds": round(time.time() - started, 1),
         "model_sha256": file_sha256(path),
+        "weights_sha256": weights_sha256(model),
     }
     atomic_write_json(card_path, card)
     log(f"rollout: trained baseline PPO for {cfg.timesteps} steps in {card['train_seconds']} s -> {path}")
@@ -185,7 +193,7 @@ def run(cfg: RolloutConfig, log=print) -> dict:
     model, card = ensure_baseline(cfg, art, log)
     captioner = Captioner(CaptionerConfig(lanes_count(cfg.env_id), cfg.granularity))
     run_id = "rollout-" + config_hash(
-        {"config": identity_config(cfg), "model": card["model_sha256"], "captioner": captioner.version}
+        {"config": identity_config(cfg), "weights": card["weights_sha256"], "captioner": captioner.version}
     )
     out_dir = art.trajectories / f"run={run_id}"
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -195,7 +203,7 @@ def run(cfg: RolloutConfig, log=print) -> dict:
         "captioner_version": captioner.version,
         "versions": versions(),
         "policy": "baseline",
-        "model_sha256": card["model_sha256"],
+        "weights_sha256": card["weights_sha256"],
     }
     atomic_write_json(out_dir / "_config.json", {"run_id": run_id, "config": to_jsonable(cfg), **metadata})
     parts = [range(s, min(s + cfg.episodes_per_part, cfg.episodes)) for s in range(0, cfg.episodes, cfg.episodes_per_part)]

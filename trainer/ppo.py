@@ -58,3 +58,18 @@ def make_ppo(env: VecEnv, seed: int, config: PPOConfig | None = None, verbose: i
         tensorboard_log=tensorboard_log,
         **extra,
     )
+
+
+def weights_sha256(model: PPO) -> str:
+    """A hash of the policy's weights alone, for identities that must repeat across runs.
+
+    An SB3 zip also holds the wall-clock start time of training, so two identical trainings
+    give different file hashes (issue 12); their weights are bit for bit the same.
+    """
+    import hashlib
+
+    h = hashlib.sha256()
+    for name, tensor in sorted(model.policy.state_dict().items()):
+        h.update(name.encode())
+        h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()

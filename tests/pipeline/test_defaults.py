@@ -1,0 +1,43 @@
+"""One place for each fact: the Makefile's defaults must equal the Python ones it restates."""
+
+import re
+from pathlib import Path
+
+from labels import vocab
+from pipeline import defaults, methods
+
+MAKEFILE = (Path(__file__).resolve().parents[2] / "Makefile").read_text()
+
+
+def make_default(name: str) -> str:
+    m = re.search(rf"^{name} \?= (.*)$", MAKEFILE, re.M)
+    assert m, f"the Makefile has no `{name} ?=` default"
+    return m.group(1).strip()
+
+
+def test_makefile_defaults_equal_the_python_ones():
+    assert make_default("ENV") == vocab.DEFAULT_ENV
+    assert make_default("TIMESTEPS") == str(defaults.TIMESTEPS)
+    assert make_default("EPISODES") == str(defaults.ROLLOUT_EPISODES)
+    assert make_default("EVAL_EPISODES") == str(defaults.EVAL_EPISODES)
+    assert make_default("JOBS") == str(defaults.JOBS)
+    assert make_default("SIM") == vocab.DEFAULT_SIM
+    assert make_default("SEEDS").split() == [str(s) for s in defaults.EXPERIMENT_SEEDS]
+    assert all(m in methods.METHODS for m in make_default("EXP_METHODS").split())
+    assert all(m in methods.METHODS for m in make_default("METHODS").split())
+
+
+def test_cli_defaults_come_from_the_stage_defaults():
+    import inspect
+
+    from pipeline import cli, evaluate, experiment, retrain, rollout
+
+    def default(fn, name):
+        return inspect.signature(fn).parameters[name].default
+
+    assert default(cli.rollout, "timesteps") == rollout.RolloutConfig.timesteps == defaults.ROLLOUT_TIMESTEPS
+    assert default(cli.retrain, "timesteps") == retrain.RetrainConfig.timesteps == defaults.TIMESTEPS
+    assert default(cli.experiment, "timesteps") == experiment.ExperimentConfig.timesteps
+    assert default(cli.evaluate, "episodes") == evaluate.EvaluateConfig.episodes == defaults.EVAL_EPISODES
+    for fn in (cli.rollout, cli.retrain, cli.evaluate, cli.experiment):
+        assert default(fn, "env") == vocab.DEFAULT_ENV

@@ -1,0 +1,52 @@
+"""Evaluate: the ungameable columns and the reference drivers, on a fresh home; retrain's captioner check."""
+
+import pytest
+from typer.testing import CliRunner
+
+from labels.store import LabelStore
+from pipeline import evaluate
+from pipeline.common import BadInput
+
+ENV = "highway-fast-v0"  # the fast env: these tests check bookkeeping, not driving
+
+
+def test_fresh_home_prints_new_columns_and_reference_rows(tmp_path):
+    out = evaluate.run(evaluate.EvaluateConfig(home=str(tmp_path), env_id=ENV, episodes=2), log=lambda m: None)
+    table = out["table"]
+    for column in ("return", "SR%", "speed", "dist m", "SS_min", "SS_mean", "action mix"):
+        assert column in table.splitlines()[1]
+    for row in ("teacher rules via its labels", "reference: always SLOWER", "reference: always IDLE",
+                "reference: uniform random"):
+        assert row in table
+    by_policy = {r["policy"]: r for r in out["rows"]}
+    assert by_policy["ref:always-slower"]["action_mix"] == [0.0, 0.0, 0.0, 0.0, 1.0]
+    # the table's numbers are SQL over evaluations, computed here independently
+    with LabelStore(tmp_path / "labels.duckdb", read_only=True) as store:
+        _, rows = store.query(
+            "SELECT policy, avg(total_reward), 100 * avg(CASE WHEN crashed THEN 0 ELSE 1 END), avg(distance), "
+            "sum(n_slower) / sum(survival_steps) FROM evaluations GROUP BY policy")
+    assert len(rows) == 4
+    for policy, ret, sr, dist, slower_share in rows:
+        r = by_policy[policy]
+        assert r["mean_return"] == pytest.approx(ret) and r["sr"] == pytest.approx(sr)
+        assert r["distance"] == pytest.approx(dist) and r["action_mix"][4] == pytest.approx(slower_share)
+    # a second run computes nothing
+    log = []
+    evaluate.run(evaluate.EvaluateConfig(home=str(tmp_path), env_id=ENV, episodes=2), log=log.append)
+    assert any("already evaluated" in m for m in log)
+
+
+def test_unknown_reference_is_bad_input(tmp_path):
+    with pytest.raises(BadInput, match="unknown policy 'ref:always-faster'"):
+        evaluate.run(evaluate.EvaluateConfig(home=str(tmp_path), env_id=ENV, episodes=1, policies=["ref:always-faster"]))
+
+
+def test_retrain_refuses_labels_of_another_captioner(labelled_copy):
+    """A store labelled at coarse granularity must not silently train plain PPO under the name il."""
+    from pipeline.cli import app
+
+    result = CliRunner().invoke(app, ["retrain", "--home", str(labelled_copy), "-m", "il", "--granularity", "fine",
+                                      "--timesteps", "64"])
+    assert result.exit_code == 2, result.output
+    message = result.output.strip().splitlines()
+    assert len(message) == 1 and "cap2-coarse" in message[0] and "cap2-fine" in message[0]

@@ -1,0 +1,41 @@
+"""The method registry: a method added there alone trains, evaluates and reports (issue 13)."""
+
+import pytest
+
+from pipeline import methods
+
+
+def test_registry_is_consistent():
+    for m in methods.METHODS.values():
+        assert all(t in methods.TERMS for t in m.terms)
+        assert set(m.settings) <= set(methods.ALL_SETTINGS)
+    assert methods.METHODS["il+rs"].tasks == ["expert", "critic"]
+    assert methods.METHODS["prll"].uses_prll_loss and not methods.METHODS["prll-rs"].uses_prll_loss
+    assert methods.sweepable()["gamma"] == ("shaping_gamma", {"rs", "il+rs"})
+    assert methods.METHOD_NAMES[0] == "baseline"
+
+
+@pytest.fixture
+def toy_method(monkeypatch):
+    """A new method defined only in the registry: shaping at a weight of its own choosing."""
+    toy = methods.Method("toy", "toy: shaping only", ("shaping",), "a test")
+    monkeypatch.setitem(methods.METHODS, "toy", toy)
+    monkeypatch.setattr(methods, "METHOD_NAMES", (*methods.METHOD_NAMES, "toy"))
+    return toy
+
+
+def test_a_registry_only_method_trains_evaluates_and_reports(toy_method, labelled_copy, tmp_path):
+    from pipeline import experiment, report
+
+    env = "highway-fast-v0"
+    cfg = experiment.ExperimentConfig(home=str(labelled_copy), name="toy", methods=["baseline", "toy"], seeds=[0],
+                                      env_id=env, timesteps=64, eval_episodes=2, curve_every=64, curve_episodes=1,
+                                      jobs=1)
+    result = experiment.run(cfg, log=lambda m: None)
+    assert result["ran"] == 2
+    out = report.run(report.ReportConfig(home=str(labelled_copy), experiment="toy", out=str(tmp_path / "r")),
+                     log=lambda m: None)
+    md = out["markdown"]
+    assert "toy: shaping only" in md and "PPO baseline" in md
+    card = out["data"]["cells"]
+    assert {c["method"] for c in card} == {"baseline", "toy"}
