@@ -39,6 +39,20 @@ FLOORS = {"highway-v0": 10.0, "highway-fast-v0": 1.5, "ppo": 8.0}  # issue #17 (
 POLICY_SEED_BASE = 10_000  # the evaluation seeds' range: episodes the policy never trained on
 
 
+def _global_rngs(state=None):
+    """Get (no argument) or set the global RNG states SB3 draws from."""
+    import random
+
+    import numpy as np
+    import torch
+
+    if state is None:
+        return torch.get_rng_state(), np.random.get_state(), random.getstate()
+    torch.set_rng_state(state[0])
+    np.random.set_state(state[1])
+    random.setstate(state[2])
+
+
 def measure_ppo(rounds: int, steps: int):
     """Alternating PPO rounds; returns (stock s, fast s, steps each, weights identical, fast model)."""
     import torch
@@ -46,16 +60,19 @@ def measure_ppo(rounds: int, steps: int):
     from trainer.env import make_vec_env
     from trainer.ppo import make_ppo
 
-    models, envs, seconds = {}, {}, {"stock": 0.0, "fast": 0.0}
+    models, envs, rng_states, seconds = {}, {}, {}, {"stock": 0.0, "fast": 0.0}
     for sim in ("stock", "fast"):
         envs[sim] = make_vec_env(PAPER_ENV, seed=0, sim=sim)
         models[sim] = make_ppo(envs[sim], seed=0)
-    same = True
+        rng_states[sim] = _global_rngs()  # SB3 samples from the global torch/numpy RNGs:
+    same = True                            # each model gets its own, as if it ran alone
     for r in range(rounds):
         for sim in ("stock", "fast"):
+            _global_rngs(rng_states[sim])
             started = time.perf_counter()
             models[sim].learn(steps, reset_num_timesteps=(r == 0))
             seconds[sim] += time.perf_counter() - started
+            rng_states[sim] = _global_rngs()
         pairs = zip(models["stock"].policy.state_dict().values(), models["fast"].policy.state_dict().values())
         same &= all(torch.equal(a, b) for a, b in pairs)
         print(f"  ppo round {r + 1}: stock {steps / seconds['stock'] * (r + 1):.1f} steps/s, "

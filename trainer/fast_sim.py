@@ -26,8 +26,20 @@ Four smaller parts follow the next hot spots of the profile, each exact for its 
 (see its docstring): ``FastRoadNetwork`` skips lanes that cannot be the closest,
 ``AxisAlignedLane`` projects onto +x lanes in plain floats, ``FastIDMVehicle`` uses
 ``scalar_clip`` for ``np.clip``, and ``FastKinematicObservation`` builds the observation
-without pandas. Measured: ``benchmarks/sim_speed.py`` (about 6.5x on highway-v0, 3.8x on
-highway-fast-v0).
+without pandas.
+
+Part two (issue #17) takes the per-vehicle numpy-on-scalars out of a frame: on an
+all-axis-aligned road ``FastRoad.act`` and ``step`` run the frame as whole-frame batches
+(trainer/fast_frame.py, kernels and their start-up check in trainer/fast_kernels.py):
+MOBIL answers, IDM steering and acceleration, the bicycle kinematics and the closest-lane
+update each become a few numpy calls on arrays, with the stock expressions in the stock
+order; the decisions that read what earlier vehicles decided stay sequential. This rests
+on one platform property, checked once per process: numpy's loops give an element the
+same bits alone or anywhere in an array (``fast_kernels.batch_problem``); where it fails,
+the per-vehicle path above runs instead. The collision broad phase became an x-sorted
+sweep, and pairs that one vehicle's axes clearly separate skip the polygon test
+(``fast_kernels.rectangles_apart``). Measured by ``benchmarks/sim_speed.py`` on full
+policy-driven highway-v0 episodes and on PPO training.
 
 Anything this module does not know how to do exactly (connected-lane neighbour search, a
 lane given as an object, collisions with road objects) falls back to the stock code. The
