@@ -54,7 +54,6 @@ silently diverging (tests/trainer/test_fast_sim.py).
 from __future__ import annotations
 
 import functools
-import math
 from bisect import bisect_left, bisect_right
 
 import highway_env
@@ -68,7 +67,8 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Landmark, RoadObject
 
-from trainer import fast_kernels
+from trainer import fast_collisions, fast_kernels
+from trainer.fast_obs import FastKinematicObservation  # noqa: F401  (re-exported)
 
 VERIFIED_HIGHWAY_ENV = "1.12.1"
 # Broad-phase slack [m]: pairs closer than the pre-check radius plus this go to the exact
@@ -505,137 +505,11 @@ class FastRoad(Road):
             speed = np.array([v.speed for v in vehicles], dtype=float)
         if np.isfinite(position).all() and all(type(v)._is_colliding is RoadObject._is_colliding
                                                and type(v).polygon is RoadObject.polygon for v in vehicles):
-            pairs = self._close_pairs(dt, position, speed)
+            pairs = fast_collisions.close_pairs(vehicles, dt, position, speed, COLLISION_MARGIN)
         else:
-            pairs = self._all_candidate_pairs(dt, position, speed)
+            pairs = fast_collisions.all_candidate_pairs(vehicles, dt, position, speed, COLLISION_MARGIN)
         for i, j in pairs:  # (i, j > i) row-major: the stock order
             vehicles[i].handle_collisions(vehicles[j], dt)
-
-    def _all_candidate_pairs(self, dt: float, position: np.ndarray, speed: np.ndarray) -> list:
-        """The pairs that may pass the stock spherical pre-check, from all pair distances."""
-        vehicles = self.vehicles
-        diagonal = np.array([v.diagonal for v in vehicles])
-        reach = np.abs(speed) * dt
-        checks = np.array([v.check_collisions for v in vehicles])
-        collidable = np.array([v.collidable for v in vehicles])
-        delta = position[None, :, :] - position[:, None, :]
-        distance = np.sqrt((delta**2).sum(axis=-1))
-        radius = (diagonal[:, None] + diagonal[None, :]) / 2 + reach[:, None] + COLLISION_MARGIN
-        maybe = ~(distance > radius)  # NaN distances stay candidates, as in the stock check
-        maybe &= checks[:, None] | checks[None, :]
-        maybe &= collidable[:, None] & collidable[None, :]
-        maybe = np.triu(maybe, k=1)
-        return list(zip(*(index.tolist() for index in np.nonzero(maybe))))
-
-    def _close_pairs(self, dt: float, position: np.ndarray, speed: np.ndarray) -> list:
-        """The pairs that may pass the stock pre-check *and* its rectangle test, sorted.
-
-        Finite positions only. A pair more than the largest pre-check radius apart in x
-        is further apart than that in distance: the sweep over the x-sorted vehicles
-        stops there. The rest get the pre-check with ``COLLISION_MARGIN`` in plain floats
-        (conservative, so libm's rounding does not matter), then
-        ``fast_kernels.clearly_apart``'s separating-axis bound.
-        """
-        vehicles = self.vehicles
-        xs, ys = position[:, 0].tolist(), position[:, 1].tolist()
-        speeds = speed.tolist()
-        diagonal = [v.diagonal for v in vehicles]
-        window = max(diagonal) + max(abs(s) for s in speeds) * dt + COLLISION_MARGIN
-        order = sorted(range(len(vehicles)), key=xs.__getitem__)
-        pairs = []
-        for rank, a in enumerate(order):
-            xa = xs[a]
-            for b in order[rank + 1:]:
-                if xs[b] - xa > window:
-                    break
-                i, j = (a, b) if a < b else (b, a)
-                vi, vj = vehicles[i], vehicles[j]
-                if not ((vi.check_collisions or vj.check_collisions) and vi.collidable and vj.collidable):
-                    continue
-                reach = (diagonal[i] + diagonal[j]) / 2 + abs(speeds[i]) * dt + COLLISION_MARGIN
-                if math.hypot(xs[j] - xs[i], ys[j] - ys[i]) > reach:
-                    continue
-                if fast_kernels.rectangles_apart(
-                    (xs[i], ys[i], float(vi.heading), speeds[i], vi.LENGTH / 2, vi.WIDTH / 2),
-                    (xs[j], ys[j], float(vj.heading), speeds[j], vj.LENGTH / 2, vj.WIDTH / 2), dt, COLLISION_MARGIN,
-                ):
-                    continue
-                pairs.append((i, j))
-        pairs.sort()
-        return pairs
-
-
-class FastKinematicObservation(KinematicObservation):
-    """``KinematicObservation`` without pandas: the same float64 arithmetic on a numpy array.
-
-    Stock ``observe`` builds two DataFrames from full ``to_dict()`` records (13 features,
-    lane offsets included) to keep 5 of them; on highway-fast-v0 that was 38% of a step.
-    Here only the observed features are computed, with the same expressions in the same
-    order (``x - origin_x``, ``utils.lmap``, ``np.clip``, then the float32 cast).
-    """
-
-    COLUMNS = ("presence", "x", "y", "vx", "vy")
-
-    @classmethod
-    def supports(cls, config: dict) -> bool:
-        """Whether a Kinematics observation config is one this class reproduces exactly."""
-        return (
-            config.get("type") == "Kinematics"
-            and tuple(config.get("features") or cls.FEATURES) == cls.COLUMNS
-            and config.get("order", "sorted") == "sorted"
-            and not config.get("absolute", False)
-        )
-
-    def _row(self, v: Vehicle, origin: Vehicle | None) -> list[float]:
-        velocity = v.velocity
-        row = [1, v.position[0], v.position[1], velocity[0], velocity[1]]
-        if origin is not None:
-            origin_velocity = origin.velocity
-            row[1] -= origin.position[0]
-            row[2] -= origin.position[1]
-            row[3] -= origin_velocity[0]
-            row[4] -= origin_velocity[1]
-        return row
-
-    def _ensure_features_range(self) -> None:
-        if not self.features_range:  # the stock normalize_obs default, verbatim
-            side_lanes = self.env.road.network.all_side_lanes(self.observer_vehicle.lane_index)
-            self.features_range = {
-                "x": [-5.0 * Vehicle.MAX_SPEED, 5.0 * Vehicle.MAX_SPEED],
-                "y": [
-                    -AbstractLane.DEFAULT_WIDTH * len(side_lanes),
-                    AbstractLane.DEFAULT_WIDTH * len(side_lanes),
-                ],
-                "vx": [-2 * Vehicle.MAX_SPEED, 2 * Vehicle.MAX_SPEED],
-                "vy": [-2 * Vehicle.MAX_SPEED, 2 * Vehicle.MAX_SPEED],
-            }
-
-    def observe(self) -> np.ndarray:
-        if not self.env.road:
-            return np.zeros(self.space().shape)
-        ego = self.observer_vehicle
-        rows = [self._row(ego, None)]
-        close = self.env.road.close_objects_to(
-            ego,
-            self.env.PERCEPTION_DISTANCE,
-            count=self.vehicles_count - 1,
-            see_behind=self.see_behind,
-            sort=True,
-            vehicles_only=not self.include_obstacles,
-        )
-        rows += [self._row(v, ego) for v in close[-self.vehicles_count + 1 :]]
-        obs = np.array(rows, dtype=np.float64)
-        if self.normalize:
-            self._ensure_features_range()
-            for column, feature in enumerate(self.COLUMNS):
-                if feature in self.features_range:
-                    low, high = self.features_range[feature]
-                    obs[:, column] = utils.lmap(obs[:, column], [low, high], [-1, 1])
-                    if self.clip:
-                        obs[:, column] = np.clip(obs[:, column], -1, 1)
-        if obs.shape[0] < self.vehicles_count:
-            obs = np.vstack([obs, np.zeros((self.vehicles_count - obs.shape[0], len(self.COLUMNS)))])
-        return obs.astype(self.space().dtype)
 
 
 class _FastSimulation:

@@ -12,7 +12,6 @@ from highway_env.vehicle.behavior import IDMVehicle
 
 from trainer import fast_frame, fast_kernels
 from trainer.env import make_env
-from trainer.fast_sim import FastRoad
 from trainer.sim_check import cautious_policy, first_difference, fixed_actions, record, record_policy
 
 
