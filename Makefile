@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 LLMPPO := $(BIN)/llmppo
 
 ENV ?= highway-v0
-TIMESTEPS ?= 15000
+TIMESTEPS ?= 10000
 # the rollout's baseline (the states to label, and Table 1's baseline in `make retrain`)
 ROLLOUT_TIMESTEPS ?= $(TIMESTEPS)
 EPISODES ?= 40
@@ -19,8 +19,8 @@ JOBS ?= 2
 SIM ?= fast
 EXPERIMENT ?= main
 SEEDS ?= 0 1 2 3 4
-EXP_METHODS ?= baseline il rs il+rs prll-pr prll-rs prll
-SWEEPS ?= alpha=0.1,0.2,0.5 gamma=0.1,0.3,1.0
+EXP_METHODS ?= baseline il rs prll
+SWEEPS ?=
 LLMPPO_HOME ?= artifacts
 export LLMPPO_HOME
 

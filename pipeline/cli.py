@@ -17,6 +17,7 @@ import typer
 
 from labels.vocab import CURVE, DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, EVALUATION, SUPPORTED_ENVS
 from pipeline import defaults
+from pipeline.methods import METHOD_NAMES
 from pipeline.common import BadInput
 
 app = typer.Typer(
@@ -118,7 +119,7 @@ def label(
 @app.command()
 def retrain(
     method: Annotated[list[str], typer.Option("--method", "-m", envvar="LLMPPO_METHOD",
-                                              help="baseline | il | rs | il+rs | prll-pr | prll-rs | prll; repeat for several.")] = ["il"],
+                                              help=f"{' | '.join(METHOD_NAMES)} (pipeline/methods.py); repeat for several.")] = ["il"],
     home: Home = Path("artifacts"),
     env: EnvId = DEFAULT_ENV,
     timesteps: Timesteps = defaults.TIMESTEPS,
@@ -181,14 +182,14 @@ def _split(items: list[str] | None) -> list[str]:
 def experiment(
     home: Home = Path("artifacts"),
     name: Annotated[str, typer.Option("--name", envvar="LLMPPO_EXPERIMENT", help="Experiment name (models/exp/<name>/, experiment_cells.experiment).")] = "main",
-    methods: Annotated[Optional[list[str]], typer.Option("--methods", "-m", envvar="LLMPPO_METHODS", help="Methods, comma-separated or repeated (default: baseline,il,rs,il+rs,prll-pr,prll-rs,prll).")] = None,
+    methods: Annotated[Optional[list[str]], typer.Option("--methods", "-m", envvar="LLMPPO_METHODS", help=f"Methods of the registry ({', '.join(METHOD_NAMES)}), comma-separated or repeated; default: {','.join(defaults.EXPERIMENT_METHODS)}.")] = None,
     seeds: Annotated[str, typer.Option("--seeds", envvar="LLMPPO_SEEDS", help="Training seeds, e.g. 0,1,2,3,4.")] = ",".join(map(str, defaults.EXPERIMENT_SEEDS)),
     sweep: Annotated[Optional[list[str]], typer.Option("--sweep", help="A setting to sweep, e.g. alpha=0.1,0.2,0.5 or gamma=0.1,0.3,1.0; repeat for several.")] = None,
     env: EnvId = DEFAULT_ENV,
     timesteps: Timesteps = defaults.TIMESTEPS,
     max_steps: MaxSteps = EPISODE_STEPS,
     eval_episodes: Annotated[int, typer.Option(envvar="LLMPPO_EVAL_EPISODES", help=f"Final evaluation episodes per cell (seeds {EVALUATION.base}+i).")] = defaults.EVAL_EPISODES,
-    curve_every: Annotated[int, typer.Option(help="Learning-curve interval in env steps (0: timesteps/10).")] = 0,
+    curve_every: Annotated[int, typer.Option(help=f"Learning-curve interval in env steps (0: timesteps/{defaults.CURVE_POINTS}).")] = 0,
     curve_episodes: Annotated[int, typer.Option(help=f"Episodes per learning-curve point (seeds {CURVE.base}+i).")] = defaults.CURVE_EPISODES,
     teacher: Annotated[str, typer.Option("--teacher", help="Whose labels to use: rules, or http:<model>.")] = "rules",
     granularity: Granularity = "coarse",
@@ -202,14 +203,13 @@ def experiment(
     reports/report.md.
     """
     from pipeline.experiment import ExperimentConfig, parse_sweep, run
-    from pipeline.methods import METHOD_NAMES
 
     try:
         seed_list = [int(s) for s in _split([seeds])]
     except ValueError:
         raise BadInput(f"bad --seeds {seeds!r}: use integers, e.g. 0,1,2") from None
     sweeps = dict(parse_sweep(s) for s in sweep or [])
-    run(ExperimentConfig(home=str(home), name=name, methods=_split(methods) or list(METHOD_NAMES), seeds=seed_list,
+    run(ExperimentConfig(home=str(home), name=name, methods=_split(methods) or list(defaults.EXPERIMENT_METHODS), seeds=seed_list,
                          sweeps=sweeps, env_id=env, timesteps=timesteps, max_steps=max_steps,
                          eval_episodes=eval_episodes, curve_every=curve_every, curve_episodes=curve_episodes,
                          teacher=teacher, granularity=granularity, sim=sim, jobs=jobs), log=err)

@@ -4,8 +4,11 @@ This module imports nothing heavy, so ``llmppo --help`` stays fast. The Makefile
 a few of them in its own syntax; tests/pipeline/test_defaults.py fails when they drift.
 """
 
-TIMESTEPS = 15000
-"""PPO training budget of retrain and of every experiment cell [env steps]."""
+TIMESTEPS = 10000
+"""PPO training budget of retrain and of every experiment cell [env steps] on highway-v0.
+
+Read off the baseline's learning curve on the validation seeds (benchmarks/baseline_budget.py,
+README "Choosing the budget"), capped by what 2 cores can train for 5 seeds x 4 methods."""
 ROLLOUT_TIMESTEPS = TIMESTEPS
 """The rollout's baseline PPO: the same budget, so `make retrain`'s baseline row is a fair one."""
 ROLLOUT_EPISODES = 40
@@ -16,5 +19,10 @@ EXPERIMENT_SEEDS = (0, 1, 2, 3, 4)
 """Training seeds of an experiment: five, so that a difference can be told from the spread."""
 CURVE_EPISODES = 10
 """Learning-curve episodes per point (the curve seeds 40000+i)."""
+CURVE_POINTS = 5
+"""Learning-curve points after step 0 when no interval is given (one every timesteps / 5)."""
+EXPERIMENT_METHODS = ("baseline", "il", "rs", "prll")
+"""The headline grid (issue 10): what 2 cores can train at 5 seeds; the other methods run at 3 seeds
+in a second experiment (README)."""
 JOBS = 2
 """Trainings or evaluations side by side (processes): this machine has 2 cores."""

@@ -58,7 +58,7 @@ class ExperimentConfig:
     home: str = "artifacts"
     name: str = "main"
     """Experiment name: models go to models/exp/<name>/, rows to experiment_cells."""
-    methods: list[str] = field(default_factory=lambda: list(methods.METHOD_NAMES))
+    methods: list[str] = field(default_factory=lambda: list(defaults.EXPERIMENT_METHODS))
     seeds: list[int] = field(default_factory=lambda: list(defaults.EXPERIMENT_SEEDS))
     sweeps: dict[str, list[float]] = field(default_factory=dict)
     """Setting -> values; each value is a cell per seed for every listed method that uses it."""
@@ -69,7 +69,7 @@ class ExperimentConfig:
     eval_episodes: int = defaults.EVAL_EPISODES
     """Final evaluation episodes per cell (the evaluation seeds 10000+i, the same for every cell and reference)."""
     curve_every: int = 0
-    """Learning-curve interval in env steps; 0 picks timesteps / 10."""
+    """Learning-curve interval in env steps; 0 picks timesteps / 5 (defaults.CURVE_POINTS)."""
     curve_episodes: int = defaults.CURVE_EPISODES
     """Learning-curve episodes per point (the curve seeds 40000+i, labels/vocab.py)."""
     teacher: str = "rules"
@@ -101,7 +101,7 @@ class ExperimentConfig:
 
     @property
     def curve(self) -> CurveSpec:
-        return CurveSpec(self.curve_every or max(self.timesteps // 10, 1), self.curve_episodes)
+        return CurveSpec(self.curve_every or max(self.timesteps // defaults.CURVE_POINTS, 1), self.curve_episodes)
 
 
 @dataclass

@@ -41,11 +41,16 @@ def env_observations() -> list[np.ndarray]:
 
 @pytest.fixture(scope="session")
 def tiny_home(tmp_path_factory) -> Path:
-    """A home with a tiny baseline, its rollout and rules labels (shared, treat as read-only)."""
+    """A home with a tiny baseline, its rollout and rules labels on highway-fast-v0 (shared, read-only).
+
+    The fast env: these tests check the pipeline, not driving; pass env_id="highway-fast-v0" to
+    every stage that reads this home (retraining refuses labels of another captioner).
+    """
     from pipeline import label, rollout
 
     home = tmp_path_factory.mktemp("home")
-    rollout.run(rollout.RolloutConfig(home=str(home), timesteps=256, episodes=4, episodes_per_part=2), log=lambda m: None)
+    rollout.run(rollout.RolloutConfig(home=str(home), env_id="highway-fast-v0", timesteps=256, episodes=4,
+                                      episodes_per_part=2), log=lambda m: None)
     label.run(label.LabelConfig(home=str(home)), log=lambda m: None)
     return home
 

@@ -44,8 +44,8 @@ GOLDEN = [
     (
         "catching-up-leftmost",
         obs_from(0, 20.0, [(30.0, 0, 17.0)]),
-        "You are in the leftmost lane of 3 lanes, driving at a slow speed. In your lane you are catching up with a "
-        "slower car. To your left there is no lane. To your right the lane is free.",
+        "You are in the leftmost lane of 3 lanes, driving at a slow speed. In your lane you are following a slower or "
+        "nearby car. To your left there is no lane. To your right the lane is free.",
     ),
 ]
 
@@ -58,12 +58,12 @@ def test_golden_captions(obs, expected):
 def test_golden_keys_are_stable():
     # Fixed here once: if this changes, every stored label is orphaned; bump CAPTIONER_REVISION instead.
     cap = Captioner()
-    assert cap.version == "cap1-coarse-3lanes"
+    assert cap.version == "cap2-coarse-3lanes"
     assert state_key("v", "x") == "58b380be4c7ebf642ad7c45af5133047"
     keys = [cap.key(g[1]) for g in GOLDEN]
     assert keys == [state_key(cap.version, g[2]) for g in GOLDEN]
-    assert keys == ["553cd46a0b0d74c3a1e17815323f5369", "5906c888743c7d2399ab157fbde6a4e3",
-                    "e1b0c9e1645bc10ac0e3ae8c61975846"]
+    assert keys == ["ebf4af7922a853549bc7089ba63b3179", "dd6e1a8746e693a726bbefb74a7dff00",
+                    "591a2d7f3ba4f947633a81b9ca5ba1f4"]
 
 
 def test_keys_identical_across_processes(env_observations):

@@ -4,13 +4,17 @@ from labels.rules import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, SLOWER, RulesTeach
 from labels.teacher import AnswerError, LabelRequest, validate
 
 
-def slots(ahead="clear", left="free", right="free", speed="moderate", lane=1):
-    return {"lanes_count": 3, "lane": lane, "speed": speed, "ahead": ahead, "left": left, "right": right}
+def slots(ahead="clear", left="free", right="free", speed="moderate", lane=1, changing=False):
+    return {"lanes_count": 3, "lane": lane, "speed": speed, "changing": changing, "ahead": ahead, "left": left,
+            "right": right}
 
 
 CASES = [
     ("danger-ahead-right-free", slots("close"), LANE_RIGHT),
-    ("danger-ahead-only-left-free", slots("closing", right="blocked"), LANE_LEFT),
+    ("danger-ahead-only-left-free", slots("close", right="blocked"), LANE_LEFT),
+    ("following-keeps-lane-and-speed", slots("closing", right="blocked"), IDLE),
+    ("one-lane-change-at-a-time", slots("close", changing=True), SLOWER),
+    ("changing-lanes-on-a-clear-road", slots(right="free", speed="slow", changing=True), FASTER),
     ("danger-ahead-boxed-in", slots("close", left="blocked", right="none"), SLOWER),
     ("clear-move-right", slots(), LANE_RIGHT),
     ("clear-rightmost-speed-up", slots(right="none", speed="slow"), FASTER),

@@ -27,9 +27,10 @@ def test_max_cosine_takes_the_best_suggestion(encoder):
 
 
 def coarse_states():
-    for lane, ahead, left, right, speed in itertools.product(
-            [0, 1, 2], ["clear", "closing", "close"], ["free", "blocked"], ["free", "blocked"], ["slow", "moderate", "fast"]):
-        yield dict(lanes_count=3, lane=lane, ahead=ahead, speed=speed,
+    for lane, ahead, left, right, speed, changing in itertools.product(
+            [0, 1, 2], ["clear", "closing", "close"], ["free", "blocked"], ["free", "blocked"], ["slow", "moderate", "fast"],
+            [False, True]):
+        yield dict(lanes_count=3, lane=lane, ahead=ahead, speed=speed, changing=changing,
                    left="none" if lane == 0 else left, right="none" if lane == 2 else right)
 
 

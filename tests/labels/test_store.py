@@ -77,7 +77,7 @@ def test_read_only_query(tmp_path):
 
 
 def test_read_only_needs_a_store(tmp_path):
-    with pytest.raises(StoreError, match="run `llmppo label` first"):
+    with pytest.raises(StoreError, match="run `llmppo rollout` and `llmppo label` first"):
         LabelStore(tmp_path / "missing.duckdb", read_only=True)
 
 
