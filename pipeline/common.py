@@ -163,9 +163,13 @@ def check_protocol(max_steps: int, seed: int | None = None, granularity: str | N
 
 
 def check_model_name(name: str) -> None:
-    """A model name is a relative path under models/: letters, digits, . _ - and / between parts."""
+    """A model name is a relative path under models/: letters, digits, ``. _ - + =`` and / between parts.
+
+    (``+`` and ``=`` appear in experiment cells such as ``exp/main/il+rs-s0-gamma=0.1``.)
+    """
+    allowed = set("._-+=")
     parts = name.split("/")
-    if not name or any(not p or p in (".", "..") or not p.replace("-", "").replace("_", "").replace(".", "").isalnum()
+    if not name or any(not p or p in (".", "..") or p.startswith(".") or not all(c.isalnum() or c in allowed for c in p)
                        for p in parts):
-        raise BadInput(f"bad model name {name!r}: use letters, digits, '.', '_' and '-' (and '/' between parts); "
+        raise BadInput(f"bad model name {name!r}: use letters, digits and . _ - + = (and '/' between parts); "
                        "models are written under models/ only")
