@@ -408,9 +408,9 @@ class HttpTeacher:
                                          f"serves {', '.join(models[:10])}: pass one as --model")
             raise TeacherUnavailable(f"the server does not serve model {self.model!r}, or there is no {self.url} "
                                      f"(HTTP 404: {said}); check --model and that --base-url ends in /v1")
-        if a.reason == "structured output rejected":
-            raise TeacherUnavailable(f"the server does not take response_format {a.structured} ({said})"
-                                     f"{mode_remedy(a.structured)}")
+        if a.reason == "structured output rejected":  # its error ends with the remedy
+            detail = a.error.removeprefix(f"failed after {a.attempts} attempt(s): ")
+            raise TeacherUnavailable(f"the server does not take response_format {a.structured}: {detail}")
         self.breaker.record(answers)
         return answers
 

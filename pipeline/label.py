@@ -368,7 +368,7 @@ def log_missing(missing: dict[str, dict], log) -> None:
         parts.append(f"{missing[NOT_ASKED]['count']} not asked yet (run again)")
     log(f"label: {_n_missing(missing)} requested labels are missing: {', '.join(parts)}")
     for reason, e in missing.items():
-        first = f": first {error_message(e['first'], 200)}" if e["first"] else ""
+        first = f" (first: {error_message(e['first'], 200)})" if e["first"] else ""
         log(f"label:   {e['count']} {reason}{first}")
 
 

@@ -192,7 +192,7 @@ def test_auto_settles_on_the_first_mode_the_server_takes(server_as, profile, mod
 
 def test_a_refused_explicit_mode_stops_at_once(server_as):
     srv = server_as("llama-cpp-python")
-    with pytest.raises(TeacherUnavailable, match="does not take response_format json_schema .*Input should be "
+    with pytest.raises(TeacherUnavailable, match="does not take response_format json_schema: HTTP 500: .*Input should be "
                                                  "'text' or 'json_object'.*--structured auto, or json_object"):
         preflight(teacher(srv, structured="json_schema"))
     assert srv.formats() == ["json_schema"]  # a 500 that names response_format is not retried
@@ -314,7 +314,8 @@ def test_breaker_stops_the_stream(teacher_server):
                                                  r"failed after 2 attempt\(s\): HTTP 500: injected 500\); \d+ calls "
                                                  "were not sent.*--retry-failed"):
         asyncio.run(consume())
-    assert sum(a.ok for a in got) == 2 and 4 <= len(got) - 2 <= 4 + 1  # the call in flight still finishes
+    # 4 in a row, plus the other worker's call in flight at the stop and one before a late success reset the count
+    assert sum(a.ok for a in got) == 2 and 4 <= len(got) - 2 <= 4 + 2
     assert teacher_server.count() == 2 + 2 * (len(got) - 2)
 
 

@@ -113,7 +113,8 @@ def test_auto_picks_json_object_and_the_exit_code_tells_the_truth(labelled_copy,
         assert code == 1 and f"{len(failed)} requested labels are missing" in err and "--retry-failed" in err
     else:
         assert code == 0
-    posts = [line for line in server_log.read_text()[seen:].splitlines() if "POST /v1/chat/completions" in line]
+    posts = [line for line in server_log.read_text()[seen:].splitlines()  # uvicorn's access log
+             if line.startswith("INFO:") and '"POST /v1/chat/completions' in line]
     assert len(posts) == len(calls) + 1 and sum(" 500 " in line for line in posts) == 1  # json_schema sent once
 
 
@@ -121,7 +122,7 @@ def test_explicit_json_schema_stops_at_once(labelled_copy, llama_server):
     base, _ = llama_server
     code, err = label(labelled_copy, base, "--model", "tiny", "--structured", "json_schema")
     assert code == 1 and err.count("\n") == 1, err
-    assert "does not take response_format json_schema (HTTP 500: " in err and "json_object" in err
+    assert "does not take response_format json_schema: HTTP 500: " in err and "json_object" in err
     assert q(labelled_copy, "select count(*) from teacher_calls where teacher = 'http:tiny'") == [(0,)]
 
 

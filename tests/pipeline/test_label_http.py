@@ -190,8 +190,8 @@ def test_llama_cpp_python_auto_json_object_exit_1_by_reason_then_retry(labelled_
     assert code == 1, err
     assert "structured output: json_object (auto; refused json_schema)" in err
     assert "5 requested labels are missing: 5 after failed calls (--retry-failed asks them again)" in err
-    assert "3 bad answer: first bad answer: " in err and "2 HTTP 500: first failed after 2 attempt(s): HTTP 500: " \
-        "injected 500" in err
+    assert "3 bad answer (first: bad answer: " in err  # the score, or the scores grafted onto an expert answer
+    assert "2 HTTP 500 (first: failed after 2 attempt(s): HTTP 500: injected 500)" in err
     assert srv.formats().count("json_schema") == 1  # probed once, never sent again
     calls = one(labelled_copy, "select structured, status, reason, count(*) from teacher_calls "
                                "where teacher = 'http:test' group by all order by all")
@@ -248,7 +248,8 @@ def test_breaker_stops_the_run_and_the_next_run_finishes_the_job(labelled_copy, 
     code, err = label_in_process(labelled_copy, teacher_server.base_url, "--max-attempts", "1", "--breaker", "3")
     assert code == 1 and "error: stopped after " in err and " calls in a row failed with HTTP 500" in err, err
     failed = one(labelled_copy, "select count(*) from teacher_calls where status = 'failed'")[0][0]
-    assert 3 <= failed <= 3 + 1 and len(teacher_server.requests) == 6 + failed  # only calls in flight after the stop
+    # 3 in a row, plus what the other worker had in flight at the stop and before a late success reset the count
+    assert 3 <= failed <= 3 + 2 and len(teacher_server.requests) == 6 + failed
     assert one(labelled_copy, "select status from runs where stage = 'label' order by started_at desc limit 1") == [
         ("failed",)]
     teacher_server.healthy_for = None  # the server is mended
@@ -359,15 +360,15 @@ def test_retrain_reads_http_labels_by_teacher_and_prompt_version(labelled_copy, 
 
     run(http_cfg(labelled_copy, teacher_server), log=QUIET)
     art = Artifacts(str(labelled_copy))
-    http_table, pvs = load_labels(RetrainConfig(home=str(labelled_copy), method="il+rs", teacher="http:test"), art)
-    rules_table, _ = load_labels(RetrainConfig(home=str(labelled_copy), method="il+rs"), art)
+    http_table, pvs = load_labels(RetrainConfig(home=str(labelled_copy), env_id="highway-fast-v0", method="il+rs", teacher="http:test"), art)
+    rules_table, _ = load_labels(RetrainConfig(home=str(labelled_copy), env_id="highway-fast-v0", method="il+rs"), art)
     assert pvs == {"expert": "expert-1", "critic": "critic-1"}
     assert http_table.expert == rules_table.expert and http_table.digest == rules_table.digest
     with pytest.raises(BadInput, match="no expert labels of teacher 'http:other'"):
-        load_labels(RetrainConfig(home=str(labelled_copy), method="il", teacher="http:other"), art)
+        load_labels(RetrainConfig(home=str(labelled_copy), env_id="highway-fast-v0", method="il", teacher="http:other"), art)
     run(http_cfg(labelled_copy, teacher_server, joint=True), log=QUIET)  # a second prompt version
     with pytest.raises(BadInput, match="several prompt versions"):
-        load_labels(RetrainConfig(home=str(labelled_copy), method="il", teacher="http:test"), art)
-    table, pvs = load_labels(RetrainConfig(home=str(labelled_copy), method="il", teacher="http:test",
+        load_labels(RetrainConfig(home=str(labelled_copy), env_id="highway-fast-v0", method="il", teacher="http:test"), art)
+    table, pvs = load_labels(RetrainConfig(home=str(labelled_copy), env_id="highway-fast-v0", method="il", teacher="http:test",
                                            prompt_version="joint-1"), art)
     assert pvs == {"expert": "joint-1"} and table.expert == rules_table.expert
