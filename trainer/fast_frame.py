@@ -130,7 +130,6 @@ def mobil_decisions(road, frame: Frame) -> dict:
     only.
     """
     idm = fast_sim.FastIDMVehicle
-    clip = fast_sim.scalar_clip
     network = road.network
     vehicles = road.vehicles
     asks = []

@@ -12,7 +12,7 @@ Why this is exact:
   ``npy_divmod``): numpy gives the same double whether it sees one number or an array.
 * The transcendental functions are the point to check. On x86-64 with AVX512 numpy 2.x
   routes float64 ``tan``, ``arctan``, ``arcsin`` and ``power`` through SVML, which differs
-  from the C library (``math.atan`` disagrees with ``np.arctan`` in ~0.1% of inputs
+  from the C library (``math.atan`` disagrees with ``np.arctan`` in ~0.4% of inputs
   here), so the kernels never use ``math``. What they need is weaker: that numpy's own
   loop gives an element the same bits whether it is alone or at any place of a longer
   contiguous array (SIMD lanes are computed independently, and the stock scalar call is

@@ -428,28 +428,30 @@ class FastRoad(Road):
         # the vehicle's own target lane, none of which any act() changes, so they can wait
         # for the whole frame and run as one batch.
         frame = self._start_frame()
-        self._mobil = frame_batch.mobil_decisions(self, frame)
-        s_rows, column, ends = frame.s_rows, frame.column, self._lane_ends
-        delay = FastIDMVehicle.LANE_CHANGE_DELAY
-        deferred = []
-        for row, v in enumerate(self.vehicles):
-            if type(v) is FastIDMVehicle:
-                if v.crashed:
-                    continue
-                target = column[v.target_lane_index]
-                if s_rows[row][target] > ends[target]:  # follow_road's after_end, else it does nothing
-                    v.follow_road()
-                # change_lane_policy returns at once, changing nothing, unless a lane change
-                # is under way or the timer is due (utils.do_every)
-                if v.enable_lane_change and (v.lane_index != v.target_lane_index or delay < v.timer):
-                    v.change_lane_policy()
-                deferred.append(v)
-            else:
-                v.act()
-        self._mobil = None
-        if deferred:
-            frame_batch.act(self, deferred, frame)
-        self._frame = None
+        try:
+            self._mobil = frame_batch.mobil_decisions(self, frame)
+            s_rows, column, ends = frame.s_rows, frame.column, self._lane_ends
+            delay = FastIDMVehicle.LANE_CHANGE_DELAY
+            deferred = []
+            for row, v in enumerate(self.vehicles):
+                if type(v) is FastIDMVehicle:
+                    if v.crashed:
+                        continue
+                    target = column[v.target_lane_index]
+                    if s_rows[row][target] > ends[target]:  # follow_road's after_end, else it does nothing
+                        v.follow_road()
+                    # change_lane_policy returns at once, changing nothing, unless a lane change
+                    # is under way or the timer is due (utils.do_every)
+                    if v.enable_lane_change and (v.lane_index != v.target_lane_index or delay < v.timer):
+                        v.change_lane_policy()
+                    deferred.append(v)
+                else:
+                    v.act()
+            self._mobil = None
+            if deferred:
+                frame_batch.act(self, deferred, frame)
+        finally:
+            self._mobil = self._frame = None
 
     def _start_frame(self):
         """The frame's shared arrays (fast_frame.Frame); lane tables and neighbour queries
