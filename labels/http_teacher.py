@@ -399,7 +399,7 @@ class HttpTeacher:
         no other state could fix stops the run. Anything else is that state's answer or failure."""
         answers = await self.ask(client, req)
         a = answers[0]
-        said = error_message(a.response) if a.response else a.error
+        said = error_message(a.response)
         if a.reason in ("HTTP 401", "HTTP 403"):
             raise TeacherUnavailable(self._auth_message(f"POST {self.url}", int(a.reason[5:]), a.response))
         if a.reason == "HTTP 404":

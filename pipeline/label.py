@@ -145,38 +145,23 @@ def check_one_captioner(runs: list[dict]) -> dict:
 
 
 def captioner_for(art: Artifacts, runs: list[dict] | None = None) -> Captioner:
-    from trainer.env import lanes_count  # imports torch (~3 s here): only once a caption is needed
-
     meta = check_one_captioner(runs if runs is not None else read_trajectory_metadata(art))
-    granularity = str(meta["captioner_version"]).split("-")[1]
-    captioner = Captioner(CaptionerConfig(lanes_count(meta["env_id"]), granularity))
+    version = str(meta["captioner_version"])
+    granularity = version.split("-")[1]
+    # the lanes from the version (cap2-coarse-3lanes), not from trainer.env: importing it imports
+    # torch (~3 s here), and a server that is not there must stop the run within seconds. The
+    # version check below holds either way.
+    if version.endswith("lanes") and version.split("-")[-1][:-5].isdigit():
+        lanes = int(version.split("-")[-1][:-5])
+    else:
+        from trainer.env import lanes_count  # imports torch (~3 s here)
+
+        lanes = lanes_count(meta["env_id"])
+    captioner = Captioner(CaptionerConfig(lanes, granularity))
     if captioner.version != meta["captioner_version"]:
         raise BadInput(f"trajectories use captioner {meta['captioner_version']}, this program writes "
                        f"{captioner.version}; roll out again")
     return captioner
-
-
-class LazyCaptioner:
-    """The trajectories' captioner, built on first use: a run with nothing new to caption, or
-    whose server is not there, stops before paying for torch's import (nothing listening must
-    exit within seconds)."""
-
-    def __init__(self, art: Artifacts, runs: list[dict]) -> None:
-        check_one_captioner(runs)
-        self.art, self.runs = art, runs
-        self._captioner: Captioner | None = None
-
-    def _get(self) -> Captioner:
-        if self._captioner is None:
-            self._captioner = captioner_for(self.art, self.runs)
-        return self._captioner
-
-    @property
-    def version(self) -> str:
-        return self._get().version
-
-    def describe(self, obs):
-        return self._get().describe(obs)
 
 
 def pending_groups(store: LabelStore, teacher, cfg: LabelConfig, retry_failed: bool) -> list[tuple]:
@@ -246,7 +231,7 @@ def run(cfg: LabelConfig, log=print) -> dict:
     art = Artifacts(cfg.home)
     if cfg.import_batch:
         return import_batch(cfg, art, log)
-    captioner = LazyCaptioner(art, read_trajectory_metadata(art))
+    captioner = captioner_for(art)
     teacher = make_teacher(cfg)
     started = time.time()
     totals = {"calls": 0, "failed": 0, "labelled": 0, "prompt_tokens": 0, "completion_tokens": 0}
