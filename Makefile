@@ -24,7 +24,7 @@ SWEEPS ?=
 LLMPPO_HOME ?= artifacts
 export LLMPPO_HOME
 
-.PHONY: setup rollout label retrain evaluate experiment report readme test test-slow test-llamacpp bench bench-sim clean
+.PHONY: setup rollout label retrain evaluate experiment report readme test test-slow test-llamacpp lint bench bench-sim clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -63,6 +63,9 @@ readme: setup
 
 test: setup
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(BIN)/python -m pytest -q
+
+lint: setup
+	$(BIN)/ruff check .
 
 test-slow: setup
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(BIN)/python -m pytest -q -m slow

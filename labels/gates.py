@@ -13,13 +13,14 @@ from labels.captioner import parse_caption
 
 
 def _critical(s: dict) -> bool:
-    """Something to decide: danger ahead, or a side lane that a careless change would hit."""
-    return s["ahead"] != "clear" or "blocked" in (s["left"], s["right"])
+    """Something to decide: danger ahead, or following a slower car with a side lane that a
+    careless change would hit (captioner revision 2: "closing" means following, not danger)."""
+    return s["ahead"] == "close" or (s["ahead"] == "closing" and "blocked" in (s["left"], s["right"]))
 
 
 def _danger_ahead(s: dict) -> bool:
-    """Only a slower car close or closing in ahead."""
-    return s["ahead"] != "clear"
+    """Only a car dangerously close ahead (under 10 m, 3 s to collision, tailgating or cutting in)."""
+    return s["ahead"] == "close"
 
 
 GATES: dict[str, Callable[[dict], bool]] = {

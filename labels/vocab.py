@@ -59,6 +59,8 @@ VALIDATION = SeedRange("validation", 30_000)
 CURVE = SeedRange("curve", 40_000)
 """Learning-curve points during training."""
 SEED_RANGES = (EVALUATION, ROLLOUT, VALIDATION, CURVE)
+EVAL_RANGES = {r.name: r for r in (EVALUATION, VALIDATION)}
+"""Where a final evaluation may run: the reported numbers, or the range for choosing settings."""
 
 
 def _check_disjoint() -> None:

@@ -15,7 +15,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from labels.vocab import CURVE, DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, EVALUATION, SUPPORTED_ENVS
+from labels.vocab import CURVE, DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, EVALUATION, SUPPORTED_ENVS, VALIDATION
 from pipeline import defaults
 from pipeline.methods import METHOD_NAMES
 from pipeline.common import BadInput
@@ -34,6 +34,7 @@ Seed = Annotated[int, typer.Option("--seed", envvar="LLMPPO_SEED", help="Trainin
 Timesteps = Annotated[int, typer.Option("--timesteps", envvar="LLMPPO_TIMESTEPS", help="PPO training budget in env steps.")]
 Granularity = Annotated[str, typer.Option("--granularity", envvar="LLMPPO_GRANULARITY", help="Captioner granularity: coarse or fine.")]
 Sim = Annotated[str, typer.Option("--sim", envvar="LLMPPO_SIM", help="Simulator: fast (exact fast core, same trajectories) or stock (highway-env's own code).")]
+EvalSeeds = Annotated[str, typer.Option("--eval-seeds", envvar="LLMPPO_EVAL_SEEDS", help=f"Seed range of the final evaluation: evaluation ({EVALUATION.base}+i, the numbers to report) or validation ({VALIDATION.base}+i, where settings are chosen: never tune on the evaluation seeds).")]
 MaxSteps = Annotated[int, typer.Option("--max-steps", envvar="LLMPPO_MAX_STEPS", help="Policy steps per episode at most (paper: 30).")]
 
 
@@ -159,6 +160,7 @@ def evaluate(
     home: Home = Path("artifacts"),
     env: EnvId = DEFAULT_ENV,
     episodes: Annotated[int, typer.Option("--episodes", envvar="LLMPPO_EVAL_EPISODES", help=f"Episodes per policy (seeds {EVALUATION.base}+i).")] = defaults.EVAL_EPISODES,
+    seeds: EvalSeeds = "evaluation",
     max_steps: MaxSteps = EPISODE_STEPS,
     policy: Annotated[Optional[list[str]], typer.Option("--policy", help="Model name, teacher:rules (teacher:<name> for stored teachers) or ref:always-slower / ref:always-idle / ref:random; repeat; default: all of them.")] = None,
     granularity: Granularity = "coarse",
@@ -169,7 +171,8 @@ def evaluate(
     from pipeline.evaluate import EvaluateConfig, run
 
     result = run(EvaluateConfig(home=str(home), env_id=env, episodes=episodes, max_steps=max_steps,
-                                policies=list(policy or []), granularity=granularity, sim=sim), jobs=jobs, log=err)
+                                policies=list(policy or []), granularity=granularity, sim=sim, seed_range=seeds),
+                 jobs=jobs, log=err)
     typer.echo(result["table"])
 
 
@@ -189,6 +192,7 @@ def experiment(
     timesteps: Timesteps = defaults.TIMESTEPS,
     max_steps: MaxSteps = EPISODE_STEPS,
     eval_episodes: Annotated[int, typer.Option(envvar="LLMPPO_EVAL_EPISODES", help=f"Final evaluation episodes per cell (seeds {EVALUATION.base}+i).")] = defaults.EVAL_EPISODES,
+    eval_seeds: EvalSeeds = "evaluation",
     curve_every: Annotated[int, typer.Option(help=f"Learning-curve interval in env steps (0: timesteps/{defaults.CURVE_POINTS}).")] = 0,
     curve_episodes: Annotated[int, typer.Option(help=f"Episodes per learning-curve point (seeds {CURVE.base}+i).")] = defaults.CURVE_EPISODES,
     teacher: Annotated[str, typer.Option("--teacher", help="Whose labels to use: rules, or http:<model>.")] = "rules",
@@ -212,7 +216,7 @@ def experiment(
     run(ExperimentConfig(home=str(home), name=name, methods=_split(methods) or list(defaults.EXPERIMENT_METHODS), seeds=seed_list,
                          sweeps=sweeps, env_id=env, timesteps=timesteps, max_steps=max_steps,
                          eval_episodes=eval_episodes, curve_every=curve_every, curve_episodes=curve_episodes,
-                         teacher=teacher, granularity=granularity, sim=sim, jobs=jobs), log=err)
+                         teacher=teacher, granularity=granularity, sim=sim, jobs=jobs, eval_seeds=eval_seeds), log=err)
 
 
 @app.command()
@@ -339,7 +343,9 @@ def run() -> None:
 
     usage_errors, click_errors = _click_errors()
     try:
-        app(standalone_mode=False)
+        code = app(standalone_mode=False)  # without standalone mode click returns a typer.Exit's code
+        if isinstance(code, int) and code:
+            sys.exit(code)
     except (BadInput, BadQueryError, BadStoreError, StoreBusyError, ReadOnlyQueryError) as exc:
         _fail(2, f"error: {exc}")
     except (typer.Exit, SystemExit) as exc:

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from labels.captioner import Captioner, CaptionerConfig
 from labels.rules import RULES_VERSION
 from labels.store import LabelStore, StoreError
-from labels.vocab import ACTION_NAMES, EVALUATION
+from labels.vocab import ACTION_NAMES, EVAL_RANGES
 from pipeline import defaults, methods
 from pipeline.common import check_env_and_sim, Artifacts, BadInput, check_positive, check_protocol, config_hash, model_identity
 from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, lanes_count, make_env
@@ -77,13 +77,21 @@ class EvaluateConfig:
     Both give the same trajectories, so the choice is not part of any run's identity."""
     references: bool = True
     """Evaluate the reference drivers and teachers too (the experiment stage turns this off per cell)."""
+    seed_range: str = "evaluation"
+    """evaluation (seeds 10000+i: the numbers to report) or validation (30000+i: where settings are chosen)."""
+
+    @property
+    def seeds(self):
+        return EVAL_RANGES[self.seed_range]
 
     def validate(self) -> None:
         check_env_and_sim(self.env_id, self.sim)
         check_positive("episodes", self.episodes)
         check_protocol(self.max_steps, granularity=self.granularity)
-        if self.episodes > EVALUATION.size:
-            raise BadInput(f"episodes must be at most {EVALUATION.size} (the evaluation seed range)")
+        if self.seed_range not in EVAL_RANGES:
+            raise BadInput(f"unknown seed range {self.seed_range!r}; use {' or '.join(EVAL_RANGES)}")
+        if self.episodes > self.seeds.size:
+            raise BadInput(f"episodes must be at most {self.seeds.size} (the {self.seed_range} seed range)")
 
     @property
     def captioner(self) -> Captioner:
@@ -127,7 +135,7 @@ def eval_run_id(cfg: EvaluateConfig, art: Artifacts, policy: str) -> str:
     else:
         identity = model_identity(art, policy)
     return "eval-" + config_hash({"policy": policy, "identity": identity, "env": cfg.env_id, "episodes": cfg.episodes,
-                                  "max_steps": cfg.max_steps, "seed_base": EVALUATION.base})
+                                  "max_steps": cfg.max_steps, "seed_base": cfg.seeds.base})
 
 
 def _teacher_labels(cfg: EvaluateConfig, art: Artifacts, policy: str) -> tuple[dict[str, int], str]:
@@ -169,7 +177,7 @@ def evaluate_policy(cfg: EvaluateConfig, policy: str, run_id: str) -> list[dict]
     env = make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim)
     rows = []
     for i in range(cfg.episodes):
-        r = run_episode(env, agent, seed=EVALUATION.seed(i), episode=i)
+        r = run_episode(env, agent, seed=cfg.seeds.seed(i), episode=i)
         rows.append({"run_id": run_id, "policy": policy, "env_id": cfg.env_id, "max_steps": cfg.max_steps} | r.row())
     env.close()
     return rows
@@ -180,7 +188,7 @@ def _worker(args):
 
 
 TABLE_HEADER = (f"{'policy':<34} {'return':>7} {'SR%':>6} {'speed':>6} {'dist m':>7} {'SS_min':>6} {'SS_mean':>7}  "
-                f"action mix % ({'/'.join(a[:4] for a in ACTION_NAMES)})")
+                f"action mix % ({'/'.join(a.replace('LANE_', '') for a in ACTION_NAMES)})")
 
 
 def format_row(label: str, r: dict) -> str:
@@ -195,8 +203,8 @@ def format_table(rows: list[dict], env_id: str, max_steps: int) -> str:
     refs = sorted((r for r in rows if is_reference(r["policy"])), key=lambda r: -r["mean_return"])
     episodes = sorted({r["episodes"] for r in rows})
     lines = [
-        f"Evaluation on {env_id}: {'/'.join(map(str, episodes))} episodes of at most {max_steps} steps, seeds "
-        f"{EVALUATION.base}+i for every policy; ranked by env return (highway-env's own reward, no guidance term)",
+        f"Evaluation on {env_id}: {'/'.join(map(str, episodes))} episodes of at most {max_steps} steps, the same "
+        "seeds for every policy; ranked by env return (highway-env's own reward, no guidance term)",
         TABLE_HEADER,
     ]
     lines += [format_row(policy_label(r["policy"]), r) for r in trained]

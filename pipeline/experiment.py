@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from labels.store import LabelStore, StoreBusyError
 from pipeline.common import check_env_and_sim, Artifacts, BadInput, check_positive, check_protocol, config_hash, file_sha256
+from labels.vocab import EVAL_RANGES
 from pipeline import defaults, methods
 from pipeline import evaluate
 from pipeline.evaluate import EvaluateConfig, eval_run_id, evaluate_policy
@@ -70,6 +71,8 @@ class ExperimentConfig:
     """Final evaluation episodes per cell (the evaluation seeds 10000+i, the same for every cell and reference)."""
     curve_every: int = 0
     """Learning-curve interval in env steps; 0 picks timesteps / 5 (defaults.CURVE_POINTS)."""
+    eval_seeds: str = "evaluation"
+    """Final evaluation on the evaluation seeds (to report) or the validation seeds (to choose settings on)."""
     curve_episodes: int = defaults.CURVE_EPISODES
     """Learning-curve episodes per point (the curve seeds 40000+i, labels/vocab.py)."""
     teacher: str = "rules"
@@ -90,6 +93,8 @@ class ExperimentConfig:
         for n in ("timesteps", "eval_episodes", "curve_episodes", "jobs"):
             check_positive(n, getattr(self, n))
         check_protocol(self.max_steps, granularity=self.granularity)
+        if self.eval_seeds not in EVAL_RANGES:
+            raise BadInput(f"unknown seed range {self.eval_seeds!r}; use {' or '.join(EVAL_RANGES)}")
         if self.curve_every < 0:
             raise BadInput("curve_every must be >= 0")
         for setting in self.sweeps:
@@ -145,13 +150,15 @@ def cell_config(cfg: ExperimentConfig, cell: Cell, labels_digest: str | None) ->
         "training": cell.retrain.training_config(),
         "labels_digest": labels_digest,
         "curve": cfg.curve.to_dict(),
-        "eval": {"episodes": cfg.eval_episodes, "max_steps": cfg.max_steps, "env_id": cfg.env_id},
+        "eval": {"episodes": cfg.eval_episodes, "max_steps": cfg.max_steps, "env_id": cfg.env_id}
+        | ({"seeds": cfg.eval_seeds} if cfg.eval_seeds != "evaluation" else {}),
     }
 
 
 def _eval_config(cfg: ExperimentConfig, cell: Cell) -> EvaluateConfig:
     return EvaluateConfig(home=cfg.home, env_id=cfg.env_id, episodes=cfg.eval_episodes, max_steps=cfg.max_steps,
-                          policies=[cell.retrain.model_name], granularity=cfg.granularity, sim=cfg.sim)
+                          policies=[cell.retrain.model_name], granularity=cfg.granularity, sim=cfg.sim,
+                          seed_range=cfg.eval_seeds)
 
 
 def run_cell(cfg: ExperimentConfig, cell: Cell, labels) -> dict:
@@ -211,7 +218,7 @@ def evaluate_references(cfg: ExperimentConfig, log) -> dict[str, str]:
     the run ids from the experiment's ``runs`` row, so every table shows them beside the cells.
     """
     ev = EvaluateConfig(home=cfg.home, env_id=cfg.env_id, episodes=cfg.eval_episodes, max_steps=cfg.max_steps,
-                        granularity=cfg.granularity, sim=cfg.sim)
+                        granularity=cfg.granularity, sim=cfg.sim, seed_range=cfg.eval_seeds)
     art = Artifacts(cfg.home)
     ev.policies = [evaluate.RULES_POLICY, *evaluate.store_teachers(ev, art), *evaluate.REFERENCES]
     return evaluate.run(ev, jobs=cfg.jobs, log=log)["run_ids"]
@@ -287,6 +294,7 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
                          {"name": cfg.name, "methods": cfg.methods, "seeds": cfg.seeds, "sweeps": cfg.sweeps,
                           "timesteps": cfg.timesteps, "env_id": cfg.env_id, "eval_episodes": cfg.eval_episodes,
                           "curve": cfg.curve.to_dict(), "teacher": cfg.teacher, "cells": len(cells),
+                          "eval_seeds": cfg.eval_seeds,
                           "ran": len(todo), "references": references},
                          datetime.fromtimestamp(started, timezone.utc), "ok", 0)
     seconds = round(time.time() - started, 1)

@@ -6,6 +6,8 @@ from collections import defaultdict
 
 from stable_baselines3.common.callbacks import BaseCallback
 
+from labels.vocab import CURVE
+
 
 class GuidanceLogger(BaseCallback):
     """Sums each named guidance term and counts label hits/misses from the step infos.
@@ -70,8 +72,6 @@ class GuidanceLogger(BaseCallback):
             "term_means": {k: v / max(self.steps, 1) for k, v in self.term_sums.items()},
         }
 
-
-from labels.vocab import CURVE
 
 
 

@@ -14,10 +14,12 @@ from pathlib import Path
 from cli_runner import llmppo as llmppo_here
 
 REPO = Path(__file__).resolve().parents[2]
+ENV = "highway-fast-v0"
 
 
 def llmppo(home, *args, check=True):
-    env = dict(os.environ, LLMPPO_HOME=str(home), PYTHONPATH=str(REPO))
+    # the fast env through LLMPPO_ENV, as a user would set it: these tests check the pipeline, not driving
+    env = dict(os.environ, LLMPPO_HOME=str(home), LLMPPO_ENV=ENV, PYTHONPATH=str(REPO))
     proc = subprocess.run([sys.executable, "-m", "pipeline.cli", *args], capture_output=True, text=True, env=env, cwd=REPO)
     if check and proc.returncode != 0:
         raise AssertionError(f"llmppo {' '.join(args)} exited {proc.returncode}:\n{proc.stderr}")
@@ -89,12 +91,12 @@ def test_prll_through_the_cli(labelled_copy):
 
     ok("label", "--tasks", "suggest,prefer")
     before = calls()
-    r = ok("retrain", "-m", "prll", "--timesteps", "256")
+    r = ok("retrain", "-m", "prll", "--timesteps", "256", "--env", ENV)
     assert "prll_reg" in r.stderr and "preference" in r.stderr
     assert calls() == before  # zero teacher calls in retraining
     card = json.loads((home / "models" / "prll.json").read_text())
     stored = json.loads(ok("sql", "select distinct prompt_version as v from suggestions", "--format", "json").stdout)
     assert card["labels_loaded"]["similarity"] > 0 and [{"v": card["prompt_versions"]["suggest"]}] == stored
     assert card["prompt_versions"]["suggest"].endswith("-k3")  # the default k
-    r = ok("evaluate", "--episodes", "2", "--policy", "prll", "--policy", "baseline")
+    r = ok("evaluate", "--episodes", "2", "--policy", "prll", "--policy", "baseline", "--env", ENV)
     assert "PRLL (regulariser + reward)" in r.stdout and "PPO baseline" in r.stdout

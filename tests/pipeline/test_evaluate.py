@@ -1,7 +1,6 @@
 """Evaluate: the ungameable columns and the reference drivers, on a fresh home; retrain's captioner check."""
 
 import pytest
-from typer.testing import CliRunner
 
 from labels.store import LabelStore
 from pipeline import evaluate
@@ -43,10 +42,13 @@ def test_unknown_reference_is_bad_input(tmp_path):
 
 def test_retrain_refuses_labels_of_another_captioner(labelled_copy):
     """A store labelled at coarse granularity must not silently train plain PPO under the name il."""
-    from pipeline.cli import app
+    from cli_runner import llmppo
 
-    result = CliRunner().invoke(app, ["retrain", "--home", str(labelled_copy), "-m", "il", "--granularity", "fine",
-                                      "--timesteps", "64"])
-    assert result.exit_code == 2, result.output
-    message = result.output.strip().splitlines()
-    assert len(message) == 1 and "cap2-coarse" in message[0] and "cap2-fine" in message[0]
+    result = llmppo(labelled_copy, "retrain", "-m", "il", "--granularity", "fine", "--timesteps", "64", "--env", ENV)
+    assert result.exit_code == 2, result.stderr
+    message = result.stderr.strip().splitlines()
+    assert len(message) == 1 and "cap2-coarse-3lanes" in message[0] and "cap2-fine-3lanes" in message[0]
+    assert not (labelled_copy / "models" / "il.zip").exists()
+    # another env's lanes are another captioner too
+    result = llmppo(labelled_copy, "retrain", "-m", "il", "--timesteps", "64", "--env", "highway-v0")
+    assert result.exit_code == 2 and "cap2-coarse-4lanes" in result.stderr

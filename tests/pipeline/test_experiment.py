@@ -16,7 +16,7 @@ from labels.store import LabelStore
 from pipeline import experiment, report
 from pipeline.common import BadInput
 
-TINY = dict(timesteps=256, curve_every=128, curve_episodes=2, eval_episodes=4)
+TINY = dict(env_id="highway-fast-v0", timesteps=256, curve_every=128, curve_episodes=2, eval_episodes=4)
 
 
 def q(home: Path, sql: str):
@@ -70,22 +70,33 @@ def test_report_numbers_equal_sql_and_figures_exist(experiment_home, tmp_path):
     out = tmp_path / "reports"
     result = report.run(report.ReportConfig(home=str(home), out=str(out)), log=lambda m: None)
     md = (out / "report.md").read_text()
-    for name in ("learning_curves.png", "sweeps.png"):
+    for name in ("learning_curves.png", "learning_curves_return.png", "sweeps.png", "sr_vs_speed.png"):
         data = (out / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
-    # per-cell SR straight from evaluations, with SQL written here (not the report's)
+    # per-cell numbers straight from evaluations, with SQL written here (not the report's)
     for cell in ("baseline-s0", "il-s1", "il-s0-alpha=0.5"):
-        sr, ss_mean = q(home, f"""select 100 * avg(case when e.crashed then 0 else 1 end), avg(e.survival_steps)
+        ret, sr, speed, ss_min, ss_mean = q(home, f"""select avg(e.total_reward), 100 * avg(case when e.crashed then 0
+            else 1 end), avg(e.mean_speed), min(e.survival_steps), avg(e.survival_steps)
             from evaluations e join experiment_cells c on e.run_id = c.eval_run_id where c.cell = '{cell}'""")[0]
-        assert f"| {cell} |" in md and f"| {ss_mean:.2f} | {sr:.1f} | 4 |" in md
-    # Table 1: mean and sample std over the two seeds
+        assert f"| {cell} | {ret:.2f} | {sr:.1f} | {speed:.2f} | {ss_min} | {ss_mean:.2f} |" in md
+    # the headline (ranked by env return) and Table 1: mean and sample std over the two seeds
+    lines = md.splitlines()
     for method, label in (("baseline", "PPO baseline"), ("il", "PPO + imitation (il)")):
-        srs = [r[0] for r in q(home, f"""select 100 * avg(case when e.crashed then 0 else 1 end)
+        per_cell = q(home, f"""select avg(e.total_reward), 100 * avg(case when e.crashed then 0 else 1 end)
             from evaluations e join experiment_cells c on e.run_id = c.eval_run_id
-            where c.method = '{method}' and c.setting is null group by c.cell""")]
-        mean, std = np.mean(srs), np.std(srs, ddof=1)
-        row = next(line for line in md.splitlines() if line.startswith(f"| {label} |"))
-        assert f"| {mean:.1f} ± {std:.1f} |" in row and "| highway-fast-v0 | 256 |" in row
+            where c.method = '{method}' and c.setting is null group by c.cell""")
+        (ret, ret_std), (sr, sr_std) = [(np.mean(v), np.std(v, ddof=1)) for v in zip(*per_cell)]
+        headline, table1 = [line for line in lines if line.startswith(f"| {label} |")][:2]
+        assert headline.startswith(f"| {label} | 2 | {ret:.2f} ± {ret_std:.2f} | {sr:.1f} ± {sr_std:.1f} |")
+        assert f"| {sr:.1f} ± {sr_std:.1f} |" in table1 and "| highway-fast-v0 | 256 |" in table1
+    # the reference drivers ran on the same seeds and are in the headline
+    for policy, label in (("ref:always-slower", "reference: always SLOWER"), ("teacher:rules", "teacher rules via")):
+        ret, sr = q(home, f"""select avg(total_reward), 100 * avg(case when crashed then 0 else 1 end)
+            from evaluations where policy = '{policy}' and episode < 4""")[0]
+        row = next(line for line in lines if line.startswith(f"| *{label}"))
+        assert f"| — | {ret:.2f} | {sr:.1f} |" in row
+    assert [m["method"] for m in result["data"]["methods"]] == sorted(
+        ("baseline", "il"), key=lambda m: -next(x["env_return"] for x in result["data"]["methods"] if x["method"] == m))
     assert "| paper: imitation | highway-v0 |" in md and "| 82 |" in md
     assert "llmppo experiment --name main --methods baseline,il --seeds 0,1" in md
     assert result["data"]["retrain_calls"] == 0
@@ -99,7 +110,8 @@ def test_readme_section_is_replaced_and_stable(experiment_home, tmp_path):
     report.run(cfg, log=lambda m: None)
     first = readme.read_text()
     assert "old" not in first and "before" in first and "after" in first
-    assert "| PPO baseline | highway-fast-v0 | 256 |" in first
+    assert "| PPO baseline | 2 |" in first and "highway-fast-v0, budget 256 env steps" in first
+    assert "reference: always SLOWER" in first
     report.run(cfg, log=lambda m: None)
     assert readme.read_text() == first
     readme.write_text("no markers here\n")
@@ -107,29 +119,40 @@ def test_readme_section_is_replaced_and_stable(experiment_home, tmp_path):
         report.run(cfg, log=lambda m: None)
 
 
+def _method_row(m, ret, sr, std=1.0):
+    row = {"method": m, "env_id": "highway-fast-v0", "timesteps": 100, "teacher": "rules", "seeds": 3, "episodes": 4,
+           "env_return": ret, "sr": sr, "mean_speed": 22.0, "distance": 600.0, "ss_min": 3.0, "ss_mean": 20.0,
+           "action_mix": [0.2] * 5}
+    return row | {k + "_std": std for k in ("env_return", "sr", "mean_speed", "distance", "ss_min", "ss_mean")}
+
+
 def test_ablation_figure_from_prll_methods(tmp_path):
     """Figures and the ablation table from stored-shape data (PRLL labels need MiniLM; not here)."""
-    methods = [{"method": m, "env_id": "highway-fast-v0", "timesteps": 100, "teacher": "rules", "seeds": 2,
-                "episodes": 4, "ss_min": 3.0, "ss_min_std": 1.0, "ss_mean": 20.0, "ss_mean_std": 2.0,
-                "sr": sr, "sr_std": 5.0, "mean_speed": 22.0}
-               for m, sr in (("baseline", 40.0), ("prll-pr", 60.0), ("prll-rs", 70.0), ("prll", 80.0))]
-    data = {"experiment": "t", "cells": [], "methods": methods, "curves": [], "mean_curves": {}, "sweeps": {},
-            "teacher_calls": [], "retrain_calls": 0, "run": None, "pipeline": []}
+    methods = [_method_row(m, ret, sr, 5.0) for m, ret, sr in
+               (("baseline", 20.0, 40.0), ("prll-pr", 21.0, 60.0), ("prll-rs", 22.0, 70.0), ("prll", 23.0, 80.0))]
+    data = {"experiment": "t", "cells": [], "methods": methods, "references": [], "curves": [], "mean_curves": {},
+            "sweeps": {}, "teacher_calls": [], "retrain_calls": 0, "run": None, "pipeline": []}
     figures = report.write_figures(data, tmp_path)
-    assert figures == {"ablation": "prll_ablation.png"}
+    assert figures == {"sr_speed": "sr_vs_speed.png", "ablation": "prll_ablation.png"}
     md = report.render(data, figures, None)
-    assert "| without PR (prll-rs) | 70.0 ± 5.0 |" in md and "| without RS (prll-pr) | 60.0 ± 5.0 |" in md
+    assert "| without PR (prll-rs) | 22.00 ± 5.00 | 70.0 ± 5.0 |" in md
+    assert "| without RS (prll-pr) | 21.00 ± 5.00 | 60.0 ± 5.0 |" in md
 
 
-def test_sample_efficiency_and_separation():
-    curves = [{"method": m, "seed": s, "timesteps": t, "sr": sr, "ss_mean": 20.0, "mean_speed": 22.0, "episodes": 10}
-              for m, pts in (("baseline", [0, 20, 50]), ("il", [0, 60, 90]))
-              for s in (0, 1) for t, sr in zip((0, 100, 200), pts)]
+def test_sample_efficiency_and_verdicts():
+    curves = [{"method": m, "seed": s, "timesteps": t, "sr": 50.0, "ss_mean": 20.0, "mean_speed": 22.0,
+               "mean_return": r, "episodes": 10}
+              for m, pts in (("baseline", [5, 12, 20]), ("il", [5, 21, 24])) for s in (0, 1)
+              for t, r in zip((0, 100, 200), pts)]
     target, reach = report.sample_efficiency(report.mean_curves(curves))
-    assert target == 50 and reach == {"baseline": 200, "il": 100}
-    m = lambda name, sr, std: {"method": name, "sr": sr, "sr_std": std, "seeds": 3}  # noqa: E731
-    assert report.separation([m("baseline", 50, 5), m("il", 80, 5)])[0] is True
-    assert report.separation([m("baseline", 50, 20), m("il", 60, 20)])[0] is False
+    assert target == 20 and reach == {"baseline": 200, "il": 100}
+    base = _method_row("baseline", 20.0, 70.0, 1.0)
+    assert report.compare(_method_row("il", 23.0, 70.0, 1.0), base, "env_return") == {"gap": 3.0, "spread": 2.0,
+                                                                                       "beyond": True}
+    assert report.verdict(_method_row("il", 23.0, 70.0, 1.0), base).startswith("**better** on env return")
+    assert report.verdict(_method_row("il", 21.0, 70.0, 1.0), base).startswith("not distinguishable")
+    assert "SR lower beyond" in report.verdict(_method_row("il", 21.0, 60.0, 1.0), base)
+    assert report.verdict(_method_row("il", 15.0, 70.0, 1.0), base).startswith("**worse**")
 
 
 def test_bad_experiment_inputs():
@@ -146,7 +169,7 @@ def test_kill_midway_then_rerun_finishes_only_the_rest(labelled_copy):
     home = labelled_copy
     cmd = [sys.executable, "-m", "pipeline.cli", "experiment", "--home", str(home), "-m", "baseline,il",
            "--seeds", "0,1", "--timesteps", "256", "--curve-every", "128", "--curve-episodes", "2",
-           "--eval-episodes", "4", "--jobs", "2"]
+           "--eval-episodes", "4", "--jobs", "2", "--env", "highway-fast-v0"]
     env = dict(os.environ, MPLCONFIGDIR=str(home / "mpl"))
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=env, start_new_session=True,
                             cwd=Path(__file__).resolve().parents[2])

@@ -1,0 +1,61 @@
+"""The queries ``llmppo report`` runs, and prints at the end of the report so that
+``llmppo sql`` gives the same numbers: the one SQL surface of the report stage."""
+
+from __future__ import annotations
+
+from labels.store.connection import _sql_str as _q
+from labels.store.schema import ACTION_COUNT_COLUMNS
+
+_EPISODE_METRICS = """count(*) AS episodes, min(e.survival_steps) AS ss_min, avg(e.survival_steps) AS ss_mean,
+       100 * avg(CASE WHEN e.crashed THEN 0 ELSE 1 END) AS sr, avg(e.mean_speed) AS mean_speed,
+       avg(e.total_reward) AS env_return, avg(e.distance) AS distance, """ + ", ".join(
+    f"sum(e.{c}) AS {c}" for c in ACTION_COUNT_COLUMNS)
+
+
+def cells_sql(experiment: str) -> str:
+    """Per cell: the final evaluation's env return, SR%, speed, distance, SS_min, SS_mean, action counts."""
+    return f"""SELECT c.cell, c.method, c.seed, c.setting, c.value, c.env_id, c.timesteps, c.teacher,
+       {_EPISODE_METRICS}
+FROM experiment_cells c JOIN evaluations e ON e.run_id = c.eval_run_id AND e.policy = c.model
+WHERE c.experiment = {_q(experiment)}
+GROUP BY ALL ORDER BY c.method, c.setting NULLS FIRST, c.value, c.seed"""
+
+
+def methods_sql(experiment: str) -> str:
+    """Per method (default settings): mean and sample std over training seeds."""
+    stats = ", ".join(f"avg({m}) AS {m}, stddev_samp({m}) AS {m}_std"
+                      for m in ("env_return", "sr", "mean_speed", "distance", "ss_min", "ss_mean"))
+    counts = ", ".join(f"sum({c}) AS {c}" for c in ACTION_COUNT_COLUMNS)
+    return f"""WITH cell AS ({cells_sql(experiment)})
+SELECT method, any_value(env_id) AS env_id, any_value(timesteps) AS timesteps, any_value(teacher) AS teacher,
+       count(*) AS seeds, any_value(episodes) AS episodes, {stats}, {counts}
+FROM cell WHERE setting IS NULL GROUP BY method"""
+
+
+def references_sql(run_ids: dict[str, str]) -> str:
+    """The teachers and reference drivers the experiment evaluated on the same seeds."""
+    ids = ", ".join(_q(r) for r in run_ids.values()) or "NULL"
+    return f"""SELECT e.policy, {_EPISODE_METRICS}
+FROM evaluations e WHERE e.run_id IN ({ids}) GROUP BY ALL ORDER BY env_return DESC"""
+
+
+def curves_sql(experiment: str) -> str:
+    return f"""SELECT c.method, c.seed, l.timesteps, l.sr, l.ss_mean, l.mean_speed, l.mean_return, l.episodes
+FROM learning_curves l JOIN experiment_cells c USING (experiment, cell)
+WHERE l.experiment = {_q(experiment)} AND c.setting IS NULL ORDER BY c.method, c.seed, l.timesteps"""
+
+
+TEACHER_SQL = """SELECT teacher, task, count(*) AS calls, count(*) FILTER (WHERE status = 'ok') AS ok,
+       coalesce(sum(prompt_tokens), 0) AS prompt_tokens, coalesce(sum(completion_tokens), 0) AS completion_tokens
+FROM teacher_calls GROUP BY ALL ORDER BY teacher, task"""
+RETRAIN_CALLS_SQL = "SELECT coalesce(sum(teacher_calls), 0) FROM runs WHERE stage IN ('retrain', 'experiment')"
+
+
+def experiment_run_sql(experiment: str) -> str:
+    """The config of an experiment's latest run (its command line, its reference run ids)."""
+    return (f"SELECT config FROM runs WHERE stage = 'experiment' AND config->>'name' = {_q(experiment)} "
+            "ORDER BY finished_at DESC LIMIT 1")
+
+
+PIPELINE_RUNS_SQL = ("SELECT stage, config FROM runs WHERE stage IN ('rollout', 'label') AND status = 'ok' "
+                     "ORDER BY started_at")
