@@ -207,7 +207,7 @@ def _policy_pair(args):
 @pytest.mark.slow
 def test_fast_equals_stock_on_full_policy_driven_highway_v0_episodes():
     """Full-length closed-loop episodes (issue #17): 6 seeds under an observation-driven rule,
-    then 3 under a PPO trained 512 steps on the fast core (about 4 minutes on 2 cores)."""
+    then 3 under a PPO trained 1024 steps on the fast core (about 2 minutes on 2 cores)."""
     from trainer.env import make_vec_env
     from trainer.ppo import PPOConfig, make_ppo
     from trainer.sim_check import cautious_policy, record_policy, sb3_policy
@@ -221,11 +221,11 @@ def test_fast_equals_stock_on_full_policy_driven_highway_v0_episodes():
 
     venv = make_vec_env("highway-v0", seed=3, sim="fast")
     model = make_ppo(venv, seed=3, config=PPOConfig(n_steps=256, n_epochs=4))
-    model.learn(512)
+    model.learn(1024)
     policy = sb3_policy(model)
-    steps = 0
+    lengths = []
     for seed in seeds[:3]:
         stock, fast = record_policy("highway-v0", "stock", seed, policy), record_policy("highway-v0", "fast", seed, policy)
         assert first_difference(stock, fast) is None, (seed, first_difference(stock, fast))
-        steps += len(stock.actions)
-    assert steps >= 30
+        lengths.append(len(stock.actions))
+    assert sum(lengths) >= 45 and max(lengths) == 30  # here [15, 30, 8]
