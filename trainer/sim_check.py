@@ -38,7 +38,7 @@ def cautious_policy(obs: np.ndarray) -> int:
     """A closed-loop stand-in for a trained policy that survives most full episodes: SLOWER
     when a vehicle is close ahead in the ego's lane, IDLE otherwise (an observation-driven
     rule, so the action sequence depends on the simulated states)."""
-    ego, others = obs[0], obs[1:]
+    others = obs[1:]  # rows relative to the ego: presence, x, y, vx, vy
     ahead = (others[:, 0] > 0) & (others[:, 1] > 0) & (others[:, 1] < 0.15) & (np.abs(others[:, 2]) < 0.1)
     return 4 if ahead.any() else 1
 
