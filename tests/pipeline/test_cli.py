@@ -43,6 +43,22 @@ BAD_INPUT = [
     pytest.param(("retrain", "--no-such-option"), "No such option", id="retrain-unknown-option"),
     pytest.param(("sql",), "Missing argument 'query'", id="sql-no-query"),
     pytest.param(("frobnicate",), "No such command", id="unknown-command"),
+    pytest.param(("evaluate", "--episodes", "2.5"), "valid integer", id="evaluate-episodes-not-an-integer"),
+    # bad values (issue 12): non-finite weights, negative seeds, paths out of models/, bounds
+    pytest.param(("retrain", "-m", "rs", "--shaping-gamma", "nan"), "finite", id="retrain-gamma-nan"),
+    pytest.param(("retrain", "-m", "il", "--beta", "inf"), "finite", id="retrain-beta-inf"),
+    pytest.param(("retrain", "-m", "il", "--alpha", "-inf"), "finite", id="retrain-alpha-minus-inf"),
+    pytest.param(("experiment", "--sweep", "gamma=0.1,nan"), "finite", id="experiment-sweep-nan"),
+    pytest.param(("rollout", "--seed", "-1"), "seed must be a non-negative", id="rollout-negative-seed"),
+    pytest.param(("retrain", "-m", "il", "--name", "../../outside"), "bad model name", id="retrain-name-escapes"),
+    pytest.param(("retrain", "-m", "il", "--name", "/tmp/abs"), "bad model name", id="retrain-name-absolute"),
+    pytest.param(("evaluate", "--jobs", "0"), "jobs must be a positive", id="evaluate-jobs-0"),
+    pytest.param(("retrain", "--jobs", "0"), "jobs must be a positive", id="retrain-jobs-0"),
+    pytest.param(("rollout", "--max-steps", "100000"), "at most 1000", id="rollout-max-steps-unbounded"),
+    pytest.param(("evaluate", "--eval-seeds", "test"), "unknown seed range", id="evaluate-unknown-seed-range"),
+    pytest.param(("sql", "selec 1"), "SQL error", id="sql-syntax-error"),
+    pytest.param(("sql", "select * from no_such_table"), "SQL error", id="sql-unknown-table"),
+    pytest.param(("results", "import", "{tmp}/missing.json"), "no results file", id="results-import-missing"),
 ]
 
 
@@ -51,8 +67,98 @@ def test_bad_input_exits_2_and_changes_nothing(labelled_copy, tmp_path, args, me
     before = counts(labelled_copy)
     r = llmppo(labelled_copy, *(a.replace("{tmp}", str(tmp_path)) for a in args))
     assert r.exit_code == 2 and message in r.stderr, (r.exit_code, r.stderr)
-    assert "Traceback" not in r.stderr and r.stdout == ""
+    assert "Traceback" not in r.stderr and r.stdout == "" and len(r.stderr.strip().splitlines()) == 1
     assert counts(labelled_copy) == before
+
+
+def test_debug_adds_the_traceback_and_keeps_the_code(labelled_copy):
+    r = llmppo(labelled_copy, "--debug", "retrain", "-m", "rs", "--shaping-gamma", "nan")
+    assert r.exit_code == 2 and "Traceback" in r.stderr and r.stderr.strip().endswith("got nan")
+
+
+HOSTILE_SQL = [
+    pytest.param("copy (select 1) to '{home}/trajectories/evil.parquet'", id="copy-into-the-home"),
+    pytest.param("copy states to '{tmp}/out.csv'", id="copy-out"),
+    pytest.param("select * from read_csv('/etc/passwd')", id="read-csv-outside"),
+    pytest.param("select * from read_text('/etc/hostname')", id="read-text-outside"),
+    # (DuckDB lets a connection read its own database file; anything else in the home is refused)
+    pytest.param("select * from read_blob('{home}/models/baseline.json')", id="read-blob-in-the-home"),
+    pytest.param("select * from glob('/etc/*')", id="glob"),
+    pytest.param("select * from read_parquet('https://example.com/x.parquet')", id="remote-url"),
+    pytest.param("attach '{tmp}/other.duckdb' as o", id="attach"),
+    pytest.param("set enable_external_access = true", id="set-external-access"),
+    pytest.param("install httpfs", id="install-extension"),
+    pytest.param("load httpfs", id="load-extension"),
+    pytest.param("export database '{tmp}/dump'", id="export-database"),
+    pytest.param("select * from query('copy (select 1) to ''{tmp}/q.csv''')", id="query-wrapping-copy"),
+    pytest.param("with x as (select 1) select * from read_csv('{home}/../outside.csv')", id="cte-read-outside"),
+    pytest.param("create table t as select 1", id="create"),
+    pytest.param("select 1; drop table states", id="two-statements"),
+    pytest.param("pragma enable_external_access", id="pragma"),
+]
+
+
+@pytest.mark.parametrize("query", HOSTILE_SQL)
+def test_hostile_sql_is_refused_and_touches_nothing(labelled_copy, tmp_path, query):
+    home, out = labelled_copy, tmp_path / "out"
+    out.mkdir()
+    (home.parent / "outside.csv").write_text("a\n1\n")
+    before = sorted((p.relative_to(home), p.stat().st_size) for p in home.rglob("*") if p.is_file())
+    r = llmppo(home, "sql", query.format(home=home, tmp=out))
+    assert r.exit_code == 2 and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, r.stderr
+    after = sorted((p.relative_to(home), p.stat().st_size) for p in home.rglob("*") if p.is_file())
+    assert after == before and list(out.iterdir()) == []
+
+
+def test_trajectories_follow_a_moved_or_copied_home(labelled_copy, tmp_path):
+    """The view is registered at open time: a copy reads its own Parquet, not the original's."""
+    copy = tmp_path / "copy"
+    shutil.copytree(labelled_copy, copy)
+    shutil.rmtree(labelled_copy / "trajectories")
+    r = llmppo(copy, "sql", "select count(*) from trajectories", "--format", "csv")
+    assert r.exit_code == 0 and int(r.stdout.splitlines()[1]) > 0, r.stderr
+    moved = tmp_path / "moved"
+    copy.rename(moved)
+    assert llmppo(moved, "sql", "select count(*) from trajectories", "--format", "csv").stdout == r.stdout
+
+
+def foreign_store(home: Path) -> None:
+    import duckdb
+
+    home.mkdir(parents=True, exist_ok=True)
+    con = duckdb.connect(str(home / "labels.duckdb"))
+    con.execute("create table customers (id int)")
+    con.close()
+
+
+@pytest.mark.parametrize("command", [("label",), ("sql", "select 1"), ("evaluate", "--episodes", "1")],
+                         ids=["label", "sql", "evaluate"])
+def test_a_foreign_duckdb_file_is_refused_never_migrated(tmp_path, command):
+    import duckdb
+
+    home = tmp_path / "home"
+    foreign_store(home)
+    r = llmppo(home, *command)
+    assert r.exit_code == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    if command[0] != "label":  # label stops earlier: the home has no trajectories
+        assert "another program" in r.stderr
+    con = duckdb.connect(str(home / "labels.duckdb"), read_only=True)
+    assert [t[0] for t in con.execute("show tables").fetchall()] == ["customers"]
+    con.close()
+
+
+def test_a_home_that_is_a_file_is_bad_input(tmp_path):
+    home = tmp_path / "home"
+    home.write_text("not a folder")
+    r = llmppo(home, "evaluate", "--episodes", "1")
+    assert r.exit_code == 2 and "is a file" in r.stderr, r.stderr
+
+
+def test_a_changed_baseline_zip_is_not_reused(labelled_copy):
+    model = labelled_copy / "models" / "baseline.zip"
+    model.write_bytes(model.read_bytes() + b"tampered")
+    r = llmppo(labelled_copy, "rollout", "--env", "highway-fast-v0", "--timesteps", "256", "--episodes", "4")
+    assert r.exit_code == 2 and "does not match the sha256" in r.stderr, r.stderr
 
 
 def corrupt_parquet(home: Path) -> None:
