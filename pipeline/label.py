@@ -29,6 +29,7 @@ from datetime import datetime, timezone
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
@@ -116,6 +117,14 @@ def make_teacher(cfg: LabelConfig):
     return HttpTeacher(cfg.http)
 
 
+COLUMN_TYPES = {  # what the label stage reads, as pipeline/rollout.py's SCHEMA writes it (that module needs torch)
+    "obs": lambda t: t == pa.list_(pa.float32()),
+    "state_key": pa.types.is_string,
+    "episode": pa.types.is_integer,
+    "step": pa.types.is_integer,
+}
+
+
 def read_trajectory_metadata(art: Artifacts) -> list[dict]:
     """Validate every Parquet part (readable, right columns) and return each run's metadata."""
     files = sorted(art.trajectories.glob("run=*/part-*.parquet"))
@@ -131,6 +140,10 @@ def read_trajectory_metadata(art: Artifacts) -> list[dict]:
         missing = {"state_key", "obs", "run_id", "episode", "step"} - set(schema.names)
         if missing:
             raise BadInput(f"{path} lacks the columns {sorted(missing)}; it was not written by llmppo rollout")
+        wrong = {name: str(schema.field(name).type) for name, ok in COLUMN_TYPES.items() if not ok(schema.field(name).type)}
+        if wrong:
+            raise BadInput(f"{path}: columns of the wrong type ({', '.join(f'{k} is {v}' for k, v in wrong.items())}; "
+                           "obs must be list<float32>, state_key a string); it was not written by llmppo rollout")
         meta = {k.decode(): json.loads(v) for k, v in (schema.metadata or {}).items() if k != b"ARROW:schema"}
         runs.setdefault(path.parent.name, meta)
     return list(runs.values())

@@ -166,12 +166,23 @@ def corrupt_parquet(home: Path) -> None:
     part.write_bytes(b"PAR1 this is not parquet")
 
 
+def obs_of_the_wrong_type(home: Path) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    part = next((home / "trajectories").glob("run=*/part-*.parquet"))
+    table = pq.read_table(part)
+    obs = pa.array([[str(x) for x in o] for o in table.column("obs").to_pylist()], pa.list_(pa.string()))
+    pq.write_table(table.set_column(table.schema.get_field_index("obs"), "obs", obs), part)
+
+
 def empty(home: Path) -> None:
     shutil.rmtree(home)
 
 
 @pytest.mark.parametrize("spoil,message", [
     pytest.param(corrupt_parquet, "corrupt Parquet", id="corrupt-parquet"),
+    pytest.param(obs_of_the_wrong_type, "columns of the wrong type (obs is list<element: string>", id="obs-wrong-type"),
     pytest.param(empty, "no trajectories", id="no-trajectories"),
 ])
 def test_bad_artifacts_exit_2(labelled_copy, spoil, message):
