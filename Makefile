@@ -62,7 +62,7 @@ readme: setup
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(LLMPPO) report --experiment $(EXPERIMENT) --out reports --readme README.md
 
 test: setup
-	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(BIN)/python -m pytest -q
+	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(BIN)/python -m pytest -q --durations=15
 
 lint: setup
 	$(BIN)/ruff check .

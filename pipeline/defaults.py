@@ -7,8 +7,9 @@ a few of them in its own syntax; tests/pipeline/test_defaults.py fails when they
 TIMESTEPS = 10000
 """PPO training budget of retrain and of every experiment cell [env steps] on highway-v0.
 
-Read off the baseline's learning curve on the validation seeds (benchmarks/baseline_budget.py,
-README "Choosing the budget"), capped by what 2 cores can train for 5 seeds x 4 methods."""
+What 2 cores can train for 5 seeds x 4 methods in a session (the grid took 50 minutes). The
+baseline's mean curve is flat from 4k to 8k steps and still rises at 10k (README, "Choosing
+the budget"); benchmarks/baseline_budget.py measures a longer curve on the validation seeds."""
 ROLLOUT_TIMESTEPS = TIMESTEPS
 """The rollout's baseline PPO: the same budget, so `make retrain`'s baseline row is a fair one."""
 ROLLOUT_EPISODES = 40

@@ -34,7 +34,9 @@ def test_stages_read_the_ranges():
 
     assert inspect.signature(LearningCurve).parameters["seed_base"].default == vocab.CURVE.base
     assert "ROLLOUT.seed(" in inspect.getsource(rollout.roll_out_part)
-    assert "EVALUATION.seed(" in inspect.getsource(evaluate.evaluate_policy)
+    assert "cfg.seeds.seed(" in inspect.getsource(evaluate.evaluate_policy)
+    assert evaluate.EvaluateConfig().seeds is vocab.EVALUATION
+    assert evaluate.EvaluateConfig(seed_range="validation").seeds is vocab.VALIDATION
 
 
 def test_action_vocabulary_is_shared():
