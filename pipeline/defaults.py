@@ -7,9 +7,10 @@ a few of them in its own syntax; tests/pipeline/test_defaults.py fails when they
 TIMESTEPS = 10000
 """PPO training budget of retrain and of every experiment cell [env steps] on highway-v0.
 
-What 2 cores can train for 5 seeds x 4 methods in a session (the grid took 50 minutes). The
-baseline's mean curve is flat from 4k to 8k steps and still rises at 10k (README, "Choosing
-the budget"); benchmarks/baseline_budget.py measures a longer curve on the validation seeds."""
+What 2 cores can train for 5 seeds x 4 methods in a session (the grid took 50 minutes). It is
+short of where the baseline stops improving: on the validation seeds its env return is flat
+from 2.5k to 12.8k steps and peaks near 25k (benchmarks/baseline_budget.py, one seed; README
+"Choosing the budget"), so results at this budget compare methods early in training."""
 ROLLOUT_TIMESTEPS = TIMESTEPS
 """The rollout's baseline PPO: the same budget, so `make retrain`'s baseline row is a fair one."""
 ROLLOUT_EPISODES = 40
