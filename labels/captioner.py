@@ -25,7 +25,7 @@ from labels import vocab
 CAPTIONER_REVISION = 2
 """2: time-to-collision and headway bands, cars approaching from behind in side lanes, cars
 cutting in (issue 10: revision 1's bands merged states that need different actions)."""
-GRANULARITIES = ("coarse", "fine")
+GRANULARITIES = vocab.GRANULARITIES
 
 # Normalisation of highway-env's Kinematics observation (normalize=True, absolute=False):
 # x in [-5 * MAX_SPEED, 5 * MAX_SPEED] m, y in [-W * lanes, W * lanes] m and

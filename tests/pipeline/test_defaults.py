@@ -18,12 +18,13 @@ def make_default(name: str) -> str:
 def test_makefile_defaults_equal_the_python_ones():
     assert make_default("ENV") == vocab.DEFAULT_ENV
     assert make_default("TIMESTEPS") == str(defaults.TIMESTEPS)
+    assert make_default("ROLLOUT_TIMESTEPS") == "$(TIMESTEPS)" and defaults.ROLLOUT_TIMESTEPS == defaults.TIMESTEPS
     assert make_default("EPISODES") == str(defaults.ROLLOUT_EPISODES)
     assert make_default("EVAL_EPISODES") == str(defaults.EVAL_EPISODES)
     assert make_default("JOBS") == str(defaults.JOBS)
     assert make_default("SIM") == vocab.DEFAULT_SIM
     assert make_default("SEEDS").split() == [str(s) for s in defaults.EXPERIMENT_SEEDS]
-    assert all(m in methods.METHODS for m in make_default("EXP_METHODS").split())
+    assert tuple(make_default("EXP_METHODS").split()) == defaults.EXPERIMENT_METHODS
     assert all(m in methods.METHODS for m in make_default("METHODS").split())
 
 
