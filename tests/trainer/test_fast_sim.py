@@ -42,8 +42,9 @@ def test_fast_equals_stock_highway_fast_v0():
 
 
 def test_fast_equals_stock_highway_v0_short():
-    """The default suite's highway-v0 check: 5 seeds x 60 steps (stock runs ~5 steps/s)."""
-    _check_equivalence("highway-v0", 60)
+    """The default suite's highway-v0 check: 5 seeds x 40 steps (stock runs ~3-5 steps/s; the
+    full-length policy-driven episode of test_fast_kernels.py and the slow test cover the rest)."""
+    _check_equivalence("highway-v0", 40)
 
 
 @pytest.mark.slow
