@@ -31,12 +31,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from labels.vocab import EVALUATION  # noqa: E402
 from trainer.env import EPISODE_STEPS  # noqa: E402
 from trainer.sim_check import first_difference, fixed_actions, record, record_policy, sb3_policy  # noqa: E402
 
 PAPER_ENV = "highway-v0"
 FLOORS = {"highway-v0": 10.0, "highway-fast-v0": 1.5, "ppo": 8.0}  # issue #17 (highway-v0, PPO); issue #5
-POLICY_SEED_BASE = 10_000  # the evaluation seeds' range: episodes the policy never trained on
+POLICY_SEED_BASE = EVALUATION.base  # labels/vocab.py: episodes the policy never trained on
 
 
 def _global_rngs(state=None):

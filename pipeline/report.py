@@ -233,16 +233,13 @@ def verdict(m: dict, base: dict) -> str:
     ret, sr = compare(m, base, "env_return"), compare(m, base, "sr")
     if ret["beyond"] is None:
         return "fewer than two seeds: cannot tell"
-    if ret["beyond"] and ret["gap"] > 0:
-        head = f"**better** on env return ({ret['gap']:+.2f}, beyond the spread of {ret['spread']:.2f})"
-    elif ret["beyond"]:
-        head = f"**worse** on env return ({ret['gap']:+.2f}, beyond the spread of {ret['spread']:.2f})"
+    if ret["beyond"]:
+        head = (f"**{'better' if ret['gap'] > 0 else 'worse'}** on env return ({ret['gap']:+.2f}, beyond the spread "
+                f"of {ret['spread']:.2f})")
     else:
         head = f"not distinguishable on env return ({ret['gap']:+.2f} within a spread of {ret['spread']:.2f})"
-    if sr["beyond"] and sr["gap"] > 0:
-        tail = f"SR higher beyond the spread ({sr['gap']:+.1f} points)"
-    elif sr["beyond"]:
-        tail = f"SR lower beyond the spread ({sr['gap']:+.1f} points)"
+    if sr["beyond"]:
+        tail = f"SR {'higher' if sr['gap'] > 0 else 'lower'} beyond the spread ({sr['gap']:+.1f} points)"
     else:
         tail = f"SR within the spread ({sr['gap']:+.1f} points)"
     return f"{head}; {tail}"

@@ -72,3 +72,22 @@ def labelled_copy(tiny_home, tmp_path):
     home = tmp_path / "home"
     shutil.copytree(tiny_home, home)
     return home
+
+
+@pytest.fixture
+def server_as():
+    """``server_as(profile, **attributes)``: a started TeacherServer answering as that software."""
+    from teacher_server import TeacherServer
+
+    servers = []
+
+    def make(profile: str, **attrs):
+        srv = TeacherServer(profile=profile)
+        for name, value in attrs.items():
+            setattr(srv, name, value)
+        servers.append(srv.start())
+        return srv
+
+    yield make
+    for srv in servers:
+        srv.stop()

@@ -13,7 +13,6 @@ from labels.rules import critic_scores, expert_action
 from labels.http_teacher import HttpTeacher, HttpTeacherConfig, TeacherUnavailable, parse_retry_after
 from labels.prompts import answer_schema
 from labels.teacher import LabelRequest, TeacherAnswer
-from teacher_server import TeacherServer
 
 CAPTION = ("You are in the middle lane of 3 lanes, driving at a fast speed. In your lane a car is dangerously "
            "close ahead. To your left the lane is free. To your right the lane is occupied.")
@@ -26,23 +25,6 @@ def teacher(server, api_key=None, **kw):
                deadline_s=1.0, max_attempts=4, backoff_base_s=0.01, backoff_max_s=0.05)
     cfg.update(kw)
     return HttpTeacher(HttpTeacherConfig(**cfg), api_key=api_key)
-
-
-@pytest.fixture
-def server_as():
-    """``server_as(profile, **attributes)``: a started TeacherServer answering as that software."""
-    servers = []
-
-    def make(profile: str, **attrs) -> TeacherServer:
-        srv = TeacherServer(profile=profile)
-        for name, value in attrs.items():
-            setattr(srv, name, value)
-        servers.append(srv.start())
-        return srv
-
-    yield make
-    for srv in servers:
-        srv.stop()
 
 
 def preflight(t: HttpTeacher, req: LabelRequest | None = None):

@@ -162,22 +162,6 @@ def label_in_process(home, base_url, *args, key=None):
     return r.exit_code, r.stderr
 
 
-@pytest.fixture
-def server_as():
-    servers = []
-
-    def make(profile: str, **attrs) -> TeacherServer:
-        srv = TeacherServer(profile=profile)
-        for name, value in attrs.items():
-            setattr(srv, name, value)
-        servers.append(srv.start())
-        return srv
-
-    yield make
-    for srv in servers:
-        srv.stop()
-
-
 def test_llama_cpp_python_auto_json_object_exit_1_by_reason_then_retry(labelled_copy, server_as):
     """llama-cpp-python 0.3.36: json_schema gets HTTP 500, json_object + schema works, numbers can break bounds."""
     srv = server_as("llama-cpp-python", models=["tiny.gguf"])
