@@ -142,7 +142,7 @@ def guidance_cost_us(env_id: str, table) -> tuple[float, float]:
     for obs in obs_list:
         for w in (imitation, shaping):
             key = w.table.captioner.key(obs)
-            w.term(key, 1)
+            w.term(key, 1, obs)
     guide_s = time.perf_counter() - t
     return 1e6 * guide_s / len(obs_list), 1e6 * env_s / len(obs_list)
 

@@ -58,6 +58,18 @@ VALIDATION = SeedRange("validation", 30_000)
 """Where settings (budgets, weights) are chosen by comparing runs."""
 CURVE = SeedRange("curve", 40_000)
 """Learning-curve points during training."""
+ROUND_EPISODES = 1_000
+"""Labelling round r (pipeline/rounds.py) rolls out episodes r * ROUND_EPISODES + i of ``ROLLOUT``;
+round 0 is the rollout stage's own (episodes 0..), so no two rounds share a seed."""
+
+
+def round_first_episode(round_no: int) -> int:
+    first = round_no * ROUND_EPISODES
+    if not 0 <= first < ROLLOUT.size:
+        raise ValueError(f"round {round_no} is outside the rollout seed range (rounds 0..{ROLLOUT.size // ROUND_EPISODES - 1})")
+    return first
+
+
 SEED_RANGES = (EVALUATION, ROLLOUT, VALIDATION, CURVE)
 EVAL_RANGES = {r.name: r for r in (EVALUATION, VALIDATION)}
 """Where a final evaluation may run: the reported numbers, or the range for choosing settings."""

@@ -35,6 +35,7 @@ Timesteps = Annotated[int, typer.Option("--timesteps", envvar="LLMPPO_TIMESTEPS"
 Granularity = Annotated[str, typer.Option("--granularity", envvar="LLMPPO_GRANULARITY", help="Captioner granularity: coarse or fine.")]
 Sim = Annotated[str, typer.Option("--sim", envvar="LLMPPO_SIM", help="Simulator: fast (exact fast core, same trajectories) or stock (highway-env's own code).")]
 EvalSeeds = Annotated[str, typer.Option("--eval-seeds", envvar="LLMPPO_EVAL_SEEDS", help=f"Seed range of the final evaluation: evaluation ({EVALUATION.base}+i, the numbers to report) or validation ({VALIDATION.base}+i, where settings are chosen: never tune on the evaluation seeds).")]
+OnMiss = Annotated[str, typer.Option("--on-miss", envvar="LLMPPO_ON_MISS", help="A state without a label gets: none (no guidance term, a miss) or nearest (the closest labelled state's label by the caption's features, counted apart as a nearest hit).")]
 MaxSteps = Annotated[int, typer.Option("--max-steps", envvar="LLMPPO_MAX_STEPS", help="Policy steps per episode at most (paper: 30).")]
 
 
@@ -141,6 +142,7 @@ def retrain(
     jobs: Annotated[int, typer.Option(envvar="LLMPPO_JOBS", help="Methods trained side by side (processes).")] = 1,
     force: Annotated[bool, typer.Option(help="Train even if an up-to-date model exists.")] = False,
     sim: Sim = DEFAULT_SIM,
+    on_miss: OnMiss = "none",
 ) -> None:
     """Train PPO with guidance looked up in the label store; the teacher is never called."""
     from pipeline.retrain import RetrainConfig, run
@@ -151,8 +153,46 @@ def retrain(
     cfg = RetrainConfig(home=str(home), method=methods[0] if methods else "", env_id=env, timesteps=timesteps,
                         seed=seed, max_steps=max_steps, teacher=teacher, prompt_version=prompt_version, beta=beta, alpha=alpha,
                         beta_schedule=beta_schedule, beta_final=beta_final, shaping_gamma=shaping_gamma, prll_alpha=prll_alpha, sigma=sigma, preference=preference,
-                        granularity=granularity, name=name, force=force, sim=sim)
+                        granularity=granularity, name=name, force=force, sim=sim, on_miss=on_miss)
     run(cfg, methods=methods, jobs=jobs, log=err)
+
+
+@app.command()
+def rounds(
+    rounds: Annotated[int, typer.Option("--rounds", envvar="LLMPPO_ROUNDS", help="Rounds after round 0 (the rollout's states).")] = defaults.ROUNDS,
+    method: Annotated[str, typer.Option("--method", "-m", envvar="LLMPPO_METHOD", help="The guided method retrained and rolled out each round; its label tasks are asked.")] = "il",
+    home: Home = Path("artifacts"),
+    env: EnvId = DEFAULT_ENV,
+    timesteps: Timesteps = defaults.TIMESTEPS,
+    seed: Seed = 0,
+    max_steps: MaxSteps = EPISODE_STEPS,
+    episodes: Annotated[int, typer.Option("--episodes", envvar="LLMPPO_EPISODES", help="Episodes of the retrained policy rolled out per round (seeds of its own).")] = defaults.ROLLOUT_EPISODES,
+    teacher: Annotated[str, typer.Option("--teacher", help="rules, or http:<model> (the server at --base-url).")] = "rules",
+    base_url: Annotated[Optional[str], typer.Option(envvar="LLMPPO_BASE_URL", help="The http teacher's server, including /v1.")] = None,
+    granularity: Granularity = "coarse",
+    on_miss: OnMiss = "none",
+    training_misses: Annotated[bool, typer.Option(help="Also label the states each round's training found no label for.")] = True,
+    name: Annotated[Optional[str], typer.Option("--name", help="Series name (rounds.series); default <method>-<granularity>-s<seed>.")] = None,
+    sim: Sim = DEFAULT_SIM,
+) -> None:
+    """Labelling rounds: retrain, roll out the retrained policy, label only its new keys; repeat.
+
+    Each round is recorded in the `rounds` table (hit rate of its training, new keys,
+    teacher calls). The teacher is asked once per key over all rounds; re-running costs 0
+    calls, and a killed round resumes. Needs `llmppo rollout` and `llmppo label` first.
+    """
+    from pipeline.rounds import RoundIncomplete, RoundsConfig, run
+
+    try:
+        run(RoundsConfig(home=str(home), rounds=rounds, method=method, env_id=env, timesteps=timesteps, seed=seed,
+                         max_steps=max_steps, episodes=episodes, teacher=teacher, base_url=base_url,
+                         granularity=granularity, on_miss=on_miss, training_misses=training_misses, name=name,
+                         sim=sim), log=err)
+    except RoundIncomplete as exc:
+        if STATE["debug"]:
+            raise
+        err(f"error: {exc}")
+        sys.exit(1)
 
 
 @app.command()
@@ -199,6 +239,7 @@ def experiment(
     granularity: Granularity = "coarse",
     sim: Sim = DEFAULT_SIM,
     jobs: Annotated[int, typer.Option(envvar="LLMPPO_JOBS", help="Cells trained side by side (processes).")] = defaults.JOBS,
+    on_miss: OnMiss = "none",
 ) -> None:
     """Train and evaluate a grid of methods x seeds x sweeps on the stored labels; resumable.
 
@@ -216,7 +257,8 @@ def experiment(
     run(ExperimentConfig(home=str(home), name=name, methods=_split(methods) or list(defaults.EXPERIMENT_METHODS), seeds=seed_list,
                          sweeps=sweeps, env_id=env, timesteps=timesteps, max_steps=max_steps,
                          eval_episodes=eval_episodes, curve_every=curve_every, curve_episodes=curve_episodes,
-                         teacher=teacher, granularity=granularity, sim=sim, jobs=jobs, eval_seeds=eval_seeds), log=err)
+                         teacher=teacher, granularity=granularity, sim=sim, jobs=jobs, eval_seeds=eval_seeds,
+                         on_miss=on_miss), log=err)
 
 
 @app.command()

@@ -26,5 +26,7 @@ CURVE_POINTS = 5
 EXPERIMENT_METHODS = ("baseline", "il", "rs", "prll")
 """The headline grid (issue 10): what 2 cores can train at 5 seeds; the other methods run at 3 seeds
 in a second experiment (README)."""
+ROUNDS = 3
+"""Labelling rounds after round 0 (`llmppo rounds`): issue 15 asks for coverage within three."""
 JOBS = 2
 """Trainings or evaluations side by side (processes): this machine has 2 cores."""

@@ -80,6 +80,8 @@ class ExperimentConfig:
     sim: str = DEFAULT_SIM
     jobs: int = defaults.JOBS
     """Cells trained side by side (processes); 2 uses both cores of this machine."""
+    on_miss: str = "none"
+    """Every cell's miss policy (RetrainConfig.on_miss): part of each guided cell's config when not none."""
 
     def validate(self) -> None:
         if not self.name or not self.name.replace("-", "").replace("_", "").isalnum():
@@ -123,7 +125,7 @@ def plan(cfg: ExperimentConfig) -> list[Cell]:
     """Every cell of the grid, defaults first; a swept value equal to the default is that cell."""
     cells: list[Cell] = []
     base = RetrainConfig(home=cfg.home, env_id=cfg.env_id, timesteps=cfg.timesteps, max_steps=cfg.max_steps,
-                         teacher=cfg.teacher, granularity=cfg.granularity, sim=cfg.sim)
+                         teacher=cfg.teacher, granularity=cfg.granularity, sim=cfg.sim, on_miss=cfg.on_miss)
     for method in cfg.methods:
         for seed in cfg.seeds:
             name = f"{method}-s{seed}"
@@ -177,6 +179,15 @@ def run_cell(cfg: ExperimentConfig, cell: Cell, labels) -> dict:
     rows = evaluate_policy(ev, cell.retrain.model_name, run_id)
     return {"cell": cell.name, "card": result["card"], "trained": not result["skipped"], "eval_run_id": run_id,
             "evaluations": rows}
+
+
+def label_counts(card: dict) -> dict:
+    """A guided cell's lookups over all its terms: exact hits, nearest hits, misses (None without labels)."""
+    g = card.get("guidance") or {}
+    if not card.get("teacher") or not g:
+        return {"label_hits": None, "label_nearest": None, "label_misses": None}
+    return {"label_hits": sum(g.get("hits", {}).values()), "label_nearest": sum((g.get("nearest") or {}).values()),
+            "label_misses": sum(g.get("misses", {}).values())}
 
 
 def _run_cell_in_worker(args):
@@ -260,6 +271,7 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
             "model_sha256": card["model_sha256"], "eval_run_id": result["eval_run_id"], "env_id": cfg.env_id,
             "timesteps": cfg.timesteps, "teacher": card.get("teacher"), "config": wanted[cell.name],
             "train_seconds": card.get("train_seconds"),
+            **label_counts(card),
         }
         with open_store_waiting(art.store, log) as store:
             store.record_cell(row, card["learning_curve"]["points"], result["evaluations"])

@@ -17,9 +17,11 @@ from pathlib import Path
 from labels.store import ACTION_COUNT_COLUMNS, LabelStore
 from labels.store.report_sql import (
     PIPELINE_RUNS_SQL,
+    ROUNDS_SQL,
     RETRAIN_CALLS_SQL,
     TEACHER_SQL,
     cells_sql,
+    coverage_sql,
     curves_sql,
     experiment_run_sql,
     methods_sql,
@@ -86,6 +88,8 @@ def collect(store: LabelStore, experiment: str) -> dict:
         "mean_curves": mean_curves(curves),
         "sweeps": sweep_points(cells),
         "teacher_calls": _rows(store, TEACHER_SQL),
+        "coverage": _rows(store, coverage_sql(experiment)),
+        "rounds": _rows(store, ROUNDS_SQL),
         "retrain_calls": store.query(RETRAIN_CALLS_SQL)[1][0][0],
         "run": run,
         "pipeline": pipeline_commands(store),
@@ -495,6 +499,7 @@ def render(data: dict, figures: dict[str, str], command: str | None) -> str:
               "| method | label tasks | teacher calls | ok | tokens |", "|---|---|---|---|---|"]
     for r in teacher_cost(data):
         lines.append(f"| {r['method']} | {r['tasks']} | {r['calls']} | {r['ok']} | {r['tokens']} |")
+    lines += coverage_lines(data)
     lines += ["", "## Grid", "",
               f"{len(data['cells'])} cells; curve every {run.get('curve', {}).get('every', '?')} steps on "
               f"{run.get('curve', {}).get('episodes', '?')} episodes (seeds {CURVE.base}+i).", "",
@@ -506,6 +511,43 @@ def render(data: dict, figures: dict[str, str], command: str | None) -> str:
     lines += ["", "## The SQL behind the tables", "", "```sql", methods_sql(data["experiment"]), "```", "",
               "```sql", references_sql(run.get("references") or {}), "```", ""]
     return "\n".join(lines)
+
+
+def rounds_table(rows: list[dict]) -> list[str]:
+    """The ``rounds`` table as Markdown (also printed by benchmarks/coverage.py)."""
+    out = ["| series | round | granularity | on miss | labelled keys | training hit rate % | nearest % | keys seen "
+           "| rollout keys | new keys | teacher calls |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| {r['series']} | {r['round']} | {r['granularity']} | {r['on_miss']} | {r['labelled_keys']} | "
+                   f"{_num(r['hit_rate'])} | {_num(r['nearest_rate'])} | {r['train_keys_seen']} | {r['rollout_keys']} | "
+                   f"{r['new_keys']} | {r['teacher_calls']} |")
+    return out
+
+
+def _num(x, digits: int = 1) -> str:
+    return "n/a" if x is None else f"{x:.{digits}f}"
+
+
+def coverage_lines(data: dict) -> list[str]:
+    """Label coverage: how much of each method's training found a label, and what the rounds added."""
+    lines = ["", "## Label coverage", "",
+             "Share of label lookups in training that found the state's own label (exact) or borrowed the nearest "
+             "labelled state's (`--on-miss nearest`), over all training seeds. A miss adds no guidance term; the "
+             "PRLL terms exist only at critical steps, so their lookups outside the gate count as misses.", "",
+             "| method | cells | exact hit rate % | nearest % | lookups |", "|---|---|---|---|---|"]
+    for r in data.get("coverage") or []:
+        if not r["cells_counted"]:
+            lines.append(f"| {r['method']} | {r['cells']} | not recorded (cells from before issue 15) | | |")
+            continue
+        lines.append(f"| {r['method']} | {r['cells_counted']} | {_num(r['hit_rate'])} | {_num(r['nearest_rate'])} | "
+                     f"{r['hits'] + r['nearest'] + r['misses']} |")
+    if data.get("rounds"):
+        lines += ["", "Labelling rounds in this home (`llmppo rounds`): round r trains on the labels of rounds "
+                  "0..r-1, then labels the new keys of its training and its rollout.", ""]
+        lines += rounds_table(data["rounds"])
+    else:
+        lines += ["", "No labelling rounds in this home (`llmppo rounds`, `make rounds`)."]
+    return lines
 
 
 def experiment_command(run: dict | None) -> str | None:

@@ -19,13 +19,14 @@ from datetime import datetime, timezone
 import multiprocessing
 
 from labels.captioner import Captioner, CaptionerConfig
+from labels.gates import DEFAULT_GATE
 from labels.vocab import CURVE
 from pipeline import defaults, methods
 from labels.store import LabelStore, StoreBusyError, labels_digest
 from pipeline.common import check_env_and_sim, Artifacts, BadInput, atomic_write_json, check_model_name, check_positive, check_protocol, file_sha256, temp_path_for, to_jsonable, versions
 from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, lanes_count, make_env, make_vec_env
 from labels.preferences import resolve as resolve_preference
-from trainer.guidance import SCHEDULES, LabelTable
+from trainer.guidance import MISS_POLICIES, SCHEDULES, LabelTable
 from trainer.prll import PRLLPPO, SimilarityLookup
 from trainer.ppo import PPOConfig
 
@@ -73,6 +74,12 @@ class RetrainConfig:
     sim: str = DEFAULT_SIM
     """Simulator: fast (exact fast core, the default) or stock (highway-env's own code).
     Both give the same trajectories, so the choice is not part of any run's identity."""
+    on_miss: str = "none"
+    """What a state without a label gets: none (no guidance term, counted as a miss) or nearest
+    (the label of the closest labelled state by the caption's features, labels/nearest.py;
+    counted as a nearest hit, apart from exact hits)."""
+    only_keys: frozenset[str] | None = None
+    """Train on the labels of these state keys only (labelling rounds: the keys of earlier rounds)."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def validate(self) -> None:
@@ -98,6 +105,8 @@ class RetrainConfig:
             raise BadInput(str(exc)) from None
         if not 0 <= self.beta_final <= 1:
             raise BadInput("beta_final must be in [0, 1]")
+        if self.on_miss not in MISS_POLICIES:
+            raise BadInput(f"unknown miss policy {self.on_miss!r}; use one of {', '.join(MISS_POLICIES)}")
 
     @property
     def model_name(self) -> str:
@@ -120,8 +129,10 @@ class RetrainConfig:
             return {"method": "baseline", "env_id": self.env_id, "timesteps": self.timesteps, "seed": self.seed,
                     "max_steps": self.max_steps, "ppo": self.ppo.to_dict()}
         d = to_jsonable(self)
-        for k in ("home", "name", "force", "sim"):
+        for k in ("home", "name", "force", "sim", "only_keys"):
             d.pop(k)
+        if self.on_miss == "none":  # today's behaviour: models trained before the setting existed stay valid
+            d.pop("on_miss")
         # keep only the weights this method uses, so a new setting elsewhere does not make
         # every saved model look stale
         for f in set(methods.ALL_SETTINGS) - set(self.spec.settings):
@@ -170,10 +181,18 @@ def load_labels(cfg: RetrainConfig, art: Artifacts) -> tuple[LabelTable, dict[st
                 what = {"suggest": "similarity (run label with --tasks suggest)",
                         "prefer": f"{cfg.preference} preference"}.get(task, task)
                 raise BadInput(f"no {what} labels of teacher {cfg.teacher!r} under prompt version {pv!r}")
+        if cfg.only_keys is not None:
+            loaded = {task: {k: v for k, v in rows.items() if k in cfg.only_keys} for task, rows in loaded.items()}
+        state_features, gate = {}, None
+        if cfg.on_miss == "nearest":
+            keys = set().union(*(rows.keys() for rows in loaded.values()))
+            state_features = store.load_state_features(sorted(keys))
+            gate = store.label_gate(cfg.teacher) or DEFAULT_GATE
     expert, critic = loaded["expert"], loaded["critic"]
     similarity, verdicts = loaded["suggest"], loaded["prefer"]
     digest = labels_digest(expert, critic, similarity, verdicts)
-    return LabelTable(captioner, expert, critic, similarity, verdicts, digest), versions_used
+    table = LabelTable(captioner, expert, critic, similarity, verdicts, digest, cfg.on_miss, state_features, gate)
+    return table, versions_used
 
 
 @dataclass(frozen=True)
@@ -243,9 +262,11 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
                                        curve.every, curve.episodes)
         callbacks.append(learning_curve)
     model.learn(cfg.timesteps, callback=callbacks)
+    missed = missed_states(venv)
     venv.close()
     if lookup is not None:  # the regulariser's lookups, beside the wrappers' ones
         stats.hits["prll_reg"] += lookup.hits
+        stats.nearest["prll_reg"] += lookup.nearest
         stats.misses["prll_reg"] += lookup.misses
     seconds = time.time() - started
     tmp = temp_path_for(path)
@@ -272,7 +293,23 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
         "started_at": started_at.isoformat(),
     }
     atomic_write_json(card_path, card)
-    return {"name": cfg.model_name, "skipped": False, "card": card}
+    return {"name": cfg.model_name, "skipped": False, "card": card, "missed_states": missed}
+
+
+def missed_states(venv) -> dict[str, tuple]:
+    """The first missed step of every state key the guidance wrappers found no label for."""
+    import gymnasium as gym
+
+    from trainer.guidance import LabelGuidance
+
+    missed: dict[str, tuple] = {}
+    for env in venv.envs:
+        while isinstance(env, gym.Wrapper):
+            if isinstance(env, LabelGuidance):
+                for key, step in env.missed.items():
+                    missed.setdefault(key, step)
+            env = env.env
+    return missed
 
 
 def describe(result: dict) -> str:
@@ -283,11 +320,13 @@ def describe(result: dict) -> str:
         head = f"retrain: {card['name']}: up to date"
     if not card.get("teacher"):
         return head + " (no labels used)"
-    terms = sorted(set(g["hits"]) | set(g["misses"]))
+    nearest = g.get("nearest") or {}
+    terms = sorted(set(g["hits"]) | set(g["misses"]) | set(nearest))
     rates = []
     for t in terms:
-        h, m = g["hits"].get(t, 0), g["misses"].get(t, 0)
-        rates.append(f"{t} {100 * h / max(h + m, 1):.1f}% ({h} hits, {m} misses)")
+        h, n, m = g["hits"].get(t, 0), nearest.get(t, 0), g["misses"].get(t, 0)
+        near = f", {n} nearest {100 * n / max(h + n + m, 1):.1f}%" if n else ""
+        rates.append(f"{t} {100 * h / max(h + n + m, 1):.1f}% ({h} hits{near}, {m} misses)")
     seen = f" over {g['distinct_keys_seen']} distinct state keys seen" if g.get("distinct_keys_seen") else ""
     loaded = ", ".join(f"{n} {k}" for k, n in card["labels_loaded"].items() if n)
     return f"{head}; label hit rate {'; '.join(rates)}{seen}; labelled keys loaded: {loaded}"

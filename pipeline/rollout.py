@@ -14,6 +14,7 @@ import os
 import sys
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -191,10 +192,25 @@ def run(cfg: RolloutConfig, log=print) -> dict:
     cfg.validate()
     art = Artifacts(cfg.home)
     model, card = ensure_baseline(cfg, art, log)
+    summary = roll_out_policy(model, card["weights_sha256"], "baseline", cfg, art, log=log)
+    _record_run(art, summary["run_id"], cfg, summary, log)
+    return summary
+
+
+def roll_out_policy(model, weights_sha256: str, policy: str, cfg: RolloutConfig, art: Artifacts,
+                    first_episode: int = 0, extra: dict | None = None, log=print) -> dict:
+    """Write every missing part of a rollout of ``model``: episodes ``first_episode + i`` of the rollout seeds.
+
+    The run id hashes the config, the policy's weights, the captioner version and the first
+    episode, so a second call finds its parts and writes nothing. Labelling rounds
+    (pipeline/rounds.py) roll out their retrained policies through here, on episodes of
+    their own (``labels.vocab.round_first_episode``); ``extra`` goes into the metadata.
+    """
     captioner = Captioner(CaptionerConfig(lanes_count(cfg.env_id), cfg.granularity))
-    run_id = "rollout-" + config_hash(
-        {"config": identity_config(cfg), "weights": card["weights_sha256"], "captioner": captioner.version}
-    )
+    identity = {"config": identity_config(cfg), "weights": weights_sha256, "captioner": captioner.version}
+    if first_episode:
+        identity["first_episode"] = first_episode
+    run_id = "rollout-" + config_hash(identity)
     out_dir = art.trajectories / f"run={run_id}"
     out_dir.mkdir(parents=True, exist_ok=True)
     metadata = {
@@ -202,14 +218,17 @@ def run(cfg: RolloutConfig, log=print) -> dict:
         "env_config": env_config(cfg.env_id, cfg.max_steps),
         "captioner_version": captioner.version,
         "versions": versions(),
-        "policy": "baseline",
-        "weights_sha256": card["weights_sha256"],
+        "policy": policy,
+        "weights_sha256": weights_sha256,
+        **({"first_episode": first_episode} if first_episode else {}),
+        **(extra or {}),
     }
     atomic_write_json(out_dir / "_config.json", {"run_id": run_id, "config": to_jsonable(cfg), **metadata})
-    parts = [range(s, min(s + cfg.episodes_per_part, cfg.episodes)) for s in range(0, cfg.episodes, cfg.episodes_per_part)]
+    last = first_episode + cfg.episodes
+    parts = [range(s, min(s + cfg.episodes_per_part, last)) for s in range(first_episode, last, cfg.episodes_per_part)]
     written = skipped = steps = 0
     started = time.time()
-    bar = tqdm(total=cfg.episodes, desc="rollout episodes", unit="ep", file=sys.stderr, disable=None)
+    bar = tqdm(total=cfg.episodes, desc=f"rollout {policy}", unit="ep", file=sys.stderr, disable=None)
     for n, episodes in enumerate(parts):
         path = out_dir / f"part-{n:05d}.parquet"
         if path.exists():
@@ -238,8 +257,40 @@ def run(cfg: RolloutConfig, log=print) -> dict:
         log(f"rollout: {run_id} is complete ({skipped} parts); nothing to do")
     else:
         log(f"rollout: wrote {written} parts ({steps} steps, {steps / max(seconds, 1e-9):.1f} steps/s) to {out_dir}")
-    _record_run(art, run_id, cfg, summary, log)
     return summary
+
+
+def write_states(states: dict[str, tuple], run_id: str, cfg: RolloutConfig, art: Artifacts, metadata: dict) -> Path:
+    """Write single env steps (no whole episodes) as a one-part trajectory run, atomically.
+
+    ``states``: state key -> (obs, action, reward, terminated, truncated, crashed, speed,
+    episode, step), e.g. the first step of each key a retraining found no label for. The
+    rows have ``seed`` -1 (training episodes are not seeded one by one) and are what the
+    label stage needs: a state key and its observation.
+    """
+    captioner = Captioner(CaptionerConfig(lanes_count(cfg.env_id), cfg.granularity))
+    out_dir = art.trajectories / f"run={run_id}"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    metadata = {"env_id": cfg.env_id, "env_config": env_config(cfg.env_id, cfg.max_steps),
+                "captioner_version": captioner.version, "versions": versions(), **metadata}
+    atomic_write_json(out_dir / "_config.json", {"run_id": run_id, "config": to_jsonable(cfg), **metadata})
+    cols = {name: [] for name in SCHEMA.names}
+    for key in sorted(states):
+        obs, action, reward, terminated, truncated, crashed, speed, episode, step = states[key]
+        key2, _, features = captioner.describe(obs)
+        if key2 != key:
+            raise ValueError(f"state {key} recaptions as {key2}: not this run's captioner")
+        for name, value in (("run_id", run_id), ("episode", episode), ("step", step), ("seed", -1),
+                            ("obs", np.asarray(obs, dtype=np.float32).reshape(-1)), ("action", int(action)),
+                            ("reward", float(reward)), ("terminated", bool(terminated)),
+                            ("truncated", bool(truncated)), ("crashed", bool(crashed)), ("speed", float(speed)),
+                            ("lane", features.lane), ("state_key", key)):
+            cols[name].append(value)
+    path = out_dir / "part-00000.parquet"
+    tmp = temp_path_for(path)
+    pq.write_table(_part_table(cols, metadata), tmp)
+    os.replace(tmp, path)
+    return path
 
 
 def _record_run(art: Artifacts, run_id: str, cfg: RolloutConfig, summary: dict, log) -> None:

@@ -20,6 +20,8 @@ class GuidanceLogger(BaseCallback):
         super().__init__()
         self.term_sums: dict[str, float] = defaultdict(float)
         self.hits: dict[str, int] = defaultdict(int)
+        self.nearest: dict[str, int] = defaultdict(int)
+        """Lookups that took the nearest labelled state's label (``--on-miss nearest``)."""
         self.misses: dict[str, int] = defaultdict(int)
         self.keys_seen: set[str] = set()
         self.steps = 0
@@ -36,9 +38,12 @@ class GuidanceLogger(BaseCallback):
             for name, value in info.get("guidance", {}).items():
                 self.term_sums[name] += value
                 self._rollout_sums[name] += value
+            nearest = info.get("label_nearest", {})
             for name, hit in info.get("label_hit", {}).items():
                 if hit:
                     self.hits[name] += 1
+                elif nearest.get(name):
+                    self.nearest[name] += 1
                 else:
                     self.misses[name] += 1
         return True
@@ -55,10 +60,11 @@ class GuidanceLogger(BaseCallback):
 
     @property
     def lookups(self) -> int:
-        return sum(self.hits.values()) + sum(self.misses.values())
+        return sum(self.hits.values()) + sum(self.nearest.values()) + sum(self.misses.values())
 
     @property
     def hit_rate(self) -> float:
+        """Exact hits per lookup; nearest hits are not hits (they are counted apart)."""
         return sum(self.hits.values()) / self.lookups if self.lookups else float("nan")
 
     def summary(self) -> dict:
@@ -66,6 +72,7 @@ class GuidanceLogger(BaseCallback):
             "steps": self.steps,
             "lookups": self.lookups,
             "hits": dict(self.hits),
+            "nearest": dict(self.nearest),
             "misses": dict(self.misses),
             "hit_rate": self.hit_rate if self.lookups else None,
             "distinct_keys_seen": len(self.keys_seen),

@@ -2,9 +2,12 @@
 
 No teacher is ever constructed here. A ``LabelTable`` is loaded from the store once; each
 step the wrapper captions the observation the action was taken in, looks its key up, and
-adds one term. A miss adds nothing and is counted. Each wrapper writes its term under
-``info["guidance"][name]`` and its hit under ``info["label_hit"][name]``, so the terms are
-visible in tests and in the logger (``guidance/imitation``, ``guidance/shaping``).
+adds one term. A miss adds nothing and is counted, unless the table's miss policy is
+``nearest`` (``labels/nearest.py``): then the closest labelled state's label is used and
+counted as a *nearest hit*, apart from exact hits. Each wrapper writes its term under
+``info["guidance"][name]``, its exact hit under ``info["label_hit"][name]`` and a nearest
+hit under ``info["label_nearest"][name]``, so the terms are visible in tests and in the
+logger (``guidance/imitation``, ``guidance/shaping``).
 
 Example::
 
@@ -21,9 +24,15 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 import numpy as np
 
-from labels.captioner import Captioner
+from labels.captioner import Captioner, SceneFeatures, coarse_slots
+from labels.gates import GATES
+from labels.nearest import NearestLabels
 
 SCHEDULES = ("constant", "linear", "exponential")
+MISS_POLICIES = ("none", "nearest")
+"""What a label miss gets in retraining: nothing (``none``), or the nearest labelled state's label."""
+GATED_TASKS = ("similarity", "verdicts")
+"""PRLL's labels exist only inside the critical-step gate; ``nearest`` fills them only there too."""
 
 
 def decay(schedule: str, progress: float, final: float = 0.5) -> float:
@@ -57,15 +66,52 @@ class LabelTable:
     verdicts: dict[str, np.ndarray] = field(default_factory=dict)
     """PRLL: yes/no per action under one preference."""
     digest: str = ""
+    on_miss: str = "none"
+    """Miss policy (MISS_POLICIES)."""
+    state_features: dict[str, SceneFeatures] = field(default_factory=dict)
+    """Features of the labelled keys, the candidates of ``nearest`` (from the store's ``states``)."""
+    gate: str | None = None
+    """The gate PRLL's labels were asked under: ``nearest`` fills GATED_TASKS only for states it passes."""
+
+    def __post_init__(self) -> None:
+        if self.on_miss not in MISS_POLICIES:
+            raise ValueError(f"unknown miss policy {self.on_miss!r}; use one of {', '.join(MISS_POLICIES)}")
+        self._indexes: dict[str, NearestLabels] = {}
+        self._borrowed: dict[tuple[str, str], str | None] = {}
+
+    def lookup(self, task: str, key: str, obs) -> tuple[object | None, str]:
+        """The label of ``task`` (expert | critic | similarity | verdicts) for the state ``obs`` whose key is
+        ``key``: (label, "hit"), (the nearest labelled state's label, "nearest") or (None, "miss")."""
+        rows = getattr(self, task)
+        row = rows.get(key)
+        if row is not None:
+            return row, "hit"
+        if self.on_miss == "none" or not rows:
+            return None, "miss"
+        if (task, key) not in self._borrowed:  # the answer depends on the key alone: decide once
+            self._borrowed[(task, key)] = self._nearest_key(task, key, self.captioner.features(obs))
+        borrowed = self._borrowed[(task, key)]
+        return (None, "miss") if borrowed is None else (rows[borrowed], "nearest")
+
+    def _nearest_key(self, task: str, key: str, f: SceneFeatures) -> str | None:
+        if task in GATED_TASKS and self.gate is not None and not GATES[self.gate](coarse_slots(f)):
+            return None  # outside the gate PRLL has no term by design, not for want of a label
+        if task not in self._indexes:
+            self._indexes[task] = NearestLabels({k: self.state_features[k] for k in getattr(self, task)
+                                                 if k in self.state_features}, self.captioner.config.granularity)
+        found = self._indexes[task].nearest(key, f)
+        return found[0] if found else None
 
 
 class LabelGuidance(gym.Wrapper):
     """Base wrapper: remembers the key of the current observation, adds ``term(key, action)``.
 
-    Subclasses set ``name`` and implement ``term``; it returns None on a label miss.
+    Subclasses set ``name`` and ``task`` (the LabelTable field they read) and implement
+    ``value(row, action)``; ``term`` returns None on a label miss.
     """
 
     name = "guidance"
+    task = "expert"
 
     def __init__(self, env: gym.Env, table: LabelTable, total_steps: int) -> None:
         super().__init__(env)
@@ -73,36 +119,55 @@ class LabelGuidance(gym.Wrapper):
         self.total_steps = max(int(total_steps), 1)
         self.steps = 0
         self.hits = 0
+        self.nearest = 0
         self.misses = 0
         self._key: str | None = None
+        self._obs = None
+        self.missed: dict[str, tuple] = {}
+        """State key -> its first missed step (obs, action, reward, terminated, truncated, crashed, speed,
+        episode, step): the learner's own unlabelled states, which labelling rounds label next."""
+        self._episode = -1
+        self._t = 0
 
-    def term(self, key: str, action: int) -> float | None:
+    def value(self, row, action: int) -> float:
         raise NotImplementedError
+
+    def term(self, key: str, action: int, obs=None) -> tuple[float | None, str]:
+        """(the term for ``action`` in the state of ``key``, "hit" | "nearest" | "miss"); None on a miss."""
+        row, source = self.table.lookup(self.task, key, obs)
+        return (None if row is None else self.value(row, action)), source
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
-        self._key = self.table.captioner.key(obs)
+        self._key, self._obs = self.table.captioner.key(obs), obs
+        self._episode, self._t = self._episode + 1, 0
         return obs, info
 
     def step(self, action):
         key = self._key
+        value, source = self.term(key, int(action), self._obs)
         obs, reward, terminated, truncated, info = self.env.step(action)
-        value = self.term(key, int(action))
-        hit = value is not None
-        self.hits += hit
-        self.misses += not hit
+        self.hits += source == "hit"
+        self.nearest += source == "nearest"
+        self.misses += source == "miss"
+        if source == "miss" and key not in self.missed:
+            self.missed[key] = (self._obs, int(action), float(reward), terminated, truncated,
+                                bool(info.get("crashed", False)), float(info.get("speed", 0.0)), self._episode, self._t)
         self.steps += 1
-        info.setdefault("guidance", {})[self.name] = value if hit else 0.0
-        info.setdefault("label_hit", {})[self.name] = hit
+        self._t += 1
+        info.setdefault("guidance", {})[self.name] = 0.0 if value is None else value
+        info.setdefault("label_hit", {})[self.name] = source == "hit"
+        info.setdefault("label_nearest", {})[self.name] = source == "nearest"
         info["state_key"] = key
-        self._key = self.table.captioner.key(obs)
-        return obs, reward + (value if hit else 0.0), terminated, truncated, info
+        self._key, self._obs = self.table.captioner.key(obs), obs
+        return obs, reward + (0.0 if value is None else value), terminated, truncated, info
 
 
 class ImitationBonus(LabelGuidance):
     """LLM-PPO Driver eq. 1: ``r + beta_t * 1[a = a*] - beta_t * alpha * 1[a != a*]``."""
 
     name = "imitation"
+    task = "expert"
 
     def __init__(self, env, table, total_steps, beta: float = 0.3, alpha: float = 0.2, schedule: str = "linear",
                  final: float = 0.5):
@@ -113,10 +178,7 @@ class ImitationBonus(LabelGuidance):
     def beta_t(self) -> float:
         return self.beta * decay(self.schedule, self.steps / self.total_steps, self.final)
 
-    def term(self, key, action):
-        expert = self.table.expert.get(key)
-        if expert is None:
-            return None
+    def value(self, expert, action):
         beta = self.beta_t()
         return beta if action == expert else -beta * self.alpha
 
@@ -125,15 +187,13 @@ class CriticShaping(LabelGuidance):
     """LLM-PPO Driver eq. 2: ``r + gamma * score(s, a)`` with the teacher's score in [-1, 1]."""
 
     name = "shaping"
+    task = "critic"
 
     def __init__(self, env, table, total_steps, gamma: float = 0.3):
         super().__init__(env, table, total_steps)
         self.gamma = gamma
 
-    def term(self, key, action):
-        scores = self.table.critic.get(key)
-        if scores is None:
-            return None
+    def value(self, scores, action):
         return self.gamma * float(scores[action])
 
 
@@ -141,6 +201,7 @@ class PreferenceReward(LabelGuidance):
     """PRLL eq. 8-10: ``r + sigma * 1[verdict(s, a) = yes]`` for the chosen preference."""
 
     name = "preference"
+    task = "verdicts"
 
     def __init__(self, env, table: LabelTable, total_steps: int, sigma: float = 0.5) -> None:
         super().__init__(env, table, total_steps)
@@ -148,8 +209,5 @@ class PreferenceReward(LabelGuidance):
             raise ValueError("sigma must be in [0, 1]")
         self.sigma = sigma
 
-    def term(self, key, action):
-        verdicts = self.table.verdicts.get(key)
-        if verdicts is None:
-            return None
+    def value(self, verdicts, action):
         return self.sigma * float(verdicts[action])

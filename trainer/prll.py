@@ -30,7 +30,7 @@ from trainer.guidance import LabelTable
 
 
 class SimilarityLookup:
-    """obs batch -> (T rows, has-row mask), counting hits and misses; no teacher involved.
+    """obs batch -> (T rows, has-row mask), counting hits, nearest hits and misses; no teacher involved.
 
     :param n_actions: width of a T row; the five highway-env meta-actions by default
     """
@@ -39,6 +39,7 @@ class SimilarityLookup:
         self.table = table
         self.n_actions = n_actions
         self.hits = 0
+        self.nearest = 0
         self.misses = 0
 
     def __call__(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -46,12 +47,12 @@ class SimilarityLookup:
         sims = np.zeros((len(obs), self.n_actions), dtype=np.float32)
         has = np.zeros(len(obs), dtype=np.float32)
         for i, o in enumerate(obs):
-            row = self.table.similarity.get(self.table.captioner.key(o))
+            row, source = self.table.lookup("similarity", self.table.captioner.key(o), o)
             if row is not None:
                 sims[i], has[i] = row, 1.0
-        n_hit = int(has.sum())
-        self.hits += n_hit
-        self.misses += len(obs) - n_hit
+            self.hits += source == "hit"
+            self.nearest += source == "nearest"
+            self.misses += source == "miss"
         return sims, has
 
 

@@ -263,6 +263,26 @@ class LabelIO:
     def load_critic(self, teacher: str, prompt_version: str) -> dict[str, np.ndarray]:
         return self._per_action("critic_scores", "score", teacher, prompt_version, np.float32)
 
+    def load_state_features(self, keys: Sequence[str]) -> dict:
+        """State key -> ``SceneFeatures`` from the ``states`` table (the candidates of ``--on-miss nearest``)."""
+        from labels.nearest import scene_from_dict
+
+        if not keys:
+            return {}
+        rows = self.con.execute("SELECT state_key, features FROM states WHERE list_contains(?, state_key)",
+                                [list(keys)]).fetchall()
+        return {k: scene_from_dict(json.loads(f)) for k, f in rows if f}
+
+    def label_gate(self, teacher: str) -> str | None:
+        """The critical-step gate of this teacher's latest label run that asked a PRLL task, if any."""
+        row = self.con.execute(
+            "SELECT json_extract_string(config, '$.gate') FROM runs WHERE stage = 'label' "
+            "AND json_extract_string(config, '$.teacher') = ? AND json_extract_string(config, '$.gate') IS NOT NULL "
+            "AND (list_contains(json_extract_string(config, '$.tasks[*]'), 'suggest') "
+            "OR list_contains(json_extract_string(config, '$.tasks[*]'), 'prefer')) "
+            "ORDER BY started_at DESC LIMIT 1", [teacher]).fetchone()
+        return row[0] if row else None
+
     def expert_teachers(self, captioner: str) -> list[str]:
         """Teachers with expert labels on states of this captioner version."""
         return [r[0] for r in self.con.execute(

@@ -10,7 +10,7 @@ import pyarrow as pa
 
 from labels.store.connection import _now, _sql_str
 from labels.store.errors import StoreError
-from labels.store.schema import ACTION_COUNT_COLUMNS, EVALUATION_COLUMNS
+from labels.store.schema import ACTION_COUNT_COLUMNS, EVALUATION_COLUMNS, ROUND_COLUMNS
 
 
 class Results:
@@ -78,10 +78,11 @@ class Results:
             if evaluations:
                 self._insert_evaluations(evaluations, now)
             cols = ("experiment", "cell", "method", "seed", "setting", "value", "model", "model_sha256",
-                    "eval_run_id", "env_id", "timesteps", "teacher", "config", "train_seconds")
+                    "eval_run_id", "env_id", "timesteps", "teacher", "config", "train_seconds",
+                    "label_hits", "label_nearest", "label_misses")
             self.con.execute(
                 f"INSERT INTO experiment_cells ({', '.join(cols)}, finished_at) VALUES ({', '.join('?' * len(cols))}, ?)",
-                [json.dumps(cell[c], sort_keys=True) if c == "config" else cell[c] for c in cols] + [now],
+                [json.dumps(cell[c], sort_keys=True) if c == "config" else cell.get(c) for c in cols] + [now],
             )
             for p in curve:
                 self.con.execute(
@@ -103,6 +104,25 @@ class Results:
         for r in rows:
             r["config"] = json.loads(r["config"])
         return {r["cell"]: r for r in rows}
+
+    def record_round(self, row: dict) -> None:
+        """One finished labelling round (pipeline/rounds.py); a round run again with another config is replaced."""
+        with self.transaction():
+            self.con.execute("DELETE FROM rounds WHERE series = ? AND round = ?", [row["series"], row["round"]])
+            self.con.execute(
+                f"INSERT INTO rounds ({', '.join(ROUND_COLUMNS)}, created_at) VALUES ({', '.join('?' * len(ROUND_COLUMNS))}, ?)",
+                [json.dumps(row[c], sort_keys=True) if c == "config" else row[c] for c in ROUND_COLUMNS] + [_now()])
+
+    def rounds(self, series: str) -> dict[int, dict]:
+        """The recorded rounds of a series, by round number (config parsed)."""
+        cur = self.con.execute("SELECT * FROM rounds WHERE series = ? ORDER BY round", [series])
+        names = [d[0] for d in cur.description]
+        out = {}
+        for r in cur.fetchall():
+            row = dict(zip(names, r))
+            row["config"] = json.loads(row["config"])
+            out[row["round"]] = row
+        return out
 
     RESULT_TABLES = ("experiment_cells", "learning_curves", "evaluations", "runs")
 

@@ -183,7 +183,44 @@ MIGRATIONS.append((
     "DROP VIEW IF EXISTS trajectories;\n",
 ))
 
+MIGRATIONS.append((
+    7,
+    "Labelling rounds (issue 15): per round the policy rolled out, new keys, teacher calls, training hit rate",
+    """
+    CREATE TABLE rounds (
+        series VARCHAR NOT NULL,
+        round INTEGER NOT NULL,
+        policy VARCHAR NOT NULL,
+        method VARCHAR NOT NULL,
+        granularity VARCHAR NOT NULL,
+        on_miss VARCHAR NOT NULL,
+        config JSON NOT NULL,
+        labelled_keys INTEGER NOT NULL,
+        train_hits INTEGER NOT NULL,
+        train_nearest INTEGER NOT NULL,
+        train_misses INTEGER NOT NULL,
+        train_keys_seen INTEGER NOT NULL,
+        rollout_run_id VARCHAR NOT NULL,
+        rollout_keys INTEGER NOT NULL,
+        new_keys INTEGER NOT NULL,
+        teacher_calls INTEGER NOT NULL,
+        created_at TIMESTAMPTZ NOT NULL,
+        PRIMARY KEY (series, round)
+    );
+    """,
+))
+MIGRATIONS.append((
+    8,
+    "Label coverage per experiment cell: exact hits, nearest hits and misses over all its guidance terms",
+    "ALTER TABLE experiment_cells ADD COLUMN label_hits BIGINT;\n"
+    "ALTER TABLE experiment_cells ADD COLUMN label_nearest BIGINT;\n"
+    "ALTER TABLE experiment_cells ADD COLUMN label_misses BIGINT;\n",
+))
+
 SCHEMA_VERSION = MIGRATIONS[-1][0]
+ROUND_COLUMNS = ("series", "round", "policy", "method", "granularity", "on_miss", "config", "labelled_keys",
+                 "train_hits", "train_nearest", "train_misses", "train_keys_seen", "rollout_run_id", "rollout_keys",
+                 "new_keys", "teacher_calls")
 EVALUATION_COLUMNS = ("run_id", "policy", "episode", "seed", "survival_steps", "crashed", "mean_speed", "total_reward",
                       "env_id", "max_steps", "distance") + ACTION_COUNT_COLUMNS
 TASK_TABLES = {"expert": "expert_actions", "critic": "critic_scores", "suggest": "suggestions", "prefer": "preferences"}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -100,6 +101,11 @@ def test_report_numbers_equal_sql_and_figures_exist(experiment_home, tmp_path):
     assert "| paper: imitation | highway-v0 |" in md and "| 82 |" in md
     assert "llmppo experiment --name main --methods baseline,il --seeds 0,1" in md
     assert result["data"]["retrain_calls"] == 0
+    # label coverage: il's exact hit rate over its two default cells is what their model cards counted
+    cards = [json.loads((home / "models" / "exp" / "main" / f"il-s{s}.json").read_text())["guidance"] for s in (0, 1)]
+    hits, misses = sum(c["hits"]["imitation"] for c in cards), sum(c["misses"]["imitation"] for c in cards)
+    assert f"| il | 2 | {100 * hits / (hits + misses):.1f} | 0.0 | {hits + misses} |" in md
+    assert "No labelling rounds in this home" in md
 
 
 def test_readme_section_is_replaced_and_stable(experiment_home, tmp_path):

@@ -1,0 +1,101 @@
+"""Labelling rounds on a real tiny home: only new keys are asked, a killed round resumes, a re-run costs 0 calls."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from labels.store import LabelStore
+from labels.store.report_sql import ROUNDS_SQL
+from pipeline import report, rounds
+from pipeline.retrain import RetrainConfig, describe, train
+from pipeline.common import Artifacts, BadInput
+
+TINY = dict(env_id="highway-fast-v0", timesteps=256, episodes=2)
+
+
+def q(home, sql):
+    with LabelStore(home / "labels.duckdb", read_only=True) as store:
+        return store.query(sql)[1]
+
+
+def test_rounds_label_only_new_keys_resume_and_cost_nothing_again(labelled_copy, monkeypatch):
+    home = labelled_copy
+    art = Artifacts(home)
+    calls_before = q(home, "SELECT count(*) FROM teacher_calls")[0][0]
+    base_keys = rounds.keys_before(rounds.trajectory_runs(art), "il-coarse-s0", 1)
+
+    # a round killed after training and rolling out, while labelling: nothing recorded
+    real_label = rounds._label
+
+    def killed(cfg, log):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(rounds, "_label", killed)
+    with pytest.raises(KeyboardInterrupt):
+        rounds.run(rounds.RoundsConfig(home=str(home), rounds=2, **TINY), log=lambda m: None)
+    assert q(home, "SELECT count(*) FROM rounds")[0][0] == 0
+    card_path = art.model_card("rounds/il-coarse-s0/r1")
+    trained_at = json.loads(card_path.read_text())["started_at"]
+
+    monkeypatch.setattr(rounds, "_label", real_label)
+    logs = []
+    rows = rounds.run(rounds.RoundsConfig(home=str(home), rounds=2, **TINY), log=logs.append)
+    assert [r["round"] for r in rows] == [1, 2]
+    assert json.loads(card_path.read_text())["started_at"] == trained_at  # the resumed round reused its model
+    r1, r2 = rows
+    # round 1 trains on round 0's labels only; round 2 on rounds 0 and 1
+    assert r1["labelled_keys"] == len(base_keys)
+    assert r2["labelled_keys"] == len(base_keys) + r1["new_keys"]
+    assert r1["new_keys"] > 0 and r1["teacher_calls"] == r1["new_keys"]  # il asks one task per new key
+    assert r2["teacher_calls"] == r2["new_keys"]
+    # the learner's own states are what round 1 labels: round 2's training misses fewer of them
+    assert rounds.hit_rate(r2) > rounds.hit_rate(r1)
+    # every key was asked once over all rounds
+    assert q(home, "SELECT count(*) FROM (SELECT state_key FROM teacher_calls WHERE task = 'expert' "
+                   "GROUP BY state_key HAVING count(*) > 1)")[0][0] == 0
+    calls = q(home, "SELECT count(*) FROM teacher_calls")[0][0]
+    assert calls == calls_before + r1["teacher_calls"] + r2["teacher_calls"]
+    stored = q(home, "SELECT round, new_keys, teacher_calls, train_hits, train_misses FROM rounds ORDER BY round")
+    assert stored == [(r["round"], r["new_keys"], r["teacher_calls"], r["train_hits"], r["train_misses"]) for r in rows]
+
+    # a second run: every round is recorded, so no training and no teacher call
+    r2_card = art.model_card("rounds/il-coarse-s0/r2").read_text()
+    again = rounds.run(rounds.RoundsConfig(home=str(home), rounds=2, **TINY), log=logs.append)
+    assert again == rows or [a["round"] for a in again] == [1, 2]
+    assert q(home, "SELECT count(*) FROM teacher_calls")[0][0] == calls
+    assert art.model_card("rounds/il-coarse-s0/r2").read_text() == r2_card
+    assert any("round 1 is recorded; skipped" in m for m in logs)
+    # the report's rounds table reads the same rows
+    with LabelStore(home / "labels.duckdb", read_only=True) as store:
+        names, table_rows = store.query(ROUNDS_SQL)
+    md = "\n".join(report.rounds_table([dict(zip(names, r)) for r in table_rows]))
+    assert (f"| il-coarse-s0 | 1 | coarse | none | {r1['labelled_keys']} | {100 * rounds.hit_rate(r1):.1f} | 0.0 | "
+            f"{r1['train_keys_seen']} | {r1['rollout_keys']} | {r1['new_keys']} | {r1['teacher_calls']} |") in md
+
+
+def test_on_miss_nearest_fills_every_miss_and_counts_it_apart(labelled_copy):
+    cfg = RetrainConfig(home=str(labelled_copy), method="il", env_id="highway-fast-v0", timesteps=256,
+                        on_miss="nearest", name="il-nearest")
+    card = train(cfg, log=lambda m: None, progress=False)["card"]
+    g = card["guidance"]
+    assert g["misses"].get("imitation", 0) == 0 and g["nearest"]["imitation"] > 0
+    assert g["hits"]["imitation"] + g["nearest"]["imitation"] == 256
+    assert card["training"]["on_miss"] == "nearest"  # part of the model's identity; "none" is left out
+    plain = RetrainConfig(home=str(labelled_copy), method="il", env_id="highway-fast-v0", timesteps=256)
+    assert "on_miss" not in plain.training_config()
+    assert "nearest" in describe({"card": card, "skipped": False})
+
+
+def test_rounds_refuse_bad_input(labelled_copy):
+    with pytest.raises(BadInput, match="uses no labels"):
+        rounds.RoundsConfig(home=str(labelled_copy), method="baseline").validate()
+    with pytest.raises(BadInput, match="rounds 0"):
+        rounds.RoundsConfig(home=str(labelled_copy), rounds=10).validate()
+    with pytest.raises(BadInput, match="at most 1000"):
+        rounds.RoundsConfig(home=str(labelled_copy), episodes=1001).validate()
+    with pytest.raises(BadInput, match="teacher"):
+        rounds.RoundsConfig(home=str(labelled_copy), teacher="oracle").validate()
+    with pytest.raises(BadInput, match="miss policy"):
+        rounds.RoundsConfig(home=str(labelled_copy), on_miss="guess").validate()
