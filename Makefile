@@ -21,10 +21,15 @@ EXPERIMENT ?= main
 SEEDS ?= 0 1 2 3 4
 EXP_METHODS ?= baseline il rs prll
 SWEEPS ?=
+# labelling rounds (`llmppo rounds`): retrain, roll out, label only the new keys, repeat
+ROUNDS ?= 3
+ROUND_METHOD ?= il
+GRANULARITY ?= coarse
+ON_MISS ?= none
 LLMPPO_HOME ?= artifacts
 export LLMPPO_HOME
 
-.PHONY: setup rollout label retrain evaluate experiment report readme test test-slow test-llamacpp lint bench bench-sim clean
+.PHONY: setup rollout label rounds retrain evaluate experiment report readme test test-slow test-llamacpp lint bench bench-sim bench-coverage clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -36,17 +41,24 @@ $(VENV)/.installed: pyproject.toml
 setup: $(VENV)/.installed
 
 rollout: setup
-	$(LLMPPO) rollout --env $(ENV) --timesteps $(ROLLOUT_TIMESTEPS) --episodes $(EPISODES) --seed $(SEED) --sim $(SIM)
+	$(LLMPPO) rollout --env $(ENV) --timesteps $(ROLLOUT_TIMESTEPS) --episodes $(EPISODES) --seed $(SEED) --sim $(SIM) \
+		--granularity $(GRANULARITY)
 
 label: setup
 	$(LLMPPO) label --tasks $(TASKS)
 
+# label the learner's own states (DAgger-style); `make retrain` afterwards trains on every round's labels
+rounds: rollout label
+	$(LLMPPO) rounds --rounds $(ROUNDS) --method $(ROUND_METHOD) --env $(ENV) --timesteps $(TIMESTEPS) \
+		--episodes $(EPISODES) --seed $(SEED) --granularity $(GRANULARITY) --on-miss $(ON_MISS) --sim $(SIM)
+
 retrain: setup
-	$(LLMPPO) retrain $(foreach m,$(METHODS),--method $(m)) --env $(ENV) --timesteps $(TIMESTEPS) --seed $(SEED) --jobs $(JOBS) --sim $(SIM)
-	$(LLMPPO) evaluate --env $(ENV) --episodes $(EVAL_EPISODES) --jobs $(JOBS) --sim $(SIM)
+	$(LLMPPO) retrain $(foreach m,$(METHODS),--method $(m)) --env $(ENV) --timesteps $(TIMESTEPS) --seed $(SEED) --jobs $(JOBS) --sim $(SIM) --on-miss $(ON_MISS) \
+		--granularity $(GRANULARITY)
+	$(LLMPPO) evaluate --env $(ENV) --episodes $(EVAL_EPISODES) --jobs $(JOBS) --sim $(SIM) --granularity $(GRANULARITY)
 
 evaluate: setup
-	$(LLMPPO) evaluate --env $(ENV) --episodes $(EVAL_EPISODES) --jobs $(JOBS) --sim $(SIM)
+	$(LLMPPO) evaluate --env $(ENV) --episodes $(EVAL_EPISODES) --jobs $(JOBS) --sim $(SIM) --granularity $(GRANULARITY)
 
 # the grid: methods x seeds x sweeps on the rollout's labels (rollout and label are no-ops when done)
 experiment: rollout label
@@ -79,6 +91,11 @@ bench: setup
 	$(BIN)/python benchmarks/sim_speed.py --episodes 20
 	$(BIN)/python benchmarks/bench.py --env $(ENV)
 	$(BIN)/python benchmarks/label_throughput.py
+
+# label coverage before and after labelling rounds, coarse and fine (about an hour at the defaults)
+bench-coverage: setup
+	$(BIN)/python benchmarks/coverage.py --root $(LLMPPO_HOME)/coverage --env $(ENV) --timesteps $(TIMESTEPS) \
+		--rounds $(ROUNDS) --out results/coverage.json
 
 bench-sim: setup
 	$(BIN)/python benchmarks/sim_speed.py --episodes 20

@@ -26,6 +26,12 @@ def test_makefile_defaults_equal_the_python_ones():
     assert make_default("SEEDS").split() == [str(s) for s in defaults.EXPERIMENT_SEEDS]
     assert tuple(make_default("EXP_METHODS").split()) == defaults.EXPERIMENT_METHODS
     assert all(m in methods.METHODS for m in make_default("METHODS").split())
+    assert make_default("ROUNDS") == str(defaults.ROUNDS)
+    assert make_default("ROUND_METHOD") in methods.METHODS and methods.METHODS[make_default("ROUND_METHOD")].uses_labels
+    assert make_default("GRANULARITY") in vocab.GRANULARITIES
+    from trainer.guidance import MISS_POLICIES
+
+    assert make_default("ON_MISS") == MISS_POLICIES[0]
 
 
 def test_cli_defaults_come_from_the_stage_defaults():

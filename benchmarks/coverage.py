@@ -1,0 +1,97 @@
+"""Label coverage (issue 15): the hit rate of retraining before and after labelling rounds, coarse and fine.
+
+For each granularity, in its own home under ``--root``: roll out the baseline (reused from
+``--baseline-from`` when given, so every home labels the same policy's states), label
+expert and critic with the rules teacher, run ``llmppo rounds`` (il, the defaults), then
+retrain il on every round's labels with held-out training seeds (``--holdout-seeds``, not
+the rounds' seed 0), with ``--on-miss none`` and ``nearest``. Prints the rounds table (what
+``llmppo report`` shows) and the held-out hit rates, and writes them to ``--out`` as JSON.
+
+Every stage is resumable and idempotent, so a second run recomputes nothing and reprints.
+At the defaults (highway-v0, 10000 steps) it takes about an hour on 2 cores.
+
+    python benchmarks/coverage.py --root /tmp/coverage --baseline-from artifacts
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from labels.store import LabelStore  # noqa: E402
+from labels.store.report_sql import ROUNDS_SQL  # noqa: E402
+from labels.vocab import GRANULARITIES  # noqa: E402
+from pipeline import defaults, label, report, retrain, rollout, rounds  # noqa: E402
+from pipeline.common import Artifacts  # noqa: E402
+from trainer.guidance import MISS_POLICIES  # noqa: E402
+
+
+def hit_rates(card: dict) -> tuple[float, float]:
+    g = card["guidance"]
+    hits, near, miss = (sum((g.get(k) or {}).values()) for k in ("hits", "nearest", "misses"))
+    total = max(hits + near + miss, 1)
+    return 100 * hits / total, 100 * near / total
+
+
+def measure(home: Path, granularity: str, args, log) -> dict:
+    art = Artifacts(home)
+    if args.baseline_from and not art.model("baseline").exists():
+        src = Artifacts(args.baseline_from)
+        art.models.mkdir(parents=True, exist_ok=True)
+        for path in (src.model("baseline"), src.model_card("baseline")):
+            shutil.copy2(path, art.models / path.name)
+    rollout.run(rollout.RolloutConfig(home=str(home), env_id=args.env, timesteps=args.timesteps,
+                                      granularity=granularity), log=log)
+    label.run(label.LabelConfig(home=str(home), tasks=["expert", "critic"]), log=log)
+    rows = rounds.run(rounds.RoundsConfig(home=str(home), rounds=args.rounds, env_id=args.env,
+                                          timesteps=args.timesteps, granularity=granularity), log=log)
+    holdout = []
+    for seed in args.holdout_seeds:
+        for on_miss in MISS_POLICIES:
+            cfg = retrain.RetrainConfig(home=str(home), method="il", env_id=args.env, timesteps=args.timesteps,
+                                        seed=seed, granularity=granularity, on_miss=on_miss,
+                                        name=f"coverage/il-s{seed}-{on_miss}")
+            card = retrain.train(cfg, log=log, progress=False)["card"]
+            exact, near = hit_rates(card)
+            holdout.append({"seed": seed, "on_miss": on_miss, "exact": exact, "nearest": near,
+                            "keys_seen": card["guidance"]["distinct_keys_seen"]})
+    with LabelStore(art.store, read_only=True) as store:
+        names, table = store.query(ROUNDS_SQL)
+    return {"granularity": granularity, "rounds": [dict(zip(names, r)) for r in table], "holdout": holdout,
+            "teacher_calls_per_round": [r["teacher_calls"] for r in rows]}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--root", type=Path, default=Path("/tmp/llmppo-coverage"))
+    p.add_argument("--baseline-from", default=None, help="A home whose models/baseline.zip (and card) to reuse.")
+    p.add_argument("--env", default=rollout.RolloutConfig.env_id)
+    p.add_argument("--timesteps", type=int, default=defaults.TIMESTEPS)
+    p.add_argument("--rounds", type=int, default=defaults.ROUNDS)
+    p.add_argument("--granularity", nargs="+", default=list(GRANULARITIES))
+    p.add_argument("--holdout-seeds", type=int, nargs="+", default=[1])
+    p.add_argument("--out", type=Path, default=None, help="Write the figures as JSON here.")
+    args = p.parse_args()
+    results = []
+    for g in args.granularity:
+        results.append(measure(args.root / g, g, args, log=lambda m: print(m, file=sys.stderr)))
+    print(f"label coverage on {args.env}, {args.timesteps} steps per training, il, rules teacher\n")
+    print("\n".join(report.rounds_table([r for res in results for r in res["rounds"]])))
+    print("\nheld-out training seeds on every round's labels (il):\n")
+    print("| granularity | seed | on miss | exact hit rate % | nearest % | keys seen |\n|---|---|---|---|---|---|")
+    for res in results:
+        for h in res["holdout"]:
+            print(f"| {res['granularity']} | {h['seed']} | {h['on_miss']} | {h['exact']:.1f} | {h['nearest']:.1f} | "
+                  f"{h['keys_seen']} |")
+    if args.out:
+        args.out.write_text(json.dumps({"env": args.env, "timesteps": args.timesteps, "results": results},
+                                       indent=1, default=str) + "\n")
+
+
+if __name__ == "__main__":
+    main()
