@@ -36,6 +36,8 @@ Granularity = Annotated[str, typer.Option("--granularity", envvar="LLMPPO_GRANUL
 Sim = Annotated[str, typer.Option("--sim", envvar="LLMPPO_SIM", help="Simulator: fast (exact fast core, same trajectories) or stock (highway-env's own code).")]
 EvalSeeds = Annotated[str, typer.Option("--eval-seeds", envvar="LLMPPO_EVAL_SEEDS", help=f"Seed range of the final evaluation: evaluation ({EVALUATION.base}+i, the numbers to report) or validation ({VALIDATION.base}+i, where settings are chosen: never tune on the evaluation seeds).")]
 OnMiss = Annotated[str, typer.Option("--on-miss", envvar="LLMPPO_ON_MISS", help="A state without a label gets: none (no guidance term, a miss) or nearest (the closest labelled state's label by the caption's features, counted apart as a nearest hit).")]
+Backend = Annotated[str, typer.Option("--backend", envvar="LLMPPO_BACKEND", help="Where the work runs: local (processes on this machine) or ray (Ray tasks; needs the ray extra).")]
+RayAddress = Annotated[Optional[str], typer.Option("--ray-address", envvar="LLMPPO_RAY_ADDRESS", help="Ray cluster to join: auto (this node's, as under `ray job submit`), host:6379 or ray://host:10001; unset: --backend ray starts a local Ray with --jobs CPUs.")]
 MaxSteps = Annotated[int, typer.Option("--max-steps", envvar="LLMPPO_MAX_STEPS", help="Policy steps per episode at most (paper: 30).")]
 
 
@@ -206,13 +208,15 @@ def evaluate(
     granularity: Granularity = "coarse",
     jobs: Annotated[int, typer.Option(envvar="LLMPPO_JOBS", help="Policies evaluated side by side (processes).")] = 1,
     sim: Sim = DEFAULT_SIM,
+    backend: Backend = defaults.BACKEND,
+    ray_address: RayAddress = None,
 ) -> None:
     """Evaluate every policy, the teachers and the reference drivers on the same seeds; rank by env return."""
     from pipeline.evaluate import EvaluateConfig, run
 
     result = run(EvaluateConfig(home=str(home), env_id=env, episodes=episodes, max_steps=max_steps,
                                 policies=list(policy or []), granularity=granularity, sim=sim, seed_range=seeds),
-                 jobs=jobs, log=err)
+                 jobs=jobs, log=err, backend=backend, ray_address=ray_address)
     typer.echo(result["table"])
 
 
@@ -238,8 +242,10 @@ def experiment(
     teacher: Annotated[str, typer.Option("--teacher", help="Whose labels to use: rules, or http:<model>.")] = "rules",
     granularity: Granularity = "coarse",
     sim: Sim = DEFAULT_SIM,
-    jobs: Annotated[int, typer.Option(envvar="LLMPPO_JOBS", help="Cells trained side by side (processes).")] = defaults.JOBS,
+    jobs: Annotated[int, typer.Option(envvar="LLMPPO_JOBS", help="Cells trained side by side (processes; with --backend ray and no address, the local Ray's CPUs).")] = defaults.JOBS,
     on_miss: OnMiss = "none",
+    backend: Backend = defaults.BACKEND,
+    ray_address: RayAddress = None,
 ) -> None:
     """Train and evaluate a grid of methods x seeds x sweeps on the stored labels; resumable.
 
@@ -258,7 +264,7 @@ def experiment(
                          sweeps=sweeps, env_id=env, timesteps=timesteps, max_steps=max_steps,
                          eval_episodes=eval_episodes, curve_every=curve_every, curve_episodes=curve_episodes,
                          teacher=teacher, granularity=granularity, sim=sim, jobs=jobs, eval_seeds=eval_seeds,
-                         on_miss=on_miss), log=err)
+                         on_miss=on_miss, backend=backend, ray_address=ray_address), log=err)
 
 
 @app.command()

@@ -30,3 +30,5 @@ ROUNDS = 3
 """Labelling rounds after round 0 (`llmppo rounds`): issue 15 asks for coverage within three."""
 JOBS = 2
 """Trainings or evaluations side by side (processes): this machine has 2 cores."""
+BACKEND = "local"
+"""Where cells and evaluations run: local (a process pool on this machine) or ray (pipeline/backends.py)."""

@@ -14,16 +14,17 @@ Each (policy, identity, protocol) gets a run id; its episodes are stored in
 
 from __future__ import annotations
 
-import multiprocessing
+import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from contextlib import closing
+from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 from labels.captioner import Captioner, CaptionerConfig
 from labels.rules import RULES_VERSION
 from labels.store import LabelStore, StoreError
 from labels.vocab import ACTION_NAMES, EVAL_RANGES
-from pipeline import defaults, methods
+from pipeline import backends, defaults, methods
 from pipeline.common import check_env_and_sim, Artifacts, BadInput, check_positive, check_protocol, config_hash, model_identity
 from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, lanes_count, make_env
 from trainer.metrics import run_episode
@@ -151,8 +152,8 @@ def _teacher_labels(cfg: EvaluateConfig, art: Artifacts, policy: str) -> tuple[d
     return expert, labels_digest(expert, {})
 
 
-def make_agent(cfg: EvaluateConfig, policy: str):
-    """The object with ``predict`` that drives ``policy``."""
+def make_agent(cfg: EvaluateConfig, policy: str, expert: dict[str, int] | None = None):
+    """The object with ``predict`` that drives ``policy``; ``expert``: a stored teacher's labels, read already."""
     if policy == RULES_POLICY:
         from trainer.policies import RulesPolicy
 
@@ -160,7 +161,9 @@ def make_agent(cfg: EvaluateConfig, policy: str):
     if policy.startswith(TEACHER_PREFIX):
         from trainer.policies import LabelPolicy
 
-        return LabelPolicy(cfg.captioner, _teacher_labels(cfg, Artifacts(cfg.home), policy)[0])
+        if expert is None:
+            expert = _teacher_labels(cfg, Artifacts(cfg.home), policy)[0]
+        return LabelPolicy(cfg.captioner, expert)
     if policy.startswith(REFERENCE_PREFIX):
         return REFERENCE_POLICIES[policy[len(REFERENCE_PREFIX):]]()
     from stable_baselines3 import PPO
@@ -168,12 +171,12 @@ def make_agent(cfg: EvaluateConfig, policy: str):
     return PPO.load(str(Artifacts(cfg.home).model(policy)), device="cpu")
 
 
-def evaluate_policy(cfg: EvaluateConfig, policy: str, run_id: str) -> list[dict]:
+def evaluate_policy(cfg: EvaluateConfig, policy: str, run_id: str, expert: dict[str, int] | None = None) -> list[dict]:
     """Run ``cfg.episodes`` deterministic episodes of one policy; return evaluation rows."""
     import torch
 
     torch.set_num_threads(1)
-    agent = make_agent(cfg, policy)
+    agent = make_agent(cfg, policy, expert)
     env = make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim)
     rows = []
     for i in range(cfg.episodes):
@@ -183,8 +186,13 @@ def evaluate_policy(cfg: EvaluateConfig, policy: str, run_id: str) -> list[dict]
     return rows
 
 
-def _worker(args):
-    return evaluate_policy(*args)
+def evaluate_shipped(cfg: EvaluateConfig, policy: str, run_id: str, files: dict[str, bytes],
+                     expert: dict[str, int] | None) -> list[dict]:
+    """``evaluate_policy`` where the driver's disk may be out of reach (a Ray task on another
+    machine): the model comes as bytes into a scratch home, a stored teacher's labels as a dict."""
+    with tempfile.TemporaryDirectory(prefix="llmppo-eval-") as scratch:
+        backends.unpack(Path(scratch), files)
+        return evaluate_policy(replace(cfg, home=scratch), policy, run_id, expert)
 
 
 TABLE_HEADER = (f"{'policy':<34} {'return':>7} {'SR%':>6} {'speed':>6} {'dist m':>7} {'SS_min':>6} {'SS_mean':>7}  "
@@ -217,9 +225,20 @@ def format_table(rows: list[dict], env_id: str, max_steps: int) -> str:
     return "\n".join(lines)
 
 
-def run(cfg: EvaluateConfig, jobs: int = 1, log=print) -> dict:
+def run(cfg: EvaluateConfig, jobs: int = 1, log=print, backend: str = defaults.BACKEND,
+        ray_address: str | None = None) -> dict:
+    """Evaluate the policies not evaluated yet with this protocol, on ``backend``; return the table."""
     cfg.validate()
+    backends.check(backend, ray_address)
     check_positive("jobs", jobs)
+    discover_policies(cfg, Artifacts(cfg.home))  # bad input fails before a Ray starts
+    with backends.open_backend(backend, jobs, ray_address, log=log) as opened:
+        return run_on(cfg, opened, log)
+
+
+def run_on(cfg: EvaluateConfig, backend, log=print) -> dict:
+    """``run`` on a backend that is open already (the experiment stage's)."""
+    cfg.validate()
     art = Artifacts(cfg.home)
     policies = discover_policies(cfg, art)
     run_ids = {p: eval_run_id(cfg, art, p) for p in policies}
@@ -228,21 +247,20 @@ def run(cfg: EvaluateConfig, jobs: int = 1, log=print) -> dict:
     started = time.time()
     if todo:
         log(f"evaluate: {len(todo)} of {len(policies)} policies x {cfg.episodes} episodes on {cfg.env_id}")
-        args = [(cfg, p, run_ids[p]) for p in todo]
-
-        def record(rows: list[dict]) -> None:  # each policy as it finishes: a crash loses only the unfinished
-            with LabelStore(art.store) as store:
-                store.add_evaluations(rows)
-            log(f"evaluate: {rows[0]['policy']} done")
-
-        if jobs > 1 and len(todo) > 1:
-            ctx = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=ctx) as pool:
-                for future in as_completed([pool.submit(_worker, a) for a in args]):
-                    record(future.result())
+        if backend.ships_files:
+            rel = Artifacts("")
+            calls = [(cfg, p, run_ids[p],
+                      {} if is_reference(p) else backends.pack(art.home, [str(rel.model(p)), str(rel.model_card(p))]),
+                      _teacher_labels(cfg, art, p)[0] if p.startswith(TEACHER_PREFIX) and p != RULES_POLICY else None)
+                     for p in todo]
+            fn = evaluate_shipped
         else:
-            for a in args:
-                record(_worker(a))
+            calls, fn = [(cfg, p, run_ids[p]) for p in todo], evaluate_policy
+        with closing(backend.map_unordered(fn, calls)) as results:
+            for rows in results:  # each policy as it finishes: a crash loses only the unfinished
+                with LabelStore(art.store) as store:
+                    store.add_evaluations(rows)
+                log(f"evaluate: {rows[0]['policy']} done")
     else:
         log("evaluate: every policy already evaluated with this protocol; printing the stored results")
     with LabelStore(art.store) as store:

@@ -8,25 +8,28 @@ budget and the evaluation seeds, so their numbers are comparable.
 Resumable: a cell is finished when ``experiment_cells`` has it with the same config,
 labels and model file; it is then skipped. A killed cell left no model (models are
 renamed into place when complete), so it is trained again. Cells run ``jobs`` at a time
-in worker processes; only this process writes to the store (one transaction per cell).
+in worker processes, or as Ray tasks on a cluster (pipeline/backends.py); either way only
+this process writes to the store (one transaction per cell), and the numbers are the same.
 """
 
 from __future__ import annotations
 
 import math
-import multiprocessing
+import shutil
 import sys
+import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import closing
 from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
+from pathlib import Path
 
 from tqdm import tqdm
 
 from labels.store import LabelStore, StoreBusyError
 from pipeline.common import check_env_and_sim, Artifacts, BadInput, check_positive, check_protocol, config_hash, file_sha256
 from labels.vocab import EVAL_RANGES
-from pipeline import defaults, methods
+from pipeline import backends, defaults, methods
 from pipeline import evaluate
 from pipeline.evaluate import EvaluateConfig, eval_run_id, evaluate_policy
 from pipeline.retrain import CurveSpec, RetrainConfig, load_labels, train
@@ -79,9 +82,15 @@ class ExperimentConfig:
     granularity: str = "coarse"
     sim: str = DEFAULT_SIM
     jobs: int = defaults.JOBS
-    """Cells trained side by side (processes); 2 uses both cores of this machine."""
+    """Cells trained side by side (processes); 2 uses both cores of this machine. With ``ray`` and
+    no address: the CPUs of the local Ray it starts (on a cluster, Ray's CPUs decide)."""
     on_miss: str = "none"
     """Every cell's miss policy (RetrainConfig.on_miss): part of each guided cell's config when not none."""
+    backend: str = defaults.BACKEND
+    """local (a process pool on this machine) or ray (Ray tasks); not part of any cell's identity:
+    both give the same numbers."""
+    ray_address: str | None = None
+    """Ray cluster to join (``auto``, ``host:6379``, ``ray://host:10001``); none: start a local Ray."""
 
     def validate(self) -> None:
         if not self.name or not self.name.replace("-", "").replace("_", "").isalnum():
@@ -94,6 +103,7 @@ class ExperimentConfig:
         check_env_and_sim(self.env_id, self.sim)
         for n in ("timesteps", "eval_episodes", "curve_episodes", "jobs"):
             check_positive(n, getattr(self, n))
+        backends.check(self.backend, self.ray_address)
         check_protocol(self.max_steps, granularity=self.granularity)
         if self.eval_seeds not in EVAL_RANGES:
             raise BadInput(f"unknown seed range {self.eval_seeds!r}; use {' or '.join(EVAL_RANGES)}")
@@ -172,13 +182,14 @@ def run_cell(cfg: ExperimentConfig, cell: Cell, labels) -> dict:
     import torch
 
     torch.set_num_threads(1)
+    started = time.time()
     result = train(cell.retrain, log=lambda msg: None, curve=cfg.curve, progress=False, labels=labels)
     ev = _eval_config(cfg, cell)
     art = Artifacts(cfg.home)
     run_id = eval_run_id(ev, art, cell.retrain.model_name)
     rows = evaluate_policy(ev, cell.retrain.model_name, run_id)
     return {"cell": cell.name, "card": result["card"], "trained": not result["skipped"], "eval_run_id": run_id,
-            "evaluations": rows}
+            "evaluations": rows, "seconds": round(time.time() - started, 2)}
 
 
 def label_counts(card: dict) -> dict:
@@ -190,8 +201,25 @@ def label_counts(card: dict) -> dict:
             "label_misses": sum(g.get("misses", {}).values())}
 
 
-def _run_cell_in_worker(args):
-    return run_cell(*args)
+def cell_files(cell: Cell) -> list[str]:
+    """What a cell writes under the home, relative to it: its logs, then its model, then the model's card."""
+    rel, name = Artifacts(""), cell.retrain.model_name
+    return [str(rel.logs / name), str(rel.model(name)), str(rel.model_card(name))]
+
+
+def run_cell_shipped(cfg: ExperimentConfig, cell: Cell, labels, files: dict[str, bytes]) -> dict:
+    """``run_cell`` where the driver's disk may be out of reach (a Ray task on another machine).
+
+    The cell runs in a scratch home of its own, given the cell's model and card from the
+    driver's home (so an up-to-date model is reused, as on the local backend); what it
+    wrote comes back as bytes, and the driver writes it into its home.
+    """
+    with tempfile.TemporaryDirectory(prefix="llmppo-cell-") as scratch:
+        backends.unpack(Path(scratch), files)
+        here = replace(cell, retrain=replace(cell.retrain, home=scratch))
+        result = run_cell(replace(cfg, home=scratch), here, labels)
+        result["files"] = backends.pack(Path(scratch), cell_files(cell))
+    return result
 
 
 def _labels(cells: list[Cell], art: Artifacts) -> dict[str, tuple]:
@@ -222,7 +250,7 @@ def open_store_waiting(path, log, wait_s: float = 120.0) -> LabelStore:
             delay = min(delay * 2, 5.0)
 
 
-def evaluate_references(cfg: ExperimentConfig, log) -> dict[str, str]:
+def evaluate_references(cfg: ExperimentConfig, backend, log) -> dict[str, str]:
     """The teachers and reference drivers on the cells' evaluation seeds; policy -> eval run id.
 
     Stored like any evaluation (a second run finds them and runs nothing); the report reads
@@ -232,11 +260,11 @@ def evaluate_references(cfg: ExperimentConfig, log) -> dict[str, str]:
                         granularity=cfg.granularity, sim=cfg.sim, seed_range=cfg.eval_seeds)
     art = Artifacts(cfg.home)
     ev.policies = [evaluate.RULES_POLICY, *evaluate.store_teachers(ev, art), *evaluate.REFERENCES]
-    return evaluate.run(ev, jobs=cfg.jobs, log=log)["run_ids"]
+    return evaluate.run_on(ev, backend, log=log)["run_ids"]
 
 
 def run(cfg: ExperimentConfig, log=print) -> dict:
-    """Run every cell that is not finished yet; return counts and the cells' rows."""
+    """Run every cell that is not finished yet; return counts, and each cell's wall time in seconds."""
     cfg.validate()
     art = Artifacts(cfg.home)
     cells = plan(cfg)
@@ -253,54 +281,61 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
             done.append(c.name)
     todo = [c for c in cells if c.name not in done]
     by_name = {c.name: c for c in cells}
-    log(f"experiment {cfg.name}: {len(cells)} cells ({len(cfg.methods)} methods x {len(cfg.seeds)} seeds"
-        f"{', sweeps ' + ', '.join(cfg.sweeps) if cfg.sweeps else ''}), {len(done)} finished, "
-        f"{len(todo)} to run, {min(cfg.jobs, max(len(todo), 1))} at a time; {cfg.timesteps} steps each on {cfg.env_id}")
     started = time.time()
     trained = 0
-    bar = tqdm(total=len(cells), initial=len(done), desc=f"experiment {cfg.name}", unit="cell", file=sys.stderr,
-               disable=None)
+    cell_seconds: dict[str, float] = {}
 
-    def record(result: dict) -> None:
-        nonlocal trained
-        cell = by_name[result["cell"]]
-        card = result["card"]
-        row = {
-            "experiment": cfg.name, "cell": cell.name, "method": cell.method, "seed": cell.seed,
-            "setting": cell.setting, "value": cell.value, "model": cell.retrain.model_name,
-            "model_sha256": card["model_sha256"], "eval_run_id": result["eval_run_id"], "env_id": cfg.env_id,
-            "timesteps": cfg.timesteps, "teacher": card.get("teacher"), "config": wanted[cell.name],
-            "train_seconds": card.get("train_seconds"),
-            **label_counts(card),
-        }
-        with open_store_waiting(art.store, log) as store:
-            store.record_cell(row, card["learning_curve"]["points"], result["evaluations"])
-        trained += result["trained"]
-        bar.update(1)
-        bar.set_postfix_str(cell.name)
-        episodes = result["evaluations"]
-        sr = 100 * sum(not r["crashed"] for r in episodes) / max(len(episodes), 1)
-        log(f"experiment {cfg.name}: cell {cell.name} recorded ({'trained' if result['trained'] else 'model reused'}"
-            f", SR {sr:.0f}% over {len(episodes)} episodes)")
+    with backends.open_backend(cfg.backend, cfg.jobs, cfg.ray_address, log=log) as backend:
+        where = (f"{min(cfg.jobs, max(len(todo), 1))} at a time" if cfg.backend == "local"
+                 else f"as {backend.describe()}")
+        log(f"experiment {cfg.name}: {len(cells)} cells ({len(cfg.methods)} methods x {len(cfg.seeds)} seeds"
+            f"{', sweeps ' + ', '.join(cfg.sweeps) if cfg.sweeps else ''}), {len(done)} finished, "
+            f"{len(todo)} to run, {where}; {cfg.timesteps} steps each on {cfg.env_id}")
+        bar = tqdm(total=len(cells), initial=len(done), desc=f"experiment {cfg.name}", unit="cell", file=sys.stderr,
+                   disable=None)
 
-    try:
-        if cfg.jobs <= 1 or len(todo) <= 1:
-            for c in todo:
-                record(run_cell(cfg, c, labels[c.method]))
+        def record(result: dict) -> None:
+            nonlocal trained
+            cell = by_name[result["cell"]]
+            card = result["card"]
+            if "files" in result:  # a shipped cell: its model and logs land here before its row does
+                if result["trained"]:
+                    shutil.rmtree(art.logs / cell.retrain.model_name, ignore_errors=True)  # as train() does
+                backends.unpack(art.home, result.pop("files"))
+            row = {
+                "experiment": cfg.name, "cell": cell.name, "method": cell.method, "seed": cell.seed,
+                "setting": cell.setting, "value": cell.value, "model": cell.retrain.model_name,
+                "model_sha256": card["model_sha256"], "eval_run_id": result["eval_run_id"], "env_id": cfg.env_id,
+                "timesteps": cfg.timesteps, "teacher": card.get("teacher"), "config": wanted[cell.name],
+                "train_seconds": card.get("train_seconds"),
+                **label_counts(card),
+            }
+            with open_store_waiting(art.store, log) as store:
+                store.record_cell(row, card["learning_curve"]["points"], result["evaluations"])
+            trained += result["trained"]
+            cell_seconds[cell.name] = result["seconds"]
+            bar.update(1)
+            bar.set_postfix_str(cell.name)
+            episodes = result["evaluations"]
+            sr = 100 * sum(not r["crashed"] for r in episodes) / max(len(episodes), 1)
+            log(f"experiment {cfg.name}: cell {cell.name} recorded ({'trained' if result['trained'] else 'model reused'}"
+                f", SR {sr:.0f}% over {len(episodes)} episodes, {result['seconds']:.1f} s)")
+
+        # the labels go to the workers once per method (Ray: one copy in the object store)
+        shared = {m: backend.share(table) for m, table in labels.items()}
+        if backend.ships_files:
+            calls = [(cfg, c, shared[c.method], backends.pack(art.home, cell_files(c)[1:])) for c in todo]
+            fn = run_cell_shipped
         else:
-            ctx = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=min(cfg.jobs, len(todo)), mp_context=ctx) as pool:
-                futures = [pool.submit(_run_cell_in_worker, (cfg, c, labels[c.method])) for c in todo]
-                try:
-                    for future in as_completed(futures):
-                        record(future.result())
-                except BaseException:
-                    for f in futures:  # a failed cell or Ctrl-C: start nothing new
-                        f.cancel()
-                    raise
-    finally:
-        bar.close()
-    references = evaluate_references(cfg, log)
+            calls = [(cfg, c, shared[c.method]) for c in todo]
+            fn = run_cell
+        try:
+            with closing(backend.map_unordered(fn, calls)) as results:  # closing: a failure starts nothing new
+                for result in results:
+                    record(result)
+        finally:
+            bar.close()
+        references = evaluate_references(cfg, backend, log)
     with open_store_waiting(art.store, log) as store:
         store.record_run("experiment-" + config_hash({"name": cfg.name, "cells": wanted}), "experiment",
                          {"name": cfg.name, "methods": cfg.methods, "seeds": cfg.seeds, "sweeps": cfg.sweeps,
@@ -312,5 +347,5 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
     seconds = round(time.time() - started, 1)
     log(f"experiment {cfg.name}: {len(todo)} cells run ({trained} trained) in {seconds} s; "
         f"`llmppo report --experiment {cfg.name}` writes the report")
-    return {"cells": len(cells), "skipped": len(done), "ran": len(todo), "trained": trained, "seconds": seconds}
-
+    return {"cells": len(cells), "skipped": len(done), "ran": len(todo), "trained": trained, "seconds": seconds,
+            "cell_seconds": cell_seconds}
