@@ -26,10 +26,13 @@ ROUNDS ?= 3
 ROUND_METHOD ?= il
 GRANULARITY ?= coarse
 ON_MISS ?= none
+# where the grid's cells run: local (processes) or ray (a local Ray, or RAY_ADDRESS's cluster)
+BACKEND ?= local
+RAY_ADDRESS ?=
 LLMPPO_HOME ?= artifacts
 export LLMPPO_HOME
 
-.PHONY: setup rollout label rounds retrain evaluate experiment report readme test test-slow test-llamacpp lint bench bench-sim bench-coverage clean
+.PHONY: setup setup-ray rollout label rounds retrain evaluate experiment report readme test test-slow test-ray test-llamacpp lint bench bench-sim bench-coverage bench-ray clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -39,6 +42,13 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 setup: $(VENV)/.installed
+
+# the optional Ray extra (pyproject.toml), for BACKEND=ray and the Ray tests
+$(VENV)/.installed-ray: $(VENV)/.installed
+	$(BIN)/pip install -q -e '.[test,ray]'
+	touch $@
+
+setup-ray: $(VENV)/.installed-ray
 
 rollout: setup
 	$(LLMPPO) rollout --env $(ENV) --timesteps $(ROLLOUT_TIMESTEPS) --episodes $(EPISODES) --seed $(SEED) --sim $(SIM) \
@@ -60,11 +70,13 @@ retrain: setup
 evaluate: setup
 	$(LLMPPO) evaluate --env $(ENV) --episodes $(EVAL_EPISODES) --jobs $(JOBS) --sim $(SIM) --granularity $(GRANULARITY)
 
-# the grid: methods x seeds x sweeps on the rollout's labels (rollout and label are no-ops when done)
-experiment: rollout label
+# the grid: methods x seeds x sweeps on the rollout's labels (rollout and label are no-ops when done);
+# BACKEND=ray runs the cells as Ray tasks (installing the ray extra first)
+experiment: rollout label $(if $(filter ray,$(BACKEND)),setup-ray)
 	$(LLMPPO) experiment --name $(EXPERIMENT) --methods "$(EXP_METHODS)" --seeds "$(SEEDS)" \
 		$(foreach s,$(SWEEPS),--sweep $(s)) --env $(ENV) --timesteps $(TIMESTEPS) \
-		--eval-episodes $(EVAL_EPISODES) --jobs $(JOBS) --sim $(SIM)
+		--eval-episodes $(EVAL_EPISODES) --jobs $(JOBS) --sim $(SIM) --backend $(BACKEND) \
+		$(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS))
 
 report: setup
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(LLMPPO) report --experiment $(EXPERIMENT) --out reports
@@ -78,6 +90,10 @@ test: setup
 
 lint: setup
 	$(BIN)/ruff check .
+
+# the Ray backend on a real local Ray (2 CPUs); ~2 minutes
+test-ray: setup-ray
+	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(BIN)/python -m pytest -q -m ray --durations=5
 
 test-slow: setup
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(BIN)/python -m pytest -q -m slow
@@ -96,6 +112,10 @@ bench: setup
 bench-coverage: setup
 	$(BIN)/python benchmarks/coverage.py --root $(LLMPPO_HOME)/coverage --env $(ENV) --timesteps $(TIMESTEPS) \
 		--rounds $(ROUNDS) --out results/coverage.json
+
+# Ray's overhead: the same grid on the local backend, then on a local Ray, in one run
+bench-ray: setup-ray
+	$(BIN)/python benchmarks/ray_overhead.py
 
 bench-sim: setup
 	$(BIN)/python benchmarks/sim_speed.py --episodes 20

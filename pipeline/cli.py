@@ -251,7 +251,8 @@ def experiment(
 
     Needs `llmppo rollout` and `llmppo label` first (make experiment runs both). A finished
     cell is skipped, a killed one trained again. `llmppo report` turns the results into
-    reports/report.md.
+    reports/report.md. --backend ray runs the cells as Ray tasks (README, "Ray cluster"):
+    the same numbers, this process still the only writer of the store.
     """
     from pipeline.experiment import ExperimentConfig, parse_sweep, run
 

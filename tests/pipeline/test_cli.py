@@ -59,6 +59,9 @@ BAD_INPUT = [
     pytest.param(("sql", "selec 1"), "SQL error", id="sql-syntax-error"),
     pytest.param(("sql", "select * from no_such_table"), "SQL error", id="sql-unknown-table"),
     pytest.param(("results", "import", "{tmp}/missing.json"), "no results file", id="results-import-missing"),
+    pytest.param(("experiment", "--backend", "spark"), "unknown backend 'spark'; use local or ray", id="experiment-unknown-backend"),
+    pytest.param(("evaluate", "--backend", "spark"), "unknown backend", id="evaluate-unknown-backend"),
+    pytest.param(("experiment", "--ray-address", "auto"), "--ray-address needs --backend ray", id="experiment-address-without-ray"),
 ]
 
 
@@ -69,6 +72,15 @@ def test_bad_input_exits_2_and_changes_nothing(labelled_copy, tmp_path, args, me
     assert r.exit_code == 2 and message in r.stderr, (r.exit_code, r.stderr)
     assert "Traceback" not in r.stderr and r.stdout == "" and len(r.stderr.strip().splitlines()) == 1
     assert counts(labelled_copy) == before
+
+
+@pytest.mark.parametrize("command", ["experiment", "evaluate"])
+def test_backend_ray_without_ray_installed_says_how_to_install_it(tmp_path, monkeypatch, command):
+    monkeypatch.setitem(sys.modules, "ray", None)  # what `import ray` meets where the extra is missing
+    r = llmppo(tmp_path, command, "--backend", "ray", "--env", "highway-fast-v0")
+    assert r.exit_code == 2, r.stderr
+    assert r.stderr.strip() == "error: --backend ray needs Ray, which is not installed: pip install 'llm-ppo-driver[ray]'"
+    assert not (tmp_path / "labels.duckdb").exists()
 
 
 def test_debug_adds_the_traceback_and_keeps_the_code(labelled_copy):

@@ -23,6 +23,7 @@ def test_makefile_defaults_equal_the_python_ones():
     assert make_default("EVAL_EPISODES") == str(defaults.EVAL_EPISODES)
     assert make_default("JOBS") == str(defaults.JOBS)
     assert make_default("SIM") == vocab.DEFAULT_SIM
+    assert make_default("BACKEND") == defaults.BACKEND
     assert make_default("SEEDS").split() == [str(s) for s in defaults.EXPERIMENT_SEEDS]
     assert tuple(make_default("EXP_METHODS").split()) == defaults.EXPERIMENT_METHODS
     assert all(m in methods.METHODS for m in make_default("METHODS").split())
@@ -48,3 +49,5 @@ def test_cli_defaults_come_from_the_stage_defaults():
     assert default(cli.evaluate, "episodes") == evaluate.EvaluateConfig.episodes == defaults.EVAL_EPISODES
     for fn in (cli.rollout, cli.retrain, cli.evaluate, cli.experiment):
         assert default(fn, "env") == vocab.DEFAULT_ENV
+    assert default(cli.experiment, "backend") == experiment.ExperimentConfig.backend == defaults.BACKEND
+    assert default(cli.evaluate, "backend") == default(evaluate.run, "backend") == defaults.BACKEND

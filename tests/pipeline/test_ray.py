@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from labels.store import LabelStore
-from pipeline import experiment
+from pipeline import evaluate, experiment
 
 pytestmark = pytest.mark.ray
 
@@ -67,6 +67,13 @@ def test_ray_gives_the_local_numbers_bit_for_bit(ray_cluster, tiny_home, tmp_pat
     again = experiment.run(experiment.ExperimentConfig(home=str(homes["ray"]), backend="ray", **TINY),
                            log=lambda m: None)
     assert (again["ran"], again["skipped"]) == (0, 4)
+    # llmppo evaluate's policies as Ray tasks too: the model goes to the task as bytes
+    tables = [evaluate.run(evaluate.EvaluateConfig(home=str(homes[b]), env_id="highway-fast-v0", episodes=3,
+                                                   policies=["exp/main/il-s0", "ref:random"]),
+                           jobs=2, backend=b, log=lambda m: None)["table"] for b in ("local", "ray")]
+    assert tables[0] == tables[1]
+    assert rows(homes["local"], "evaluations", "run_id, policy, episode") == rows(
+        homes["ray"], "evaluations", "run_id, policy, episode")
 
 
 def test_a_killed_ray_driver_resumes_only_the_rest(ray_cluster, labelled_copy):
