@@ -32,7 +32,7 @@ def check(backend: str, ray_address: str | None = None) -> None:
     if backend not in BACKENDS:
         raise BadInput(f"unknown backend {backend!r}; use {' or '.join(BACKENDS)}")
     if ray_address and backend != "ray":
-        raise BadInput("--ray-address needs --backend ray")
+        raise BadInput("--ray-address (LLMPPO_RAY_ADDRESS) needs --backend ray")
     if backend == "ray":
         _import_ray()
 
@@ -104,7 +104,13 @@ class RayBackend:
         try:
             while pending:
                 done, pending = ray.wait(pending, num_returns=1)
-                yield ray.get(done[0])
+                try:
+                    result = ray.get(done[0])
+                except ray.exceptions.RayTaskError as exc:
+                    # the task's own exception (a BadInput stays exit 2, its message one line);
+                    # the remote traceback rides along as its cause for --debug
+                    raise exc.cause from exc
+                yield result
         finally:
             for ref in pending:
                 ray.cancel(ref)

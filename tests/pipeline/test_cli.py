@@ -61,7 +61,7 @@ BAD_INPUT = [
     pytest.param(("results", "import", "{tmp}/missing.json"), "no results file", id="results-import-missing"),
     pytest.param(("experiment", "--backend", "spark"), "unknown backend 'spark'; use local or ray", id="experiment-unknown-backend"),
     pytest.param(("evaluate", "--backend", "spark"), "unknown backend", id="evaluate-unknown-backend"),
-    pytest.param(("experiment", "--ray-address", "auto"), "--ray-address needs --backend ray", id="experiment-address-without-ray"),
+    pytest.param(("experiment", "--ray-address", "auto"), "needs --backend ray", id="experiment-address-without-ray"),
 ]
 
 

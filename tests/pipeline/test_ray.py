@@ -105,3 +105,14 @@ def test_a_killed_ray_driver_resumes_only_the_rest(ray_cluster, labelled_copy):
 def _cells(home: Path) -> list[tuple]:
     with LabelStore(home / "labels.duckdb", read_only=True) as store:
         return store.query("select cell, model_sha256 from experiment_cells")[1]
+
+
+def test_a_failing_task_raises_its_own_error(ray_cluster):
+    """A task's BadInput reaches the driver as that BadInput (exit 2, one line), not Ray's wrapper."""
+    from pipeline.backends import open_backend
+    from pipeline.common import BadInput, check_positive
+
+    with open_backend("ray", 2) as backend:
+        results = backend.map_unordered(check_positive, [("jobs", 1), ("jobs", 0)])
+        with pytest.raises(BadInput, match=r"^jobs must be a positive integer, got 0$"):
+            list(results)
