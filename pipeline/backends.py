@@ -45,6 +45,28 @@ def _import_ray():
     return ray
 
 
+def die_with_parent(poll_s: float = 1.0) -> None:
+    """Pool initializer: end this worker when the driver is gone.
+
+    A driver killed with SIGKILL (or a plain ``kill``) leaves its spawned workers running:
+    they would train their cells to the end, unrecorded, and compete with the next run for
+    the cores (seen here: two orphans trained on for half an hour beside the resumed grid).
+    A daemon thread watches the parent's pid and exits the worker once it changes.
+    """
+    import os
+    import threading
+    import time
+
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="die-with-parent", daemon=True).start()
+
+
 class LocalBackend:
     """Worker processes on this machine (spawned: no state inherited from the driver)."""
 
@@ -66,7 +88,8 @@ class LocalBackend:
                 yield fn(*args)
             return
         ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=min(self.jobs, len(calls)), mp_context=ctx) as pool:
+        with ProcessPoolExecutor(max_workers=min(self.jobs, len(calls)), mp_context=ctx,
+                                 initializer=die_with_parent) as pool:
             futures = [pool.submit(fn, *args) for args in calls]
             try:
                 for future in as_completed(futures):

@@ -19,6 +19,7 @@ from datetime import datetime, timezone
 import multiprocessing
 
 from labels.captioner import Captioner, CaptionerConfig
+from pipeline.backends import die_with_parent
 from labels.gates import DEFAULT_GATE
 from labels.vocab import CURVE
 from pipeline import defaults, methods
@@ -370,7 +371,8 @@ def run(cfg: RetrainConfig, methods: list[str] | None = None, jobs: int = 1, log
         results = [train(c, log=log) for c in configs]
     else:
         ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=min(jobs, len(configs)), mp_context=ctx) as pool:
+        with ProcessPoolExecutor(max_workers=min(jobs, len(configs)), mp_context=ctx,
+                                 initializer=die_with_parent) as pool:
             results = list(pool.map(_train_in_worker, [(c, i) for i, c in enumerate(configs)]))
     for r in results:
         log(describe(r))

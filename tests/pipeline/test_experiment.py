@@ -170,8 +170,21 @@ def test_bad_experiment_inputs():
         experiment.ExperimentConfig(seeds=[0, 0]).validate()
 
 
+def _group_members(pgid: int) -> list[int]:
+    """Live processes of a process group (Linux /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            out.append(int(stat.parent.name))
+    return out
+
+
 def test_kill_midway_then_rerun_finishes_only_the_rest(labelled_copy):
-    """SIGKILL the whole experiment (both processes) after its first recorded cell, then resume."""
+    """SIGKILL the driver after its first recorded cell: its workers end too; then resume."""
     home = labelled_copy
     cmd = [sys.executable, "-m", "pipeline.cli", "experiment", "--home", str(home), "-m", "baseline,il",
            "--seeds", "0,1", "--timesteps", "256", "--curve-every", "128", "--curve-episodes", "2",
@@ -183,8 +196,16 @@ def test_kill_midway_then_rerun_finishes_only_the_rest(labelled_copy):
     for line in proc.stderr:
         if "recorded" in line or time.time() > deadline:
             break
-    os.killpg(proc.pid, signal.SIGKILL)  # what a closed terminal or an OOM kill does
+    os.kill(proc.pid, signal.SIGKILL)  # the driver only, as an OOM kill or `kill -9 <pid>` does
     proc.wait()
+    # its spawned workers notice and exit (pipeline/backends.py die_with_parent), not train on unrecorded
+    deadline = time.time() + 20
+    while _group_members(proc.pid) and time.time() < deadline:
+        time.sleep(0.2)
+    left = _group_members(proc.pid)
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)
+    assert not left, f"workers outlived their driver: {left}"
     done_before = dict(q(home, "select cell, model_sha256 from experiment_cells"))
     assert 1 <= len(done_before) < 4
     again = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=Path(__file__).resolve().parents[2])
