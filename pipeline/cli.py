@@ -17,7 +17,9 @@ import typer
 
 from labels.vocab import CURVE, DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, EVALUATION, SUPPORTED_ENVS, VALIDATION
 from pipeline import defaults
-from pipeline.methods import METHOD_NAMES
+from pipeline.methods import ALGOS as _ALGOS, METHOD_NAMES
+
+ALGO_NAMES = tuple(_ALGOS)
 from pipeline.common import BadInput
 
 app = typer.Typer(
@@ -136,13 +138,17 @@ def retrain(
     prll_alpha: Annotated[float, typer.Option(help="PRLL regulariser weight alpha.")] = 0.1,
     sigma: Annotated[float, typer.Option(help="PRLL preference reward weight sigma in [0, 1].")] = 0.5,
     preference: Annotated[str, typer.Option(help="PRLL preference rewarded by prll-rs (cautious, urgent).")] = "cautious-1",
+    ellm_weight: Annotated[float, typer.Option(help="ELLM similarity reward weight: r + w * T(s, a).")] = 1.0,
+    algo: Annotated[str, typer.Option("--algo", envvar="LLMPPO_ALGO",
+                                      help=f"Backbone: {' | '.join(ALGO_NAMES)} (sac drives with ContinuousAction); "
+                                           "models are named <method>-<algo> off PPO.")] = "ppo",
     granularity: Granularity = "coarse",
     name: Annotated[Optional[str], typer.Option(help="Model name under models/ (one method only).")] = None,
     jobs: Annotated[int, typer.Option(envvar="LLMPPO_JOBS", help="Methods trained side by side (processes).")] = 1,
     force: Annotated[bool, typer.Option(help="Train even if an up-to-date model exists.")] = False,
     sim: Sim = DEFAULT_SIM,
 ) -> None:
-    """Train PPO with guidance looked up in the label store; the teacher is never called."""
+    """Train PPO (or DQN, SAC: --algo) with guidance looked up in the label store; the teacher is never called."""
     from pipeline.retrain import RetrainConfig, run
 
     methods = [m for item in method for m in item.replace(",", " ").split()]
@@ -151,7 +157,7 @@ def retrain(
     cfg = RetrainConfig(home=str(home), method=methods[0] if methods else "", env_id=env, timesteps=timesteps,
                         seed=seed, max_steps=max_steps, teacher=teacher, prompt_version=prompt_version, beta=beta, alpha=alpha,
                         beta_schedule=beta_schedule, beta_final=beta_final, shaping_gamma=shaping_gamma, prll_alpha=prll_alpha, sigma=sigma, preference=preference,
-                        granularity=granularity, name=name, force=force, sim=sim)
+                        ellm_weight=ellm_weight, algo=algo, granularity=granularity, name=name, force=force, sim=sim)
     run(cfg, methods=methods, jobs=jobs, log=err)
 
 

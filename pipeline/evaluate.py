@@ -163,9 +163,22 @@ def make_agent(cfg: EvaluateConfig, policy: str):
         return LabelPolicy(cfg.captioner, _teacher_labels(cfg, Artifacts(cfg.home), policy)[0])
     if policy.startswith(REFERENCE_PREFIX):
         return REFERENCE_POLICIES[policy[len(REFERENCE_PREFIX):]]()
-    from stable_baselines3 import PPO
+    from trainer.algos import load_model
 
-    return PPO.load(str(Artifacts(cfg.home).model(policy)), device="cpu")
+    return load_model(model_algo(Artifacts(cfg.home), policy), str(Artifacts(cfg.home).model(policy)))
+
+
+def model_algo(art: Artifacts, policy: str) -> str:
+    """The backbone a saved model was trained with, as its card records it (PPO when it names none)."""
+    import json
+
+    if policy.startswith((REFERENCE_PREFIX, TEACHER_PREFIX)):
+        return methods.DEFAULT_ALGO
+    try:
+        training = json.loads(art.model_card(policy).read_text()).get("training") or {}
+    except (OSError, ValueError):
+        return methods.DEFAULT_ALGO  # a model without a readable card: SB3's PPO, as before backbones
+    return training.get("algo", methods.DEFAULT_ALGO)
 
 
 def evaluate_policy(cfg: EvaluateConfig, policy: str, run_id: str) -> list[dict]:
@@ -174,7 +187,8 @@ def evaluate_policy(cfg: EvaluateConfig, policy: str, run_id: str) -> list[dict]
 
     torch.set_num_threads(1)
     agent = make_agent(cfg, policy)
-    env = make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim)
+    actions = methods.ALGOS[model_algo(Artifacts(cfg.home), policy)].actions  # SAC drives with ContinuousAction
+    env = make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim, actions=actions)
     rows = []
     for i in range(cfg.episodes):
         r = run_episode(env, agent, seed=cfg.seeds.seed(i), episode=i)

@@ -8,6 +8,10 @@ of them the experiment grid may sweep, and how it enters training: as a reward w
 from here, the experiment reads the sweeps, evaluate and the report read names and order,
 and the CLI help lists the names. Adding a method touches this file (plus its wrapper or
 loss, if new).
+
+Every method trains on a backbone of ``ALGOS`` (``--algo``): PPO by default, DQN (discrete
+meta-actions) and SAC (highway-env's ContinuousAction). A term names the backbones it
+makes sense on; a model trained on another backbone than PPO is named ``<method>-<algo>``.
 """
 
 from __future__ import annotations
@@ -32,6 +36,8 @@ class Term:
     """``wrap(cfg, table)`` -> a function env -> wrapped env (reward-side terms)."""
     loss: bool = False
     """True when the term lives in the loss (PRLLPPO's regulariser), not in the reward."""
+    algos: tuple[str, ...] = ("ppo", "dqn", "sac")
+    """Backbones it is defined on (see ``ALGOS``)."""
 
 
 def _imitation(cfg, table):
@@ -47,22 +53,54 @@ def _shaping(cfg, table):
     return lambda env: CriticShaping(env, table, cfg.timesteps, cfg.shaping_gamma)
 
 
+def _ellm(cfg, table):
+    from trainer.guidance import SimilarityReward
+
+    return lambda env: SimilarityReward(env, table, cfg.timesteps, cfg.ellm_weight)
+
+
 def _preference(cfg, table):
     from trainer.guidance import PreferenceReward
 
     return lambda env: PreferenceReward(env, table, cfg.timesteps, cfg.sigma)
 
 
+# LLM-PPO Driver's terms are defined on the five meta-actions (an expert action, a score per
+# action); PRLL's and ELLM's reach SAC's continuous actions through the action captioner
+# (labels/action_captioner.py), as PRLL ran its own method on SAC.
+DISCRETE = ("ppo", "dqn")
 TERMS = {
     t.name: t
     for t in (
         Term("imitation", ("expert",), ("beta", "alpha", "beta_schedule", "beta_final"),
-             {"alpha": "alpha", "beta": "beta", "beta_final": "beta_final"}, wrap=_imitation),
-        Term("shaping", ("critic",), ("shaping_gamma",), {"gamma": "shaping_gamma"}, wrap=_shaping),
+             {"alpha": "alpha", "beta": "beta", "beta_final": "beta_final"}, wrap=_imitation, algos=DISCRETE),
+        Term("shaping", ("critic",), ("shaping_gamma",), {"gamma": "shaping_gamma"}, wrap=_shaping, algos=DISCRETE),
         Term("prll_reg", ("suggest",), ("prll_alpha",), {"prll_alpha": "prll_alpha"}, loss=True),
         Term("preference", ("prefer",), ("sigma", "preference"), {"sigma": "sigma"}, wrap=_preference),
+        Term("ellm", ("suggest",), ("ellm_weight",), {"ellm_weight": "ellm_weight"}, wrap=_ellm),
     )
 }
+
+
+@dataclass(frozen=True)
+class Algo:
+    """A training backbone (``--algo``)."""
+
+    name: str
+    display: str
+    actions: str
+    """discrete (DiscreteMetaAction, the five meta-actions) | continuous (ContinuousAction)."""
+
+
+ALGOS: dict[str, Algo] = {
+    a.name: a
+    for a in (
+        Algo("ppo", "PPO", "discrete"),
+        Algo("dqn", "DQN", "discrete"),
+        Algo("sac", "SAC", "continuous"),
+    )
+}
+DEFAULT_ALGO = "ppo"
 
 
 @dataclass(frozen=True)
@@ -95,6 +133,18 @@ class Method:
     def uses_prll_loss(self) -> bool:
         return any(t.loss for t in self.parts)
 
+    def check_algo(self, algo: str) -> None:
+        """BadInput unless every term of the method is defined on this backbone."""
+        from pipeline.common import BadInput
+
+        if algo not in ALGOS:
+            raise BadInput(f"unknown algo {algo!r}; use one of {', '.join(ALGOS)}")
+        wrong = [t.name for t in self.parts if algo not in t.algos]
+        if wrong:
+            fits = sorted(set.intersection(*(set(t.algos) for t in self.parts)))
+            raise BadInput(f"method {self.name!r} cannot train on {algo}: its {', '.join(wrong)} term is defined on "
+                           f"the five meta-actions only; use --algo {' or '.join(fits)}, or a PRLL/ELLM method")
+
     def wrapper(self, cfg, table):
         """env -> env with this method's reward terms, or None when it has none."""
         wraps = [t.wrap(cfg, table) for t in self.parts if t.wrap is not None]
@@ -119,6 +169,7 @@ METHODS: dict[str, Method] = {
         Method("prll-pr", "PRLL policy regulariser", ("prll_reg",), "PRLL eq. 5-7"),
         Method("prll-rs", "PRLL preference reward", ("preference",), "PRLL eq. 8-10"),
         Method("prll", "PRLL (regulariser + reward)", ("prll_reg", "preference"), "PRLL eq. 5-10"),
+        Method("ellm", "ELLM similarity reward", ("ellm",), "ELLM (Du et al. 2023), PRLL's baseline"),
     )
 }
 METHOD_NAMES = tuple(METHODS)
@@ -144,11 +195,35 @@ def sweepable() -> dict[str, tuple[str, set[str]]]:
     return out
 
 
+def model_name(method: str, algo: str = DEFAULT_ALGO) -> str:
+    """A model's default name: the method on PPO, ``<method>-<algo>`` on another backbone."""
+    return method if algo == DEFAULT_ALGO else f"{method}-{algo}"
+
+
+def split_name(policy: str) -> tuple[str, str] | None:
+    """``model_name``'s inverse: (method, algo), or None for a name it does not make."""
+    if policy in METHODS:
+        return policy, DEFAULT_ALGO
+    method, _, algo = policy.rpartition("-")
+    if method in METHODS and algo in ALGOS and algo != DEFAULT_ALGO:
+        return method, algo
+    return None
+
+
 def display(policy: str) -> str:
-    """A policy's row name: a method's display name, else the policy name itself."""
-    return METHODS[policy].display if policy in METHODS else policy
+    """A policy's row name: a method's display name (with its backbone), else the policy name itself."""
+    parts = split_name(policy)
+    if parts is None:
+        return policy
+    method, algo = parts
+    if algo == DEFAULT_ALGO:
+        return METHODS[method].display
+    return f"{ALGOS[algo].display} baseline" if method == "baseline" else f"{METHODS[method].display} ({ALGOS[algo].display})"
 
 
 def rank(policy: str) -> tuple:
-    """Sort key: registry order, then anything else by name."""
-    return (METHOD_NAMES.index(policy) if policy in METHODS else len(METHODS), policy)
+    """Sort key: backbones in registry order, methods in registry order, then anything else by name."""
+    parts = split_name(policy)
+    if parts is None:
+        return (len(ALGOS), len(METHODS), policy)
+    return (list(ALGOS).index(parts[1]), METHOD_NAMES.index(parts[0]), policy)

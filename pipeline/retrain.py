@@ -26,8 +26,10 @@ from pipeline.common import check_env_and_sim, Artifacts, BadInput, atomic_write
 from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, lanes_count, make_env, make_vec_env
 from labels.preferences import resolve as resolve_preference
 from trainer.guidance import SCHEDULES, LabelTable
-from trainer.prll import PRLLPPO, SimilarityLookup
+from trainer.prll import SimilarityLookup
 from trainer.ppo import PPOConfig
+from trainer.prll_dqn import DQNConfig
+from trainer.prll_sac import SACConfig
 
 
 
@@ -38,7 +40,9 @@ class RetrainConfig:
     home: str = "artifacts"
     """Artifacts folder (LLMPPO_HOME)."""
     method: str = "il"
-    """A method of the registry (pipeline/methods.py): baseline, il, rs, il+rs, prll-pr, prll-rs, prll."""
+    """A method of the registry (pipeline/methods.py): baseline, il, rs, il+rs, prll-pr, prll-rs, prll, ellm."""
+    algo: str = methods.DEFAULT_ALGO
+    """Backbone (pipeline/methods.py ALGOS): ppo, dqn (meta-actions) or sac (ContinuousAction)."""
     env_id: str = DEFAULT_ENV
     timesteps: int = defaults.TIMESTEPS
     """Env steps of PPO training (~2 minutes with the fast simulator)."""
@@ -66,6 +70,8 @@ class RetrainConfig:
     """PRLL preference reward weight sigma in [0, 1]: r + sigma * 1[verdict = yes]."""
     preference: str = "cautious-1"
     """PRLL preference whose verdicts prll-rs rewards (cautious, urgent)."""
+    ellm_weight: float = 1.0
+    """ELLM similarity reward weight: r + ellm_weight * T(s, a) (ELLM adds T at weight 1)."""
     name: str | None = None
     """Model name under models/; default: the method."""
     force: bool = False
@@ -74,9 +80,11 @@ class RetrainConfig:
     """Simulator: fast (exact fast core, the default) or stock (highway-env's own code).
     Both give the same trajectories, so the choice is not part of any run's identity."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
+    dqn: DQNConfig = field(default_factory=DQNConfig)
+    sac: SACConfig = field(default_factory=SACConfig)
 
     def validate(self) -> None:
-        methods.get(self.method)
+        methods.get(self.method).check_algo(self.algo)
         check_env_and_sim(self.env_id, self.sim)
         check_positive("timesteps", self.timesteps)
         check_protocol(self.max_steps, self.seed, self.granularity)
@@ -84,10 +92,10 @@ class RetrainConfig:
             check_model_name(self.name)
         if self.beta_schedule not in SCHEDULES:
             raise BadInput(f"unknown beta schedule {self.beta_schedule!r}; use one of {', '.join(SCHEDULES)}")
-        for name in ("beta", "alpha", "shaping_gamma", "prll_alpha", "sigma", "beta_final"):
+        for name in ("beta", "alpha", "shaping_gamma", "prll_alpha", "sigma", "beta_final", "ellm_weight"):
             if not math.isfinite(getattr(self, name)):
                 raise BadInput(f"{name} must be a finite number, got {getattr(self, name)}")
-        for name in ("beta", "alpha", "shaping_gamma", "prll_alpha"):
+        for name in ("beta", "alpha", "shaping_gamma", "prll_alpha", "ellm_weight"):
             if getattr(self, name) < 0:
                 raise BadInput(f"{name} must be >= 0")
         if not 0 <= self.sigma <= 1:
@@ -101,7 +109,17 @@ class RetrainConfig:
 
     @property
     def model_name(self) -> str:
-        return self.name or self.method
+        return self.name or methods.model_name(self.method, self.algo)
+
+    @property
+    def actions(self) -> str:
+        """The env's action type: discrete meta-actions, or ContinuousAction for SAC."""
+        return methods.ALGOS[self.algo].actions
+
+    @property
+    def algo_config(self):
+        """The hyperparameters of this config's backbone."""
+        return getattr(self, self.algo)
 
     @property
     def spec(self) -> methods.Method:
@@ -116,12 +134,15 @@ class RetrainConfig:
         return self.spec.tasks
 
     def training_config(self) -> dict:
+        # A PPO model's identity names no backbone, as before backbones existed, so its card stays valid.
+        algo = {} if self.algo == methods.DEFAULT_ALGO else {"algo": self.algo}
         if self.method == "baseline":  # the same card as the rollout's baseline, so it is reused, not redone
             return {"method": "baseline", "env_id": self.env_id, "timesteps": self.timesteps, "seed": self.seed,
-                    "max_steps": self.max_steps, "ppo": self.ppo.to_dict()}
-        d = to_jsonable(self)
-        for k in ("home", "name", "force", "sim"):
+                    "max_steps": self.max_steps, self.algo: self.algo_config.to_dict()} | algo
+        d = to_jsonable(self) | {self.algo: self.algo_config.to_dict()}
+        for k in ("home", "name", "force", "sim", "algo", *(set(methods.ALGOS) - {self.algo})):
             d.pop(k)
+        d.update(algo)
         # keep only the weights this method uses, so a new setting elsewhere does not make
         # every saved model look stale
         for f in set(methods.ALL_SETTINGS) - set(self.spec.settings):
@@ -197,7 +218,8 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
     ``labels`` is what ``load_labels`` returns, for callers that already read the store.
     """
     from trainer.callbacks import GuidanceLogger, LearningCurve
-    from trainer.ppo import make_ppo, weights_sha256
+    from trainer.algos import make_model
+    from trainer.ppo import weights_sha256
     from pipeline.progress import TrainingProgress
 
     cfg.validate()
@@ -218,14 +240,9 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
     started_at = datetime.now(timezone.utc)
     started = time.time()
     venv = make_vec_env(cfg.env_id, n_envs=1, seed=cfg.seed, max_steps=cfg.max_steps, wrap=cfg.spec.wrapper(cfg, table),
-                         sim=cfg.sim)
-    lookup = None
-    if cfg.spec.uses_prll_loss:
-        lookup = SimilarityLookup(table)
-        model = make_ppo(venv, seed=cfg.seed, config=cfg.ppo, algo=PRLLPPO, prll_alpha=cfg.prll_alpha,
-                         similarity_fn=lookup)
-    else:
-        model = make_ppo(venv, seed=cfg.seed, config=cfg.ppo)
+                         sim=cfg.sim, actions=cfg.actions)
+    lookup = SimilarityLookup(table) if cfg.spec.uses_prll_loss else None
+    model = make_model(cfg.algo, venv, cfg.seed, cfg.algo_config, cfg.prll_alpha, lookup)
     stats = GuidanceLogger()
     callbacks = [stats]
     if progress:
@@ -239,7 +256,7 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
         log_dir = art.logs / cfg.model_name
         shutil.rmtree(log_dir, ignore_errors=True)  # the logs describe the model being trained now
         model.set_logger(configure(str(log_dir), ["csv", "tensorboard"]))
-        learning_curve = LearningCurve(lambda: make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim),
+        learning_curve = LearningCurve(lambda: make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim, actions=cfg.actions),
                                        curve.every, curve.episodes)
         callbacks.append(learning_curve)
     model.learn(cfg.timesteps, callback=callbacks)

@@ -21,18 +21,28 @@ gym.register(FAST_SIM_IDS["highway-v0"], entry_point="trainer.fast_sim:FastHighw
 gym.register(FAST_SIM_IDS["highway-fast-v0"], entry_point="trainer.fast_sim:FastHighwayEnvFast")
 
 
-def env_config(env_id: str, max_steps: int = EPISODE_STEPS) -> dict:
+ACTION_TYPES = {"discrete": "DiscreteMetaAction", "continuous": "ContinuousAction"}
+"""Our name -> highway-env's action type. DiscreteMetaAction is the env's default (PPO, DQN);
+ContinuousAction is (acceleration, steering) in [-1, 1]^2 (SAC, labels/action_captioner.py)."""
+
+
+def env_config(env_id: str, max_steps: int = EPISODE_STEPS, actions: str = "discrete") -> dict:
     """The highway-env config we run with, on top of the env's own defaults.
 
-    Only the episode length is changed; everything else (lanes, traffic, reward weights)
-    is the stock env so results stay comparable with the papers.
+    Only the episode length (and, for SAC, the action type) is changed; everything else
+    (lanes, traffic, reward weights) is the stock env so results stay comparable with the papers.
     """
     if env_id not in SUPPORTED_ENVS:
         raise ValueError(f"unknown env {env_id!r}; use one of {', '.join(SUPPORTED_ENVS)}")
-    return {
+    if actions not in ACTION_TYPES:
+        raise ValueError(f"unknown action type {actions!r}; use one of {', '.join(ACTION_TYPES)}")
+    config = {
         "duration": max_steps,  # [s]; policy_frequency is 1 Hz, so also [policy steps]
         "policy_frequency": 1,  # [Hz]
     }
+    if actions != "discrete":  # the discrete config stays the stock one, key for key
+        config["action"] = {"type": ACTION_TYPES[actions]}  # ranges: acceleration +-5 m/s^2, steering +-pi/4 rad
+    return config
 
 
 def lanes_count(env_id: str) -> int:
@@ -54,6 +64,7 @@ def make_env(
     max_steps: int = EPISODE_STEPS,
     wrap: Callable[[gym.Env], gym.Env] | None = None,
     sim: str = DEFAULT_SIM,
+    actions: str = "discrete",
 ) -> gym.Env:
     """One env with the config above, an explicit step limit and optional guidance wrappers.
 
@@ -61,9 +72,10 @@ def make_env(
     stock highway-env, verified by tests/trainer/test_fast_sim.py); ``"stock"`` runs
     highway-env's own code. ``max_episode_steps`` duplicates highway-env's own ``duration``
     check on purpose: it makes the limit hold in policy steps even if a config sets
-    another policy frequency.
+    another policy frequency. ``actions="continuous"`` gives ContinuousAction (SAC); the
+    fast core runs it too (same trajectories, tests/trainer/test_env.py).
     """
-    config = env_config(env_id, max_steps)  # also validates env_id
+    config = env_config(env_id, max_steps, actions)  # also validates env_id
     check_sim(sim)
     registered = FAST_SIM_IDS[env_id] if sim == "fast" else env_id
     env = gym.make(registered, config=config, max_episode_steps=max_steps)
@@ -80,6 +92,7 @@ def make_vec_env(
     wrap: Callable[[gym.Env], gym.Env] | None = None,
     subproc: bool = False,
     sim: str = DEFAULT_SIM,
+    actions: str = "discrete",
 ) -> VecEnv:
     """A seeded VecEnv of ``n_envs`` monitored envs; SubprocVecEnv only when asked.
 
@@ -88,7 +101,7 @@ def make_vec_env(
     """
 
     def _init() -> gym.Env:
-        return Monitor(make_env(env_id, max_steps, wrap, sim), info_keywords=("crashed",))
+        return Monitor(make_env(env_id, max_steps, wrap, sim, actions), info_keywords=("crashed",))
 
     check_sim(sim)  # fail here, not inside a subprocess
     fns = [_init] * n_envs

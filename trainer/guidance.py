@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 import numpy as np
 
+from labels import action_captioner
 from labels.captioner import Captioner
 
 SCHEDULES = ("constant", "linear", "exponential")
@@ -62,7 +63,10 @@ class LabelTable:
 class LabelGuidance(gym.Wrapper):
     """Base wrapper: remembers the key of the current observation, adds ``term(key, action)``.
 
-    Subclasses set ``name`` and implement ``term``; it returns None on a label miss.
+    Subclasses set ``name`` and implement ``term``; it returns None on a label miss. The
+    labels are per meta-action; under ``ContinuousAction`` (SAC) the action is first read as
+    the meta-action its caption paraphrases (labels/action_captioner.py), so every reward
+    term works on either action space.
     """
 
     name = "guidance"
@@ -75,6 +79,7 @@ class LabelGuidance(gym.Wrapper):
         self.hits = 0
         self.misses = 0
         self._key: str | None = None
+        self._continuous = isinstance(env.action_space, gym.spaces.Box)
 
     def term(self, key: str, action: int) -> float | None:
         raise NotImplementedError
@@ -87,7 +92,7 @@ class LabelGuidance(gym.Wrapper):
     def step(self, action):
         key = self._key
         obs, reward, terminated, truncated, info = self.env.step(action)
-        value = self.term(key, int(action))
+        value = self.term(key, action_captioner.meta_action(action) if self._continuous else int(action))
         hit = value is not None
         self.hits += hit
         self.misses += not hit
@@ -153,3 +158,26 @@ class PreferenceReward(LabelGuidance):
         if verdicts is None:
             return None
         return self.sigma * float(verdicts[action])
+
+
+class SimilarityReward(LabelGuidance):
+    """ELLM (Du et al. 2023), PRLL's baseline: ``r + weight * T(s, a)`` at every labelled step.
+
+    ELLM rewards the agent for doing what the LLM suggested, by the similarity of the caption
+    of what it did to the closest suggestion. Here that is exactly the stored
+    ``action_similarity`` row (max cosine of the action's sentence to the k suggestions), so
+    ELLM reads the same labels as PRLL's regulariser and asks nothing new. ELLM's own
+    similarity threshold is left out: T enters as it is stored, like PRLL's T.
+    """
+
+    name = "ellm"
+
+    def __init__(self, env, table: LabelTable, total_steps: int, weight: float = 1.0) -> None:
+        super().__init__(env, table, total_steps)
+        self.weight = weight
+
+    def term(self, key, action):
+        row = self.table.similarity.get(key)
+        if row is None:
+            return None
+        return self.weight * float(row[action])

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from labels.action_captioner import meta_action
 from labels.vocab import N_ACTIONS
 
 
@@ -23,7 +24,8 @@ class EpisodeResult:
     distance: float
     """Metres the ego travelled along the road (x); always-SLOWER survives but covers little ground."""
     action_counts: tuple[int, ...]
-    """How often each of the five actions was taken (labels/vocab.py order)."""
+    """How often each of the five actions was taken (labels/vocab.py order); a continuous
+    action counts as the meta-action its caption reads as (labels/action_captioner.py)."""
 
     def row(self) -> dict:
         """The ``evaluations`` columns this episode fills."""
@@ -45,8 +47,11 @@ def run_episode(env, policy, seed: int, episode: int = 0, deterministic: bool = 
     done = False
     while not done:
         action, _ = policy.predict(obs, deterministic=deterministic)
-        action = int(action)
-        counts[action] += 1
+        if np.size(action) > 1:  # ContinuousAction (SAC): step with the array itself
+            counts[meta_action(action)] += 1
+        else:
+            action = int(action)
+            counts[action] += 1
         obs, reward, terminated, truncated, info = env.step(action)
         steps += 1
         total += float(reward)
