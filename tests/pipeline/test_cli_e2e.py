@@ -100,3 +100,18 @@ def test_prll_through_the_cli(labelled_copy):
     assert card["prompt_versions"]["suggest"].endswith("-k3")  # the default k
     r = ok("evaluate", "--episodes", "2", "--policy", "prll", "--policy", "baseline", "--env", ENV)
     assert "PRLL (regulariser + reward)" in r.stdout and "PPO baseline" in r.stdout
+
+    # PRLL's own systems (issue 16) on the same labels: ELLM, PRLL on DQN and on SAC, zero teacher calls
+    for args in (("-m", "ellm"), ("-m", "prll", "--algo", "dqn"), ("-m", "prll", "--algo", "sac")):
+        r = ok("retrain", *args, "--timesteps", "128", "--env", ENV)  # training itself: tests/trainer/test_prll_*.py
+    assert "prll_reg" in r.stderr and "preference" in r.stderr
+    assert calls() == before
+    cards = {n: json.loads((home / "models" / f"{n}.json").read_text()) for n in ("ellm", "prll-dqn", "prll-sac")}
+    assert cards["ellm"]["guidance"]["hits"]["ellm"] > 0 and "algo" not in cards["ellm"]["training"]
+    assert cards["prll-dqn"]["training"]["algo"] == "dqn" and cards["prll-sac"]["training"]["algo"] == "sac"
+    r = ok("evaluate", "--episodes", "2", "--policy", "ellm", "--policy", "prll-dqn", "--policy", "prll-sac",
+           "--env", ENV)
+    for row in ("ELLM similarity reward", "PRLL (regulariser + reward) (DQN)", "PRLL (regulariser + reward) (SAC)"):
+        assert row in r.stdout
+    bad = llmppo_here(home, "retrain", "-m", "il", "--algo", "sac", "--timesteps", "256", "--env", ENV)
+    assert bad.exit_code == 2 and "cannot train on sac" in bad.stderr

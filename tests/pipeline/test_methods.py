@@ -39,3 +39,24 @@ def test_a_registry_only_method_trains_evaluates_and_reports(toy_method, labelle
     assert "toy: shaping only" in md and "PPO baseline" in md
     card = out["data"]["cells"]
     assert {c["method"] for c in card} == {"baseline", "toy"}
+
+
+def test_backbones_and_their_names():
+    from pipeline.common import BadInput
+    from trainer.algos import BACKBONES
+
+    assert set(BACKBONES) == set(methods.ALGOS)
+    assert methods.METHODS["ellm"].tasks == ["suggest"] and not methods.METHODS["ellm"].uses_prll_loss
+    assert methods.sweepable()["ellm_weight"] == ("ellm_weight", {"ellm"})
+    assert methods.model_name("prll", "sac") == "prll-sac" and methods.model_name("prll") == "prll"
+    assert methods.split_name("il+rs-dqn") == ("il+rs", "dqn") and methods.split_name("prll-s0") is None
+    assert methods.display("baseline-dqn") == "DQN baseline"
+    assert methods.display("prll-sac") == "PRLL (regulariser + reward) (SAC)"
+    assert sorted(["prll-sac", "baseline-dqn", "prll", "baseline"], key=methods.rank) == \
+        ["baseline", "prll", "baseline-dqn", "prll-sac"]
+    for m in ("prll", "prll-pr", "prll-rs", "ellm", "baseline"):
+        methods.get(m).check_algo("sac")
+    with pytest.raises(BadInput, match="cannot train on sac.*imitation"):
+        methods.get("il").check_algo("sac")
+    with pytest.raises(BadInput, match="unknown algo"):
+        methods.get("prll").check_algo("a2c")

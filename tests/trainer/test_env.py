@@ -31,3 +31,21 @@ def test_vec_env_is_seeded():
     a = make_vec_env("highway-fast-v0", n_envs=1, seed=5).reset()
     b = make_vec_env("highway-fast-v0", n_envs=1, seed=5).reset()
     assert np.array_equal(a, b)
+
+
+def test_continuous_actions_run_on_the_fast_core_exactly_as_on_stock():
+    """SAC's ContinuousAction: the fast core gives stock highway-env's observations, bit for bit."""
+    traces = {}
+    for sim in ("stock", "fast"):
+        env = make_env("highway-fast-v0", sim=sim, actions="continuous")
+        rng = np.random.default_rng(0)
+        obs, _ = env.reset(seed=2)
+        trace = [obs]
+        for _ in range(15):
+            obs, r, term, trunc, _ = env.step(rng.uniform(-1, 1, size=2).astype(np.float32) * [1.0, 0.05])
+            trace.append(obs)
+            if term or trunc:
+                break
+        traces[sim] = np.stack(trace)
+    assert env.action_space.shape == (2,)
+    assert traces["stock"].tobytes() == traces["fast"].tobytes()

@@ -3,7 +3,7 @@ import pytest
 
 from labels.captioner import Captioner
 from trainer.env import make_env
-from trainer.guidance import CriticShaping, ImitationBonus, LabelTable, PreferenceReward, decay
+from trainer.guidance import CriticShaping, ImitationBonus, LabelTable, PreferenceReward, SimilarityReward, decay
 
 ACTIONS = [3, 1, 0, 4, 2, 1, 1, 3, 2, 0]
 
@@ -95,3 +95,36 @@ def test_preference_reward_arithmetic():
     assert info["guidance"]["preference"] == 0.5 and r == pytest.approx(r0 + 0.5)
     with pytest.raises(ValueError):
         PreferenceReward(make_env("highway-fast-v0"), LabelTable(cap), 10, sigma=2.0)
+
+
+def test_ellm_term_is_the_stored_similarity_on_a_hit_and_nothing_on_a_miss():
+    """ELLM: r + T(s, a) on a hit, exactly the stored row's entry; a miss adds 0 and is counted."""
+    keys = keys_along()
+    rows = {k: np.array([0.1, 0.2, 0.3, 0.4, 0.5], dtype=np.float32) + i for i, k in enumerate(keys[::2])}
+    env = SimilarityReward(make_env("highway-fast-v0"), LabelTable(Captioner(), similarity=rows), total_steps=100)
+    env.reset(seed=3)
+    base = plain_rewards()
+    for i, (a, r0) in enumerate(zip(ACTIONS, base)):
+        _, r, _, _, info = env.step(a)
+        hit = keys[i] in rows
+        expected = float(rows[keys[i]][a]) if hit else 0.0
+        assert info["label_hit"]["ellm"] is hit and info["guidance"]["ellm"] == expected
+        assert r == pytest.approx(r0 + expected)
+    assert env.hits == len(rows) and env.misses == len(base) - len(rows)
+
+
+def test_ellm_reads_a_continuous_action_as_its_captioned_meta_action():
+    from labels.action_captioner import meta_action
+    from labels.vocab import LANE_RIGHT, SLOWER
+
+    env, cap = make_env("highway-fast-v0", actions="continuous"), Captioner()
+    obs, _ = env.reset(seed=1)
+    row = np.array([0.1, 0.2, 0.3, 0.4, 0.5], dtype=np.float32)
+    wrapped = SimilarityReward(make_env("highway-fast-v0", actions="continuous"),
+                               LabelTable(cap, similarity={cap.key(obs): row}), 10, weight=2.0)
+    wrapped.reset(seed=1)
+    brake = np.array([-0.6, 0.0], dtype=np.float32)
+    assert meta_action(brake) == SLOWER and meta_action(np.array([0.5, 0.05])) == LANE_RIGHT
+    _, r0, *_ = env.step(brake)
+    _, r, _, _, info = wrapped.step(brake)
+    assert info["guidance"]["ellm"] == pytest.approx(2.0 * row[SLOWER]) and r == pytest.approx(r0 + 2.0 * row[SLOWER])
