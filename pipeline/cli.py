@@ -193,6 +193,7 @@ def experiment(
     name: Annotated[str, typer.Option("--name", envvar="LLMPPO_EXPERIMENT", help="Experiment name (models/exp/<name>/, experiment_cells.experiment).")] = "main",
     methods: Annotated[Optional[list[str]], typer.Option("--methods", "-m", envvar="LLMPPO_METHODS", help=f"Methods of the registry ({', '.join(METHOD_NAMES)}), comma-separated or repeated; default: {','.join(defaults.EXPERIMENT_METHODS)}.")] = None,
     seeds: Annotated[str, typer.Option("--seeds", envvar="LLMPPO_SEEDS", help="Training seeds, e.g. 0,1,2,3,4.")] = ",".join(map(str, defaults.EXPERIMENT_SEEDS)),
+    algos: Annotated[str, typer.Option("--algos", envvar="LLMPPO_ALGOS", help=f"Backbones ({', '.join(ALGO_NAMES)}), comma-separated; each method runs on those it is defined on.")] = "ppo",
     sweep: Annotated[Optional[list[str]], typer.Option("--sweep", help="A setting to sweep, e.g. alpha=0.1,0.2,0.5 or gamma=0.1,0.3,1.0; repeat for several.")] = None,
     env: EnvId = DEFAULT_ENV,
     timesteps: Timesteps = defaults.TIMESTEPS,
@@ -220,7 +221,7 @@ def experiment(
         raise BadInput(f"bad --seeds {seeds!r}: use integers, e.g. 0,1,2") from None
     sweeps = dict(parse_sweep(s) for s in sweep or [])
     run(ExperimentConfig(home=str(home), name=name, methods=_split(methods) or list(defaults.EXPERIMENT_METHODS), seeds=seed_list,
-                         sweeps=sweeps, env_id=env, timesteps=timesteps, max_steps=max_steps,
+                         algos=_split([algos]), sweeps=sweeps, env_id=env, timesteps=timesteps, max_steps=max_steps,
                          eval_episodes=eval_episodes, curve_every=curve_every, curve_episodes=curve_episodes,
                          teacher=teacher, granularity=granularity, sim=sim, jobs=jobs, eval_seeds=eval_seeds), log=err)
 

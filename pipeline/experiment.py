@@ -60,6 +60,9 @@ class ExperimentConfig:
     name: str = "main"
     """Experiment name: models go to models/exp/<name>/, rows to experiment_cells."""
     methods: list[str] = field(default_factory=lambda: list(defaults.EXPERIMENT_METHODS))
+    algos: list[str] = field(default_factory=lambda: [methods.DEFAULT_ALGO])
+    """Backbones (pipeline/methods.py ALGOS); each method runs on those it is defined on, its cells
+    named ``<method>-<algo>-s<seed>`` off PPO (and their method column ``<method>-<algo>``)."""
     seeds: list[int] = field(default_factory=lambda: list(defaults.EXPERIMENT_SEEDS))
     sweeps: dict[str, list[float]] = field(default_factory=dict)
     """Setting -> values; each value is a cell per seed for every listed method that uses it."""
@@ -87,6 +90,11 @@ class ExperimentConfig:
         unknown = [m for m in self.methods if m not in methods.METHODS]
         if unknown or not self.methods:
             raise BadInput(f"unknown method(s) {', '.join(unknown) or '(none)'}; use {', '.join(methods.METHODS)}")
+        if not self.algos or len(set(self.algos)) != len(self.algos) or not set(self.algos) <= set(methods.ALGOS):
+            raise BadInput(f"algos must be distinct backbones of {', '.join(methods.ALGOS)}, got {self.algos}")
+        for m in self.methods:
+            if not any(self.algos_of(m)):
+                methods.get(m).check_algo(self.algos[0])  # raises: the method runs on none of them
         if not self.seeds or len(set(self.seeds)) != len(self.seeds) or any(s < 0 for s in self.seeds):
             raise BadInput(f"seeds must be distinct non-negative integers, got {self.seeds}")
         check_env_and_sim(self.env_id, self.sim)
@@ -103,6 +111,11 @@ class ExperimentConfig:
             if not SWEEPABLE[setting][1] & set(self.methods):
                 raise BadInput(f"no method in the grid uses {setting} "
                                f"(it applies to {', '.join(sorted(SWEEPABLE[setting][1]))})")
+
+    def algos_of(self, method: str) -> list[str]:
+        """The grid's backbones this method is defined on."""
+        parts = methods.get(method).parts
+        return [a for a in self.algos if all(a in t.algos for t in parts)]
 
     @property
     def curve(self) -> CurveSpec:
@@ -124,21 +137,24 @@ def plan(cfg: ExperimentConfig) -> list[Cell]:
     cells: list[Cell] = []
     base = RetrainConfig(home=cfg.home, env_id=cfg.env_id, timesteps=cfg.timesteps, max_steps=cfg.max_steps,
                          teacher=cfg.teacher, granularity=cfg.granularity, sim=cfg.sim)
-    for method in cfg.methods:
+    for method, algo in [(m, a) for a in cfg.algos for m in cfg.methods if a in cfg.algos_of(m)]:
+        on = methods.model_name(method, algo)  # the cell's method column: the method on its backbone
         for seed in cfg.seeds:
-            name = f"{method}-s{seed}"
-            cells.append(Cell(name, method, seed, None, None,
-                              replace(base, method=method, seed=seed, name=f"exp/{cfg.name}/{name}")))
+            name = f"{on}-s{seed}"
+            cells.append(Cell(name, on, seed, None, None,
+                              replace(base, method=method, algo=algo, seed=seed, name=f"exp/{cfg.name}/{name}")))
     for setting, values in cfg.sweeps.items():
         field_name, users = SWEEPABLE[setting]
-        for method in [m for m in cfg.methods if m in users]:
+        for method, algo in [(m, a) for a in cfg.algos for m in cfg.methods if m in users and a in cfg.algos_of(m)]:
+            on = methods.model_name(method, algo)
             for value in values:
                 if value == getattr(base, field_name):
                     continue  # the default cell already is this point
                 for seed in cfg.seeds:
-                    name = f"{method}-s{seed}-{setting}={value:g}"
-                    rc = replace(base, method=method, seed=seed, name=f"exp/{cfg.name}/{name}", **{field_name: value})
-                    cells.append(Cell(name, method, seed, setting, value, rc))
+                    name = f"{on}-s{seed}-{setting}={value:g}"
+                    rc = replace(base, method=method, algo=algo, seed=seed, name=f"exp/{cfg.name}/{name}",
+                                 **{field_name: value})
+                    cells.append(Cell(name, on, seed, setting, value, rc))
     for c in cells:
         c.retrain.validate()
     return cells
@@ -292,6 +308,7 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
     with open_store_waiting(art.store, log) as store:
         store.record_run("experiment-" + config_hash({"name": cfg.name, "cells": wanted}), "experiment",
                          {"name": cfg.name, "methods": cfg.methods, "seeds": cfg.seeds, "sweeps": cfg.sweeps,
+                          **({"algos": cfg.algos} if cfg.algos != [methods.DEFAULT_ALGO] else {}),
                           "timesteps": cfg.timesteps, "env_id": cfg.env_id, "eval_episodes": cfg.eval_episodes,
                           "curve": cfg.curve.to_dict(), "teacher": cfg.teacher, "cells": len(cells),
                           "eval_seeds": cfg.eval_seeds,

@@ -200,6 +200,12 @@ def model_name(method: str, algo: str = DEFAULT_ALGO) -> str:
     return method if algo == DEFAULT_ALGO else f"{method}-{algo}"
 
 
+def method_of(name: str) -> Method:
+    """The method of a method name or of a ``<method>-<algo>`` model name (BadInput if neither)."""
+    parts = split_name(name)
+    return get(parts[0] if parts else name)
+
+
 def split_name(policy: str) -> tuple[str, str] | None:
     """``model_name``'s inverse: (method, algo), or None for a name it does not make."""
     if policy in METHODS:

@@ -206,13 +206,43 @@ def teacher_cost(data: dict) -> list[dict]:
     teacher = next((m["teacher"] for m in data["methods"] if m["teacher"]), None)
     out = []
     for m in sorted(data["methods"], key=lambda m: _method_rank(m["method"])):
-        tasks = registry.get(m["method"]).tasks
+        tasks = registry.method_of(m["method"]).tasks
         rows = [r for r in data["teacher_calls"] if r["teacher"] == teacher
                 and (r["task"].split(":")[0] in tasks or (r["task"] == "joint" and tasks))]
         out.append({"method": m["method"], "tasks": ", ".join(tasks) or "none",
                     "calls": sum(r["calls"] for r in rows), "ok": sum(r["ok"] for r in rows),
                     "tokens": sum(r["prompt_tokens"] + r["completion_tokens"] for r in rows)})
     return out
+
+
+BACKBONE_SYSTEMS = (("baseline", "plain"), ("ellm", "ELLM"), ("prll-pr", "PRLL regulariser"),
+                    ("prll-rs", "PRLL preference reward"), ("prll", "PRLL"))
+"""PRLL's comparison (PRLL vs ELLM vs the plain algorithm), in row order per backbone."""
+
+
+def backbone_systems(data: dict) -> list[dict]:
+    """Per backbone with a plain row: each of PRLL's systems, with its gap to the plain algorithm.
+
+    Empty unless the grid ran ELLM or a backbone other than PPO (the table would only repeat
+    the ablation otherwise).
+    """
+    by = {}
+    for m in data["methods"]:
+        parts = registry.split_name(m["method"])
+        if parts:
+            by[parts] = m
+    if not any(a != registry.DEFAULT_ALGO or method == "ellm" for method, a in by):
+        return []
+    rows = []
+    for algo in registry.ALGOS:
+        plain = by.get(("baseline", algo))
+        if plain is None:
+            continue
+        for method, label in BACKBONE_SYSTEMS:
+            m = by.get((method, algo))
+            if m is not None:
+                rows.append({"algo": algo, "system": label, "row": m, "vs_plain": None if m is plain else compare(m, plain, "env_return")})
+    return rows
 
 
 def compare(m: dict, base: dict, metric: str) -> dict:
@@ -488,6 +518,22 @@ def render(data: dict, figures: dict[str, str], command: str | None) -> str:
                 lines.append(f"| {label} | {_pm(m['env_return'], m['env_return_std'], 2)} | {_pm(m['sr'], m['sr_std'])}"
                              f" | {_pm(m['mean_speed'], m['mean_speed_std'], 2)} |")
         lines.append("")
+    systems = backbone_systems(data)
+    if systems:
+        lines += ["## PRLL's systems per backbone", "",
+                  "PRLL against ELLM and the plain algorithm on each backbone (PRLL's own comparison), mean ± std "
+                  "over training seeds; all read the same labels. SAC drives with ContinuousAction, its actions "
+                  "read as meta-actions through the action captioner (labels/action_captioner.py).", "",
+                  "| backbone | system | env return | SR % | speed m/s | seeds | env return vs plain |",
+                  "|---|---|---|---|---|---|---|"]
+        for r in systems:
+            m, v = r["row"], r["vs_plain"]
+            gap = "—" if v is None else (f"{v['gap']:+.2f}" + ("" if v["beyond"] is None else
+                                         (" (beyond the spread)" if v["beyond"] else " (within the spread)")))
+            lines.append(f"| {registry.ALGOS[r['algo']].display} | {r['system']} | "
+                         f"{_pm(m['env_return'], m['env_return_std'], 2)} | {_pm(m['sr'], m['sr_std'])} | "
+                         f"{_pm(m['mean_speed'], m['mean_speed_std'], 2)} | {m['seeds']} | {gap} |")
+        lines.append("")
     lines += ["## Teacher cost", "",
               "Calls made once, at labelling, for the tasks each method reads; retraining looks labels up "
               f"(teacher calls recorded by retrain and experiment runs: {data['retrain_calls']}). The rules "
@@ -513,7 +559,8 @@ def experiment_command(run: dict | None) -> str | None:
         return None
     sweeps = " ".join(f"--sweep {k}={','.join(f'{v:g}' for v in vs)}" for k, vs in run.get("sweeps", {}).items())
     seeds = f" --eval-seeds {run['eval_seeds']}" if run.get("eval_seeds", "evaluation") != "evaluation" else ""
-    return (f"llmppo experiment --name {run['name']} --methods {','.join(run['methods'])}{seeds} "
+    algos = f" --algos {','.join(run['algos'])}" if run.get("algos") else ""
+    return (f"llmppo experiment --name {run['name']} --methods {','.join(run['methods'])}{algos}{seeds} "
             f"--seeds {','.join(map(str, run['seeds']))} --env {run['env_id']} --timesteps {run['timesteps']} "
             f"--eval-episodes {run['eval_episodes']} --curve-every {run['curve']['every']} "
             f"--curve-episodes {run['curve']['episodes']} {sweeps}".rstrip())

@@ -204,3 +204,37 @@ def test_writer_waits_while_a_reader_holds_the_store(tmp_path):
     finally:
         holder.kill()
         holder.wait()
+
+
+def test_grid_over_backbones_runs_each_method_where_it_is_defined():
+    cfg = experiment.ExperimentConfig(methods=["baseline", "il", "ellm", "prll"], algos=["ppo", "sac"], seeds=[0])
+    cfg.validate()
+    cells = {c.name: c for c in experiment.plan(cfg)}
+    assert list(cells) == ["baseline-s0", "il-s0", "ellm-s0", "prll-s0", "baseline-sac-s0", "ellm-sac-s0", "prll-sac-s0"]
+    sac = cells["prll-sac-s0"]
+    assert sac.method == "prll-sac" and sac.retrain.algo == "sac" and sac.retrain.model_name == "exp/main/prll-sac-s0"
+    assert sac.retrain.training_config()["algo"] == "sac" and "algo" not in cells["prll-s0"].retrain.training_config()
+    with pytest.raises(BadInput, match="cannot train on sac"):
+        experiment.ExperimentConfig(methods=["il"], algos=["sac"]).validate()
+    with pytest.raises(BadInput, match="algos must be"):
+        experiment.ExperimentConfig(algos=["ppo", "a2c"]).validate()
+
+
+def test_backbone_table_from_prll_systems(tmp_path):
+    """PRLL vs ELLM vs plain per backbone, with the spread over seeds (stored-shape data)."""
+    rows = [_method_row(m, ret, sr, 1.0) for m, ret, sr in
+            (("baseline", 20.0, 40.0), ("ellm", 21.0, 50.0), ("prll", 23.0, 80.0),
+             ("baseline-dqn", 18.0, 30.0), ("ellm-dqn", 18.5, 35.0), ("prll-dqn", 22.0, 60.0),
+             ("baseline-sac", 10.0, 20.0), ("prll-sac", 10.5, 25.0))]
+    data = {"experiment": "t", "cells": [], "methods": rows, "references": [], "curves": [], "mean_curves": {},
+            "sweeps": {}, "teacher_calls": [], "retrain_calls": 0, "run": None, "pipeline": []}
+    systems = report.backbone_systems(data)
+    assert [(r["algo"], r["system"]) for r in systems] == [
+        ("ppo", "plain"), ("ppo", "ELLM"), ("ppo", "PRLL"), ("dqn", "plain"), ("dqn", "ELLM"), ("dqn", "PRLL"),
+        ("sac", "plain"), ("sac", "PRLL")]
+    md = report.render(data, report.write_figures(data, tmp_path), None)
+    assert "## PRLL's systems per backbone" in md
+    assert "| DQN | PRLL | 22.00 ± 1.00 | 60.0 ± 1.0 | 22.00 ± 1.00 | 3 | +4.00 (beyond the spread) |" in md
+    assert "| SAC | PRLL | 10.50 ± 1.00 | 25.0 ± 1.0 | 22.00 ± 1.00 | 3 | +0.50 (within the spread) |" in md
+    assert "| DQN baseline |" in md  # Table 1 names the backbone too
+    assert report.backbone_systems(data | {"methods": rows[:1] + rows[2:3]}) == []  # PPO-only grids: no table
