@@ -12,8 +12,8 @@ the per-round ratios (this shared machine's speed drifts within a minute). Targe
 On a loaded 2-core machine the end-to-end ratio swings by +-30% between rounds, so an
 accounting follows each line, timed in one interleaved loop that drift cannot blur: the
 update (``train()``) of the PRLL subclass against the plain class's, on the very same
-model and buffer, and the per-step cost of the wrappers' caption + lookup against one env
-step; ``implied`` is the throughput ratio those costs give.
+model and buffer (the fastest of 15 each), and the per-step cost of the wrappers' caption +
+lookup against one env step; ``implied`` is the throughput ratio those costs give.
 
     python benchmarks/algo_overhead.py --env highway-fast-v0 --rounds 3 --steps 768
 """
@@ -53,8 +53,12 @@ def steps_per_s(cfg: retrain.RetrainConfig, table, guided: bool) -> float:
     return cfg.timesteps / seconds
 
 
-def accounting(cfg: retrain.RetrainConfig, table, repeats: int = 5) -> dict:
-    """Per env step [ms]: env step, plain update, the PRLL update's extra, the wrappers' lookups."""
+def accounting(cfg: retrain.RetrainConfig, table, repeats: int = 15) -> dict:
+    """Per env step [ms]: collecting (env + predict), the plain update, the PRLL update's extra, the lookups.
+
+    Updates alternate plain / PRLL on the same model and buffer; each is the fastest of
+    ``repeats`` (the run least disturbed by the other jobs on this machine).
+    """
     from trainer.algos import BACKBONES
 
     cfg = replace(cfg, **{cfg.algo: replace(cfg.algo_config, learning_rate=0.0)})
@@ -62,10 +66,15 @@ def accounting(cfg: retrain.RetrainConfig, table, repeats: int = 5) -> dict:
     venv = make_vec_env(cfg.env_id, seed=cfg.seed, max_steps=cfg.max_steps, sim=cfg.sim, actions=cfg.actions)
     model = make_model(cfg.algo, venv, cfg.seed, cfg.algo_config, cfg.prll_alpha, SimilarityLookup(table))
     on_policy = cfg.algo == "ppo"
-    fill = cfg.ppo.n_steps if on_policy else cfg.algo_config.learning_starts + 64
     t = time.perf_counter()
-    model.learn(fill)  # PPO: one rollout and its update; DQN, SAC: a buffer to sample from
-    env_ms = 1e3 * (time.perf_counter() - t) / fill  # an upper bound (PPO's includes one update)
+    if on_policy:  # one rollout, no update
+        collect = cfg.ppo.n_steps
+        _, callback = model._setup_learn(collect, None)
+        model.collect_rollouts(model.env, callback, model.rollout_buffer, n_rollout_steps=collect)
+    else:  # the random-action warm-up, no update; then a buffer to sample from
+        collect = cfg.algo_config.learning_starts
+        model.learn(collect)
+    env_ms = 1e3 * (time.perf_counter() - t) / collect
     grad_steps = 32
 
     def update(cls) -> float:
@@ -81,20 +90,18 @@ def accounting(cfg: retrain.RetrainConfig, table, repeats: int = 5) -> dict:
         plain_s.append(update(b.plain))
         prll_s.append(update(b.prll))
     per_update = cfg.ppo.n_steps if on_policy else grad_steps / cfg.algo_config.train_freq  # env steps per timed call
-    plain_ms = 1e3 * statistics.median(plain_s) / per_update
-    extra_ms = 1e3 * (statistics.median(prll_s) - statistics.median(plain_s)) / per_update
-    # the wrappers' and the buffer's lookups: caption + key + dict, per wrapper and once for the loss
+    plain_ms = 1e3 * min(plain_s) / per_update
+    extra_ms = 1e3 * (min(prll_s) - min(plain_s)) / per_update if cfg.spec.uses_prll_loss else 0.0
+    # the wrappers' lookups (caption + key + dict, one per reward term); the buffer's is in env_ms
     obs = model.env.reset()
-    t = time.perf_counter()
     n = 200
+    t = time.perf_counter()
     for i in range(n):
-        o = obs + 1e-7 * i  # a fresh observation each time: no caption cache hit
-        for _ in range(len(cfg.spec.parts)):
-            table.similarity.get(table.captioner.key(o[0]))
+        o = obs[0] + 1e-7 * i  # a fresh observation each time: no caption cache hit
+        for _ in [p for p in cfg.spec.parts if p.wrap is not None]:
+            table.similarity.get(table.captioner.key(o))
     lookup_ms = 1e3 * (time.perf_counter() - t) / n
     venv.close()
-    if not cfg.spec.uses_prll_loss:
-        extra_ms = 0.0
     base = env_ms + plain_ms
     return {"env_ms": env_ms, "plain_ms": plain_ms, "extra_ms": extra_ms, "lookup_ms": lookup_ms,
             "implied": base / (base + max(extra_ms, 0.0) + lookup_ms)}
@@ -132,7 +139,7 @@ def main() -> None:
                 print(f"{methods.display(methods.model_name(method, algo)):<40} / plain SB3 {algo.upper()}, steps/s:  "
                       f"{report(ratios)}  (target >= 0.95)", flush=True)
                 a = accounting(cfg, table)
-                print(f"    accounting per env step: env {a['env_ms']:.2f} ms, plain update {a['plain_ms']:.2f} ms, "
+                print(f"    accounting per env step: env + predict {a['env_ms']:.2f} ms, plain update {a['plain_ms']:.2f} ms, "
                       f"PRLL update extra {a['extra_ms']:.3f} ms, lookups {a['lookup_ms']:.3f} ms; "
                       f"implied ratio {a['implied']:.3f}", flush=True)
 

@@ -92,21 +92,21 @@ def make_sac(env: VecEnv, seed: int, config: SACConfig | None = None, algo: type
     )
 
 
+# The four interval edges of the caption regions on the pre-tanh axis, and the dimension of each.
+_EDGES = th.tensor(np.arctanh([-ac.STEER_STRAIGHT, ac.STEER_STRAIGHT, -ac.ACCEL_HOLD, ac.ACCEL_HOLD]), dtype=th.float32)
+_EDGE_DIMS = [ac.STEER, ac.STEER, ac.ACCEL, ac.ACCEL]
+
+
 def region_probabilities(mean: th.Tensor, std: th.Tensor) -> th.Tensor:
     """P(m | s) for the five meta-action regions of labels/action_captioner.py, (batch, 5).
 
     ``mean`` and ``std`` are the pre-tanh Gaussian's, (batch, 2) in (acceleration, steering)
     order; SAC acts with ``tanh(u)``, so ``P(a_i < t) = Phi((atanh(t) - mean_i) / std_i)``.
+    One CDF call for the four edges: this runs every gradient step.
     """
-    def below(dim: int, threshold: float) -> th.Tensor:
-        return th.special.ndtr((float(np.arctanh(threshold)) - mean[:, dim]) / std[:, dim])
-
-    left = below(ac.STEER, -ac.STEER_STRAIGHT)
-    right = 1.0 - below(ac.STEER, ac.STEER_STRAIGHT)
-    straight = 1.0 - left - right
-    faster = straight * (1.0 - below(ac.ACCEL, ac.ACCEL_HOLD))
-    slower = straight * below(ac.ACCEL, -ac.ACCEL_HOLD)
-    idle = straight - faster - slower
+    cdf = th.special.ndtr((_EDGES - mean[:, _EDGE_DIMS]) / std[:, _EDGE_DIMS])  # P(steer < -t), P(steer < t), ...
+    left, straight, right = cdf[:, 0], cdf[:, 1] - cdf[:, 0], 1.0 - cdf[:, 1]
+    slower, faster, idle = straight * cdf[:, 2], straight * (1.0 - cdf[:, 3]), straight * (cdf[:, 3] - cdf[:, 2])
     columns = {LANE_LEFT: left, IDLE: idle, LANE_RIGHT: right, FASTER: faster, SLOWER: slower}
     return th.stack([columns[m] for m in range(N_ACTIONS)], dim=1)
 

@@ -238,3 +238,24 @@ def test_backbone_table_from_prll_systems(tmp_path):
     assert "| SAC | PRLL | 10.50 ± 1.00 | 25.0 ± 1.0 | 22.00 ± 1.00 | 3 | +0.50 (within the spread) |" in md
     assert "| DQN baseline |" in md  # Table 1 names the backbone too
     assert report.backbone_systems(data | {"methods": rows[:1] + rows[2:3]}) == []  # PPO-only grids: no table
+
+
+@pytest.mark.slow
+def test_prll_systems_grid_on_three_backbones_end_to_end(labelled_copy, tmp_path):
+    """ELLM, PRLL and plain on PPO, DQN and SAC over two seeds, on one label store: trained, evaluated, reported."""
+    from pipeline import label
+
+    home = labelled_copy
+    label.run(label.LabelConfig(home=str(home), tasks=["suggest", "prefer"]), log=lambda m: None)
+    cfg = experiment.ExperimentConfig(home=str(home), name="systems", methods=["baseline", "ellm", "prll"],
+                                      algos=["ppo", "dqn", "sac"], seeds=[0, 1], env_id="highway-fast-v0",
+                                      timesteps=256, eval_episodes=2, curve_every=128, curve_episodes=1, jobs=1)
+    assert experiment.run(cfg, log=lambda m: None)["ran"] == 18
+    out = report.run(report.ReportConfig(home=str(home), experiment="systems", out=str(tmp_path / "r")),
+                     log=lambda m: None)
+    systems = report.backbone_systems(out["data"])
+    assert {(r["algo"], r["system"]) for r in systems} == {(a, s) for a in ("ppo", "dqn", "sac")
+                                                           for s in ("plain", "ELLM", "PRLL")}
+    assert all(r["row"]["seeds"] == 2 and r["row"]["env_return_std"] is not None for r in systems)
+    assert "## PRLL's systems per backbone" in out["markdown"] and "--algos ppo,dqn,sac" in out["markdown"]
+    assert out["data"]["retrain_calls"] == 0
