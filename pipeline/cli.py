@@ -17,10 +17,10 @@ import typer
 
 from labels.vocab import CURVE, DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, EVALUATION, SUPPORTED_ENVS, VALIDATION
 from pipeline import defaults
-from pipeline.methods import ALGOS as _ALGOS, METHOD_NAMES
-
-ALGO_NAMES = tuple(_ALGOS)
+from pipeline.methods import ALGOS, METHOD_NAMES
 from pipeline.common import BadInput
+
+ALGO_NAMES = tuple(ALGOS)
 
 app = typer.Typer(
     help="LLM-guided PPO for highway-env: rollout -> label -> retrain -> evaluate, with a DuckDB label cache.",

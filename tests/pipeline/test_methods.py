@@ -46,6 +46,7 @@ def test_backbones_and_their_names():
     from trainer.algos import BACKBONES
 
     assert set(BACKBONES) == set(methods.ALGOS)
+    assert all(set(t.algos) <= set(methods.ALGOS) for t in methods.TERMS.values())
     assert methods.METHODS["ellm"].tasks == ["suggest"] and not methods.METHODS["ellm"].uses_prll_loss
     assert methods.sweepable()["ellm_weight"] == ("ellm_weight", {"ellm"})
     assert methods.model_name("prll", "sac") == "prll-sac" and methods.model_name("prll") == "prll"
