@@ -21,10 +21,18 @@ EXPERIMENT ?= main
 SEEDS ?= 0 1 2 3 4
 EXP_METHODS ?= baseline il rs prll
 SWEEPS ?=
+# labelling rounds (`llmppo rounds`): retrain, roll out, label only the new keys, repeat
+ROUNDS ?= 3
+ROUND_METHOD ?= il
+GRANULARITY ?= coarse
+ON_MISS ?= none
+# where the grid's cells run: local (processes) or ray (a local Ray, or RAY_ADDRESS's cluster)
+BACKEND ?= local
+RAY_ADDRESS ?=
 LLMPPO_HOME ?= artifacts
 export LLMPPO_HOME
 
-.PHONY: setup rollout label retrain evaluate experiment report readme test test-slow test-llamacpp lint bench bench-sim clean
+.PHONY: setup setup-ray rollout label rounds retrain evaluate experiment report readme test test-slow test-ray test-llamacpp lint bench bench-sim bench-coverage bench-ray clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -35,24 +43,40 @@ $(VENV)/.installed: pyproject.toml
 
 setup: $(VENV)/.installed
 
+# the optional Ray extra (pyproject.toml), for BACKEND=ray and the Ray tests
+$(VENV)/.installed-ray: $(VENV)/.installed
+	$(BIN)/pip install -q -e '.[test,ray]'
+	touch $@
+
+setup-ray: $(VENV)/.installed-ray
+
 rollout: setup
-	$(LLMPPO) rollout --env $(ENV) --timesteps $(ROLLOUT_TIMESTEPS) --episodes $(EPISODES) --seed $(SEED) --sim $(SIM)
+	$(LLMPPO) rollout --env $(ENV) --timesteps $(ROLLOUT_TIMESTEPS) --episodes $(EPISODES) --seed $(SEED) --sim $(SIM) \
+		--granularity $(GRANULARITY)
 
 label: setup
 	$(LLMPPO) label --tasks $(TASKS)
 
+# label the learner's own states (DAgger-style); `make retrain` afterwards trains on every round's labels
+rounds: rollout label
+	$(LLMPPO) rounds --rounds $(ROUNDS) --method $(ROUND_METHOD) --env $(ENV) --timesteps $(TIMESTEPS) \
+		--episodes $(EPISODES) --seed $(SEED) --granularity $(GRANULARITY) --on-miss $(ON_MISS) --sim $(SIM)
+
 retrain: setup
-	$(LLMPPO) retrain $(foreach m,$(METHODS),--method $(m)) --env $(ENV) --timesteps $(TIMESTEPS) --seed $(SEED) --jobs $(JOBS) --sim $(SIM)
-	$(LLMPPO) evaluate --env $(ENV) --episodes $(EVAL_EPISODES) --jobs $(JOBS) --sim $(SIM)
+	$(LLMPPO) retrain $(foreach m,$(METHODS),--method $(m)) --env $(ENV) --timesteps $(TIMESTEPS) --seed $(SEED) --jobs $(JOBS) --sim $(SIM) --on-miss $(ON_MISS) \
+		--granularity $(GRANULARITY)
+	$(LLMPPO) evaluate --env $(ENV) --episodes $(EVAL_EPISODES) --jobs $(JOBS) --sim $(SIM) --granularity $(GRANULARITY)
 
 evaluate: setup
-	$(LLMPPO) evaluate --env $(ENV) --episodes $(EVAL_EPISODES) --jobs $(JOBS) --sim $(SIM)
+	$(LLMPPO) evaluate --env $(ENV) --episodes $(EVAL_EPISODES) --jobs $(JOBS) --sim $(SIM) --granularity $(GRANULARITY)
 
-# the grid: methods x seeds x sweeps on the rollout's labels (rollout and label are no-ops when done)
-experiment: rollout label
+# the grid: methods x seeds x sweeps on the rollout's labels (rollout and label are no-ops when done);
+# BACKEND=ray runs the cells as Ray tasks (installing the ray extra first)
+experiment: rollout label $(if $(filter ray,$(BACKEND)),setup-ray)
 	$(LLMPPO) experiment --name $(EXPERIMENT) --methods "$(EXP_METHODS)" --seeds "$(SEEDS)" \
 		$(foreach s,$(SWEEPS),--sweep $(s)) --env $(ENV) --timesteps $(TIMESTEPS) \
-		--eval-episodes $(EVAL_EPISODES) --jobs $(JOBS) --sim $(SIM)
+		--eval-episodes $(EVAL_EPISODES) --jobs $(JOBS) --sim $(SIM) --backend $(BACKEND) \
+		$(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS))
 
 report: setup
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(LLMPPO) report --experiment $(EXPERIMENT) --out reports
@@ -67,6 +91,10 @@ test: setup
 lint: setup
 	$(BIN)/ruff check .
 
+# the Ray backend on a real local Ray (2 CPUs); ~2 minutes
+test-ray: setup-ray
+	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(BIN)/python -m pytest -q -m ray --durations=5
+
 test-slow: setup
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(BIN)/python -m pytest -q -m slow
 
@@ -79,6 +107,15 @@ bench: setup
 	$(BIN)/python benchmarks/sim_speed.py --episodes 20
 	$(BIN)/python benchmarks/bench.py --env $(ENV)
 	$(BIN)/python benchmarks/label_throughput.py
+
+# label coverage before and after labelling rounds, coarse and fine (about an hour at the defaults)
+bench-coverage: setup
+	$(BIN)/python benchmarks/coverage.py --root $(LLMPPO_HOME)/coverage --env $(ENV) --timesteps $(TIMESTEPS) \
+		--rounds $(ROUNDS) --out results/coverage.json
+
+# Ray's overhead: the same grid on the local backend, then on a local Ray, in one run
+bench-ray: setup-ray
+	$(BIN)/python benchmarks/ray_overhead.py
 
 bench-sim: setup
 	$(BIN)/python benchmarks/sim_speed.py --episodes 20
