@@ -17,8 +17,10 @@ import typer
 
 from labels.vocab import CURVE, DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, EVALUATION, SUPPORTED_ENVS, VALIDATION
 from pipeline import defaults
-from pipeline.methods import METHOD_NAMES
+from pipeline.methods import ALGOS, METHOD_NAMES
 from pipeline.common import BadInput
+
+ALGO_NAMES = tuple(ALGOS)
 
 app = typer.Typer(
     help="LLM-guided PPO for highway-env: rollout -> label -> retrain -> evaluate, with a DuckDB label cache.",
@@ -139,6 +141,10 @@ def retrain(
     prll_alpha: Annotated[float, typer.Option(help="PRLL regulariser weight alpha.")] = 0.1,
     sigma: Annotated[float, typer.Option(help="PRLL preference reward weight sigma in [0, 1].")] = 0.5,
     preference: Annotated[str, typer.Option(help="PRLL preference rewarded by prll-rs (cautious, urgent).")] = "cautious-1",
+    ellm_weight: Annotated[float, typer.Option(help="ELLM similarity reward weight: r + w * T(s, a).")] = 1.0,
+    algo: Annotated[str, typer.Option("--algo", envvar="LLMPPO_ALGO",
+                                      help=f"Backbone: {' | '.join(ALGO_NAMES)} (sac drives with ContinuousAction); "
+                                           "models are named <method>-<algo> off PPO.")] = "ppo",
     granularity: Granularity = "coarse",
     name: Annotated[Optional[str], typer.Option(help="Model name under models/ (one method only).")] = None,
     jobs: Annotated[int, typer.Option(envvar="LLMPPO_JOBS", help="Methods trained side by side (processes).")] = 1,
@@ -146,7 +152,7 @@ def retrain(
     sim: Sim = DEFAULT_SIM,
     on_miss: OnMiss = "none",
 ) -> None:
-    """Train PPO with guidance looked up in the label store; the teacher is never called."""
+    """Train PPO (or DQN, SAC: --algo) with guidance looked up in the label store; the teacher is never called."""
     from pipeline.retrain import RetrainConfig, run
 
     methods = [m for item in method for m in item.replace(",", " ").split()]
@@ -155,7 +161,8 @@ def retrain(
     cfg = RetrainConfig(home=str(home), method=methods[0] if methods else "", env_id=env, timesteps=timesteps,
                         seed=seed, max_steps=max_steps, teacher=teacher, prompt_version=prompt_version, beta=beta, alpha=alpha,
                         beta_schedule=beta_schedule, beta_final=beta_final, shaping_gamma=shaping_gamma, prll_alpha=prll_alpha, sigma=sigma, preference=preference,
-                        granularity=granularity, name=name, force=force, sim=sim, on_miss=on_miss)
+                        ellm_weight=ellm_weight, algo=algo, granularity=granularity, name=name, force=force, sim=sim,
+                        on_miss=on_miss)
     run(cfg, methods=methods, jobs=jobs, log=err)
 
 
@@ -231,6 +238,7 @@ def experiment(
     name: Annotated[str, typer.Option("--name", envvar="LLMPPO_EXPERIMENT", help="Experiment name (models/exp/<name>/, experiment_cells.experiment).")] = "main",
     methods: Annotated[Optional[list[str]], typer.Option("--methods", "-m", envvar="LLMPPO_METHODS", help=f"Methods of the registry ({', '.join(METHOD_NAMES)}), comma-separated or repeated; default: {','.join(defaults.EXPERIMENT_METHODS)}.")] = None,
     seeds: Annotated[str, typer.Option("--seeds", envvar="LLMPPO_SEEDS", help="Training seeds, e.g. 0,1,2,3,4.")] = ",".join(map(str, defaults.EXPERIMENT_SEEDS)),
+    algos: Annotated[str, typer.Option("--algos", envvar="LLMPPO_ALGOS", help=f"Backbones ({', '.join(ALGO_NAMES)}), comma-separated; each method runs on those it is defined on.")] = "ppo",
     sweep: Annotated[Optional[list[str]], typer.Option("--sweep", help="A setting to sweep, e.g. alpha=0.1,0.2,0.5 or gamma=0.1,0.3,1.0; repeat for several.")] = None,
     env: EnvId = DEFAULT_ENV,
     timesteps: Timesteps = defaults.TIMESTEPS,
@@ -262,7 +270,7 @@ def experiment(
         raise BadInput(f"bad --seeds {seeds!r}: use integers, e.g. 0,1,2") from None
     sweeps = dict(parse_sweep(s) for s in sweep or [])
     run(ExperimentConfig(home=str(home), name=name, methods=_split(methods) or list(defaults.EXPERIMENT_METHODS), seeds=seed_list,
-                         sweeps=sweeps, env_id=env, timesteps=timesteps, max_steps=max_steps,
+                         algos=_split([algos]), sweeps=sweeps, env_id=env, timesteps=timesteps, max_steps=max_steps,
                          eval_episodes=eval_episodes, curve_every=curve_every, curve_episodes=curve_episodes,
                          teacher=teacher, granularity=granularity, sim=sim, jobs=jobs, eval_seeds=eval_seeds,
                          on_miss=on_miss, backend=backend, ray_address=ray_address), log=err)

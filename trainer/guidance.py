@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 import numpy as np
 
+from labels import action_captioner
 from labels.captioner import Captioner, SceneFeatures, coarse_slots
 from labels.gates import GATES
 from labels.nearest import NearestLabels
@@ -107,7 +108,10 @@ class LabelGuidance(gym.Wrapper):
     """Base wrapper: remembers the key of the current observation, adds ``term(key, action)``.
 
     Subclasses set ``name`` and ``task`` (the LabelTable field they read) and implement
-    ``value(row, action)``; ``term`` returns None on a label miss.
+    ``value(row, action)``; ``term`` returns None on a label miss. The labels are per
+    meta-action; under ``ContinuousAction`` (SAC) the action is first read as the meta-action
+    its caption paraphrases (labels/action_captioner.py), so every reward term works on
+    either action space.
     """
 
     name = "guidance"
@@ -122,6 +126,7 @@ class LabelGuidance(gym.Wrapper):
         self.nearest = 0
         self.misses = 0
         self._key: str | None = None
+        self._continuous = isinstance(env.action_space, gym.spaces.Box)
         self._obs = None
         self.missed: dict[str, tuple] = {}
         """State key -> its first missed step (obs, action, reward, terminated, truncated, crashed, speed,
@@ -145,13 +150,14 @@ class LabelGuidance(gym.Wrapper):
 
     def step(self, action):
         key = self._key
-        value, source = self.term(key, int(action), self._obs)
+        meta = action_captioner.meta_action(action) if self._continuous else int(action)
+        value, source = self.term(key, meta, self._obs)
         obs, reward, terminated, truncated, info = self.env.step(action)
         self.hits += source == "hit"
         self.nearest += source == "nearest"
         self.misses += source == "miss"
         if source == "miss" and key not in self.missed:
-            self.missed[key] = (self._obs, int(action), float(reward), terminated, truncated,
+            self.missed[key] = (self._obs, meta, float(reward), terminated, truncated,
                                 bool(info.get("crashed", False)), float(info.get("speed", 0.0)), self._episode, self._t)
         self.steps += 1
         self._t += 1
@@ -211,3 +217,24 @@ class PreferenceReward(LabelGuidance):
 
     def value(self, verdicts, action):
         return self.sigma * float(verdicts[action])
+
+
+class SimilarityReward(LabelGuidance):
+    """ELLM (Du et al. 2023), PRLL's baseline: ``r + weight * T(s, a)`` at every labelled step.
+
+    ELLM rewards the agent for doing what the LLM suggested, by the similarity of the caption
+    of what it did to the closest suggestion. Here that is exactly the stored
+    ``action_similarity`` row (max cosine of the action's sentence to the k suggestions), so
+    ELLM reads the same labels as PRLL's regulariser and asks nothing new. ELLM's own
+    similarity threshold is left out: T enters as it is stored, like PRLL's T.
+    """
+
+    name = "ellm"
+    task = "similarity"
+
+    def __init__(self, env, table: LabelTable, total_steps: int, weight: float = 1.0) -> None:
+        super().__init__(env, table, total_steps)
+        self.weight = weight
+
+    def value(self, similarity, action):
+        return self.weight * float(similarity[action])
