@@ -76,7 +76,7 @@ experiment: rollout label $(if $(filter ray,$(BACKEND)),setup-ray)
 	$(LLMPPO) experiment --name $(EXPERIMENT) --methods "$(EXP_METHODS)" --seeds "$(SEEDS)" \
 		$(foreach s,$(SWEEPS),--sweep $(s)) --env $(ENV) --timesteps $(TIMESTEPS) \
 		--eval-episodes $(EVAL_EPISODES) --jobs $(JOBS) --sim $(SIM) --backend $(BACKEND) \
-		$(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS))
+		$(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS)) --on-miss $(ON_MISS) --granularity $(GRANULARITY)
 
 report: setup
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(LLMPPO) report --experiment $(EXPERIMENT) --out reports

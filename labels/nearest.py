@@ -38,12 +38,14 @@ GAPS = ("none", "far", "medium", "near", "close")
 TTCS = ("none", "long", "short", "imminent")
 REARS = ("none", "clear", "approaching")
 
-# (name, weight, kind): kind "ord" compares ordinal positions, "cat" counts a difference as 1
+# (name, weight, kind): kind "cat" counts a difference as 1; otherwise kind is the feature's own
+# ordinal scale (a tuple of its values in order) or "num" (the value itself). Each feature has its
+# own scale: "close" is 2 on the coarse ahead scale but 4 on the gap scale.
 COARSE_FEATURES = (
-    ("lane", 1.0, "ord"),
-    ("speed", 1.0, "ord"),
+    ("lane", 1.0, "num"),
+    ("speed", 1.0, SPEED_BANDS),
     ("changing", 1.0, "cat"),
-    ("ahead", 4.0, "ord"),
+    ("ahead", 4.0, AHEAD),
     ("left", 2.0, "cat"),
     ("right", 2.0, "cat"),
 )
@@ -53,10 +55,10 @@ def _lane_features(prefix: str, own: bool) -> tuple:
     safety = 4.0 if own else 2.0
     return (
         (f"{prefix}.exists", 2.0, "cat"),
-        (f"{prefix}.ahead_gap", safety, "ord"),
-        (f"{prefix}.ahead_ttc", safety, "ord"),
+        (f"{prefix}.ahead_gap", safety, GAPS),
+        (f"{prefix}.ahead_ttc", safety, TTCS),
         (f"{prefix}.headway_short", safety, "cat"),
-        (f"{prefix}.rear", 2.0, "ord"),
+        (f"{prefix}.rear", 2.0, REARS),
         (f"{prefix}.beside", 2.0, "cat"),
         (f"{prefix}.cut_in", 4.0, "cat"),
         (f"{prefix}.merging", 2.0, "cat"),
@@ -64,9 +66,9 @@ def _lane_features(prefix: str, own: bool) -> tuple:
 
 
 FINE_FEATURES = (
-    ("lane", 1.0, "ord"),
-    ("speed_mps", 0.2, "ord"),  # 1 per 5 m/s step
-    ("speed_band", 1.0, "ord"),
+    ("lane", 1.0, "num"),
+    ("speed_mps", 0.2, "num"),  # 1 per 5 m/s step
+    ("speed_band", 1.0, SPEED_BANDS),
     ("changing_lanes", 1.0, "cat"),
     *_lane_features("own", True),
     *_lane_features("left", False),
@@ -81,15 +83,13 @@ def scene_from_dict(d: dict) -> SceneFeatures:
     return SceneFeatures(d["lanes_count"], d["lane"], d["speed_band"], d["speed_mps"], d["changing_lanes"], **lanes)
 
 
-def _ordinal(value) -> float:
-    if isinstance(value, bool):
+def _ordinal(value, kind) -> float:
+    """A value's position on its feature's own scale (``kind``), or the number itself (``"num"``)."""
+    if kind == "num":
         return float(value)
-    if isinstance(value, (int, float)):
-        return float(value)
-    for scale in (SPEED_BANDS, AHEAD, GAPS, TTCS, REARS, SIDE):
-        if value in scale:
-            return float(scale.index(value))
-    raise ValueError(f"no ordinal for feature value {value!r}")
+    if value not in kind:
+        raise ValueError(f"{value!r} is not on the scale {kind}")
+    return float(kind.index(value))
 
 
 def feature_values(f: SceneFeatures, granularity: str) -> dict:
@@ -112,7 +112,7 @@ def vector(f: SceneFeatures, granularity: str) -> np.ndarray:
         if kind == "cat":
             out.append((name, weight, str(v)))
         else:
-            out.append((name, weight, weight * _ordinal(v)))
+            out.append((name, weight, weight * _ordinal(v, kind)))
     return out
 
 
@@ -135,7 +135,7 @@ class NearestLabels:
         self.granularity = granularity
         self.keys = sorted(features)  # ties go to the smallest key: argmin returns the first
         spec = FEATURES[granularity]
-        self._ord_cols = [i for i, (_, _, kind) in enumerate(spec) if kind == "ord"]
+        self._ord_cols = [i for i, (_, _, kind) in enumerate(spec) if kind != "cat"]
         self._cat_cols = [i for i, (_, _, kind) in enumerate(spec) if kind == "cat"]
         self._cat_weights = np.array([spec[i][1] for i in self._cat_cols])
         rows = [vector(features[k], granularity) for k in self.keys]

@@ -16,6 +16,7 @@ ship what a task reads as bytes and get what it writes back as bytes (``pack``/`
 from __future__ import annotations
 
 import multiprocessing
+import os
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from contextlib import contextmanager
 from pathlib import Path
@@ -45,19 +46,19 @@ def _import_ray():
     return ray
 
 
-def die_with_parent(poll_s: float = 1.0) -> None:
+def die_with_parent(parent: int, poll_s: float = 1.0) -> None:
     """Pool initializer: end this worker when the driver is gone.
 
     A driver killed with SIGKILL (or a plain ``kill``) leaves its spawned workers running:
     they would train their cells to the end, unrecorded, and compete with the next run for
     the cores (seen here: two orphans trained on for half an hour beside the resumed grid).
-    A daemon thread watches the parent's pid and exits the worker once it changes.
+    A daemon thread watches the parent's pid (the driver's, passed in: a worker that starts
+    after its driver died must not take its new parent for the driver) and exits the worker
+    once it changes.
     """
     import os
     import threading
     import time
-
-    parent = os.getppid()
 
     def watch() -> None:
         while os.getppid() == parent:
@@ -89,7 +90,7 @@ class LocalBackend:
             return
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(max_workers=min(self.jobs, len(calls)), mp_context=ctx,
-                                 initializer=die_with_parent) as pool:
+                                 initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
             futures = [pool.submit(fn, *args) for args in calls]
             try:
                 for future in as_completed(futures):

@@ -88,8 +88,9 @@ def collect(store: LabelStore, experiment: str) -> dict:
         "mean_curves": mean_curves(curves),
         "sweeps": sweep_points(cells),
         "teacher_calls": _rows(store, TEACHER_SQL),
-        "coverage": _rows(store, coverage_sql(experiment)),
-        "rounds": _rows(store, ROUNDS_SQL),
+        # read-only opens do not migrate: a store from before issue 15 has no coverage columns yet
+        "coverage": _rows(store, coverage_sql(experiment)) if store.schema_version() >= 8 else [],
+        "rounds": _rows(store, ROUNDS_SQL) if store.schema_version() >= 7 else [],
         "retrain_calls": store.query(RETRAIN_CALLS_SQL)[1][0][0],
         "run": run,
         "pipeline": pipeline_commands(store),

@@ -389,7 +389,7 @@ def run(cfg: RetrainConfig, methods: list[str] | None = None, jobs: int = 1, log
     else:
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(max_workers=min(jobs, len(configs)), mp_context=ctx,
-                                 initializer=die_with_parent) as pool:
+                                 initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
             results = list(pool.map(_train_in_worker, [(c, i) for i, c in enumerate(configs)]))
     for r in results:
         log(describe(r))

@@ -210,6 +210,8 @@ def roll_out_policy(model, weights_sha256: str, policy: str, cfg: RolloutConfig,
     identity = {"config": identity_config(cfg), "weights": weights_sha256, "captioner": captioner.version}
     if first_episode:
         identity["first_episode"] = first_episode
+    if extra:  # a labelling round's rollout belongs to its series and config, even at equal weights
+        identity["extra"] = extra
     run_id = "rollout-" + config_hash(identity)
     out_dir = art.trajectories / f"run={run_id}"
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -121,14 +121,27 @@ def trajectory_runs(art: Artifacts) -> list[dict]:
     return out
 
 
-def keys_before(runs: list[dict], series: str, round_no: int) -> set[str]:
-    """The keys of round 0 (every run the rollout stage wrote) and of this series' rounds before ``round_no``."""
+def keys_before(runs: list[dict], series: str, round_no: int, config_id: str | None = None) -> set[str]:
+    """The keys of round 0 (every run the rollout stage wrote) and of this series' rounds before ``round_no``
+    that ran with this config (``config_id``; a series re-run with other settings ignores its old runs)."""
     keys: set[str] = set()
     for r in runs:
         meta = r["meta"]
-        if "round" not in meta or (meta.get("series") == series and meta["round"] < round_no):
+        if "round" not in meta or (meta.get("series") == series and meta["round"] < round_no
+                                   and (config_id is None or meta.get("config_id") == config_id)):
             keys |= r["keys"]
     return keys
+
+
+def new_key_calls(art: Artifacts, teacher: str, tasks: list[str], keys: set[str]) -> int:
+    """Teacher calls stored for these keys and tasks (prefer calls are ``prefer:<preference>``): what the
+    round's new keys cost, whichever run asked them (a resumed round counts its earlier attempt too)."""
+    if not keys:
+        return 0
+    with LabelStore(art.store, read_only=True) as store:
+        return store.con.execute(
+            "SELECT count(*) FROM teacher_calls WHERE teacher = ? AND list_contains(?, state_key) "
+            "AND list_contains(?, split_part(task, ':', 1))", [teacher, sorted(keys), list(tasks)]).fetchone()[0]
 
 
 def _label(cfg: RoundsConfig, log) -> dict:
@@ -155,13 +168,14 @@ def run_round(cfg: RoundsConfig, round_no: int, log=print) -> dict:
 
     art = Artifacts(cfg.home)
     runs = trajectory_runs(art)
-    allowed = keys_before(runs, cfg.series, round_no)
+    config_id = config_hash(cfg.identity())
+    allowed = keys_before(runs, cfg.series, round_no, config_id)
     rc = cfg.retrain_config(round_no, frozenset(allowed))
     labels = load_labels(rc, art)
     misses_run = "rounds-" + config_hash({"series": cfg.series, "round": round_no, "config": cfg.identity(),
                                           "kind": "training-misses"})
     misses_part = art.trajectories / f"run={misses_run}" / "part-00000.parquet"
-    extra = {"round": round_no, "series": cfg.series}
+    extra = {"round": round_no, "series": cfg.series, "config_id": config_id}
     rollout_cfg = RolloutConfig(home=cfg.home, env_id=cfg.env_id, timesteps=cfg.timesteps, episodes=cfg.episodes,
                                 seed=cfg.seed, max_steps=cfg.max_steps, granularity=cfg.granularity, sim=cfg.sim)
     # the misses are the training's by-product: when a killed round left the model but not them, train again
@@ -175,7 +189,7 @@ def run_round(cfg: RoundsConfig, round_no: int, log=print) -> dict:
     rollout = roll_out_policy(model, card["weights_sha256"], rc.model_name, rollout_cfg, art,
                               first_episode=round_first_episode(round_no), extra={"kind": "rollout", **extra},
                               log=log)
-    labelled = _label(cfg, log)
+    _label(cfg, log)
     runs = trajectory_runs(art)
     rollout_keys = next(r["keys"] for r in runs if r["run_id"] == rollout["run_id"])
     round_keys = set(rollout_keys)
@@ -189,7 +203,8 @@ def run_round(cfg: RoundsConfig, round_no: int, log=print) -> dict:
         "train_hits": sum(g["hits"].values()), "train_nearest": sum((g.get("nearest") or {}).values()),
         "train_misses": sum(g["misses"].values()), "train_keys_seen": g.get("distinct_keys_seen") or 0,
         "rollout_run_id": rollout["run_id"], "rollout_keys": len(rollout_keys),
-        "new_keys": len(round_keys - allowed), "teacher_calls": labelled["calls"],
+        "new_keys": len(round_keys - allowed),
+        "teacher_calls": new_key_calls(art, card.get("teacher") or cfg.teacher, list(rc.label_tasks), round_keys - allowed),
     }
 
 
@@ -212,8 +227,8 @@ def run(cfg: RoundsConfig, log=print) -> list[dict]:
     art = Artifacts(cfg.home)
     if not art.store.exists():
         raise BadInput(f"no label store at {art.store}; run `llmppo rollout` and `llmppo label` first")
-    with LabelStore(art.store, read_only=True) as store:
-        recorded = store.rounds(cfg.series)
+    with LabelStore(art.store, read_only=True) as store:  # read-only does not migrate: a store older than
+        recorded = store.rounds(cfg.series) if store.schema_version() >= 7 else {}  # rounds has none yet
     rows = []
     started = time.time()
     for r in range(1, cfg.rounds + 1):

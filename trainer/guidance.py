@@ -129,8 +129,9 @@ class LabelGuidance(gym.Wrapper):
         self._continuous = isinstance(env.action_space, gym.spaces.Box)
         self._obs = None
         self.missed: dict[str, tuple] = {}
-        """State key -> its first missed step (obs, action, reward, terminated, truncated, crashed, speed,
-        episode, step): the learner's own unlabelled states, which labelling rounds label next."""
+        """State key -> its first step without its own label (a miss or a nearest hit): (obs, action,
+        reward, terminated, truncated, crashed, speed, episode, step). The learner's own unlabelled
+        states, which labelling rounds label next."""
         self._episode = -1
         self._t = 0
 
@@ -156,7 +157,7 @@ class LabelGuidance(gym.Wrapper):
         self.hits += source == "hit"
         self.nearest += source == "nearest"
         self.misses += source == "miss"
-        if source == "miss" and key not in self.missed:
+        if source != "hit" and key not in self.missed:  # a nearest hit is still a state without a label
             self.missed[key] = (self._obs, meta, float(reward), terminated, truncated,
                                 bool(info.get("crashed", False)), float(info.get("speed", 0.0)), self._episode, self._t)
         self.steps += 1

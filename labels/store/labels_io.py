@@ -277,7 +277,7 @@ class LabelIO:
         """The critical-step gate of this teacher's latest label run that asked a PRLL task, if any."""
         row = self.con.execute(
             "SELECT json_extract_string(config, '$.gate') FROM runs WHERE stage = 'label' "
-            "AND json_extract_string(config, '$.teacher') = ? AND json_extract_string(config, '$.gate') IS NOT NULL "
+            "AND json_extract_string(config, '$.teacher_name') = ? AND json_extract_string(config, '$.gate') IS NOT NULL "
             "AND (list_contains(json_extract_string(config, '$.tasks[*]'), 'suggest') "
             "OR list_contains(json_extract_string(config, '$.tasks[*]'), 'prefer')) "
             "ORDER BY started_at DESC LIMIT 1", [teacher]).fetchone()

@@ -49,15 +49,15 @@ def coverage_sql(experiment: str) -> str:
     """Per guided method: label lookups in training over all seeds, exact hits and nearest hits apart."""
     return f"""SELECT method, count(*) AS cells, count(label_hits) AS cells_counted,
        sum(label_hits) AS hits, sum(label_nearest) AS nearest, sum(label_misses) AS misses,
-       100 * sum(label_hits) / nullif(sum(label_hits + label_nearest + label_misses), 0) AS hit_rate,
-       100 * sum(label_nearest) / nullif(sum(label_hits + label_nearest + label_misses), 0) AS nearest_rate
+       100.0 * sum(label_hits) / nullif(sum(label_hits + label_nearest + label_misses), 0) AS hit_rate,
+       100.0 * sum(label_nearest) / nullif(sum(label_hits + label_nearest + label_misses), 0) AS nearest_rate
 FROM experiment_cells WHERE experiment = {_q(experiment)} AND teacher IS NOT NULL AND setting IS NULL
 GROUP BY method ORDER BY method"""
 
 
 ROUNDS_SQL = """SELECT series, round, policy, granularity, on_miss, labelled_keys,
-       100 * train_hits / nullif(train_hits + train_nearest + train_misses, 0) AS hit_rate,
-       100 * train_nearest / nullif(train_hits + train_nearest + train_misses, 0) AS nearest_rate,
+       100.0 * train_hits / nullif(train_hits + train_nearest + train_misses, 0) AS hit_rate,
+       100.0 * train_nearest / nullif(train_hits + train_nearest + train_misses, 0) AS nearest_rate,
        train_keys_seen, rollout_keys, new_keys, teacher_calls
 FROM rounds ORDER BY series, round"""
 """Labelling rounds (``llmppo rounds``): the hit rate of each round's training, its new keys and teacher calls."""

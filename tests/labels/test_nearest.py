@@ -33,6 +33,12 @@ def test_distance_is_the_documented_weighted_sum():
     assert distance(CLEAR_MIDDLE, left_blocked, "coarse") == 2  # a side lane free -> blocked: weight 2
     # fine: 25 -> 30 m/s weighs 0.2 per m/s (1 per 5 m/s step), plus the speed band (1)
     assert distance(CLEAR_MIDDLE, faster, "fine") == pytest.approx(0.2 * 5 + 1)
+    # every feature on its own scale: a close gap is 2 steps from medium on the gap scale (own lane: weight 4),
+    # although "close" is also a value of the coarse ahead scale; a side lane's rear "clear" is 1 from "none"
+    medium, close = LaneView(True, ahead_gap="medium"), LaneView(True, ahead_gap="close")
+    assert distance(replace(CLEAR_MIDDLE, own=medium), replace(CLEAR_MIDDLE, own=close), "fine") == 8
+    assert distance(CLEAR_MIDDLE, replace(CLEAR_MIDDLE, left=LaneView(True, rear="clear")), "fine") == 2
+    assert distance(CLEAR_MIDDLE, replace(CLEAR_MIDDLE, left=LaneView(True, rear="approaching")), "fine") == 4
 
 
 def test_nearest_picks_the_closest_label_and_breaks_ties_by_key():
@@ -94,4 +100,6 @@ def test_wrapper_counts_exact_and_nearest_hits_apart():
             break
     assert sources[0] == "hit" and "miss" not in sources
     assert wrapped.hits == sources.count("hit") and wrapped.nearest == sources.count("nearest") > 0
-    assert wrapped.misses == 0 and wrapped.missed == {}
+    assert wrapped.misses == 0
+    # a nearest hit is still a state without its own label: labelling rounds label it next
+    assert set(wrapped.missed) and key not in wrapped.missed

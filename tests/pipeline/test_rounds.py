@@ -99,3 +99,13 @@ def test_rounds_refuse_bad_input(labelled_copy):
         rounds.RoundsConfig(home=str(labelled_copy), teacher="oracle").validate()
     with pytest.raises(BadInput, match="miss policy"):
         rounds.RoundsConfig(home=str(labelled_copy), on_miss="guess").validate()
+
+
+def test_keys_before_takes_round_0_and_this_configs_earlier_rounds_only():
+    runs = [{"meta": {}, "keys": {"a"}},  # the rollout stage's run: round 0
+            {"meta": {"round": 1, "series": "s", "config_id": "X"}, "keys": {"b"}},
+            {"meta": {"round": 1, "series": "s", "config_id": "Y"}, "keys": {"c"}},  # the series with other settings
+            {"meta": {"round": 2, "series": "s", "config_id": "X"}, "keys": {"d"}},  # this round and later
+            {"meta": {"round": 1, "series": "t", "config_id": "X"}, "keys": {"e"}}]  # another series
+    assert rounds.keys_before(runs, "s", 2, "X") == {"a", "b"}
+    assert rounds.keys_before(runs, "s", 1, "X") == {"a"}
