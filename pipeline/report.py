@@ -617,6 +617,9 @@ def readme_section(reports: list[dict], readme_command: str) -> str:
     for r in reports:
         table = r["markdown"].split(HEADLINE, 1)[1].split("\n## ", 1)[0].strip()
         rel = r["path"].as_posix()
+        # the report's figures sit beside it: point the README's copy of its links there
+        folder = r["path"].parent.as_posix()
+        table = re.sub(r"\]\(([^)/:]+\.png)\)", lambda m: f"]({folder}/{m.group(1)})", table)
         parts += [f"### Experiment `{r['data']['experiment']}`", "", table, "",
                   f"The paper's Table 1 columns, SR against speed, learning curves, sample efficiency, sweeps, the "
                   f"PRLL ablation and the teacher cost: [{rel}]({rel}).", ""]

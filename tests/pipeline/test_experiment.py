@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -118,6 +119,9 @@ def test_readme_section_is_replaced_and_stable(experiment_home, tmp_path):
     assert "old" not in first and "before" in first and "after" in first
     assert "| PPO baseline | 2 |" in first and "highway-fast-v0, budget 256 env steps" in first
     assert "reference: always SLOWER" in first
+    # the figure links point at the report's folder (the README sits elsewhere) and the file is there
+    link = re.search(r"!\[SR against speed\]\(([^)]+)\)", first).group(1)
+    assert link == f"{(tmp_path / 'reports').as_posix()}/sr_vs_speed.png" and Path(link).exists()
     report.run(cfg, log=lambda m: None)
     assert readme.read_text() == first
     readme.write_text("no markers here\n")
