@@ -37,6 +37,12 @@ def _check_equivalence(env_id: str, steps: int) -> None:
     assert sum(p[0].episodes for p in pairs) >= len(SEEDS)
 
 
+def test_fast_equals_stock_highway_fast_v0_short():
+    """The default suite's highway-fast-v0 check: 5 seeds x 150 steps (still crashes, time limits, resets)."""
+    _check_equivalence("highway-fast-v0", 150)
+
+
+@pytest.mark.slow
 def test_fast_equals_stock_highway_fast_v0():
     _check_equivalence("highway-fast-v0", 300)
 
