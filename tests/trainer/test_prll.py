@@ -1,28 +1,16 @@
-import difflib
-import inspect
-
 import numpy as np
 import pytest
 import torch as th
 from stable_baselines3 import PPO
 
 from labels.captioner import Captioner
-from labels.vocab import LANE_RIGHT, N_ACTIONS
+from labels.vocab import N_ACTIONS
 from trainer.env import make_env, make_vec_env
 from trainer.guidance import LabelTable
 from trainer.ppo import PPOConfig, make_ppo
 from trainer.prll import PRLLPPO, PRLLRolloutBuffer, SimilarityLookup
 
-FAVOURED = LANE_RIGHT
-
-
-class FavourOne:
-    """Every state gets a similarity row that favours one action."""
-
-    def __call__(self, obs):
-        sims = np.full((len(obs), N_ACTIONS), 0.2, dtype=np.float32)
-        sims[:, FAVOURED] = 1.0
-        return sims, np.ones(len(obs), dtype=np.float32)
+from upstream import FAVOURED, FavourOne, assert_upstream_plus_marked_lines
 
 
 def collect(model, n):
@@ -90,15 +78,7 @@ def test_train_is_upstream_ppo_train_plus_marked_prll_lines():
     Fails when an SB3 upgrade changes PPO.train: re-copy it then (sb3-contrib's
     ppo_mask.py does the same by hand).
     """
-    upstream = inspect.getsource(PPO.train).splitlines()
-    ours = inspect.getsource(PRLLPPO.train).splitlines()
-    ops = difflib.SequenceMatcher(a=upstream, b=ours, autojunk=False).get_opcodes()
-    changed = [(tag, upstream[i1:i2], ours[j1:j2]) for tag, i1, i2, j1, j2 in ops if tag != "equal"]
-    assert all(tag == "insert" for tag, _, _ in changed), f"upstream lines changed or dropped: {changed}"
-    added = [line for _, _, lines in changed for line in lines]
-    unmarked = [line for line in added if "# PRLL" not in line]
-    assert not unmarked, f"added lines without a # PRLL mark: {unmarked}"
-    assert 0 < len(added) <= 12  # the regulariser and its two log lines, nothing else
+    assert_upstream_plus_marked_lines(PPO.train, PRLLPPO.train, max_added=12)  # the regulariser and its log lines
 
 
 def test_buffer_is_sized_from_the_action_space():

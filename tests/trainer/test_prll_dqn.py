@@ -8,31 +8,19 @@ import torch as th
 from stable_baselines3 import DQN
 from stable_baselines3.common.buffers import ReplayBuffer
 
-from labels.vocab import LANE_RIGHT, N_ACTIONS
 from trainer.env import make_vec_env
 from trainer.prll_dqn import DQNConfig, PRLLDQN, expected_similarity, make_dqn
 from trainer.prll_replay import PRLLReplayBuffer
-from upstream import marked_diff
+from upstream import FAVOURED, FavourOne, assert_upstream_plus_marked_lines, marked_diff
 
-FAVOURED = LANE_RIGHT
 SMALL = DQNConfig(learning_starts=32, batch_size=32, target_update_interval=32)
 
 
-class FavourOne:
-    """Every state gets a similarity row that favours one action."""
-
-    def __call__(self, obs):
-        sims = np.full((len(obs), N_ACTIONS), 0.2, dtype=np.float32)
-        sims[:, FAVOURED] = 1.0
-        return sims, np.ones(len(obs), dtype=np.float32)
 
 
 def test_train_is_upstream_dqn_train_plus_marked_prll_lines():
     """Fails when an SB3 upgrade changes DQN.train: re-copy it then."""
-    replaced, added = marked_diff(DQN.train, PRLLDQN.train)
-    assert not replaced, f"upstream lines changed or dropped: {replaced}"
-    assert all("# PRLL" in line for line in added), [line for line in added if "# PRLL" not in line]
-    assert 0 < len(added) <= 10
+    assert_upstream_plus_marked_lines(DQN.train, PRLLDQN.train, max_added=10)
 
 
 def test_replay_samples_are_upstream_plus_marked_lines():

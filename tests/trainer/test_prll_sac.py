@@ -9,28 +9,19 @@ import torch as th
 from stable_baselines3 import SAC
 
 from labels.action_captioner import meta_action
-from labels.vocab import LANE_RIGHT, N_ACTIONS
+from labels.vocab import N_ACTIONS
 from trainer.env import make_vec_env
 from trainer.prll_sac import PRLLSAC, SACConfig, make_sac, region_probabilities
-from upstream import marked_diff
+from upstream import FAVOURED, FavourOne, assert_upstream_plus_marked_lines
 
-FAVOURED = LANE_RIGHT
 SMALL = SACConfig(learning_starts=32, batch_size=32)
 
 
-class FavourOne:
-    def __call__(self, obs):
-        sims = np.full((len(obs), N_ACTIONS), 0.2, dtype=np.float32)
-        sims[:, FAVOURED] = 1.0
-        return sims, np.ones(len(obs), dtype=np.float32)
 
 
 def test_train_is_upstream_sac_train_plus_marked_prll_lines():
     """Fails when an SB3 upgrade changes SAC.train: re-copy it then."""
-    replaced, added = marked_diff(SAC.train, PRLLSAC.train)
-    assert not replaced, f"upstream lines changed or dropped: {replaced}"
-    assert all("# PRLL" in line for line in added), [line for line in added if "# PRLL" not in line]
-    assert 0 < len(added) <= 12
+    assert_upstream_plus_marked_lines(SAC.train, PRLLSAC.train, max_added=12)
 
 
 def test_region_masses_match_the_captioner_on_samples():
