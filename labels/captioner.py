@@ -9,7 +9,12 @@ Two granularities share one feature extractor:
 
 - ``coarse`` (default): only what a driver needs to choose a meta-action (own lane, speed
   band, danger ahead, whether each side lane is usable). Few distinct keys, high hit rate.
-- ``fine``: gap and closing-speed bands for each lane. More detail, far more keys.
+- ``fine``: gap and closing-speed bands for each lane. More detail, far more keys. Since
+  revision 3 it shows only distinctions that can change a decision now (``fine_view``): a car
+  we would not reach within 8 s is "not closing in" whether or not we creep up on it, a side
+  lane shows no car beyond 50 m, and a side lane blocked by a car beside us or one moving into
+  it shows only that. Revision 2 had 1.7 times as many keys on the same states, and labelling
+  rounds could not cover its long tail (issue 15).
 """
 
 from __future__ import annotations
@@ -25,6 +30,9 @@ from labels import vocab
 CAPTIONER_REVISION = 2
 """2: time-to-collision and headway bands, cars approaching from behind in side lanes, cars
 cutting in (issue 10: revision 1's bands merged states that need different actions)."""
+REVISIONS = {"coarse": CAPTIONER_REVISION, "fine": 3}
+"""Each granularity's revision, part of its version string. fine 3: ``fine_view`` (issue 15).
+Coarse captions did not change, so coarse keys (and every coarse store) stay valid."""
 GRANULARITIES = vocab.GRANULARITIES
 
 # Normalisation of highway-env's Kinematics observation (normalize=True, absolute=False):
@@ -110,7 +118,7 @@ class CaptionerConfig:
 
     @property
     def version(self) -> str:
-        return f"cap{CAPTIONER_REVISION}-{self.granularity}-{self.lanes_count}lanes"
+        return f"cap{REVISIONS[self.granularity]}-{self.granularity}-{self.lanes_count}lanes"
 
 
 def _gap_band(gap_m: float) -> str:
@@ -206,6 +214,36 @@ def extract_features(obs: np.ndarray, lanes_count: int) -> SceneFeatures:
     )
 
 
+def fine_view(f: SceneFeatures) -> SceneFeatures:
+    """What the fine caption shows (revision 3): ``f`` without distinctions no decision now needs.
+
+    - A time to collision over 8 s reads "none": with a decision every second there are
+      eight steps to react, so "closing in slowly" and "not closing in" ask the same now.
+    - A side lane shows no car beyond 50 m: a lane change takes one to two seconds, and a car
+      that far ahead is not in play.
+    - A side lane blocked by a car beside us or one moving into it shows only that (and a
+      car cutting into our lane, which our own lane needs): it cannot take us, whatever is ahead.
+
+    Every merge keeps ``coarse_slots``, so the coarse decision (and the rules teacher, which
+    parses it back) is the same from ``f`` and from ``fine_view(f)``; tests check it.
+    """
+
+    def lane(v: LaneView, side: bool) -> LaneView:
+        if not v.exists:
+            return v
+        gap, ttc = v.ahead_gap, v.ahead_ttc
+        if ttc == "long":
+            ttc = "none"
+        if side and (gap == "far" or v.beside or v.merging):
+            gap, ttc = "none", "none"
+        if gap == "none":
+            ttc = "none"
+        return LaneView(True, gap, ttc, v.headway_short, v.rear, v.beside, v.cut_in, v.merging)
+
+    return SceneFeatures(f.lanes_count, f.lane, f.speed_band, f.speed_mps, f.changing_lanes,
+                         lane(f.own, False), lane(f.left, True), lane(f.right, True))
+
+
 # ---------------------------------------------------------------- coarse view
 def ahead_state(own: LaneView, cut_in: bool = False) -> str:
     """What our own lane allows: close (act now) | closing (do not speed up) | clear.
@@ -272,9 +310,11 @@ GAP_PHRASES = {"far": "more than 50 m ahead", "medium": "25 to 50 m ahead", "nea
 TTC_PHRASES = {
     "imminent": "we would hit it within 3 s",
     "short": "we would reach it in 3 to 8 s",
-    "long": "we close in slowly (over 8 s)",
-    "none": "not closing in",
+    "none": "we would not reach it within 8 s",
 }
+REVISION2_TTC_PHRASES = {"long": "we close in slowly (over 8 s)", "none": "not closing in"}
+"""Fine revision 2's phrases, still parsed so that its stored captions read back."""
+NO_CAR_PHRASES = {False: "no car ahead", True: "no car within 50 m ahead"}  # own lane, side lane
 HEADWAY_PHRASE = "; we are tailgating (under 0.8 s)"
 REAR_PHRASES = {"approaching": "; a faster car approaches from behind", "clear": "; a car behind, not close"}
 BESIDE_PHRASE = "; a car right beside us"
@@ -283,11 +323,13 @@ CHANGING_PHRASES = {True: ", changing lanes", False: ""}
 CUT_IN_PHRASE = "; it is cutting into our lane"
 
 
-def _lane_sentence(name: str, v: LaneView) -> str:
+def _lane_sentence(name: str, v: LaneView, side: bool) -> str:
     if not v.exists:
         return f"{name}: there is no lane."
-    if v.ahead_gap == "none":
-        text = "no car ahead"
+    if side and (v.beside or v.merging):
+        text = ""  # fine_view: only what blocks it
+    elif v.ahead_gap == "none":
+        text = NO_CAR_PHRASES[side]
     else:
         text = f"a car {GAP_PHRASES[v.ahead_gap]}, {TTC_PHRASES[v.ahead_ttc]}"
     if v.cut_in:
@@ -300,7 +342,7 @@ def _lane_sentence(name: str, v: LaneView) -> str:
         text += BESIDE_PHRASE
     if v.merging:
         text += MERGING_PHRASE
-    return f"{name}: {text}."
+    return f"{name}: {text.removeprefix('; ')}."
 
 
 def caption(f: SceneFeatures, granularity: str = "coarse") -> str:
@@ -315,12 +357,13 @@ def caption(f: SceneFeatures, granularity: str = "coarse") -> str:
             f"To your right {SIDE_PHRASES[s['right']]}."
         )
     if granularity == "fine":
+        f = fine_view(f)
         return " ".join(
             [
                 f"{where}, driving at about {f.speed_mps} m/s ({f.speed_band}){CHANGING_PHRASES[f.changing_lanes]}.",
-                _lane_sentence("Your lane", f.own),
-                _lane_sentence("Left lane", f.left),
-                _lane_sentence("Right lane", f.right),
+                _lane_sentence("Your lane", f.own, side=False),
+                _lane_sentence("Left lane", f.left, side=True),
+                _lane_sentence("Right lane", f.right, side=True),
             ]
         )
     raise ValueError(f"unknown granularity {granularity!r}")
@@ -344,7 +387,9 @@ class Captioner:
         self._keys: dict[bytes, str] = {}
 
     def features(self, obs: np.ndarray) -> SceneFeatures:
-        return extract_features(obs, self.config.lanes_count)
+        """The features the caption shows (fine: ``fine_view``), as stored beside each key."""
+        f = extract_features(obs, self.config.lanes_count)
+        return fine_view(f) if self.config.granularity == "fine" else f
 
     def caption(self, obs: np.ndarray) -> str:
         return caption(self.features(obs), self.config.granularity)
@@ -396,6 +441,7 @@ def _strip(text: str, suffix: str) -> tuple[str, bool]:
 def _parse_lane(text: str) -> LaneView:
     if text == "there is no lane":
         return LaneView(exists=False)
+    text = "; " + text  # a blocked side lane's sentence starts with its first flag
     text, merging = _strip(text, MERGING_PHRASE)
     text, beside = _strip(text, BESIDE_PHRASE)
     rear = "none"
@@ -404,13 +450,15 @@ def _parse_lane(text: str) -> LaneView:
         rear = value if found else rear
     text, headway = _strip(text, HEADWAY_PHRASE)
     text, cut_in = _strip(text, CUT_IN_PHRASE)
-    if text == "no car ahead":
+    text = text.removeprefix("; ")
+    if text in ("", *NO_CAR_PHRASES.values()):
         return LaneView(True, rear=rear, beside=beside, cut_in=cut_in, headway_short=headway, merging=merging)
     if not text.startswith("a car ") or ", " not in text:
         raise CaptionParseError(f"unknown lane description {text!r}")
     gap_text, ttc_text = text[len("a car ") :].split(", ", 1)
     gap = _reverse(GAP_PHRASES, gap_text, "gap")
-    ttc = _reverse(TTC_PHRASES, ttc_text, "time to collision")
+    old = ttc_text in REVISION2_TTC_PHRASES.values()
+    ttc = _reverse(REVISION2_TTC_PHRASES if old else TTC_PHRASES, ttc_text, "time to collision")
     return LaneView(True, gap, ttc, headway, rear, beside, cut_in, merging)
 
 

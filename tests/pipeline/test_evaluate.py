@@ -47,7 +47,7 @@ def test_retrain_refuses_labels_of_another_captioner(labelled_copy):
     result = llmppo(labelled_copy, "retrain", "-m", "il", "--granularity", "fine", "--timesteps", "64", "--env", ENV)
     assert result.exit_code == 2, result.stderr
     message = result.stderr.strip().splitlines()
-    assert len(message) == 1 and "cap2-coarse-3lanes" in message[0] and "cap2-fine-3lanes" in message[0]
+    assert len(message) == 1 and "cap2-coarse-3lanes" in message[0] and "cap3-fine-3lanes" in message[0]
     assert not (labelled_copy / "models" / "il.zip").exists()
     # another env's lanes are another captioner too
     result = llmppo(labelled_copy, "retrain", "-m", "il", "--timesteps", "64", "--env", "highway-v0")
