@@ -181,8 +181,9 @@ def rounds(
     granularity: Granularity = "coarse",
     on_miss: OnMiss = "none",
     training_misses: Annotated[bool, typer.Option(help="Also label the states each round's training found no label for.")] = True,
-    name: Annotated[Optional[str], typer.Option("--name", help="Series name (rounds.series); default <method>-<granularity>-s<seed>.")] = None,
+    name: Annotated[Optional[str], typer.Option("--name", help="Series name (rounds.series); default <method>-<granularity>-s<seed> (<method>-<algo>-... off PPO).")] = None,
     sim: Sim = DEFAULT_SIM,
+    algo: Annotated[str, typer.Option("--algo", envvar="LLMPPO_ALGO", help=f"Backbone retrained and rolled out each round ({', '.join(ALGO_NAMES)}): label a SAC learner's own states.")] = "ppo",
 ) -> None:
     """Labelling rounds: retrain, roll out the retrained policy, label only its new keys; repeat.
 
@@ -196,7 +197,7 @@ def rounds(
         run(RoundsConfig(home=str(home), rounds=rounds, method=method, env_id=env, timesteps=timesteps, seed=seed,
                          max_steps=max_steps, episodes=episodes, teacher=teacher, base_url=base_url,
                          granularity=granularity, on_miss=on_miss, training_misses=training_misses, name=name,
-                         sim=sim), log=err)
+                         sim=sim, algo=algo), log=err)
     except RoundIncomplete as exc:
         if STATE["debug"]:
             raise

@@ -206,10 +206,11 @@ def load_labels(cfg: RetrainConfig, art: Artifacts) -> tuple[LabelTable, dict[st
         if cfg.only_keys is not None:
             loaded = {task: {k: v for k, v in rows.items() if k in cfg.only_keys} for task, rows in loaded.items()}
         state_features, gate = {}, None
+        if loaded["suggest"] or loaded["prefer"]:  # PRLL's labels exist inside this gate only: a lookup
+            gate = store.label_gate(cfg.teacher) or DEFAULT_GATE  # outside it is "gated", not a miss
         if cfg.on_miss == "nearest":
             keys = set().union(*(rows.keys() for rows in loaded.values()))
             state_features = store.load_state_features(sorted(keys))
-            gate = store.label_gate(cfg.teacher) or DEFAULT_GATE
     expert, critic = loaded["expert"], loaded["critic"]
     similarity, verdicts = loaded["suggest"], loaded["prefer"]
     digest = labels_digest(expert, critic, similarity, verdicts)
@@ -280,12 +281,13 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
                                        curve.every, curve.episodes)
         callbacks.append(learning_curve)
     model.learn(cfg.timesteps, callback=callbacks)
-    missed = missed_states(venv)
+    missed = missed_states(venv, lookup)
     venv.close()
     if lookup is not None:  # the regulariser's lookups, beside the wrappers' ones
         stats.hits["prll_reg"] += lookup.hits
         stats.nearest["prll_reg"] += lookup.nearest
         stats.misses["prll_reg"] += lookup.misses
+        stats.gated["prll_reg"] += lookup.gated
     seconds = time.time() - started
     tmp = temp_path_for(path)
     model.save(str(tmp))
@@ -314,8 +316,12 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
     return {"name": cfg.model_name, "skipped": False, "card": card, "missed_states": missed}
 
 
-def missed_states(venv) -> dict[str, tuple]:
-    """The first missed step of every state key the guidance wrappers found no label for."""
+def missed_states(venv, lookup: SimilarityLookup | None = None) -> dict[str, tuple]:
+    """The first missed step of every state key the guidance wrappers (or PRLL's regulariser) found no label for.
+
+    A state only the regulariser missed has no step record (it sees observations in batches):
+    its row is (obs, action -1, reward 0, no flags, speed 0, episode -1, step -1).
+    """
     import gymnasium as gym
 
     from trainer.guidance import LabelGuidance
@@ -327,6 +333,8 @@ def missed_states(venv) -> dict[str, tuple]:
                 for key, step in env.missed.items():
                     missed.setdefault(key, step)
             env = env.env
+    for key, obs in (lookup.missed.items() if lookup is not None else ()):
+        missed.setdefault(key, (obs, -1, 0.0, False, False, False, 0.0, -1, -1))
     return missed
 
 
@@ -340,11 +348,13 @@ def describe(result: dict) -> str:
         return head + " (no labels used)"
     nearest = g.get("nearest") or {}
     terms = sorted(set(g["hits"]) | set(g["misses"]) | set(nearest))
+    gated = g.get("gated") or {}
     rates = []
     for t in terms:
         h, n, m = g["hits"].get(t, 0), nearest.get(t, 0), g["misses"].get(t, 0)
         near = f", {n} nearest {100 * n / max(h + n + m, 1):.1f}%" if n else ""
-        rates.append(f"{t} {100 * h / max(h + n + m, 1):.1f}% ({h} hits{near}, {m} misses)")
+        out = f", {gated[t]} outside the gate" if gated.get(t) else ""
+        rates.append(f"{t} {100 * h / max(h + n + m, 1):.1f}% ({h} hits{near}, {m} misses{out})")
     seen = f" over {g['distinct_keys_seen']} distinct state keys seen" if g.get("distinct_keys_seen") else ""
     loaded = ", ".join(f"{n} {k}" for k, n in card["labels_loaded"].items() if n)
     return f"{head}; label hit rate {'; '.join(rates)}{seen}; labelled keys loaded: {loaded}"

@@ -16,11 +16,13 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
+from labels import action_captioner
 from labels.captioner import Captioner, CaptionerConfig
 from labels.vocab import ROLLOUT
 from pipeline import defaults
@@ -162,7 +164,10 @@ def _part_table(rows: dict, metadata: dict) -> pa.Table:
 
 def roll_out_part(model, cfg: RolloutConfig, run_id: str, episodes: range, captioner: Captioner) -> dict:
     """Roll out the given episodes; return Parquet columns. Seeds make it repeatable."""
-    env = make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim)
+    # A SAC policy drives with ContinuousAction; its ``action`` column holds the meta-action its
+    # action caption reads as (labels/action_captioner.py), so the column means one thing for all.
+    continuous = isinstance(model.action_space, gym.spaces.Box)
+    env = make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim, actions="continuous" if continuous else "discrete")
     model.set_random_seed(cfg.seed * 1_000_003 + episodes.start)  # sampled actions repeat per part
     cols = {name: [] for name in SCHEMA.names}
     for episode in episodes:
@@ -172,7 +177,8 @@ def roll_out_part(model, cfg: RolloutConfig, run_id: str, episodes: range, capti
         while not done:
             key, _, features = captioner.describe(obs)
             action, _ = model.predict(obs, deterministic=cfg.deterministic)
-            next_obs, reward, terminated, truncated, info = env.step(int(action))
+            next_obs, reward, terminated, truncated, info = env.step(action if continuous else int(action))
+            action = action_captioner.meta_action(action) if continuous else action
             for name, value in (
                 ("run_id", run_id), ("episode", episode), ("step", step), ("seed", seed),
                 ("obs", obs.reshape(-1)), ("action", int(action)), ("reward", float(reward)),

@@ -66,12 +66,17 @@ class RoundsConfig:
     training_misses: bool = True
     """Also label the states each round's training found no label for (not only its rollout's)."""
     name: str | None = None
-    """Series name (the ``rounds.series`` column); default ``<method>-<granularity>-s<seed>``."""
+    """Series name (the ``rounds.series`` column); default ``<method>-<granularity>-s<seed>``
+    (``<method>-<algo>-<granularity>-s<seed>`` off PPO)."""
     sim: str = DEFAULT_SIM
+    algo: str = methods.DEFAULT_ALGO
+    """The backbone retrained and rolled out (ppo, dqn, sac): a SAC learner visits other states than
+    PPO's, so its labels come from its own rounds (issue 16: 1.5% hits on PPO's states)."""
 
     @property
     def series(self) -> str:
-        return self.name or f"{self.method}-{self.granularity}-s{self.seed}"
+        algo = "" if self.algo == methods.DEFAULT_ALGO else f"-{self.algo}"
+        return self.name or f"{self.method}{algo}-{self.granularity}-s{self.seed}"
 
     def validate(self) -> None:
         spec = methods.get(self.method)
@@ -95,13 +100,14 @@ class RoundsConfig:
 
     def identity(self) -> dict:
         """What makes a recorded round reusable (not where it is stored, not the simulator)."""
-        return {k: getattr(self, k) for k in ("method", "env_id", "timesteps", "seed", "max_steps",
-                                               "episodes", "teacher", "granularity", "on_miss", "training_misses")}
+        out = {k: getattr(self, k) for k in ("method", "env_id", "timesteps", "seed", "max_steps",
+                                              "episodes", "teacher", "granularity", "on_miss", "training_misses")}
+        return out | ({} if self.algo == methods.DEFAULT_ALGO else {"algo": self.algo})  # PPO's rounds stay valid
 
     def retrain_config(self, round_no: int, keys: frozenset[str]) -> RetrainConfig:
         return RetrainConfig(home=self.home, method=self.method, env_id=self.env_id, timesteps=self.timesteps,
                              seed=self.seed, max_steps=self.max_steps, teacher=self.teacher,
-                             granularity=self.granularity, sim=self.sim, on_miss=self.on_miss,
+                             granularity=self.granularity, sim=self.sim, on_miss=self.on_miss, algo=self.algo,
                              name=f"rounds/{self.series}/r{round_no}", only_keys=keys)
 
 
@@ -161,10 +167,9 @@ def _label(cfg: RoundsConfig, log) -> dict:
 
 def run_round(cfg: RoundsConfig, round_no: int, log=print) -> dict:
     """One round: retrain on earlier rounds' labels, write its misses, roll out, label the new keys."""
-    from stable_baselines3 import PPO
-
     from pipeline.retrain import load_labels, train
     from pipeline.rollout import RolloutConfig, roll_out_policy, write_states
+    from trainer.algos import load_model
 
     art = Artifacts(cfg.home)
     runs = trajectory_runs(art)
@@ -185,7 +190,7 @@ def run_round(cfg: RoundsConfig, round_no: int, log=print) -> dict:
     if cfg.training_misses and not misses_part.exists():
         write_states(result["missed_states"], misses_run, rollout_cfg, art,
                      {"policy": rc.model_name, "kind": "training-misses", **extra})
-    model = PPO.load(str(art.model(rc.model_name)), device="cpu")
+    model = load_model(cfg.algo, str(art.model(rc.model_name)))
     rollout = roll_out_policy(model, card["weights_sha256"], rc.model_name, rollout_cfg, art,
                               first_episode=round_first_episode(round_no), extra={"kind": "rollout", **extra},
                               log=log)

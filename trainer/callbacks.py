@@ -23,6 +23,8 @@ class GuidanceLogger(BaseCallback):
         self.nearest: dict[str, int] = defaultdict(int)
         """Lookups that took the nearest labelled state's label (``--on-miss nearest``)."""
         self.misses: dict[str, int] = defaultdict(int)
+        self.gated: dict[str, int] = defaultdict(int)
+        """PRLL's lookups outside its critical-step gate: no label by design, not in the hit rate."""
         self.keys_seen: set[str] = set()
         self.steps = 0
         self._rollout_sums: dict[str, float] = defaultdict(float)
@@ -38,12 +40,14 @@ class GuidanceLogger(BaseCallback):
             for name, value in info.get("guidance", {}).items():
                 self.term_sums[name] += value
                 self._rollout_sums[name] += value
-            nearest = info.get("label_nearest", {})
+            nearest, gated = info.get("label_nearest", {}), info.get("label_gated", {})
             for name, hit in info.get("label_hit", {}).items():
                 if hit:
                     self.hits[name] += 1
                 elif nearest.get(name):
                     self.nearest[name] += 1
+                elif gated.get(name):
+                    self.gated[name] += 1
                 else:
                     self.misses[name] += 1
         return True
@@ -74,6 +78,7 @@ class GuidanceLogger(BaseCallback):
             "hits": dict(self.hits),
             "nearest": dict(self.nearest),
             "misses": dict(self.misses),
+            "gated": dict(self.gated),
             "hit_rate": self.hit_rate if self.lookups else None,
             "distinct_keys_seen": len(self.keys_seen),
             "term_means": {k: v / max(self.steps, 1) for k, v in self.term_sums.items()},

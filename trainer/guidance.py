@@ -79,14 +79,19 @@ class LabelTable:
             raise ValueError(f"unknown miss policy {self.on_miss!r}; use one of {', '.join(MISS_POLICIES)}")
         self._indexes: dict[str, NearestLabels] = {}
         self._borrowed: dict[tuple[str, str], str | None] = {}
+        self._gate_cache: dict[str, bool] = {}
 
     def lookup(self, task: str, key: str, obs) -> tuple[object | None, str]:
         """The label of ``task`` (expert | critic | similarity | verdicts) for the state ``obs`` whose key is
-        ``key``: (label, "hit"), (the nearest labelled state's label, "nearest") or (None, "miss")."""
+        ``key``: (label, "hit"), (the nearest labelled state's label, "nearest"), (None, "miss"), or, for
+        PRLL's GATED_TASKS outside the gate they were asked under, (None, "gated"): no label by design,
+        counted apart so that a hit rate measures the labels that could exist."""
         rows = getattr(self, task)
         row = rows.get(key)
         if row is not None:
             return row, "hit"
+        if task in GATED_TASKS and self.gate is not None and obs is not None and not self._inside_gate(key, obs):
+            return None, "gated"  # PRLL has no term here by design (not a miss: nothing to label)
         if self.on_miss == "none" or not rows:
             return None, "miss"
         if (task, key) not in self._borrowed:  # the answer depends on the key alone: decide once
@@ -94,9 +99,14 @@ class LabelTable:
         borrowed = self._borrowed[(task, key)]
         return (None, "miss") if borrowed is None else (rows[borrowed], "nearest")
 
+    def _inside_gate(self, key: str, obs) -> bool:
+        """Whether the state passes the gate PRLL's labels were asked under (decided once per key)."""
+        inside = self._gate_cache.get(key)
+        if inside is None:
+            inside = self._gate_cache[key] = GATES[self.gate](coarse_slots(self.captioner.features(obs)))
+        return inside
+
     def _nearest_key(self, task: str, key: str, f: SceneFeatures) -> str | None:
-        if task in GATED_TASKS and self.gate is not None and not GATES[self.gate](coarse_slots(f)):
-            return None  # outside the gate PRLL has no term by design, not for want of a label
         if task not in self._indexes:
             self._indexes[task] = NearestLabels({k: self.state_features[k] for k in getattr(self, task)
                                                  if k in self.state_features}, self.captioner.config.granularity)
@@ -125,6 +135,8 @@ class LabelGuidance(gym.Wrapper):
         self.hits = 0
         self.nearest = 0
         self.misses = 0
+        self.gated = 0
+        """Lookups of a gated task outside its gate (LabelTable.lookup): neither hits nor misses."""
         self._key: str | None = None
         self._continuous = isinstance(env.action_space, gym.spaces.Box)
         self._obs = None
@@ -157,7 +169,8 @@ class LabelGuidance(gym.Wrapper):
         self.hits += source == "hit"
         self.nearest += source == "nearest"
         self.misses += source == "miss"
-        if source != "hit" and key not in self.missed:  # a nearest hit is still a state without a label
+        self.gated += source == "gated"
+        if source in ("miss", "nearest") and key not in self.missed:  # a nearest hit is still a state without a label
             self.missed[key] = (self._obs, meta, float(reward), terminated, truncated,
                                 bool(info.get("crashed", False)), float(info.get("speed", 0.0)), self._episode, self._t)
         self.steps += 1
@@ -165,6 +178,7 @@ class LabelGuidance(gym.Wrapper):
         info.setdefault("guidance", {})[self.name] = 0.0 if value is None else value
         info.setdefault("label_hit", {})[self.name] = source == "hit"
         info.setdefault("label_nearest", {})[self.name] = source == "nearest"
+        info.setdefault("label_gated", {})[self.name] = source == "gated"
         info["state_key"] = key
         self._key, self._obs = self.table.captioner.key(obs), obs
         return obs, reward + (0.0 if value is None else value), terminated, truncated, info

@@ -30,7 +30,7 @@ from trainer.guidance import LabelTable
 
 
 class SimilarityLookup:
-    """obs batch -> (T rows, has-row mask), counting hits, nearest hits and misses; no teacher involved.
+    """obs batch -> (T rows, has-row mask), counting hits, nearest hits, misses and gated; no teacher involved.
 
     :param n_actions: width of a T row; the five highway-env meta-actions by default
     """
@@ -41,18 +41,27 @@ class SimilarityLookup:
         self.hits = 0
         self.nearest = 0
         self.misses = 0
+        self.gated = 0
+        """Lookups outside the critical-step gate: PRLL has no term there by design (LabelTable.lookup)."""
+        self.missed: dict[str, np.ndarray] = {}
+        """State key -> the first observation without its own similarity row: what labelling rounds
+        label next (the regulariser sees every state, the gated preference wrapper only some)."""
 
     def __call__(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         obs = np.asarray(obs)
         sims = np.zeros((len(obs), self.n_actions), dtype=np.float32)
         has = np.zeros(len(obs), dtype=np.float32)
         for i, o in enumerate(obs):
-            row, source = self.table.lookup("similarity", self.table.captioner.key(o), o)
+            key = self.table.captioner.key(o)
+            row, source = self.table.lookup("similarity", key, o)
             if row is not None:
                 sims[i], has[i] = row, 1.0
+            if source in ("miss", "nearest") and key not in self.missed:
+                self.missed[key] = np.array(o, dtype=np.float32)
             self.hits += source == "hit"
             self.nearest += source == "nearest"
             self.misses += source == "miss"
+            self.gated += source == "gated"
         return sims, has
 
 

@@ -72,11 +72,15 @@ def test_table_lookup_sources_and_the_gate():
     # PRLL's similarity exists only inside the critical gate: a critical state borrows ...
     row, source = table.lookup("similarity", key_of(danger_f), danger_f)
     assert source == "nearest" and row is table.similarity[clear]
-    # ... a non-critical one does not (outside the gate PRLL has no term by design)
+    # ... a non-critical one does not: outside the gate PRLL has no term by design, and that is
+    # "gated", not a miss, whatever the miss policy (a hit rate measures labels that could exist)
     calm = replace(CLEAR_MIDDLE, speed_band="fast", speed_mps=30)
-    assert table.lookup("similarity", key_of(calm), calm) == (None, "miss")
+    assert table.lookup("similarity", key_of(calm), calm) == (None, "gated")
+    assert table.lookup("expert", key_of(calm), calm)[1] == "nearest"  # the gate is PRLL's alone
     none_table = replace(table, on_miss="none")
     assert none_table.lookup("expert", key_of(danger_f), danger_f) == (None, "miss")
+    assert none_table.lookup("similarity", key_of(danger_f), danger_f) == (None, "miss")
+    assert none_table.lookup("similarity", key_of(calm), calm) == (None, "gated")
     with pytest.raises(ValueError, match="miss policy"):
         LabelTable(Captioner(), on_miss="guess")
 

@@ -109,3 +109,33 @@ def test_keys_before_takes_round_0_and_this_configs_earlier_rounds_only():
             {"meta": {"round": 1, "series": "t", "config_id": "X"}, "keys": {"e"}}]  # another series
     assert rounds.keys_before(runs, "s", 2, "X") == {"a", "b"}
     assert rounds.keys_before(runs, "s", 1, "X") == {"a"}
+
+
+def test_rounds_on_sac_label_the_continuous_learners_own_states(labelled_copy):
+    """rounds --algo sac (issue 16): SAC's retraining, its misses (the regulariser's too) and its rollout."""
+    import pyarrow.parquet as pq
+
+    from pipeline import label
+
+    home = labelled_copy
+    label.run(label.LabelConfig(home=str(home), tasks=["suggest", "prefer"]), log=lambda m: None)
+    art = Artifacts(home)
+    cfg = rounds.RoundsConfig(home=str(home), rounds=1, method="prll", algo="sac", **TINY)
+    assert cfg.series == "prll-sac-coarse-s0" and cfg.identity()["algo"] == "sac"
+    assert "algo" not in rounds.RoundsConfig(home=str(home), **TINY).identity()  # PPO's recorded rounds stay valid
+    (row,) = rounds.run(cfg, log=lambda m: None)
+    card = json.loads(art.model_card("rounds/prll-sac-coarse-s0/r1").read_text())
+    assert card["training"]["algo"] == "sac"
+    g = card["guidance"]  # outside the critical gate PRLL has no label by design: "gated", not a miss
+    assert g["gated"]["prll_reg"] > 0 and g["gated"]["preference"] > 0
+    assert row["train_hits"] + row["train_misses"] < card["training"]["timesteps"] * 2
+    assert row["new_keys"] > 0 and row["train_misses"] > 0
+    runs = {r["run_id"]: r for r in rounds.trajectory_runs(art) if r["meta"].get("series") == cfg.series}
+    kinds = {r["meta"]["kind"]: r for r in runs.values()}
+    assert set(kinds) == {"rollout", "training-misses"}
+    actions = pq.read_table(art.trajectories / f"run={kinds['rollout']['run_id']}").column("action").to_pylist()
+    assert actions and set(actions) <= set(range(5))  # the meta-actions SAC's continuous actions read as
+    # every key SAC's training missed is labelled now, for every task prll uses
+    missed = kinds["training-misses"]["keys"]
+    assert missed and q(home, "SELECT count(DISTINCT state_key) FROM suggestions WHERE list_contains(?, state_key)"
+                        .replace("?", str(sorted(missed))))[0][0] == len(missed)

@@ -1,0 +1,96 @@
+"""Fine captioner revision 3 (issue 15): fine_view merges what no decision now needs, and only that."""
+
+import pytest
+
+from labels.captioner import (
+    Captioner,
+    CaptionerConfig,
+    coarse_slots,
+    extract_features,
+    fine_view,
+    parse_caption,
+)
+from tests.labels.test_captioner_bands import obs
+
+FINE = Captioner(CaptionerConfig(4, "fine"))
+
+
+def fine_caption(o):
+    return FINE.caption(o)
+
+
+def test_versions_fine_3_coarse_unchanged():
+    assert CaptionerConfig(3, "fine").version == "cap3-fine-3lanes"
+    assert CaptionerConfig(3, "coarse").version == "cap2-coarse-3lanes"
+
+
+def test_golden_fine_caption():
+    o = obs(1, 25, [(40.0, 1, 20.0), (5.0, 0, 25.0), (30.0, 0, 10.0), (120.0, 2, 20.0)])
+    assert fine_caption(o) == (
+        "You are in the lane 2 from the left of 4 lanes, driving at about 25 m/s (moderate). "
+        "Your lane: a car 25 to 50 m ahead, we would reach it in 3 to 8 s. "
+        "Left lane: a car right beside us. Right lane: no car within 50 m ahead."
+    )
+
+
+def test_slow_closing_reads_as_not_closing():
+    # 55 m gap closing 5 m/s (11 s) and 55 m at our speed: the same caption, the same key
+    creeping, level = obs(1, 25, [(60.0, 1, 20.0)]), obs(1, 25, [(60.0, 1, 25.0)])
+    assert FINE.key(creeping) == FINE.key(level)
+    assert "we would not reach it within 8 s" in fine_caption(creeping)
+    assert FINE.key(obs(1, 25, [(60.0, 1, 15.0)])) != FINE.key(level)  # 10 m/s: 5.5 s, short
+
+
+def test_a_far_car_counts_in_our_lane_not_in_a_side_lane():
+    assert FINE.key(obs(1, 25, [(80.0, 2, 25.0)])) == FINE.key(obs(1, 25))
+    assert FINE.key(obs(1, 25, [(80.0, 1, 25.0)])) != FINE.key(obs(1, 25))
+    assert FINE.key(obs(1, 25, [(40.0, 2, 25.0)])) != FINE.key(obs(1, 25))  # 25-50 m: in play
+
+
+def test_a_side_lane_blocked_beside_us_shows_only_that():
+    beside = (2.0, 2, 25.0)
+    with_car_ahead = obs(1, 25, [beside, (30.0, 2, 15.0)])
+    assert FINE.key(with_car_ahead) == FINE.key(obs(1, 25, [beside]))
+    assert "Right lane: a car right beside us." in fine_caption(with_car_ahead)
+
+
+def test_cut_in_survives_a_blocked_side_lane():
+    # the car beside us and a car just ahead in that lane moving into ours: our lane is "close"
+    o = obs(1, 25, [(2.0, 2, 25.0), (15.0, 2, 25.0, -2.0)])
+    text = fine_caption(o)
+    assert "cutting into our lane" in text
+    assert parse_caption(text)["ahead"] == "close"
+
+
+def test_fine_view_is_idempotent_and_keeps_the_coarse_slots(env_observations):
+    for o in env_observations:
+        raw = extract_features(o, 3)
+        shown = fine_view(raw)
+        assert fine_view(shown) == shown
+        assert coarse_slots(shown) == coarse_slots(raw)
+        assert parse_caption(Captioner(CaptionerConfig(3, "fine")).caption(o)) == coarse_slots(raw)
+
+
+def test_fine_features_are_what_the_caption_shows():
+    o = obs(1, 25, [(60.0, 1, 20.0), (80.0, 2, 25.0)], lanes=3)
+    f = Captioner(CaptionerConfig(3, "fine")).features(o)
+    assert f.own.ahead_ttc == "none" and f.right.ahead_gap == "none"
+    assert Captioner(CaptionerConfig(3, "coarse")).features(o).own.ahead_ttc == "long"  # coarse: raw
+
+
+@pytest.mark.parametrize("text,ahead", [
+    ("You are in the middle lane of 3 lanes, driving at about 25 m/s (moderate). Your lane: a car more than 50 m "
+     "ahead, we close in slowly (over 8 s). Left lane: no car ahead. Right lane: a car 10 to 25 m ahead, "
+     "not closing in.", "clear"),
+    ("You are in the middle lane of 3 lanes, driving at about 25 m/s (moderate). Your lane: a car 10 to 25 m "
+     "ahead, not closing in. Left lane: no car ahead. Right lane: no car ahead.", "closing"),
+])
+def test_revision_2_captions_still_parse(text, ahead):
+    assert parse_caption(text)["ahead"] == ahead
+
+
+def test_fewer_fine_keys_than_revision_2(env_observations):
+    """fine_view merges: never more keys than the raw features would give, and fewer on real states."""
+    raw = {extract_features(o, 3) for o in env_observations}
+    shown = {Captioner(CaptionerConfig(3, "fine")).key(o) for o in env_observations}
+    assert len(shown) < len(raw)
