@@ -11,10 +11,10 @@ Two granularities share one feature extractor:
   band, danger ahead, whether each side lane is usable). Few distinct keys, high hit rate.
 - ``fine``: gap and closing-speed bands for each lane. More detail, far more keys. Since
   revision 3 it shows only distinctions that can change a decision now (``fine_view``): a car
-  we would not reach within 8 s is "not closing in" whether or not we creep up on it, a side
-  lane shows no car beyond 50 m, and a side lane blocked by a car beside us or one moving into
-  it shows only that. Revision 2 had 1.7 times as many keys on the same states, and labelling
-  rounds could not cover its long tail (issue 15).
+  we would not reach within 8 s is "not closing in" whether or not we creep up on it, and
+  shown only within 50 m of our lane or 25 m of a side lane, and a side lane blocked by a
+  car beside us or one moving into it shows only that. Revision 2 had about twice as many
+  keys on the same states, and labelling rounds could not cover its long tail (issue 15).
 """
 
 from __future__ import annotations
@@ -219,8 +219,10 @@ def fine_view(f: SceneFeatures) -> SceneFeatures:
 
     - A time to collision over 8 s reads "none": with a decision every second there are
       eight steps to react, so "closing in slowly" and "not closing in" ask the same now.
-    - A side lane shows no car beyond 50 m: a lane change takes one to two seconds, and a car
-      that far ahead is not in play.
+    - A car we would not reach within 8 s is shown only when it is near enough to matter:
+      within 50 m in our lane (we follow it), within 25 m in a side lane (we would change in
+      behind it). Beyond that the lane reads "clear", as the coarse caption has it: a lane
+      change takes one to two seconds, and such a car is not in play.
     - A side lane blocked by a car beside us or one moving into it shows only that (and a
       car cutting into our lane, which our own lane needs): it cannot take us, whatever is ahead.
 
@@ -234,8 +236,10 @@ def fine_view(f: SceneFeatures) -> SceneFeatures:
         gap, ttc = v.ahead_gap, v.ahead_ttc
         if ttc == "long":
             ttc = "none"
-        if side and (gap == "far" or v.beside or v.merging):
+        if side and (v.beside or v.merging):
             gap, ttc = "none", "none"
+        if ttc == "none" and gap in (("far", "medium") if side else ("far",)):
+            gap = "none"  # not in play: beyond 50 m (25 m in a side lane) and not reached within 8 s
         if gap == "none":
             ttc = "none"
         return LaneView(True, gap, ttc, v.headway_short, v.rear, v.beside, v.cut_in, v.merging)
@@ -314,7 +318,9 @@ TTC_PHRASES = {
 }
 REVISION2_TTC_PHRASES = {"long": "we close in slowly (over 8 s)", "none": "not closing in"}
 """Fine revision 2's phrases, still parsed so that its stored captions read back."""
-NO_CAR_PHRASES = {False: "no car ahead", True: "no car within 50 m ahead"}  # own lane, side lane
+NO_CAR_PHRASES = {False: "clear (no car within 50 m, none we would reach within 8 s)",  # own lane
+                  True: "clear (no car within 25 m, none we would reach within 8 s)"}  # side lane
+REVISION2_NO_CAR = "no car ahead"
 HEADWAY_PHRASE = "; we are tailgating (under 0.8 s)"
 REAR_PHRASES = {"approaching": "; a faster car approaches from behind", "clear": "; a car behind, not close"}
 BESIDE_PHRASE = "; a car right beside us"
@@ -451,7 +457,7 @@ def _parse_lane(text: str) -> LaneView:
     text, headway = _strip(text, HEADWAY_PHRASE)
     text, cut_in = _strip(text, CUT_IN_PHRASE)
     text = text.removeprefix("; ")
-    if text in ("", *NO_CAR_PHRASES.values()):
+    if text in ("", REVISION2_NO_CAR, *NO_CAR_PHRASES.values()):
         return LaneView(True, rear=rear, beside=beside, cut_in=cut_in, headway_short=headway, merging=merging)
     if not text.startswith("a car ") or ", " not in text:
         raise CaptionParseError(f"unknown lane description {text!r}")

@@ -11,11 +11,11 @@ a function of the two state keys alone (and can be cached per key):
 - ``coarse``: the slots of the coarse caption (``captioner.coarse_slots``): lane, speed
   band, lane change under way, ahead (clear < closing < close), left and right side lane
   (none | free | blocked).
-- ``fine``: every feature of the fine caption: speed in 5 m/s steps, speed band, lane
-  change under way, and for each of the three lanes its existence, gap band
-  (none < far < medium < near < close), time-to-collision band (none < long < short <
-  imminent), rear (none < clear < approaching) and the flags (tailgating, beside, cut-in,
-  merging).
+- ``fine``: every feature of the fine caption (``captioner.fine_view``, what it shows):
+  speed in 5 m/s steps, speed band, lane change under way, and for each of the three lanes
+  its existence, gap band (none < far < medium < near < close), time-to-collision band
+  (none < long < short < imminent; revision 3 shows no "long"), rear (none < clear <
+  approaching) and the flags (tailgating, beside, cut-in, merging).
 
 ``distance = sum_f w_f * |ordinal_a(f) - ordinal_b(f)|`` over those features, where
 categorical features count 0 or 1. The weights put safety first: what is ahead of us

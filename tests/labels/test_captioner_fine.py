@@ -29,22 +29,29 @@ def test_golden_fine_caption():
     assert fine_caption(o) == (
         "You are in the lane 2 from the left of 4 lanes, driving at about 25 m/s (moderate). "
         "Your lane: a car 25 to 50 m ahead, we would reach it in 3 to 8 s. "
-        "Left lane: a car right beside us. Right lane: no car within 50 m ahead."
+        "Left lane: a car right beside us. "
+        "Right lane: clear (no car within 25 m, none we would reach within 8 s)."
     )
 
 
 def test_slow_closing_reads_as_not_closing():
-    # 55 m gap closing 5 m/s (11 s) and 55 m at our speed: the same caption, the same key
-    creeping, level = obs(1, 25, [(60.0, 1, 20.0)]), obs(1, 25, [(60.0, 1, 25.0)])
+    # 40 m gap closing 4 m/s (10 s) and 40 m at our speed: the same caption, the same key
+    creeping, level = obs(1, 25, [(45.0, 1, 21.0)]), obs(1, 25, [(45.0, 1, 25.0)])
     assert FINE.key(creeping) == FINE.key(level)
-    assert "we would not reach it within 8 s" in fine_caption(creeping)
-    assert FINE.key(obs(1, 25, [(60.0, 1, 15.0)])) != FINE.key(level)  # 10 m/s: 5.5 s, short
+    assert "a car 25 to 50 m ahead, we would not reach it within 8 s" in fine_caption(creeping)
+    assert FINE.key(obs(1, 25, [(45.0, 1, 15.0)])) != FINE.key(level)  # 10 m/s: 4 s, short
 
 
-def test_a_far_car_counts_in_our_lane_not_in_a_side_lane():
-    assert FINE.key(obs(1, 25, [(80.0, 2, 25.0)])) == FINE.key(obs(1, 25))
-    assert FINE.key(obs(1, 25, [(80.0, 1, 25.0)])) != FINE.key(obs(1, 25))
-    assert FINE.key(obs(1, 25, [(40.0, 2, 25.0)])) != FINE.key(obs(1, 25))  # 25-50 m: in play
+def test_a_car_is_shown_where_it_is_in_play():
+    clear = FINE.key(obs(1, 25))
+    # our lane: a car beyond 50 m is shown only when we would reach it within 8 s
+    assert FINE.key(obs(1, 25, [(80.0, 1, 25.0)])) == clear
+    assert FINE.key(obs(1, 25, [(80.0, 1, 10.0)])) != clear  # 75 m closing 15 m/s: 5 s
+    assert FINE.key(obs(1, 25, [(40.0, 1, 25.0)])) != clear  # 25-50 m: we follow it
+    # a side lane: 25-50 m ahead counts only when we would reach it within 8 s; under 25 m always
+    assert FINE.key(obs(1, 25, [(40.0, 2, 25.0)])) == clear
+    assert FINE.key(obs(1, 25, [(40.0, 2, 15.0)])) != clear
+    assert FINE.key(obs(1, 25, [(25.0, 2, 25.0)])) != clear
 
 
 def test_a_side_lane_blocked_beside_us_shows_only_that():
@@ -72,10 +79,11 @@ def test_fine_view_is_idempotent_and_keeps_the_coarse_slots(env_observations):
 
 
 def test_fine_features_are_what_the_caption_shows():
-    o = obs(1, 25, [(60.0, 1, 20.0), (80.0, 2, 25.0)], lanes=3)
+    o = obs(1, 25, [(60.0, 1, 15.0), (80.0, 2, 25.0)], lanes=3)
     f = Captioner(CaptionerConfig(3, "fine")).features(o)
-    assert f.own.ahead_ttc == "none" and f.right.ahead_gap == "none"
-    assert Captioner(CaptionerConfig(3, "coarse")).features(o).own.ahead_ttc == "long"  # coarse: raw
+    assert (f.own.ahead_gap, f.own.ahead_ttc, f.right.ahead_gap) == ("far", "short", "none")
+    raw = Captioner(CaptionerConfig(3, "coarse")).features(o)  # coarse: the raw features
+    assert (raw.right.ahead_gap, fine_view(raw)) == ("far", f)
 
 
 @pytest.mark.parametrize("text,ahead", [
