@@ -7,10 +7,16 @@ retrain il on every round's labels with held-out training seeds (``--holdout-see
 the rounds' seed 0), with ``--on-miss none`` and ``nearest``. Prints the rounds table (what
 ``llmppo report`` shows) and the held-out hit rates, and writes them to ``--out`` as JSON.
 
+``--method prll --algo sac`` measures PRLL's labels on a SAC learner's own states (issue 16):
+the rounds retrain SAC, and PRLL's lookups outside its critical-step gate are reported as a
+share of their own ("gated"), not as misses.
+
 Every stage is resumable and idempotent, so a second run recomputes nothing and reprints.
 At the defaults (highway-v0, 10000 steps) it takes about an hour on 2 cores.
 
     python benchmarks/coverage.py --root /tmp/coverage --baseline-from artifacts
+    python benchmarks/coverage.py --root /tmp/coverage-sac --baseline-from artifacts --granularity coarse \
+        --method prll --algo sac --timesteps 5000
 """
 
 from __future__ import annotations
@@ -46,20 +52,23 @@ def measure(home: Path, granularity: str, args, log) -> dict:
         for path in (src.model("baseline"), src.model_card("baseline")):
             shutil.copy2(path, art.models / path.name)
     rollout.run(rollout.RolloutConfig(home=str(home), env_id=args.env, timesteps=args.timesteps,
-                                      granularity=granularity), log=log)
-    label.run(label.LabelConfig(home=str(home), tasks=["expert", "critic"]), log=log)
-    rows = rounds.run(rounds.RoundsConfig(home=str(home), rounds=args.rounds, env_id=args.env,
-                                          timesteps=args.timesteps, granularity=granularity), log=log)
+                                      granularity=granularity), log=log)  # the baseline (PPO) is round 0
+    tasks = retrain.RetrainConfig(home=str(home), method=args.method, algo=args.algo).label_tasks
+    label.run(label.LabelConfig(home=str(home), tasks=sorted({"expert", "critic", *tasks})), log=log)
+    rows = rounds.run(rounds.RoundsConfig(home=str(home), rounds=args.rounds, env_id=args.env, method=args.method,
+                                          algo=args.algo, timesteps=args.timesteps, granularity=granularity), log=log)
     holdout = []
     for seed in args.holdout_seeds:
         for on_miss in MISS_POLICIES:
-            cfg = retrain.RetrainConfig(home=str(home), method="il", env_id=args.env, timesteps=args.timesteps,
-                                        seed=seed, granularity=granularity, on_miss=on_miss,
-                                        name=f"coverage/il-s{seed}-{on_miss}")
+            cfg = retrain.RetrainConfig(home=str(home), method=args.method, algo=args.algo, env_id=args.env,
+                                        timesteps=args.timesteps, seed=seed, granularity=granularity,
+                                        on_miss=on_miss, name=f"coverage/{args.method}-{args.algo}-s{seed}-{on_miss}")
             card = retrain.train(cfg, log=log, progress=False)["card"]
             exact, near = hit_rates(card)
+            g = card["guidance"]
             holdout.append({"seed": seed, "on_miss": on_miss, "exact": exact, "nearest": near,
-                            "keys_seen": card["guidance"]["distinct_keys_seen"]})
+                            "keys_seen": g["distinct_keys_seen"],
+                            "gated_share": sum((g.get("gated") or {}).values()) / max(g["steps"] * len(g["hits"]), 1)})
     with LabelStore(art.store, read_only=True) as store:
         names, table = store.query(ROUNDS_SQL)
     return {"granularity": granularity, "rounds": [dict(zip(names, r)) for r in table], "holdout": holdout,
@@ -75,21 +84,27 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=defaults.ROUNDS)
     p.add_argument("--granularity", nargs="+", default=list(GRANULARITIES))
     p.add_argument("--holdout-seeds", type=int, nargs="+", default=[1])
+    p.add_argument("--method", default="il", help="The guided method of the rounds (il; prll for PRLL's labels).")
+    p.add_argument("--algo", default="ppo", help="Its backbone (ppo, dqn, sac): rounds label that learner's states.")
     p.add_argument("--out", type=Path, default=None, help="Write the figures as JSON here.")
     args = p.parse_args()
     results = []
     for g in args.granularity:
         results.append(measure(args.root / g, g, args, log=lambda m: print(m, file=sys.stderr)))
-    print(f"label coverage on {args.env}, {args.timesteps} steps per training, il, rules teacher\n")
+    print(f"label coverage on {args.env}, {args.timesteps} steps per training, {args.method} on {args.algo}, "
+          "rules teacher\n")
     print("\n".join(report.rounds_table([r for res in results for r in res["rounds"]])))
-    print("\nheld-out training seeds on every round's labels (il):\n")
-    print("| granularity | seed | on miss | exact hit rate % | nearest % | keys seen |\n|---|---|---|---|---|---|")
+    print(f"\nheld-out training seeds on every round's labels ({args.method} on {args.algo}; PRLL's lookups outside "
+          "its critical gate are neither hits nor misses, their share of lookups is 'gated %'):\n")
+    print("| granularity | seed | on miss | exact hit rate % | nearest % | keys seen | gated % |\n"
+          "|---|---|---|---|---|---|---|")
     for res in results:
         for h in res["holdout"]:
             print(f"| {res['granularity']} | {h['seed']} | {h['on_miss']} | {h['exact']:.1f} | {h['nearest']:.1f} | "
-                  f"{h['keys_seen']} |")
+                  f"{h['keys_seen']} | {100 * h['gated_share']:.1f} |")
     if args.out:
-        args.out.write_text(json.dumps({"env": args.env, "timesteps": args.timesteps, "results": results},
+        args.out.write_text(json.dumps({"env": args.env, "timesteps": args.timesteps, "method": args.method,
+                                        "algo": args.algo, "results": results},
                                        indent=1, default=str) + "\n")
 
 
