@@ -13,8 +13,9 @@ Two granularities share one feature extractor:
   revision 3 it shows only distinctions that can change a decision now (``fine_view``): a car
   we would not reach within 8 s is "not closing in" whether or not we creep up on it, and
   shown only within 50 m of our lane or 25 m of a side lane, and a side lane blocked by a
-  car beside us or one moving into it shows only that. Revision 2 had about twice as many
-  keys on the same states, and labelling rounds could not cover its long tail (issue 15).
+  car beside us or one moving into it shows only that. Revision 2 had 4775 keys on the 7443
+  states of its labelling rounds (revision 3: 2233), and three rounds could not cover its
+  long tail (issue 15: 85.6% hits; revision 3: 96.6%).
 """
 
 from __future__ import annotations
