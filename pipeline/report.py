@@ -24,6 +24,7 @@ from labels.store.report_sql import (
     coverage_sql,
     curves_sql,
     experiment_run_sql,
+    experiment_runs_sql,
     methods_sql,
     references_sql,
 )
@@ -93,6 +94,7 @@ def collect(store: LabelStore, experiment: str) -> dict:
         "rounds": _rows(store, ROUNDS_SQL) if store.schema_version() >= 7 else [],
         "retrain_calls": store.query(RETRAIN_CALLS_SQL)[1][0][0],
         "run": run,
+        "runs": [json.loads(r[0]) for r in store.query(experiment_runs_sql(experiment))[1]],
         "pipeline": pipeline_commands(store),
     }
 
@@ -101,6 +103,18 @@ def collect_for(home: str, experiment: str) -> dict:
     """``collect`` on a home's store, opened read-only."""
     with LabelStore(Artifacts(home).store, read_only=True) as store:
         return collect(store, experiment)
+
+
+def experiment_commands(runs: list[dict]) -> list[str]:
+    """One command line per run that added something: a run whose methods and seeds a later run
+    with otherwise equal settings covers is left out (re-running a grid repeats no cell)."""
+    def settings(r):
+        return {k: v for k, v in r.items() if k not in ("methods", "seeds", "references", "jobs", "backend")}
+
+    kept = [r for i, r in enumerate(runs)
+            if not any(settings(later) == settings(r) and set(r["methods"]) <= set(later["methods"])
+                       and set(r["seeds"]) <= set(later["seeds"]) for later in runs[i + 1:])]
+    return list(dict.fromkeys(filter(None, map(experiment_command, kept))))
 
 
 def _experiment_run(store: LabelStore, experiment: str) -> dict | None:
@@ -613,7 +627,7 @@ def readme_section(reports: list[dict], readme_command: str) -> str:
     """The README's results: per experiment, its command, Table 1 and the verdict, and a link."""
     pipeline = list(dict.fromkeys(c for r in reports for c in r["data"]["pipeline"]))
     parts = [README_BEGIN, "", "Generated from the label store by:", "", "```", *pipeline,
-             *[r["command"] for r in reports if r["command"]], readme_command, "```", ""]
+             *[c for r in reports for c in r["commands"]], readme_command, "```", ""]
     for r in reports:
         table = r["markdown"].split(HEADLINE, 1)[1].split("\n## ", 1)[0].strip()
         rel = r["path"].as_posix()
@@ -637,12 +651,12 @@ def update_readme(path: Path, section: str) -> None:
 def report_one(store: LabelStore, experiment: str, out: Path, log=print) -> dict:
     data = collect(store, experiment)
     figures = write_figures(data, out)
-    command = experiment_command(data["run"])
-    report_md = render(data, figures, "\n".join([*data["pipeline"], *filter(None, [command]),
+    commands = experiment_commands(data["runs"])
+    report_md = render(data, figures, "\n".join([*data["pipeline"], *commands,
                                                   f"llmppo report --experiment {experiment}"]))
     atomic_write_text(out / "report.md", report_md)
     log(f"report: wrote {out / 'report.md'} and {len(figures)} figures ({', '.join(figures.values())})")
-    return {"data": data, "figures": figures, "markdown": report_md, "command": command, "path": out / "report.md"}
+    return {"data": data, "figures": figures, "markdown": report_md, "commands": commands, "path": out / "report.md"}
 
 
 def run(cfg: ReportConfig, log=print) -> dict:

@@ -74,5 +74,11 @@ def experiment_run_sql(experiment: str) -> str:
             "ORDER BY finished_at DESC LIMIT 1")
 
 
+def experiment_runs_sql(experiment: str) -> str:
+    """The configs of every run of an experiment, oldest first (a grid built up over several commands)."""
+    return (f"SELECT config FROM runs WHERE stage = 'experiment' AND config->>'name' = {_q(experiment)} "
+            "ORDER BY finished_at")
+
+
 PIPELINE_RUNS_SQL = ("SELECT stage, config FROM runs WHERE stage IN ('rollout', 'label') AND status = 'ok' "
                      "ORDER BY started_at")

@@ -290,3 +290,18 @@ def test_prll_systems_grid_on_three_backbones_end_to_end(labelled_copy, tmp_path
     assert all(r["row"]["seeds"] == 2 and r["row"]["env_return_std"] is not None for r in systems)
     assert "## PRLL's systems per backbone" in out["markdown"] and "--algos ppo,dqn,sac" in out["markdown"]
     assert out["data"]["retrain_calls"] == 0
+
+
+def test_experiment_commands_list_every_run_that_added_cells():
+    """A grid built up over several commands shows each one; a run a later one covers is left out."""
+    base = {"name": "g", "env_id": "highway-v0", "timesteps": 25000, "eval_episodes": 50,
+            "curve": {"every": 5000, "episodes": 10}, "references": {"x": "r1"}, "jobs": 2}
+    runs = [base | {"methods": ["baseline", "prll"], "seeds": [0, 1, 2, 3, 4]},
+            base | {"methods": ["il", "rs"], "seeds": [0, 1, 2, 3, 4], "references": {"x": "r2"}},
+            base | {"methods": ["ellm"], "seeds": [0, 1]},
+            base | {"methods": ["ellm"], "seeds": [0, 1, 2], "jobs": 1},
+            base | {"methods": ["il"], "seeds": [0], "timesteps": 10000}]  # other settings: not covered
+    commands = report.experiment_commands(runs)
+    assert [c.split("--methods ")[1].split(" --env")[0] for c in commands] == [
+        "baseline,prll --seeds 0,1,2,3,4", "il,rs --seeds 0,1,2,3,4", "ellm --seeds 0,1,2", "il --seeds 0"]
+    assert report.experiment_commands([]) == []
