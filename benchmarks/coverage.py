@@ -44,6 +44,12 @@ def hit_rates(card: dict) -> tuple[float, float]:
     return 100 * hits / total, 100 * near / total
 
 
+def gated_share(g: dict) -> float:
+    """PRLL's lookups outside its critical gate, as a share of all lookups of every term."""
+    counts = {k: sum((g.get(k) or {}).values()) for k in ("hits", "nearest", "misses", "gated")}
+    return counts["gated"] / max(sum(counts.values()), 1)
+
+
 def measure(home: Path, granularity: str, args, log) -> dict:
     art = Artifacts(home)
     if args.baseline_from and not art.model("baseline").exists():
@@ -68,7 +74,7 @@ def measure(home: Path, granularity: str, args, log) -> dict:
             g = card["guidance"]
             holdout.append({"seed": seed, "on_miss": on_miss, "exact": exact, "nearest": near,
                             "keys_seen": g["distinct_keys_seen"],
-                            "gated_share": sum((g.get("gated") or {}).values()) / max(g["steps"] * len(g["hits"]), 1)})
+                            "gated_share": gated_share(g)})
     with LabelStore(art.store, read_only=True) as store:
         names, table = store.query(ROUNDS_SQL)
     return {"granularity": granularity, "rounds": [dict(zip(names, r)) for r in table], "holdout": holdout,

@@ -109,7 +109,8 @@ def experiment_commands(runs: list[dict]) -> list[str]:
     """One command line per run that added something: a run whose methods and seeds a later run
     with otherwise equal settings covers is left out (re-running a grid repeats no cell)."""
     def settings(r):
-        return {k: v for k, v in r.items() if k not in ("methods", "seeds", "references", "jobs", "backend")}
+        return {k: v for k, v in r.items() if k not in ("methods", "seeds", "references", "jobs", "backend",
+                                                         "cells", "ran")}
 
     kept = [r for i, r in enumerate(runs)
             if not any(settings(later) == settings(r) and set(r["methods"]) <= set(later["methods"])
@@ -594,7 +595,9 @@ def coverage_lines(data: dict) -> list[str]:
     lines = ["", "## Label coverage", "",
              "Share of label lookups in training that found the state's own label (exact) or borrowed the nearest "
              "labelled state's (`--on-miss nearest`), over all training seeds. A miss adds no guidance term; the "
-             "PRLL terms exist only at critical steps, so their lookups outside the gate count as misses.", "",
+             "PRLL terms exist only at critical steps: their lookups outside the gate are neither hits nor misses and are "
+             "left out (cells trained before captioner fine revision 3 and the `gated` count, 2026-12-15, counted "
+             "them as misses).", "",
              "| method | cells | exact hit rate % | nearest % | lookups |", "|---|---|---|---|---|"]
     for r in data.get("coverage") or []:
         if not r["cells_counted"]:

@@ -346,9 +346,8 @@ def describe(result: dict) -> str:
         head = f"retrain: {card['name']}: up to date"
     if not card.get("teacher"):
         return head + " (no labels used)"
-    nearest = g.get("nearest") or {}
-    terms = sorted(set(g["hits"]) | set(g["misses"]) | set(nearest))
-    gated = g.get("gated") or {}
+    nearest, gated = g.get("nearest") or {}, g.get("gated") or {}
+    terms = sorted(set(g["hits"]) | set(g["misses"]) | set(nearest) | set(gated))
     rates = []
     for t in terms:
         h, n, m = g["hits"].get(t, 0), nearest.get(t, 0), g["misses"].get(t, 0)

@@ -274,7 +274,8 @@ def write_states(states: dict[str, tuple], run_id: str, cfg: RolloutConfig, art:
     ``states``: state key -> (obs, action, reward, terminated, truncated, crashed, speed,
     episode, step), e.g. the first step of each key a retraining found no label for. The
     rows have ``seed`` -1 (training episodes are not seeded one by one) and are what the
-    label stage needs: a state key and its observation.
+    label stage needs: a state key and its observation. A state only PRLL's regulariser
+    missed has no step record: action, episode and step -1 (nothing reads them).
     """
     captioner = Captioner(CaptionerConfig(lanes_count(cfg.env_id), cfg.granularity))
     out_dir = art.trajectories / f"run={run_id}"

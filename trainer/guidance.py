@@ -7,7 +7,9 @@ adds one term. A miss adds nothing and is counted, unless the table's miss polic
 counted as a *nearest hit*, apart from exact hits. Each wrapper writes its term under
 ``info["guidance"][name]``, its exact hit under ``info["label_hit"][name]`` and a nearest
 hit under ``info["label_nearest"][name]``, so the terms are visible in tests and in the
-logger (``guidance/imitation``, ``guidance/shaping``).
+logger (``guidance/imitation``, ``guidance/shaping``). PRLL's labels exist only inside its
+critical-step gate; a lookup outside it is ``info["label_gated"][name]``, neither a hit nor a
+miss (``LabelTable.lookup``).
 
 Example::
 
@@ -151,7 +153,8 @@ class LabelGuidance(gym.Wrapper):
         raise NotImplementedError
 
     def term(self, key: str, action: int, obs=None) -> tuple[float | None, str]:
-        """(the term for ``action`` in the state of ``key``, "hit" | "nearest" | "miss"); None on a miss."""
+        """(the term for ``action`` in the state of ``key``, "hit" | "nearest" | "miss" | "gated"); None on a
+        miss or outside the gate (see LabelTable.lookup)."""
         row, source = self.table.lookup(self.task, key, obs)
         return (None if row is None else self.value(row, action)), source
 

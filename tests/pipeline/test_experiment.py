@@ -296,11 +296,12 @@ def test_experiment_commands_list_every_run_that_added_cells():
     """A grid built up over several commands shows each one; a run a later one covers is left out."""
     base = {"name": "g", "env_id": "highway-v0", "timesteps": 25000, "eval_episodes": 50,
             "curve": {"every": 5000, "episodes": 10}, "references": {"x": "r1"}, "jobs": 2}
-    runs = [base | {"methods": ["baseline", "prll"], "seeds": [0, 1, 2, 3, 4]},
-            base | {"methods": ["il", "rs"], "seeds": [0, 1, 2, 3, 4], "references": {"x": "r2"}},
-            base | {"methods": ["ellm"], "seeds": [0, 1]},
-            base | {"methods": ["ellm"], "seeds": [0, 1, 2], "jobs": 1},
-            base | {"methods": ["il"], "seeds": [0], "timesteps": 10000}]  # other settings: not covered
+    runs = [base | {"methods": ["baseline", "prll"], "seeds": [0, 1, 2, 3, 4], "cells": 10, "ran": 10},
+            base | {"methods": ["il", "rs"], "seeds": [0, 1, 2, 3, 4], "references": {"x": "r2"}, "cells": 10,
+                    "ran": 0},  # a re-run that found every cell: its row replaced the run that trained them
+            base | {"methods": ["ellm"], "seeds": [0, 1], "cells": 2, "ran": 2},
+            base | {"methods": ["ellm"], "seeds": [0, 1, 2], "jobs": 1, "cells": 3, "ran": 1},
+            base | {"methods": ["il"], "seeds": [0], "timesteps": 10000, "cells": 1, "ran": 1}]  # other settings
     commands = report.experiment_commands(runs)
     assert [c.split("--methods ")[1].split(" --env")[0] for c in commands] == [
         "baseline,prll --seeds 0,1,2,3,4", "il,rs --seeds 0,1,2,3,4", "ellm --seeds 0,1,2", "il --seeds 0"]
