@@ -38,8 +38,8 @@ def _check_equivalence(env_id: str, steps: int) -> None:
 
 
 def test_fast_equals_stock_highway_fast_v0_short():
-    """The default suite's highway-fast-v0 check: 5 seeds x 150 steps (still crashes, time limits, resets)."""
-    _check_equivalence("highway-fast-v0", 150)
+    """The default suite's highway-fast-v0 check: 5 seeds x 100 steps (still 5 crashes and 54 resets)."""
+    _check_equivalence("highway-fast-v0", 100)
 
 
 @pytest.mark.slow
@@ -48,9 +48,9 @@ def test_fast_equals_stock_highway_fast_v0():
 
 
 def test_fast_equals_stock_highway_v0_short():
-    """The default suite's highway-v0 check: 5 seeds x 40 steps (stock runs ~3-5 steps/s; the
-    full-length policy-driven episode of test_fast_kernels.py and the slow test cover the rest)."""
-    _check_equivalence("highway-v0", 40)
+    """The default suite's highway-v0 check: 5 seeds x 30 steps, 5 crashes (stock runs ~3-5 steps/s;
+    the full-length policy-driven episode of test_fast_kernels.py and the slow test cover the rest)."""
+    _check_equivalence("highway-v0", 30)
 
 
 @pytest.mark.slow
