@@ -71,7 +71,7 @@ class RoundsConfig:
     sim: str = DEFAULT_SIM
     algo: str = methods.DEFAULT_ALGO
     """The backbone retrained and rolled out (ppo, dqn, sac): a SAC learner visits other states than
-    PPO's, so its labels come from its own rounds (issue 16: 1.5% hits on PPO's states)."""
+    PPO's, so its labels come from its own rounds (results/coverage_sac.json)."""
 
     @property
     def series(self) -> str:
