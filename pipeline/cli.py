@@ -17,7 +17,7 @@ import typer
 
 from labels.vocab import CURVE, DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, EVALUATION, SUPPORTED_ENVS, VALIDATION
 from pipeline import defaults
-from pipeline.methods import ALGOS, METHOD_NAMES
+from pipeline.methods import ALGOS, DEFAULT_ALGO, METHOD_NAMES
 from pipeline.common import BadInput
 
 ALGO_NAMES = tuple(ALGOS)
@@ -144,7 +144,7 @@ def retrain(
     ellm_weight: Annotated[float, typer.Option(help="ELLM similarity reward weight: r + w * T(s, a).")] = 1.0,
     algo: Annotated[str, typer.Option("--algo", envvar="LLMPPO_ALGO",
                                       help=f"Backbone: {' | '.join(ALGO_NAMES)} (sac drives with ContinuousAction); "
-                                           "models are named <method>-<algo> off PPO.")] = "ppo",
+                                           "models are named <method>-<algo> off PPO.")] = DEFAULT_ALGO,
     granularity: Granularity = "coarse",
     name: Annotated[Optional[str], typer.Option(help="Model name under models/ (one method only).")] = None,
     jobs: Annotated[int, typer.Option(envvar="LLMPPO_JOBS", help="Methods trained side by side (processes).")] = 1,
@@ -183,7 +183,7 @@ def rounds(
     training_misses: Annotated[bool, typer.Option(help="Also label the states each round's training found no label for.")] = True,
     name: Annotated[Optional[str], typer.Option("--name", help="Series name (rounds.series); default <method>-<granularity>-s<seed> (<method>-<algo>-... off PPO).")] = None,
     sim: Sim = DEFAULT_SIM,
-    algo: Annotated[str, typer.Option("--algo", envvar="LLMPPO_ALGO", help=f"Backbone retrained and rolled out each round ({', '.join(ALGO_NAMES)}): label a SAC learner's own states.")] = "ppo",
+    algo: Annotated[str, typer.Option("--algo", envvar="LLMPPO_ALGO", help=f"Backbone retrained and rolled out each round ({', '.join(ALGO_NAMES)}): label a SAC learner's own states.")] = DEFAULT_ALGO,
 ) -> None:
     """Labelling rounds: retrain, roll out the retrained policy, label only its new keys; repeat.
 
@@ -239,7 +239,7 @@ def experiment(
     name: Annotated[str, typer.Option("--name", envvar="LLMPPO_EXPERIMENT", help="Experiment name (models/exp/<name>/, experiment_cells.experiment).")] = "main",
     methods: Annotated[Optional[list[str]], typer.Option("--methods", "-m", envvar="LLMPPO_METHODS", help=f"Methods of the registry ({', '.join(METHOD_NAMES)}), comma-separated or repeated; default: {','.join(defaults.EXPERIMENT_METHODS)}.")] = None,
     seeds: Annotated[str, typer.Option("--seeds", envvar="LLMPPO_SEEDS", help="Training seeds, e.g. 0,1,2,3,4.")] = ",".join(map(str, defaults.EXPERIMENT_SEEDS)),
-    algos: Annotated[str, typer.Option("--algos", envvar="LLMPPO_ALGOS", help=f"Backbones ({', '.join(ALGO_NAMES)}), comma-separated; each method runs on those it is defined on.")] = "ppo",
+    algos: Annotated[str, typer.Option("--algos", envvar="LLMPPO_ALGOS", help=f"Backbones ({', '.join(ALGO_NAMES)}), comma-separated; each method runs on those it is defined on.")] = DEFAULT_ALGO,
     sweep: Annotated[Optional[list[str]], typer.Option("--sweep", help="A setting to sweep, e.g. alpha=0.1,0.2,0.5 or gamma=0.1,0.3,1.0; repeat for several.")] = None,
     env: EnvId = DEFAULT_ENV,
     timesteps: Timesteps = defaults.TIMESTEPS,

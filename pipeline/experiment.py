@@ -304,7 +304,8 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
     with backends.open_backend(cfg.backend, cfg.jobs, cfg.ray_address, log=log) as backend:
         where = (f"{min(cfg.jobs, max(len(todo), 1))} at a time" if cfg.backend == "local"
                  else f"as {backend.describe()}")
-        log(f"experiment {cfg.name}: {len(cells)} cells ({len(cfg.methods)} methods x {len(cfg.seeds)} seeds"
+        backbones = f" x {len(cfg.algos)} backbones" if len(cfg.algos) > 1 else ""
+        log(f"experiment {cfg.name}: {len(cells)} cells ({len(cfg.methods)} methods{backbones} x {len(cfg.seeds)} seeds"
             f"{', sweeps ' + ', '.join(cfg.sweeps) if cfg.sweeps else ''}), {len(done)} finished, "
             f"{len(todo)} to run, {where}; {cfg.timesteps} steps each on {cfg.env_id}")
         bar = tqdm(total=len(cells), initial=len(done), desc=f"experiment {cfg.name}", unit="cell", file=sys.stderr,

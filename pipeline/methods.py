@@ -195,6 +195,15 @@ def sweepable() -> dict[str, tuple[str, set[str]]]:
     return out
 
 
+def algo_identity(algo: str) -> dict:
+    """The backbone's entry in a recorded identity (a model card, a round): none on PPO.
+
+    Identities recorded before backbones existed name no algo; leaving PPO's out keeps them
+    (and every PPO model and round) valid, while a DQN or SAC run can never be mistaken for one.
+    """
+    return {} if algo == DEFAULT_ALGO else {"algo": algo}
+
+
 def model_name(method: str, algo: str = DEFAULT_ALGO) -> str:
     """A model's default name: the method on PPO, ``<method>-<algo>`` on another backbone."""
     return method if algo == DEFAULT_ALGO else f"{method}-{algo}"

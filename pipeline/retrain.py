@@ -144,8 +144,7 @@ class RetrainConfig:
         return self.spec.tasks
 
     def training_config(self) -> dict:
-        # A PPO model's identity names no backbone, as before backbones existed, so its card stays valid.
-        algo = {} if self.algo == methods.DEFAULT_ALGO else {"algo": self.algo}
+        algo = methods.algo_identity(self.algo)
         if self.method == "baseline":  # the same card as the rollout's baseline, so it is reused, not redone
             return {"method": "baseline", "env_id": self.env_id, "timesteps": self.timesteps, "seed": self.seed,
                     "max_steps": self.max_steps, self.algo: self.algo_config.to_dict()} | algo

@@ -75,8 +75,7 @@ class RoundsConfig:
 
     @property
     def series(self) -> str:
-        algo = "" if self.algo == methods.DEFAULT_ALGO else f"-{self.algo}"
-        return self.name or f"{self.method}{algo}-{self.granularity}-s{self.seed}"
+        return self.name or f"{methods.model_name(self.method, self.algo)}-{self.granularity}-s{self.seed}"
 
     def validate(self) -> None:
         spec = methods.get(self.method)
@@ -102,7 +101,7 @@ class RoundsConfig:
         """What makes a recorded round reusable (not where it is stored, not the simulator)."""
         out = {k: getattr(self, k) for k in ("method", "env_id", "timesteps", "seed", "max_steps",
                                               "episodes", "teacher", "granularity", "on_miss", "training_misses")}
-        return out | ({} if self.algo == methods.DEFAULT_ALGO else {"algo": self.algo})  # PPO's rounds stay valid
+        return out | methods.algo_identity(self.algo)
 
     def retrain_config(self, round_no: int, keys: frozenset[str]) -> RetrainConfig:
         return RetrainConfig(home=self.home, method=self.method, env_id=self.env_id, timesteps=self.timesteps,

@@ -50,6 +50,8 @@ def test_backbones_and_their_names():
     assert methods.METHODS["ellm"].tasks == ["suggest"] and not methods.METHODS["ellm"].uses_prll_loss
     assert methods.sweepable()["ellm_weight"] == ("ellm_weight", {"ellm"})
     assert methods.model_name("prll", "sac") == "prll-sac" and methods.model_name("prll") == "prll"
+    # PPO's recorded identities (cards, rounds) name no backbone and stay valid; others always do
+    assert methods.algo_identity("ppo") == {} and methods.algo_identity("sac") == {"algo": "sac"}
     assert methods.split_name("il+rs-dqn") == ("il+rs", "dqn") and methods.split_name("prll-s0") is None
     assert methods.display("baseline-dqn") == "DQN baseline"
     assert methods.display("prll-sac") == "PRLL (regulariser + reward) (SAC)"
