@@ -8,6 +8,8 @@ plain SB3 class on the same env config, seed and hyperparameters. Both use learn
 random numbers): the ratio is the guidance's own cost, not a difference in crashes and
 resets. Rounds alternate plain, guided, plain, ...; each printed ratio is the median of
 the per-round ratios (this shared machine's speed drifts within a minute). Target >= 0.95.
+The same ratio per CPU second of the training process follows: training is single-threaded,
+so it equals the wall ratio on a free core and is what other jobs on the machine cannot blur.
 
 On a loaded 2-core machine the end-to-end ratio swings by +-30% between rounds, so an
 accounting follows each line, timed in one interleaved loop that drift cannot blur: the
@@ -39,18 +41,23 @@ from trainer.env import make_vec_env  # noqa: E402
 from trainer.prll import SimilarityLookup  # noqa: E402
 
 
-def steps_per_s(cfg: retrain.RetrainConfig, table, guided: bool) -> float:
-    """One training of ``cfg.timesteps`` steps at learning rate 0, plain SB3 or with the method's guidance."""
+def steps_per_s(cfg: retrain.RetrainConfig, table, guided: bool) -> tuple[float, float]:
+    """One training of ``cfg.timesteps`` steps at learning rate 0, plain SB3 or with the method's guidance.
+
+    Returns (steps per wall second, steps per CPU second of this process). Training runs on
+    one thread (torch and the env), so on a free core the two agree; on a shared machine the
+    CPU rate is what the other jobs cannot slow down, and the wall rate what a user waits for.
+    """
     cfg = replace(cfg, **{cfg.algo: replace(cfg.algo_config, learning_rate=0.0)})
     wrap = cfg.spec.wrapper(cfg, table) if guided else None
     venv = make_vec_env(cfg.env_id, seed=cfg.seed, max_steps=cfg.max_steps, wrap=wrap, sim=cfg.sim, actions=cfg.actions)
     lookup = SimilarityLookup(table) if guided and cfg.spec.uses_prll_loss else None
     model = make_model(cfg.algo, venv, cfg.seed, cfg.algo_config, cfg.prll_alpha, lookup)
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     model.learn(cfg.timesteps, callback=[GuidanceLogger()] if guided else [])
-    seconds = time.perf_counter() - t
+    seconds, cpu_seconds = time.perf_counter() - t, time.process_time() - cpu
     venv.close()
-    return cfg.timesteps / seconds
+    return cfg.timesteps / seconds, cfg.timesteps / cpu_seconds
 
 
 def accounting(cfg: retrain.RetrainConfig, table, repeats: int = 15) -> dict:
@@ -131,13 +138,15 @@ def main() -> None:
                 cfg = retrain.RetrainConfig(home=tmp, method=method, algo=algo, env_id=args.env, timesteps=args.steps)
                 cfg.validate()
                 table, _ = retrain.load_labels(cfg, retrain.Artifacts(tmp))
-                ratios = []
+                wall, cpu = [], []
                 for _ in range(args.rounds):
                     plain = steps_per_s(cfg, table, guided=False)
                     guided = steps_per_s(cfg, table, guided=True)
-                    ratios.append(guided / plain)
+                    wall.append(guided[0] / plain[0])
+                    cpu.append(guided[1] / plain[1])
                 print(f"{methods.display(methods.model_name(method, algo)):<40} / plain SB3 {algo.upper()}, steps/s:  "
-                      f"{report(ratios)}  (target >= 0.95)", flush=True)
+                      f"{report(wall)}  (target >= 0.95)", flush=True)
+                print(f"    per CPU second of the training process: {report(cpu)}", flush=True)
                 a = accounting(cfg, table)
                 print(f"    accounting per env step: env + predict {a['env_ms']:.2f} ms, plain update {a['plain_ms']:.2f} ms, "
                       f"PRLL update extra {a['extra_ms']:.3f} ms, lookups {a['lookup_ms']:.3f} ms; "

@@ -178,16 +178,26 @@ def mean_curves(curves: list[dict]) -> dict[str, dict]:
     return out
 
 
-def sample_efficiency(curves: dict[str, dict], metric: str = "mean_return") -> tuple[float | None, dict[str, int | None]]:
-    """Env steps each method's mean curve needs to reach the baseline's final mean of ``metric``."""
-    if "baseline" not in curves or not curves["baseline"].get(metric):
-        return None, {}
-    target = curves["baseline"][metric][-1]
+def plain_of(method: str) -> str:
+    """The plain algorithm a method is judged against: the baseline of its own backbone.
+
+    A PRLL-on-DQN row compares with plain DQN, not with PPO: the question is what the guidance
+    adds to the algorithm it rides on.
+    """
+    parts = registry.split_name(method)
+    return registry.model_name("baseline", parts[1] if parts else registry.DEFAULT_ALGO)
+
+
+def sample_efficiency(curves: dict[str, dict], metric: str = "mean_return") -> dict[str, tuple[float, int | None]]:
+    """Per method with a plain curve: (its plain algorithm's final mean, env steps its mean curve needs to reach it)."""
     reach = {}
     for method, c in curves.items():
-        if metric in c:
-            reach[method] = next((t for t, v in zip(c["timesteps"], c[metric]) if v >= target), None)
-    return target, reach
+        base = curves.get(plain_of(method))
+        if base is None or not base.get(metric) or metric not in c:
+            continue
+        target = base[metric][-1]
+        reach[method] = (target, next((t for t, v in zip(c["timesteps"], c[metric]) if v >= target), None))
+    return reach
 
 
 def sweep_points(cells: list[dict]) -> dict[str, dict[str, list[dict]]]:
@@ -376,20 +386,20 @@ def _sr_vs_speed(plt, data: dict):
 
 
 def _small_multiples(plt, curves: dict[str, dict], metric: str, label: str, experiment: str):
-    """One panel per method: mean over seeds with the range as a band; the baseline dashed in each."""
+    """One panel per method: mean over seeds with the range as a band; its backbone's baseline dashed in each."""
     from matplotlib.ticker import FuncFormatter
 
     methods = sorted(curves, key=_method_rank)
     cols = min(4, len(methods))
     rows = math.ceil(len(methods) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.9 * rows), squeeze=False, sharex=True, sharey=True)
-    base = curves.get("baseline")
     for ax, method in zip(axes.flat, methods):
         c = curves[method]
         ax.fill_between(c["timesteps"], c[metric + "_lo"], c[metric + "_hi"], color="tab:blue", alpha=0.2)
         ax.plot(c["timesteps"], c[metric], color="tab:blue", marker="o", ms=3)
-        if base is not None and method != "baseline":
-            ax.plot(base["timesteps"], base[metric], color="grey", ls="--", lw=1, label="baseline mean")
+        base = curves.get(plain_of(method))
+        if base is not None and method != plain_of(method):
+            ax.plot(base["timesteps"], base[metric], color="grey", ls="--", lw=1, label=f"{plain_of(method)} mean")
             ax.legend(fontsize=7, loc="lower right")
         ax.set_title(f"{method} ({c['seeds']} seeds)", fontsize=9)
         ax.grid(alpha=0.3)
@@ -429,17 +439,19 @@ HEADLINE = "## Does the guidance make a better driver?"
 
 def headline(data: dict) -> list[str]:
     """The table users come for: methods ranked by env return, SR beside it, references below."""
-    base = next((m for m in data["methods"] if m["method"] == "baseline"), None)
+    by_name = {m["method"]: m for m in data["methods"]}
+    base_of = {m["method"]: by_name.get(plain_of(m["method"])) for m in data["methods"]}
     lines = [
         HEADLINE, "",
         "Ranked by **env return** (highway-env's own reward: speed, right lane, no crash; no guidance term), "
         "mean ± sample std over training seeds, with SR, speed and distance beside it. Reference drivers "
         "ran on the same seeds; always SLOWER is the yardstick the paper's SR alone cannot see.", "",
         f"| method | seeds | env return | SR % | speed m/s | distance m | SS_min | SS_mean | action mix % "
-        f"({' / '.join(SHORT_ACTIONS)}) | vs baseline |",
+        f"({' / '.join(SHORT_ACTIONS)}) | vs its backbone's baseline |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for m in data["methods"]:
+        base = base_of[m["method"]]
         vs = verdict(m, base) if base is not None and m is not base else ""
         lines.append(
             f"| {registry.display(m['method'])} | {m['seeds']} | {_pm(m['env_return'], m['env_return_std'], 2)} | "
@@ -456,16 +468,18 @@ def headline(data: dict) -> list[str]:
               f"{seeds.name} episodes per policy (seeds {seeds.base}+i, greedy actions), teacher "
               f"`{next((m['teacher'] for m in data['methods'] if m['teacher']), 'none')}`. *Beyond the spread*: the "
               "gap of the means exceeds the sum of the two standard deviations over seeds.", ""]
-    if base is not None:
-        better = [m for m in data["methods"] if m is not base
-                  and compare(m, base, "env_return")["beyond"] and m["env_return"] > base["env_return"]
+    judged = [(m, base_of[m["method"]]) for m in data["methods"]
+              if base_of[m["method"]] is not None and m is not base_of[m["method"]]]
+    if judged:
+        better = [m for m, base in judged
+                  if compare(m, base, "env_return")["beyond"] and m["env_return"] > base["env_return"]
                   and m["sr"] >= base["sr"]]
         if better:
-            lines.append("Methods that beat the baseline on env return beyond the spread, with SR at least the "
-                         f"baseline's: {', '.join(m['method'] for m in better)}.")
+            lines.append("Methods that beat their backbone's baseline on env return beyond the spread, with SR at "
+                         f"least the baseline's: {', '.join(m['method'] for m in better)}.")
         else:
-            lines.append("**No method beats the baseline on env return beyond the spread over seeds with SR at "
-                         "least the baseline's.** The action mix and the curves below show what each method "
+            lines.append("**No method beats its backbone's baseline on env return beyond the spread over seeds with "
+                         "SR at least the baseline's.** The action mix and the curves below show what each method "
                          "learnt instead.")
         slower = next((r for r in data["references"] if r["policy"] == "ref:always-slower"), None)
         if slower is not None:
@@ -510,13 +524,16 @@ def render(data: dict, figures: dict[str, str], command: str | None) -> str:
                   "evaluation's) during training; a point at step t is the policy trained on t steps.", ""]
         lines += [f"![learning curves, {role}]({figures[role]})" + "\n"
                   for role in ("curves_return", "curves", "curves_speed", "curves_ss") if role in figures]
-    target, reach = sample_efficiency(data["mean_curves"])
-    if target is not None:
+    reach = sample_efficiency(data["mean_curves"])
+    if reach:
         lines += ["## Sample efficiency", "",
-                  f"Environment steps until the mean learning curve reaches the baseline's final mean env return "
-                  f"({target:.2f}):", "", "| method | steps to the baseline's final return |", "|---|---|"]
+                  "Environment steps until a method's mean learning curve reaches the final mean env return of "
+                  "its backbone's baseline:", "",
+                  "| method | baseline | its final return | steps to reach it |", "|---|---|---|---|"]
         for method in sorted(reach, key=_method_rank):
-            lines.append(f"| {method} | {reach[method] if reach[method] is not None else 'not reached'} |")
+            target, steps = reach[method]
+            lines.append(f"| {method} | {plain_of(method)} | {target:.2f} | "
+                         f"{steps if steps is not None else 'not reached'} |")
         lines.append("")
     sweeps = data["sweeps"]
     if sweeps:

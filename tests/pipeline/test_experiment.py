@@ -152,10 +152,12 @@ def test_ablation_figure_from_prll_methods(tmp_path):
 def test_sample_efficiency_and_verdicts():
     curves = [{"method": m, "seed": s, "timesteps": t, "sr": 50.0, "ss_mean": 20.0, "mean_speed": 22.0,
                "mean_return": r, "episodes": 10}
-              for m, pts in (("baseline", [5, 12, 20]), ("il", [5, 21, 24])) for s in (0, 1)
+              for m, pts in (("baseline", [5, 12, 20]), ("il", [5, 21, 24]), ("baseline-dqn", [1, 2, 3]),
+                             ("prll-dqn", [2, 3, 4])) for s in (0, 1)
               for t, r in zip((0, 100, 200), pts)]
-    target, reach = report.sample_efficiency(report.mean_curves(curves))
-    assert target == 20 and reach == {"baseline": 200, "il": 100}
+    # each method is measured against its own backbone's baseline (prll-dqn reaches DQN's 3, not PPO's 20)
+    assert report.sample_efficiency(report.mean_curves(curves)) == {
+        "baseline": (20, 200), "il": (20, 100), "baseline-dqn": (3, 200), "prll-dqn": (3, 100)}
     base = _method_row("baseline", 20.0, 70.0, 1.0)
     assert report.compare(_method_row("il", 23.0, 70.0, 1.0), base, "env_return") == {"gap": 3.0, "spread": 2.0,
                                                                                        "beyond": True}
@@ -163,6 +165,19 @@ def test_sample_efficiency_and_verdicts():
     assert report.verdict(_method_row("il", 21.0, 70.0, 1.0), base).startswith("not distinguishable")
     assert "SR lower beyond" in report.verdict(_method_row("il", 21.0, 60.0, 1.0), base)
     assert report.verdict(_method_row("il", 15.0, 70.0, 1.0), base).startswith("**worse**")
+
+
+def test_headline_judges_each_backbone_against_its_own_baseline():
+    methods = [_method_row("baseline", 20.0, 70.0), _method_row("prll", 20.5, 70.0),
+               _method_row("baseline-dqn", 10.0, 40.0), _method_row("prll-dqn", 15.0, 50.0),
+               _method_row("ellm-sac", 18.0, 60.0)]  # no SAC baseline in this grid: not judged
+    data = {"methods": methods, "references": [], "run": None}
+    rows = {line.split(" | ")[0]: line for line in report.headline(data) if line.startswith("| ")}
+    assert "better** on env return (+5.00" in rows["| PRLL (regulariser + reward) (DQN)"]
+    assert "not distinguishable on env return (+0.50" in rows["| PRLL (regulariser + reward)"]
+    assert rows["| ELLM similarity reward (SAC)"].endswith("|  |")
+    text = "\n".join(report.headline(data))
+    assert "beat their backbone's baseline on env return beyond the spread, with SR at least the baseline's: prll-dqn." in text
 
 
 def test_bad_experiment_inputs():
