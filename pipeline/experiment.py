@@ -14,6 +14,7 @@ this process writes to the store (one transaction per cell), and the numbers are
 
 from __future__ import annotations
 
+import json
 import math
 import shutil
 import sys
@@ -209,12 +210,35 @@ def run_cell(cfg: ExperimentConfig, cell: Cell, labels) -> dict:
 
 
 def label_counts(card: dict) -> dict:
-    """A guided cell's lookups over all its terms: exact hits, nearest hits, misses (None without labels)."""
+    """A guided cell's lookups over all its terms: exact hits, nearest hits, misses and lookups
+    outside the critical gate (None without labels; gated None on cards from before it was counted)."""
     g = card.get("guidance") or {}
     if not card.get("teacher") or not g:
-        return {"label_hits": None, "label_nearest": None, "label_misses": None}
+        return {"label_hits": None, "label_nearest": None, "label_misses": None, "label_gated": None}
     return {"label_hits": sum(g.get("hits", {}).values()), "label_nearest": sum((g.get("nearest") or {}).values()),
-            "label_misses": sum(g.get("misses", {}).values())}
+            "label_misses": sum(g.get("misses", {}).values()),
+            "label_gated": sum(g["gated"].values()) if "gated" in g else None}
+
+
+def backfill_gated(store: LabelStore, experiment: str, recorded: dict[str, dict], art: Artifacts) -> int:
+    """Give finished cells recorded before ``label_gated`` existed their count, from their model's card.
+
+    Only where the card describes the recorded model and counted gated lookups; cells whose
+    cards did not (they counted such lookups as misses) keep NULL, and the report says so.
+    """
+    filled = 0
+    for name, row in recorded.items():
+        if row["label_gated"] is not None or row["label_hits"] is None:
+            continue
+        try:
+            card = json.loads(art.model_card(row["model"]).read_text())
+        except (OSError, ValueError):
+            continue
+        gated = label_counts(card)["label_gated"]
+        if card.get("model_sha256") == row["model_sha256"] and gated is not None:
+            store.set_cell_gated(experiment, name, gated)
+            filled += 1
+    return filled
 
 
 def cell_files(cell: Cell) -> list[str]:
@@ -288,6 +312,8 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
     wanted = {c.name: cell_config(cfg, c, labels[c.method][0].digest or None) for c in cells}
     with LabelStore(art.store) as store:
         recorded = store.experiment_cells(cfg.name)
+        if backfill_gated(store, cfg.name, recorded, art):
+            recorded = store.experiment_cells(cfg.name)
     done = []
     for c in cells:
         row, model = recorded.get(c.name), art.model(c.retrain.model_name)

@@ -613,15 +613,19 @@ def coverage_lines(data: dict) -> list[str]:
              "Share of label lookups in training that found the state's own label (exact) or borrowed the nearest "
              "labelled state's (`--on-miss nearest`), over all training seeds. A miss adds no guidance term; the "
              "PRLL terms exist only at critical steps: their lookups outside the gate are neither hits nor misses and are "
-             "left out (cells trained before captioner fine revision 3 and the `gated` count, 2026-12-15, counted "
-             "them as misses).", "",
-             "| method | cells | exact hit rate % | nearest % | lookups |", "|---|---|---|---|---|"]
+             "left out of the hit rate; *outside the gate* is their share of all lookups, the steps where PRLL's terms "
+             "cannot act. Cells whose model cards did not count them (trained before the `gated` count, 2026-12-15) "
+             "counted them as misses and show no share.", "",
+             "| method | cells | exact hit rate % | nearest % | lookups | outside the gate % |",
+             "|---|---|---|---|---|---|"]
     for r in data.get("coverage") or []:
         if not r["cells_counted"]:
-            lines.append(f"| {r['method']} | {r['cells']} | not recorded (cells from before issue 15) | | |")
+            lines.append(f"| {r['method']} | {r['cells']} | not recorded (cells from before issue 15) | | | |")
             continue
+        gated = (f"{_num(r['gated_share'])} ({r['cells_gated_counted']} cells)" if r.get("cells_gated_counted")
+                 else "not recorded")
         lines.append(f"| {r['method']} | {r['cells_counted']} | {_num(r['hit_rate'])} | {_num(r['nearest_rate'])} | "
-                     f"{r['hits'] + r['nearest'] + r['misses']} |")
+                     f"{r['hits'] + r['nearest'] + r['misses']} | {gated} |")
     if data.get("rounds"):
         lines += ["", "Labelling rounds in this home (`llmppo rounds`): round r trains on the labels of rounds "
                   "0..r-1, then labels the new keys of its training and its rollout.", ""]

@@ -50,7 +50,10 @@ def coverage_sql(experiment: str) -> str:
     return f"""SELECT method, count(*) AS cells, count(label_hits) AS cells_counted,
        sum(label_hits) AS hits, sum(label_nearest) AS nearest, sum(label_misses) AS misses,
        100.0 * sum(label_hits) / nullif(sum(label_hits + label_nearest + label_misses), 0) AS hit_rate,
-       100.0 * sum(label_nearest) / nullif(sum(label_hits + label_nearest + label_misses), 0) AS nearest_rate
+       100.0 * sum(label_nearest) / nullif(sum(label_hits + label_nearest + label_misses), 0) AS nearest_rate,
+       count(label_gated) AS cells_gated_counted, sum(label_gated) AS gated,
+       100.0 * sum(label_gated) / nullif(sum(label_hits + label_nearest + label_misses + label_gated), 0)
+           AS gated_share
 FROM experiment_cells WHERE experiment = {_q(experiment)} AND teacher IS NOT NULL AND setting IS NULL
 GROUP BY method ORDER BY method"""
 

@@ -79,7 +79,7 @@ class Results:
                 self._insert_evaluations(evaluations, now)
             cols = ("experiment", "cell", "method", "seed", "setting", "value", "model", "model_sha256",
                     "eval_run_id", "env_id", "timesteps", "teacher", "config", "train_seconds",
-                    "label_hits", "label_nearest", "label_misses")
+                    "label_hits", "label_nearest", "label_misses", "label_gated")
             self.con.execute(
                 f"INSERT INTO experiment_cells ({', '.join(cols)}, finished_at) VALUES ({', '.join('?' * len(cols))}, ?)",
                 [json.dumps(cell[c], sort_keys=True) if c == "config" else cell.get(c) for c in cols] + [now],
@@ -95,6 +95,12 @@ class Results:
         except Exception:
             self.con.execute("ROLLBACK")
             raise
+
+    def set_cell_gated(self, experiment: str, cell: str, gated: int) -> None:
+        """Fill ``label_gated`` of a cell recorded before the column existed (from its model card)."""
+        with self.transaction():
+            self.con.execute("UPDATE experiment_cells SET label_gated = ? WHERE experiment = ? AND cell = ? "
+                             "AND label_gated IS NULL", [gated, experiment, cell])
 
     def experiment_cells(self, experiment: str) -> dict[str, dict]:
         """The recorded cells of an experiment, by cell name (config parsed)."""

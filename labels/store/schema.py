@@ -216,6 +216,12 @@ MIGRATIONS.append((
     "ALTER TABLE experiment_cells ADD COLUMN label_nearest BIGINT;\n"
     "ALTER TABLE experiment_cells ADD COLUMN label_misses BIGINT;\n",
 ))
+MIGRATIONS.append((
+    9,
+    "Lookups outside the critical gate per experiment cell (PRLL's labels exist only inside it): "
+    "neither hits nor misses, counted apart",
+    "ALTER TABLE experiment_cells ADD COLUMN label_gated BIGINT;\n",
+))
 
 SCHEMA_VERSION = MIGRATIONS[-1][0]
 ROUND_COLUMNS = ("series", "round", "policy", "method", "granularity", "on_miss", "config", "labelled_keys",

@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -67,6 +68,27 @@ def test_second_run_does_nothing(experiment_home):
     assert (again["ran"], again["trained"], again["skipped"]) == (0, 0, 6)
 
 
+def test_cells_recorded_before_the_gated_count_get_it_from_their_cards(experiment_home, tmp_path):
+    import shutil
+
+    src, cfg, _ = experiment_home
+    home = tmp_path / "home"
+    shutil.copytree(src, home)
+    with LabelStore(home / "labels.duckdb") as store:  # as a cell recorded by an older version
+        store.con.execute("UPDATE experiment_cells SET label_gated = NULL WHERE cell IN ('il-s0', 'il-s1')")
+    card = json.loads((home / "models" / "exp" / "main" / "il-s0.json").read_text())
+    card["guidance"]["gated"] = {"imitation": 7}  # what a PRLL card counts; il's card says 0
+    (home / "models" / "exp" / "main" / "il-s0.json").write_text(json.dumps(card))
+    (home / "models" / "exp" / "main" / "il-s1.json").write_text(json.dumps(
+        {k: v for k, v in json.loads((home / "models" / "exp" / "main" / "il-s1.json").read_text()).items()}
+        | {"model_sha256": "another model"}))  # a card of another model says nothing about this cell
+    again = experiment.run(replace(cfg, home=str(home)), log=lambda m: None)
+    assert again["ran"] == 0
+    gated = dict(q(home, "select cell, label_gated from experiment_cells where method = 'il' and setting is null"))
+    assert gated == {"il-s0": 7, "il-s1": None}
+    assert q(home, "select label_gated from experiment_cells where cell = 'baseline-s0'")[0][0] is None
+
+
 def test_report_numbers_equal_sql_and_figures_exist(experiment_home, tmp_path):
     home, cfg, _ = experiment_home
     out = tmp_path / "reports"
@@ -105,7 +127,8 @@ def test_report_numbers_equal_sql_and_figures_exist(experiment_home, tmp_path):
     # label coverage: il's exact hit rate over its two default cells is what their model cards counted
     cards = [json.loads((home / "models" / "exp" / "main" / f"il-s{s}.json").read_text())["guidance"] for s in (0, 1)]
     hits, misses = sum(c["hits"]["imitation"] for c in cards), sum(c["misses"]["imitation"] for c in cards)
-    assert f"| il | 2 | {100 * hits / (hits + misses):.1f} | 0.0 | {hits + misses} |" in md
+    # il's terms have no gate: none of its lookups is outside it
+    assert f"| il | 2 | {100 * hits / (hits + misses):.1f} | 0.0 | {hits + misses} | 0.0 (2 cells) |" in md
     assert "No labelling rounds in this home" in md
 
 
