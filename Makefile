@@ -81,9 +81,14 @@ experiment: rollout label $(if $(filter ray,$(BACKEND)),setup-ray)
 report: setup
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(LLMPPO) report --experiment $(EXPERIMENT) --out reports
 
-# rewrite README.md's results section from the store (what `make report` reports)
+# rewrite README.md's results section from the store: the experiments whose finished cells are
+# committed as results/<name>.json, imported first (a no-op for cells the store has), so that a
+# fresh clone regenerates the README's numbers; the first one's report goes to reports/
+README_EXPERIMENTS ?= main main25k backbones25k
 readme: setup
-	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(LLMPPO) report --experiment $(EXPERIMENT) --out reports --readme README.md
+	for e in $(README_EXPERIMENTS); do $(LLMPPO) results import results/$$e.json || exit 1; done
+	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(LLMPPO) report $(foreach e,$(README_EXPERIMENTS),--experiment $(e)) \
+		--out reports --readme README.md
 
 test: setup
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(BIN)/python -m pytest -q --durations=15
