@@ -9,7 +9,8 @@ random numbers): the ratio is the guidance's own cost, not a difference in crash
 resets. Rounds alternate plain, guided, plain, ...; each printed ratio is the median of
 the per-round ratios (this shared machine's speed drifts within a minute). Target >= 0.95.
 The same ratio per CPU second of the training process follows: training is single-threaded,
-so it equals the wall ratio on a free core and is what other jobs on the machine cannot blur.
+so it equals the wall ratio on a free core, and it leaves out the time other jobs take the core
+away (not their effect on caches and memory bandwidth, which still blurs it).
 
 On a loaded 2-core machine the end-to-end ratio swings by +-30% between rounds, so an
 accounting follows each line, timed in one interleaved loop that drift cannot blur: the
@@ -46,7 +47,7 @@ def steps_per_s(cfg: retrain.RetrainConfig, table, guided: bool) -> tuple[float,
 
     Returns (steps per wall second, steps per CPU second of this process). Training runs on
     one thread (torch and the env), so on a free core the two agree; on a shared machine the
-    CPU rate is what the other jobs cannot slow down, and the wall rate what a user waits for.
+    CPU rate leaves out the time other jobs hold the core, the wall rate is what a user waits for.
     """
     cfg = replace(cfg, **{cfg.algo: replace(cfg.algo_config, learning_rate=0.0)})
     wrap = cfg.spec.wrapper(cfg, table) if guided else None

@@ -89,8 +89,10 @@ def collect(store: LabelStore, experiment: str) -> dict:
         "mean_curves": mean_curves(curves),
         "sweeps": sweep_points(cells),
         "teacher_calls": _rows(store, TEACHER_SQL),
-        # read-only opens do not migrate: a store from before issue 15 has no coverage columns yet
-        "coverage": _rows(store, coverage_sql(experiment)) if store.schema_version() >= 8 else [],
+        # read-only opens do not migrate: a store from before issue 15 has no coverage columns yet,
+        # one from before migration 9 no gated count
+        "coverage": (_rows(store, coverage_sql(experiment, has_gated=store.schema_version() >= 9))
+                     if store.schema_version() >= 8 else []),
         "rounds": _rows(store, ROUNDS_SQL) if store.schema_version() >= 7 else [],
         "retrain_calls": store.query(RETRAIN_CALLS_SQL)[1][0][0],
         "run": run,
@@ -178,14 +180,15 @@ def mean_curves(curves: list[dict]) -> dict[str, dict]:
     return out
 
 
-def plain_of(method: str) -> str:
+def plain_of(method: str) -> str | None:
     """The plain algorithm a method is judged against: the baseline of its own backbone.
 
     A PRLL-on-DQN row compares with plain DQN, not with PPO: the question is what the guidance
-    adds to the algorithm it rides on.
+    adds to the algorithm it rides on. None for a name the registry does not make (say, a
+    method of an imported file that this version does not know): such a row is not judged.
     """
     parts = registry.split_name(method)
-    return registry.model_name("baseline", parts[1] if parts else registry.DEFAULT_ALGO)
+    return registry.model_name("baseline", parts[1]) if parts else None
 
 
 def sample_efficiency(curves: dict[str, dict], metric: str = "mean_return") -> dict[str, tuple[float, int | None]]:
@@ -470,6 +473,7 @@ def headline(data: dict) -> list[str]:
               "gap of the means exceeds the sum of the two standard deviations over seeds.", ""]
     judged = [(m, base_of[m["method"]]) for m in data["methods"]
               if base_of[m["method"]] is not None and m is not base_of[m["method"]]]
+    unjudged = [m["method"] for m in data["methods"] if base_of[m["method"]] is None]
     if judged:
         better = [m for m, base in judged
                   if compare(m, base, "env_return")["beyond"] and m["env_return"] > base["env_return"]
@@ -481,12 +485,14 @@ def headline(data: dict) -> list[str]:
             lines.append("**No method beats its backbone's baseline on env return beyond the spread over seeds with "
                          "SR at least the baseline's.** The action mix and the curves below show what each method "
                          "learnt instead.")
-        slower = next((r for r in data["references"] if r["policy"] == "ref:always-slower"), None)
-        if slower is not None:
-            above = [m["method"] for m in data["methods"] if m["env_return"] > slower["env_return"]]
-            lines.append(f"Env return above always SLOWER ({slower['env_return']:.2f}): "
-                         f"{', '.join(above) if above else 'none'}.")
-        lines.append("")
+    if unjudged:
+        lines.append(f"Not judged (no baseline of their backbone in this grid): {', '.join(unjudged)}.")
+    slower = next((r for r in data["references"] if r["policy"] == "ref:always-slower"), None)
+    if slower is not None:
+        above = [m["method"] for m in data["methods"] if m["env_return"] > slower["env_return"]]
+        lines.append(f"Env return above always SLOWER ({slower['env_return']:.2f}): "
+                     f"{', '.join(above) if above else 'none'}.")
+    lines.append("")
     return lines
 
 
@@ -614,8 +620,9 @@ def coverage_lines(data: dict) -> list[str]:
              "labelled state's (`--on-miss nearest`), over all training seeds. A miss adds no guidance term; the "
              "PRLL terms exist only at critical steps: their lookups outside the gate are neither hits nor misses and are "
              "left out of the hit rate; *outside the gate* is their share of all lookups, the steps where PRLL's terms "
-             "cannot act. Cells whose model cards did not count them (trained before the `gated` count, 2026-12-15) "
-             "counted them as misses and show no share.", "",
+             "cannot act. It reads *not recorded* for cells recorded before the store counted it (migration 9) whose "
+             "model card is not in this home to fill it from (imported cells), or whose card predates the `gated` "
+             "count (2026-12-15; those cards counted gated lookups as misses).", "",
              "| method | cells | exact hit rate % | nearest % | lookups | outside the gate % |",
              "|---|---|---|---|---|---|"]
     for r in data.get("coverage") or []:

@@ -94,11 +94,7 @@ def make_sac(env: VecEnv, seed: int, config: SACConfig | None = None, algo: type
 
 # The four interval edges of the caption regions on the pre-tanh axis, and the dimension of each.
 _EDGES = th.tensor(np.arctanh([-ac.STEER_STRAIGHT, ac.STEER_STRAIGHT, -ac.ACCEL_HOLD, ac.ACCEL_HOLD]), dtype=th.float32)
-_EDGE_DIMS = th.tensor([ac.STEER, ac.STEER, ac.ACCEL, ac.ACCEL])
-# The columns region_probabilities builds (steering's two sides, then straight x the three speed bands),
-# and where each meta-action's column sits among them.
-_BUILT = (LANE_LEFT, LANE_RIGHT, SLOWER, IDLE, FASTER)
-_TO_META = th.tensor([_BUILT.index(m) for m in range(N_ACTIONS)])
+_EDGE_DIMS = [ac.STEER, ac.STEER, ac.ACCEL, ac.ACCEL]
 
 
 def region_probabilities(mean: th.Tensor, std: th.Tensor) -> th.Tensor:
@@ -106,16 +102,13 @@ def region_probabilities(mean: th.Tensor, std: th.Tensor) -> th.Tensor:
 
     ``mean`` and ``std`` are the pre-tanh Gaussian's, (batch, 2) in (acceleration, steering)
     order; SAC acts with ``tanh(u)``, so ``P(a_i < t) = Phi((atanh(t) - mean_i) / std_i)``.
-    This runs every gradient step, so it is a handful of batched ops: one CDF call for the
-    four edges, the bands of each dimension as differences of the padded CDFs, and the speed
-    bands times P(straight).
+    One CDF call for the four edges: this runs every gradient step.
     """
     cdf = th.special.ndtr((_EDGES - mean[:, _EDGE_DIMS]) / std[:, _EDGE_DIMS])  # P(steer < -t), P(steer < t), ...
-    zero, one = th.zeros_like(cdf[:, :1]), th.ones_like(cdf[:, :1])
-    steer = th.diff(th.cat([zero, cdf[:, :2], one], dim=1), dim=1)  # left, straight, right
-    speed = th.diff(th.cat([zero, cdf[:, 2:], one], dim=1), dim=1)  # slower, idle, faster
-    built = th.cat([steer[:, ::2], steer[:, 1:2] * speed], dim=1)  # in _BUILT's order
-    return built[:, _TO_META]
+    left, straight, right = cdf[:, 0], cdf[:, 1] - cdf[:, 0], 1.0 - cdf[:, 1]
+    slower, faster, idle = straight * cdf[:, 2], straight * (1.0 - cdf[:, 3]), straight * (cdf[:, 3] - cdf[:, 2])
+    columns = {LANE_LEFT: left, IDLE: idle, LANE_RIGHT: right, FASTER: faster, SLOWER: slower}
+    return th.stack([columns[m] for m in range(N_ACTIONS)], dim=1)
 
 
 class PRLLSAC(SAC):

@@ -45,15 +45,19 @@ FROM learning_curves l JOIN experiment_cells c USING (experiment, cell)
 WHERE l.experiment = {_q(experiment)} AND c.setting IS NULL ORDER BY c.method, c.seed, l.timesteps"""
 
 
-def coverage_sql(experiment: str) -> str:
-    """Per guided method: label lookups in training over all seeds, exact hits and nearest hits apart."""
+def coverage_sql(experiment: str, has_gated: bool = True) -> str:
+    """Per guided method: label lookups in training over all seeds, exact hits and nearest hits apart.
+
+    ``has_gated``: False for a store read (read-only, so not migrated) from before migration 9,
+    whose cells have no ``label_gated``; its share then reads as not recorded.
+    """
+    gated = "label_gated" if has_gated else "NULL::BIGINT"
     return f"""SELECT method, count(*) AS cells, count(label_hits) AS cells_counted,
        sum(label_hits) AS hits, sum(label_nearest) AS nearest, sum(label_misses) AS misses,
        100.0 * sum(label_hits) / nullif(sum(label_hits + label_nearest + label_misses), 0) AS hit_rate,
        100.0 * sum(label_nearest) / nullif(sum(label_hits + label_nearest + label_misses), 0) AS nearest_rate,
-       count(label_gated) AS cells_gated_counted, sum(label_gated) AS gated,
-       100.0 * sum(label_gated) / nullif(sum(label_hits + label_nearest + label_misses + label_gated), 0)
-           AS gated_share
+       count({gated}) AS cells_gated_counted, sum({gated}) AS gated,
+       100.0 * sum({gated}) / nullif(sum(label_hits + label_nearest + label_misses + {gated}), 0) AS gated_share
 FROM experiment_cells WHERE experiment = {_q(experiment)} AND teacher IS NOT NULL AND setting IS NULL
 GROUP BY method ORDER BY method"""
 

@@ -89,6 +89,20 @@ def test_cells_recorded_before_the_gated_count_get_it_from_their_cards(experimen
     assert q(home, "select label_gated from experiment_cells where cell = 'baseline-s0'")[0][0] is None
 
 
+def test_report_reads_a_store_from_before_the_gated_count(experiment_home, tmp_path):
+    """The report opens the store read-only, which does not migrate: a schema-8 store still reports."""
+    import shutil
+
+    home = tmp_path / "home"
+    shutil.copytree(experiment_home[0], home)
+    with LabelStore(home / "labels.duckdb") as store:
+        store.con.execute("ALTER TABLE experiment_cells DROP COLUMN label_gated")
+        store.con.execute("DELETE FROM schema_migrations WHERE version = 9")
+    result = report.run(report.ReportConfig(home=str(home), out=str(tmp_path / "out")), log=lambda m: None)
+    row = next(line for line in result["markdown"].splitlines() if line.startswith("| il | 2 |"))
+    assert row.endswith("| not recorded |")
+
+
 def test_report_numbers_equal_sql_and_figures_exist(experiment_home, tmp_path):
     home, cfg, _ = experiment_home
     out = tmp_path / "reports"
@@ -201,6 +215,9 @@ def test_headline_judges_each_backbone_against_its_own_baseline():
     assert rows["| ELLM similarity reward (SAC)"].endswith("|  |")
     text = "\n".join(report.headline(data))
     assert "beat their backbone's baseline on env return beyond the spread, with SR at least the baseline's: prll-dqn." in text
+    assert "Not judged (no baseline of their backbone in this grid): ellm-sac." in text
+    assert report.plain_of("prll-dqn") == "baseline-dqn" and report.plain_of("prll") == "baseline"
+    assert report.plain_of("not-a-method") is None
 
 
 def test_bad_experiment_inputs():
