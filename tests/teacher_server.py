@@ -242,9 +242,13 @@ class TeacherServer:
                 preference = line[len(PREFERENCE_PREFIX):].strip()
         fmt = body.get("response_format")
         fmt_type = fmt.get("type") if isinstance(fmt, dict) else None
+        # a request refused for its response_format never reaches the model: it uses up no injected
+        # fault (else which caption the format probe carries, an accident of scheduling, would decide
+        # how many faults the real attempts meet)
+        format_refused = fmt_type is not None and fmt_type not in self.profile.formats
         with self.lock:
             queue = self.faults.get(caption)
-            fault = queue.popleft() if queue else self.default_fault
+            fault = queue.popleft() if queue and not format_refused else self.default_fault
             if self.healthy_for is not None and len(self.requests) >= self.healthy_for:
                 fault = self.broken_fault
             self.in_flight += 1
@@ -259,7 +263,7 @@ class TeacherServer:
                 return
             if self.profile.checks_model and self.models is not None and body.get("model") not in self.models:
                 return self._send(h, 404, self.profile.not_found(body.get("model")))
-            if fmt_type is not None and fmt_type not in self.profile.formats:
+            if format_refused:
                 return self._send(h, *self.profile.reject(fmt_type))
             self._respond(h, body, task, caption, fault, k, preference)
         finally:
