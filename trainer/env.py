@@ -26,6 +26,9 @@ ACTION_TYPES = {"discrete": "DiscreteMetaAction", "continuous": "ContinuousActio
 ContinuousAction is (acceleration, steering) in [-1, 1]^2 (SAC, labels/action_captioner.py)."""
 
 
+POLICY_FREQUENCY = 1
+"""Policy steps per simulated second (highway-env's default): a step is 1 s, an episode of 30 steps 30 s."""
+
 def env_config(env_id: str, max_steps: int = EPISODE_STEPS, actions: str = "discrete") -> dict:
     """The highway-env config we run with, on top of the env's own defaults.
 
@@ -38,7 +41,7 @@ def env_config(env_id: str, max_steps: int = EPISODE_STEPS, actions: str = "disc
         raise ValueError(f"unknown action type {actions!r}; use one of {', '.join(ACTION_TYPES)}")
     config = {
         "duration": max_steps,  # [s]; policy_frequency is 1 Hz, so also [policy steps]
-        "policy_frequency": 1,  # [Hz]
+        "policy_frequency": POLICY_FREQUENCY,  # [Hz]
     }
     if actions != "discrete":  # the discrete config stays the stock one, key for key
         config["action"] = {"type": ACTION_TYPES[actions]}  # ranges: acceleration +-5 m/s^2, steering +-pi/4 rad

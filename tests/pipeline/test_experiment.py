@@ -216,6 +216,11 @@ def test_headline_judges_each_backbone_against_its_own_baseline():
     text = "\n".join(report.headline(data))
     assert "beat their backbone's baseline on env return beyond the spread, with SR at least the baseline's: prll-dqn." in text
     assert "Not judged (no baseline of their backbone in this grid): ellm-sac." in text
+    assert "Not driving down the road" not in text  # 600 m at 22 m/s for 20 s: on its way
+    data["methods"].append(_method_row("baseline-sac", 23.0, 100.0) | {"distance": -45.0, "mean_speed": 24.7,
+                                                                          "ss_mean": 30.0})
+    text = "\n".join(report.headline(data))
+    assert "the car turned round or circles" in text and "): baseline-sac (-6%: -45 m at 24.7 m/s)." in text
     assert report.plain_of("prll-dqn") == "baseline-dqn" and report.plain_of("prll") == "baseline"
     assert report.plain_of("not-a-method") is None
 
