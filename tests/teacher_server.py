@@ -138,7 +138,7 @@ class TeacherServer:
         self.healthy_for: int | None = None  # after this many chat requests, every one gets broken_fault
         self.broken_fault = "500"
         self.gets: list[str] = []
-        self.faults: dict[str, deque] = defaultdict(deque)  # caption -> faults, one per attempt
+        self.faults: dict = defaultdict(deque)  # caption or (task, caption) -> faults, one per attempt
         self.default_fault: str | None = None  # applies to every request without a caption fault
         self.retry_after = "1"
         self.requests: list[dict] = []
@@ -247,7 +247,9 @@ class TeacherServer:
         # how many faults the real attempts meet)
         format_refused = fmt_type is not None and fmt_type not in self.profile.formats
         with self.lock:
-            queue = self.faults.get(caption)
+            # faults for one task of a caption (key (task, caption)) go first: a caption's tasks run
+            # concurrently, so faults keyed by the caption alone reach whichever task asks first
+            queue = self.faults.get((task, caption)) or self.faults.get(caption)
             fault = queue.popleft() if queue and not format_refused else self.default_fault
             if self.healthy_for is not None and len(self.requests) >= self.healthy_for:
                 fault = self.broken_fault

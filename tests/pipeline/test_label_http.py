@@ -169,7 +169,7 @@ def test_llama_cpp_python_auto_json_object_exit_1_by_reason_then_retry(labelled_
     for c in captions[-3:]:
         srv.faults[c].append("huge_score")  # grammar-valid JSON, a score of 3030303030303030.5
     for c in captions[-5:-3]:
-        srv.faults[c].extend(["500", "500"])
+        srv.faults[("expert", c)].extend(["500", "500"])  # both attempts of the expert call: its label is lost
     code, err = label_in_process(labelled_copy, srv.base_url, "--max-attempts", "2")
     assert code == 1, err
     assert "structured output: json_object (auto; refused json_schema)" in err
