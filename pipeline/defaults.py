@@ -32,3 +32,25 @@ JOBS = 2
 """Trainings or evaluations side by side (processes): this machine has 2 cores."""
 BACKEND = "local"
 """Where cells and evaluations run: local (a process pool on this machine) or ray (pipeline/backends.py)."""
+
+# The guidance weights of the methods (RetrainConfig and `llmppo retrain` read them; an
+# experiment's --sweep varies them). A weight chosen by comparing runs is chosen on the
+# validation seeds (labels/vocab.py VALIDATION), never on the evaluation seeds.
+BETA = 0.3
+"""Imitation weight beta (LLM-PPO eq. 1)."""
+ALPHA = 0.2
+"""Imitation penalty ratio alpha: a non-expert action costs beta * alpha (eq. 1)."""
+BETA_SCHEDULE = "linear"
+"""How beta decays over training (trainer/guidance.py SCHEDULES)."""
+BETA_FINAL = 0.5
+"""beta at the end of training, as a fraction of beta."""
+SHAPING_GAMMA = 0.3
+"""Reward-shaping weight gamma (LLM-PPO eq. 2)."""
+PRLL_ALPHA = 0.1
+"""PRLL regulariser weight alpha: loss - alpha * sum_a pi(a|s) T(s, a)."""
+SIGMA = 0.5
+"""PRLL preference reward weight sigma in [0, 1]."""
+PREFERENCE = "cautious-1"
+"""PRLL preference whose verdicts prll-rs rewards."""
+ELLM_WEIGHT = 1.0
+"""ELLM similarity reward weight (ELLM adds T at weight 1)."""

@@ -56,23 +56,23 @@ class RetrainConfig:
     """Label prompt version; default: the only one the store has for this teacher (else say which)."""
     granularity: str = "coarse"
     """Captioner granularity; must match the one the trajectories were labelled with."""
-    beta: float = 0.3
+    beta: float = defaults.BETA
     """Imitation weight beta (eq. 1)."""
-    alpha: float = 0.2
+    alpha: float = defaults.ALPHA
     """Imitation penalty ratio alpha: a non-expert action costs beta*alpha (eq. 1)."""
-    beta_schedule: str = "linear"
+    beta_schedule: str = defaults.BETA_SCHEDULE
     """How beta decays over training: constant | linear | exponential (from beta to beta * beta_final)."""
-    beta_final: float = 0.5
+    beta_final: float = defaults.BETA_FINAL
     """beta at the end of training, as a fraction of beta (0 decays it away completely)."""
-    shaping_gamma: float = 0.3
+    shaping_gamma: float = defaults.SHAPING_GAMMA
     """Reward-shaping weight gamma (eq. 2)."""
-    prll_alpha: float = 0.1
+    prll_alpha: float = defaults.PRLL_ALPHA
     """PRLL regulariser weight alpha: loss - alpha * sum_a pi(a|s) T(s, a)."""
-    sigma: float = 0.5
+    sigma: float = defaults.SIGMA
     """PRLL preference reward weight sigma in [0, 1]: r + sigma * 1[verdict = yes]."""
-    preference: str = "cautious-1"
+    preference: str = defaults.PREFERENCE
     """PRLL preference whose verdicts prll-rs rewards (cautious, urgent)."""
-    ellm_weight: float = 1.0
+    ellm_weight: float = defaults.ELLM_WEIGHT
     """ELLM similarity reward weight: r + ellm_weight * T(s, a) (ELLM adds T at weight 1)."""
     name: str | None = None
     """Model name under models/; default: the method."""

@@ -51,3 +51,22 @@ def test_cli_defaults_come_from_the_stage_defaults():
         assert default(fn, "env") == vocab.DEFAULT_ENV
     assert default(cli.experiment, "backend") == experiment.ExperimentConfig.backend == defaults.BACKEND
     assert default(cli.evaluate, "backend") == default(evaluate.run, "backend") == defaults.BACKEND
+
+
+def test_guidance_weights_are_defined_once():
+    """`llmppo retrain` and RetrainConfig read the guidance weights from pipeline/defaults.py."""
+    import inspect
+
+    from pipeline import cli, retrain
+
+    weights = {"beta": defaults.BETA, "alpha": defaults.ALPHA, "beta_schedule": defaults.BETA_SCHEDULE,
+               "beta_final": defaults.BETA_FINAL, "shaping_gamma": defaults.SHAPING_GAMMA,
+               "prll_alpha": defaults.PRLL_ALPHA, "sigma": defaults.SIGMA, "preference": defaults.PREFERENCE,
+               "ellm_weight": defaults.ELLM_WEIGHT}
+    params = inspect.signature(cli.retrain).parameters
+    for name, value in weights.items():
+        assert params[name].default == value, name
+        assert getattr(retrain.RetrainConfig, name) == value, name
+    cli_source = inspect.getsource(cli.retrain)
+    for name in weights:  # no literal default left beside the option
+        assert re.search(rf"^\s+{name}: .*\] = defaults\.", cli_source, re.M), name
