@@ -94,7 +94,8 @@ def make_sac(env: VecEnv, seed: int, config: SACConfig | None = None, algo: type
 
 # The four interval edges of the caption regions on the pre-tanh axis, and the dimension of each.
 _EDGES = th.tensor(np.arctanh([-ac.STEER_STRAIGHT, ac.STEER_STRAIGHT, -ac.ACCEL_HOLD, ac.ACCEL_HOLD]), dtype=th.float32)
-_EDGE_DIMS = [ac.STEER, ac.STEER, ac.ACCEL, ac.ACCEL]
+_EDGE_DIMS = th.tensor([ac.STEER, ac.STEER, ac.ACCEL, ac.ACCEL])
+assert (LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER) == tuple(range(N_ACTIONS))  # the column order below
 
 
 def region_probabilities(mean: th.Tensor, std: th.Tensor) -> th.Tensor:
@@ -102,13 +103,17 @@ def region_probabilities(mean: th.Tensor, std: th.Tensor) -> th.Tensor:
 
     ``mean`` and ``std`` are the pre-tanh Gaussian's, (batch, 2) in (acceleration, steering)
     order; SAC acts with ``tanh(u)``, so ``P(a_i < t) = Phi((atanh(t) - mean_i) / std_i)``.
-    One CDF call for the four edges: this runs every gradient step.
+    This runs every gradient step, and at a batch of 256 its cost is the count of autograd
+    ops, not arithmetic: one CDF call for the four edges, one ``index_select`` per input and
+    one ``unbind`` (a column select per use costs a backward op each). Forward values and
+    gradients are bit-identical to the plain column-by-column formula
+    (tests/trainer/test_prll_sac.py keeps it as the reference).
     """
-    cdf = th.special.ndtr((_EDGES - mean[:, _EDGE_DIMS]) / std[:, _EDGE_DIMS])  # P(steer < -t), P(steer < t), ...
-    left, straight, right = cdf[:, 0], cdf[:, 1] - cdf[:, 0], 1.0 - cdf[:, 1]
-    slower, faster, idle = straight * cdf[:, 2], straight * (1.0 - cdf[:, 3]), straight * (cdf[:, 3] - cdf[:, 2])
-    columns = {LANE_LEFT: left, IDLE: idle, LANE_RIGHT: right, FASTER: faster, SLOWER: slower}
-    return th.stack([columns[m] for m in range(N_ACTIONS)], dim=1)
+    cdf = th.special.ndtr((_EDGES - mean.index_select(1, _EDGE_DIMS)) / std.index_select(1, _EDGE_DIMS))
+    steer_lo, steer_hi, accel_lo, accel_hi = cdf.unbind(1)  # P(steer < -t), P(steer < t), P(accel < -h), P(accel < h)
+    left, straight, right = steer_lo, steer_hi - steer_lo, 1.0 - steer_hi
+    slower, faster, idle = straight * accel_lo, straight * (1.0 - accel_hi), straight * (accel_hi - accel_lo)
+    return th.stack([left, idle, right, faster, slower], dim=1)  # LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER
 
 
 class PRLLSAC(SAC):

@@ -37,6 +37,38 @@ def test_region_masses_match_the_captioner_on_samples():
         assert np.allclose(share, probs[i].numpy(), atol=0.01), (i, share, probs[i])
 
 
+def reference_region_probabilities(mean: th.Tensor, std: th.Tensor) -> th.Tensor:
+    """The masses written column by column, as first shipped (the backbones25k SAC cells trained with it)."""
+    from labels import action_captioner as ac
+    from labels.vocab import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, SLOWER
+
+    edges = th.tensor(np.arctanh([-ac.STEER_STRAIGHT, ac.STEER_STRAIGHT, -ac.ACCEL_HOLD, ac.ACCEL_HOLD]), dtype=th.float32)
+    dims = [ac.STEER, ac.STEER, ac.ACCEL, ac.ACCEL]
+    cdf = th.special.ndtr((edges - mean[:, dims]) / std[:, dims])
+    left, straight, right = cdf[:, 0], cdf[:, 1] - cdf[:, 0], 1.0 - cdf[:, 1]
+    slower, faster, idle = straight * cdf[:, 2], straight * (1.0 - cdf[:, 3]), straight * (cdf[:, 3] - cdf[:, 2])
+    columns = {LANE_LEFT: left, IDLE: idle, LANE_RIGHT: right, FASTER: faster, SLOWER: slower}
+    return th.stack([columns[m] for m in range(N_ACTIONS)], dim=1)
+
+
+def test_region_probabilities_and_their_gradients_are_bit_identical_to_the_reference():
+    """The op-lean formula changes no bit of PRLL-SAC's training (forward and both gradients)."""
+
+    def masses_and_grads(fn, seed):
+        g = th.Generator().manual_seed(seed)
+        mean = (2 * th.randn(256, 2, generator=g)).requires_grad_()
+        log_std = th.randn(256, 2, generator=g).requires_grad_()
+        similarity, has = th.rand(256, N_ACTIONS, generator=g), (th.rand(256, generator=g) < 0.3).float()
+        probs = fn(mean, log_std.exp())
+        (-0.1 * ((probs * similarity).sum(dim=1) * has).mean()).backward()
+        return probs.detach(), mean.grad, log_std.grad
+
+    for seed in range(50):
+        for ours, reference in zip(masses_and_grads(region_probabilities, seed),
+                                   masses_and_grads(reference_region_probabilities, seed)):
+            assert th.equal(ours, reference), seed
+
+
 def favoured_mass(model, obs):
     with th.no_grad():
         mean, log_std, _ = model.actor.get_action_dist_params(model.policy.obs_to_tensor(obs)[0])
