@@ -97,8 +97,7 @@ def bench_retrain(env_id: str, home: Path, rounds: int, steps: int) -> float:
     cfg = retrain.RetrainConfig(home=str(home), method="il+rs", env_id=env_id, timesteps=steps)
     table, _ = retrain.load_labels(cfg, retrain.Artifacts(str(home)))
 
-    def wrap(env):
-        return CriticShaping(ImitationBonus(env, table, steps), table, steps)
+    wrap = cfg.spec.wrapper(cfg, table)
 
     ratios = []
     for _ in range(rounds):
@@ -127,7 +126,9 @@ def guidance_cost_us(env_id: str, table) -> tuple[float, float]:
     machine's drift cannot blur, beside the end-to-end ratio.
     """
     env = make_env(env_id)
-    wrap = CriticShaping(ImitationBonus(make_env(env_id), table, 10_000), table, 10_000)
+    d = retrain.RetrainConfig()  # the default weights (pipeline/defaults.py)
+    wrap = CriticShaping(ImitationBonus(make_env(env_id), table, 10_000, d.beta, d.alpha, d.beta_schedule, d.beta_final),
+                         table, 10_000, d.shaping_gamma)
     obs_list, env_s = [], 0.0
     obs, _ = env.reset(seed=0)
     for i in range(200):

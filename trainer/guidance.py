@@ -11,9 +11,11 @@ logger (``guidance/imitation``, ``guidance/shaping``). PRLL's labels exist only 
 critical-step gate; a lookup outside it is ``info["label_gated"][name]``, neither a hit nor a
 miss (``LabelTable.lookup``).
 
-Example::
+The weights have no defaults here: a method's settings are defined once, in
+``pipeline/defaults.py``, and ``pipeline/methods.py`` passes them. Example::
 
-    env = ImitationBonus(make_env("highway-fast-v0"), table, total_steps=5000)
+    env = ImitationBonus(make_env("highway-fast-v0"), table, total_steps=5000, beta=0.3, alpha=0.2,
+                         schedule="linear", final=0.5)
     obs, _ = env.reset(seed=0)
     obs, reward, terminated, truncated, info = env.step(1)
     info["guidance"]["imitation"]  # +beta_t if 1 was the expert action, -beta_t*alpha if not
@@ -193,8 +195,7 @@ class ImitationBonus(LabelGuidance):
     name = "imitation"
     task = "expert"
 
-    def __init__(self, env, table, total_steps, beta: float = 0.3, alpha: float = 0.2, schedule: str = "linear",
-                 final: float = 0.5):
+    def __init__(self, env, table, total_steps, beta: float, alpha: float, schedule: str, final: float):
         super().__init__(env, table, total_steps)
         decay(schedule, 0.0, final)  # fail now on a bad schedule, not at the first step
         self.beta, self.alpha, self.schedule, self.final = beta, alpha, schedule, final
@@ -213,7 +214,7 @@ class CriticShaping(LabelGuidance):
     name = "shaping"
     task = "critic"
 
-    def __init__(self, env, table, total_steps, gamma: float = 0.3):
+    def __init__(self, env, table, total_steps, gamma: float):
         super().__init__(env, table, total_steps)
         self.gamma = gamma
 
@@ -227,7 +228,7 @@ class PreferenceReward(LabelGuidance):
     name = "preference"
     task = "verdicts"
 
-    def __init__(self, env, table: LabelTable, total_steps: int, sigma: float = 0.5) -> None:
+    def __init__(self, env, table: LabelTable, total_steps: int, sigma: float) -> None:
         super().__init__(env, table, total_steps)
         if not 0.0 <= sigma <= 1.0:
             raise ValueError("sigma must be in [0, 1]")
@@ -250,7 +251,7 @@ class SimilarityReward(LabelGuidance):
     name = "ellm"
     task = "similarity"
 
-    def __init__(self, env, table: LabelTable, total_steps: int, weight: float = 1.0) -> None:
+    def __init__(self, env, table: LabelTable, total_steps: int, weight: float) -> None:
         super().__init__(env, table, total_steps)
         self.weight = weight
 

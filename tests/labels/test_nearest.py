@@ -92,7 +92,8 @@ def test_wrapper_counts_exact_and_nearest_hits_apart():
     key, _, f = cap.describe(obs)
     env.close()
     wrapped = ImitationBonus(make_env("highway-fast-v0"),
-                             LabelTable(cap, expert={key: 1}, on_miss="nearest", state_features={key: f}), 10)
+                             LabelTable(cap, expert={key: 1}, on_miss="nearest", state_features={key: f}), 10,
+                             beta=0.3, alpha=0.2, schedule="linear", final=0.5)
     wrapped.reset(seed=3)
     sources = []
     for _ in range(6):

@@ -6,6 +6,7 @@ from trainer.env import make_env
 from trainer.guidance import CriticShaping, ImitationBonus, LabelTable, PreferenceReward, SimilarityReward, decay
 
 ACTIONS = [3, 1, 0, 4, 2, 1, 1, 3, 2, 0]
+IMITATION = {"beta": 0.3, "alpha": 0.2, "schedule": "linear", "final": 0.5}
 
 
 def plain_rewards(seed=3):
@@ -62,7 +63,7 @@ def test_imitation_bonus_and_linear_decay():
 
 
 def test_a_miss_adds_nothing_and_is_counted():
-    env = ImitationBonus(make_env("highway-fast-v0"), LabelTable(Captioner()), total_steps=10)
+    env = ImitationBonus(make_env("highway-fast-v0"), LabelTable(Captioner()), total_steps=10, **IMITATION)
     env.reset(seed=3)
     base = plain_rewards()
     for a, r0 in zip(ACTIONS, base):
@@ -81,7 +82,7 @@ def test_decay(schedule, p, final, expected):
 
 def test_unknown_schedule_fails_at_construction():
     with pytest.raises(ValueError, match="schedule"):
-        ImitationBonus(make_env("highway-fast-v0"), LabelTable(Captioner()), 10, schedule="cosine")
+        ImitationBonus(make_env("highway-fast-v0"), LabelTable(Captioner()), 10, **(IMITATION | {"schedule": "cosine"}))
 
 
 def test_preference_reward_arithmetic():
@@ -101,7 +102,8 @@ def test_ellm_term_is_the_stored_similarity_on_a_hit_and_nothing_on_a_miss():
     """ELLM: r + T(s, a) on a hit, exactly the stored row's entry; a miss adds 0 and is counted."""
     keys = keys_along()
     rows = {k: np.array([0.1, 0.2, 0.3, 0.4, 0.5], dtype=np.float32) + i for i, k in enumerate(keys[::2])}
-    env = SimilarityReward(make_env("highway-fast-v0"), LabelTable(Captioner(), similarity=rows), total_steps=100)
+    env = SimilarityReward(make_env("highway-fast-v0"), LabelTable(Captioner(), similarity=rows), total_steps=100,
+                           weight=1.0)
     env.reset(seed=3)
     base = plain_rewards()
     for i, (a, r0) in enumerate(zip(ACTIONS, base)):
