@@ -31,7 +31,7 @@ from labels.vocab import ROLLOUT  # noqa: E402
 import torch  # noqa: E402
 
 from labels.captioner import Captioner, CaptionerConfig  # noqa: E402
-from pipeline import label, retrain, rollout  # noqa: E402
+from pipeline import defaults, label, retrain, rollout  # noqa: E402
 from trainer.callbacks import GuidanceLogger  # noqa: E402
 from trainer.env import lanes_count, make_env, make_vec_env  # noqa: E402
 from trainer.guidance import CriticShaping, ImitationBonus  # noqa: E402
@@ -84,7 +84,7 @@ def train_steps_per_s(env_id: str, steps: int, wrap, table=None) -> float:
     ppo = replace(PPOConfig(), learning_rate=0.0)
     venv = make_vec_env(env_id, seed=0, wrap=wrap)
     if table is not None:
-        model = make_ppo(venv, seed=0, config=ppo, algo=PRLLPPO, prll_alpha=0.1, similarity_fn=SimilarityLookup(table))
+        model = make_ppo(venv, seed=0, config=ppo, algo=PRLLPPO, prll_alpha=defaults.PRLL_ALPHA, similarity_fn=SimilarityLookup(table))
     else:
         model = make_ppo(venv, seed=0, config=ppo)
     cb = [GuidanceLogger()] if wrap else []

@@ -77,7 +77,7 @@ def label(
     teacher: Annotated[str, typer.Option(envvar="LLMPPO_TEACHER", help="rules (embedded, not an LLM) or http (an OpenAI-compatible server).")] = "rules",
     tasks: Annotated[str, typer.Option(envvar="LLMPPO_TASKS", help="Comma-separated tasks: expert,critic,suggest,prefer (the last two are PRLL's).")] = "expert,critic",
     k: Annotated[int, typer.Option("--k", envvar="LLMPPO_K", help="PRLL: suggestions per state.")] = 3,
-    preference: Annotated[list[str], typer.Option("--preference", envvar="LLMPPO_PREFERENCE", help="PRLL: preference(s) to ask about (cautious, urgent); repeat for several.")] = ["cautious-1"],
+    preference: Annotated[list[str], typer.Option("--preference", envvar="LLMPPO_PREFERENCE", help="PRLL: preference(s) to ask about (cautious, urgent); repeat for several.")] = [defaults.PREFERENCE],
     gate: Annotated[str, typer.Option(envvar="LLMPPO_GATE", help="PRLL: which states get suggest/prefer: critical | danger-ahead | all.")] = "critical",
     base_url: Annotated[str, typer.Option(envvar="LLMPPO_BASE_URL", help="http teacher: server root with /v1, e.g. http://localhost:8000/v1.")] = "http://127.0.0.1:8000/v1",
     model: Annotated[str, typer.Option(envvar="LLMPPO_MODEL", help="http teacher: the model name the server serves.")] = "default",

@@ -4,6 +4,8 @@ This module imports nothing heavy, so ``llmppo --help`` stays fast. The Makefile
 a few of them in its own syntax; tests/pipeline/test_defaults.py fails when they drift.
 """
 
+from labels.preferences import DEFAULT_PREFERENCE
+
 TIMESTEPS = 10000
 """PPO training budget of retrain and of every experiment cell [env steps] on highway-v0.
 
@@ -50,7 +52,7 @@ PRLL_ALPHA = 0.1
 """PRLL regulariser weight alpha: loss - alpha * sum_a pi(a|s) T(s, a)."""
 SIGMA = 0.5
 """PRLL preference reward weight sigma in [0, 1]."""
-PREFERENCE = "cautious-1"
-"""PRLL preference whose verdicts prll-rs rewards."""
+PREFERENCE = DEFAULT_PREFERENCE
+"""PRLL preference whose verdicts prll-rs rewards (and that the label stage asks about)."""
 ELLM_WEIGHT = 1.0
 """ELLM similarity reward weight (ELLM adds T at weight 1)."""

@@ -34,8 +34,8 @@ BACKBONES = {
 }
 
 
-def make_model(algo: str, venv, seed: int, config, prll_alpha: float | None = None, similarity_fn=None):
-    """A seeded model of backbone ``algo``; with ``similarity_fn``, its PRLL subclass."""
+def make_model(algo: str, venv, seed: int, config, prll_alpha: float, similarity_fn=None):
+    """A seeded model of backbone ``algo``; with ``similarity_fn``, its PRLL subclass at weight ``prll_alpha``."""
     b = BACKBONES[algo]
     if similarity_fn is None:
         return b.make(venv, seed=seed, config=config)

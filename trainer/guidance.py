@@ -40,12 +40,13 @@ GATED_TASKS = ("similarity", "verdicts")
 """PRLL's labels exist only inside the critical-step gate; ``nearest`` fills them only there too."""
 
 
-def decay(schedule: str, progress: float, final: float = 0.5) -> float:
+def decay(schedule: str, progress: float, final: float) -> float:
     """Weight multiplier at training progress p in [0, 1], going from 1 to ``final``.
 
     constant: 1 throughout; linear: 1 - (1 - final) * p; exponential: final ** p (geometric).
     Decaying to 0 undid most of the imitation at our small budgets (SR 40% against 62%
-    with a constant beta at 6000 steps, see the README), hence the default floor of 0.5.
+    with a constant beta at 6000 steps, see the README), hence a floor; its value is
+    pipeline/defaults.py BETA_FINAL.
     """
     p = min(max(progress, 0.0), 1.0)
     if not 0.0 <= final <= 1.0:

@@ -63,10 +63,24 @@ def test_guidance_weights_are_defined_once():
                "beta_final": defaults.BETA_FINAL, "shaping_gamma": defaults.SHAPING_GAMMA,
                "prll_alpha": defaults.PRLL_ALPHA, "sigma": defaults.SIGMA, "preference": defaults.PREFERENCE,
                "ellm_weight": defaults.ELLM_WEIGHT}
+    def default(fn, name):
+        return inspect.signature(fn).parameters[name].default
+
     params = inspect.signature(cli.retrain).parameters
     for name, value in weights.items():
         assert params[name].default == value, name
         assert getattr(retrain.RetrainConfig, name) == value, name
+    from labels.preferences import DEFAULT_PREFERENCE
+    from trainer.prll import PRLLPPO
+    from trainer.prll_dqn import PRLLDQN
+    from trainer.prll_sac import PRLLSAC
+
+    assert default(cli.label, "preference") == [DEFAULT_PREFERENCE] and defaults.PREFERENCE == DEFAULT_PREFERENCE
+    for algo in (PRLLPPO, PRLLDQN, PRLLSAC):  # SB3 gives every argument a default; these restate ours
+        assert inspect.signature(algo.__init__).parameters["prll_alpha"].default == defaults.PRLL_ALPHA, algo
+    retrain_source = inspect.getsource(retrain.RetrainConfig)
+    for name in weights:
+        assert re.search(rf"^    {name}: \w+ = defaults\.", retrain_source, re.M), name
     cli_source = inspect.getsource(cli.retrain)
     for name in weights:  # no literal default left beside the option
         assert re.search(rf"^\s+{name}: .*\] = defaults\.", cli_source, re.M), name
