@@ -204,8 +204,12 @@ def sample_efficiency(curves: dict[str, dict], metric: str = "mean_return") -> d
     return reach
 
 
+SWEEP_METRICS = ("env_return", "sr", "mean_speed", "distance")
+
+
 def sweep_points(cells: list[dict]) -> dict[str, dict[str, list[dict]]]:
-    """setting -> method -> [{value, seeds, env_return, env_return_std, sr, sr_std}], default cells included."""
+    """setting -> method -> [{value, seeds, and mean and std of env_return, sr, mean_speed, distance}], default cells
+    included: a setting that buys return by braking shows it in speed and distance beside the return."""
     out: dict[str, dict[str, list]] = {}
     for setting in sorted({c["setting"] for c in cells if c["setting"]}):
         field_name, users = SWEEPABLE[setting]
@@ -217,8 +221,8 @@ def sweep_points(cells: list[dict]) -> dict[str, dict[str, list[dict]]]:
                 value = c["value"] if c["setting"] == setting else c["config"]["training"][field_name]
                 by_value.setdefault(float(value), []).append(c)
             out.setdefault(setting, {})[method] = [
-                {"value": v, "seeds": len(cs), **{k: _mean([c[k] for c in cs]) for k in ("env_return", "sr")},
-                 **{f"{k}_std": _std([c[k] for c in cs]) for k in ("env_return", "sr")}}
+                {"value": v, "seeds": len(cs), **{k: _mean([c[k] for c in cs]) for k in SWEEP_METRICS},
+                 **{f"{k}_std": _std([c[k] for c in cs]) for k in SWEEP_METRICS}}
                 for v, cs in sorted(by_value.items())
             ]
     return out
@@ -563,12 +567,14 @@ def render(data: dict, figures: dict[str, str], command: str | None) -> str:
     sweeps = data["sweeps"]
     if sweeps:
         lines += ["## Sweeps", "", f"![sweeps]({figures['sweeps']})", "",
-                  "| setting | method | value | env return | SR % | seeds |", "|---|---|---|---|---|---|"]
+                  "| setting | method | value | env return | SR % | speed m/s | distance m | seeds |",
+                  "|---|---|---|---|---|---|---|---|"]
         for setting, by_method in sweeps.items():
             for method, pts in by_method.items():
                 for p in pts:
                     lines.append(f"| {setting} | {method} | {p['value']:g} | {_pm(p['env_return'], p['env_return_std'], 2)}"
-                                 f" | {_pm(p['sr'], p['sr_std'])} | {p['seeds']} |")
+                                 f" | {_pm(p['sr'], p['sr_std'])} | {_pm(p['mean_speed'], p['mean_speed_std'])}"
+                                 f" | {_pm(p['distance'], p['distance_std'], 0)} | {p['seeds']} |")
         lines.append("")
     if "ablation" in figures:
         by_method = {m["method"]: m for m in data["methods"]}

@@ -144,6 +144,13 @@ def test_report_numbers_equal_sql_and_figures_exist(experiment_home, tmp_path):
     # il's terms have no gate: none of its lookups is outside it
     assert f"| il | 2 | {100 * hits / (hits + misses):.1f} | 0.0 | {hits + misses} | 0.0 (2 cells) |" in md
     assert "No labelling rounds in this home" in md
+    # the sweep's rows: il at alpha 0.5 (two seeds) with speed and distance beside its return
+    per_cell = q(home, """select avg(e.total_reward), 100 * avg(case when e.crashed then 0 else 1 end),
+        avg(e.mean_speed), avg(e.distance) from evaluations e join experiment_cells c on e.run_id = c.eval_run_id
+        where c.method = 'il' and c.setting = 'alpha' and c.value = 0.5 group by c.cell""")
+    (ret, ret_sd), (sr, sr_sd), (speed, speed_sd), (dist, dist_sd) = [(np.mean(v), np.std(v, ddof=1)) for v in zip(*per_cell)]
+    assert (f"| alpha | il | 0.5 | {ret:.2f} ± {ret_sd:.2f} | {sr:.1f} ± {sr_sd:.1f} | {speed:.1f} ± {speed_sd:.1f} | "
+            f"{dist:.0f} ± {dist_sd:.0f} | 2 |") in lines
 
 
 def test_readme_section_is_replaced_and_stable(experiment_home, tmp_path):
