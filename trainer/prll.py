@@ -9,10 +9,7 @@ a rollout-buffer subclass (filled from the observation when the step is added) a
 tests/trainer/test_prll.py diffs the two sources, so an SB3 upgrade that changes
 ``train()`` fails there instead of silently training the old algorithm. Samples whose
 state has no similarity row (outside the critical-step gate, or never labelled)
-contribute nothing. pi(.|s) is the distribution SB3's ``evaluate_actions`` built for the PPO
-loss of the same minibatch (kept on the policy's ``action_dist``, as PRLLSAC reads the
-actor's): a second actor pass would cost about 5% of training throughput and compute the
-same probabilities (tests/trainer/test_prll.py). The preference reward (PRLL eq. 8-10) is a reward wrapper:
+contribute nothing. The preference reward (PRLL eq. 8-10) is a reward wrapper:
 ``trainer.guidance.PreferenceReward``.
 """
 
@@ -159,7 +156,6 @@ class PRLLPPO(PPO):
                     actions = rollout_data.actions.long().flatten()
 
                 values, log_prob, entropy = self.policy.evaluate_actions(rollout_data.observations, actions)
-                pi_dist = self.policy.action_dist.distribution  # PRLL: pi(.|s) of this very forward pass
                 values = values.flatten()
                 # Normalize advantage
                 advantages = rollout_data.advantages
@@ -205,7 +201,7 @@ class PRLLPPO(PPO):
                 loss = policy_loss + self.ent_coef * entropy_loss + self.vf_coef * value_loss
                 # PRLL eq. 5-7: pull probability mass towards actions similar to the suggestions;
                 # PRLL: samples without a similarity row are masked out (they contribute nothing).
-                probs = pi_dist.probs  # PRLL
+                probs = self.policy.get_distribution(rollout_data.observations).distribution.probs  # PRLL
                 expected_similarity = (probs * rollout_data.similarity).sum(dim=1)  # PRLL
                 prll_reg = -self.prll_alpha * (expected_similarity * rollout_data.has_similarity).mean()  # PRLL
                 prll_regs.append(prll_reg.item())  # PRLL

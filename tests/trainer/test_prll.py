@@ -48,24 +48,6 @@ def test_one_update_raises_the_favoured_action():
     assert after - before > (after0 - before0) + 0.005  # ... beyond what the PPO loss alone did
 
 
-def test_the_regulariser_reads_pi_of_the_ppo_loss_forward_pass():
-    """PRLLPPO.train takes pi(.|s) from SB3's evaluate_actions (no second actor pass): SB3's
-    CategoricalDistribution keeps the distribution it built on the policy's ``action_dist``.
-    Fails if an SB3 upgrade stops doing so (the regulariser would read a stale pi)."""
-    venv = make_vec_env("highway-fast-v0", seed=0)
-    model = make_ppo(venv, seed=0, config=PPOConfig(n_steps=32, batch_size=32, n_epochs=1), algo=PRLLPPO,
-                     similarity_fn=FavourOne())
-    collect(model, 32)
-    data = next(model.rollout_buffer.get(32))
-    model.policy.get_distribution(data.observations[:5])  # an earlier pass on other states
-    _, log_prob, _ = model.policy.evaluate_actions(data.observations, data.actions.long().flatten())
-    stashed = model.policy.action_dist.distribution
-    assert stashed.probs.requires_grad and stashed.probs.shape == (32, N_ACTIONS)
-    assert th.equal(stashed.log_prob(data.actions.long().flatten()), log_prob)
-    with th.no_grad():
-        assert th.equal(stashed.probs, model.policy.get_distribution(data.observations).distribution.probs)
-
-
 def test_unlabelled_samples_contribute_nothing():
     class Nothing:
         def __call__(self, obs):
