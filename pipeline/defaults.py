@@ -44,8 +44,14 @@ ALPHA = 0.2
 """Imitation penalty ratio alpha: a non-expert action costs beta * alpha (eq. 1)."""
 BETA_SCHEDULE = "linear"
 """How beta decays over training (trainer/guidance.py SCHEDULES)."""
-BETA_FINAL = 0.5
-"""beta at the end of training, as a fraction of beta."""
+BETA_FINAL = 0.0
+"""beta at the end of training, as a fraction of beta: decayed away completely.
+
+Chosen on the validation seeds (experiment ``beta``: ``llmppo experiment --name beta --methods il
+--sweep beta_final=0,0.25,0.5,1 --eval-seeds validation --timesteps 25000 --seeds 0,1,2`` on
+highway-v0, 50 episodes; results/beta.json, README "Choosing beta_final"): env return 21.51 ± 0.71
+at 0 against 19.70 ± 0.23 at 0.25 and 18.93 ± 0.76 at 0.5 (the earlier default), SR 85% against
+65%, further down the road (607 m against 543 m)."""
 SHAPING_GAMMA = 0.3
 """Reward-shaping weight gamma (LLM-PPO eq. 2)."""
 PRLL_ALPHA = 0.1

@@ -44,9 +44,8 @@ def decay(schedule: str, progress: float, final: float) -> float:
     """Weight multiplier at training progress p in [0, 1], going from 1 to ``final``.
 
     constant: 1 throughout; linear: 1 - (1 - final) * p; exponential: final ** p (geometric).
-    Decaying to 0 undid most of the imitation at our small budgets (SR 40% against 62%
-    with a constant beta at 6000 steps, see the README), hence a floor; its value is
-    pipeline/defaults.py BETA_FINAL.
+    The default ``final`` is pipeline/defaults.py BETA_FINAL (0: the bonus is gone by the
+    end of training), chosen on the validation seeds.
     """
     p = min(max(progress, 0.0), 1.0)
     if not 0.0 <= final <= 1.0:
