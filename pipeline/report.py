@@ -504,8 +504,37 @@ def headline(data: dict) -> list[str]:
                      "along the car's heading, does not see): " + ", ".join(
                          f"{m['method']} ({100 * p:.0f}%: {m['distance']:.0f} m at {m['mean_speed']:.1f} m/s)"
                          for m, p in astray) + ".")
+    settings = guidance_settings(data["cells"])
+    if settings:
+        lines.append("Guidance settings, as the cells' configs record them: "
+                     + "; ".join(f"{method}: {text}" for method, text in settings.items()) + ".")
     lines.append("")
     return lines
+
+
+def guidance_settings(cells: list[dict]) -> dict[str, str]:
+    """Guided method -> its weights as its default cells trained with (``beta_final 0``).
+
+    A grid built over several commands can hold cells trained under different defaults;
+    a weight whose cells disagree lists each value with its count of cells, so a mixed
+    row cannot pass for a uniform one."""
+    out = {}
+    for method in sorted({c["method"] for c in cells if c["setting"] is None}, key=_method_rank):
+        parts = registry.split_name(method)
+        names = registry.METHODS[parts[0]].settings if parts else []
+        mine = [c["config"]["training"] for c in cells if c["method"] == method and c["setting"] is None]
+        texts = []
+        for name in names:
+            counts: dict[str, int] = {}
+            for training in mine:
+                value = training.get(name)
+                key = f"{value:g}" if isinstance(value, (int, float)) else str(value)
+                counts[key] = counts.get(key, 0) + 1
+            texts.append(f"{name} " + (next(iter(counts)) if len(counts) == 1 else
+                                       " / ".join(f"{v} ({n} cell{'s' if n > 1 else ''})" for v, n in counts.items())))
+        if texts:
+            out[method] = ", ".join(texts)
+    return out
 
 
 def road_progress(m: dict) -> float | None:

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from labels.store import LabelStore
-from pipeline import experiment, report
+from pipeline import defaults, experiment, report
 from pipeline.common import BadInput
 
 TINY = dict(env_id="highway-fast-v0", timesteps=256, curve_every=128, curve_episodes=2, eval_episodes=4)
@@ -89,6 +89,20 @@ def test_cells_recorded_before_the_gated_count_get_it_from_their_cards(experimen
     assert q(home, "select label_gated from experiment_cells where cell = 'baseline-s0'")[0][0] is None
 
 
+def test_guidance_settings_show_a_grid_mixed_over_defaults():
+    """Cells trained under two defaults of beta_final: the row says so, with its count of cells."""
+    def cell(method, seed, **training):
+        return {"method": method, "seed": seed, "setting": None, "config": {"training": training}}
+
+    il = {"beta": 0.3, "alpha": 0.2, "beta_schedule": "linear"}
+    cells = [cell("il", 0, **il, beta_final=0.0), cell("il", 1, **il, beta_final=0.0), cell("il", 2, **il, beta_final=0.5),
+             cell("baseline", 0), cell("prll-sac", 0, prll_alpha=0.1, sigma=0.5, preference="cautious-1"),
+             {**cell("il", 0, **il, beta_final=1.0), "setting": "beta_final"}]  # a sweep cell is not a default one
+    assert report.guidance_settings(cells) == {
+        "il": "beta 0.3, alpha 0.2, beta_schedule linear, beta_final 0 (2 cells) / 0.5 (1 cell)",
+        "prll-sac": "prll_alpha 0.1, sigma 0.5, preference cautious-1"}
+
+
 def test_report_reads_a_store_from_before_the_gated_count(experiment_home, tmp_path):
     """The report opens the store read-only, which does not migrate: a schema-8 store still reports."""
     import shutil
@@ -144,6 +158,9 @@ def test_report_numbers_equal_sql_and_figures_exist(experiment_home, tmp_path):
     # il's terms have no gate: none of its lookups is outside it
     assert f"| il | 2 | {100 * hits / (hits + misses):.1f} | 0.0 | {hits + misses} | 0.0 (2 cells) |" in md
     assert "No labelling rounds in this home" in md
+    # the guidance weights the il cells trained with, read from their configs (the defaults)
+    assert "Guidance settings, as the cells' configs record them: il: beta 0.3, alpha 0.2, beta_schedule linear, " \
+           f"beta_final {defaults.BETA_FINAL:g}." in md
     # the sweep's rows: il at alpha 0.5 (two seeds) with speed and distance beside its return
     per_cell = q(home, """select avg(e.total_reward), 100 * avg(case when e.crashed then 0 else 1 end),
         avg(e.mean_speed), avg(e.distance) from evaluations e join experiment_cells c on e.run_id = c.eval_run_id
