@@ -232,7 +232,7 @@ def test_headline_judges_each_backbone_against_its_own_baseline():
     methods = [_method_row("baseline", 20.0, 70.0), _method_row("prll", 20.5, 70.0),
                _method_row("baseline-dqn", 10.0, 40.0), _method_row("prll-dqn", 15.0, 50.0),
                _method_row("ellm-sac", 18.0, 60.0)]  # no SAC baseline in this grid: not judged
-    data = {"methods": methods, "references": [], "run": None}
+    data = {"methods": methods, "references": [], "run": None, "cells": []}
     rows = {line.split(" | ")[0]: line for line in report.headline(data) if line.startswith("| ")}
     assert "better** on env return (+5.00" in rows["| PRLL (regulariser + reward) (DQN)"]
     assert "not distinguishable on env return (+0.50" in rows["| PRLL (regulariser + reward)"]
