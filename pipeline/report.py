@@ -11,6 +11,7 @@ import json
 import math
 import os
 import re
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -525,11 +526,8 @@ def guidance_settings(cells: list[dict]) -> dict[str, str]:
         mine = [c["config"]["training"] for c in cells if c["method"] == method and c["setting"] is None]
         texts = []
         for name in names:
-            counts: dict[str, int] = {}
-            for training in mine:
-                value = training.get(name)
-                key = f"{value:g}" if isinstance(value, (int, float)) else str(value)
-                counts[key] = counts.get(key, 0) + 1
+            counts = Counter(f"{v:g}" if isinstance(v := training.get(name), (int, float)) else str(v)
+                             for training in mine)
             texts.append(f"{name} " + (next(iter(counts)) if len(counts) == 1 else
                                        " / ".join(f"{v} ({n} cell{'s' if n > 1 else ''})" for v, n in counts.items())))
         if texts:
