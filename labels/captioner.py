@@ -143,9 +143,14 @@ def _ttc_band(gap_m: float, closing_mps: float) -> str:
     return "long"
 
 
+def kinematics(obs: np.ndarray) -> np.ndarray:
+    """The Kinematics part of a policy observation (5 x 5, flattened 25 floats, or a scene vector)."""
+    return np.asarray(obs).reshape(-1)[: vocab.KINEMATICS_SIZE]
+
+
 def extract_features(obs: np.ndarray, lanes_count: int) -> SceneFeatures:
-    """Discretise one Kinematics observation (5 x 5 or flattened 25 floats)."""
-    rows = np.asarray(obs, dtype=np.float64).reshape(-1, 5)
+    """Discretise one Kinematics observation (5 x 5, flattened 25 floats, or a scene vector's head)."""
+    rows = np.asarray(kinematics(obs), dtype=np.float64).reshape(-1, 5)
     y_range_m = LANE_WIDTH_M * lanes_count
     ego = rows[0]
     ego_y_m = ego[2] * y_range_m
@@ -376,6 +381,44 @@ def caption(f: SceneFeatures, granularity: str = "coarse") -> str:
     raise ValueError(f"unknown granularity {granularity!r}")
 
 
+# ---------------------------------------------------------------- scene vector (policy observation)
+SIDE_STATES = ("none", "free", "blocked")
+AHEAD_STATES = tuple(AHEAD_PHRASES)
+SPEED_BANDS = ("slow", "moderate", "fast")
+GAP_BANDS = ("none", "far", "medium", "near", "close")
+TTC_BANDS = ("none", "long", "short", "imminent")
+REAR_STATES = ("none", "clear", "approaching")
+
+
+def _one_hot(value, values: tuple) -> list[float]:
+    return [float(value == v) for v in values]
+
+
+def _lane_vector(v: LaneView) -> list[float]:
+    return [float(v.exists), *_one_hot(v.ahead_gap, GAP_BANDS), *_one_hot(v.ahead_ttc, TTC_BANDS),
+            float(v.headway_short), *_one_hot(v.rear, REAR_STATES), float(v.beside), float(v.cut_in), float(v.merging)]
+
+
+def scene_vector(f: SceneFeatures, granularity: str = "coarse") -> np.ndarray:
+    """The slots the caption of ``granularity`` is made of, one-hot (float32): what the teacher sees.
+
+    coarse: lane, speed band, lane change under way, ahead state, left and right side state
+    (``coarse_slots``); fine: lane, speed band, rounded speed (ordinal, /30 m/s), lane change,
+    and each lane's gap, time-to-collision, rear and flag slots (``fine_view``'s features).
+    """
+    lane = _one_hot(f.lane, tuple(range(f.lanes_count)))
+    if granularity == "coarse":
+        s = coarse_slots(f)
+        out = [*lane, *_one_hot(s["speed"], SPEED_BANDS), float(s["changing"]), *_one_hot(s["ahead"], AHEAD_STATES),
+               *_one_hot(s["left"], SIDE_STATES), *_one_hot(s["right"], SIDE_STATES)]
+    elif granularity == "fine":
+        out = [*lane, *_one_hot(f.speed_band, SPEED_BANDS), f.speed_mps / 30.0, float(f.changing_lanes),
+               *_lane_vector(f.own), *_lane_vector(f.left), *_lane_vector(f.right)]
+    else:
+        raise ValueError(f"unknown granularity {granularity!r}")
+    return np.asarray(out, dtype=np.float32)
+
+
 def state_key(version: str, caption_text: str) -> str:
     """Stable key of a caption: blake2b over canonical text, never Python's hash()."""
     return hashlib.blake2b(f"{version}\n{caption_text}".encode(), digest_size=16).hexdigest()
@@ -410,6 +453,12 @@ class Captioner:
                 self._keys.clear()
             key = self._keys[raw] = state_key(self.version, self.caption(arr))
         return key
+
+    def scene(self, obs: np.ndarray) -> np.ndarray:
+        """The policy's ``scene`` observation: the flattened Kinematics observation, then ``scene_vector``
+        of the features this captioner's caption shows (so the two can never disagree)."""
+        head = np.asarray(kinematics(obs), dtype=np.float32)
+        return np.concatenate([head, scene_vector(self.features(obs), self.config.granularity)])
 
     def describe(self, obs: np.ndarray) -> tuple[str, str, SceneFeatures]:
         f = self.features(obs)

@@ -94,3 +94,10 @@ EPISODE_STEPS = 30
 SIMS = ("fast", "stock")
 DEFAULT_SIM = "fast"
 GRANULARITIES = ("coarse", "fine")
+POLICY_OBSERVATIONS = ("kinematics", "scene")
+"""What a policy sees (``--policy-obs``): highway-env's Kinematics observation, or ``scene``: the same
+observation plus the captioner's slots of it (labels/captioner.py ``scene_vector``), what the teacher saw."""
+DEFAULT_POLICY_OBS = "kinematics"
+KINEMATICS_SIZE = 25
+"""Floats of the flattened Kinematics observation (5 vehicles x 5 features): the head of every policy
+observation, so a caption, and a state key, read the same from either."""

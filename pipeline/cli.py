@@ -15,7 +15,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from labels.vocab import CURVE, DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, EVALUATION, SUPPORTED_ENVS, VALIDATION
+from labels.vocab import (CURVE, DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS, EVALUATION, POLICY_OBSERVATIONS,
+                          SUPPORTED_ENVS, VALIDATION)
 from pipeline import defaults
 from pipeline.methods import ALGOS, DEFAULT_ALGO, METHOD_NAMES
 from pipeline.common import BadInput
@@ -40,6 +41,7 @@ EvalSeeds = Annotated[str, typer.Option("--eval-seeds", envvar="LLMPPO_EVAL_SEED
 OnMiss = Annotated[str, typer.Option("--on-miss", envvar="LLMPPO_ON_MISS", help="A state without a label gets: none (no guidance term, a miss) or nearest (the closest labelled state's label by the caption's features, counted apart as a nearest hit).")]
 Backend = Annotated[str, typer.Option("--backend", envvar="LLMPPO_BACKEND", help="Where the work runs: local (processes on this machine) or ray (Ray tasks; needs the ray extra).")]
 RayAddress = Annotated[Optional[str], typer.Option("--ray-address", envvar="LLMPPO_RAY_ADDRESS", help="Ray cluster to join: auto (this node's, as under `ray job submit`), host:6379 or ray://host:10001; unset: --backend ray starts a local Ray with --jobs CPUs.")]
+PolicyObs = Annotated[str, typer.Option("--policy-obs", envvar="LLMPPO_POLICY_OBS", help=f"What the policy sees: {' or '.join(POLICY_OBSERVATIONS)} (highway-env's Kinematics observation plus the caption's slots at --granularity: what the teacher saw). Recorded in the model's card; evaluate reads it from there.")]
 MaxSteps = Annotated[int, typer.Option("--max-steps", envvar="LLMPPO_MAX_STEPS", help="Policy steps per episode at most (paper: 30).")]
 
 
@@ -63,18 +65,21 @@ def rollout(
     deterministic: Annotated[bool, typer.Option(help="Greedy actions instead of sampled ones.")] = False,
     granularity: Granularity = "coarse",
     sim: Sim = DEFAULT_SIM,
+    policy_obs: PolicyObs = DEFAULT_POLICY_OBS,
 ) -> None:
     """Train (or reuse) the baseline PPO, roll it out, write trajectories/run=<id>/part-<n>.parquet."""
     from pipeline.rollout import RolloutConfig, run
 
     run(RolloutConfig(home=str(home), env_id=env, timesteps=timesteps, episodes=episodes, seed=seed,
-                      max_steps=max_steps, deterministic=deterministic, granularity=granularity, sim=sim), log=err)
+                      max_steps=max_steps, deterministic=deterministic, granularity=granularity, sim=sim,
+                      policy_obs=policy_obs), log=err)
 
 
 @app.command()
 def label(
     home: Home = Path("artifacts"),
-    teacher: Annotated[str, typer.Option(envvar="LLMPPO_TEACHER", help="rules (embedded, not an LLM) or http (an OpenAI-compatible server).")] = "rules",
+    teacher: Annotated[str, typer.Option(envvar="LLMPPO_TEACHER", help="rules (embedded, not an LLM), http (an OpenAI-compatible server) or shuffled (a control: --from's labels permuted across states, no call).")] = "rules",
+    source: Annotated[Optional[str], typer.Option("--from", help="shuffled: the teacher whose expert and critic labels are permuted into teacher shuffled:<name>.")] = None,
     tasks: Annotated[str, typer.Option(envvar="LLMPPO_TASKS", help="Comma-separated tasks: expert,critic,suggest,prefer (the last two are PRLL's).")] = "expert,critic",
     k: Annotated[int, typer.Option("--k", envvar="LLMPPO_K", help="PRLL: suggestions per state.")] = 3,
     preference: Annotated[list[str], typer.Option("--preference", envvar="LLMPPO_PREFERENCE", help="PRLL: preference(s) to ask about (cautious, urgent); repeat for several.")] = [defaults.PREFERENCE],
@@ -101,6 +106,13 @@ def label(
     key refused, unknown model, a run of failures): one line with the cause and what to do.
     The API key of the http teacher comes from LLMPPO_API_KEY (or OPENAI_API_KEY) only.
     """
+    if teacher == "shuffled" or source is not None:
+        if teacher != "shuffled":
+            raise BadInput("--from goes with --teacher shuffled")
+        from pipeline import shuffle
+
+        shuffle.run(str(home), source or "", log=err)
+        return
     from labels.http_teacher import HttpTeacherConfig, TeacherUnavailable
     from pipeline.label import LabelConfig, run
 
@@ -151,6 +163,7 @@ def retrain(
     force: Annotated[bool, typer.Option(help="Train even if an up-to-date model exists.")] = False,
     sim: Sim = DEFAULT_SIM,
     on_miss: OnMiss = "none",
+    policy_obs: PolicyObs = DEFAULT_POLICY_OBS,
 ) -> None:
     """Train PPO (or DQN, SAC: --algo) with guidance looked up in the label store; the teacher is never called."""
     from pipeline.retrain import RetrainConfig, run
@@ -162,7 +175,7 @@ def retrain(
                         seed=seed, max_steps=max_steps, teacher=teacher, prompt_version=prompt_version, beta=beta, alpha=alpha,
                         beta_schedule=beta_schedule, beta_final=beta_final, shaping_gamma=shaping_gamma, prll_alpha=prll_alpha, sigma=sigma, preference=preference,
                         ellm_weight=ellm_weight, algo=algo, granularity=granularity, name=name, force=force, sim=sim,
-                        on_miss=on_miss)
+                        on_miss=on_miss, policy_obs=policy_obs)
     run(cfg, methods=methods, jobs=jobs, log=err)
 
 
@@ -184,6 +197,7 @@ def rounds(
     name: Annotated[Optional[str], typer.Option("--name", help="Series name (rounds.series); default <method>-<granularity>-s<seed> (<method>-<algo>-... off PPO).")] = None,
     sim: Sim = DEFAULT_SIM,
     algo: Annotated[str, typer.Option("--algo", envvar="LLMPPO_ALGO", help=f"Backbone retrained and rolled out each round ({', '.join(ALGO_NAMES)}): label a SAC learner's own states.")] = DEFAULT_ALGO,
+    policy_obs: PolicyObs = DEFAULT_POLICY_OBS,
 ) -> None:
     """Labelling rounds: retrain, roll out the retrained policy, label only its new keys; repeat.
 
@@ -197,7 +211,7 @@ def rounds(
         run(RoundsConfig(home=str(home), rounds=rounds, method=method, env_id=env, timesteps=timesteps, seed=seed,
                          max_steps=max_steps, episodes=episodes, teacher=teacher, base_url=base_url,
                          granularity=granularity, on_miss=on_miss, training_misses=training_misses, name=name,
-                         sim=sim, algo=algo), log=err)
+                         sim=sim, algo=algo, policy_obs=policy_obs), log=err)
     except RoundIncomplete as exc:
         if STATE["debug"]:
             raise
@@ -255,6 +269,7 @@ def experiment(
     on_miss: OnMiss = "none",
     backend: Backend = defaults.BACKEND,
     ray_address: RayAddress = None,
+    policy_obs: PolicyObs = DEFAULT_POLICY_OBS,
 ) -> None:
     """Train and evaluate a grid of methods x seeds x sweeps on the stored labels; resumable.
 
@@ -274,7 +289,7 @@ def experiment(
                          algos=_split([algos]), sweeps=sweeps, env_id=env, timesteps=timesteps, max_steps=max_steps,
                          eval_episodes=eval_episodes, curve_every=curve_every, curve_episodes=curve_episodes,
                          teacher=teacher, granularity=granularity, sim=sim, jobs=jobs, eval_seeds=eval_seeds,
-                         on_miss=on_miss, backend=backend, ray_address=ray_address), log=err)
+                         on_miss=on_miss, backend=backend, ray_address=ray_address, policy_obs=policy_obs), log=err)
 
 
 @app.command()

@@ -26,7 +26,7 @@ from labels.store import LabelStore, StoreError
 from labels.vocab import ACTION_NAMES, EVAL_RANGES
 from pipeline import backends, defaults, methods
 from pipeline.common import check_env_and_sim, Artifacts, BadInput, check_positive, check_protocol, config_hash, model_identity
-from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, lanes_count, make_env
+from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, lanes_count, make_env, policy_captioner, policy_obs_of
 from trainer.metrics import run_episode
 from trainer.policies import REFERENCE_POLICIES
 
@@ -171,17 +171,46 @@ def make_agent(cfg: EvaluateConfig, policy: str, expert: dict[str, int] | None =
     return load_model(model_algo(Artifacts(cfg.home), policy), str(Artifacts(cfg.home).model(policy)))
 
 
-def model_algo(art: Artifacts, policy: str) -> str:
-    """The backbone a saved model was trained with, as its card records it (PPO when it names none)."""
+def model_training(art: Artifacts, policy: str) -> dict:
+    """A saved model's recorded training config ({} for references, teachers and a model without a readable card)."""
     import json
 
     if policy.startswith((REFERENCE_PREFIX, TEACHER_PREFIX)):
-        return methods.DEFAULT_ALGO
+        return {}
     try:
-        training = json.loads(art.model_card(policy).read_text()).get("training") or {}
+        return json.loads(art.model_card(policy).read_text()).get("training") or {}
     except (OSError, ValueError):
-        return methods.DEFAULT_ALGO  # a model without a readable card: SB3's PPO, as before backbones
-    return training.get("algo", methods.DEFAULT_ALGO)
+        return {}  # a model without a readable card: SB3's PPO on Kinematics, as before backbones
+
+
+def model_algo(art: Artifacts, policy: str) -> str:
+    """The backbone a saved model was trained with, as its card records it (PPO when it names none)."""
+    return model_training(art, policy).get("algo", methods.DEFAULT_ALGO)
+
+
+def policy_env(cfg: EvaluateConfig, policy: str, agent=None):
+    """The evaluation env of ``policy``: its backbone's actions and the observation it was trained on.
+
+    A scene model sees the caption's slots of its own granularity; on a road that captions
+    otherwise (another lane count), or when the model's input does not fit the env's, BadInput names both.
+    """
+    art = Artifacts(cfg.home)
+    training = model_training(art, policy)
+    actions = methods.ALGOS[training.get("algo", methods.DEFAULT_ALGO)].actions  # SAC drives with ContinuousAction
+    policy_obs, granularity = policy_obs_of(training)
+    if policy_obs == "scene" and training.get("env_id", cfg.env_id) != cfg.env_id:
+        trained = policy_captioner(training["env_id"], granularity).version
+        here = policy_captioner(cfg.env_id, granularity).version
+        raise BadInput(f"model {policy} sees the scene observation captioned {trained}, but {cfg.env_id} "
+                       f"captions {here}: evaluate it on {training['env_id']}")
+    env = make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim, actions=actions, policy_obs=policy_obs,
+                   granularity=granularity)
+    space = getattr(agent, "observation_space", None)
+    if space is not None and tuple(space.shape) != tuple(env.observation_space.shape):
+        env.close()
+        raise BadInput(f"model {policy} takes observations of shape {tuple(space.shape)}, but its recorded policy "
+                       f"observation {policy_obs!r} on {cfg.env_id} gives {tuple(env.observation_space.shape)}")
+    return env
 
 
 def evaluate_policy(cfg: EvaluateConfig, policy: str, run_id: str, expert: dict[str, int] | None = None) -> list[dict]:
@@ -190,8 +219,7 @@ def evaluate_policy(cfg: EvaluateConfig, policy: str, run_id: str, expert: dict[
 
     torch.set_num_threads(1)
     agent = make_agent(cfg, policy, expert)
-    actions = methods.ALGOS[model_algo(Artifacts(cfg.home), policy)].actions  # SAC drives with ContinuousAction
-    env = make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim, actions=actions)
+    env = policy_env(cfg, policy, agent)
     rows = []
     for i in range(cfg.episodes):
         r = run_episode(env, agent, seed=cfg.seeds.seed(i), episode=i)
@@ -209,13 +237,32 @@ def evaluate_shipped(cfg: EvaluateConfig, policy: str, run_id: str, files: dict[
         return evaluate_policy(replace(cfg, home=scratch), policy, run_id, expert)
 
 
-TABLE_HEADER = (f"{'policy':<34} {'return':>7} {'SR%':>6} {'speed':>6} {'dist m':>7} {'SS_min':>6} {'SS_mean':>7}  "
+NORM_FLOOR = REFERENCE_PREFIX + "always-slower"
+NORM_TOP = RULES_POLICY
+"""The normalised score's anchors, on the same seeds: 0 is braking, 1 the teacher followed through its labels."""
+
+
+def normalised_score(env_return: float, floor: float | None, top: float | None) -> float | None:
+    """(return - always-SLOWER's) / (the teacher's - always-SLOWER's); None without both anchors or a window."""
+    if floor is None or top is None or top == floor:
+        return None
+    return (env_return - floor) / (top - floor)
+
+
+def anchors(rows: list[dict]) -> tuple[float | None, float | None]:
+    """The mean env returns of always-SLOWER and of the rules teacher among summary rows (None if absent)."""
+    by = {r["policy"]: r["mean_return"] for r in rows}
+    return by.get(NORM_FLOOR), by.get(NORM_TOP)
+
+
+TABLE_HEADER = (f"{'policy':<38} {'return':>7} {'norm':>5} {'SR%':>6} {'speed':>6} {'dist m':>7} {'SS_min':>6} {'SS_mean':>7}  "
                 f"action mix % ({'/'.join(a.replace('LANE_', '') for a in ACTION_NAMES)})")
 
 
-def format_row(label: str, r: dict) -> str:
+def format_row(label: str, r: dict, norm: float | None = None) -> str:
     mix = "/".join(f"{100 * x:.0f}" for x in r["action_mix"])
-    return (f"{label:<34} {r['mean_return']:>7.2f} {r['sr']:>6.1f} {r['mean_speed']:>6.2f} {r['distance']:>7.1f} "
+    norm_text = "-" if norm is None else f"{norm:.2f}"
+    return (f"{label:<38} {r['mean_return']:>7.2f} {norm_text:>5} {r['sr']:>6.1f} {r['mean_speed']:>6.2f} {r['distance']:>7.1f} "
             f"{r['ss_min']:>6} {r['ss_mean']:>7.2f}  {mix}")
 
 
@@ -229,11 +276,14 @@ def format_table(rows: list[dict], env_id: str, max_steps: int) -> str:
         "seeds for every policy; ranked by env return (highway-env's own reward, no guidance term)",
         TABLE_HEADER,
     ]
-    lines += [format_row(policy_label(r["policy"]), r) for r in trained]
+    floor, top = anchors(rows)
+    lines += [format_row(policy_label(r["policy"]), r, normalised_score(r["mean_return"], floor, top)) for r in trained]
     if refs:
         lines.append("-- on the same seeds:")
-        lines += [format_row(policy_label(r["policy"]), r) for r in refs]
+        lines += [format_row(policy_label(r["policy"]), r, normalised_score(r["mean_return"], floor, top)) for r in refs]
     paper = "; ".join(f"{m} SR {sr:.0f}% SS_mean {ss:.2f} SS_min {mn}" for m, (sr, ss, mn) in PAPER_TABLE1.items())
+    lines.append("(norm = (return - always SLOWER's) / (the rules teacher's via its labels - always SLOWER's): "
+                 "0 is braking, 1 the teacher)")
     lines.append(f"(paper, LLM-PPO Driver Table 1, highway-v0: {paper}. SR% = episodes without a crash; "
                  "always SLOWER reaches SR 100% there, so read SR beside return and speed)")
     return "\n".join(lines)

@@ -34,7 +34,7 @@ from pipeline import backends, defaults, methods
 from pipeline import evaluate
 from pipeline.evaluate import EvaluateConfig, eval_run_id, evaluate_policy
 from pipeline.retrain import CurveSpec, RetrainConfig, load_labels, train
-from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS
+from trainer.env import DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS
 
 SWEEPABLE = methods.sweepable()
 
@@ -88,6 +88,8 @@ class ExperimentConfig:
     jobs: int = defaults.JOBS
     """Cells trained side by side (processes); 2 uses both cores of this machine. With ``ray`` and
     no address: the CPUs of the local Ray it starts (on a cluster, Ray's CPUs decide)."""
+    policy_obs: str = DEFAULT_POLICY_OBS
+    """What every cell's policy sees, the baseline's included (RetrainConfig.policy_obs): one per grid."""
     on_miss: str = "none"
     """Every cell's miss policy (RetrainConfig.on_miss): part of each guided cell's config when not none."""
     backend: str = defaults.BACKEND
@@ -149,7 +151,8 @@ def plan(cfg: ExperimentConfig) -> list[Cell]:
     """Every cell of the grid, defaults first; a swept value equal to the default is that cell."""
     cells: list[Cell] = []
     base = RetrainConfig(home=cfg.home, env_id=cfg.env_id, timesteps=cfg.timesteps, max_steps=cfg.max_steps,
-                         teacher=cfg.teacher, granularity=cfg.granularity, sim=cfg.sim, on_miss=cfg.on_miss)
+                         teacher=cfg.teacher, granularity=cfg.granularity, sim=cfg.sim, on_miss=cfg.on_miss,
+                         policy_obs=cfg.policy_obs)
     for method, algo in [(m, a) for a in cfg.algos for m in cfg.methods if a in cfg.algos_of(m)]:
         on = methods.model_name(method, algo)  # the cell's method column: the method on its backbone
         for seed in cfg.seeds:
@@ -386,6 +389,7 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
                           "timesteps": cfg.timesteps, "env_id": cfg.env_id, "eval_episodes": cfg.eval_episodes,
                           "curve": cfg.curve.to_dict(), "teacher": cfg.teacher, "cells": len(cells),
                           "eval_seeds": cfg.eval_seeds,
+                          **({"policy_obs": cfg.policy_obs} if cfg.policy_obs != DEFAULT_POLICY_OBS else {}),
                           "ran": len(todo), "references": references},
                          datetime.fromtimestamp(started, timezone.utc), "ok", 0)
     seconds = round(time.time() - started, 1)

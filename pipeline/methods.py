@@ -78,6 +78,7 @@ TERMS = {
         Term("prll_reg", ("suggest",), ("prll_alpha",), {"prll_alpha": "prll_alpha"}, loss=True),
         Term("preference", ("prefer",), ("sigma", "preference"), {"sigma": "sigma"}, wrap=_preference),
         Term("ellm", ("suggest",), ("ellm_weight",), {"ellm_weight": "ellm_weight"}, wrap=_ellm),
+        Term("clone", ("expert",), (), algos=("ppo",)),
     )
 }
 
@@ -112,6 +113,9 @@ class Method:
     """Guidance terms, applied in this order (wrappers innermost first)."""
     paper: str
     """Where it comes from."""
+    learner: str = "rl"
+    """How the model is trained: rl (the backbone on the env, with the terms) or bc (behaviour cloning of
+    the expert labels on the stored trajectory steps: no env step, trainer/bc.py)."""
 
     @property
     def parts(self) -> list[Term]:
@@ -170,6 +174,7 @@ METHODS: dict[str, Method] = {
         Method("prll-rs", "PRLL preference reward", ("preference",), "PRLL eq. 8-10"),
         Method("prll", "PRLL (regulariser + reward)", ("prll_reg", "preference"), "PRLL eq. 5-10"),
         Method("ellm", "ELLM similarity reward", ("ellm",), "ELLM (Du et al. 2023), PRLL's baseline"),
+        Method("bc", "behaviour cloning (bc)", ("clone",), "cross-entropy on the cached expert labels", learner="bc"),
     )
 }
 METHOD_NAMES = tuple(METHODS)

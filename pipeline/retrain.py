@@ -25,10 +25,12 @@ from labels.vocab import CURVE
 from pipeline import defaults, methods
 from labels.store import LabelStore, StoreBusyError, labels_digest
 from pipeline.common import check_env_and_sim, Artifacts, BadInput, atomic_write_json, check_model_name, check_positive, check_protocol, file_sha256, temp_path_for, to_jsonable, versions
-from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, lanes_count, make_env, make_vec_env
+from trainer.env import (DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS, check_policy_obs, lanes_count,
+                         make_env, make_vec_env, policy_obs_identity)
 from labels.preferences import resolve as resolve_preference
 from trainer.guidance import MISS_POLICIES, SCHEDULES, LabelTable
 from trainer.prll import SimilarityLookup
+from trainer.bc import BCConfig
 from trainer.ppo import PPOConfig
 from trainer.prll_dqn import DQNConfig
 from trainer.prll_sac import SACConfig
@@ -85,8 +87,14 @@ class RetrainConfig:
     """What a state without a label gets: none (no guidance term, counted as a miss) or nearest
     (the label of the closest labelled state by the caption's features, labels/nearest.py;
     counted as a nearest hit, apart from exact hits)."""
+    policy_obs: str = DEFAULT_POLICY_OBS
+    """What the policy sees: kinematics (highway-env's observation) or scene (plus the caption's slots,
+    at ``granularity``); part of the model's identity when not kinematics."""
     only_keys: frozenset[str] | None = None
     """Train on the labels of these state keys only (labelling rounds: the keys of earlier rounds)."""
+    data_runs: frozenset[str] | None = None
+    """bc: the trajectory runs to clone from; default the rollout stage's (labelling rounds add their own)."""
+    bc: BCConfig = field(default_factory=BCConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     dqn: DQNConfig = field(default_factory=DQNConfig)
     sac: SACConfig = field(default_factory=SACConfig)
@@ -116,6 +124,10 @@ class RetrainConfig:
             raise BadInput("beta_final must be in [0, 1]")
         if self.on_miss not in MISS_POLICIES:
             raise BadInput(f"unknown miss policy {self.on_miss!r}; use one of {', '.join(MISS_POLICIES)}")
+        try:
+            check_policy_obs(self.policy_obs)
+        except ValueError as exc:
+            raise BadInput(str(exc)) from None
 
     @property
     def model_name(self) -> str:
@@ -145,13 +157,19 @@ class RetrainConfig:
 
     def training_config(self) -> dict:
         algo = methods.algo_identity(self.algo)
+        seen = policy_obs_identity(self.policy_obs, self.granularity)
         if self.method == "baseline":  # the same card as the rollout's baseline, so it is reused, not redone
             return {"method": "baseline", "env_id": self.env_id, "timesteps": self.timesteps, "seed": self.seed,
-                    "max_steps": self.max_steps, self.algo: self.algo_config.to_dict()} | algo
+                    "max_steps": self.max_steps, self.algo: self.algo_config.to_dict()} | algo | seen
         d = to_jsonable(self) | {self.algo: self.algo_config.to_dict()}
-        for k in ("home", "name", "force", "sim", "only_keys", "algo", *(set(methods.ALGOS) - {self.algo})):
+        for k in ("home", "name", "force", "sim", "only_keys", "data_runs", "algo", "policy_obs", "bc",
+                  *(set(methods.ALGOS) - {self.algo})):
             d.pop(k)
+        if self.spec.learner == "bc":  # no env step: the budget is the cloning's, not PPO's
+            d.pop("timesteps")
+            d["bc"] = self.bc.to_dict()
         d.update(algo)
+        d.update(seen)
         if self.on_miss == "none":  # today's behaviour: models trained before the setting existed stay valid
             d.pop("on_miss")
         # keep only the weights this method uses, so a new setting elsewhere does not make
@@ -248,6 +266,12 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
     path, card_path = art.model(cfg.model_name), art.model_card(cfg.model_name)
     wanted = cfg.training_config() | ({"prompt_versions": prompt_versions} if cfg.uses_labels else {})
     wanted_curve = curve.to_dict() if curve else None
+    data = None
+    if cfg.spec.learner == "bc":  # the steps it clones are part of what the model is
+        from pipeline import cloning
+
+        data = cloning.load(art, table, cfg.policy_obs, cfg.data_runs)
+        wanted["data"] = data.digest
     if not cfg.force and path.exists() and card_path.exists():
         card = json.loads(card_path.read_text())
         has_curve = not curve or (card.get("learning_curve") or {}).get("spec") == wanted_curve
@@ -260,7 +284,7 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
     started_at = datetime.now(timezone.utc)
     started = time.time()
     venv = make_vec_env(cfg.env_id, n_envs=1, seed=cfg.seed, max_steps=cfg.max_steps, wrap=cfg.spec.wrapper(cfg, table),
-                         sim=cfg.sim, actions=cfg.actions)
+                         sim=cfg.sim, actions=cfg.actions, policy_obs=cfg.policy_obs, granularity=cfg.granularity)
     lookup = SimilarityLookup(table) if cfg.spec.uses_prll_loss else None
     model = make_model(cfg.algo, venv, cfg.seed, cfg.algo_config, cfg.prll_alpha, lookup)
     stats = GuidanceLogger()
@@ -268,7 +292,7 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
     if progress:
         callbacks.append(TrainingProgress(cfg.timesteps, f"retrain {cfg.model_name}", position))
     learning_curve = None
-    if curve:
+    if curve and data is None:
         import shutil
 
         from stable_baselines3.common.logger import configure
@@ -276,10 +300,17 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
         log_dir = art.logs / cfg.model_name
         shutil.rmtree(log_dir, ignore_errors=True)  # the logs describe the model being trained now
         model.set_logger(configure(str(log_dir), ["csv", "tensorboard"]))
-        learning_curve = LearningCurve(lambda: make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim, actions=cfg.actions),
+        learning_curve = LearningCurve(lambda: make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim, actions=cfg.actions,
+                                                        policy_obs=cfg.policy_obs, granularity=cfg.granularity),
                                        curve.every, curve.episodes)
         callbacks.append(learning_curve)
-    model.learn(cfg.timesteps, callback=callbacks)
+    cloned = None
+    if data is not None:
+        from trainer.bc import clone
+
+        cloned = clone(model.policy, data.obs, data.actions, data.keys, cfg.bc, cfg.seed)
+    else:
+        model.learn(cfg.timesteps, callback=callbacks)
     missed = missed_states(venv, lookup)
     venv.close()
     if lookup is not None:  # the regulariser's lookups, beside the wrappers' ones
@@ -302,11 +333,15 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
                           "similarity": len(table.similarity), "verdicts": len(table.verdicts)},
         "prompt_versions": prompt_versions,
         "captioner": table.captioner.version,
+        "policy_obs": cfg.policy_obs,
         "guidance": guidance,
         "sim": cfg.sim,
-        "learning_curve": {"spec": wanted_curve, "points": learning_curve.points} if learning_curve else None,
+        "learning_curve": ({"spec": wanted_curve, "points": learning_curve.points} if learning_curve
+                           else {"spec": wanted_curve, "points": []} if curve else None),
+        **({"bc": cloned, "data_runs": data.runs} if cloned else {}),
+        "env_steps": {"training": 0 if cloned else cfg.timesteps, **(data.env_steps if data else {})},
         "train_seconds": round(seconds, 1),
-        "steps_per_second": round(cfg.timesteps / seconds, 2),
+        "steps_per_second": None if cloned else round(cfg.timesteps / seconds, 2),
         "model_sha256": file_sha256(path),
         "weights_sha256": weights_sha256(model),
         "started_at": started_at.isoformat(),
@@ -340,11 +375,18 @@ def missed_states(venv, lookup: SimilarityLookup | None = None) -> dict[str, tup
 def describe(result: dict) -> str:
     card = result["card"]
     g = card.get("guidance") or {}
-    head = f"retrain: {card['name']}: {card['training']['timesteps']} steps in {card['train_seconds']} s"
+    head = f"retrain: {card['name']}: {card['training'].get('timesteps', 0)} steps in {card['train_seconds']} s"
     if result["skipped"]:
         head = f"retrain: {card['name']}: up to date"
     if not card.get("teacher"):
         return head + " (no labels used)"
+    if card.get("bc"):
+        b = card["bc"]
+        held = "n/a" if b["heldout_agreement"] is None else f"{100 * b['heldout_agreement']:.1f}%"
+        return (f"retrain: {card['name']}: {'up to date' if result['skipped'] else 'cloned'} from {b['labelled_steps']} "
+                f"labelled steps of {b['keys']} keys ({b['best_epoch']} of {b['epochs']} epochs); agreement with the "
+                f"teacher {100 * b['train_agreement']:.1f}% on its training steps, {held} on {b['heldout_keys']} held-out "
+                f"keys; 0 env steps (the data cost {card['env_steps'].get('rollouts', 0)} rollout steps)")
     nearest, gated = g.get("nearest") or {}, g.get("gated") or {}
     terms = sorted(set(g["hits"]) | set(g["misses"]) | set(nearest) | set(gated))
     rates = []

@@ -39,7 +39,9 @@ from pipeline.common import (
     to_jsonable,
     versions,
 )
-from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, env_config, lanes_count, make_env, make_vec_env
+from labels.captioner import kinematics
+from trainer.env import (DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS, check_policy_obs, env_config,
+                         lanes_count, make_env, make_vec_env, policy_obs_identity)
 from trainer.ppo import PPOConfig, make_ppo, weights_sha256
 
 
@@ -87,10 +89,17 @@ class RolloutConfig:
     sim: str = DEFAULT_SIM
     """Simulator: fast (exact fast core, the default) or stock (highway-env's own code).
     Both give the same trajectories, so the choice is not part of any run's identity."""
+    policy_obs: str = DEFAULT_POLICY_OBS
+    """What the baseline policy sees: kinematics or scene (plus the caption's slots). The Parquet ``obs``
+    column is the Kinematics observation either way; a scene run's identity names it."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def validate(self) -> None:
         check_env_and_sim(self.env_id, self.sim)
+        try:
+            check_policy_obs(self.policy_obs)
+        except ValueError as exc:
+            raise BadInput(str(exc)) from None
         for name in ("timesteps", "episodes", "episodes_per_part"):
             check_positive(name, getattr(self, name))
         check_protocol(self.max_steps, self.seed, self.granularity)
@@ -100,7 +109,8 @@ class RolloutConfig:
 
 def identity_config(cfg: RolloutConfig) -> dict:
     """The settings that make a rollout what it is: not where it is stored, not which simulator."""
-    return {k: v for k, v in to_jsonable(cfg).items() if k != "sim"} | {"home": None}
+    d = {k: v for k, v in to_jsonable(cfg).items() if k not in ("sim", "policy_obs")} | {"home": None}
+    return d | policy_obs_identity(cfg.policy_obs, cfg.granularity)
 
 
 def baseline_training_config(cfg: RolloutConfig) -> dict:
@@ -111,7 +121,7 @@ def baseline_training_config(cfg: RolloutConfig) -> dict:
         "seed": cfg.seed,
         "max_steps": cfg.max_steps,
         "ppo": cfg.ppo.to_dict(),
-    }
+    } | policy_obs_identity(cfg.policy_obs, cfg.granularity)
 
 
 def ensure_baseline(cfg: RolloutConfig, art: Artifacts, log=print):
@@ -135,7 +145,8 @@ def ensure_baseline(cfg: RolloutConfig, art: Artifacts, log=print):
             return model, card
         log(f"rollout: {path} was trained with another config; training a new baseline")
     started = time.time()
-    venv = make_vec_env(cfg.env_id, n_envs=1, seed=cfg.seed, max_steps=cfg.max_steps, sim=cfg.sim)
+    venv = make_vec_env(cfg.env_id, n_envs=1, seed=cfg.seed, max_steps=cfg.max_steps, sim=cfg.sim,
+                        policy_obs=cfg.policy_obs, granularity=cfg.granularity)
     model = make_ppo(venv, seed=cfg.seed, config=cfg.ppo)
     stats = GuidanceLogger()
     model.learn(cfg.timesteps, callback=[stats, TrainingProgress(cfg.timesteps, "baseline PPO")])
@@ -149,6 +160,7 @@ def ensure_baseline(cfg: RolloutConfig, art: Artifacts, log=print):
         "versions": versions(),
         "teacher": None,
         "labels_digest": None,
+        "policy_obs": cfg.policy_obs,
         "train_seconds": round(time.time() - started, 1),
         "model_sha256": file_sha256(path),
         "weights_sha256": weights_sha256(model),
@@ -167,7 +179,8 @@ def roll_out_part(model, cfg: RolloutConfig, run_id: str, episodes: range, capti
     # A SAC policy drives with ContinuousAction; its ``action`` column holds the meta-action its
     # action caption reads as (labels/action_captioner.py), so the column means one thing for all.
     continuous = isinstance(model.action_space, gym.spaces.Box)
-    env = make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim, actions="continuous" if continuous else "discrete")
+    env = make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim, actions="continuous" if continuous else "discrete",
+                   policy_obs=cfg.policy_obs, granularity=cfg.granularity)
     model.set_random_seed(cfg.seed * 1_000_003 + episodes.start)  # sampled actions repeat per part
     cols = {name: [] for name in SCHEMA.names}
     for episode in episodes:
@@ -181,7 +194,7 @@ def roll_out_part(model, cfg: RolloutConfig, run_id: str, episodes: range, capti
             action = action_captioner.meta_action(action) if continuous else action
             for name, value in (
                 ("run_id", run_id), ("episode", episode), ("step", step), ("seed", seed),
-                ("obs", obs.reshape(-1)), ("action", int(action)), ("reward", float(reward)),
+                ("obs", kinematics(obs)), ("action", int(action)), ("reward", float(reward)),
                 ("terminated", bool(terminated)), ("truncated", bool(truncated)),
                 ("crashed", bool(info.get("crashed", False))), ("speed", float(info.get("speed", 0.0))),
                 ("lane", features.lane), ("state_key", key),

@@ -33,7 +33,7 @@ from labels.vocab import ROUND_EPISODES, round_first_episode
 from pipeline import defaults, methods
 from pipeline.common import Artifacts, BadInput, check_env_and_sim, check_positive, config_hash
 from pipeline.retrain import RetrainConfig
-from trainer.env import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS
+from trainer.env import DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS, policy_obs_identity
 
 
 
@@ -69,6 +69,8 @@ class RoundsConfig:
     """Series name (the ``rounds.series`` column); default ``<method>-<granularity>-s<seed>``
     (``<method>-<algo>-<granularity>-s<seed>`` off PPO)."""
     sim: str = DEFAULT_SIM
+    policy_obs: str = DEFAULT_POLICY_OBS
+    """What the learner sees (RetrainConfig.policy_obs); part of the identity when not kinematics."""
     algo: str = methods.DEFAULT_ALGO
     """The backbone retrained and rolled out (ppo, dqn, sac): a SAC learner visits other states than
     PPO's, so its labels come from its own rounds (results/coverage_sac.json)."""
@@ -101,13 +103,13 @@ class RoundsConfig:
         """What makes a recorded round reusable (not where it is stored, not the simulator)."""
         out = {k: getattr(self, k) for k in ("method", "env_id", "timesteps", "seed", "max_steps",
                                               "episodes", "teacher", "granularity", "on_miss", "training_misses")}
-        return out | methods.algo_identity(self.algo)
+        return out | methods.algo_identity(self.algo) | policy_obs_identity(self.policy_obs, self.granularity)
 
     def retrain_config(self, round_no: int, keys: frozenset[str]) -> RetrainConfig:
         return RetrainConfig(home=self.home, method=self.method, env_id=self.env_id, timesteps=self.timesteps,
                              seed=self.seed, max_steps=self.max_steps, teacher=self.teacher,
                              granularity=self.granularity, sim=self.sim, on_miss=self.on_miss, algo=self.algo,
-                             name=f"rounds/{self.series}/r{round_no}", only_keys=keys)
+                             name=f"rounds/{self.series}/r{round_no}", only_keys=keys, policy_obs=self.policy_obs)
 
 
 def trajectory_runs(art: Artifacts) -> list[dict]:
@@ -181,7 +183,8 @@ def run_round(cfg: RoundsConfig, round_no: int, log=print) -> dict:
     misses_part = art.trajectories / f"run={misses_run}" / "part-00000.parquet"
     extra = {"round": round_no, "series": cfg.series, "config_id": config_id}
     rollout_cfg = RolloutConfig(home=cfg.home, env_id=cfg.env_id, timesteps=cfg.timesteps, episodes=cfg.episodes,
-                                seed=cfg.seed, max_steps=cfg.max_steps, granularity=cfg.granularity, sim=cfg.sim)
+                                seed=cfg.seed, max_steps=cfg.max_steps, granularity=cfg.granularity, sim=cfg.sim,
+                                policy_obs=cfg.policy_obs)
     # the misses are the training's by-product: when a killed round left the model but not them, train again
     force = cfg.training_misses and not misses_part.exists()
     result = train(replace(rc, force=force), log=log, labels=labels)

@@ -10,10 +10,13 @@ from typing import Callable
 
 import gymnasium as gym
 import highway_env  # noqa: F401  (registers the highway-* envs)
+import numpy as np
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
-from labels.vocab import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, SIMS, SUPPORTED_ENVS  # noqa: F401 (re-exported)
+from labels.captioner import Captioner, CaptionerConfig
+from labels.vocab import (DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS, KINEMATICS_SIZE,  # noqa: F401
+                          POLICY_OBSERVATIONS, SIMS, SUPPORTED_ENVS)
 
 # Our registrations of the fast core (trainer/fast_sim.py): same env, same trajectories.
 FAST_SIM_IDS = {"highway-v0": "llmppo/highway-v0-fastsim", "highway-fast-v0": "llmppo/highway-fast-v0-fastsim"}
@@ -62,12 +65,66 @@ def check_sim(sim: str) -> None:
         check_highway_version()
 
 
+class SceneObservation(gym.ObservationWrapper):
+    """The ``scene`` policy observation: Kinematics flattened, then the captioner's slots of it.
+
+    The captioner computes both the caption and these slots from the same features
+    (labels/captioner.py ``Captioner.scene``), so the policy sees exactly what the teacher saw.
+    It is the outermost wrapper: guidance wrappers inside it read the plain Kinematics observation.
+    """
+
+    def __init__(self, env: gym.Env, captioner: Captioner) -> None:
+        super().__init__(env)
+        self.captioner = captioner
+        size = int(np.prod(env.observation_space.shape)) + scene_size(captioner)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (size,), np.float32)
+
+    def observation(self, observation):
+        return policy_observation(observation, "scene", self.captioner)
+
+
+def policy_observation(kinematics: np.ndarray, policy_obs: str, captioner: Captioner) -> np.ndarray:
+    """What a policy of ``policy_obs`` sees for one Kinematics observation (5 x 5 or flattened):
+    the env's own 5 x 5 array, or the scene vector. Behaviour cloning builds its inputs with it too."""
+    if policy_obs == "scene":
+        return captioner.scene(kinematics)
+    return np.asarray(kinematics, dtype=np.float32).reshape(5, 5)
+
+
+def scene_size(captioner: Captioner) -> int:
+    """Floats ``scene_vector`` adds for this captioner's lanes and granularity."""
+    return len(captioner.scene(np.zeros(KINEMATICS_SIZE, np.float32))) - KINEMATICS_SIZE
+
+
+def check_policy_obs(policy_obs: str) -> None:
+    if policy_obs not in POLICY_OBSERVATIONS:
+        raise ValueError(f"unknown policy observation {policy_obs!r}; use one of {', '.join(POLICY_OBSERVATIONS)}")
+
+
+def policy_captioner(env_id: str, granularity: str) -> Captioner:
+    return Captioner(CaptionerConfig(lanes_count(env_id), granularity))
+
+
+def policy_obs_identity(policy_obs: str, granularity: str) -> dict:
+    """A policy observation's entry in a model's recorded identity: none for Kinematics (every model
+    trained before the setting existed stays valid), else the observation and its caption granularity."""
+    check_policy_obs(policy_obs)
+    return {} if policy_obs == "kinematics" else {"policy_obs": policy_obs, "policy_granularity": granularity}
+
+
+def policy_obs_of(training: dict) -> tuple[str, str]:
+    """``policy_obs_identity``'s inverse: (policy observation, granularity) of a recorded training config."""
+    return training.get("policy_obs", "kinematics"), training.get("policy_granularity", "coarse")
+
+
 def make_env(
     env_id: str,
     max_steps: int = EPISODE_STEPS,
     wrap: Callable[[gym.Env], gym.Env] | None = None,
     sim: str = DEFAULT_SIM,
     actions: str = "discrete",
+    policy_obs: str = DEFAULT_POLICY_OBS,
+    granularity: str = "coarse",
 ) -> gym.Env:
     """One env with the config above, an explicit step limit and optional guidance wrappers.
 
@@ -76,14 +133,18 @@ def make_env(
     highway-env's own code. ``max_episode_steps`` duplicates highway-env's own ``duration``
     check on purpose: it makes the limit hold in policy steps even if a config sets
     another policy frequency. ``actions="continuous"`` gives ContinuousAction (SAC); the
-    fast core runs it too (same trajectories, tests/trainer/test_env.py).
+    fast core runs it too (same trajectories, tests/trainer/test_env.py). ``policy_obs="scene"``
+    adds ``SceneObservation`` outside the guidance wrappers, captioned at ``granularity``.
     """
     config = env_config(env_id, max_steps, actions)  # also validates env_id
     check_sim(sim)
+    check_policy_obs(policy_obs)
     registered = FAST_SIM_IDS[env_id] if sim == "fast" else env_id
     env = gym.make(registered, config=config, max_episode_steps=max_steps)
     if wrap is not None:
         env = wrap(env)
+    if policy_obs == "scene":
+        env = SceneObservation(env, policy_captioner(env_id, granularity))
     return env
 
 
@@ -96,6 +157,8 @@ def make_vec_env(
     subproc: bool = False,
     sim: str = DEFAULT_SIM,
     actions: str = "discrete",
+    policy_obs: str = DEFAULT_POLICY_OBS,
+    granularity: str = "coarse",
 ) -> VecEnv:
     """A seeded VecEnv of ``n_envs`` monitored envs; SubprocVecEnv only when asked.
 
@@ -104,9 +167,11 @@ def make_vec_env(
     """
 
     def _init() -> gym.Env:
-        return Monitor(make_env(env_id, max_steps, wrap, sim, actions), info_keywords=("crashed",))
+        return Monitor(make_env(env_id, max_steps, wrap, sim, actions, policy_obs, granularity),
+                       info_keywords=("crashed",))
 
     check_sim(sim)  # fail here, not inside a subprocess
+    check_policy_obs(policy_obs)
     fns = [_init] * n_envs
     venv = SubprocVecEnv(fns, start_method="spawn") if subproc and n_envs > 1 else DummyVecEnv(fns)
     venv.seed(seed)

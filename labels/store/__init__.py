@@ -16,12 +16,12 @@ from __future__ import annotations
 
 from labels.store.connection import SANDBOX, StoreConnection
 from labels.store.errors import BadQueryError, BadStoreError, ReadOnlyQueryError, StoreBusyError, StoreError
-from labels.store.labels_io import LabelIO, labels_digest
+from labels.store.labels_io import LabelIO, ShuffledIO, labels_digest
 from labels.store.results import Results
 from labels.store.schema import ACTION_COUNT_COLUMNS, EVALUATION_COLUMNS, MIGRATIONS, SCHEMA_VERSION, TASK_TABLES
 
 
-class LabelStore(LabelIO, Results, StoreConnection):
+class LabelStore(LabelIO, ShuffledIO, Results, StoreConnection):
     """Owns ``labels.duckdb``: schema, migrations, inserts, lookups and read-only SQL.
 
     :param path: the DuckDB file (created on first writable open)

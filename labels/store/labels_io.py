@@ -303,3 +303,31 @@ def labels_digest(expert: dict[str, int], critic: dict[str, np.ndarray], similar
         payload["verdicts"] = {k: [bool(x) for x in v] for k, v in verdicts.items()}
     text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+class ShuffledIO:
+    """A control teacher: another teacher's expert and critic rows, permuted across state keys."""
+
+    def replace_labels(self, table: str, teacher: str, prompt_version: str, rows: list[tuple]) -> bool:
+        """Make ``teacher``'s rows of ``table`` under ``prompt_version`` exactly ``rows`` (state_key, action,
+        value), in one transaction; False (nothing written) when they are already these."""
+        column = {"expert_actions": "action_name", "critic_scores": "score"}[table]
+        order = "state_key, action"
+        have = self.con.execute(f"SELECT state_key, action, {column} FROM {table} WHERE teacher = ? AND prompt_version = ? "
+                                f"ORDER BY {order}", [teacher, prompt_version]).fetchall()
+        want = sorted(rows)
+        if [(k, int(a), v if column == "action_name" else round(float(v), 6)) for k, a, v in have] == \
+                [(k, int(a), v if column == "action_name" else round(float(v), 6)) for k, a, v in want]:
+            return False
+        batch = pa.table({"state_key": [r[0] for r in want], "action": [int(r[1]) for r in want],
+                          column: [r[2] for r in want]})
+        with self.transaction():
+            self.con.execute(f"DELETE FROM {table} WHERE teacher = ? AND prompt_version = ?", [teacher, prompt_version])
+            self.con.register("_shuffled", batch)
+            try:
+                self.con.execute(f"INSERT INTO {table} (state_key, teacher, prompt_version, action, {column}, created_at) "
+                                 f"SELECT state_key, ?, ?, action, {column}, ? FROM _shuffled",
+                                 [teacher, prompt_version, _now()])
+            finally:
+                self.con.unregister("_shuffled")
+        return True

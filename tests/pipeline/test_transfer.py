@@ -1,0 +1,201 @@
+"""Transfer: the scene policy observation, behaviour cloning from the cache, the shuffled control."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from labels.captioner import Captioner, CaptionerConfig, coarse_slots, kinematics, scene_vector
+from labels.rules import RulesTeacher
+from labels.store import LabelStore
+from pipeline import evaluate, retrain, shuffle
+from pipeline.common import BadInput
+
+FAST = "highway-fast-v0"
+
+
+def q(home, sql: str):
+    with LabelStore(home / "labels.duckdb", read_only=True) as store:
+        store.attach_trajectories(home / "trajectories")
+        return store.query(sql)[1]
+
+
+# ---------------------------------------------------------------- the scene observation
+def test_scene_vector_is_the_coarse_slots_one_hot(env_observations):
+    captioner = Captioner(CaptionerConfig(3, "coarse"))
+    for obs in env_observations[:40]:
+        vec = captioner.scene(obs)
+        assert vec.dtype == np.float32 and vec.shape == (25 + 3 + 3 + 1 + 3 + 3 + 3,)
+        assert np.array_equal(vec[:25], obs.reshape(-1))
+        slots = coarse_slots(captioner.features(obs))
+        lane, speed, changing, ahead, left, right = np.split(vec[25:], [3, 6, 7, 10, 13])
+        assert int(lane.argmax()) == slots["lane"] and lane.sum() == 1
+        assert ("slow", "moderate", "fast")[int(speed.argmax())] == slots["speed"] and speed.sum() == 1
+        assert bool(changing[0]) == slots["changing"]
+        assert ("clear", "closing", "close")[int(ahead.argmax())] == slots["ahead"] and ahead.sum() == 1
+        assert ("none", "free", "blocked")[int(left.argmax())] == slots["left"]
+        assert ("none", "free", "blocked")[int(right.argmax())] == slots["right"]
+        # a scene observation captions (and keys) as the Kinematics one it came from
+        assert captioner.key(vec) == captioner.key(obs)
+
+
+def test_two_states_with_one_caption_have_one_scene_tail_and_different_captions_differ(env_observations):
+    captioner = Captioner(CaptionerConfig(3, "fine"))
+    tails = {}
+    for obs in env_observations:
+        tails.setdefault(captioner.caption(obs), set()).add(captioner.scene(obs)[25:].tobytes())
+    assert all(len(t) == 1 for t in tails.values())
+    assert len({next(iter(t)) for t in tails.values()}) == len(tails)
+    assert len(scene_vector(captioner.features(env_observations[0]), "fine")) == 3 + 3 + 2 + 3 * 17
+
+
+def test_scene_env_wraps_outside_the_guidance_and_the_policy_sees_the_slots():
+    from trainer.env import SceneObservation, make_env
+
+    env = make_env(FAST, policy_obs="scene")
+    assert isinstance(env, SceneObservation) and env.observation_space.shape == (25 + 16,)
+    obs, _ = env.reset(seed=3)
+    raw = env.env.unwrapped.observation_type.observe()
+    assert np.array_equal(kinematics(obs), raw.reshape(-1))
+    env.close()
+    with pytest.raises(ValueError, match="unknown policy observation 'pixels'"):
+        make_env(FAST, policy_obs="pixels")
+
+
+def test_policy_obs_is_in_the_identity_only_when_not_kinematics():
+    base = retrain.RetrainConfig(method="baseline", env_id=FAST)
+    assert "policy_obs" not in base.training_config()
+    scene = retrain.RetrainConfig(method="baseline", env_id=FAST, policy_obs="scene")
+    assert scene.training_config() == base.training_config() | {"policy_obs": "scene", "policy_granularity": "coarse"}
+    il = retrain.RetrainConfig(method="il", env_id=FAST, policy_obs="scene", granularity="fine").training_config()
+    assert il["policy_obs"] == "scene" and il["policy_granularity"] == "fine"
+    with pytest.raises(BadInput, match="unknown policy observation"):
+        retrain.RetrainConfig(policy_obs="camera").validate()
+
+
+def test_evaluate_loads_each_model_with_its_own_observation(labelled_copy):
+    home = labelled_copy
+    for name, obs in (("kin", "kinematics"), ("scn", "scene")):
+        retrain.run(retrain.RetrainConfig(home=str(home), method="baseline", env_id=FAST, timesteps=64, name=name,
+                                          policy_obs=obs), log=lambda m: None)
+    card = json.loads((home / "models" / "scn.json").read_text())
+    assert card["policy_obs"] == "scene" and card["training"]["policy_obs"] == "scene"
+    result = evaluate.run(evaluate.EvaluateConfig(home=str(home), env_id=FAST, episodes=2, policies=["kin", "scn"]),
+                          log=lambda m: None)
+    assert {r["policy"] for r in result["rows"]} == {"kin", "scn"}
+    # a scene model on a road its captioner does not read, and a card that lies about the input, exit 2
+    with pytest.raises(BadInput, match="captioned cap2-coarse-3lanes, but highway-v0 captions cap2-coarse-4lanes"):
+        evaluate.evaluate_policy(evaluate.EvaluateConfig(home=str(home), episodes=1), "scn", "x")
+    card["training"].pop("policy_obs")
+    (home / "models" / "scn.json").write_text(json.dumps(card))
+    with pytest.raises(BadInput, match=r"takes observations of shape \(41,\), but its recorded policy observation "
+                                       r"'kinematics' on highway-fast-v0 gives \(5, 5\)"):
+        evaluate.evaluate_policy(evaluate.EvaluateConfig(home=str(home), env_id=FAST, episodes=1), "scn", "x")
+
+
+# ---------------------------------------------------------------- behaviour cloning
+def test_bc_on_the_scene_copies_every_label_it_trained_on(labelled_copy):
+    home = labelled_copy
+    cfg = retrain.RetrainConfig(home=str(home), method="bc", env_id=FAST, policy_obs="scene")
+    out = retrain.train(cfg, log=lambda m: None)
+    card = out["card"]
+    steps, keys = q(home, "SELECT count(*), count(DISTINCT t.state_key) FROM trajectories t "
+                          "JOIN expert_actions e USING (state_key) WHERE e.teacher = 'rules'")[0]
+    b = card["bc"]
+    assert (b["labelled_steps"], b["keys"]) == (steps, keys)
+    assert b["train_agreement"] == 1.0
+    assert 0 < b["heldout_keys"] < keys and 0 <= b["heldout_agreement"] <= 1
+    assert card["env_steps"]["training"] == 0
+    assert card["env_steps"]["rollouts"] == q(home, "SELECT count(*) FROM trajectories")[0][0]
+    assert card["env_steps"]["policy_training"] == 256  # the baseline that rolled the data out
+    # its greedy action is the label on every training step (agreement recomputed here, not read back)
+    from trainer.algos import load_model
+
+    model = load_model("ppo", str(home / "models" / "bc.zip"))
+    captioner = Captioner(CaptionerConfig(3, "coarse"))
+    expert = dict(q(home, "SELECT state_key, action FROM expert_actions WHERE teacher = 'rules'"))
+    from trainer.bc import heldout_keys
+
+    held = heldout_keys(expert, cfg.bc.holdout, cfg.seed)
+    rows = q(home, "SELECT obs, state_key FROM trajectories")
+    trained = [(o, k) for o, k in rows if k not in held]
+    actions, _ = model.predict(np.stack([captioner.scene(np.asarray(o, np.float32)) for o, _ in trained]),
+                               deterministic=True)
+    assert [int(a) for a in actions] == [expert[k] for _, k in trained]
+    # a second run finds it up to date; zero teacher calls either way
+    calls = q(home, "SELECT count(*) FROM teacher_calls")[0][0]
+    assert retrain.train(cfg, log=lambda m: None)["skipped"]
+    assert q(home, "SELECT count(*) FROM teacher_calls")[0][0] == calls
+
+
+def test_bc_is_deterministic_and_heldout_keys_are_a_fixed_share():
+    from trainer.bc import heldout_keys
+
+    keys = [f"k{i}" for i in range(50)]
+    assert heldout_keys(keys, 0.2, 0) == heldout_keys(list(reversed(keys)), 0.2, 0)
+    assert len(heldout_keys(keys, 0.2, 0)) == 10 and heldout_keys(keys, 0.2, 0) != heldout_keys(keys, 0.2, 1)
+    assert heldout_keys(["only"], 0.2, 0) == set()
+
+
+def test_bc_without_expert_labels_exits_2(tiny_home, tmp_path):
+    import shutil
+
+    home = tmp_path / "h"
+    shutil.copytree(tiny_home, home)
+    with LabelStore(home / "labels.duckdb") as store:
+        store.con.execute("DELETE FROM expert_actions")
+    with pytest.raises(BadInput, match="no expert labels of teacher 'rules'"):
+        retrain.train(retrain.RetrainConfig(home=str(home), method="bc", env_id=FAST), log=lambda m: None)
+
+
+# ---------------------------------------------------------------- the shuffled control
+def test_shuffled_labels_keep_the_action_counts_on_other_keys(labelled_copy):
+    home = labelled_copy
+    out = shuffle.run(str(home), "rules", log=lambda m: None)
+    assert out["teacher"] == "shuffled:rules" and out["teacher_calls"] == 0
+    rules = dict(q(home, "SELECT state_key, action FROM expert_actions WHERE teacher = 'rules'"))
+    shuffled = dict(q(home, "SELECT state_key, action FROM expert_actions WHERE teacher = 'shuffled:rules'"))
+    assert set(shuffled) == set(rules)
+    assert Counter(shuffled.values()) == Counter(rules.values())
+    assert sum(shuffled[k] != rules[k] for k in rules) > len(rules) / 3
+    critic = q(home, "SELECT teacher, count(*), round(sum(score), 6) FROM critic_scores GROUP BY 1 ORDER BY 1")
+    assert critic[0][1:] == critic[1][1:]
+    # each shuffled key carries one rules key's whole critic row, with that key's expert action
+    perm = shuffle.permutation(list(rules))
+    assert all(shuffled[k] == rules[perm[k]] for k in rules)
+    assert q(home, "SELECT count(*) FROM teacher_calls WHERE teacher = 'shuffled:rules'")[0][0] == 0
+    # idempotent, and the control is a teacher like any other for retraining
+    assert shuffle.run(str(home), "rules", log=lambda m: None)["written"] == {"expert/rules-2": 0, "critic/rules-2": 0}
+    table, _ = retrain.load_labels(retrain.RetrainConfig(home=str(home), method="il", env_id=FAST,
+                                                         teacher="shuffled:rules"), retrain.Artifacts(str(home)))
+    assert table.expert == shuffled
+
+
+def test_shuffling_a_teacher_without_labels_exits_2(labelled_copy):
+    with pytest.raises(BadInput, match="teacher 'http:gemma' has no expert or critic labels"):
+        shuffle.run(str(labelled_copy), "http:gemma", log=lambda m: None)
+
+
+def test_the_rules_teacher_reads_only_the_slots_so_the_scene_holds_its_whole_input(env_observations):
+    """What makes exact cloning possible: two states with one scene tail get one rules action."""
+    captioner, rules = Captioner(CaptionerConfig(3, "coarse")), RulesTeacher()
+    by_tail = {}
+    for obs in env_observations:
+        by_tail.setdefault(captioner.scene(obs)[25:].tobytes(), set()).add(rules.act(captioner.caption(obs)))
+    assert all(len(actions) == 1 for actions in by_tail.values())
+
+
+# ---------------------------------------------------------------- the normalised score
+def test_normalised_score_matches_independent_sql(labelled_copy):
+    home = labelled_copy
+    result = evaluate.run(evaluate.EvaluateConfig(home=str(home), env_id=FAST, episodes=3), log=lambda m: None)
+    (floor,), (top,), (base,) = (q(home, f"SELECT avg(total_reward) FROM evaluations WHERE policy = '{p}'")[0]
+                                 for p in ("ref:always-slower", "teacher:rules", "baseline"))
+    want = (base - floor) / (top - floor)
+    line = next(line for line in result["table"].splitlines() if line.startswith("PPO baseline"))
+    assert line.split()[3] == f"{want:.2f}"
+    assert evaluate.normalised_score(top, floor, top) == 1.0 and evaluate.normalised_score(floor, floor, top) == 0.0
+    assert evaluate.normalised_score(1.0, 2.0, 2.0) is None and evaluate.normalised_score(1.0, None, 2.0) is None
