@@ -12,7 +12,7 @@ TIMESTEPS ?= 10000
 ROLLOUT_TIMESTEPS ?= $(TIMESTEPS)
 EPISODES ?= 40
 EVAL_EPISODES ?= 50
-METHODS ?= il rs
+METHODS ?= il rs bc
 TASKS ?= expert,critic,suggest,prefer
 SEED ?= 0
 JOBS ?= 2
@@ -25,6 +25,8 @@ SWEEPS ?=
 ROUNDS ?= 3
 ROUND_METHOD ?= il
 GRANULARITY ?= coarse
+# what the policies see: kinematics (highway-env's observation) or scene (plus the caption's slots)
+POLICY_OBS ?= kinematics
 ON_MISS ?= none
 # where the grid's cells run: local (processes) or ray (a local Ray, or RAY_ADDRESS's cluster)
 BACKEND ?= local
@@ -52,7 +54,7 @@ setup-ray: $(VENV)/.installed-ray
 
 rollout: setup
 	$(LLMPPO) rollout --env $(ENV) --timesteps $(ROLLOUT_TIMESTEPS) --episodes $(EPISODES) --seed $(SEED) --sim $(SIM) \
-		--granularity $(GRANULARITY)
+		--granularity $(GRANULARITY) --policy-obs $(POLICY_OBS)
 
 label: setup
 	$(LLMPPO) label --tasks $(TASKS)
@@ -60,11 +62,12 @@ label: setup
 # label the learner's own states (DAgger-style); `make retrain` afterwards trains on every round's labels
 rounds: rollout label
 	$(LLMPPO) rounds --rounds $(ROUNDS) --method $(ROUND_METHOD) --env $(ENV) --timesteps $(TIMESTEPS) \
-		--episodes $(EPISODES) --seed $(SEED) --granularity $(GRANULARITY) --on-miss $(ON_MISS) --sim $(SIM)
+		--episodes $(EPISODES) --seed $(SEED) --granularity $(GRANULARITY) --on-miss $(ON_MISS) --sim $(SIM) \
+		--policy-obs $(POLICY_OBS)
 
 retrain: setup
 	$(LLMPPO) retrain $(foreach m,$(METHODS),--method $(m)) --env $(ENV) --timesteps $(TIMESTEPS) --seed $(SEED) --jobs $(JOBS) --sim $(SIM) --on-miss $(ON_MISS) \
-		--granularity $(GRANULARITY)
+		--granularity $(GRANULARITY) --policy-obs $(POLICY_OBS)
 	$(LLMPPO) evaluate --env $(ENV) --episodes $(EVAL_EPISODES) --jobs $(JOBS) --sim $(SIM) --granularity $(GRANULARITY)
 
 evaluate: setup
@@ -76,7 +79,8 @@ experiment: rollout label $(if $(filter ray,$(BACKEND)),setup-ray)
 	$(LLMPPO) experiment --name $(EXPERIMENT) --methods "$(EXP_METHODS)" --seeds "$(SEEDS)" \
 		$(foreach s,$(SWEEPS),--sweep $(s)) --env $(ENV) --timesteps $(TIMESTEPS) \
 		--eval-episodes $(EVAL_EPISODES) --jobs $(JOBS) --sim $(SIM) --backend $(BACKEND) \
-		$(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS)) --on-miss $(ON_MISS) --granularity $(GRANULARITY)
+		$(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS)) --on-miss $(ON_MISS) --granularity $(GRANULARITY) \
+		--policy-obs $(POLICY_OBS)
 
 report: setup
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(LLMPPO) report --experiment $(EXPERIMENT) --out reports

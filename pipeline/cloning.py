@@ -70,11 +70,9 @@ def load(art: Artifacts, table, policy_obs: str, data_runs: frozenset[str] | Non
         raise BadInput(f"no trajectories of captioner {table.captioner.version} under {art.trajectories}; "
                        "run `llmppo rollout` first")
     obs, actions, keys = [], [], []
-    rollout_steps, policy_steps = 0, {}
     for run in runs:
         for part in run["parts"]:
             t = pq.read_table(part, columns=["obs", "state_key"])
-            rollout_steps += t.num_rows
             for o, key in zip(t.column("obs").to_numpy(zero_copy_only=False), t.column("state_key").to_pylist()):
                 action = table.expert.get(key)
                 if action is None:
@@ -82,10 +80,25 @@ def load(art: Artifacts, table, policy_obs: str, data_runs: frozenset[str] | Non
                 obs.append(policy_observation(np.asarray(o, dtype=np.float32), policy_obs, table.captioner))
                 actions.append(action)
                 keys.append(key)
-        if run["meta"].get("policy") == "baseline":  # each distinct baseline's training, once
-            policy_steps[run["meta"].get("weights_sha256")] = int((run["config"].get("config") or {}).get("timesteps") or 0)
+    cost = data_cost(runs)
     if not keys:
-        raise BadInput(f"none of the {rollout_steps} trajectory steps has an expert label; run `llmppo label` "
+        raise BadInput(f"none of the {cost['rollouts']} trajectory steps has an expert label; run `llmppo label` "
                        "(task expert) first")
-    return CloningData(np.stack(obs), np.asarray(actions, dtype=np.int64), keys, [r["run_id"] for r in runs],
-                       {"rollouts": rollout_steps, "policy_training": sum(policy_steps.values())})
+    return CloningData(np.stack(obs), np.asarray(actions, dtype=np.int64), keys, [r["run_id"] for r in runs], cost)
+
+
+def data_cost(runs: list[dict]) -> dict:
+    """The env steps behind trajectory runs: every step they hold (``rollouts``), and the training of
+    each distinct baseline that rolled them out (``policy_training``, from the run's config)."""
+    rollouts, baselines = 0, {}
+    for run in runs:
+        rollouts += sum(pq.ParquetFile(p).metadata.num_rows for p in run["parts"])
+        if run["meta"].get("policy") == "baseline":
+            config = run["config"].get("config") or {}
+            baselines[run["meta"].get("weights_sha256")] = int(config.get("timesteps") or 0)
+    return {"rollouts": rollouts, "policy_training": sum(baselines.values())}
+
+
+def label_data_cost(art: Artifacts, captioner_version: str, data_runs: frozenset[str] | None = None) -> dict:
+    """``data_cost`` of the runs a guided training's labels came from (the rollout stage's by default)."""
+    return data_cost(trajectory_runs(art, captioner_version, data_runs))

@@ -62,3 +62,8 @@ PREFERENCE = DEFAULT_PREFERENCE
 """PRLL preference whose verdicts prll-rs rewards (and that the label stage asks about)."""
 ELLM_WEIGHT = 1.0
 """ELLM similarity reward weight (ELLM adds T at weight 1)."""
+KICK_LAMBDA = 1.0
+"""bc+ppo: weight of the cross-entropy to the teacher's action after the value warm-up, decaying
+linearly to 0 by the end of training (trainer/kickstart.py)."""
+KICK_WARMUP = 2048
+"""bc+ppo: env steps of value-only updates first (8 rollouts of 256), counted in the training budget."""

@@ -265,6 +265,38 @@ def run_cell_shipped(cfg: ExperimentConfig, cell: Cell, labels, files: dict[str,
     return result
 
 
+def adopt_trained(art: Artifacts, cell: Cell, labels_digest: str | None, log) -> str | None:
+    """Copy in a model another experiment trained with this cell's very config, instead of training it again.
+
+    A validation grid and a reporting grid train the same weights for the same seeds; only the
+    evaluation seeds differ. The candidate is another experiment's cell of the same name whose card
+    records this training config and labels digest; ``train`` then checks the rest (prompt versions,
+    the cloned data, the learning-curve spec) and trains afresh if anything differs. Returns the source.
+    """
+    target = art.model(cell.retrain.model_name)
+    if target.exists() or not (art.models / "exp").exists():
+        return None
+    wanted = cell.retrain.training_config()
+    for card_path in sorted((art.models / "exp").glob(f"*/{cell.name}.json")):
+        try:
+            card = json.loads(card_path.read_text())
+        except (OSError, ValueError):
+            continue
+        training = {k: v for k, v in (card.get("training") or {}).items() if k not in ("prompt_versions", "data")}
+        source = card_path.with_suffix(".zip")
+        if (training != wanted or card.get("labels_digest") != labels_digest or not source.exists()
+                or file_sha256(source) != card.get("model_sha256")):
+            continue
+        from pipeline.common import atomic_write_bytes, atomic_write_json
+
+        atomic_write_bytes(target, source.read_bytes())
+        atomic_write_json(art.model_card(cell.retrain.model_name),
+                          card | {"name": cell.retrain.model_name, "adopted_from": card["name"]})
+        log(f"experiment: cell {cell.name}: the same training as {card['name']}; its model is reused")
+        return card["name"]
+    return None
+
+
 def _labels(cells: list[Cell], art: Artifacts) -> dict[str, tuple]:
     """The labels each method trains on, read once per method (read-only); fails fast if missing."""
     labels = {}
@@ -354,6 +386,7 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
                 "model_sha256": card["model_sha256"], "eval_run_id": result["eval_run_id"], "env_id": cfg.env_id,
                 "timesteps": cfg.timesteps, "teacher": card.get("teacher"), "config": wanted[cell.name],
                 "train_seconds": card.get("train_seconds"),
+                "env_steps": sum(card["env_steps"].values()) if card.get("env_steps") else None,
                 **label_counts(card),
             }
             with open_store_waiting(art.store, log) as store:
@@ -367,6 +400,8 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
             log(f"experiment {cfg.name}: cell {cell.name} recorded ({'trained' if result['trained'] else 'model reused'}"
                 f", SR {sr:.0f}% over {len(episodes)} episodes, {result['seconds']:.1f} s)")
 
+        for c in todo:
+            adopt_trained(art, c, labels[c.method][0].digest or None, log)
         # the labels go to the workers once per method (Ray: one copy in the object store)
         shared = {m: backend.share(table) for m, table in labels.items()}
         if backend.ships_files:

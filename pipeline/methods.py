@@ -79,6 +79,7 @@ TERMS = {
         Term("preference", ("prefer",), ("sigma", "preference"), {"sigma": "sigma"}, wrap=_preference),
         Term("ellm", ("suggest",), ("ellm_weight",), {"ellm_weight": "ellm_weight"}, wrap=_ellm),
         Term("clone", ("expert",), (), algos=("ppo",)),
+        Term("kickstart", ("expert",), ("kick_lambda", "kick_warmup"), {"kick_lambda": "kick_lambda"}, algos=("ppo",)),
     )
 }
 
@@ -114,8 +115,9 @@ class Method:
     paper: str
     """Where it comes from."""
     learner: str = "rl"
-    """How the model is trained: rl (the backbone on the env, with the terms) or bc (behaviour cloning of
-    the expert labels on the stored trajectory steps: no env step, trainer/bc.py)."""
+    """How the model is trained: rl (the backbone on the env, with the terms), bc (behaviour cloning of
+    the expert labels on the stored trajectory steps: no env step, trainer/bc.py) or kickstart (bc first,
+    then PPO with a value warm-up and a decaying cross-entropy to the teacher, trainer/kickstart.py)."""
 
     @property
     def parts(self) -> list[Term]:
@@ -175,6 +177,8 @@ METHODS: dict[str, Method] = {
         Method("prll", "PRLL (regulariser + reward)", ("prll_reg", "preference"), "PRLL eq. 5-10"),
         Method("ellm", "ELLM similarity reward", ("ellm",), "ELLM (Du et al. 2023), PRLL's baseline"),
         Method("bc", "behaviour cloning (bc)", ("clone",), "cross-entropy on the cached expert labels", learner="bc"),
+        Method("bc+ppo", "kickstarted PPO (bc+ppo)", ("clone", "kickstart"),
+               "bc, then PPO with a decaying cross-entropy to the teacher (Schmitt et al. 2018)", learner="kickstart"),
     )
 }
 METHOD_NAMES = tuple(METHODS)

@@ -32,7 +32,8 @@ from labels.store.report_sql import (
 from labels.vocab import ACTION_NAMES, CURVE, EVAL_RANGES
 from pipeline import methods as registry
 from pipeline.common import Artifacts, BadInput, atomic_write_text
-from pipeline.evaluate import PAPER_TABLE1, policy_label
+from pipeline import stats
+from pipeline.evaluate import PAPER_TABLE1, anchors, normalised_score, policy_label
 from pipeline.experiment import SWEEPABLE
 from trainer.env import POLICY_FREQUENCY
 
@@ -72,18 +73,24 @@ def _rows(store: LabelStore, sql: str) -> list[dict]:
 
 def collect(store: LabelStore, experiment: str) -> dict:
     """Every number the report shows, read from the store."""
-    cells = [_with_mix(c) for c in _rows(store, cells_sql(experiment))]
+    has_env_steps = store.schema_version() >= 10  # read-only opens do not migrate
+    cells = [_with_mix(c) for c in _rows(store, cells_sql(experiment, has_env_steps))]
     if not cells:
         raise BadInput(f"experiment {experiment!r} has no finished cells in the store; run `llmppo experiment` first")
     recorded = store.experiment_cells(experiment)
     for c in cells:
         c["config"] = recorded[c["cell"]]["config"]
-    by_method = {r["method"]: _with_mix(r) for r in _rows(store, methods_sql(experiment))}
+    by_method = {r["method"]: _with_mix(r) for r in _rows(store, methods_sql(experiment, has_env_steps))}
     run = _experiment_run(store, experiment)
     references = [_with_mix(r) for r in _rows(store, references_sql((run or {}).get("references") or {}))]
     curves = _rows(store, curves_sql(experiment))
+    scores = seed_scores(cells)
     return {
         "experiment": experiment,
+        "seed_scores": scores,
+        "judgements": judgements(scores, list(by_method)),
+        "iqms": {m: stats.iqm(v) for m, v in scores.items() if len(v) >= 2},
+        "anchors": normalisation_anchors(references),
         "cells": cells,
         "methods": sorted(by_method.values(), key=lambda m: -m["env_return"]),
         "references": references,
@@ -297,16 +304,48 @@ def compare(m: dict, base: dict, metric: str) -> dict:
     return {"gap": gap, "spread": spread, "beyond": abs(gap) > spread}
 
 
-def verdict(m: dict, base: dict) -> str:
-    """In plain words: does this method make a better driver than the baseline?"""
-    ret, sr = compare(m, base, "env_return"), compare(m, base, "sr")
-    if ret["beyond"] is None:
+def seed_scores(cells: list[dict]) -> dict[str, list[float]]:
+    """Method -> the env return of each default cell (one per training seed), in seed order."""
+    out: dict[str, list[tuple[int, float]]] = {}
+    for c in cells:
+        if c["setting"] is None:
+            out.setdefault(c["method"], []).append((c["seed"], c["env_return"]))
+    return {m: [r for _, r in sorted(v)] for m, v in out.items()}
+
+
+def judgements(scores: dict[str, list[float]], names: list[str]) -> dict[str, stats.Judgement | None]:
+    """Each method against its backbone's baseline (pipeline/stats.py); None where there is no baseline."""
+    out = {}
+    for method in names:
+        base = plain_of(method)
+        if base is not None and base != method and base in scores:
+            out[method] = stats.judge(scores[method], scores[base])
+    return out
+
+
+def normalisation_anchors(references: list[dict]) -> tuple[float | None, float | None]:
+    """always-SLOWER's and the rules teacher's env return on the experiment's seeds (None if not evaluated)."""
+    return anchors([{"policy": r["policy"], "mean_return": r["env_return"]} for r in references])
+
+
+def norm_text(value: float | None, data: dict) -> str:
+    score = None if value is None else normalised_score(value, *data["anchors"])
+    return "—" if score is None else f"{score:.2f}"
+
+
+def verdict(m: dict, base: dict, judgement: stats.Judgement | None = None) -> str:
+    """In plain words: does this method make a better driver than the baseline?
+
+    Better or worse only when the 95% interval of the IQM difference over training seeds excludes 0
+    (rliable, pipeline/stats.py); SR beside it against the spread of the two standard deviations.
+    """
+    sr = compare(m, base, "sr")
+    if judgement is None:
         return "fewer than two seeds: cannot tell"
-    if ret["beyond"]:
-        head = (f"**{'better' if ret['gap'] > 0 else 'worse'}** on env return ({ret['gap']:+.2f}, beyond the spread "
-                f"of {ret['spread']:.2f})")
-    else:
-        head = f"not distinguishable on env return ({ret['gap']:+.2f} within a spread of {ret['spread']:.2f})"
+    d, p = judgement.difference, judgement.improvement
+    word = judgement.verdict
+    head = (f"{'**' + word + '**' if word != 'not distinguishable' else word} on env return (IQM difference "
+            f"{d.text()}, P(improvement) {p.text()})")
     if sr["beyond"]:
         tail = f"SR {'higher' if sr['gap'] > 0 else 'lower'} beyond the spread ({sr['gap']:+.1f} points)"
     else:
@@ -326,6 +365,8 @@ def write_figures(data: dict, out: Path) -> dict[str, str]:
 
     figures: dict[str, str] = {}
     figures["sr_speed"] = _save(_sr_vs_speed(plt, data), out / "sr_vs_speed.png")
+    if data["iqms"]:
+        figures["iqm"] = _save(_iqm_intervals(plt, data), out / "iqm_env_return.png")
     curves = data["mean_curves"]
     if curves:
         for role, metric, label, name in (
@@ -394,6 +435,29 @@ def _sr_vs_speed(plt, data: dict):
     return fig
 
 
+def _iqm_intervals(plt, data: dict):
+    """Each method's IQM env return over training seeds with its 95% bootstrap interval, the seeds as dots,
+    always SLOWER and the rules teacher as lines: the window guidance can win, and how sure each row is."""
+    methods = sorted(data["iqms"], key=lambda m: data["iqms"][m].point)
+    fig, ax = plt.subplots(figsize=(8, 0.45 * len(methods) + 1.8))
+    for y, method in enumerate(methods):
+        i = data["iqms"][method]
+        ax.errorbar([i.point], [y], xerr=[[i.point - i.low], [i.high - i.point]], fmt="D", color="tab:blue", capsize=4)
+        seeds = data["seed_scores"][method]
+        ax.scatter(seeds, [y] * len(seeds), color="tab:blue", alpha=0.35, s=14)
+    floor, top = data["anchors"]
+    for value, label, style in ((floor, "always SLOWER", ":"), (top, "rules teacher via its labels", "--")):
+        if value is not None:
+            ax.axvline(value, color="black", linestyle=style, linewidth=1, label=f"{label} ({value:.2f})")
+    ax.set_yticks(range(len(methods)), [registry.display(m) for m in methods], fontsize=8)
+    ax.set_xlabel("env return (IQM over training seeds, 95% stratified bootstrap interval; dots = seeds)")
+    ax.grid(axis="x", alpha=0.3)
+    if floor is not None or top is not None:
+        ax.legend(fontsize=8, loc="best")
+    ax.set_title(f"{data['experiment']}: what each method drives, with its uncertainty", fontsize=9)
+    return fig
+
+
 def _small_multiples(plt, curves: dict[str, dict], metric: str, label: str, experiment: str):
     """One panel per method: mean over seeds with the range as a band; its backbone's baseline dashed in each."""
     from matplotlib.ticker import FuncFormatter
@@ -453,44 +517,53 @@ def headline(data: dict) -> list[str]:
     lines = [
         HEADLINE, "",
         "Ranked by **env return** (highway-env's own reward: speed, right lane, no crash; no guidance term), "
-        "mean ± sample std over training seeds, with SR, speed and distance beside it. Reference drivers "
-        "ran on the same seeds; always SLOWER is the yardstick the paper's SR alone cannot see.", "",
-        f"| method | seeds | env return | SR % | speed m/s | distance m | SS_min | SS_mean | action mix % "
-        f"({' / '.join(SHORT_ACTIONS)}) | vs its backbone's baseline |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "mean ± sample std over training seeds, its IQM with a 95% stratified bootstrap interval (rliable), "
+        "the normalised score (0 = always SLOWER, 1 = the rules teacher via its labels, on the same seeds), "
+        "with SR, speed and distance beside it. *Env steps*: what a row cost in total, its training plus, for a "
+        "row trained from labels, the rollout steps behind them and the baseline that rolled them out. Reference "
+        "drivers ran on the same seeds; always SLOWER is the yardstick the paper's SR alone cannot see.", "",
+        f"| method | seeds | env return | IQM [95% CI] | norm | SR % | speed m/s | distance m | SS_min | SS_mean | "
+        f"action mix % ({' / '.join(SHORT_ACTIONS)}) | env steps | vs its backbone's baseline |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for m in data["methods"]:
         base = base_of[m["method"]]
-        vs = verdict(m, base) if base is not None and m is not base else ""
+        vs = verdict(m, base, data["judgements"].get(m["method"])) if base is not None and m is not base else ""
+        iqm = data["iqms"][m["method"]].text() if m["method"] in data["iqms"] else "—"
+        steps = "—" if m.get("env_steps") is None else f"{m['env_steps']:,.0f}"
         lines.append(
             f"| {registry.display(m['method'])} | {m['seeds']} | {_pm(m['env_return'], m['env_return_std'], 2)} | "
+            f"{iqm} | {norm_text(m['env_return'], data)} | "
             f"{_pm(m['sr'], m['sr_std'])} | {_pm(m['mean_speed'], m['mean_speed_std'], 2)} | "
             f"{_pm(m['distance'], m['distance_std'], 0)} | {_pm(m['ss_min'], m['ss_min_std'])} | "
-            f"{_pm(m['ss_mean'], m['ss_mean_std'], 2)} | {_mix(m)} | {vs} |")
+            f"{_pm(m['ss_mean'], m['ss_mean_std'], 2)} | {_mix(m)} | {steps} | {vs} |")
     for r in data["references"]:
         lines.append(
-            f"| *{policy_label(r['policy'])}* | — | {r['env_return']:.2f} | {r['sr']:.1f} | {r['mean_speed']:.2f} | "
-            f"{r['distance']:.0f} | {r['ss_min']} | {r['ss_mean']:.2f} | {_mix(r)} | |")
+            f"| *{policy_label(r['policy'])}* | — | {r['env_return']:.2f} | | {norm_text(r['env_return'], data)} | "
+            f"{r['sr']:.1f} | {r['mean_speed']:.2f} | "
+            f"{r['distance']:.0f} | {r['ss_min']} | {r['ss_mean']:.2f} | {_mix(r)} | | |")
     any_m = data["methods"][0]
     seeds = EVAL_RANGES[(data["run"] or {}).get("eval_seeds", "evaluation")]
     lines += ["", f"{any_m['env_id']}, budget {any_m['timesteps']} env steps per training, {any_m['episodes']} "
               f"{seeds.name} episodes per policy (seeds {seeds.base}+i, greedy actions), teacher "
-              f"`{next((m['teacher'] for m in data['methods'] if m['teacher']), 'none')}`. *Beyond the spread*: the "
-              "gap of the means exceeds the sum of the two standard deviations over seeds.", ""]
+              f"`{next((m['teacher'] for m in data['methods'] if m['teacher']), 'none')}`. A method is **better** "
+              "(or **worse**) than its baseline only when the 95% interval of the IQM difference over training seeds "
+              "excludes 0; P(improvement) is the probability that a seed of the method beats a seed of the baseline. "
+              "SR *beyond the spread*: the gap of the means exceeds the sum of the two standard deviations.", ""]
     judged = [(m, base_of[m["method"]]) for m in data["methods"]
               if base_of[m["method"]] is not None and m is not base_of[m["method"]]]
     unjudged = [m["method"] for m in data["methods"] if base_of[m["method"]] is None]
     if judged:
         better = [m for m, base in judged
-                  if compare(m, base, "env_return")["beyond"] and m["env_return"] > base["env_return"]
+                  if (j := data["judgements"].get(m["method"])) is not None and j.verdict == "better"
                   and m["sr"] >= base["sr"]]
         if better:
-            lines.append("Methods that beat their backbone's baseline on env return beyond the spread, with SR at "
-                         f"least the baseline's: {', '.join(m['method'] for m in better)}.")
+            lines.append("Methods whose 95% interval of the IQM difference to their backbone's baseline excludes 0 "
+                         f"on the better side, with SR at least the baseline's: {', '.join(m['method'] for m in better)}.")
         else:
-            lines.append("**No method beats its backbone's baseline on env return beyond the spread over seeds with "
-                         "SR at least the baseline's.** The action mix and the curves below show what each method "
-                         "learnt instead.")
+            lines.append("**No method beats its backbone's baseline on env return with the 95% interval of the IQM "
+                         "difference above 0 and SR at least the baseline's.** The action mix and the curves below "
+                         "show what each method learnt instead.")
     if unjudged:
         lines.append(f"Not judged (no baseline of their backbone in this grid): {', '.join(unjudged)}.")
     slower = next((r for r in data["references"] if r["policy"] == "ref:always-slower"), None)
@@ -556,6 +629,7 @@ def render(data: dict, figures: dict[str, str], command: str | None) -> str:
         "`llmppo sql` returns the same values.",
         "",
         *headline(data),
+        *([f"![IQM env return with 95% intervals]({figures['iqm']})", ""] if "iqm" in figures else []),
         f"![SR against speed]({figures['sr_speed']})", "",
         "## Table 1: the paper's columns beside the paper",
         "",

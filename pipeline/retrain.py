@@ -76,6 +76,10 @@ class RetrainConfig:
     """PRLL preference whose verdicts prll-rs rewards (cautious, urgent)."""
     ellm_weight: float = defaults.ELLM_WEIGHT
     """ELLM similarity reward weight: r + ellm_weight * T(s, a) (ELLM adds T at weight 1)."""
+    kick_lambda: float = defaults.KICK_LAMBDA
+    """bc+ppo: cross-entropy weight to the teacher's action after the warm-up, decaying linearly to 0."""
+    kick_warmup: int = defaults.KICK_WARMUP
+    """bc+ppo: env steps of value-only updates first, part of ``timesteps``."""
     name: str | None = None
     """Model name under models/; default: the method."""
     force: bool = False
@@ -108,12 +112,14 @@ class RetrainConfig:
             check_model_name(self.name)
         if self.beta_schedule not in SCHEDULES:
             raise BadInput(f"unknown beta schedule {self.beta_schedule!r}; use one of {', '.join(SCHEDULES)}")
-        for name in ("beta", "alpha", "shaping_gamma", "prll_alpha", "sigma", "beta_final", "ellm_weight"):
+        for name in ("beta", "alpha", "shaping_gamma", "prll_alpha", "sigma", "beta_final", "ellm_weight", "kick_lambda"):
             if not math.isfinite(getattr(self, name)):
                 raise BadInput(f"{name} must be a finite number, got {getattr(self, name)}")
-        for name in ("beta", "alpha", "shaping_gamma", "prll_alpha", "ellm_weight"):
+        for name in ("beta", "alpha", "shaping_gamma", "prll_alpha", "ellm_weight", "kick_lambda"):
             if getattr(self, name) < 0:
                 raise BadInput(f"{name} must be >= 0")
+        if self.spec.learner == "kickstart" and not 0 <= self.kick_warmup < self.timesteps:
+            raise BadInput(f"kick_warmup must be in [0, timesteps), got {self.kick_warmup} of {self.timesteps}")
         if not 0 <= self.sigma <= 1:
             raise BadInput("sigma must be in [0, 1]")
         try:
@@ -167,6 +173,7 @@ class RetrainConfig:
             d.pop(k)
         if self.spec.learner == "bc":  # no env step: the budget is the cloning's, not PPO's
             d.pop("timesteps")
+        if self.spec.learner in ("bc", "kickstart"):
             d["bc"] = self.bc.to_dict()
         d.update(algo)
         d.update(seen)
@@ -267,7 +274,7 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
     wanted = cfg.training_config() | ({"prompt_versions": prompt_versions} if cfg.uses_labels else {})
     wanted_curve = curve.to_dict() if curve else None
     data = None
-    if cfg.spec.learner == "bc":  # the steps it clones are part of what the model is
+    if cfg.spec.learner in ("bc", "kickstart"):  # the steps it clones are part of what the model is
         from pipeline import cloning
 
         data = cloning.load(art, table, cfg.policy_obs, cfg.data_runs)
@@ -286,13 +293,21 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
     venv = make_vec_env(cfg.env_id, n_envs=1, seed=cfg.seed, max_steps=cfg.max_steps, wrap=cfg.spec.wrapper(cfg, table),
                          sim=cfg.sim, actions=cfg.actions, policy_obs=cfg.policy_obs, granularity=cfg.granularity)
     lookup = SimilarityLookup(table) if cfg.spec.uses_prll_loss else None
-    model = make_model(cfg.algo, venv, cfg.seed, cfg.algo_config, cfg.prll_alpha, lookup)
+    if cfg.spec.learner == "kickstart":
+        from trainer.kickstart import ExpertLookup, KickstartPPO
+        from trainer.ppo import make_ppo
+
+        kick = ExpertLookup(table)
+        model = make_ppo(venv, seed=cfg.seed, config=cfg.ppo, algo=KickstartPPO, kick_lambda=cfg.kick_lambda,
+                         warmup_steps=cfg.kick_warmup, total_steps=cfg.timesteps, expert_fn=kick)
+    else:
+        model = make_model(cfg.algo, venv, cfg.seed, cfg.algo_config, cfg.prll_alpha, lookup)
     stats = GuidanceLogger()
     callbacks = [stats]
     if progress:
         callbacks.append(TrainingProgress(cfg.timesteps, f"retrain {cfg.model_name}", position))
     learning_curve = None
-    if curve and data is None:
+    if curve and cfg.spec.learner != "bc":
         import shutil
 
         from stable_baselines3.common.logger import configure
@@ -304,12 +319,21 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
                                                         policy_obs=cfg.policy_obs, granularity=cfg.granularity),
                                        curve.every, curve.episodes)
         callbacks.append(learning_curve)
+    label_cost = {}
+    if cfg.uses_labels and data is None:  # what the labels' states cost to visit
+        from pipeline import cloning
+
+        label_cost = cloning.label_data_cost(art, table.captioner.version, cfg.data_runs)
     cloned = None
     if data is not None:
         from trainer.bc import clone
 
         cloned = clone(model.policy, data.obs, data.actions, data.keys, cfg.bc, cfg.seed)
-    else:
+        if cfg.spec.learner == "kickstart":
+            log(f"retrain: {cfg.model_name}: the actor starts from behaviour cloning ({cloned['labelled_steps']} "
+                f"labelled steps, {100 * cloned['train_agreement']:.1f}% agreement); then {cfg.kick_warmup} steps of "
+                f"value-only updates and PPO with a cross-entropy weight {cfg.kick_lambda:g} decaying to 0")
+    if cfg.spec.learner != "bc":
         model.learn(cfg.timesteps, callback=callbacks)
     missed = missed_states(venv, lookup)
     venv.close()
@@ -318,6 +342,9 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
         stats.nearest["prll_reg"] += lookup.nearest
         stats.misses["prll_reg"] += lookup.misses
         stats.gated["prll_reg"] += lookup.gated
+    if cfg.spec.learner == "kickstart":  # the cross-entropy's lookups
+        stats.hits["kickstart"] += kick.hits
+        stats.misses["kickstart"] += kick.misses
     seconds = time.time() - started
     tmp = temp_path_for(path)
     model.save(str(tmp))
@@ -339,9 +366,10 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
         "learning_curve": ({"spec": wanted_curve, "points": learning_curve.points} if learning_curve
                            else {"spec": wanted_curve, "points": []} if curve else None),
         **({"bc": cloned, "data_runs": data.runs} if cloned else {}),
-        "env_steps": {"training": 0 if cloned else cfg.timesteps, **(data.env_steps if data else {})},
+        "env_steps": {"training": 0 if cfg.spec.learner == "bc" else cfg.timesteps,
+                      **(data.env_steps if data else label_cost)},
         "train_seconds": round(seconds, 1),
-        "steps_per_second": None if cloned else round(cfg.timesteps / seconds, 2),
+        "steps_per_second": None if cfg.spec.learner == "bc" else round(cfg.timesteps / seconds, 2),
         "model_sha256": file_sha256(path),
         "weights_sha256": weights_sha256(model),
         "started_at": started_at.isoformat(),
@@ -380,7 +408,7 @@ def describe(result: dict) -> str:
         head = f"retrain: {card['name']}: up to date"
     if not card.get("teacher"):
         return head + " (no labels used)"
-    if card.get("bc"):
+    if card.get("bc") and card["training"].get("method") == "bc":
         b = card["bc"]
         held = "n/a" if b["heldout_agreement"] is None else f"{100 * b['heldout_agreement']:.1f}%"
         return (f"retrain: {card['name']}: {'up to date' if result['skipped'] else 'cloned'} from {b['labelled_steps']} "

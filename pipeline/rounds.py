@@ -105,8 +105,10 @@ class RoundsConfig:
                                               "episodes", "teacher", "granularity", "on_miss", "training_misses")}
         return out | methods.algo_identity(self.algo) | policy_obs_identity(self.policy_obs, self.granularity)
 
-    def retrain_config(self, round_no: int, keys: frozenset[str]) -> RetrainConfig:
-        return RetrainConfig(home=self.home, method=self.method, env_id=self.env_id, timesteps=self.timesteps,
+    def retrain_config(self, round_no: int, keys: frozenset[str], data_runs: frozenset[str] | None = None) -> RetrainConfig:
+        """Round ``round_no``'s training: on the labels of ``keys`` (and, for bc, the steps of ``data_runs``:
+        DAgger's aggregate of the rollout's and the earlier rounds' states)."""
+        return RetrainConfig(data_runs=data_runs, home=self.home, method=self.method, env_id=self.env_id, timesteps=self.timesteps,
                              seed=self.seed, max_steps=self.max_steps, teacher=self.teacher,
                              granularity=self.granularity, sim=self.sim, on_miss=self.on_miss, algo=self.algo,
                              name=f"rounds/{self.series}/r{round_no}", only_keys=keys, policy_obs=self.policy_obs)
@@ -128,16 +130,17 @@ def trajectory_runs(art: Artifacts) -> list[dict]:
     return out
 
 
+def runs_before(runs: list[dict], series: str, round_no: int, config_id: str | None = None) -> list[dict]:
+    """Round 0 (every run the rollout stage wrote) and this series' rounds before ``round_no`` that ran
+    with this config (``config_id``; a series re-run with other settings ignores its old runs)."""
+    return [r for r in runs if "round" not in r["meta"] or (
+        r["meta"].get("series") == series and r["meta"]["round"] < round_no
+        and (config_id is None or r["meta"].get("config_id") == config_id))]
+
+
 def keys_before(runs: list[dict], series: str, round_no: int, config_id: str | None = None) -> set[str]:
-    """The keys of round 0 (every run the rollout stage wrote) and of this series' rounds before ``round_no``
-    that ran with this config (``config_id``; a series re-run with other settings ignores its old runs)."""
-    keys: set[str] = set()
-    for r in runs:
-        meta = r["meta"]
-        if "round" not in meta or (meta.get("series") == series and meta["round"] < round_no
-                                   and (config_id is None or meta.get("config_id") == config_id)):
-            keys |= r["keys"]
-    return keys
+    """The keys of ``runs_before``: what a round's training may have labels for."""
+    return set().union(*(r["keys"] for r in runs_before(runs, series, round_no, config_id)))
 
 
 def new_key_calls(art: Artifacts, teacher: str, tasks: list[str], keys: set[str]) -> int:
@@ -175,8 +178,9 @@ def run_round(cfg: RoundsConfig, round_no: int, log=print) -> dict:
     art = Artifacts(cfg.home)
     runs = trajectory_runs(art)
     config_id = config_hash(cfg.identity())
-    allowed = keys_before(runs, cfg.series, round_no, config_id)
-    rc = cfg.retrain_config(round_no, frozenset(allowed))
+    before = runs_before(runs, cfg.series, round_no, config_id)
+    allowed = set().union(*(r["keys"] for r in before))
+    rc = cfg.retrain_config(round_no, frozenset(allowed), frozenset(r["run_id"] for r in before))
     labels = load_labels(rc, art)
     misses_run = "rounds-" + config_hash({"series": cfg.series, "round": round_no, "config": cfg.identity(),
                                           "kind": "training-misses"})

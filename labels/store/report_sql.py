@@ -12,22 +12,25 @@ _EPISODE_METRICS = """count(*) AS episodes, min(e.survival_steps) AS ss_min, avg
     f"sum(e.{c}) AS {c}" for c in ACTION_COUNT_COLUMNS)
 
 
-def cells_sql(experiment: str) -> str:
-    """Per cell: the final evaluation's env return, SR%, speed, distance, SS_min, SS_mean, action counts."""
-    return f"""SELECT c.cell, c.method, c.seed, c.setting, c.value, c.env_id, c.timesteps, c.teacher,
+def cells_sql(experiment: str, has_env_steps: bool = True) -> str:
+    """Per cell: the final evaluation's env return, SR%, speed, distance, SS_min, SS_mean, action counts,
+    and the env steps it cost in total (NULL for cells recorded before migration 10)."""
+    env_steps = "c.env_steps" if has_env_steps else "NULL::BIGINT AS env_steps"
+    return f"""SELECT c.cell, c.method, c.seed, c.setting, c.value, c.env_id, c.timesteps, c.teacher, {env_steps},
        {_EPISODE_METRICS}
 FROM experiment_cells c JOIN evaluations e ON e.run_id = c.eval_run_id AND e.policy = c.model
 WHERE c.experiment = {_q(experiment)}
 GROUP BY ALL ORDER BY c.method, c.setting NULLS FIRST, c.value, c.seed"""
 
 
-def methods_sql(experiment: str) -> str:
+def methods_sql(experiment: str, has_env_steps: bool = True) -> str:
     """Per method (default settings): mean and sample std over training seeds."""
     stats = ", ".join(f"avg({m}) AS {m}, stddev_samp({m}) AS {m}_std"
                       for m in ("env_return", "sr", "mean_speed", "distance", "ss_min", "ss_mean"))
     counts = ", ".join(f"sum({c}) AS {c}" for c in ACTION_COUNT_COLUMNS)
-    return f"""WITH cell AS ({cells_sql(experiment)})
+    return f"""WITH cell AS ({cells_sql(experiment, has_env_steps)})
 SELECT method, any_value(env_id) AS env_id, any_value(timesteps) AS timesteps, any_value(teacher) AS teacher,
+       avg(env_steps) AS env_steps,
        count(*) AS seeds, any_value(episodes) AS episodes, {stats}, {counts}
 FROM cell WHERE setting IS NULL GROUP BY method"""
 

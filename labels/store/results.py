@@ -79,7 +79,7 @@ class Results:
                 self._insert_evaluations(evaluations, now)
             cols = ("experiment", "cell", "method", "seed", "setting", "value", "model", "model_sha256",
                     "eval_run_id", "env_id", "timesteps", "teacher", "config", "train_seconds",
-                    "label_hits", "label_nearest", "label_misses", "label_gated")
+                    "label_hits", "label_nearest", "label_misses", "label_gated", "env_steps")
             self.con.execute(
                 f"INSERT INTO experiment_cells ({', '.join(cols)}, finished_at) VALUES ({', '.join('?' * len(cols))}, ?)",
                 [json.dumps(cell[c], sort_keys=True) if c == "config" else cell.get(c) for c in cols] + [now],

@@ -223,6 +223,13 @@ MIGRATIONS.append((
     "ALTER TABLE experiment_cells ADD COLUMN label_gated BIGINT;\n",
 ))
 
+MIGRATIONS.append((
+    10,
+    "Env steps per experiment cell in total: its training, plus for a cell trained from labels the rollout steps "
+    "behind them and the training of the baseline that rolled them out",
+    "ALTER TABLE experiment_cells ADD COLUMN env_steps BIGINT;\n",
+))
+
 SCHEMA_VERSION = MIGRATIONS[-1][0]
 ROUND_COLUMNS = ("series", "round", "policy", "method", "granularity", "on_miss", "config", "labelled_keys",
                  "train_hits", "train_nearest", "train_misses", "train_keys_seen", "rollout_run_id", "rollout_keys",

@@ -33,6 +33,7 @@ def test_makefile_defaults_equal_the_python_ones():
     from trainer.guidance import MISS_POLICIES
 
     assert make_default("ON_MISS") == MISS_POLICIES[0]
+    assert make_default("POLICY_OBS") == vocab.DEFAULT_POLICY_OBS
 
 
 def test_cli_defaults_come_from_the_stage_defaults():
@@ -62,7 +63,8 @@ def test_guidance_weights_are_defined_once():
     weights = {"beta": defaults.BETA, "alpha": defaults.ALPHA, "beta_schedule": defaults.BETA_SCHEDULE,
                "beta_final": defaults.BETA_FINAL, "shaping_gamma": defaults.SHAPING_GAMMA,
                "prll_alpha": defaults.PRLL_ALPHA, "sigma": defaults.SIGMA, "preference": defaults.PREFERENCE,
-               "ellm_weight": defaults.ELLM_WEIGHT}
+               "ellm_weight": defaults.ELLM_WEIGHT, "kick_lambda": defaults.KICK_LAMBDA,
+               "kick_warmup": defaults.KICK_WARMUP}
     def default(fn, name):
         return inspect.signature(fn).parameters[name].default
 

@@ -31,13 +31,13 @@ def marked_diff(upstream_fn, ours_fn) -> tuple[list[str], list[str]]:
     return replaced, added
 
 
-def assert_upstream_plus_marked_lines(upstream_fn, ours_fn, max_added: int) -> None:
-    """Ours is upstream with only added lines, each marked ``# PRLL``, and at most ``max_added`` of them.
+def assert_upstream_plus_marked_lines(upstream_fn, ours_fn, max_added: int, mark: str = "# PRLL") -> None:
+    """Ours is upstream with only added lines, each marked ``mark``, and at most ``max_added`` of them.
 
     Fails when an SB3 upgrade changes the upstream function: re-copy it then.
     """
     replaced, added = marked_diff(upstream_fn, ours_fn)
     assert not replaced, f"upstream lines changed or dropped: {replaced}"
-    unmarked = [line for line in added if "# PRLL" not in line]
-    assert not unmarked, f"added lines without a # PRLL mark: {unmarked}"
+    unmarked = [line for line in added if mark not in line]
+    assert not unmarked, f"added lines without a {mark} mark: {unmarked}"
     assert 0 < len(added) <= max_added
