@@ -155,7 +155,7 @@ def retrain(
     preference: Annotated[str, typer.Option(help="PRLL preference rewarded by prll-rs (cautious, urgent).")] = defaults.PREFERENCE,
     ellm_weight: Annotated[float, typer.Option(help="ELLM similarity reward weight: r + w * T(s, a).")] = defaults.ELLM_WEIGHT,
     kick_lambda: Annotated[float, typer.Option(help="bc+ppo: cross-entropy weight to the teacher's action, decaying linearly to 0.")] = defaults.KICK_LAMBDA,
-    kick_warmup: Annotated[int, typer.Option(help="bc+ppo: env steps of value-only updates first (part of --timesteps).")] = defaults.KICK_WARMUP,
+    kick_warmup: Annotated[float, typer.Option(help="bc+ppo: share of --timesteps spent on value-only updates first.")] = defaults.KICK_WARMUP,
     algo: Annotated[str, typer.Option("--algo", envvar="LLMPPO_ALGO",
                                       help=f"Backbone: {' | '.join(ALGO_NAMES)} (sac drives with ContinuousAction); "
                                            "models are named <method>-<algo> off PPO.")] = DEFAULT_ALGO,

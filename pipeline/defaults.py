@@ -65,5 +65,6 @@ ELLM_WEIGHT = 1.0
 KICK_LAMBDA = 1.0
 """bc+ppo: weight of the cross-entropy to the teacher's action after the value warm-up, decaying
 linearly to 0 by the end of training (trainer/kickstart.py)."""
-KICK_WARMUP = 2048
-"""bc+ppo: env steps of value-only updates first (8 rollouts of 256), counted in the training budget."""
+KICK_WARMUP = 0.08
+"""bc+ppo: the share of the training budget spent on value-only updates first (2000 of 25000 steps), counted
+in the budget."""

@@ -90,6 +90,10 @@ class ExperimentConfig:
     no address: the CPUs of the local Ray it starts (on a cluster, Ray's CPUs decide)."""
     policy_obs: str = DEFAULT_POLICY_OBS
     """What every cell's policy sees, the baseline's included (RetrainConfig.policy_obs): one per grid."""
+    dagger_rounds: int = defaults.ROUNDS
+    """dagger cells: labelling rounds with bc as the learner; the cell clones the aggregate of all of them."""
+    dagger_episodes: int = defaults.ROLLOUT_EPISODES
+    """dagger cells: episodes rolled out (and labelled) per round."""
     on_miss: str = "none"
     """Every cell's miss policy (RetrainConfig.on_miss): part of each guided cell's config when not none."""
     backend: str = defaults.BACKEND
@@ -112,7 +116,7 @@ class ExperimentConfig:
         if not self.seeds or len(set(self.seeds)) != len(self.seeds) or any(s < 0 for s in self.seeds):
             raise BadInput(f"seeds must be distinct non-negative integers, got {self.seeds}")
         check_env_and_sim(self.env_id, self.sim)
-        for n in ("timesteps", "eval_episodes", "curve_episodes", "jobs"):
+        for n in ("timesteps", "eval_episodes", "curve_episodes", "jobs", "dagger_rounds", "dagger_episodes"):
             check_positive(n, getattr(self, n))
         backends.check(self.backend, self.ray_address)
         check_protocol(self.max_steps, granularity=self.granularity)
@@ -120,6 +124,10 @@ class ExperimentConfig:
             raise BadInput(f"unknown seed range {self.eval_seeds!r}; use {' or '.join(EVAL_RANGES)}")
         if self.curve_every < 0:
             raise BadInput("curve_every must be >= 0")
+        others = [m for m in self.methods if m != "dagger" and methods.get(m).uses_labels]
+        if "dagger" in self.methods and others:
+            raise BadInput(f"dagger labels the states of its own rounds, and those labels would reach {', '.join(others)}: "
+                           "run dagger as an experiment of its own, in a copy of the home (README, Transfer)")
         for setting in self.sweeps:
             if setting not in SWEEPABLE:
                 raise BadInput(f"cannot sweep {setting!r}; use one of {', '.join(SWEEPABLE)}")
@@ -157,8 +165,10 @@ def plan(cfg: ExperimentConfig) -> list[Cell]:
         on = methods.model_name(method, algo)  # the cell's method column: the method on its backbone
         for seed in cfg.seeds:
             name = f"{on}-s{seed}"
+            data_runs = frozenset() if method == "dagger" else None  # prepare_dagger fills in its rounds' runs
             cells.append(Cell(name, on, seed, None, None,
-                              replace(base, method=method, algo=algo, seed=seed, name=f"exp/{cfg.name}/{name}")))
+                              replace(base, method=method, algo=algo, seed=seed, name=f"exp/{cfg.name}/{name}",
+                                      data_runs=data_runs)))
     for setting, values in cfg.sweeps.items():
         field_name, users = SWEEPABLE[setting]
         for method, algo in [(m, a) for a in cfg.algos for m in cfg.methods if m in users and a in cfg.algos_of(m)]:
@@ -184,7 +194,7 @@ def cell_config(cfg: ExperimentConfig, cell: Cell, labels_digest: str | None) ->
         "curve": cfg.curve.to_dict(),
         "eval": {"episodes": cfg.eval_episodes, "max_steps": cfg.max_steps, "env_id": cfg.env_id}
         | ({"seeds": cfg.eval_seeds} if cfg.eval_seeds != "evaluation" else {}),
-    }
+    } | ({"dagger": {"rounds": cfg.dagger_rounds, "episodes": cfg.dagger_episodes}} if cell.method == "dagger" else {})
 
 
 def _eval_config(cfg: ExperimentConfig, cell: Cell) -> EvaluateConfig:
@@ -297,6 +307,27 @@ def adopt_trained(art: Artifacts, cell: Cell, labels_digest: str | None, log) ->
     return None
 
 
+def prepare_dagger(cfg: ExperimentConfig, cells: list[Cell], log) -> None:
+    """Run the labelling rounds of every dagger cell (bc as the learner: roll out, label the new states,
+    clone again) and point the cell at the aggregate of the rollout's and its rounds' steps.
+
+    Runs here, in the process that owns the store, before any worker starts: rounds call the teacher.
+    Resumable as rounds are: a recorded round with the same config is skipped.
+    """
+    from pipeline.rounds import RoundsConfig, config_id_of, run as run_rounds, runs_before, trajectory_runs
+
+    for cell in cells:
+        if cell.method != "dagger":
+            continue
+        rc = RoundsConfig(home=cfg.home, rounds=cfg.dagger_rounds, method="bc", env_id=cfg.env_id, timesteps=cfg.timesteps,
+                          seed=cell.seed, max_steps=cfg.max_steps, episodes=cfg.dagger_episodes, teacher=cfg.teacher,
+                          granularity=cfg.granularity, sim=cfg.sim, policy_obs=cfg.policy_obs,
+                          name=f"{cfg.name}-dagger-s{cell.seed}")
+        run_rounds(rc, log=log)
+        runs = runs_before(trajectory_runs(Artifacts(cfg.home)), rc.series, cfg.dagger_rounds + 1, config_id_of(rc))
+        cell.retrain = replace(cell.retrain, data_runs=frozenset(r["run_id"] for r in runs))
+
+
 def _labels(cells: list[Cell], art: Artifacts) -> dict[str, tuple]:
     """The labels each method trains on, read once per method (read-only); fails fast if missing."""
     labels = {}
@@ -343,6 +374,7 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
     cfg.validate()
     art = Artifacts(cfg.home)
     cells = plan(cfg)
+    prepare_dagger(cfg, cells, log)
     labels = _labels(cells, art)
     wanted = {c.name: cell_config(cfg, c, labels[c.method][0].digest or None) for c in cells}
     with LabelStore(art.store) as store:
@@ -386,7 +418,8 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
                 "model_sha256": card["model_sha256"], "eval_run_id": result["eval_run_id"], "env_id": cfg.env_id,
                 "timesteps": cfg.timesteps, "teacher": card.get("teacher"), "config": wanted[cell.name],
                 "train_seconds": card.get("train_seconds"),
-                "env_steps": sum(card["env_steps"].values()) if card.get("env_steps") else None,
+                "env_steps": (sum(card["env_steps"].values()) if card.get("env_steps")  # cards before it: baseline only
+                              else card["training"].get("timesteps") if not card.get("teacher") else None),
                 **label_counts(card),
             }
             with open_store_waiting(art.store, log) as store:

@@ -79,7 +79,7 @@ TERMS = {
         Term("preference", ("prefer",), ("sigma", "preference"), {"sigma": "sigma"}, wrap=_preference),
         Term("ellm", ("suggest",), ("ellm_weight",), {"ellm_weight": "ellm_weight"}, wrap=_ellm),
         Term("clone", ("expert",), (), algos=("ppo",)),
-        Term("kickstart", ("expert",), ("kick_lambda", "kick_warmup"), {"kick_lambda": "kick_lambda"}, algos=("ppo",)),
+        Term("kickstart", ("expert",), ("kick_lambda", "kick_warmup"), {"kick_lambda": "kick_lambda", "kick_warmup": "kick_warmup"}, algos=("ppo",)),
     )
 }
 
@@ -116,8 +116,9 @@ class Method:
     """Where it comes from."""
     learner: str = "rl"
     """How the model is trained: rl (the backbone on the env, with the terms), bc (behaviour cloning of
-    the expert labels on the stored trajectory steps: no env step, trainer/bc.py) or kickstart (bc first,
-    then PPO with a value warm-up and a decaying cross-entropy to the teacher, trainer/kickstart.py)."""
+    the expert labels on the stored trajectory steps: no env step, trainer/bc.py), dagger (bc on the
+    aggregate of labelling rounds with bc as the learner, run by the experiment stage) or kickstart (bc
+    first, then PPO with a value warm-up and a decaying cross-entropy to the teacher, trainer/kickstart.py)."""
 
     @property
     def parts(self) -> list[Term]:
@@ -139,6 +140,11 @@ class Method:
     def uses_prll_loss(self) -> bool:
         return any(t.loss for t in self.parts)
 
+    @property
+    def clones(self) -> bool:
+        """Trained by behaviour cloning alone (no env step in training)."""
+        return self.learner in ("bc", "dagger")
+
     def check_algo(self, algo: str) -> None:
         """BadInput unless every term of the method is defined on this backbone."""
         from pipeline.common import BadInput
@@ -148,8 +154,11 @@ class Method:
         wrong = [t.name for t in self.parts if algo not in t.algos]
         if wrong:
             fits = sorted(set.intersection(*(set(t.algos) for t in self.parts)))
+            where = ("the five meta-actions only" if all(set(TERMS[t].algos) == set(DISCRETE) for t in wrong)
+                     else " and ".join(sorted(set.intersection(*(set(TERMS[t].algos) for t in wrong)))) + " only")
             raise BadInput(f"method {self.name!r} cannot train on {algo}: its {', '.join(wrong)} term is defined on "
-                           f"the five meta-actions only; use --algo {' or '.join(fits)}, or a PRLL/ELLM method")
+                           f"{where}; use --algo {' or '.join(fits)}"
+                           + (", or a PRLL/ELLM method" if where.startswith("the five") else ""))
 
     def wrapper(self, cfg, table):
         """env -> env with this method's reward terms, or None when it has none."""
@@ -177,6 +186,8 @@ METHODS: dict[str, Method] = {
         Method("prll", "PRLL (regulariser + reward)", ("prll_reg", "preference"), "PRLL eq. 5-10"),
         Method("ellm", "ELLM similarity reward", ("ellm",), "ELLM (Du et al. 2023), PRLL's baseline"),
         Method("bc", "behaviour cloning (bc)", ("clone",), "cross-entropy on the cached expert labels", learner="bc"),
+        Method("dagger", "DAgger (bc on its own rounds)", ("clone",),
+               "bc on the rollout's and its own rounds' states, each round labelled (Ross et al. 2011)", learner="dagger"),
         Method("bc+ppo", "kickstarted PPO (bc+ppo)", ("clone", "kickstart"),
                "bc, then PPO with a decaying cross-entropy to the teacher (Schmitt et al. 2018)", learner="kickstart"),
     )

@@ -84,13 +84,8 @@ def collect(store: LabelStore, experiment: str) -> dict:
     run = _experiment_run(store, experiment)
     references = [_with_mix(r) for r in _rows(store, references_sql((run or {}).get("references") or {}))]
     curves = _rows(store, curves_sql(experiment))
-    scores = seed_scores(cells)
-    return {
+    return derive({
         "experiment": experiment,
-        "seed_scores": scores,
-        "judgements": judgements(scores, list(by_method)),
-        "iqms": {m: stats.iqm(v) for m, v in scores.items() if len(v) >= 2},
-        "anchors": normalisation_anchors(references),
         "cells": cells,
         "methods": sorted(by_method.values(), key=lambda m: -m["env_return"]),
         "references": references,
@@ -107,7 +102,19 @@ def collect(store: LabelStore, experiment: str) -> dict:
         "run": run,
         "runs": [json.loads(r[0]) for r in store.query(experiment_runs_sql(experiment))[1]],
         "pipeline": pipeline_commands(store),
-    }
+    })
+
+
+def derive(data: dict) -> dict:
+    """Add the statistics over training seeds (pipeline/stats.py) and the normalisation anchors to
+    ``collect``'s data, once: each method's seed scores, IQM intervals, and judgement against its baseline."""
+    if "iqms" in data:
+        return data
+    scores = seed_scores(data["cells"])
+    return data | {"seed_scores": scores,
+                   "judgements": judgements(scores, [m["method"] for m in data["methods"]]),
+                   "iqms": {m: stats.iqm(v) for m, v in scores.items() if len(v) >= 2},
+                   "anchors": normalisation_anchors(data["references"])}
 
 
 def collect_for(home: str, experiment: str) -> dict:
@@ -147,7 +154,8 @@ def pipeline_commands(store: LabelStore) -> list[str]:
         else:
             if c.get("dry_run") or c.get("export_batch"):
                 continue
-            cmd = f"llmppo label --teacher {c['teacher']} --tasks {','.join(c['tasks'])}"
+            cmd = (f"llmppo label --teacher shuffled --from {c['source']}" if c.get("source")
+                   else f"llmppo label --teacher {c['teacher']} --tasks {','.join(c['tasks'])}")
         if cmd not in commands:
             commands.append(cmd)
     return commands
@@ -363,6 +371,7 @@ def write_figures(data: dict, out: Path) -> dict[str, str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    data = derive(data)
     figures: dict[str, str] = {}
     figures["sr_speed"] = _save(_sr_vs_speed(plt, data), out / "sr_vs_speed.png")
     if data["iqms"]:
@@ -512,6 +521,7 @@ HEADLINE = "## Does the guidance make a better driver?"
 
 def headline(data: dict) -> list[str]:
     """The table users come for: methods ranked by env return, SR beside it, references below."""
+    data = derive(data)
     by_name = {m["method"]: m for m in data["methods"]}
     base_of = {m["method"]: by_name.get(plain_of(m["method"])) for m in data["methods"]}
     lines = [
@@ -774,6 +784,8 @@ def experiment_command(run: dict | None) -> str | None:
     sweeps = " ".join(f"--sweep {k}={','.join(f'{v:g}' for v in vs)}" for k, vs in run.get("sweeps", {}).items())
     seeds = f" --eval-seeds {run['eval_seeds']}" if run.get("eval_seeds", "evaluation") != "evaluation" else ""
     algos = f" --algos {','.join(run['algos'])}" if run.get("algos") else ""
+    algos += f" --policy-obs {run['policy_obs']}" if run.get("policy_obs") else ""
+    algos += f" --teacher {run['teacher']}" if run.get("teacher", "rules") != "rules" else ""
     return (f"llmppo experiment --name {run['name']} --methods {','.join(run['methods'])}{algos}{seeds} "
             f"--seeds {','.join(map(str, run['seeds']))} --env {run['env_id']} --timesteps {run['timesteps']} "
             f"--eval-episodes {run['eval_episodes']} --curve-every {run['curve']['every']} "

@@ -78,8 +78,8 @@ class RetrainConfig:
     """ELLM similarity reward weight: r + ellm_weight * T(s, a) (ELLM adds T at weight 1)."""
     kick_lambda: float = defaults.KICK_LAMBDA
     """bc+ppo: cross-entropy weight to the teacher's action after the warm-up, decaying linearly to 0."""
-    kick_warmup: int = defaults.KICK_WARMUP
-    """bc+ppo: env steps of value-only updates first, part of ``timesteps``."""
+    kick_warmup: float = defaults.KICK_WARMUP
+    """bc+ppo: share of ``timesteps`` spent on value-only updates first (``warmup_steps``)."""
     name: str | None = None
     """Model name under models/; default: the method."""
     force: bool = False
@@ -112,14 +112,17 @@ class RetrainConfig:
             check_model_name(self.name)
         if self.beta_schedule not in SCHEDULES:
             raise BadInput(f"unknown beta schedule {self.beta_schedule!r}; use one of {', '.join(SCHEDULES)}")
-        for name in ("beta", "alpha", "shaping_gamma", "prll_alpha", "sigma", "beta_final", "ellm_weight", "kick_lambda"):
+        for name in ("beta", "alpha", "shaping_gamma", "prll_alpha", "sigma", "beta_final", "ellm_weight", "kick_lambda", "kick_warmup"):
             if not math.isfinite(getattr(self, name)):
                 raise BadInput(f"{name} must be a finite number, got {getattr(self, name)}")
         for name in ("beta", "alpha", "shaping_gamma", "prll_alpha", "ellm_weight", "kick_lambda"):
             if getattr(self, name) < 0:
                 raise BadInput(f"{name} must be >= 0")
-        if self.spec.learner == "kickstart" and not 0 <= self.kick_warmup < self.timesteps:
-            raise BadInput(f"kick_warmup must be in [0, timesteps), got {self.kick_warmup} of {self.timesteps}")
+        if self.spec.learner == "dagger" and self.data_runs is None:
+            raise BadInput("dagger is bc on its own labelling rounds: run it in `llmppo experiment -m dagger`, or as "
+                           "`llmppo rounds -m bc` (the series' last round is the DAgger policy)")
+        if not 0 <= self.kick_warmup < 1:
+            raise BadInput(f"kick_warmup is a share of the budget in [0, 1), got {self.kick_warmup}")
         if not 0 <= self.sigma <= 1:
             raise BadInput("sigma must be in [0, 1]")
         try:
@@ -134,6 +137,11 @@ class RetrainConfig:
             check_policy_obs(self.policy_obs)
         except ValueError as exc:
             raise BadInput(str(exc)) from None
+
+    @property
+    def warmup_steps(self) -> int:
+        """bc+ppo's value-only env steps at the start."""
+        return int(self.kick_warmup * self.timesteps)
 
     @property
     def model_name(self) -> str:
@@ -171,9 +179,9 @@ class RetrainConfig:
         for k in ("home", "name", "force", "sim", "only_keys", "data_runs", "algo", "policy_obs", "bc",
                   *(set(methods.ALGOS) - {self.algo})):
             d.pop(k)
-        if self.spec.learner == "bc":  # no env step: the budget is the cloning's, not PPO's
+        if self.spec.clones:  # no env step: the budget is the cloning's, not PPO's
             d.pop("timesteps")
-        if self.spec.learner in ("bc", "kickstart"):
+        if self.spec.learner != "rl":
             d["bc"] = self.bc.to_dict()
         d.update(algo)
         d.update(seen)
@@ -263,7 +271,6 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
     ``labels`` is what ``load_labels`` returns, for callers that already read the store.
     """
     from trainer.callbacks import GuidanceLogger, LearningCurve
-    from trainer.algos import make_model
     from trainer.ppo import weights_sha256
     from pipeline.progress import TrainingProgress
 
@@ -274,7 +281,7 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
     wanted = cfg.training_config() | ({"prompt_versions": prompt_versions} if cfg.uses_labels else {})
     wanted_curve = curve.to_dict() if curve else None
     data = None
-    if cfg.spec.learner in ("bc", "kickstart"):  # the steps it clones are part of what the model is
+    if cfg.spec.learner != "rl":  # the steps it clones are part of what the model is
         from pipeline import cloning
 
         data = cloning.load(art, table, cfg.policy_obs, cfg.data_runs)
@@ -292,22 +299,13 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
     started = time.time()
     venv = make_vec_env(cfg.env_id, n_envs=1, seed=cfg.seed, max_steps=cfg.max_steps, wrap=cfg.spec.wrapper(cfg, table),
                          sim=cfg.sim, actions=cfg.actions, policy_obs=cfg.policy_obs, granularity=cfg.granularity)
-    lookup = SimilarityLookup(table) if cfg.spec.uses_prll_loss else None
-    if cfg.spec.learner == "kickstart":
-        from trainer.kickstart import ExpertLookup, KickstartPPO
-        from trainer.ppo import make_ppo
-
-        kick = ExpertLookup(table)
-        model = make_ppo(venv, seed=cfg.seed, config=cfg.ppo, algo=KickstartPPO, kick_lambda=cfg.kick_lambda,
-                         warmup_steps=cfg.kick_warmup, total_steps=cfg.timesteps, expert_fn=kick)
-    else:
-        model = make_model(cfg.algo, venv, cfg.seed, cfg.algo_config, cfg.prll_alpha, lookup)
+    model, lookup, kick = build_model(cfg, venv, table)
     stats = GuidanceLogger()
     callbacks = [stats]
     if progress:
         callbacks.append(TrainingProgress(cfg.timesteps, f"retrain {cfg.model_name}", position))
     learning_curve = None
-    if curve and cfg.spec.learner != "bc":
+    if curve and not cfg.spec.clones:
         import shutil
 
         from stable_baselines3.common.logger import configure
@@ -321,9 +319,9 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
         callbacks.append(learning_curve)
     label_cost = {}
     if cfg.uses_labels and data is None:  # what the labels' states cost to visit
-        from pipeline import cloning
+        from pipeline.cloning import label_data_cost
 
-        label_cost = cloning.label_data_cost(art, table.captioner.version, cfg.data_runs)
+        label_cost = label_data_cost(art, table.captioner.version, cfg.data_runs)
     cloned = None
     if data is not None:
         from trainer.bc import clone
@@ -331,9 +329,9 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
         cloned = clone(model.policy, data.obs, data.actions, data.keys, cfg.bc, cfg.seed)
         if cfg.spec.learner == "kickstart":
             log(f"retrain: {cfg.model_name}: the actor starts from behaviour cloning ({cloned['labelled_steps']} "
-                f"labelled steps, {100 * cloned['train_agreement']:.1f}% agreement); then {cfg.kick_warmup} steps of "
+                f"labelled steps, {100 * cloned['train_agreement']:.1f}% agreement); then {cfg.warmup_steps} steps of "
                 f"value-only updates and PPO with a cross-entropy weight {cfg.kick_lambda:g} decaying to 0")
-    if cfg.spec.learner != "bc":
+    if not cfg.spec.clones:
         model.learn(cfg.timesteps, callback=callbacks)
     missed = missed_states(venv, lookup)
     venv.close()
@@ -342,7 +340,7 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
         stats.nearest["prll_reg"] += lookup.nearest
         stats.misses["prll_reg"] += lookup.misses
         stats.gated["prll_reg"] += lookup.gated
-    if cfg.spec.learner == "kickstart":  # the cross-entropy's lookups
+    if kick is not None:  # the cross-entropy's lookups
         stats.hits["kickstart"] += kick.hits
         stats.misses["kickstart"] += kick.misses
     seconds = time.time() - started
@@ -366,16 +364,33 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
         "learning_curve": ({"spec": wanted_curve, "points": learning_curve.points} if learning_curve
                            else {"spec": wanted_curve, "points": []} if curve else None),
         **({"bc": cloned, "data_runs": data.runs} if cloned else {}),
-        "env_steps": {"training": 0 if cfg.spec.learner == "bc" else cfg.timesteps,
+        "env_steps": {"training": 0 if cfg.spec.clones else cfg.timesteps,
                       **(data.env_steps if data else label_cost)},
         "train_seconds": round(seconds, 1),
-        "steps_per_second": None if cfg.spec.learner == "bc" else round(cfg.timesteps / seconds, 2),
+        "steps_per_second": None if cfg.spec.clones else round(cfg.timesteps / seconds, 2),
         "model_sha256": file_sha256(path),
         "weights_sha256": weights_sha256(model),
         "started_at": started_at.isoformat(),
     }
     atomic_write_json(card_path, card)
     return {"name": cfg.model_name, "skipped": False, "card": card, "missed_states": missed}
+
+
+def build_model(cfg: RetrainConfig, venv, table: LabelTable):
+    """The model a method trains, seeded: its backbone (PRLL's subclass when it has the regulariser), or
+    KickstartPPO for bc+ppo. Returns (model, the regulariser's lookup or None, the kickstart lookup or None)."""
+    from trainer.algos import make_model
+
+    lookup = SimilarityLookup(table) if cfg.spec.uses_prll_loss else None
+    if cfg.spec.learner != "kickstart":
+        return make_model(cfg.algo, venv, cfg.seed, cfg.algo_config, cfg.prll_alpha, lookup), lookup, None
+    from trainer.kickstart import ExpertLookup, KickstartPPO
+    from trainer.ppo import make_ppo
+
+    kick = ExpertLookup(table)
+    model = make_ppo(venv, seed=cfg.seed, config=cfg.ppo, algo=KickstartPPO, kick_lambda=cfg.kick_lambda,
+                     warmup_steps=cfg.warmup_steps, total_steps=cfg.timesteps, expert_fn=kick)
+    return model, lookup, kick
 
 
 def missed_states(venv, lookup: SimilarityLookup | None = None) -> dict[str, tuple]:
@@ -408,7 +423,7 @@ def describe(result: dict) -> str:
         head = f"retrain: {card['name']}: up to date"
     if not card.get("teacher"):
         return head + " (no labels used)"
-    if card.get("bc") and card["training"].get("method") == "bc":
+    if card.get("bc") and methods.get(card["training"].get("method", "il")).clones:
         b = card["bc"]
         held = "n/a" if b["heldout_agreement"] is None else f"{100 * b['heldout_agreement']:.1f}%"
         return (f"retrain: {card['name']}: {'up to date' if result['skipped'] else 'cloned'} from {b['labelled_steps']} "

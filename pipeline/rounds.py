@@ -169,6 +169,11 @@ def _label(cfg: RoundsConfig, log) -> dict:
     return summary
 
 
+def config_id_of(cfg: RoundsConfig) -> str:
+    """The id a series' runs carry for this config (a series re-run with other settings ignores its old runs)."""
+    return config_hash(cfg.identity())
+
+
 def run_round(cfg: RoundsConfig, round_no: int, log=print) -> dict:
     """One round: retrain on earlier rounds' labels, write its misses, roll out, label the new keys."""
     from pipeline.retrain import load_labels, train
@@ -177,7 +182,7 @@ def run_round(cfg: RoundsConfig, round_no: int, log=print) -> dict:
 
     art = Artifacts(cfg.home)
     runs = trajectory_runs(art)
-    config_id = config_hash(cfg.identity())
+    config_id = config_id_of(cfg)
     before = runs_before(runs, cfg.series, round_no, config_id)
     allowed = set().union(*(r["keys"] for r in before))
     rc = cfg.retrain_config(round_no, frozenset(allowed), frozenset(r["run_id"] for r in before))

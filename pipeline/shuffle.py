@@ -61,7 +61,7 @@ def run(home: str, source: str, log=print) -> dict:
             teachers = sorted(set(store.teachers("expert")) | set(store.teachers("critic")))
             raise BadInput(f"teacher {source!r} has no expert or critic labels to shuffle "
                            f"(the store has: {', '.join(teachers) or 'none'})")
-        config = {"teacher_name": target, "source": source, "seed": SEED, "tasks": list(TASKS)}
+        config = {"teacher": "shuffled", "teacher_name": target, "source": source, "seed": SEED, "tasks": list(TASKS)}
         store.record_run("label-" + config_hash(config | {"written": written, "at": started}), "label", config,
                          datetime.fromtimestamp(started, timezone.utc), "ok", 0)
     done = ", ".join(f"{n} {k} rows" for k, n in written.items() if n) or "nothing (already up to date)"

@@ -29,7 +29,7 @@ def counts(home: Path) -> list[dict]:
 
 # Bad usage and bad input on a labelled home: exit 2, a one-line message, no traceback, nothing stored.
 BAD_INPUT = [
-    pytest.param(("retrain", "--method", "dagger"), "unknown method", id="retrain-unknown-method"),
+    pytest.param(("retrain", "--method", "ppo-max"), "unknown method", id="retrain-unknown-method"),
     pytest.param(("rollout", "--timesteps", "-5"), "timesteps must be a positive", id="rollout-negative-timesteps"),
     pytest.param(("evaluate", "--sim", "turbo"), "unknown simulator", id="evaluate-unknown-sim"),
     pytest.param(("experiment", "--sweep", "alpha=x"), "values must be numbers", id="experiment-sweep-not-numbers"),

@@ -111,7 +111,8 @@ def test_report_reads_a_store_from_before_the_gated_count(experiment_home, tmp_p
     shutil.copytree(experiment_home[0], home)
     with LabelStore(home / "labels.duckdb") as store:
         store.con.execute("ALTER TABLE experiment_cells DROP COLUMN label_gated")
-        store.con.execute("DELETE FROM schema_migrations WHERE version = 9")
+        store.con.execute("ALTER TABLE experiment_cells DROP COLUMN env_steps")
+        store.con.execute("DELETE FROM schema_migrations WHERE version >= 9")
     result = report.run(report.ReportConfig(home=str(home), out=str(tmp_path / "out")), log=lambda m: None)
     row = next(line for line in result["markdown"].splitlines() if line.startswith("| il | 2 |"))
     assert row.endswith("| not recorded |")
@@ -139,14 +140,18 @@ def test_report_numbers_equal_sql_and_figures_exist(experiment_home, tmp_path):
             where c.method = '{method}' and c.setting is null group by c.cell""")
         (ret, ret_std), (sr, sr_std) = [(np.mean(v), np.std(v, ddof=1)) for v in zip(*per_cell)]
         headline, table1 = [line for line in lines if line.startswith(f"| {label} |")][:2]
-        assert headline.startswith(f"| {label} | 2 | {ret:.2f} ± {ret_std:.2f} | {sr:.1f} ± {sr_std:.1f} |")
+        assert headline.startswith(f"| {label} | 2 | {ret:.2f} ± {ret_std:.2f} | ")
+        # the normalised score: (return - always SLOWER's) / (the rules teacher's - always SLOWER's), same seeds
+        (slower,), (teacher,) = (q(home, f"select avg(total_reward) from evaluations where policy = '{p}' "
+                                         "and episode < 4")[0] for p in ("ref:always-slower", "teacher:rules"))
+        assert f" | {(ret - slower) / (teacher - slower):.2f} | {sr:.1f} ± {sr_std:.1f} |" in headline
         assert f"| {sr:.1f} ± {sr_std:.1f} |" in table1 and "| highway-fast-v0 | 256 |" in table1
     # the reference drivers ran on the same seeds and are in the headline
     for policy, label in (("ref:always-slower", "reference: always SLOWER"), ("teacher:rules", "teacher rules via")):
         ret, sr = q(home, f"""select avg(total_reward), 100 * avg(case when crashed then 0 else 1 end)
             from evaluations where policy = '{policy}' and episode < 4""")[0]
         row = next(line for line in lines if line.startswith(f"| *{label}"))
-        assert f"| — | {ret:.2f} | {sr:.1f} |" in row
+        assert f"| — | {ret:.2f} | | " in row and f" | {sr:.1f} | " in row
     assert [m["method"] for m in result["data"]["methods"]] == sorted(
         ("baseline", "il"), key=lambda m: -next(x["env_return"] for x in result["data"]["methods"] if x["method"] == m))
     assert "| paper: imitation | highway-v0 |" in md and "| 82 |" in md
@@ -222,23 +227,33 @@ def test_sample_efficiency_and_verdicts():
     base = _method_row("baseline", 20.0, 70.0, 1.0)
     assert report.compare(_method_row("il", 23.0, 70.0, 1.0), base, "env_return") == {"gap": 3.0, "spread": 2.0,
                                                                                        "beyond": True}
-    assert report.verdict(_method_row("il", 23.0, 70.0, 1.0), base).startswith("**better** on env return")
-    assert report.verdict(_method_row("il", 21.0, 70.0, 1.0), base).startswith("not distinguishable")
-    assert "SR lower beyond" in report.verdict(_method_row("il", 21.0, 60.0, 1.0), base)
-    assert report.verdict(_method_row("il", 15.0, 70.0, 1.0), base).startswith("**worse**")
+    # env return is judged by the interval of the IQM difference over seeds (rliable), SR by the spread
+    from pipeline import stats
+
+    seeds = [19.0, 20.0, 21.0]
+    up, same, down = (stats.judge([x + d for x in seeds], seeds) for d in (3.0, 0.0, -5.0))
+    better = report.verdict(_method_row("il", 23.0, 70.0, 1.0), base, up)
+    assert better.startswith("**better** on env return (IQM difference 3.00 [") and "P(improvement) 1.00" in better
+    assert report.verdict(_method_row("il", 20.0, 70.0, 1.0), base, same).startswith("not distinguishable")
+    assert "SR lower beyond" in report.verdict(_method_row("il", 20.0, 60.0, 1.0), base, same)
+    assert report.verdict(_method_row("il", 15.0, 70.0, 1.0), base, down).startswith("**worse**")
+    assert report.verdict(_method_row("il", 23.0, 70.0, 1.0), base, None) == "fewer than two seeds: cannot tell"
 
 
 def test_headline_judges_each_backbone_against_its_own_baseline():
     methods = [_method_row("baseline", 20.0, 70.0), _method_row("prll", 20.5, 70.0),
                _method_row("baseline-dqn", 10.0, 40.0), _method_row("prll-dqn", 15.0, 50.0),
                _method_row("ellm-sac", 18.0, 60.0)]  # no SAC baseline in this grid: not judged
-    data = {"methods": methods, "references": [], "run": None, "cells": []}
+    # three seeds per method around its mean (spread 1): the cells the judgements are made from
+    cells = [{"method": m["method"], "seed": i, "setting": None, "env_return": m["env_return"] + d, "config": {"training": {}}}
+             for m in methods for i, d in enumerate((-1.0, 0.0, 1.0))]
+    data = {"methods": methods, "references": [], "run": None, "cells": cells}
     rows = {line.split(" | ")[0]: line for line in report.headline(data) if line.startswith("| ")}
-    assert "better** on env return (+5.00" in rows["| PRLL (regulariser + reward) (DQN)"]
-    assert "not distinguishable on env return (+0.50" in rows["| PRLL (regulariser + reward)"]
+    assert "better** on env return (IQM difference 5.00 [" in rows["| PRLL (regulariser + reward) (DQN)"]
+    assert "not distinguishable on env return (IQM difference 0.50 [" in rows["| PRLL (regulariser + reward)"]
     assert rows["| ELLM similarity reward (SAC)"].endswith("|  |")
     text = "\n".join(report.headline(data))
-    assert "beat their backbone's baseline on env return beyond the spread, with SR at least the baseline's: prll-dqn." in text
+    assert "excludes 0 on the better side, with SR at least the baseline's: prll-dqn." in text
     assert "Not judged (no baseline of their backbone in this grid): ellm-sac." in text
     assert "Not driving down the road" not in text  # 600 m at 22 m/s for 20 s: on its way
     data["methods"].append(_method_row("baseline-sac", 23.0, 100.0) | {"distance": -45.0, "mean_speed": 24.7,

@@ -199,3 +199,50 @@ def test_normalised_score_matches_independent_sql(labelled_copy):
     assert line.split()[3] == f"{want:.2f}"
     assert evaluate.normalised_score(top, floor, top) == 1.0 and evaluate.normalised_score(floor, floor, top) == 0.0
     assert evaluate.normalised_score(1.0, 2.0, 2.0) is None and evaluate.normalised_score(1.0, None, 2.0) is None
+
+
+# ---------------------------------------------------------------- the transfer grid's methods
+TINY = dict(env_id=FAST, timesteps=256, curve_every=128, curve_episodes=2, eval_episodes=3, policy_obs="scene")
+
+
+def test_dagger_cells_run_their_rounds_and_clone_the_aggregate(labelled_copy):
+    from pipeline import experiment
+
+    home = labelled_copy
+    cfg = experiment.ExperimentConfig(home=str(home), name="tr", methods=["dagger"], seeds=[0], jobs=1,
+                                      dagger_rounds=1, dagger_episodes=3, **TINY)
+    experiment.run(cfg, log=lambda m: None)
+    card = json.loads((home / "models" / "exp" / "tr" / "dagger-s0.json").read_text())
+    rounds = q(home, "SELECT round, new_keys, teacher_calls FROM rounds WHERE series = 'tr-dagger-s0'")
+    assert [r[0] for r in rounds] == [1] and rounds[0][2] == rounds[0][1] > 0  # rules: one expert call per new key
+    # the cell cloned the rollout's steps and its round's: every step of both runs with a label
+    steps = q(home, "SELECT count(*) FROM trajectories t JOIN expert_actions e USING (state_key) "
+                    f"WHERE e.teacher = 'rules' AND t.run_id IN ({', '.join(repr(r) for r in card['data_runs'])})")[0][0]
+    assert card["bc"]["labelled_steps"] == steps
+    assert len(card["data_runs"]) == 3  # round 0's rollout, round 1's rollout and its (empty) training misses
+    assert card["env_steps"]["training"] == 0 and card["env_steps"]["rollouts"] > 0
+    (cells,) = q(home, "SELECT count(*) FROM experiment_cells WHERE experiment = 'tr' AND method = 'dagger'")
+    assert cells == (1,)
+    with pytest.raises(BadInput, match="dagger labels the states of its own rounds"):
+        experiment.ExperimentConfig(home=str(home), methods=["dagger", "il"], **TINY).validate()
+    with pytest.raises(BadInput, match="dagger is bc on its own labelling rounds"):
+        retrain.RetrainConfig(method="dagger").validate()
+
+
+def test_kickstarted_cells_start_from_bc_and_an_identical_training_is_reused(labelled_copy):
+    from pipeline import experiment
+
+    home = labelled_copy
+    grid = dict(methods=["baseline", "bc+ppo"], seeds=[0], jobs=1, **TINY)
+    first = experiment.run(experiment.ExperimentConfig(home=str(home), name="val", **grid), log=lambda m: None)
+    assert first["trained"] == 2
+    card = json.loads((home / "models" / "exp" / "val" / "bc+ppo-s0.json").read_text())
+    assert card["bc"]["train_agreement"] == 1.0 and card["guidance"]["hits"]["kickstart"] > 0
+    assert card["training"]["kick_warmup"] == 0.08 and card["env_steps"]["training"] == 256
+    logs = []
+    again = experiment.run(experiment.ExperimentConfig(home=str(home), name="rep", **grid), log=logs.append)
+    assert again["trained"] == 0 and sum("its model is reused" in m for m in logs) == 2
+    sha = q(home, "SELECT cell, model_sha256 FROM experiment_cells WHERE experiment IN ('val', 'rep') ORDER BY 1, 2")
+    assert sha[0][1] == sha[1][1] and sha[2][1] == sha[3][1]
+    steps = dict(q(home, "SELECT method, env_steps FROM experiment_cells WHERE experiment = 'rep'"))
+    assert steps["baseline"] == 256 and steps["bc+ppo"] == 256 + card["env_steps"]["rollouts"] + 256
