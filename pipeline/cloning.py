@@ -38,9 +38,10 @@ class CloningData:
         return h.hexdigest()[:16]
 
 
-def trajectory_runs(art: Artifacts, captioner_version: str, data_runs: frozenset[str] | None) -> list[dict]:
+def trajectory_runs(art: Artifacts, captioner_version: str, data_runs: frozenset[str] | None,
+                    rounds: bool = False) -> list[dict]:
     """The runs to read: their id, part files and ``_config.json``; by default the rollout stage's own
-    (no ``round`` in their metadata), else exactly ``data_runs``."""
+    (no ``round`` in their metadata; with ``rounds``, labelling rounds' runs too), else exactly ``data_runs``."""
     out = []
     for run_dir in sorted(art.trajectories.glob("run=*")) if art.trajectories.exists() else []:
         parts = sorted(run_dir.glob("part-*.parquet"))
@@ -51,7 +52,7 @@ def trajectory_runs(art: Artifacts, captioner_version: str, data_runs: frozenset
                 if k != b"ARROW:schema"}
         if meta.get("captioner_version") != captioner_version:
             continue
-        if (run_id not in data_runs) if data_runs is not None else ("round" in meta):
+        if (run_id not in data_runs) if data_runs is not None else ("round" in meta and not rounds):
             continue
         try:
             config = json.loads((run_dir / "_config.json").read_text())
@@ -99,6 +100,7 @@ def data_cost(runs: list[dict]) -> dict:
     return {"rollouts": rollouts, "policy_training": sum(baselines.values())}
 
 
-def label_data_cost(art: Artifacts, captioner_version: str, data_runs: frozenset[str] | None = None) -> dict:
-    """``data_cost`` of the runs a guided training's labels came from (the rollout stage's by default)."""
-    return data_cost(trajectory_runs(art, captioner_version, data_runs))
+def label_data_cost(art: Artifacts, captioner_version: str) -> dict:
+    """``data_cost`` of every run a guided training's labels can come from: the rollout stage's and any
+    labelling rounds' (whose learners' own training is in the ``rounds`` table, not counted here)."""
+    return data_cost(trajectory_runs(art, captioner_version, None, rounds=True))

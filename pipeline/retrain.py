@@ -321,7 +321,7 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
     if cfg.uses_labels and data is None:  # what the labels' states cost to visit
         from pipeline.cloning import label_data_cost
 
-        label_cost = label_data_cost(art, table.captioner.version, cfg.data_runs)
+        label_cost = label_data_cost(art, table.captioner.version)
     cloned = None
     if data is not None:
         from trainer.bc import clone

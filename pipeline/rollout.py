@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 from labels import action_captioner
 from labels.captioner import Captioner, CaptionerConfig
-from labels.vocab import ROLLOUT
+from labels.vocab import ROLLOUT, ROUND_EPISODES
 from pipeline import defaults
 from pipeline.common import (
     Artifacts,
@@ -103,8 +103,9 @@ class RolloutConfig:
         for name in ("timesteps", "episodes", "episodes_per_part"):
             check_positive(name, getattr(self, name))
         check_protocol(self.max_steps, self.seed, self.granularity)
-        if self.episodes > ROLLOUT.size:
-            raise BadInput(f"episodes must be at most {ROLLOUT.size} (the rollout seed range)")
+        if self.episodes > ROUND_EPISODES:
+            raise BadInput(f"episodes must be at most {ROUND_EPISODES}: labelling round 1 rolls out episodes "
+                           f"{ROUND_EPISODES}+i of the rollout seeds, so a longer rollout would share its seeds")
 
 
 def identity_config(cfg: RolloutConfig) -> dict:

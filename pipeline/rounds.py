@@ -77,7 +77,8 @@ class RoundsConfig:
 
     @property
     def series(self) -> str:
-        return self.name or f"{methods.model_name(self.method, self.algo)}-{self.granularity}-s{self.seed}"
+        seen = "" if self.policy_obs == DEFAULT_POLICY_OBS else f"-{self.policy_obs}"
+        return self.name or f"{methods.model_name(self.method, self.algo)}-{self.granularity}{seen}-s{self.seed}"
 
     def validate(self) -> None:
         spec = methods.get(self.method)
@@ -160,6 +161,11 @@ def _label(cfg: RoundsConfig, log) -> dict:
     rc = cfg.retrain_config(1, frozenset())
     lc = LabelConfig(home=cfg.home, teacher="http" if cfg.teacher.startswith("http:") else cfg.teacher,
                      tasks=list(rc.label_tasks), preferences=[rc.preference])
+    with LabelStore(Artifacts(cfg.home).store, read_only=True) as store:
+        kept = store.label_settings(cfg.teacher)  # the gate, k and preferences of the labels this round extends
+    if kept:
+        lc.gate, lc.k = kept.get("gate", lc.gate), kept.get("k", lc.k)
+        lc.preferences = list(dict.fromkeys([*kept.get("preferences", []), rc.preference]))
     if cfg.teacher.startswith("http:"):
         lc.http = replace(lc.http, model=cfg.teacher.removeprefix("http:"), **({"base_url": cfg.base_url} if cfg.base_url else {}))
     summary = label_run(lc, log=log)
@@ -232,8 +238,10 @@ def hit_rate(row: dict) -> float:
 
 def describe(row: dict) -> str:
     near = f", {100 * row['train_nearest'] / max(row['train_hits'] + row['train_nearest'] + row['train_misses'], 1):.1f}% nearest" if row["train_nearest"] else ""
-    return (f"round {row['round']}: trained {row['policy']} on {row['labelled_keys']} labelled keys, hit rate "
-            f"{100 * hit_rate(row):.1f}%{near} over {row['train_keys_seen']} keys seen; its rollout had "
+    lookups = row["train_hits"] + row["train_nearest"] + row["train_misses"]
+    seen = (f"hit rate {100 * hit_rate(row):.1f}%{near} over {row['train_keys_seen']} keys seen" if lookups
+            else "cloned, no env step")  # bc: no lookups in training
+    return (f"round {row['round']}: trained {row['policy']} on {row['labelled_keys']} labelled keys, {seen}; its rollout had "
             f"{row['rollout_keys']} keys; {row['new_keys']} new keys, {row['teacher_calls']} teacher calls")
 
 

@@ -91,3 +91,12 @@ def server_as():
     yield make
     for srv in servers:
         srv.stop()
+
+
+@pytest.fixture(autouse=True)
+def quick_bootstrap(monkeypatch):
+    """200 bootstrap resamples instead of the report's 2000: the tests check intervals against cases with
+    known answers, not their last digit, and the suite stays within its time budget."""
+    from pipeline import stats
+
+    monkeypatch.setattr(stats, "REPS", 200)

@@ -283,6 +283,20 @@ class LabelIO:
             "ORDER BY started_at DESC LIMIT 1", [teacher]).fetchone()
         return row[0] if row else None
 
+    def label_settings(self, teacher: str) -> dict | None:
+        """gate, k and preferences of this teacher's latest finished label run that asked a PRLL task:
+        the settings a labelling round extends its labels with (None when no such run is recorded)."""
+        row = self.con.execute(
+            "SELECT config FROM runs WHERE stage = 'label' AND status IN ('ok', 'incomplete') "
+            "AND json_extract_string(config, '$.teacher_name') = ? "
+            "AND (list_contains(json_extract_string(config, '$.tasks[*]'), 'suggest') "
+            "OR list_contains(json_extract_string(config, '$.tasks[*]'), 'prefer')) "
+            "ORDER BY started_at DESC LIMIT 1", [teacher]).fetchone()
+        if row is None:
+            return None
+        config = json.loads(row[0])
+        return {k: config[k] for k in ("gate", "k", "preferences") if k in config}
+
     def expert_teachers(self, captioner: str) -> list[str]:
         """Teachers with expert labels on states of this captioner version."""
         return [r[0] for r in self.con.execute(

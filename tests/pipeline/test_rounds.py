@@ -63,7 +63,8 @@ def test_rounds_label_only_new_keys_resume_and_cost_nothing_again(labelled_copy,
     # a second run: every round is recorded, so no training and no teacher call
     r2_card = art.model_card("rounds/il-coarse-s0/r2").read_text()
     again = rounds.run(rounds.RoundsConfig(home=str(home), rounds=2, **TINY), log=logs.append)
-    assert again == rows or [a["round"] for a in again] == [1, 2]
+    # the recorded rows come back as they were computed, field for field (the store adds only created_at)
+    assert len(again) == len(rows) and [{k: a[k] for k in r} for a, r in zip(again, rows)] == rows
     assert q(home, "SELECT count(*) FROM teacher_calls")[0][0] == calls
     assert art.model_card("rounds/il-coarse-s0/r2").read_text() == r2_card
     assert any("round 1 is recorded; skipped" in m for m in logs)
@@ -139,3 +140,28 @@ def test_rounds_on_sac_label_the_continuous_learners_own_states(labelled_copy):
     missed = kinds["training-misses"]["keys"]
     assert missed and q(home, "SELECT count(DISTINCT state_key) FROM suggestions WHERE list_contains(?, state_key)"
                         .replace("?", str(sorted(missed))))[0][0] == len(missed)
+
+
+def test_rounds_keep_the_gate_of_the_labels_they_extend(labelled_copy):
+    """After `label --gate all`, a round asks its new keys under `all` too, not under the default gate."""
+    from labels.gates import passes
+    from pipeline import label
+
+    home = labelled_copy
+    label.run(label.LabelConfig(home=str(home), tasks=["expert", "critic", "prefer"], gate="all"), log=lambda m: None)
+    before = {k for (k,) in q(home, "SELECT DISTINCT state_key FROM preferences")}
+    rounds.run(rounds.RoundsConfig(home=str(home), method="prll-rs", rounds=1, **TINY), log=lambda m: None)
+    new = dict(q(home, "SELECT s.state_key, s.caption FROM states s WHERE s.state_key NOT IN "
+                       f"(SELECT unnest([{', '.join(repr(k) for k in before)}]))"))
+    preferred = {k for (k,) in q(home, "SELECT DISTINCT state_key FROM preferences")}
+    outside = [k for k, caption in new.items() if not passes("critical", caption)]
+    assert outside, "the round found no state outside the critical gate: the test would prove nothing"
+    assert set(new) <= preferred  # every new key, the non-critical ones included, has its verdicts
+
+
+def test_a_rollout_longer_than_a_round_would_share_round_1s_seeds(labelled_copy):
+    from pipeline.rollout import RolloutConfig
+
+    with pytest.raises(BadInput, match="would share its seeds"):
+        RolloutConfig(home=str(labelled_copy), episodes=1001).validate()
+    RolloutConfig(home=str(labelled_copy), episodes=1000).validate()
