@@ -7,12 +7,6 @@ import pytest
 from labels import vocab
 
 
-def test_seed_ranges_are_disjoint_and_named():
-    spans = sorted((r.base, r.base + r.size) for r in vocab.SEED_RANGES)
-    assert all(a_end <= b_start for (_, a_end), (b_start, _) in zip(spans, spans[1:]))
-    assert {r.name for r in vocab.SEED_RANGES} == {"evaluation", "rollout", "validation", "curve"}
-
-
 def test_overlapping_ranges_are_refused(monkeypatch):
     monkeypatch.setattr(vocab, "SEED_RANGES", (vocab.EVALUATION, dataclasses.replace(vocab.CURVE, base=15_000)))
     with pytest.raises(AssertionError, match="overlap"):
@@ -25,18 +19,27 @@ def test_a_seed_outside_its_range_is_an_error():
         vocab.ROLLOUT.seed(vocab.ROLLOUT.size)
 
 
-def test_stages_read_the_ranges():
-    """The defect this prevents: curve seeds equal to the rollout's (each module had its own base)."""
-    import inspect
+def test_the_stored_rows_carry_the_seeds_of_their_range(labelled_copy):
+    """The defect this prevents: curve seeds equal to the rollout's (each module had its own base). The
+    rows each stage stores say which seeds ran; the curve's are checked in tests/trainer/test_learning_curve.py."""
+    import pyarrow.parquet as pq
 
-    from pipeline import evaluate, rollout
-    from trainer.callbacks import LearningCurve
+    from labels.store import LabelStore
+    from pipeline import evaluate
 
-    assert inspect.signature(LearningCurve).parameters["seed_base"].default == vocab.CURVE.base
-    assert "ROLLOUT.seed(" in inspect.getsource(rollout.roll_out_part)
-    assert "cfg.seeds.seed(" in inspect.getsource(evaluate.evaluate_policy)
-    assert evaluate.EvaluateConfig().seeds is vocab.EVALUATION
-    assert evaluate.EvaluateConfig(seed_range="validation").seeds is vocab.VALIDATION
+    home = labelled_copy
+    rollout = pq.read_table(sorted((home / "trajectories").glob("run=*"))[0]).to_pydict()
+    assert set(zip(rollout["episode"], rollout["seed"])) == {(e, vocab.ROLLOUT.base + e) for e in set(rollout["episode"])}
+    for seed_range, base in (("evaluation", vocab.EVALUATION.base), ("validation", vocab.VALIDATION.base)):
+        result = evaluate.run(evaluate.EvaluateConfig(home=str(home), env_id="highway-fast-v0", episodes=2,
+                                                      policies=["ref:always-slower"], seed_range=seed_range),
+                              log=lambda m: None)
+        with LabelStore(home / "labels.duckdb", read_only=True) as store:
+            rows = store.query(f"SELECT episode, seed FROM evaluations WHERE run_id = "
+                               f"'{result['run_ids']['ref:always-slower']}' ORDER BY episode")[1]
+        assert rows == [(0, base), (1, base + 1)]
+    used = {s for s in rollout["seed"]} | {vocab.EVALUATION.base, vocab.VALIDATION.base, vocab.CURVE.base}
+    assert len(used) == len(set(rollout["seed"])) + 3  # no stage's seed is another's
 
 
 def test_action_vocabulary_is_shared():

@@ -60,6 +60,16 @@ def test_rounds_label_only_new_keys_resume_and_cost_nothing_again(labelled_copy,
     stored = q(home, "SELECT round, new_keys, teacher_calls, train_hits, train_misses FROM rounds ORDER BY round")
     assert stored == [(r["round"], r["new_keys"], r["teacher_calls"], r["train_hits"], r["train_misses"]) for r in rows]
 
+    # each round rolled out episodes r * 1000 + i of the rollout seeds: no two rounds share a seed
+    import pyarrow.parquet as pq
+
+    from labels.vocab import ROLLOUT, ROUND_EPISODES
+
+    for run in rounds.trajectory_runs(art):
+        if run["meta"].get("kind") == "rollout":
+            t = pq.read_table(art.trajectories / f"run={run['run_id']}").to_pydict()
+            first = run["meta"]["round"] * ROUND_EPISODES
+            assert set(zip(t["episode"], t["seed"])) == {(first + i, ROLLOUT.seed(first + i)) for i in range(2)}
     # a second run: every round is recorded, so no training and no teacher call
     r2_card = art.model_card("rounds/il-coarse-s0/r2").read_text()
     again = rounds.run(rounds.RoundsConfig(home=str(home), rounds=2, **TINY), log=logs.append)

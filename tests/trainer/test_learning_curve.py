@@ -22,7 +22,17 @@ def test_curve_points_and_identical_training():
     plain, _ = _train(False)
     curved, curve = _train(True)
     assert [p["timesteps"] for p in curve.points] == [0, 64, 128, 192]
-    for p in curve.points:
-        assert 0 <= p["sr"] <= 100 and 1 <= p["ss_min"] <= p["ss_mean"] <= 30 and p["episodes"] == 2
+    # the last point is the trained policy on the curve seeds 40000+i: run those episodes here by hand
+    from labels.vocab import CURVE
+    from trainer.metrics import run_episode
+
+    env = make_env("highway-fast-v0")
+    by_hand = [run_episode(env, curved, seed=CURVE.seed(i)) for i in range(2)]
+    last = curve.points[-1]
+    assert last["sr"] == 100.0 * sum(not r.crashed for r in by_hand) / 2
+    assert (last["ss_min"], last["ss_mean"]) == (min(r.survival_steps for r in by_hand),
+                                                 sum(r.survival_steps for r in by_hand) / 2)
+    assert last["mean_return"] == sum(r.total_reward for r in by_hand) / 2
+    assert last["mean_speed"] == sum(r.mean_speed for r in by_hand) / 2
     for a, b in zip(plain.policy.state_dict().values(), curved.policy.state_dict().values()):
         assert torch.equal(a, b)
