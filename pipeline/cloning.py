@@ -38,10 +38,9 @@ class CloningData:
         return h.hexdigest()[:16]
 
 
-def trajectory_runs(art: Artifacts, captioner_version: str, data_runs: frozenset[str] | None,
-                    rounds: bool = False) -> list[dict]:
+def trajectory_runs(art: Artifacts, captioner_version: str, data_runs: frozenset[str] | None) -> list[dict]:
     """The runs to read: their id, part files and ``_config.json``; by default the rollout stage's own
-    (no ``round`` in their metadata; with ``rounds``, labelling rounds' runs too), else exactly ``data_runs``."""
+    (no ``round`` in their metadata), else exactly ``data_runs``."""
     out = []
     for run_dir in sorted(art.trajectories.glob("run=*")) if art.trajectories.exists() else []:
         parts = sorted(run_dir.glob("part-*.parquet"))
@@ -52,7 +51,7 @@ def trajectory_runs(art: Artifacts, captioner_version: str, data_runs: frozenset
                 if k != b"ARROW:schema"}
         if meta.get("captioner_version") != captioner_version:
             continue
-        if (run_id not in data_runs) if data_runs is not None else ("round" in meta and not rounds):
+        if (run_id not in data_runs) if data_runs is not None else ("round" in meta):
             continue
         try:
             config = json.loads((run_dir / "_config.json").read_text())
@@ -93,6 +92,8 @@ def data_cost(runs: list[dict]) -> dict:
     each distinct baseline that rolled them out (``policy_training``, from the run's config)."""
     rollouts, baselines = 0, {}
     for run in runs:
+        if run["meta"].get("kind") == "training-misses":  # states a learner met in training, not rolled out
+            continue
         rollouts += sum(pq.ParquetFile(p).metadata.num_rows for p in run["parts"])
         if run["meta"].get("policy") == "baseline":
             config = run["config"].get("config") or {}
@@ -101,6 +102,7 @@ def data_cost(runs: list[dict]) -> dict:
 
 
 def label_data_cost(art: Artifacts, captioner_version: str) -> dict:
-    """``data_cost`` of every run a guided training's labels can come from: the rollout stage's and any
-    labelling rounds' (whose learners' own training is in the ``rounds`` table, not counted here)."""
-    return data_cost(trajectory_runs(art, captioner_version, None, rounds=True))
+    """``data_cost`` of the rollout stage's runs, whose states a guided training's labels describe: a
+    function of the training's own inputs. Labels that labelling rounds added cost their rounds more
+    (the ``rounds`` table has their rollouts and their learners' training), not counted here."""
+    return data_cost(trajectory_runs(art, captioner_version, None))

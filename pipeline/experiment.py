@@ -186,10 +186,11 @@ def plan(cfg: ExperimentConfig) -> list[Cell]:
     return cells
 
 
-def cell_config(cfg: ExperimentConfig, cell: Cell, labels_digest: str | None) -> dict:
-    """What makes a finished cell reusable: training config, labels, curve and evaluation protocol."""
+def cell_config(cfg: ExperimentConfig, cell: Cell, labels_digest: str | None, data_digest: str | None = None) -> dict:
+    """What makes a finished cell reusable: training config, labels (and for a cloning method the steps it
+    clones), curve and evaluation protocol."""
     return {
-        "training": cell.retrain.training_config(),
+        "training": cell.retrain.training_config() | ({"data": data_digest} if data_digest else {}),
         "labels_digest": labels_digest,
         "curve": cfg.curve.to_dict(),
         "eval": {"episodes": cfg.eval_episodes, "max_steps": cfg.max_steps, "env_id": cfg.env_id}
@@ -203,7 +204,27 @@ def _eval_config(cfg: ExperimentConfig, cell: Cell) -> EvaluateConfig:
                           seed_range=cfg.eval_seeds)
 
 
-def run_cell(cfg: ExperimentConfig, cell: Cell, labels) -> dict:
+def cell_inputs(cells: list[Cell], labels: dict[str, tuple], art: Artifacts) -> dict[str, dict]:
+    """Per cell, what its training reads from the home besides the labels, read here in the parent (a
+    worker on a Ray cluster has no trajectories): a cloning method's data, a guided method's label cost."""
+    from pipeline import cloning
+
+    out, loaded = {}, {}
+    for c in cells:
+        spec, table = c.retrain.spec, labels[c.method][0]
+        data = cost = None
+        if spec.learner != "rl":
+            key = (c.method, c.retrain.data_runs)
+            if key not in loaded:
+                loaded[key] = cloning.load(art, table, c.retrain.policy_obs, c.retrain.data_runs)
+            data = loaded[key]
+        elif spec.uses_labels:
+            cost = cloning.label_data_cost(art, table.captioner.version)
+        out[c.name] = {"data": data, "label_cost": cost}
+    return out
+
+
+def run_cell(cfg: ExperimentConfig, cell: Cell, labels, inputs: dict | None = None) -> dict:
     """Train (or reuse) the cell's model with its learning curve, then evaluate it.
 
     It never opens the store: ``labels`` were read by the parent, which also writes the
@@ -213,7 +234,8 @@ def run_cell(cfg: ExperimentConfig, cell: Cell, labels) -> dict:
 
     torch.set_num_threads(1)
     started = time.time()
-    result = train(cell.retrain, log=lambda msg: None, curve=cfg.curve, progress=False, labels=labels)
+    result = train(cell.retrain, log=lambda msg: None, curve=cfg.curve, progress=False, labels=labels,
+                   **(inputs or {}))
     ev = _eval_config(cfg, cell)
     art = Artifacts(cfg.home)
     run_id = eval_run_id(ev, art, cell.retrain.model_name)
@@ -260,7 +282,7 @@ def cell_files(cell: Cell) -> list[str]:
     return [str(rel.logs / name), str(rel.model(name)), str(rel.model_card(name))]
 
 
-def run_cell_shipped(cfg: ExperimentConfig, cell: Cell, labels, files: dict[str, bytes]) -> dict:
+def run_cell_shipped(cfg: ExperimentConfig, cell: Cell, labels, files: dict[str, bytes], inputs: dict | None = None) -> dict:
     """``run_cell`` where the driver's disk may be out of reach (a Ray task on another machine).
 
     The cell runs in a scratch home of its own, given the cell's model and card from the
@@ -270,7 +292,7 @@ def run_cell_shipped(cfg: ExperimentConfig, cell: Cell, labels, files: dict[str,
     with tempfile.TemporaryDirectory(prefix="llmppo-cell-") as scratch:
         backends.unpack(Path(scratch), files)
         here = replace(cell, retrain=replace(cell.retrain, home=scratch))
-        result = run_cell(replace(cfg, home=scratch), here, labels)
+        result = run_cell(replace(cfg, home=scratch), here, labels, inputs)
         result["files"] = backends.pack(Path(scratch), cell_files(cell))
     return result
 
@@ -376,7 +398,9 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
     cells = plan(cfg)
     prepare_dagger(cfg, cells, log)
     labels = _labels(cells, art)
-    wanted = {c.name: cell_config(cfg, c, labels[c.method][0].digest or None) for c in cells}
+    inputs = cell_inputs(cells, labels, art)
+    wanted = {c.name: cell_config(cfg, c, labels[c.method][0].digest or None,
+                                  inputs[c.name]["data"].digest if inputs[c.name]["data"] else None) for c in cells}
     with LabelStore(art.store) as store:
         recorded = store.experiment_cells(cfg.name)
         if backfill_gated(store, cfg.name, recorded, art):
@@ -438,10 +462,10 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
         # the labels go to the workers once per method (Ray: one copy in the object store)
         shared = {m: backend.share(table) for m, table in labels.items()}
         if backend.ships_files:
-            calls = [(cfg, c, shared[c.method], backends.pack(art.home, cell_files(c)[1:])) for c in todo]
+            calls = [(cfg, c, shared[c.method], backends.pack(art.home, cell_files(c)[1:]), inputs[c.name]) for c in todo]
             fn = run_cell_shipped
         else:
-            calls = [(cfg, c, shared[c.method]) for c in todo]
+            calls = [(cfg, c, shared[c.method], inputs[c.name]) for c in todo]
             fn = run_cell
         try:
             with closing(backend.map_unordered(fn, calls)) as results:  # closing: a failure starts nothing new

@@ -126,7 +126,8 @@ class Method:
 
     @property
     def tasks(self) -> list[str]:
-        return [task for t in self.parts for task in t.tasks]
+        """The label tasks its terms read, each once (bc+ppo's two terms both read expert)."""
+        return list(dict.fromkeys(task for t in self.parts for task in t.tasks))
 
     @property
     def settings(self) -> list[str]:

@@ -262,13 +262,15 @@ class CurveSpec:
 
 
 def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | None = None,
-          progress: bool = True, labels: tuple[LabelTable, dict[str, str]] | None = None) -> dict:
+          progress: bool = True, labels: tuple[LabelTable, dict[str, str]] | None = None,
+          data=None, label_cost: dict | None = None) -> dict:
     """Train one method and save ``models/<name>.zip`` + card; skip if already up to date.
 
     With ``curve``, the policy is also evaluated during training (``LearningCurve``): the
     points go to the card, and SB3's logger writes them as CSV and TensorBoard events under
     ``logs/<name>/``. The curve does not change training (greedy actions, their own env).
-    ``labels`` is what ``load_labels`` returns, for callers that already read the store.
+    ``labels`` is what ``load_labels`` returns, for callers that already read the store; ``data``
+    (pipeline/cloning.py) and ``label_cost`` likewise, for callers that read the trajectories already.
     """
     from trainer.callbacks import GuidanceLogger, LearningCurve
     from trainer.ppo import weights_sha256
@@ -280,12 +282,14 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
     path, card_path = art.model(cfg.model_name), art.model_card(cfg.model_name)
     wanted = cfg.training_config() | ({"prompt_versions": prompt_versions} if cfg.uses_labels else {})
     wanted_curve = curve.to_dict() if curve else None
-    data = None
     if cfg.spec.learner != "rl":  # the steps it clones are part of what the model is
-        from pipeline import cloning
+        if data is None:
+            from pipeline import cloning
 
-        data = cloning.load(art, table, cfg.policy_obs, cfg.data_runs)
+            data = cloning.load(art, table, cfg.policy_obs, cfg.data_runs)
         wanted["data"] = data.digest
+    else:
+        data = None
     if not cfg.force and path.exists() and card_path.exists():
         card = json.loads(card_path.read_text())
         has_curve = not curve or (card.get("learning_curve") or {}).get("spec") == wanted_curve
@@ -317,8 +321,7 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
                                                         policy_obs=cfg.policy_obs, granularity=cfg.granularity),
                                        curve.every, curve.episodes)
         callbacks.append(learning_curve)
-    label_cost = {}
-    if cfg.uses_labels and data is None:  # what the labels' states cost to visit
+    if label_cost is None and cfg.uses_labels and data is None:  # what the labels' states cost to visit
         from pipeline.cloning import label_data_cost
 
         label_cost = label_data_cost(art, table.captioner.version)
@@ -365,7 +368,7 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
                            else {"spec": wanted_curve, "points": []} if curve else None),
         **({"bc": cloned, "data_runs": data.runs} if cloned else {}),
         "env_steps": {"training": 0 if cfg.spec.clones else cfg.timesteps,
-                      **(data.env_steps if data else label_cost)},
+                      **(data.env_steps if data else label_cost or {})},
         "train_seconds": round(seconds, 1),
         "steps_per_second": None if cfg.spec.clones else round(cfg.timesteps / seconds, 2),
         "model_sha256": file_sha256(path),

@@ -304,7 +304,7 @@ def write_states(states: dict[str, tuple], run_id: str, cfg: RolloutConfig, art:
         if key2 != key:
             raise ValueError(f"state {key} recaptions as {key2}: not this run's captioner")
         for name, value in (("run_id", run_id), ("episode", episode), ("step", step), ("seed", -1),
-                            ("obs", np.asarray(obs, dtype=np.float32).reshape(-1)), ("action", int(action)),
+                            ("obs", np.asarray(kinematics(obs), dtype=np.float32)), ("action", int(action)),
                             ("reward", float(reward)), ("terminated", bool(terminated)),
                             ("truncated", bool(truncated)), ("crashed", bool(crashed)), ("speed", float(speed)),
                             ("lane", features.lane), ("state_key", key)):

@@ -1,8 +1,9 @@
 """The shuffled-labels control (``llmppo label --teacher shuffled --from rules``).
 
 Teacher ``shuffled:<source>`` gets the source teacher's expert actions and critic rows,
-permuted across state keys with a fixed seed: the same labels, counted by action, on other
-states. A method trained on them against one trained on the source shows what the
+permuted across the state keys of each captioner version with a fixed seed: the same labels,
+counted by action, on other states (a key's expert action and critic row come from one
+source state when both tasks label the same keys). A method trained on them against one trained on the source shows what the
 state-conditional content of the labels buys. It makes no teacher call; a second run
 writes nothing unless the source's labels changed (then it is shuffled again, whole).
 """
@@ -52,10 +53,15 @@ def run(home: str, source: str, log=print) -> dict:
         found = False
         for task, (table, column) in TASKS.items():
             for pv in store.prompt_versions(task, source):
-                rows = store.con.execute(f"SELECT state_key, action, {column} FROM {table} WHERE teacher = ? AND "
-                                         "prompt_version = ?", [source, pv]).fetchall()
+                rows = store.con.execute(f"SELECT t.state_key, t.action, t.{column}, coalesce(s.captioner, '') "
+                                         f"FROM {table} t LEFT JOIN states s USING (state_key) WHERE t.teacher = ? "
+                                         "AND t.prompt_version = ?", [source, pv]).fetchall()
                 found = found or bool(rows)
-                changed = store.replace_labels(table, target, pv, shuffled_rows(rows))
+                by_captioner: dict[str, list[tuple]] = {}  # labels move only between states of one captioner
+                for key, action, value, captioner in rows:
+                    by_captioner.setdefault(captioner, []).append((key, action, value))
+                moved = [r for group in by_captioner.values() for r in shuffled_rows(group)]
+                changed = store.replace_labels(table, target, pv, moved)
                 written[f"{task}/{pv}"] = len(rows) if changed else 0
         if not found:
             teachers = sorted(set(store.teachers("expert")) | set(store.teachers("critic")))

@@ -3,7 +3,8 @@
 Three phases in one ``learn()`` (Schmitt et al. 2018's kickstarting, on our label cache):
 the actor starts from the bc weights (pipeline/retrain.py clones it first); while
 ``num_timesteps <= warmup_steps`` the updates are value-only (the critic learns the cloned
-policy's returns; those steps count in the budget); then PPO adds
+policy's returns; those steps count in the budget; updates fall on rollout ends, so the warm-up
+is whole rollouts of ``n_steps``, none when ``warmup_steps < n_steps``); then PPO adds
 ``lambda_t * CE(pi(.|s), a*)`` at states with an expert label, ``lambda_t`` decaying
 linearly from ``kick_lambda`` to 0 over the rest of training. The expert action rides in
 PRLL's rollout buffer as a one-hot row (``ExpertLookup``). ``train()`` is SB3's

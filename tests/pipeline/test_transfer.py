@@ -246,3 +246,22 @@ def test_kickstarted_cells_start_from_bc_and_an_identical_training_is_reused(lab
     assert sha[0][1] == sha[1][1] and sha[2][1] == sha[3][1]
     steps = dict(q(home, "SELECT method, env_steps FROM experiment_cells WHERE experiment = 'rep'"))
     assert steps["baseline"] == 256 and steps["bc+ppo"] == 256 + card["env_steps"]["rollouts"] + 256
+
+
+def test_a_cloning_cell_trains_where_the_trajectories_are_out_of_reach(labelled_copy):
+    """A Ray worker gets the cell's model files only: the parent reads the cloned steps and ships them."""
+    from pipeline import experiment
+
+    home = labelled_copy
+    cfg = experiment.ExperimentConfig(home=str(home), name="ray", methods=["bc", "il"], seeds=[0], jobs=1, **TINY)
+    cells = experiment.plan(cfg)
+    labels = experiment._labels(cells, retrain.Artifacts(str(home)))
+    inputs = experiment.cell_inputs(cells, labels, retrain.Artifacts(str(home)))
+    bc = next(c for c in cells if c.method == "bc")
+    result = experiment.run_cell_shipped(cfg, bc, labels["bc"], {}, inputs[bc.name])
+    assert result["card"]["bc"]["labelled_steps"] == len(inputs[bc.name]["data"].keys) > 0
+    il = next(c for c in cells if c.method == "il")
+    card = experiment.run_cell_shipped(cfg, il, labels["il"], {}, inputs[il.name])["card"]
+    assert card["env_steps"]["rollouts"] == q(home, "SELECT count(*) FROM trajectories")[0][0]
+    # the cloned steps are part of a cloning cell's identity: new trajectory steps make it stale
+    assert "data" in experiment.cell_config(cfg, bc, None, inputs[bc.name]["data"].digest)["training"]
