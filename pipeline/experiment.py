@@ -481,7 +481,7 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
                           "timesteps": cfg.timesteps, "env_id": cfg.env_id, "eval_episodes": cfg.eval_episodes,
                           "curve": cfg.curve.to_dict(), "teacher": cfg.teacher, "cells": len(cells),
                           "eval_seeds": cfg.eval_seeds,
-                          **({"policy_obs": cfg.policy_obs} if cfg.policy_obs != DEFAULT_POLICY_OBS else {}),
+                          "policy_obs": cfg.policy_obs,
                           "ran": len(todo), "references": references},
                          datetime.fromtimestamp(started, timezone.utc), "ok", 0)
     seconds = round(time.time() - started, 1)

@@ -29,7 +29,7 @@ from labels.store.report_sql import (
     methods_sql,
     references_sql,
 )
-from labels.vocab import ACTION_NAMES, CURVE, EVAL_RANGES
+from labels.vocab import ACTION_NAMES, CURVE, DEFAULT_POLICY_OBS, EVAL_RANGES
 from pipeline import methods as registry
 from pipeline.common import Artifacts, BadInput, atomic_write_text
 from pipeline import stats
@@ -149,8 +149,10 @@ def pipeline_commands(store: LabelStore) -> list[str]:
     for stage, config in rows:
         c = json.loads(config)
         if stage == "rollout":
+            seen = c.get("policy_obs", "kinematics")
             cmd = (f"llmppo rollout --env {c['env_id']} --timesteps {c['timesteps']} --episodes {c['episodes']} "
-                   f"--seed {c['seed']} --granularity {c['granularity']}")
+                   f"--seed {c['seed']} --granularity {c['granularity']}"
+                   + (f" --policy-obs {seen}" if seen != DEFAULT_POLICY_OBS else ""))
         else:
             if c.get("dry_run") or c.get("export_batch"):
                 continue
@@ -784,7 +786,8 @@ def experiment_command(run: dict | None) -> str | None:
     sweeps = " ".join(f"--sweep {k}={','.join(f'{v:g}' for v in vs)}" for k, vs in run.get("sweeps", {}).items())
     seeds = f" --eval-seeds {run['eval_seeds']}" if run.get("eval_seeds", "evaluation") != "evaluation" else ""
     algos = f" --algos {','.join(run['algos'])}" if run.get("algos") else ""
-    algos += f" --policy-obs {run['policy_obs']}" if run.get("policy_obs") else ""
+    seen = run.get("policy_obs", "kinematics")  # runs from before the setting drove on Kinematics
+    algos += f" --policy-obs {seen}" if seen != DEFAULT_POLICY_OBS else ""
     algos += f" --teacher {run['teacher']}" if run.get("teacher", "rules") != "rules" else ""
     return (f"llmppo experiment --name {run['name']} --methods {','.join(run['methods'])}{algos}{seeds} "
             f"--seeds {','.join(map(str, run['seeds']))} --env {run['env_id']} --timesteps {run['timesteps']} "

@@ -77,7 +77,7 @@ class RoundsConfig:
 
     @property
     def series(self) -> str:
-        seen = "" if self.policy_obs == DEFAULT_POLICY_OBS else f"-{self.policy_obs}"
+        seen = "" if self.policy_obs == "kinematics" else f"-{self.policy_obs}"  # the names series had before
         return self.name or f"{methods.model_name(self.method, self.algo)}-{self.granularity}{seen}-s{self.seed}"
 
     def validate(self) -> None:

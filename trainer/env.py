@@ -123,7 +123,7 @@ def make_env(
     wrap: Callable[[gym.Env], gym.Env] | None = None,
     sim: str = DEFAULT_SIM,
     actions: str = "discrete",
-    policy_obs: str = DEFAULT_POLICY_OBS,
+    policy_obs: str = "kinematics",
     granularity: str = "coarse",
 ) -> gym.Env:
     """One env with the config above, an explicit step limit and optional guidance wrappers.
@@ -134,7 +134,8 @@ def make_env(
     check on purpose: it makes the limit hold in policy steps even if a config sets
     another policy frequency. ``actions="continuous"`` gives ContinuousAction (SAC); the
     fast core runs it too (same trajectories, tests/trainer/test_env.py). ``policy_obs="scene"``
-    adds ``SceneObservation`` outside the guidance wrappers, captioned at ``granularity``.
+    adds ``SceneObservation`` outside the guidance wrappers, captioned at ``granularity``; the default
+    is the env's own observation (the stages pass the policy observation of their config).
     """
     config = env_config(env_id, max_steps, actions)  # also validates env_id
     check_sim(sim)
@@ -157,7 +158,7 @@ def make_vec_env(
     subproc: bool = False,
     sim: str = DEFAULT_SIM,
     actions: str = "discrete",
-    policy_obs: str = DEFAULT_POLICY_OBS,
+    policy_obs: str = "kinematics",
     granularity: str = "coarse",
 ) -> VecEnv:
     """A seeded VecEnv of ``n_envs`` monitored envs; SubprocVecEnv only when asked.
