@@ -26,7 +26,7 @@ ROUNDS ?= 3
 ROUND_METHOD ?= il
 GRANULARITY ?= coarse
 # what the policies see: kinematics (highway-env's observation) or scene (plus the caption's slots)
-POLICY_OBS ?= kinematics
+POLICY_OBS ?= scene
 ON_MISS ?= none
 # where the grid's cells run: local (processes) or ray (a local Ray, or RAY_ADDRESS's cluster)
 BACKEND ?= local

@@ -12,7 +12,7 @@ from pipeline import report, rounds
 from pipeline.retrain import RetrainConfig, describe, train
 from pipeline.common import Artifacts, BadInput
 
-TINY = dict(env_id="highway-fast-v0", timesteps=256, episodes=2)
+TINY = dict(env_id="highway-fast-v0", timesteps=256, episodes=2, policy_obs="kinematics")  # the series' names
 
 
 def q(home, sql):

@@ -66,7 +66,7 @@ def test_scene_env_wraps_outside_the_guidance_and_the_policy_sees_the_slots():
 
 
 def test_policy_obs_is_in_the_identity_only_when_not_kinematics():
-    base = retrain.RetrainConfig(method="baseline", env_id=FAST)
+    base = retrain.RetrainConfig(method="baseline", env_id=FAST, policy_obs="kinematics")
     assert "policy_obs" not in base.training_config()
     scene = retrain.RetrainConfig(method="baseline", env_id=FAST, policy_obs="scene")
     assert scene.training_config() == base.training_config() | {"policy_obs": "scene", "policy_granularity": "coarse"}
