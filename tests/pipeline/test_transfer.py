@@ -229,6 +229,7 @@ def test_dagger_cells_run_their_rounds_and_clone_the_aggregate(labelled_copy):
         retrain.RetrainConfig(method="dagger").validate()
 
 
+@pytest.mark.slow  # two grids of two PPO cells with curves (~11 s): make test-slow
 def test_kickstarted_cells_start_from_bc_and_an_identical_training_is_reused(labelled_copy):
     from pipeline import experiment
 
