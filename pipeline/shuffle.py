@@ -15,13 +15,14 @@ from datetime import datetime, timezone
 
 import numpy as np
 
-from labels.store import LabelStore
+from labels.store import TASK_TABLES, LabelStore
 from pipeline.common import Artifacts, BadInput, config_hash
 
 PREFIX = "shuffled:"
 SEED = 20261217
 """The permutation's seed: one control per source teacher."""
-TASKS = {"expert": ("expert_actions", "action_name"), "critic": ("critic_scores", "score")}
+TASKS = {"expert": "action_name", "critic": "score"}
+"""The tasks shuffled, and the column each one's label lives in beside its action (tables: TASK_TABLES)."""
 
 
 def permutation(keys: list[str], seed: int = SEED) -> dict[str, str]:
@@ -51,7 +52,8 @@ def run(home: str, source: str, log=print) -> dict:
     written: dict[str, int] = {}
     with LabelStore(art.store) as store:
         found = False
-        for task, (table, column) in TASKS.items():
+        for task, column in TASKS.items():
+            table = TASK_TABLES[task]
             for pv in store.prompt_versions(task, source):
                 rows = store.con.execute(f"SELECT t.state_key, t.action, t.{column}, coalesce(s.captioner, '') "
                                          f"FROM {table} t LEFT JOIN states s USING (state_key) WHERE t.teacher = ? "
@@ -61,7 +63,7 @@ def run(home: str, source: str, log=print) -> dict:
                 for key, action, value, captioner in rows:
                     by_captioner.setdefault(captioner, []).append((key, action, value))
                 moved = [r for group in by_captioner.values() for r in shuffled_rows(group)]
-                changed = store.replace_labels(table, target, pv, moved)
+                changed = store.replace_labels(table, column, target, pv, moved)
                 written[f"{task}/{pv}"] = len(rows) if changed else 0
         if not found:
             teachers = sorted(set(store.teachers("expert")) | set(store.teachers("critic")))

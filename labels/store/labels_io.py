@@ -322,10 +322,9 @@ def labels_digest(expert: dict[str, int], critic: dict[str, np.ndarray], similar
 class ShuffledIO:
     """A control teacher: another teacher's expert and critic rows, permuted across state keys."""
 
-    def replace_labels(self, table: str, teacher: str, prompt_version: str, rows: list[tuple]) -> bool:
+    def replace_labels(self, table: str, column: str, teacher: str, prompt_version: str, rows: list[tuple]) -> bool:
         """Make ``teacher``'s rows of ``table`` under ``prompt_version`` exactly ``rows`` (state_key, action,
-        value), in one transaction; False (nothing written) when they are already these."""
-        column = {"expert_actions": "action_name", "critic_scores": "score"}[table]
+        ``column``'s value), in one transaction; False (nothing written) when they are already these."""
         order = "state_key, action"
         have = self.con.execute(f"SELECT state_key, action, {column} FROM {table} WHERE teacher = ? AND prompt_version = ? "
                                 f"ORDER BY {order}", [teacher, prompt_version]).fetchall()
