@@ -154,7 +154,8 @@ def retrain(
     sigma: Annotated[float, typer.Option(help="PRLL preference reward weight sigma in [0, 1].")] = defaults.SIGMA,
     preference: Annotated[str, typer.Option(help="PRLL preference rewarded by prll-rs (cautious, urgent).")] = defaults.PREFERENCE,
     ellm_weight: Annotated[float, typer.Option(help="ELLM similarity reward weight: r + w * T(s, a).")] = defaults.ELLM_WEIGHT,
-    kick_lambda: Annotated[float, typer.Option(help="bc+ppo: cross-entropy weight to the teacher's action, decaying linearly to 0.")] = defaults.KICK_LAMBDA,
+    kick_lambda: Annotated[float, typer.Option(help="bc+ppo: cross-entropy weight to the teacher's action, decaying linearly to --kick-final.")] = defaults.KICK_LAMBDA,
+    kick_final: Annotated[float, typer.Option(help="bc+ppo: the cross-entropy weight at the end of training, as a fraction of --kick-lambda.")] = defaults.KICK_FINAL,
     kick_warmup: Annotated[float, typer.Option(help="bc+ppo: share of --timesteps spent on value-only updates first.")] = defaults.KICK_WARMUP,
     algo: Annotated[str, typer.Option("--algo", envvar="LLMPPO_ALGO",
                                       help=f"Backbone: {' | '.join(ALGO_NAMES)} (sac drives with ContinuousAction); "
@@ -177,7 +178,8 @@ def retrain(
                         seed=seed, max_steps=max_steps, teacher=teacher, prompt_version=prompt_version, beta=beta, alpha=alpha,
                         beta_schedule=beta_schedule, beta_final=beta_final, shaping_gamma=shaping_gamma, prll_alpha=prll_alpha, sigma=sigma, preference=preference,
                         ellm_weight=ellm_weight, algo=algo, granularity=granularity, name=name, force=force, sim=sim,
-                        on_miss=on_miss, policy_obs=policy_obs, kick_lambda=kick_lambda, kick_warmup=kick_warmup)
+                        on_miss=on_miss, policy_obs=policy_obs, kick_lambda=kick_lambda, kick_final=kick_final,
+                        kick_warmup=kick_warmup)
     run(cfg, methods=methods, jobs=jobs, log=err)
 
 

@@ -65,6 +65,8 @@ ELLM_WEIGHT = 1.0
 KICK_LAMBDA = 1.0
 """bc+ppo: weight of the cross-entropy to the teacher's action after the value warm-up, decaying
 linearly to 0 by the end of training (trainer/kickstart.py)."""
+KICK_FINAL = 0.0
+"""bc+ppo: the cross-entropy weight at the end of training, as a fraction of KICK_LAMBDA (0: decayed away)."""
 KICK_WARMUP = 0.08
 """bc+ppo: the share of the training budget spent on value-only updates first (2000 of 25000 steps), counted
 in the budget."""

@@ -79,7 +79,8 @@ TERMS = {
         Term("preference", ("prefer",), ("sigma", "preference"), {"sigma": "sigma"}, wrap=_preference),
         Term("ellm", ("suggest",), ("ellm_weight",), {"ellm_weight": "ellm_weight"}, wrap=_ellm),
         Term("clone", ("expert",), (), algos=("ppo",)),
-        Term("kickstart", ("expert",), ("kick_lambda", "kick_warmup"), {"kick_lambda": "kick_lambda", "kick_warmup": "kick_warmup"}, algos=("ppo",)),
+        Term("kickstart", ("expert",), ("kick_lambda", "kick_final", "kick_warmup"),
+             {"kick_lambda": "kick_lambda", "kick_final": "kick_final", "kick_warmup": "kick_warmup"}, algos=("ppo",)),
     )
 }
 

@@ -78,6 +78,8 @@ class RetrainConfig:
     """ELLM similarity reward weight: r + ellm_weight * T(s, a) (ELLM adds T at weight 1)."""
     kick_lambda: float = defaults.KICK_LAMBDA
     """bc+ppo: cross-entropy weight to the teacher's action after the warm-up, decaying linearly to 0."""
+    kick_final: float = defaults.KICK_FINAL
+    """bc+ppo: the cross-entropy weight at the end of training, as a fraction of ``kick_lambda``."""
     kick_warmup: float = defaults.KICK_WARMUP
     """bc+ppo: share of ``timesteps`` spent on value-only updates first (``warmup_steps``)."""
     name: str | None = None
@@ -112,7 +114,8 @@ class RetrainConfig:
             check_model_name(self.name)
         if self.beta_schedule not in SCHEDULES:
             raise BadInput(f"unknown beta schedule {self.beta_schedule!r}; use one of {', '.join(SCHEDULES)}")
-        for name in ("beta", "alpha", "shaping_gamma", "prll_alpha", "sigma", "beta_final", "ellm_weight", "kick_lambda", "kick_warmup"):
+        for name in ("beta", "alpha", "shaping_gamma", "prll_alpha", "sigma", "beta_final", "ellm_weight", "kick_lambda", "kick_final",
+                     "kick_warmup"):
             if not math.isfinite(getattr(self, name)):
                 raise BadInput(f"{name} must be a finite number, got {getattr(self, name)}")
         for name in ("beta", "alpha", "shaping_gamma", "prll_alpha", "ellm_weight", "kick_lambda"):
@@ -131,6 +134,8 @@ class RetrainConfig:
             raise BadInput(str(exc)) from None
         if not 0 <= self.beta_final <= 1:
             raise BadInput("beta_final must be in [0, 1]")
+        if not 0 <= self.kick_final <= 1:
+            raise BadInput("kick_final must be in [0, 1]")
         if self.on_miss not in MISS_POLICIES:
             raise BadInput(f"unknown miss policy {self.on_miss!r}; use one of {', '.join(MISS_POLICIES)}")
         try:
@@ -191,6 +196,8 @@ class RetrainConfig:
         # every saved model look stale
         for f in set(methods.ALL_SETTINGS) - set(self.spec.settings):
             d.pop(f)
+        if d.get("kick_final") == 0:  # bc+ppo decayed to 0 before kick_final existed: those models stay valid
+            d.pop("kick_final")
         return d
 
 
@@ -333,7 +340,8 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
         if cfg.spec.learner == "kickstart":
             log(f"retrain: {cfg.model_name}: the actor starts from behaviour cloning ({cloned['labelled_steps']} "
                 f"labelled steps, {100 * cloned['train_agreement']:.1f}% agreement); then {cfg.warmup_steps} steps of "
-                f"value-only updates and PPO with a cross-entropy weight {cfg.kick_lambda:g} decaying to 0")
+                f"value-only updates and PPO with a cross-entropy weight {cfg.kick_lambda:g} decaying to "
+                f"{cfg.kick_final * cfg.kick_lambda:g}")
     if not cfg.spec.clones:
         model.learn(cfg.timesteps, callback=callbacks)
     missed = missed_states(venv, lookup)
@@ -392,7 +400,7 @@ def build_model(cfg: RetrainConfig, venv, table: LabelTable):
 
     kick = ExpertLookup(table)
     model = make_ppo(venv, seed=cfg.seed, config=cfg.ppo, algo=KickstartPPO, kick_lambda=cfg.kick_lambda,
-                     warmup_steps=cfg.warmup_steps, total_steps=cfg.timesteps, expert_fn=kick)
+                     kick_final=cfg.kick_final, warmup_steps=cfg.warmup_steps, total_steps=cfg.timesteps, expert_fn=kick)
     return model, lookup, kick
 
 

@@ -6,7 +6,7 @@ the actor starts from the bc weights (pipeline/retrain.py clones it first); whil
 policy's returns; those steps count in the budget; updates fall on rollout ends, so the warm-up
 is whole rollouts of ``n_steps``, none when ``warmup_steps < n_steps``); then PPO adds
 ``lambda_t * CE(pi(.|s), a*)`` at states with an expert label, ``lambda_t`` decaying
-linearly from ``kick_lambda`` to 0 over the rest of training. The expert action rides in
+linearly from ``kick_lambda`` to ``kick_final * kick_lambda`` over the rest of training. The expert action rides in
 PRLL's rollout buffer as a one-hot row (``ExpertLookup``). ``train()`` is SB3's
 ``PPO.train`` copied verbatim from the pinned stable-baselines3 (2.9.2), only the lines
 marked ``# KICKSTART`` ours; with ``kick_lambda = 0`` and no warm-up it trains
@@ -51,22 +51,24 @@ class KickstartPPO(PPO):
     """PPO with a value warm-up and a decaying cross-entropy to the teacher's actions.
 
     :param kick_lambda: weight of the cross-entropy at the end of the warm-up
+    :param kick_final: its weight at ``total_steps``, as a fraction of ``kick_lambda``
     :param warmup_steps: env steps of value-only updates at the start (counted in the budget)
     :param total_steps: the budget the weight decays over (``learn``'s total timesteps)
     :param expert_fn: obs batch -> (one-hot expert rows, mask); usually an ``ExpertLookup``
     """
 
-    def __init__(self, *args, kick_lambda: float = 0.0, warmup_steps: int = 0, total_steps: int = 1,
-                 expert_fn=None, **kwargs) -> None:
+    def __init__(self, *args, kick_lambda: float = 0.0, kick_final: float = 0.0, warmup_steps: int = 0,
+                 total_steps: int = 1, expert_fn=None, **kwargs) -> None:
         kwargs.setdefault("rollout_buffer_class", PRLLRolloutBuffer)
         super().__init__(*args, **kwargs)
         self.kick_lambda, self.warmup_steps, self.total_steps = kick_lambda, warmup_steps, total_steps
+        self.kick_final = kick_final
         self.rollout_buffer.similarity_fn = expert_fn
 
     def kick_decay(self) -> float:
-        """1 at the end of the warm-up, 0 at ``total_steps``, linear in between."""
+        """1 at the end of the warm-up, ``kick_final`` at ``total_steps``, linear in between."""
         span = max(self.total_steps - self.warmup_steps, 1)
-        return decay("linear", (self.num_timesteps - self.warmup_steps) / span, 0.0)
+        return decay("linear", (self.num_timesteps - self.warmup_steps) / span, self.kick_final)
 
     # Verbatim copy of stable-baselines3 2.9.2 PPO.train; only the lines marked # KICKSTART are ours.
     def train(self) -> None:

@@ -63,7 +63,7 @@ def test_guidance_weights_are_defined_once():
     weights = {"beta": defaults.BETA, "alpha": defaults.ALPHA, "beta_schedule": defaults.BETA_SCHEDULE,
                "beta_final": defaults.BETA_FINAL, "shaping_gamma": defaults.SHAPING_GAMMA,
                "prll_alpha": defaults.PRLL_ALPHA, "sigma": defaults.SIGMA, "preference": defaults.PREFERENCE,
-               "ellm_weight": defaults.ELLM_WEIGHT, "kick_lambda": defaults.KICK_LAMBDA,
+               "ellm_weight": defaults.ELLM_WEIGHT, "kick_lambda": defaults.KICK_LAMBDA, "kick_final": defaults.KICK_FINAL,
                "kick_warmup": defaults.KICK_WARMUP}
     def default(fn, name):
         return inspect.signature(fn).parameters[name].default

@@ -65,6 +65,17 @@ def test_scene_env_wraps_outside_the_guidance_and_the_policy_sees_the_slots():
         make_env(FAST, policy_obs="pixels")
 
 
+def test_kick_final_is_in_the_identity_only_when_not_zero():
+    """bc+ppo models trained before the floor existed decayed to 0: they keep their identity."""
+    before = retrain.RetrainConfig(method="bc+ppo", env_id=FAST).training_config()
+    assert "kick_final" not in before and before["kick_lambda"] == 1.0
+    floor = retrain.RetrainConfig(method="bc+ppo", env_id=FAST, kick_final=0.5).training_config()
+    assert floor == before | {"kick_final": 0.5}
+    assert "kick_final" not in retrain.RetrainConfig(method="il", env_id=FAST, kick_final=0.5).training_config()
+    with pytest.raises(BadInput, match="kick_final must be in"):
+        retrain.RetrainConfig(method="bc+ppo", env_id=FAST, kick_final=1.5).validate()
+
+
 def test_policy_obs_is_in_the_identity_only_when_not_kinematics():
     base = retrain.RetrainConfig(method="baseline", env_id=FAST, policy_obs="kinematics")
     assert "policy_obs" not in base.training_config()

@@ -61,6 +61,10 @@ def test_the_cross_entropy_pulls_towards_the_expert_and_decays_to_zero():
     assert kicked.kick_decay() == 0.0
     kicked.num_timesteps = 96
     assert kicked.kick_decay() == 0.25
+    kicked.kick_final = 0.4  # a floor: 1 -> 0.4 linearly, then held
+    assert kicked.kick_decay() == 0.25 * 0.6 + 0.4
+    kicked.num_timesteps = 10_000
+    assert kicked.kick_decay() == 0.4
 
 
 def test_warmup_updates_the_value_net_only():
