@@ -94,8 +94,10 @@ readme: setup
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(LLMPPO) report $(foreach e,$(README_EXPERIMENTS),--experiment $(e)) \
 		--out reports --readme README.md
 
+# the default suite on both cores (pytest-xdist); TEST_JOBS=0 runs it in one process
+TEST_JOBS ?= 2
 test: setup
-	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(BIN)/python -m pytest -q --durations=15
+	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(BIN)/python -m pytest -q -n $(TEST_JOBS) --durations=15
 
 lint: setup
 	$(BIN)/ruff check .

@@ -1,8 +1,8 @@
 """The pipeline end to end through the real CLI; each test builds its own home.
 
-test_end_to_end runs rollout -> label -> retrain -> evaluate -> sql in subprocesses (the
-real process boundary and exit codes); validation, exit codes and --help are tested
-in-process in tests/pipeline/test_cli.py.
+test_end_to_end runs rollout -> label -> retrain -> evaluate in subprocesses (the real
+process boundary and exit codes); the re-runs that must repeat no work, and the reads, run
+in-process. Validation, exit codes and --help are tested in-process in tests/pipeline/test_cli.py.
 """
 
 import json
@@ -26,6 +26,13 @@ def llmppo(home, *args, check=True):
     return proc
 
 
+def here(home, *args):
+    """``llmppo ARGS`` in this process, exit code 0 asserted."""
+    r = llmppo_here(home, *args)
+    assert r.exit_code == 0, f"llmppo {' '.join(args)} exited {r.exit_code}:\n{r.stderr}"
+    return r
+
+
 def sql(home, query):
     """Checks read the store in-process: the same ``llmppo sql``, without a process start each."""
     r = llmppo_here(home, "sql", query, "--format", "json")
@@ -45,7 +52,7 @@ def test_end_to_end(tmp_path):
     assert calls == 2 * keys > 0  # expert + critic, once per distinct key
     assert f"{calls} teacher calls" in first.stderr
 
-    again = llmppo(home, "label")
+    again = here(home, "label")
     assert "0 teacher calls" in again.stderr
     assert sql(home, "select count(*) as n from teacher_calls")[0]["n"] == calls
 
@@ -57,7 +64,7 @@ def test_end_to_end(tmp_path):
     assert g["lookups"] == 256 and sum(g["hits"].values()) + sum(g["misses"].values()) == 256
     assert card["labels_digest"] and card["teacher"] == "rules" and card["versions"]["highway-env"] == "1.12.1"
 
-    r = llmppo(home, "retrain", "--method", "baseline", "--timesteps", "256")
+    r = here(home, "retrain", "--method", "baseline", "--timesteps", "256", "--env", ENV)
     assert "baseline: up to date" in r.stderr  # the rollout's baseline is reused, not retrained
 
     r = llmppo(home, "evaluate", "--episodes", "2")
@@ -69,11 +76,11 @@ def test_end_to_end(tmp_path):
     assert {"baseline", "il", "rs", "teacher:rules"} <= {p["policy"] for p in per_policy}
     assert all(p["n"] == 2 for p in per_policy)  # every policy on the same 2 seeds
     n = sum(p["n"] for p in per_policy)
-    again = llmppo(home, "evaluate", "--episodes", "2")
+    again = here(home, "evaluate", "--episodes", "2", "--env", ENV)
     assert "already evaluated" in again.stderr and again.stdout == table
     assert sql(home, "select count(*) as n from evaluations")[0]["n"] == n
 
-    out = llmppo(home, "sql", "select count(*) from states").stdout
+    out = here(home, "sql", "select count(*) from states").stdout
     assert str(keys) in out
 
 

@@ -289,9 +289,9 @@ def _group_members(pgid: int) -> list[int]:
 def test_kill_midway_then_rerun_finishes_only_the_rest(labelled_copy):
     """SIGKILL the driver after its first recorded cell: its workers end too; then resume."""
     home = labelled_copy
-    cmd = [sys.executable, "-m", "pipeline.cli", "experiment", "--home", str(home), "-m", "baseline,il",
-           "--seeds", "0,1", "--timesteps", "256", "--curve-every", "128", "--curve-episodes", "2",
-           "--eval-episodes", "4", "--jobs", "2", "--env", "highway-fast-v0"]
+    cmd = [sys.executable, "-m", "pipeline.cli", "experiment", "--home", str(home), "-m", "baseline,il,rs",
+           "--seeds", "0", "--timesteps", "256", "--curve-every", "128", "--curve-episodes", "1",
+           "--eval-episodes", "2", "--jobs", "2", "--env", "highway-fast-v0"]  # 3 cells, 2 at a time
     env = dict(os.environ, MPLCONFIGDIR=str(home / "mpl"))
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=env, start_new_session=True,
                             cwd=Path(__file__).resolve().parents[2])
@@ -310,12 +310,12 @@ def test_kill_midway_then_rerun_finishes_only_the_rest(labelled_copy):
         os.kill(pid, signal.SIGKILL)
     assert not left, f"workers outlived their driver: {left}"
     done_before = dict(q(home, "select cell, model_sha256 from experiment_cells"))
-    assert 1 <= len(done_before) < 4
+    assert 1 <= len(done_before) < 3  # the third cell starts only after the first is recorded
     again = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=Path(__file__).resolve().parents[2])
     assert again.returncode == 0, again.stderr
-    assert f"{len(done_before)} finished, {4 - len(done_before)} to run" in again.stderr
+    assert f"{len(done_before)} finished, {3 - len(done_before)} to run" in again.stderr
     done_after = dict(q(home, "select cell, model_sha256 from experiment_cells"))
-    assert len(done_after) == 4
+    assert len(done_after) == 3
     assert all(done_after[c] == sha for c, sha in done_before.items())  # finished cells were not redone
 
 

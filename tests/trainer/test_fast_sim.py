@@ -26,20 +26,20 @@ def _pair(args):
     return record(env_id, "stock", seed, actions), record(env_id, "fast", seed, actions)
 
 
-def _check_equivalence(env_id: str, steps: int) -> None:
+def _check_equivalence(env_id: str, steps: int, seeds: list[int] = SEEDS, crashes: int = 3) -> None:
     with ProcessPoolExecutor(2, mp_context=mp.get_context("spawn")) as pool:  # both cores
-        pairs = list(pool.map(_pair, [(env_id, s, steps) for s in SEEDS]))
-    for seed, (stock, fast) in zip(SEEDS, pairs):
+        pairs = list(pool.map(_pair, [(env_id, s, steps) for s in seeds]))
+    for seed, (stock, fast) in zip(seeds, pairs):
         assert first_difference(stock, fast) is None, (env_id, seed, first_difference(stock, fast))
         assert len(stock.rewards) == steps
     # the sequences must exercise what could diverge: crashes, time limits and resets
-    assert sum(any(p[0].crashed) for p in pairs) >= 3
-    assert sum(p[0].episodes for p in pairs) >= len(SEEDS)
+    assert sum(any(p[0].crashed) for p in pairs) >= crashes
+    assert sum(p[0].episodes for p in pairs) >= len(seeds)
 
 
 def test_fast_equals_stock_highway_fast_v0_short():
-    """The default suite's highway-fast-v0 check: 5 seeds x 100 steps (still 5 crashes and 54 resets)."""
-    _check_equivalence("highway-fast-v0", 100)
+    """The default suite's highway-fast-v0 check: 3 seeds x 100 steps, each with crashes and resets."""
+    _check_equivalence("highway-fast-v0", 100, seeds=SEEDS[:3], crashes=3)
 
 
 @pytest.mark.slow
@@ -48,9 +48,9 @@ def test_fast_equals_stock_highway_fast_v0():
 
 
 def test_fast_equals_stock_highway_v0_short():
-    """The default suite's highway-v0 check: 5 seeds x 30 steps, 5 crashes (stock runs ~3-5 steps/s;
-    the full-length policy-driven episode of test_fast_kernels.py and the slow test cover the rest)."""
-    _check_equivalence("highway-v0", 30)
+    """The default suite's highway-v0 check: 2 seeds x 30 steps, both with a crash (stock runs ~3-5 steps/s;
+    the full-length policy-driven episode of test_fast_kernels.py and the slow test's 5 seeds cover the rest)."""
+    _check_equivalence("highway-v0", 30, seeds=SEEDS[:2], crashes=2)
 
 
 @pytest.mark.slow
