@@ -14,6 +14,8 @@ EPISODES ?= 40
 EVAL_EPISODES ?= 50
 METHODS ?= il rs bc
 TASKS ?= expert,critic,suggest,prefer
+# label what these methods need instead of TASKS (llmppo label --for), e.g. LABEL_FOR=il,rs,ellm,prll
+LABEL_FOR ?=
 SEED ?= 0
 JOBS ?= 2
 SIM ?= fast
@@ -57,7 +59,7 @@ rollout: setup
 		--granularity $(GRANULARITY) --policy-obs $(POLICY_OBS)
 
 label: setup
-	$(LLMPPO) label --tasks $(TASKS)
+	$(LLMPPO) label $(if $(LABEL_FOR),--for $(LABEL_FOR),--tasks $(TASKS))
 
 # label the learner's own states (DAgger-style); `make retrain` afterwards trains on every round's labels
 rounds: rollout label

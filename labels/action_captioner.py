@@ -83,3 +83,15 @@ def meta_action(action) -> int:
     if a[ACCEL] <= -ACCEL_HOLD:
         return SLOWER
     return IDLE
+
+
+def meta_actions(actions: np.ndarray) -> np.ndarray:
+    """``meta_action`` of each row of an (n, 2) array at once (the same rules, as array operations)."""
+    a = np.asarray(actions, dtype=np.float64)
+    steer, accel = a[:, STEER], a[:, ACCEL]
+    out = np.full(len(a), IDLE, dtype=np.int64)
+    out[accel <= -ACCEL_HOLD] = SLOWER
+    out[accel >= ACCEL_HOLD] = FASTER
+    out[steer >= STEER_STRAIGHT] = LANE_RIGHT
+    out[steer <= -STEER_STRAIGHT] = LANE_LEFT
+    return out

@@ -26,6 +26,8 @@ class LabelRequest:
     task: str
     preference: str | None = None
     """``prefer`` only: the preference id (e.g. ``cautious-1``, see labels/preferences.py)."""
+    gate: str | None = None
+    """PRLL tasks: the gate the state was asked under (``all`` when asked at every state); recorded per call."""
 
 
 @dataclass

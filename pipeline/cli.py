@@ -81,6 +81,7 @@ def label(
     teacher: Annotated[str, typer.Option(envvar="LLMPPO_TEACHER", help="rules (embedded, not an LLM), http (an OpenAI-compatible server) or shuffled (a control: --from's labels permuted across states, no call).")] = "rules",
     source: Annotated[Optional[str], typer.Option("--from", help="shuffled: the teacher whose expert and critic labels are permuted into teacher shuffled:<name>.")] = None,
     tasks: Annotated[str, typer.Option(envvar="LLMPPO_TASKS", help="Comma-separated tasks: expert,critic,suggest,prefer (the last two are PRLL's).")] = "expert,critic",
+    for_methods: Annotated[Optional[str], typer.Option("--for", envvar="LLMPPO_LABEL_FOR", help="Ask what these methods need, e.g. il,rs,ellm,prll (replaces --tasks): each task once per state, ELLM's suggestions at every state, PRLL's only inside --gate.")] = None,
     k: Annotated[int, typer.Option("--k", envvar="LLMPPO_K", help="PRLL: suggestions per state.")] = 3,
     preference: Annotated[list[str], typer.Option("--preference", envvar="LLMPPO_PREFERENCE", help="PRLL: preference(s) to ask about (cautious, urgent); repeat for several.")] = [defaults.PREFERENCE],
     gate: Annotated[str, typer.Option(envvar="LLMPPO_GATE", help="PRLL: which states get suggest/prefer: critical | danger-ahead | all.")] = "critical",
@@ -120,6 +121,7 @@ def label(
                              max_attempts=max_attempts, structured=structured, joint=joint, breaker=breaker)
     try:
         summary = run(LabelConfig(home=str(home), teacher=teacher, tasks=[t.strip() for t in tasks.split(",") if t.strip()],
+                                  for_methods=[m.strip() for m in (for_methods or "").split(",") if m.strip()],
                                   k=k, preferences=[p for item in preference for p in item.replace(",", " ").split()],
                                   gate=gate, batch_size=batch_size, commit_seconds=commit_seconds,
                                   retry_failed=retry_failed, dry_run=dry_run,
@@ -153,7 +155,8 @@ def retrain(
     prll_alpha: Annotated[float, typer.Option(help="PRLL regulariser weight alpha.")] = defaults.PRLL_ALPHA,
     sigma: Annotated[float, typer.Option(help="PRLL preference reward weight sigma in [0, 1].")] = defaults.SIGMA,
     preference: Annotated[str, typer.Option(help="PRLL preference rewarded by prll-rs (cautious, urgent).")] = defaults.PREFERENCE,
-    ellm_weight: Annotated[float, typer.Option(help="ELLM similarity reward weight: r + w * T(s, a).")] = defaults.ELLM_WEIGHT,
+    ellm_weight: Annotated[float, typer.Option(help="ELLM similarity reward weight: r + w * cos.")] = defaults.ELLM_WEIGHT,
+    ellm_threshold: Annotated[float, typer.Option(help="ELLM: a suggestion pays (once per episode) only above this cosine.")] = defaults.ELLM_THRESHOLD,
     kick_lambda: Annotated[float, typer.Option(help="bc+ppo: cross-entropy weight to the teacher's action, decaying linearly to --kick-final.")] = defaults.KICK_LAMBDA,
     kick_final: Annotated[float, typer.Option(help="bc+ppo: the cross-entropy weight at the end of training, as a fraction of --kick-lambda.")] = defaults.KICK_FINAL,
     kick_warmup: Annotated[float, typer.Option(help="bc+ppo: share of --timesteps spent on value-only updates first.")] = defaults.KICK_WARMUP,
@@ -177,7 +180,7 @@ def retrain(
     cfg = RetrainConfig(home=str(home), method=methods[0] if methods else "", env_id=env, timesteps=timesteps,
                         seed=seed, max_steps=max_steps, teacher=teacher, prompt_version=prompt_version, beta=beta, alpha=alpha,
                         beta_schedule=beta_schedule, beta_final=beta_final, shaping_gamma=shaping_gamma, prll_alpha=prll_alpha, sigma=sigma, preference=preference,
-                        ellm_weight=ellm_weight, algo=algo, granularity=granularity, name=name, force=force, sim=sim,
+                        ellm_weight=ellm_weight, ellm_threshold=ellm_threshold, algo=algo, granularity=granularity, name=name, force=force, sim=sim,
                         on_miss=on_miss, policy_obs=policy_obs, kick_lambda=kick_lambda, kick_final=kick_final,
                         kick_warmup=kick_warmup)
     run(cfg, methods=methods, jobs=jobs, log=err)

@@ -68,6 +68,12 @@ class LabelConfig:
     """Preferences to ask about (prefer), e.g. cautious-1, urgent-1."""
     gate: str = DEFAULT_GATE
     """Which states get the PRLL tasks: critical (default), danger-ahead or all."""
+    for_methods: list[str] = field(default_factory=list)
+    """Ask what these methods need (``--for il,rs,ellm,prll``): the union of their tasks, each state once per
+    task; a PRLL task some method needs at every state (ELLM's suggest) is asked there, outside the gate too.
+    Sets ``tasks`` and ``ungated``."""
+    ungated: list[str] = field(default_factory=list)
+    """PRLL tasks asked at every state whatever ``gate`` says (from ``for_methods``)."""
     batch_size: int = 64
     """Answers per committed transaction."""
     commit_seconds: float = 1.0
@@ -85,6 +91,15 @@ class LabelConfig:
     def validate(self) -> None:
         if self.teacher not in TEACHERS:
             raise BadInput(f"unknown teacher {self.teacher!r}; use one of {', '.join(TEACHERS)}")
+        if self.for_methods:
+            from pipeline.methods import label_plan
+
+            self.tasks, self.ungated = label_plan(self.for_methods)  # BadInput on an unknown method
+            if not self.tasks:
+                raise BadInput(f"{', '.join(self.for_methods)} read no labels: nothing to ask")
+        bad_ungated = [t for t in self.ungated if t not in PRLL_TASKS]
+        if bad_ungated:
+            raise BadInput(f"only the PRLL tasks ({', '.join(PRLL_TASKS)}) have a gate, not {', '.join(bad_ungated)}")
         bad = [t for t in self.tasks if t not in TASKS]
         if bad or not self.tasks:
             raise BadInput(f"unknown task(s) {bad or self.tasks}; use one or more of {', '.join(TASKS)}")
@@ -200,7 +215,8 @@ def plan_requests(store: LabelStore, teacher, captioner, cfg: LabelConfig,
                   gate_stats: dict | None = None, groups: list[tuple] | None = None) -> list[LabelRequest]:
     """The requests this run would send: one per (state, task), or one per state in joint mode.
 
-    The PRLL tasks (suggest, prefer) are asked only for states inside the critical-step gate.
+    The PRLL tasks (suggest, prefer) are asked only for states inside the critical-step gate, unless
+    ``cfg.ungated`` asks them at every state (``request_gate``).
     """
     groups = groups if groups is not None else pending_groups(store, teacher, cfg, cfg.retry_failed)
     requests, states = [], {}
@@ -214,12 +230,21 @@ def plan_requests(store: LabelStore, teacher, captioner, cfg: LabelConfig,
                     raise StoreError(f"state key {key} does not match its observation's caption; the trajectories "
                                      "were written by another captioner; roll out again")
                 states[key] = (key, captioner.version, text, features.to_dict())
-            if wire_task in PRLL_TASKS and not gate_passes(cfg.gate, states[key][2]):
+            gate = request_gate(cfg, wire_task)
+            if gate not in (None, "all") and not gate_passes(gate, states[key][2]):
                 gate_stats[call_task] = gate_stats.get(call_task, 0) + 1
                 continue
-            requests.append(LabelRequest(key, states[key][2], wire_task, preference))
+            requests.append(LabelRequest(key, states[key][2], wire_task, preference, gate))
     store.add_states(list(states.values()))
     return requests
+
+
+def request_gate(cfg: LabelConfig, task: str) -> str | None:
+    """The gate a request of ``task`` is asked under: None for expert and critic, ``all`` for a PRLL task asked
+    at every state, else the run's gate."""
+    if task not in PRLL_TASKS:
+        return None
+    return "all" if task in cfg.ungated else cfg.gate
 
 
 def missing_requests(store: LabelStore, teacher, cfg: LabelConfig) -> list[LabelRequest]:
@@ -233,9 +258,10 @@ def missing_requests(store: LabelStore, teacher, cfg: LabelConfig) -> list[Label
     for wire_task, preference, pending in groups:
         for key, _ in pending:
             text = captions.get(key, "")
-            if wire_task in PRLL_TASKS and not gate_passes(cfg.gate, text):
+            gate = request_gate(cfg, wire_task)
+            if gate not in (None, "all") and not gate_passes(gate, text):
                 continue
-            out.append(LabelRequest(key, text, wire_task, preference))
+            out.append(LabelRequest(key, text, wire_task, preference, gate))
     return out
 
 

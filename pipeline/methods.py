@@ -38,6 +38,9 @@ class Term:
     """True when the term lives in the loss (PRLLPPO's regulariser), not in the reward."""
     algos: tuple[str, ...] = ("ppo", "dqn", "sac")
     """Backbones it is defined on (see ``ALGOS``)."""
+    gated: bool = False
+    """PRLL's terms: asked (``llmppo label``) and applied (retrain) only at states inside the critical-step
+    gate. The others need their labels at every state."""
 
 
 def _imitation(cfg, table):
@@ -56,7 +59,7 @@ def _shaping(cfg, table):
 def _ellm(cfg, table):
     from trainer.guidance import SimilarityReward
 
-    return lambda env: SimilarityReward(env, table, cfg.timesteps, cfg.ellm_weight)
+    return lambda env: SimilarityReward(env, table, cfg.timesteps, cfg.ellm_weight, cfg.ellm_threshold)
 
 
 def _preference(cfg, table):
@@ -75,9 +78,10 @@ TERMS = {
         Term("imitation", ("expert",), ("beta", "alpha", "beta_schedule", "beta_final"),
              {"alpha": "alpha", "beta": "beta", "beta_final": "beta_final"}, wrap=_imitation, algos=DISCRETE),
         Term("shaping", ("critic",), ("shaping_gamma",), {"gamma": "shaping_gamma"}, wrap=_shaping, algos=DISCRETE),
-        Term("prll_reg", ("suggest",), ("prll_alpha",), {"prll_alpha": "prll_alpha"}, loss=True),
-        Term("preference", ("prefer",), ("sigma", "preference"), {"sigma": "sigma"}, wrap=_preference),
-        Term("ellm", ("suggest",), ("ellm_weight",), {"ellm_weight": "ellm_weight"}, wrap=_ellm),
+        Term("prll_reg", ("suggest",), ("prll_alpha",), {"prll_alpha": "prll_alpha"}, loss=True, gated=True),
+        Term("preference", ("prefer",), ("sigma", "preference"), {"sigma": "sigma"}, wrap=_preference, gated=True),
+        Term("ellm", ("suggest",), ("ellm_weight", "ellm_threshold"),
+             {"ellm_weight": "ellm_weight", "ellm_threshold": "ellm_threshold"}, wrap=_ellm),
         Term("clone", ("expert",), (), algos=("ppo",)),
         Term("kickstart", ("expert",), ("kick_lambda", "kick_final", "kick_warmup"),
              {"kick_lambda": "kick_lambda", "kick_final": "kick_final", "kick_warmup": "kick_warmup"}, algos=("ppo",)),
@@ -133,6 +137,15 @@ class Method:
     @property
     def settings(self) -> list[str]:
         return [s for t in self.parts for s in t.settings]
+
+    @property
+    def label_needs(self) -> dict[str, bool]:
+        """Label task -> whether it is needed only inside the gate (True) or at every state (False)."""
+        needs: dict[str, bool] = {}
+        for t in self.parts:
+            for task in t.tasks:
+                needs[task] = needs.get(task, True) and t.gated
+        return needs
 
     @property
     def uses_labels(self) -> bool:
@@ -197,6 +210,20 @@ METHODS: dict[str, Method] = {
 METHOD_NAMES = tuple(METHODS)
 """Registry order: the order of every table and figure."""
 ALL_SETTINGS = tuple(dict.fromkeys(s for t in TERMS.values() for s in t.settings))
+
+
+def label_plan(names: list[str]) -> tuple[list[str], list[str]]:
+    """What ``llmppo label --for NAMES`` asks: (the union of the methods' tasks in task order, the tasks of
+    those that are needed at every state). A task some method needs everywhere is asked everywhere, once;
+    a gated method still applies its gate when it trains."""
+    from labels.teacher import PRLL_TASKS, TASKS
+
+    needs: dict[str, bool] = {}
+    for name in names:
+        for task, gated in get(name).label_needs.items():
+            needs[task] = needs.get(task, True) and gated
+    tasks = [t for t in TASKS if t in needs]
+    return tasks, [t for t in tasks if t in PRLL_TASKS and not needs[t]]
 
 
 def get(name: str) -> Method:

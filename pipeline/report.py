@@ -21,6 +21,7 @@ from labels.store.report_sql import (
     ROUNDS_SQL,
     RETRAIN_CALLS_SQL,
     TEACHER_SQL,
+    TEACHER_STATES_SQL,
     cells_sql,
     coverage_sql,
     curves_sql,
@@ -93,6 +94,8 @@ def collect(store: LabelStore, experiment: str) -> dict:
         "mean_curves": mean_curves(curves),
         "sweeps": sweep_points(cells),
         "teacher_calls": _rows(store, TEACHER_SQL),
+        "prll_task_calls": _rows(store, TEACHER_STATES_SQL),
+        "label_gates": {t: store.label_gate(t) for t in {r["teacher"] for r in _rows(store, TEACHER_SQL)}},
         # read-only opens do not migrate: a store from before issue 15 has no coverage columns yet,
         # one from before migration 9 no gated count
         "coverage": (_rows(store, coverage_sql(experiment, has_gated=store.schema_version() >= 9))
@@ -258,17 +261,44 @@ def _std(xs: list[float]) -> float | None:
 
 
 def teacher_cost(data: dict) -> list[dict]:
-    """Labelling calls and tokens behind each method (the tasks it reads), and 0 at retraining."""
+    """Labelling calls and tokens behind each method (the tasks it reads), and 0 at retraining.
+
+    A task the method reads only inside PRLL's gate counts the calls at states inside that gate (the
+    states it can use); a task read at every state counts every call, so PRLL and ELLM differ where
+    ``llmppo label --for ellm,prll`` asked ELLM's suggestions outside the gate."""
+    from labels.gates import DEFAULT_GATE, passes
+
     teacher = next((m["teacher"] for m in data["methods"] if m["teacher"]), None)
+    gate = (data.get("label_gates") or {}).get(teacher) or DEFAULT_GATE
+    inside = [r for r in data.get("prll_task_calls", []) if r["teacher"] == teacher and passes(gate, r["caption"])]
     out = []
     for m in sorted(data["methods"], key=lambda m: _method_rank(m["method"])):
-        tasks = registry.method_of(m["method"]).tasks
-        rows = [r for r in data["teacher_calls"] if r["teacher"] == teacher
-                and (r["task"].split(":")[0] in tasks or (r["task"] == "joint" and tasks))]
-        out.append({"method": m["method"], "tasks": ", ".join(tasks) or "none",
+        needs = registry.method_of(m["method"]).label_needs
+        rows = []
+        for task, gated in needs.items():
+            source = inside if gated and "prll_task_calls" in data else data["teacher_calls"]
+            rows += [r for r in source if r["teacher"] == teacher and r["task"].split(":")[0] == task]
+        if {"expert", "critic"} & set(needs):  # a joint call answers both
+            rows += [r for r in data["teacher_calls"] if r["teacher"] == teacher and r["task"] == "joint"]
+        out.append({"method": m["method"],
+                    "tasks": ", ".join(f"{t} ({gate})" if g and t in ("suggest", "prefer") else t
+                                       for t, g in needs.items()) or "none",
                     "calls": sum(r["calls"] for r in rows), "ok": sum(r["ok"] for r in rows),
-                    "tokens": sum(r["prompt_tokens"] + r["completion_tokens"] for r in rows)})
+                    "tokens": sum(r.get("tokens", r.get("prompt_tokens", 0) + r.get("completion_tokens", 0))
+                                  for r in rows)})
     return out
+
+
+def prll_against_ellm(cost: list[dict]) -> list[str]:
+    """PRLL's claim against ELLM, measured: how many fewer calls its labels took, per backbone."""
+    calls = {r["method"]: r["calls"] for r in cost}
+    lines = []
+    for algo in registry.ALGOS:
+        ellm, prll = calls.get(registry.model_name("ellm", algo)), calls.get(registry.model_name("prll", algo))
+        if ellm and prll:
+            lines.append(f"PRLL asks {ellm / prll:.1f}x fewer calls than ELLM on {registry.ALGOS[algo].display} "
+                         f"({prll} against {ellm}).")
+    return ["", *lines] if lines else []
 
 
 BACKBONE_SYSTEMS = (("baseline", "plain"), ("ellm", "ELLM"), ("prll-pr", "PRLL regulariser"),
@@ -315,11 +345,14 @@ def compare(m: dict, base: dict, metric: str) -> dict:
 
 
 def seed_scores(cells: list[dict]) -> dict[str, list[float]]:
-    """Method -> the env return of each default cell (one per training seed), in seed order."""
+    """Method -> the env return of each default cell (one per training seed), in seed order.
+
+    Rounded to 9 decimals: DuckDB's parallel ``avg`` may differ in the last bits between two reads, and
+    a tie between two seeds (the same driving) must stay a tie for the bootstrap to repeat."""
     out: dict[str, list[tuple[int, float]]] = {}
     for c in cells:
         if c["setting"] is None:
-            out.setdefault(c["method"], []).append((c["seed"], c["env_return"]))
+            out.setdefault(c["method"], []).append((c["seed"], round(c["env_return"], 9)))
     return {m: [r for _, r in sorted(v)] for m, v in out.items()}
 
 
@@ -720,8 +753,10 @@ def render(data: dict, figures: dict[str, str], command: str | None) -> str:
               f"(teacher calls recorded by retrain and experiment runs: {data['retrain_calls']}). The rules "
               "teacher is not an LLM and reports no tokens; an http teacher's come from its server.", "",
               "| method | label tasks | teacher calls | ok | tokens |", "|---|---|---|---|---|"]
-    for r in teacher_cost(data):
+    cost = teacher_cost(data)
+    for r in cost:
         lines.append(f"| {r['method']} | {r['tasks']} | {r['calls']} | {r['ok']} | {r['tokens']} |")
+    lines += prll_against_ellm(cost)
     lines += coverage_lines(data)
     lines += ["", "## Grid", "",
               f"{len(data['cells'])} cells; curve every {run.get('curve', {}).get('every', '?')} steps on "

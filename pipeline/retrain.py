@@ -75,7 +75,9 @@ class RetrainConfig:
     preference: str = defaults.PREFERENCE
     """PRLL preference whose verdicts prll-rs rewards (cautious, urgent)."""
     ellm_weight: float = defaults.ELLM_WEIGHT
-    """ELLM similarity reward weight: r + ellm_weight * T(s, a) (ELLM adds T at weight 1)."""
+    """ELLM similarity reward weight: r + ellm_weight * cos (ELLM adds it at weight 1)."""
+    ellm_threshold: float = defaults.ELLM_THRESHOLD
+    """ELLM: the cosine above which a suggestion counts as achieved (trainer/guidance.py SimilarityReward)."""
     kick_lambda: float = defaults.KICK_LAMBDA
     """bc+ppo: cross-entropy weight to the teacher's action after the warm-up, decaying linearly to 0."""
     kick_final: float = defaults.KICK_FINAL
@@ -114,8 +116,8 @@ class RetrainConfig:
             check_model_name(self.name)
         if self.beta_schedule not in SCHEDULES:
             raise BadInput(f"unknown beta schedule {self.beta_schedule!r}; use one of {', '.join(SCHEDULES)}")
-        for name in ("beta", "alpha", "shaping_gamma", "prll_alpha", "sigma", "beta_final", "ellm_weight", "kick_lambda", "kick_final",
-                     "kick_warmup"):
+        for name in ("beta", "alpha", "shaping_gamma", "prll_alpha", "sigma", "beta_final", "ellm_weight", "ellm_threshold",
+                     "kick_lambda", "kick_final", "kick_warmup"):
             if not math.isfinite(getattr(self, name)):
                 raise BadInput(f"{name} must be a finite number, got {getattr(self, name)}")
         for name in ("beta", "alpha", "shaping_gamma", "prll_alpha", "ellm_weight", "kick_lambda"):
@@ -134,6 +136,8 @@ class RetrainConfig:
             raise BadInput(str(exc)) from None
         if not 0 <= self.beta_final <= 1:
             raise BadInput("beta_final must be in [0, 1]")
+        if not -1 <= self.ellm_threshold < 1:
+            raise BadInput(f"ellm_threshold is a cosine in [-1, 1), got {self.ellm_threshold}")
         if not 0 <= self.kick_final <= 1:
             raise BadInput("kick_final must be in [0, 1]")
         if self.on_miss not in MISS_POLICIES:
@@ -242,8 +246,15 @@ def load_labels(cfg: RetrainConfig, art: Artifacts) -> tuple[LabelTable, dict[st
                 what = {"suggest": "similarity (run label with --tasks suggest)",
                         "prefer": f"{cfg.preference} preference"}.get(task, task)
                 raise BadInput(f"no {what} labels of teacher {cfg.teacher!r} under prompt version {pv!r}")
+        suggestions = {}
+        if "ellm" in cfg.spec.terms:  # ELLM pays per suggestion, once per episode: it needs them one by one
+            from labels.captioner import ACTION_SENTENCES
+            from labels.similarity import ENCODER
+
+            suggestions = store.load_suggestion_cosines(cfg.teacher, versions_used["suggest"], ENCODER, ACTION_SENTENCES)
         if cfg.only_keys is not None:
             loaded = {task: {k: v for k, v in rows.items() if k in cfg.only_keys} for task, rows in loaded.items()}
+            suggestions = {k: v for k, v in suggestions.items() if k in cfg.only_keys}
         state_features, gate = {}, None
         if loaded["suggest"] or loaded["prefer"]:  # PRLL's labels exist inside this gate only: a lookup
             gate = store.label_gate(cfg.teacher) or DEFAULT_GATE  # outside it is "gated", not a miss
@@ -252,8 +263,9 @@ def load_labels(cfg: RetrainConfig, art: Artifacts) -> tuple[LabelTable, dict[st
             state_features = store.load_state_features(sorted(keys))
     expert, critic = loaded["expert"], loaded["critic"]
     similarity, verdicts = loaded["suggest"], loaded["prefer"]
-    digest = labels_digest(expert, critic, similarity, verdicts)
-    table = LabelTable(captioner, expert, critic, similarity, verdicts, digest, cfg.on_miss, state_features, gate)
+    digest = labels_digest(expert, critic, similarity, verdicts, suggestions)
+    table = LabelTable(captioner, expert, critic, similarity, verdicts, suggestions, digest, cfg.on_miss,
+                       state_features, gate)
     return table, versions_used
 
 

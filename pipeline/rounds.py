@@ -160,7 +160,7 @@ def _label(cfg: RoundsConfig, log) -> dict:
 
     rc = cfg.retrain_config(1, frozenset())
     lc = LabelConfig(home=cfg.home, teacher="http" if cfg.teacher.startswith("http:") else cfg.teacher,
-                     tasks=list(rc.label_tasks), preferences=[rc.preference])
+                     for_methods=[rc.method], preferences=[rc.preference])  # ELLM's suggestions everywhere
     with LabelStore(Artifacts(cfg.home).store, read_only=True) as store:
         kept = store.label_settings(cfg.teacher)  # the gate, k and preferences of the labels this round extends
     if kept:

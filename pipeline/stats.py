@@ -42,10 +42,18 @@ def _matrix(scores) -> np.ndarray:
 def _estimate(scores: tuple, func) -> Interval:
     from rliable import library as rly
 
-    with warnings.catch_warnings():  # arch's notice about RandomState; we pass one for repeatability
-        warnings.simplefilter("ignore", FutureWarning)
-        point, ci = rly.get_interval_estimates({"x": scores}, func, reps=REPS, confidence_interval_size=CONFIDENCE,
-                                               random_state=np.random.RandomState(BOOTSTRAP_SEED))
+    # rliable 1.2's stratified bootstraps draw their indices from numpy's global generator
+    # (``np.random.choice`` in ``update_indices``), whatever ``random_state`` says: seed it for the
+    # call, then give the caller's state back, so a report repeats and nobody else's draws change.
+    saved = np.random.get_state()
+    np.random.seed(BOOTSTRAP_SEED)
+    try:
+        with warnings.catch_warnings():  # arch's notice about RandomState
+            warnings.simplefilter("ignore", FutureWarning)
+            point, ci = rly.get_interval_estimates({"x": scores}, func, reps=REPS, confidence_interval_size=CONFIDENCE,
+                                                   random_state=np.random.RandomState(BOOTSTRAP_SEED))
+    finally:
+        np.random.set_state(saved)
     return Interval(float(point["x"][0]), float(ci["x"][0][0]), float(ci["x"][1][0]))
 
 

@@ -7,9 +7,10 @@ adds one term. A miss adds nothing and is counted, unless the table's miss polic
 counted as a *nearest hit*, apart from exact hits. Each wrapper writes its term under
 ``info["guidance"][name]``, its exact hit under ``info["label_hit"][name]`` and a nearest
 hit under ``info["label_nearest"][name]``, so the terms are visible in tests and in the
-logger (``guidance/imitation``, ``guidance/shaping``). PRLL's labels exist only inside its
-critical-step gate; a lookup outside it is ``info["label_gated"][name]``, neither a hit nor a
-miss (``LabelTable.lookup``).
+logger (``guidance/imitation``, ``guidance/shaping``). PRLL's terms apply only inside its
+critical-step gate; a lookup outside it is ``info["label_gated"][name]``, neither a
+hit nor a miss (``LabelTable.lookup``), even where the store has a label for another method.
+``gated_term`` marks them.
 
 The weights have no defaults here: a method's settings are defined once, in
 ``pipeline/defaults.py``, and ``pipeline/methods.py`` passes them. Example::
@@ -36,8 +37,6 @@ from labels.nearest import NearestLabels
 SCHEDULES = ("constant", "linear", "exponential")
 MISS_POLICIES = ("none", "nearest")
 """What a label miss gets in retraining: nothing (``none``), or the nearest labelled state's label."""
-GATED_TASKS = ("similarity", "verdicts")
-"""PRLL's labels exist only inside the critical-step gate; ``nearest`` fills them only there too."""
 
 
 def decay(schedule: str, progress: float, final: float) -> float:
@@ -70,13 +69,15 @@ class LabelTable:
     """PRLL: T(s, .) per key, the max cosine of each action's sentence to the suggestions."""
     verdicts: dict[str, np.ndarray] = field(default_factory=dict)
     """PRLL: yes/no per action under one preference."""
+    suggestions: dict[str, tuple[tuple[str, ...], np.ndarray]] = field(default_factory=dict)
+    """ELLM: per key, the suggestions' texts and their cosine to each action's sentence (k x 5)."""
     digest: str = ""
     on_miss: str = "none"
     """Miss policy (MISS_POLICIES)."""
     state_features: dict[str, SceneFeatures] = field(default_factory=dict)
     """Features of the labelled keys, the candidates of ``nearest`` (from the store's ``states``)."""
     gate: str | None = None
-    """The gate PRLL's labels were asked under: ``nearest`` fills GATED_TASKS only for states it passes."""
+    """The gate PRLL's labels were asked under: its terms, and ``nearest`` for them, apply only inside it."""
 
     def __post_init__(self) -> None:
         if self.on_miss not in MISS_POLICIES:
@@ -85,17 +86,18 @@ class LabelTable:
         self._borrowed: dict[tuple[str, str], str | None] = {}
         self._gate_cache: dict[str, bool] = {}
 
-    def lookup(self, task: str, key: str, obs) -> tuple[object | None, str]:
-        """The label of ``task`` (expert | critic | similarity | verdicts) for the state ``obs`` whose key is
-        ``key``: (label, "hit"), (the nearest labelled state's label, "nearest"), (None, "miss"), or, for
-        PRLL's GATED_TASKS outside the gate they were asked under, (None, "gated"): no label by design,
-        counted apart so that a hit rate measures the labels that could exist."""
+    def lookup(self, task: str, key: str, obs, gated: bool = False) -> tuple[object | None, str]:
+        """The label of ``task`` (a field: expert | critic | similarity | verdicts | suggestions) for the state
+        ``obs`` whose key is ``key``: (label, "hit"), (the nearest labelled state's label, "nearest"),
+        (None, "miss"), or, for a ``gated`` term outside the gate PRLL's labels were asked under,
+        (None, "gated"): no term by design, counted apart so that a hit rate measures the labels that could
+        exist. The gate comes first: a label another method asked for outside it does not reach PRLL."""
+        if gated and self.gate is not None and obs is not None and not self._inside_gate(key, obs):
+            return None, "gated"  # PRLL has no term here by design (not a miss: nothing to label)
         rows = getattr(self, task)
         row = rows.get(key)
         if row is not None:
             return row, "hit"
-        if task in GATED_TASKS and self.gate is not None and obs is not None and not self._inside_gate(key, obs):
-            return None, "gated"  # PRLL has no term here by design (not a miss: nothing to label)
         if self.on_miss == "none" or not rows:
             return None, "miss"
         if (task, key) not in self._borrowed:  # the answer depends on the key alone: decide once
@@ -130,6 +132,8 @@ class LabelGuidance(gym.Wrapper):
 
     name = "guidance"
     task = "expert"
+    gated_term = False
+    """True for PRLL's terms: they apply only inside the critical-step gate (pipeline/methods.py Term.gated)."""
 
     def __init__(self, env: gym.Env, table: LabelTable, total_steps: int) -> None:
         super().__init__(env)
@@ -157,7 +161,7 @@ class LabelGuidance(gym.Wrapper):
     def term(self, key: str, action: int, obs=None) -> tuple[float | None, str]:
         """(the term for ``action`` in the state of ``key``, "hit" | "nearest" | "miss" | "gated"); None on a
         miss or outside the gate (see LabelTable.lookup)."""
-        row, source = self.table.lookup(self.task, key, obs)
+        row, source = self.table.lookup(self.task, key, obs, self.gated_term)
         return (None if row is None else self.value(row, action)), source
 
     def reset(self, **kwargs):
@@ -227,6 +231,7 @@ class PreferenceReward(LabelGuidance):
 
     name = "preference"
     task = "verdicts"
+    gated_term = True
 
     def __init__(self, env, table: LabelTable, total_steps: int, sigma: float) -> None:
         super().__init__(env, table, total_steps)
@@ -239,21 +244,35 @@ class PreferenceReward(LabelGuidance):
 
 
 class SimilarityReward(LabelGuidance):
-    """ELLM (Du et al. 2023), PRLL's baseline: ``r + weight * T(s, a)`` at every labelled step.
+    """ELLM (Du et al. 2023), PRLL's baseline: reward for doing what the LLM suggested, as published.
 
-    ELLM rewards the agent for doing what the LLM suggested, by the similarity of the caption
-    of what it did to the closest suggestion. Here that is exactly the stored
-    ``action_similarity`` row (max cosine of the action's sentence to the k suggestions), so
-    ELLM reads the same labels as PRLL's regulariser and asks nothing new. ELLM's own
-    similarity threshold is left out: T enters as it is stored, like PRLL's T.
+    The step's reward is ``weight * max cos(action sentence, g)`` over the state's suggestions g whose
+    cosine exceeds ``threshold`` and that were not achieved earlier in the episode; the closest such g
+    then counts as achieved until the episode ends (the authors' ``novelty_bonus``), and a step with no
+    such g pays 0. As in the authors' default, the "caption of what the agent did" is the action's own
+    sentence, and suggestions are asked at every state (``llmppo label --for ellm``); unlike them, the
+    term adds to the env reward instead of replacing it (their pretraining has no task reward).
     """
 
     name = "ellm"
-    task = "similarity"
+    task = "suggestions"
 
-    def __init__(self, env, table: LabelTable, total_steps: int, weight: float) -> None:
+    def __init__(self, env, table: LabelTable, total_steps: int, weight: float, threshold: float) -> None:
         super().__init__(env, table, total_steps)
-        self.weight = weight
+        self.weight, self.threshold = weight, threshold
+        self.achieved: set[str] = set()
+        """The suggestions achieved in this episode: each pays once."""
 
-    def value(self, similarity, action):
-        return self.weight * float(similarity[action])
+    def reset(self, **kwargs):
+        self.achieved = set()
+        return super().reset(**kwargs)
+
+    def value(self, row, action):
+        texts, cosines = row
+        best, goal = 0.0, None
+        for text, cos in zip(texts, cosines[:, action]):
+            if cos > self.threshold and cos > best and text not in self.achieved:
+                best, goal = float(cos), text
+        if goal is not None:
+            self.achieved.add(goal)
+        return self.weight * best

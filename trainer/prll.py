@@ -53,7 +53,7 @@ class SimilarityLookup:
         has = np.zeros(len(obs), dtype=np.float32)
         for i, o in enumerate(obs):
             key = self.table.captioner.key(o)
-            row, source = self.table.lookup("similarity", key, o)
+            row, source = self.table.lookup("similarity", key, o, gated=True)
             if row is not None:
                 sims[i], has[i] = row, 1.0
             if source in ("miss", "nearest") and key not in self.missed:

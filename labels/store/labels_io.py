@@ -105,7 +105,7 @@ class LabelIO:
                 calls[a.call_id] = (
                     a.call_id, key, a.wire_task or task, teacher, model, pv, a.prompt, a.response,
                     "ok" if a.ok else "failed", a.error, a.attempts, a.latency_ms, a.prompt_tokens,
-                    a.completion_tokens, now, a.structured, None if a.ok else a.reason)
+                    a.completion_tokens, now, a.structured, None if a.ok else a.reason, a.request.gate)
             if not a.ok:
                 continue
             if task == "expert":
@@ -235,6 +235,21 @@ class LabelIO:
     def load_similarity(self, teacher: str, prompt_version: str) -> dict[str, np.ndarray]:
         return self._per_action("action_similarity", "similarity", teacher, prompt_version, np.float32)
 
+    def load_suggestion_cosines(self, teacher: str, prompt_version: str, encoder: str,
+                                action_sentences: Sequence[str]) -> dict[str, tuple[tuple[str, ...], np.ndarray]]:
+        """ELLM's view of the suggestions: per state, their texts (in rank order) and the cosine of each to
+        each action's sentence (k x 5), from the embeddings the label stage stored (nothing is embedded here).
+        A state whose sentences have no stored embedding is left out (it has no similarity row either)."""
+        rows = self.con.execute(
+            "SELECT state_key, list(text ORDER BY rank) FROM suggestions WHERE teacher = ? AND prompt_version = ? "
+            "GROUP BY state_key ORDER BY state_key", [teacher, prompt_version]).fetchall()
+        vectors = self.embeddings(encoder, sorted({t for _, texts in rows for t in texts} | set(action_sentences)))
+        if not all(a in vectors for a in action_sentences):
+            return {}
+        actions = np.stack([vectors[a] for a in action_sentences])
+        return {key: (tuple(texts), np.stack([vectors[t] for t in texts]) @ actions.T)
+                for key, texts in rows if all(t in vectors for t in texts)}
+
     def load_verdicts(self, teacher: str, prompt_version: str, preference: str) -> dict[str, np.ndarray]:
         return self._per_action("preferences", "verdict", teacher, prompt_version, bool, preference)
 
@@ -305,8 +320,9 @@ class LabelIO:
 
 
 def labels_digest(expert: dict[str, int], critic: dict[str, np.ndarray], similarity: dict | None = None,
-                  verdicts: dict | None = None) -> str:
-    """Content hash of the labels a model was trained with (canonical JSON, sorted keys)."""
+                  verdicts: dict | None = None, suggestions: dict | None = None) -> str:
+    """Content hash of the labels a model was trained with (canonical JSON, sorted keys); ELLM's
+    suggestions enter only where they were loaded, so no other method's digest changes."""
     payload = {
         "expert": expert,
         "critic": {k: [round(float(x), 6) for x in v] for k, v in critic.items()},
@@ -315,6 +331,9 @@ def labels_digest(expert: dict[str, int], critic: dict[str, np.ndarray], similar
         payload["similarity"] = {k: [round(float(x), 6) for x in v] for k, v in similarity.items()}
     if verdicts:
         payload["verdicts"] = {k: [bool(x) for x in v] for k, v in verdicts.items()}
+    if suggestions:
+        payload["suggestions"] = {k: [list(texts), [[round(float(x), 6) for x in r] for r in cos]]
+                                  for k, (texts, cos) in suggestions.items()}
     text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()
 

@@ -230,6 +230,13 @@ MIGRATIONS.append((
     "ALTER TABLE experiment_cells ADD COLUMN env_steps BIGINT;\n",
 ))
 
+MIGRATIONS.append((
+    11,
+    "The gate each teacher call was asked under: the PRLL gate's name, 'all' for a PRLL task asked at every "
+    "state (ELLM), NULL for a task no gate applies to",
+    "ALTER TABLE teacher_calls ADD COLUMN gate VARCHAR;\n",
+))
+
 SCHEMA_VERSION = MIGRATIONS[-1][0]
 ROUND_COLUMNS = ("series", "round", "policy", "method", "granularity", "on_miss", "config", "labelled_keys",
                  "train_hits", "train_nearest", "train_misses", "train_keys_seen", "rollout_run_id", "rollout_keys",

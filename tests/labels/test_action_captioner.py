@@ -1,5 +1,6 @@
 """The continuous action captioner: a few phrases per dimension, the meta-action each caption reads as."""
 
+import numpy as np
 import pytest
 
 from labels import action_captioner as ac
@@ -21,3 +22,14 @@ from labels.vocab import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, SLOWER
 def test_caption_and_meta_action(action, text, meta):
     assert ac.caption(action) == text
     assert ac.meta_action(action) == meta
+
+
+def test_meta_actions_reads_every_row_as_meta_action_does():
+    """The array version on random actions and on every threshold, both signs."""
+    from labels.action_captioner import ACCEL_HARD, ACCEL_HOLD, STEER_HARD, STEER_STRAIGHT, meta_actions
+
+    edges = [0.0, STEER_STRAIGHT, STEER_HARD, ACCEL_HOLD, ACCEL_HARD, 1.0]
+    values = sorted({s * e for e in edges for s in (1, -1)} | {np.nextafter(e, 0) * s for e in edges for s in (1, -1)})
+    grid = np.array([(a, b) for a in values for b in values])
+    rows = np.concatenate([grid, np.random.default_rng(0).uniform(-1, 1, size=(5000, 2))])
+    assert meta_actions(rows).tolist() == [ac.meta_action(r) for r in rows]

@@ -24,14 +24,23 @@ def test_versions_fine_3_coarse_unchanged():
     assert CaptionerConfig(3, "coarse").version == "cap2-coarse-3lanes"
 
 
-def test_golden_fine_caption():
-    o = obs(1, 25, [(40.0, 1, 20.0), (5.0, 0, 25.0), (30.0, 0, 10.0), (120.0, 2, 20.0)])
-    assert fine_caption(o) == (
-        "You are in the lane 2 from the left of 4 lanes, driving at about 25 m/s (moderate). "
-        "Your lane: a car 25 to 50 m ahead, we would reach it in 3 to 8 s. "
-        "Left lane: a car right beside us. "
-        "Right lane: clear (no car within 25 m, none we would reach within 8 s)."
-    )
+def test_a_fine_caption_keeps_what_the_decisions_need_and_drops_what_they_do_not():
+    """Revision 3, as properties: the own lane's gap and closing band and a car beside us survive; a side
+    lane's farther car behind a car beside us, and a car far beyond reach, are dropped."""
+    base = [(40.0, 1, 20.0), (5.0, 0, 25.0)]  # own lane: 35 m ahead closing 5 m/s (7 s); a car beside on the left
+    o = obs(1, 25, base)
+    parsed = parse_caption(fine_caption(o))
+    assert parsed == {"lanes_count": 4, "lane": 1, "speed": "moderate", "changing": False, "ahead": "closing",
+                      "left": "blocked", "right": "free"}
+    text = fine_caption(o)
+    assert "Your lane: a car 25 to 50 m ahead, we would reach it in 3 to 8 s" in text
+    assert "Left lane: a car right beside us." in text
+    # dropped: a car ahead in a lane already blocked beside us, and one far ahead that we would not reach
+    assert FINE.key(obs(1, 25, [*base, (30.0, 0, 10.0), (120.0, 2, 20.0)])) == FINE.key(o)
+    # kept: the own lane's gap band, its time-to-collision band, and the car beside us
+    assert FINE.key(obs(1, 25, [(20.0, 1, 20.0), (5.0, 0, 25.0)])) != FINE.key(o)
+    assert FINE.key(obs(1, 25, [(40.0, 1, 25.0), (5.0, 0, 25.0)])) != FINE.key(o)
+    assert FINE.key(obs(1, 25, [(40.0, 1, 20.0)])) != FINE.key(o)
 
 
 def test_slow_closing_reads_as_not_closing():
@@ -97,8 +106,9 @@ def test_revision_2_captions_still_parse(text, ahead):
     assert parse_caption(text)["ahead"] == ahead
 
 
-def test_fewer_fine_keys_than_revision_2(env_observations):
-    """fine_view merges: never more keys than the raw features would give, and fewer on real states."""
+def test_fewer_fine_keys_than_the_raw_features_give(env_observations):
+    """fine_view merges: fewer keys on real states than the unmerged features (extract_features) give.
+    Revision 2's code is not kept, so this compares with the features, not with revision 2's keys."""
     raw = {extract_features(o, 3) for o in env_observations}
     shown = {Captioner(CaptionerConfig(3, "fine")).key(o) for o in env_observations}
     assert len(shown) < len(raw)

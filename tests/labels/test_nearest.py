@@ -69,18 +69,23 @@ def test_table_lookup_sources_and_the_gate():
     table.captioner.features = lambda obs: obs  # the tests hand features in place of observations
     assert table.lookup("expert", clear, CLEAR_MIDDLE) == (3, "hit")
     assert table.lookup("expert", key_of(danger_f), danger_f) == (3, "nearest")
-    # PRLL's similarity exists only inside the critical gate: a critical state borrows ...
-    row, source = table.lookup("similarity", key_of(danger_f), danger_f)
+    # PRLL's terms apply only inside the critical gate: a critical state borrows ...
+    row, source = table.lookup("similarity", key_of(danger_f), danger_f, gated=True)
     assert source == "nearest" and row is table.similarity[clear]
     # ... a non-critical one does not: outside the gate PRLL has no term by design, and that is
     # "gated", not a miss, whatever the miss policy (a hit rate measures labels that could exist)
     calm = replace(CLEAR_MIDDLE, speed_band="fast", speed_mps=30)
-    assert table.lookup("similarity", key_of(calm), calm) == (None, "gated")
+    assert table.lookup("similarity", key_of(calm), calm, gated=True) == (None, "gated")
     assert table.lookup("expert", key_of(calm), calm)[1] == "nearest"  # the gate is PRLL's alone
+    assert table.lookup("similarity", key_of(calm), calm)[1] == "nearest"  # ELLM reads similarity ungated
+    # a label stored outside the gate (asked for ELLM) still does not reach PRLL's gated terms
+    calm_table = replace(table, similarity={key_of(calm): np.ones(5, np.float32)})
+    assert calm_table.lookup("similarity", key_of(calm), calm, gated=True) == (None, "gated")
+    assert calm_table.lookup("similarity", key_of(calm), calm)[1] == "hit"
     none_table = replace(table, on_miss="none")
     assert none_table.lookup("expert", key_of(danger_f), danger_f) == (None, "miss")
-    assert none_table.lookup("similarity", key_of(danger_f), danger_f) == (None, "miss")
-    assert none_table.lookup("similarity", key_of(calm), calm) == (None, "gated")
+    assert none_table.lookup("similarity", key_of(danger_f), danger_f, gated=True) == (None, "miss")
+    assert none_table.lookup("similarity", key_of(calm), calm, gated=True) == (None, "gated")
     with pytest.raises(ValueError, match="miss policy"):
         LabelTable(Captioner(), on_miss="guess")
 

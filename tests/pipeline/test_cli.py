@@ -31,6 +31,10 @@ def counts(home: Path) -> list[dict]:
 BAD_INPUT = [
     pytest.param(("retrain", "--method", "ppo-max"), "unknown method", id="retrain-unknown-method"),
     pytest.param(("rollout", "--timesteps", "-5"), "timesteps must be a positive", id="rollout-negative-timesteps"),
+    pytest.param(("label", "--for", "il,ppo-max"), "unknown method 'ppo-max'", id="label-for-unknown-method"),
+    pytest.param(("label", "--for", "baseline"), "read no labels", id="label-for-a-method-without-labels"),
+    pytest.param(("retrain", "-m", "ellm", "--ellm-threshold", "1.5"), "ellm_threshold is a cosine",
+                 id="retrain-ellm-threshold-out-of-range"),
     pytest.param(("evaluate", "--sim", "turbo"), "unknown simulator", id="evaluate-unknown-sim"),
     pytest.param(("experiment", "--sweep", "alpha=x"), "values must be numbers", id="experiment-sweep-not-numbers"),
     pytest.param(("experiment", "--seeds", "0,a"), "bad --seeds", id="experiment-bad-seeds"),

@@ -63,7 +63,7 @@ def test_guidance_weights_are_defined_once():
     weights = {"beta": defaults.BETA, "alpha": defaults.ALPHA, "beta_schedule": defaults.BETA_SCHEDULE,
                "beta_final": defaults.BETA_FINAL, "shaping_gamma": defaults.SHAPING_GAMMA,
                "prll_alpha": defaults.PRLL_ALPHA, "sigma": defaults.SIGMA, "preference": defaults.PREFERENCE,
-               "ellm_weight": defaults.ELLM_WEIGHT, "kick_lambda": defaults.KICK_LAMBDA, "kick_final": defaults.KICK_FINAL,
+               "ellm_weight": defaults.ELLM_WEIGHT, "ellm_threshold": defaults.ELLM_THRESHOLD, "kick_lambda": defaults.KICK_LAMBDA, "kick_final": defaults.KICK_FINAL,
                "kick_warmup": defaults.KICK_WARMUP}
     def default(fn, name):
         return inspect.signature(fn).parameters[name].default
@@ -72,17 +72,40 @@ def test_guidance_weights_are_defined_once():
     for name, value in weights.items():
         assert params[name].default == value, name
         assert getattr(retrain.RetrainConfig, name) == value, name
-    from labels.preferences import DEFAULT_PREFERENCE
     from trainer.prll import PRLLPPO
     from trainer.prll_dqn import PRLLDQN
     from trainer.prll_sac import PRLLSAC
 
-    assert default(cli.label, "preference") == [DEFAULT_PREFERENCE] and defaults.PREFERENCE == DEFAULT_PREFERENCE
+    assert default(cli.label, "preference") == [defaults.PREFERENCE]
     for algo in (PRLLPPO, PRLLDQN, PRLLSAC):  # SB3 gives every argument a default; these restate ours
         assert inspect.signature(algo.__init__).parameters["prll_alpha"].default == defaults.PRLL_ALPHA, algo
-    retrain_source = inspect.getsource(retrain.RetrainConfig)
-    for name in weights:
-        assert re.search(rf"^    {name}: \w+ = defaults\.", retrain_source, re.M), name
-    cli_source = inspect.getsource(cli.retrain)
-    for name in weights:  # no literal default left beside the option
-        assert re.search(rf"^\s+{name}: .*\] = defaults\.", cli_source, re.M), name
+
+
+SENTINELS = """
+import inspect, json, sys
+from pipeline import defaults
+names = json.loads(sys.argv[1])
+for i, name in enumerate(names):  # a value no literal default could equal by chance
+    value = getattr(defaults, name.upper())
+    setattr(defaults, name.upper(), 0.123456 + i if isinstance(value, float) else f"sentinel-{i}")
+from pipeline import cli, retrain
+params = inspect.signature(cli.retrain).parameters
+print(json.dumps({n: [params[n].default, getattr(retrain.RetrainConfig, n), getattr(defaults, n.upper())]
+                  for n in names}))
+"""
+
+
+def test_the_cli_and_the_config_read_each_weight_from_defaults():
+    """Change every weight in pipeline/defaults.py before the CLI and RetrainConfig are imported (a fresh
+    process): both must show the changed values. A literal default beside an option would not change."""
+    import json
+    import subprocess
+    import sys
+
+    names = ["beta", "alpha", "beta_schedule", "beta_final", "shaping_gamma", "prll_alpha", "sigma", "ellm_weight",
+             "ellm_threshold", "kick_lambda", "kick_final", "kick_warmup"]
+    out = subprocess.run([sys.executable, "-c", SENTINELS, json.dumps(names)], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parents[2], check=True).stdout
+    seen = json.loads(out.strip().splitlines()[-1])
+    for name, (cli_default, config_default, changed) in seen.items():
+        assert cli_default == config_default == changed, name

@@ -66,3 +66,58 @@ def test_http_prll_labels_equal_rules(labelled_copy, teacher_server):
     assert table(sim, "http:test") == table(sim, "rules")
     assert q(labelled_copy, "select distinct prompt_version from suggestions where teacher = 'http:test'") == [
         ("suggest-1-k3",)]
+
+
+def test_label_plan_is_the_union_of_what_each_method_needs():
+    from pipeline.methods import label_plan
+
+    assert label_plan(["il", "rs", "ellm", "prll"]) == (["expert", "critic", "suggest", "prefer"], ["suggest"])
+    assert label_plan(["prll"]) == (["suggest", "prefer"], [])  # PRLL's tasks inside its gate only
+    assert label_plan(["ellm"]) == (["suggest"], ["suggest"])
+    assert label_plan(["bc", "il", "baseline"]) == (["expert"], [])
+
+
+def test_label_for_ellm_and_prll_asks_suggestions_everywhere_and_preferences_in_the_gate(labelled_copy):
+    """One suggest call per state (ELLM needs them all, PRLL's gated ones are among them), preferences only
+    inside the gate; each call row says the gate it was asked under; ELLM trains with no gated lookup,
+    PRLL with its gate; the report counts each method's calls."""
+    from pipeline import report, retrain
+
+    home = str(labelled_copy)
+    first = run(LabelConfig(home=home, for_methods=["ellm", "prll"]), log=QUIET)
+    captions = dict(q(home, "select state_key, caption from states"))
+    gated = {k for k, c in captions.items() if passes("critical", c)}
+    assert 0 < len(gated) < len(captions)
+    suggested = {r[0] for r in q(home, "select distinct state_key from suggestions")}
+    preferred = {r[0] for r in q(home, "select distinct state_key from preferences")}
+    assert suggested == set(captions) and preferred == gated
+    assert first["calls"] == len(captions) + len(gated)
+    assert first["gated_out"] == {"prefer:cautious-1": len(captions) - len(gated)}
+    by_gate = dict(q(home, "select task || '@' || coalesce(gate, '-'), count(*) from teacher_calls "
+                           "where task <> 'expert' and task <> 'critic' group by 1"))
+    assert by_gate == {"suggest@all": len(captions), "prefer:cautious-1@critical": len(gated)}
+    assert q(home, "select count(*) from teacher_calls where task in ('expert', 'critic') and gate is not null")[0][0] == 0
+    assert run(LabelConfig(home=home, for_methods=["ellm", "prll"]), log=QUIET)["calls"] == 0
+
+    env = "highway-fast-v0"
+    ellm = retrain.train(retrain.RetrainConfig(home=home, method="ellm", env_id=env, timesteps=128), progress=False,
+                         log=QUIET)["card"]["guidance"]
+    assert sum(ellm["gated"].values()) == 0 and ellm["hits"]["ellm"] > 0  # misses: states the rollout never saw
+    prll = retrain.train(retrain.RetrainConfig(home=home, method="prll", env_id=env, timesteps=128), progress=False,
+                         log=QUIET)["card"]["guidance"]
+    assert prll["gated"]["prll_reg"] > 0 and prll["gated"]["preference"] > 0  # its gate, although labels exist
+
+    data = {"methods": [{"method": "ellm", "teacher": "rules"}, {"method": "prll", "teacher": "rules"},
+                        {"method": "il", "teacher": "rules"}]}
+    with LabelStore(Path(home) / "labels.duckdb", read_only=True) as store:
+        from labels.store.report_sql import TEACHER_SQL, TEACHER_STATES_SQL
+
+        data |= {"teacher_calls": report._rows(store, TEACHER_SQL),
+                 "prll_task_calls": report._rows(store, TEACHER_STATES_SQL), "label_gates": {"rules": "critical"}}
+    cost = {r["method"]: r for r in report.teacher_cost(data)}
+    n_expert = q(home, "select count(*) from teacher_calls where task = 'expert'")[0][0]
+    assert cost["ellm"]["calls"] == len(captions) and cost["prll"]["calls"] == 2 * len(gated)
+    assert cost["il"]["calls"] == n_expert and cost["prll"]["tasks"] == "suggest (critical), prefer (critical)"
+    assert report.prll_against_ellm(list(cost.values())) == [
+        "", f"PRLL asks {len(captions) / (2 * len(gated)):.1f}x fewer calls than ELLM on PPO "
+            f"({2 * len(gated)} against {len(captions)})."]

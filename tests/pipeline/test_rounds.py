@@ -139,7 +139,10 @@ def test_rounds_on_sac_label_the_continuous_learners_own_states(labelled_copy):
     assert card["training"]["algo"] == "sac"
     g = card["guidance"]  # outside the critical gate PRLL has no label by design: "gated", not a miss
     assert g["gated"]["prll_reg"] > 0 and g["gated"]["preference"] > 0
-    assert row["train_hits"] + row["train_misses"] < card["training"]["timesteps"] * 2
+    # the round's row is the card's lookups; the preference wrapper looks up once per env step
+    assert (row["train_hits"], row["train_misses"]) == (sum(g["hits"].values()), sum(g["misses"].values()))
+    assert g["hits"]["preference"] + g["misses"]["preference"] + g["gated"]["preference"] == \
+        card["training"]["timesteps"]
     assert row["new_keys"] > 0 and row["train_misses"] > 0
     runs = {r["run_id"]: r for r in rounds.trajectory_runs(art) if r["meta"].get("series") == cfg.series}
     kinds = {r["meta"]["kind"]: r for r in runs.values()}

@@ -42,3 +42,19 @@ def test_a_shift_beyond_the_spread_is_better_and_the_interval_is_the_bootstrap_p
 
 def test_fewer_than_two_seeds_cannot_be_judged():
     assert stats.judge([1.0], [0.0, 1.0]) is None
+
+
+def test_an_interval_repeats_whatever_state_numpy_global_generator_is_in():
+    """rliable 1.2 draws its bootstrap indices from numpy's global generator: the interval must not
+    depend on who drew from it before, and the caller's draws must not change."""
+    scores, base = [20.07, 22.10, 21.4], [20.07, 18.20, 19.9]
+    np.random.seed(1)
+    first = (stats.probability_of_improvement(scores, base), stats.iqm_difference(scores, base))
+    np.random.seed(2)
+    np.random.rand(17)
+    assert (stats.probability_of_improvement(scores, base), stats.iqm_difference(scores, base)) == first
+    np.random.seed(3)
+    expected = np.random.rand()
+    np.random.seed(3)
+    stats.iqm(scores)
+    assert np.random.rand() == expected

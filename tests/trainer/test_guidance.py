@@ -98,21 +98,45 @@ def test_preference_reward_arithmetic():
         PreferenceReward(make_env("highway-fast-v0"), LabelTable(cap), 10, sigma=2.0)
 
 
-def test_ellm_term_is_the_stored_similarity_on_a_hit_and_nothing_on_a_miss():
-    """ELLM: r + T(s, a) on a hit, exactly the stored row's entry; a miss adds 0 and is counted."""
+def ellm_row(cos_by_goal: dict[str, float]) -> tuple[tuple[str, ...], np.ndarray]:
+    """Suggestions whose cosine is the same for every action (the test reads one action at a time)."""
+    texts = tuple(cos_by_goal)
+    return texts, np.array([[cos_by_goal[t]] * 5 for t in texts], dtype=np.float32)
+
+
+def test_ellm_pays_the_closest_new_suggestion_above_the_threshold_once_per_episode():
+    """Du et al.'s reward: max cosine over the suggestions above the threshold not achieved yet this
+    episode; the closest one is then achieved; a reset forgets. Nothing on a miss (counted)."""
     keys = keys_along()
-    rows = {k: np.array([0.1, 0.2, 0.3, 0.4, 0.5], dtype=np.float32) + i for i, k in enumerate(keys[::2])}
-    env = SimilarityReward(make_env("highway-fast-v0"), LabelTable(Captioner(), similarity=rows), total_steps=100,
-                           weight=1.0)
+    assert len(set(keys)) >= 3
+    both = ellm_row({"keep lane": 0.9, "slow down": 0.7, "turn left": 0.3})
+    table = LabelTable(Captioner(), suggestions={k: both for k in keys[:-1]})
+    env = SimilarityReward(make_env("highway-fast-v0"), table, total_steps=100, weight=2.0, threshold=0.5)
     env.reset(seed=3)
     base = plain_rewards()
+    # 0.9 (keep lane), then 0.7 (slow down), then nothing: 0.3 is under the threshold
+    expected = [2.0 * 0.9, 2.0 * 0.7] + [0.0] * (len(keys) - 3) + [0.0]
     for i, (a, r0) in enumerate(zip(ACTIONS, base)):
         _, r, _, _, info = env.step(a)
-        hit = keys[i] in rows
-        expected = float(rows[keys[i]][a]) if hit else 0.0
-        assert info["label_hit"]["ellm"] is hit and info["guidance"]["ellm"] == expected
-        assert r == pytest.approx(r0 + expected)
-    assert env.hits == len(rows) and env.misses == len(base) - len(rows)
+        assert info["guidance"]["ellm"] == pytest.approx(expected[i]), i
+        assert r == pytest.approx(r0 + expected[i])
+        assert info["label_hit"]["ellm"] is (i < len(keys) - 1)
+    assert env.achieved == {"keep lane", "slow down"}
+    assert env.hits == len(keys) - 1 and env.misses == 1 and env.gated == 0
+    env.reset(seed=3)
+    _, _, _, _, info = env.step(ACTIONS[0])
+    assert info["guidance"]["ellm"] == pytest.approx(1.8)  # a new episode pays again
+
+
+def test_ellm_reads_the_column_of_the_action_taken():
+    keys = keys_along()
+    texts = ("keep lane", "slow down")
+    cos = np.array([[0.1, 0.6, 0.2, 0.3, 0.4], [0.2, 0.3, 0.4, 0.5, 0.95]], dtype=np.float32)
+    env = SimilarityReward(make_env("highway-fast-v0"), LabelTable(Captioner(), suggestions={keys[0]: (texts, cos)}),
+                           total_steps=100, weight=1.0, threshold=0.5)
+    env.reset(seed=3)
+    _, _, _, _, info = env.step(ACTIONS[0])  # action 3: 0.3 and 0.5 are not above 0.5
+    assert info["guidance"]["ellm"] == 0.0 and env.achieved == set()
 
 
 def test_ellm_reads_a_continuous_action_as_its_captioned_meta_action():
@@ -121,9 +145,10 @@ def test_ellm_reads_a_continuous_action_as_its_captioned_meta_action():
 
     env, cap = make_env("highway-fast-v0", actions="continuous"), Captioner()
     obs, _ = env.reset(seed=1)
-    row = np.array([0.1, 0.2, 0.3, 0.4, 0.5], dtype=np.float32)
+    row = np.array([0.1, 0.2, 0.3, 0.4, 0.6], dtype=np.float32)
     wrapped = SimilarityReward(make_env("highway-fast-v0", actions="continuous"),
-                               LabelTable(cap, similarity={cap.key(obs): row}), 10, weight=2.0)
+                               LabelTable(cap, suggestions={cap.key(obs): (("brake",), row[None, :])}), 10,
+                               weight=2.0, threshold=0.5)
     wrapped.reset(seed=1)
     brake = np.array([-0.6, 0.0], dtype=np.float32)
     assert meta_action(brake) == SLOWER and meta_action(np.array([0.5, 0.05])) == LANE_RIGHT

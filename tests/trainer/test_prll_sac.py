@@ -37,6 +37,24 @@ def test_region_masses_match_the_captioner_on_samples():
         assert np.allclose(share, probs[i].numpy(), atol=0.01), (i, share, probs[i])
 
 
+def test_region_masses_match_200k_squashed_samples_at_the_edges():
+    """Monte Carlo at the hard cases: a mean on a threshold, a very wide and a very narrow std, saturated
+    means. 200k tanh-squashed samples per case, read by the captioner itself; within 0.003."""
+    from labels import action_captioner as ac
+
+    on_edges = [np.arctanh(ac.ACCEL_HOLD), np.arctanh(ac.STEER_STRAIGHT)]
+    cases = [(on_edges, [0.1, 0.01]), ([0.0, 0.0], [7.0, 7.0]), ([0.3, -0.01], [0.001, 0.001]),
+             ([0.0, np.arctanh(-ac.STEER_STRAIGHT)], [0.001, 0.001]), ([5.0, -5.0], [0.5, 0.5]), ([-6.0, 0.0], [1.0, 0.001])]
+    mean = th.tensor([m for m, _ in cases], dtype=th.float32)
+    std = th.tensor([d for _, d in cases], dtype=th.float32)
+    probs = region_probabilities(mean, std).numpy()
+    rng = np.random.default_rng(1)
+    for i, (m, d) in enumerate(cases):
+        actions = np.tanh(rng.normal(m, d, size=(200_000, 2)))
+        share = np.bincount(ac.meta_actions(actions), minlength=N_ACTIONS) / len(actions)
+        assert np.abs(share - probs[i]).max() < 0.003, (i, share, probs[i])
+
+
 def reference_region_probabilities(mean: th.Tensor, std: th.Tensor) -> th.Tensor:
     """The masses written column by column, as first shipped (the backbones25k SAC cells trained with it)."""
     from labels import action_captioner as ac
