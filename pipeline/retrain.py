@@ -21,6 +21,7 @@ import multiprocessing
 from labels.captioner import Captioner, CaptionerConfig
 from pipeline.backends import die_with_parent
 from labels.gates import DEFAULT_GATE
+from labels.gates import passes as gate_passes
 from labels.vocab import CURVE
 from pipeline import defaults, methods
 from labels.store import LabelStore, StoreBusyError, labels_digest
@@ -258,6 +259,10 @@ def load_labels(cfg: RetrainConfig, art: Artifacts) -> tuple[LabelTable, dict[st
         state_features, gate = {}, None
         if loaded["suggest"] or loaded["prefer"]:  # PRLL's labels exist inside this gate only: a lookup
             gate = store.label_gate(cfg.teacher) or DEFAULT_GATE  # outside it is "gated", not a miss
+            for task, gated in cfg.spec.label_needs.items():
+                if gated and loaded[task]:  # rows asked outside the gate for ELLM are not PRLL's: drop them,
+                    captions = store.captions(list(loaded[task]))  # so its labels (and digest) stay its own
+                    loaded[task] = {k: v for k, v in loaded[task].items() if gate_passes(gate, captions.get(k, ""))}
         if cfg.on_miss == "nearest":
             keys = set().union(*(rows.keys() for rows in loaded.values()))
             state_features = store.load_state_features(sorted(keys))

@@ -295,8 +295,8 @@ class LabelIO:
             "AND json_extract_string(config, '$.teacher_name') = ? AND json_extract_string(config, '$.gate') IS NOT NULL "
             "AND (list_contains(json_extract_string(config, '$.tasks[*]'), 'suggest') "
             "OR list_contains(json_extract_string(config, '$.tasks[*]'), 'prefer')) "
-            "ORDER BY started_at DESC LIMIT 1", [teacher]).fetchone()
-        return row[0] if row else None
+            "ORDER BY started_at DESC LIMIT 1", [teacher]).fetchall()  # all: a pending result blocks register()
+        return row[0][0] if row else None
 
     def label_settings(self, teacher: str) -> dict | None:
         """gate, k and preferences of this teacher's latest finished label run that asked a PRLL task:

@@ -84,22 +84,31 @@ def test_label_for_ellm_and_prll_asks_suggestions_everywhere_and_preferences_in_
     from pipeline import report, retrain
 
     home = str(labelled_copy)
-    first = run(LabelConfig(home=home, for_methods=["ellm", "prll"]), log=QUIET)
+    env = "highway-fast-v0"
+    prll_only = run(LabelConfig(home=home, for_methods=["prll"]), log=QUIET)
+    prll_digest = retrain.load_labels(retrain.RetrainConfig(home=home, method="prll", env_id=env),
+                                      retrain.Artifacts(home))[0].digest
+    second = run(LabelConfig(home=home, for_methods=["ellm", "prll"]), log=QUIET)
     captions = dict(q(home, "select state_key, caption from states"))
     gated = {k for k, c in captions.items() if passes("critical", c)}
     assert 0 < len(gated) < len(captions)
+    # PRLL's labels came first; ELLM adds only the suggestions outside the gate, and PRLL's table is unchanged
+    assert prll_only["calls"] == 2 * len(gated) and second["calls"] == len(captions) - len(gated)
+    assert retrain.load_labels(retrain.RetrainConfig(home=home, method="prll", env_id=env),
+                               retrain.Artifacts(home))[0].digest == prll_digest
+    first = {"calls": prll_only["calls"] + second["calls"], "gated_out": prll_only["gated_out"]}
     suggested = {r[0] for r in q(home, "select distinct state_key from suggestions")}
     preferred = {r[0] for r in q(home, "select distinct state_key from preferences")}
     assert suggested == set(captions) and preferred == gated
     assert first["calls"] == len(captions) + len(gated)
-    assert first["gated_out"] == {"prefer:cautious-1": len(captions) - len(gated)}
+    assert first["gated_out"] == {"suggest": len(captions) - len(gated), "prefer:cautious-1": len(captions) - len(gated)}
     by_gate = dict(q(home, "select task || '@' || coalesce(gate, '-'), count(*) from teacher_calls "
                            "where task <> 'expert' and task <> 'critic' group by 1"))
-    assert by_gate == {"suggest@all": len(captions), "prefer:cautious-1@critical": len(gated)}
+    assert by_gate == {"suggest@critical": len(gated), "suggest@all": len(captions) - len(gated),
+                       "prefer:cautious-1@critical": len(gated)}
     assert q(home, "select count(*) from teacher_calls where task in ('expert', 'critic') and gate is not null")[0][0] == 0
     assert run(LabelConfig(home=home, for_methods=["ellm", "prll"]), log=QUIET)["calls"] == 0
 
-    env = "highway-fast-v0"
     ellm = retrain.train(retrain.RetrainConfig(home=home, method="ellm", env_id=env, timesteps=128), progress=False,
                          log=QUIET)["card"]["guidance"]
     assert sum(ellm["gated"].values()) == 0 and ellm["hits"]["ellm"] > 0  # misses: states the rollout never saw

@@ -56,7 +56,8 @@ def test_region_masses_match_200k_squashed_samples_at_the_edges():
 
 
 def reference_region_probabilities(mean: th.Tensor, std: th.Tensor) -> th.Tensor:
-    """The masses written column by column, as first shipped (the backbones25k SAC cells trained with it)."""
+    """The masses written column by column, as before the op-lean rewrite (the second version, commit 17e7084:
+    one CDF call for the four edges)."""
     from labels import action_captioner as ac
     from labels.vocab import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, SLOWER
 
