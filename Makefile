@@ -99,7 +99,7 @@ readme: setup
 # the default suite on both cores (pytest-xdist); TEST_JOBS=0 runs it in one process
 TEST_JOBS ?= 2
 test: setup
-	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(BIN)/python -m pytest -q -n $(TEST_JOBS) --durations=15
+	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(BIN)/python -m pytest -q -n $(TEST_JOBS) --dist worksteal --durations=15
 
 lint: setup
 	$(BIN)/ruff check .

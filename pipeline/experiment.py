@@ -301,15 +301,18 @@ def adopt_trained(art: Artifacts, cell: Cell, labels_digest: str | None, log) ->
     """Copy in a model another experiment trained with this cell's very config, instead of training it again.
 
     A validation grid and a reporting grid train the same weights for the same seeds; only the
-    evaluation seeds differ. The candidate is another experiment's cell of the same name whose card
-    records this training config and labels digest; ``train`` then checks the rest (prompt versions,
-    the cloned data, the learning-curve spec) and trains afresh if anything differs. Returns the source.
+    evaluation seeds differ. The candidate is any experiment's cell whose card records this training
+    config and labels digest: a cell of the same name first, then any other (a validation sweep's point
+    that became the default, say); ``train`` then checks the rest (prompt versions, the cloned data, the
+    learning-curve spec) and trains afresh if anything differs. Returns the source.
     """
     target = art.model(cell.retrain.model_name)
     if target.exists() or not (art.models / "exp").exists():
         return None
     wanted = cell.retrain.training_config()
-    for card_path in sorted((art.models / "exp").glob(f"*/{cell.name}.json")):
+    same_name = sorted((art.models / "exp").glob(f"*/{cell.name}.json"))
+    others = sorted(p for p in (art.models / "exp").glob("*/*.json") if p not in same_name)
+    for card_path in same_name + others:
         try:
             card = json.loads(card_path.read_text())
         except (OSError, ValueError):

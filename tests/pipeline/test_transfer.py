@@ -277,3 +277,30 @@ def test_a_cloning_cell_trains_where_the_trajectories_are_out_of_reach(labelled_
     assert card["env_steps"]["rollouts"] == q(home, "SELECT count(*) FROM trajectories")[0][0]
     # the cloned steps are part of a cloning cell's identity: new trajectory steps make it stale
     assert "data" in experiment.cell_config(cfg, bc, None, inputs[bc.name]["data"].digest)["training"]
+
+
+def test_a_sweep_point_that_becomes_the_default_is_adopted_by_its_training_config(labelled_copy):
+    """Validation sweeps kick_final; the chosen value becomes the default and the reporting grid's cell,
+    of another name, reuses that model instead of training it again."""
+    from dataclasses import replace
+
+    from pipeline import experiment
+    from pipeline.common import Artifacts
+
+    home = labelled_copy
+    grid = experiment.ExperimentConfig(home=str(home), name="val", methods=["baseline", "bc+ppo"], seeds=[0],
+                                       jobs=1, sweeps={"kick_final": [0.5]}, **TINY)
+    swept = [c for c in experiment.plan(grid) if c.setting == "kick_final"]
+    assert [c.name for c in swept] == ["bc+ppo-s0-kick_final=0.5"]
+    # train only the swept cell's model, as the validation grid's cell would be
+    cfg = swept[0].retrain
+    retrain.train(cfg, progress=False, log=lambda m: None)
+    as_default = replace(swept[0], name="bc+ppo-s0", setting=None, value=None,
+                         retrain=replace(cfg, name="exp/rep/bc+ppo-s0"))
+    art = Artifacts(home)
+    digest = retrain.load_labels(cfg, art)[0].digest
+    logs = []
+    assert experiment.adopt_trained(art, as_default, digest, logs.append) == "exp/val/bc+ppo-s0-kick_final=0.5"
+    assert art.model("exp/rep/bc+ppo-s0").read_bytes() == art.model(cfg.model_name).read_bytes()
+    other = replace(as_default, name="bc+ppo-s1", retrain=replace(cfg, seed=1, name="exp/rep/bc+ppo-s1"))
+    assert experiment.adopt_trained(art, other, digest, logs.append) is None  # another seed: trained afresh
