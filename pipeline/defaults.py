@@ -44,14 +44,10 @@ ALPHA = 0.2
 """Imitation penalty ratio alpha: a non-expert action costs beta * alpha (eq. 1)."""
 BETA_SCHEDULE = "linear"
 """How beta decays over training (trainer/guidance.py SCHEDULES)."""
-BETA_FINAL = 0.0
-"""beta at the end of training, as a fraction of beta: decayed away completely.
-
-Chosen on the validation seeds (experiment ``beta``: ``llmppo experiment --name beta --methods il
---sweep beta_final=0,0.25,0.5,1 --eval-seeds validation --timesteps 25000 --seeds 0,1,2`` on
-highway-v0, 50 episodes; results/beta.json, README "Choosing beta_final"): env return 21.51 ± 0.71
-at 0 against 19.70 ± 0.23 at 0.25 and 18.93 ± 0.76 at 0.5 (the earlier default), SR 85% against
-65%, further down the road (607 m against 543 m)."""
+BETA_FINAL = 0.25
+"""beta at the end of training, as a fraction of beta. Chosen on the validation seeds for the default
+policy observation, scene (experiment ``select-scene``, README "Choosing the schedules on the scene"); on
+Kinematics the same choice gave 0 (experiment ``beta``), which the Kinematics rows were trained with."""
 SHAPING_GAMMA = 0.3
 """Reward-shaping weight gamma (LLM-PPO eq. 2)."""
 PRLL_ALPHA = 0.1
@@ -68,9 +64,10 @@ default of the authors' goal wrapper (their Crafter config uses 0.99 for open ge
 chosen on the validation seeds (README, "ELLM")."""
 KICK_LAMBDA = 1.0
 """bc+ppo: weight of the cross-entropy to the teacher's action after the value warm-up, decaying
-linearly to 0 by the end of training (trainer/kickstart.py)."""
-KICK_FINAL = 0.0
-"""bc+ppo: the cross-entropy weight at the end of training, as a fraction of KICK_LAMBDA (0: decayed away)."""
+linearly to KICK_FINAL * KICK_LAMBDA by the end of training (trainer/kickstart.py)."""
+KICK_FINAL = 0.25
+"""bc+ppo: the cross-entropy weight at the end of training, as a fraction of KICK_LAMBDA. Chosen on the
+validation seeds (experiment ``select-scene``, README "Choosing the schedules on the scene")."""
 KICK_WARMUP = 0.08
 """bc+ppo: the share of the training budget spent on value-only updates first (2000 of 25000 steps), counted
 in the budget."""

@@ -307,21 +307,34 @@ def adopt_trained(art: Artifacts, cell: Cell, labels_digest: str | None, log) ->
     learning-curve spec) and trains afresh if anything differs. Returns the source.
     """
     target = art.model(cell.retrain.model_name)
-    if target.exists() or not (art.models / "exp").exists():
+    if not (art.models / "exp").exists():
         return None
     wanted = cell.retrain.training_config()
-    same_name = sorted((art.models / "exp").glob(f"*/{cell.name}.json"))
-    others = sorted(p for p in (art.models / "exp").glob("*/*.json") if p not in same_name)
-    for card_path in same_name + others:
+
+    def fits(card_path: Path) -> dict | None:
         try:
             card = json.loads(card_path.read_text())
         except (OSError, ValueError):
-            continue
+            return None
         training = {k: v for k, v in (card.get("training") or {}).items() if k not in ("prompt_versions", "data")}
         source = card_path.with_suffix(".zip")
         if (training != wanted or card.get("labels_digest") != labels_digest or not source.exists()
                 or file_sha256(source) != card.get("model_sha256")):
+            return None
+        return card
+
+    own_card = art.model_card(cell.retrain.model_name)
+    if target.exists() and fits(own_card) is not None:
+        return None  # up to date: train() keeps it
+    same_name = sorted((art.models / "exp").glob(f"*/{cell.name}.json"))
+    others = sorted(p for p in (art.models / "exp").glob("*/*.json") if p not in same_name)
+    for card_path in same_name + others:
+        if card_path == own_card:
             continue
+        card = fits(card_path)
+        if card is None:
+            continue
+        source = card_path.with_suffix(".zip")
         from pipeline.common import atomic_write_bytes, atomic_write_json
 
         atomic_write_bytes(target, source.read_bytes())

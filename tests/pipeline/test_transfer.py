@@ -67,7 +67,7 @@ def test_scene_env_wraps_outside_the_guidance_and_the_policy_sees_the_slots():
 
 def test_kick_final_is_in_the_identity_only_when_not_zero():
     """bc+ppo models trained before the floor existed decayed to 0: they keep their identity."""
-    before = retrain.RetrainConfig(method="bc+ppo", env_id=FAST).training_config()
+    before = retrain.RetrainConfig(method="bc+ppo", env_id=FAST, kick_final=0.0).training_config()
     assert "kick_final" not in before and before["kick_lambda"] == 1.0
     floor = retrain.RetrainConfig(method="bc+ppo", env_id=FAST, kick_final=0.5).training_config()
     assert floor == before | {"kick_final": 0.5}
@@ -299,8 +299,13 @@ def test_a_sweep_point_that_becomes_the_default_is_adopted_by_its_training_confi
                          retrain=replace(cfg, name="exp/rep/bc+ppo-s0"))
     art = Artifacts(home)
     digest = retrain.load_labels(cfg, art)[0].digest
+    # the reporting grid's cell holds a model of the old default: stale, so it is replaced, not kept
+    art.model("exp/rep/bc+ppo-s0").parent.mkdir(parents=True)
+    art.model("exp/rep/bc+ppo-s0").write_bytes(b"the old default's model")
+    art.model_card("exp/rep/bc+ppo-s0").write_text(json.dumps({"training": {"kick_final": 0.0}}))
     logs = []
     assert experiment.adopt_trained(art, as_default, digest, logs.append) == "exp/val/bc+ppo-s0-kick_final=0.5"
     assert art.model("exp/rep/bc+ppo-s0").read_bytes() == art.model(cfg.model_name).read_bytes()
+    assert experiment.adopt_trained(art, as_default, digest, logs.append) is None  # up to date now: kept
     other = replace(as_default, name="bc+ppo-s1", retrain=replace(cfg, seed=1, name="exp/rep/bc+ppo-s1"))
     assert experiment.adopt_trained(art, other, digest, logs.append) is None  # another seed: trained afresh
