@@ -195,15 +195,18 @@ class RetrainConfig:
             d["bc"] = self.bc.to_dict()
         d.update(algo)
         d.update(seen)
-        if self.on_miss == "none":  # today's behaviour: models trained before the setting existed stay valid
-            d.pop("on_miss")
         # keep only the weights this method uses, so a new setting elsewhere does not make
         # every saved model look stale
         for f in set(methods.ALL_SETTINGS) - set(self.spec.settings):
             d.pop(f)
-        if d.get("kick_final") == 0:  # bc+ppo decayed to 0 before kick_final existed: those models stay valid
-            d.pop("kick_final")
+        for name, value in IDENTITY_OMITS.items():  # models trained before the setting existed stay valid
+            if name in d and d[name] == value:
+                d.pop(name)
         return d
+
+
+IDENTITY_OMITS = {"on_miss": "none", "kick_final": 0.0}
+"""Settings a training identity leaves out at these values: the behaviour before the setting existed."""
 
 
 def load_labels(cfg: RetrainConfig, art: Artifacts) -> tuple[LabelTable, dict[str, str]]:
