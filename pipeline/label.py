@@ -231,7 +231,7 @@ def plan_requests(store: LabelStore, teacher, captioner, cfg: LabelConfig,
                                      "were written by another captioner; roll out again")
                 states[key] = (key, captioner.version, text, features.to_dict())
             gate = request_gate(cfg, wire_task)
-            if gate not in (None, "all") and not gate_passes(gate, states[key][2]):
+            if gate is not None and not gate_passes(gate, states[key][2]):
                 gate_stats[call_task] = gate_stats.get(call_task, 0) + 1
                 continue
             requests.append(LabelRequest(key, states[key][2], wire_task, preference, gate))
@@ -259,7 +259,7 @@ def missing_requests(store: LabelStore, teacher, cfg: LabelConfig) -> list[Label
         for key, _ in pending:
             text = captions.get(key, "")
             gate = request_gate(cfg, wire_task)
-            if gate not in (None, "all") and not gate_passes(gate, text):
+            if gate is not None and not gate_passes(gate, text):
                 continue
             out.append(LabelRequest(key, text, wire_task, preference, gate))
     return out

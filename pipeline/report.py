@@ -86,6 +86,7 @@ def collect(store: LabelStore, experiment: str) -> dict:
     run = _experiment_run(store, experiment)
     references = [_with_mix(r) for r in _rows(store, references_sql((run or {}).get("references") or {}))]
     curves = _rows(store, curves_sql(experiment))
+    teacher_calls = _rows(store, TEACHER_SQL)
     return derive({
         "experiment": experiment,
         "cells": cells,
@@ -94,9 +95,9 @@ def collect(store: LabelStore, experiment: str) -> dict:
         "curves": curves,
         "mean_curves": mean_curves(curves),
         "sweeps": sweep_points(cells),
-        "teacher_calls": _rows(store, TEACHER_SQL),
+        "teacher_calls": teacher_calls,
         "prll_task_calls": _rows(store, TEACHER_STATES_SQL),
-        "label_gates": {t: store.label_gate(t) for t in {r["teacher"] for r in _rows(store, TEACHER_SQL)}},
+        "label_gates": {t: store.label_gate(t) for t in {r["teacher"] for r in teacher_calls}},
         # read-only opens do not migrate: a store from before issue 15 has no coverage columns yet,
         # one from before migration 9 no gated count
         "coverage": (_rows(store, coverage_sql(experiment, has_gated=store.schema_version() >= 9))
@@ -278,16 +279,14 @@ def teacher_cost(data: dict) -> list[dict]:
         needs = registry.method_of(m["method"]).label_needs
         rows = []
         for task, gated in needs.items():
-            source = inside if gated and "prll_task_calls" in data else data["teacher_calls"]
+            source = inside if gated else data["teacher_calls"]
             rows += [r for r in source if r["teacher"] == teacher and r["task"].split(":")[0] == task]
         if {"expert", "critic"} & set(needs):  # a joint call answers both
             rows += [r for r in data["teacher_calls"] if r["teacher"] == teacher and r["task"] == "joint"]
         out.append({"method": m["method"],
-                    "tasks": ", ".join(f"{t} ({gate})" if g and t in ("suggest", "prefer") else t
-                                       for t, g in needs.items()) or "none",
+                    "tasks": ", ".join(f"{t} ({gate})" if g else t for t, g in needs.items()) or "none",
                     "calls": sum(r["calls"] for r in rows), "ok": sum(r["ok"] for r in rows),
-                    "tokens": sum(r.get("tokens", r.get("prompt_tokens", 0) + r.get("completion_tokens", 0))
-                                  for r in rows)})
+                    "tokens": sum(r["prompt_tokens"] + r["completion_tokens"] for r in rows)})
     return out
 
 
