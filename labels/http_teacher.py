@@ -41,8 +41,8 @@ import httpx
 
 from labels.http_errors import (CircuitBreaker, FinalError, RetryableError, StructuredRejected, TeacherUnavailable,
                                 error_message, mode_remedy, names_response_format, transport_cause)
-from labels.prompts import (PROMPT_VERSIONS, STRUCTURED_MODES, ParseError, messages, parse_answer, prompt_version,
-                            response_format, user_prompt)
+from labels.prompts import (DEFAULT_PROMPT_SET, PROMPT_VERSIONS, STRUCTURED_MODES, ParseError, check_prompt_set, messages, parse_answer,
+                            prompt_version, response_format)
 from labels.teacher import LabelRequest, TeacherAnswer
 
 RETRY_STATUSES = {408, 409, 429} | set(range(500, 600))
@@ -53,8 +53,12 @@ PREFLIGHT_S = 5.0
 """Connect and read limit of ``GET /models``: nothing listening must stop a run within seconds."""
 
 
+API_KEY_VARS = ("LLMPPO_API_KEY", "OPENAI_API_KEY")
+"""Where the API key comes from, first set wins; nowhere else."""
+
+
 def api_key_from_env() -> str | None:
-    return os.environ.get("LLMPPO_API_KEY") or os.environ.get("OPENAI_API_KEY") or None
+    return next((os.environ[k] for k in API_KEY_VARS if os.environ.get(k)), None)
 
 
 @dataclass
@@ -87,6 +91,9 @@ class HttpTeacherConfig:
     """Ask for every task in one call per state (the caption is sent once, not once per task)."""
     k: int = 3
     """Suggestions per state for the PRLL suggest task."""
+    prompts: str = DEFAULT_PROMPT_SET
+    """The prompt set (labels/prompts.py PROMPT_SETS): chat for instruction-tuned models, base or
+    base-fewshot-rules for a small base model; each has prompt versions of its own."""
     # No api_key field on purpose: configs are saved (runs table, JSON files), keys must not be.
 
     def validate(self) -> None:
@@ -100,6 +107,7 @@ class HttpTeacherConfig:
             raise ValueError(f"structured must be one of {', '.join(STRUCTURED)}, got {self.structured!r}")
         if self.breaker < 0:
             raise ValueError("breaker must be >= 0 (0: never stop early)")
+        check_prompt_set(self.prompts, "joint" if self.joint else None)
 
 
 def parse_retry_after(value: str | None, now: float | None = None) -> float | None:
@@ -159,10 +167,14 @@ class HttpTeacher:
     def prompt_version(self, task: str) -> str:
         if self.config.joint and task in ("expert", "critic", "joint"):
             return PROMPT_VERSIONS["joint"]
-        return prompt_version(task, self.config.k)
+        return prompt_version(task, self.config.k, self.config.prompts)
 
     def wire_task(self, task: str) -> str:
         return "joint" if self.config.joint and task in ("expert", "critic") else task
+
+    def prompt_text(self, task: str, caption: str, preference: str | None = None) -> str:
+        """What the messages of a request say, joined (teacher_calls.prompt, --dry-run's token estimate)."""
+        return "\n".join(m["content"] for m in messages(task, caption, self.config.k, preference, self.config.prompts))
 
     @property
     def url(self) -> str:
@@ -172,12 +184,12 @@ class HttpTeacher:
         wire_task = "joint" if task == "joint" else self.wire_task(task)
         body = {
             "model": self.model,
-            "messages": messages(wire_task, caption, self.config.k, preference),
+            "messages": messages(wire_task, caption, self.config.k, preference, self.config.prompts),
             "temperature": 0,
             "seed": self.config.seed,
             "max_tokens": self.config.max_tokens,
         }
-        fmt = response_format(wire_task, self.config.k, mode or self.structured)
+        fmt = response_format(wire_task, self.config.k, mode or self.structured, self.config.prompts)
         if fmt is not None:
             body["response_format"] = fmt
         return body
@@ -293,7 +305,7 @@ class HttpTeacher:
         ``joint`` (or any request in joint mode) yields one answer per task.
         """
         wire_task = "joint" if req.task == "joint" else self.wire_task(req.task)
-        prompt = user_prompt(wire_task, req.caption, self.config.k, req.preference)
+        prompt = self.prompt_text(wire_task, req.caption, req.preference)
         tasks = ("expert", "critic") if wire_task == "joint" else (req.task,)
         structured = structured or self.structured
 

@@ -14,7 +14,20 @@ from labels.captioner import ACTION_NAMES, ACTION_SENTENCES
 
 PROMPT_VERSIONS = {"expert": "expert-1", "critic": "critic-1", "joint": "joint-1", "suggest": "suggest-1",
                    "prefer": "prefer-1"}
+"""The ``chat`` prompt set: a system role and instructions, for instruction-tuned models."""
 JOINT_TASKS = ("expert", "critic")
+PROMPT_SETS = ("chat", "base", "base-fewshot-rules")
+DEFAULT_PROMPT_SET = PROMPT_SETS[0]
+BASE_REVISIONS = {"critic": 2, "suggest": 2}
+"""Revision 2 of the base sets' critic and suggest: the grammar allows only the SCORE_STEPS (a
+270M model wrote scores of 2 and 4 into 103 of 104 answers under revision 1's bounds) and
+suggestions of at most SHORT_SUGGESTION characters (revision 1's ran to ~160 tokens a call)."""
+SCORE_STEPS = (-1, -0.5, 0, 0.5, 1)
+SHORT_SUGGESTION = 80
+"""How a request is worded (``llmppo label --prompts``): ``chat`` for instruction-tuned models;
+``base`` a short zero-shot document for a small base model (Gemma 3 270M), one user turn, no
+system role; ``base-fewshot-rules`` the same after five worked examples whose answers are the
+*rules teacher's* (labels/rules.py), so its labels are partly the rules, as its name says."""
 
 SYSTEM = (
     "You are an expert highway driver advising the driver of an autonomous car. You are given a short "
@@ -61,10 +74,18 @@ PREFERENCE_PREFIX = "Preference: "
 COUNT_PREFIX = "Count: "
 
 
-def prompt_version(task: str, k: int = 3) -> str:
+def prompt_version(task: str, k: int = 3, prompts: str = DEFAULT_PROMPT_SET) -> str:
     """Label prompt version; k is part of what a suggest answer is, so it is part of the version."""
-    base = PROMPT_VERSIONS[task]
+    check_prompt_set(prompts, task)
+    base = PROMPT_VERSIONS[task] if prompts == DEFAULT_PROMPT_SET else f"{task}-{prompts}-{BASE_REVISIONS.get(task, 1)}"
     return f"{base}-k{k}" if task == "suggest" else base
+
+
+def check_prompt_set(prompts: str, task: str | None = None) -> None:
+    if prompts not in PROMPT_SETS:
+        raise ValueError(f"unknown prompt set {prompts!r}; use one of {', '.join(PROMPT_SETS)}")
+    if task == "joint" and prompts != DEFAULT_PROMPT_SET:
+        raise ValueError(f"joint calls have chat prompts only, not {prompts!r}")
 
 
 def user_prompt(task: str, caption: str, k: int = 3, preference: str | None = None) -> str:
@@ -82,33 +103,97 @@ def user_prompt(task: str, caption: str, k: int = 3, preference: str | None = No
     return f"{head}\nLegal actions:\n{_ACTIONS}\n\n{text}"
 
 
-def messages(task: str, caption: str, k: int = 3, preference: str | None = None) -> list[dict]:
-    return [{"role": "system", "content": SYSTEM},
-            {"role": "user", "content": user_prompt(task, caption, k, preference)}]
+def messages(task: str, caption: str, k: int = 3, preference: str | None = None,
+             prompts: str = DEFAULT_PROMPT_SET) -> list[dict]:
+    check_prompt_set(prompts, task)
+    if prompts == DEFAULT_PROMPT_SET:
+        return [{"role": "system", "content": SYSTEM},
+                {"role": "user", "content": user_prompt(task, caption, k, preference)}]
+    return [{"role": "user", "content": base_prompt(task, caption, k, preference, prompts == "base-fewshot-rules")}]
 
 
-def _scores_schema() -> dict:
+BASE_HEADER = (
+    "Highway driving notes. An expert driver never crashes, then drives fast, then keeps to the rightmost lane.\n"
+    "Actions: " + "; ".join(f"{name} = {sentence.rstrip('.').lower()}" for name, sentence in zip(ACTION_NAMES, ACTION_SENTENCES))
+    + ".\n"
+)
+BASE_QUESTIONS = {  # the last line of a base prompt: it names the task and the answer's shape
+    "expert": 'The expert\'s action, as {{"action": NAME}}:',
+    "critic": 'How good each action is, from -1 (crash or pointless) to 1 (best), as {{"scores": {{NAME: -1, -0.5, 0, 0.5 or 1}}}}:',
+    "suggest": 'The expert\'s {k} short driving suggestions, best first, as {{"suggestions": [sentence, ...]}}:',
+    "prefer": 'Whether each action fits {preference_text}, as {{"verdicts": {{NAME: "yes" or "no"}}}}:',
+}
+FEWSHOT_CAPTIONS = (
+    "You are in the rightmost lane of 4 lanes, driving at a moderate speed. In your lane a car is dangerously close "
+    "ahead. To your left the lane is free. To your right there is no lane.",
+    "You are in the leftmost lane of 4 lanes, driving at a fast speed. In your lane the road ahead is clear. "
+    "To your left there is no lane. To your right the lane is free.",
+    "You are in the rightmost lane of 4 lanes, driving at a moderate speed. In your lane the road ahead is clear. "
+    "To your left the lane is occupied. To your right there is no lane.",
+    "You are in the lane 2 from the left of 4 lanes, driving at a moderate speed. In your lane a car is dangerously "
+    "close ahead. To your left the lane is occupied. To your right the lane is occupied.",
+    "You are in the lane 3 from the left of 4 lanes, driving at a fast speed. In your lane you are following a "
+    "slower or nearby car. To your left the lane is occupied. To your right the lane is occupied.",
+)
+"""The worked examples of ``base-fewshot-rules``: written in the coarse captioner's words;
+their answers are computed by the rules teacher (tests/labels/test_prompts.py checks that
+they parse and cover every action)."""
+
+
+def base_prompt(task: str, caption: str, k: int = 3, preference: str | None = None, fewshot: bool = False) -> str:
+    """A short document a base model continues: header, optional rules examples, the scene, the question."""
+    from labels.preferences import PREFERENCES
+
+    question = BASE_QUESTIONS[task].format(k=k, preference_text=PREFERENCES[preference] if task == "prefer" else "")
+    text = BASE_HEADER
+    if fewshot:
+        for example in FEWSHOT_CAPTIONS:
+            text += f"\n{CAPTION_PREFIX}{example}\n{question} {json.dumps(rules_answer(task, example, k, preference))}\n"
+    return text + f"\n{CAPTION_PREFIX}{caption}\n{question}"
+
+
+def rules_answer(task: str, caption: str, k: int = 3, preference: str | None = None) -> dict:
+    """The rules teacher's answer to a caption, in the answer schema (the few-shot examples)."""
+    from labels import rules
+    from labels.captioner import parse_caption
+
+    slots = parse_caption(caption)
+    if task == "expert":
+        return {"action": ACTION_NAMES[rules.expert_action(slots)]}
+    if task == "critic":
+        return {"scores": dict(zip(ACTION_NAMES, rules.critic_scores(slots)))}
+    if task == "suggest":
+        return {"suggestions": rules.suggestions(slots, k)}
+    verdicts = rules.preference_verdicts(slots, preference or "")
+    return {"verdicts": {name: "yes" if v else "no" for name, v in zip(ACTION_NAMES, verdicts)}}
+
+
+def _scores_schema(steps: bool = False) -> dict:
+    score = {"enum": list(SCORE_STEPS)} if steps else {"type": "number", "minimum": -1, "maximum": 1}
     return {
         "type": "object",
-        "properties": {name: {"type": "number", "minimum": -1, "maximum": 1} for name in ACTION_NAMES},
+        "properties": {name: dict(score) for name in ACTION_NAMES},
         "required": list(ACTION_NAMES),
         "additionalProperties": False,
     }
 
 
-def answer_schema(task: str, k: int = 3) -> dict:
-    """JSON schema of the answer, sent as ``response_format`` where the server supports it."""
+def answer_schema(task: str, k: int = 3, prompts: str = DEFAULT_PROMPT_SET) -> dict:
+    """JSON schema of the answer, sent as ``response_format`` where the server supports it.
+
+    The base sets' schema is tighter (BASE_REVISIONS): a grammar keeps a small model inside it."""
+    base = prompts != DEFAULT_PROMPT_SET
     props: dict = {}
     if task == "suggest":
-        props["suggestions"] = {"type": "array", "items": {"type": "string", "minLength": 1, "maxLength": 300},
-                                "minItems": k, "maxItems": k}
+        props["suggestions"] = {"type": "array", "minItems": k, "maxItems": k, "items": {
+            "type": "string", "minLength": 1, "maxLength": SHORT_SUGGESTION if base else 300}}
     if task == "prefer":
         props["verdicts"] = {"type": "object", "additionalProperties": False, "required": list(ACTION_NAMES),
                              "properties": {n: {"type": "string", "enum": ["yes", "no"]} for n in ACTION_NAMES}}
     if task in ("expert", "joint"):
         props["action"] = {"type": "string", "enum": list(ACTION_NAMES)}
     if task in ("critic", "joint"):
-        props["scores"] = _scores_schema()
+        props["scores"] = _scores_schema(base)
     return {"type": "object", "properties": props, "required": list(props), "additionalProperties": False}
 
 
@@ -116,7 +201,7 @@ STRUCTURED_MODES = ("json_schema", "json_object", "off")
 """How the answer schema is sent, most constrained first (``--structured auto`` tries them in this order)."""
 
 
-def response_format(task: str, k: int = 3, mode: str = "json_schema") -> dict | None:
+def response_format(task: str, k: int = 3, mode: str = "json_schema", prompts: str = DEFAULT_PROMPT_SET) -> dict | None:
     """The ``response_format`` of a request, or None (mode ``off``: the prompt alone asks for JSON).
 
     ``json_schema`` is OpenAI's shape (vLLM, Ollama, llama-server and OpenAI take it);
@@ -127,10 +212,10 @@ def response_format(task: str, k: int = 3, mode: str = "json_schema") -> dict | 
     if mode == "off":
         return None
     if mode == "json_object":
-        return {"type": "json_object", "schema": answer_schema(task, k)}
+        return {"type": "json_object", "schema": answer_schema(task, k, prompts)}
     if mode == "json_schema":
         return {"type": "json_schema",
-                "json_schema": {"name": f"{task}_answer", "strict": True, "schema": answer_schema(task, k)}}
+                "json_schema": {"name": f"{task}_answer", "strict": True, "schema": answer_schema(task, k, prompts)}}
     raise ValueError(f"unknown structured-output mode {mode!r}; use one of {', '.join(STRUCTURED_MODES)}")
 
 

@@ -15,11 +15,13 @@ from typing import Annotated, Optional
 
 import typer
 
+from labels.prompts import DEFAULT_PROMPT_SET
 from labels.vocab import (CURVE, DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS, EVALUATION, POLICY_OBSERVATIONS,
                           SUPPORTED_ENVS, VALIDATION)
 from pipeline import defaults
 from pipeline.methods import ALGOS, DEFAULT_ALGO, METHOD_NAMES
 from pipeline.common import BadInput
+from pipeline.llm_server import DEFAULT_PORT as LLM_PORT, DEFAULT_PROMPTS as LLM_PROMPTS, LlmServerConfig
 
 ALGO_NAMES = tuple(ALGOS)
 
@@ -93,6 +95,7 @@ def label(
     structured: Annotated[str, typer.Option(envvar="LLMPPO_STRUCTURED", help="http teacher: how to send the answer schema: auto (the first the server accepts) | json_schema (vLLM, Ollama, OpenAI, llama-server) | json_object (llama-cpp-python's server) | off.")] = "auto",
     breaker: Annotated[int, typer.Option(envvar="LLMPPO_BREAKER", help="http teacher: stop after this many calls in a row fail the same way (unreachable, timeout, one HTTP status; not bad answers); 0: never.")] = 10,
     joint: Annotated[bool, typer.Option(envvar="LLMPPO_JOINT", help="http teacher: ask every task in one call per state.")] = False,
+    prompts: Annotated[str, typer.Option(envvar="LLMPPO_PROMPTS", help="http teacher: prompt set: chat (instruction-tuned models) | base (a short zero-shot document for a small base model) | base-fewshot-rules (base after five examples answered by the rules teacher: partly the rules). Each has its own prompt versions.")] = DEFAULT_PROMPT_SET,
     batch_size: Annotated[int, typer.Option(envvar="LLMPPO_BATCH_SIZE", help="Answers per committed transaction.")] = 64,
     commit_seconds: Annotated[float, typer.Option(envvar="LLMPPO_COMMIT_SECONDS", help="http teacher: commit what has arrived at least this often.")] = 1.0,
     retry_failed: Annotated[bool, typer.Option(help="Ask again for states whose earlier call failed.")] = False,
@@ -118,7 +121,8 @@ def label(
     from pipeline.label import LabelConfig, run
 
     http = HttpTeacherConfig(base_url=base_url, model=model, concurrency=concurrency, deadline_s=deadline,
-                             max_attempts=max_attempts, structured=structured, joint=joint, breaker=breaker)
+                             max_attempts=max_attempts, structured=structured, joint=joint, breaker=breaker,
+                             prompts=prompts)
     try:
         summary = run(LabelConfig(home=str(home), teacher=teacher, tasks=[t.strip() for t in tasks.split(",") if t.strip()],
                                   for_methods=[m.strip() for m in (for_methods or "").split(",") if m.strip()],
@@ -343,6 +347,70 @@ def results_import(
     import_(ResultsConfig(home=str(home), path=str(path)), log=err)
 
 
+llm_app = typer.Typer(help="A real LLM teacher on this machine: llama.cpp's server with Gemma 3 270M (make llm-server).",
+                      no_args_is_help=True)
+app.add_typer(llm_app, name="llm")
+LlmCache = Annotated[Optional[Path], typer.Option("--cache", envvar="LLMPPO_LLM_CACHE", help="Folder outside the repo for the build, the GGUF, the pid file and logs (default ~/.cache/llmppo).")]
+LlmPort = Annotated[int, typer.Option("--port", envvar="LLMPPO_LLM_PORT", help="Port on 127.0.0.1.")]
+
+
+def _llm_config(cache: Path | None, port: int, **kw):
+    from pipeline.llm_server import LlmServerConfig
+
+    return LlmServerConfig(cache=str(cache or ""), port=port, **kw)
+
+
+@llm_app.command("build")
+def llm_build(cache: LlmCache = None) -> None:
+    """Compile llama-cpp-python and its server from the sdist into its own venv (once; 12-25 min on 2 cores)."""
+    from pipeline.llm_server import build
+
+    build(_llm_config(cache, LLM_PORT), log=err)
+
+
+@llm_app.command("start")
+def llm_start(
+    cache: LlmCache = None,
+    port: LlmPort = LLM_PORT,
+    threads: Annotated[int, typer.Option(envvar="LLMPPO_LLM_THREADS", help="CPU threads of the model (2 only on otherwise idle cores: llama.cpp's threads spin).")] = LlmServerConfig.threads,
+) -> None:
+    """Build if needed, assemble the GGUF, start the server in the background; prints the label line."""
+    from pipeline.llm_server import start
+
+    start(_llm_config(cache, port, threads=threads), log=err)
+
+
+@llm_app.command("label")
+def llm_label(
+    home: Home = Path("artifacts"),
+    cache: LlmCache = None,
+    port: LlmPort = LLM_PORT,
+    prompts: Annotated[str, typer.Option(envvar="LLMPPO_PROMPTS", help="Prompt set (see `llmppo label --help`).")] = LLM_PROMPTS,
+    retry_failed: Annotated[bool, typer.Option(help="Ask again for states whose earlier call failed.")] = False,
+) -> None:
+    """Label the home's states with the served model: what il, rs and prll need (make label-llm)."""
+    import os
+
+    from labels.http_teacher import API_KEY_VARS
+    from pipeline.llm_server import label_command, label_options
+
+    cfg = _llm_config(cache, port)
+    err("llm: " + label_command(cfg, prompts) + (" --retry-failed" if retry_failed else ""))
+    keys = {k: os.environ.pop(k) for k in API_KEY_VARS if k in os.environ}  # the local server needs none: not sent
+    try:
+        label(home=home, retry_failed=retry_failed, **label_options(cfg, prompts))
+    finally:
+        os.environ.update(keys)
+
+
+@llm_app.command("stop")
+def llm_stop(cache: LlmCache = None, port: LlmPort = LLM_PORT) -> None:
+    """Stop the server that `llmppo llm start` started (by its pid file); nothing else is touched."""
+    from pipeline.llm_server import stop
+
+    stop(_llm_config(cache, port), log=err)
+
+
 @app.command()
 def sql(
     query: Annotated[str, typer.Argument(help="One read-only SQL statement.")],
@@ -442,7 +510,8 @@ def run() -> None:
         err("interrupted")
         sys.exit(130)
     except Exception as exc:  # noqa: BLE001  (the CLI's last line of defence)
-        kind = "error" if isinstance(exc, StoreError) else f"error ({type(exc).__name__})"
+        kind = "error" if isinstance(exc, StoreError) or type(exc).__name__ == "LlmServerError" else \
+            f"error ({type(exc).__name__})"
         _fail(1, f"{kind}: " + " ".join(str(exc).split()))
 
 

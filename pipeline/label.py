@@ -37,7 +37,7 @@ from labels.captioner import Captioner, CaptionerConfig
 from labels.http_errors import error_message
 from labels.http_teacher import HttpTeacher, HttpTeacherConfig, TeacherUnavailable
 from labels.journal import AnswerJournal
-from labels.prompts import SYSTEM, estimate_tokens, user_prompt
+from labels.prompts import estimate_tokens
 from labels.rules import RulesTeacher
 from labels.store import LabelStore, StoreError
 from labels.gates import DEFAULT_GATE, GATES
@@ -464,8 +464,7 @@ async def _ask_streaming(store, journal: AnswerJournal, teacher: HttpTeacher, re
 def dry_run_report(requests, teacher, log) -> dict:
     prompt_tokens = 0
     for r in requests:
-        text = (SYSTEM + "\n" + user_prompt(r.task, r.caption, teacher.config.k, r.preference)
-                if isinstance(teacher, HttpTeacher) else r.caption)
+        text = teacher.prompt_text(r.task, r.caption, r.preference) if isinstance(teacher, HttpTeacher) else r.caption
         prompt_tokens += estimate_tokens(text)
     by_task: dict[str, int] = {}
     for r in requests:

@@ -36,6 +36,7 @@ from pipeline.common import Artifacts, BadInput, atomic_write_text
 from pipeline import stats
 from pipeline.evaluate import PAPER_TABLE1, anchors, normalised_score, policy_label
 from pipeline.experiment import SWEEPABLE
+from pipeline.report_llm import collect_llm, llm_lines
 from pipeline.retrain import IDENTITY_OMITS
 from trainer.env import POLICY_FREQUENCY
 
@@ -88,6 +89,7 @@ def collect(store: LabelStore, experiment: str) -> dict:
     curves = _rows(store, curves_sql(experiment))
     teacher_calls = _rows(store, TEACHER_SQL)
     return derive({
+        "llm": collect_llm(store, cells, references),
         "experiment": experiment,
         "cells": cells,
         "methods": sorted(by_method.values(), key=lambda m: -m["env_return"]),
@@ -758,6 +760,7 @@ def render(data: dict, figures: dict[str, str], command: str | None) -> str:
     for r in cost:
         lines.append(f"| {r['method']} | {r['tasks']} | {r['calls']} | {r['ok']} | {r['tokens']} |")
     lines += prll_against_ellm(cost)
+    lines += ["", *llm_lines(data.get("llm") or [])]
     lines += coverage_lines(data)
     lines += ["", "## Grid", "",
               f"{len(data['cells'])} cells; curve every {run.get('curve', {}).get('every', '?')} steps on "
@@ -845,6 +848,8 @@ def readme_section(reports: list[dict], readme_command: str) -> str:
         parts += [f"### Experiment `{r['data']['experiment']}`", "", table, "",
                   f"The paper's Table 1 columns, SR against speed, learning curves, sample efficiency, sweeps, the "
                   f"PRLL ablation and the teacher cost: [{rel}]({rel}).", ""]
+        parts += [line.replace("## ", "#### ", 1) if line.startswith("### ") else line.replace("## ", "### ", 1)
+                  if line.startswith("## ") else line for line in llm_lines(r["data"].get("llm") or [], sql=False)]
     return "\n".join(parts + [README_END])
 
 

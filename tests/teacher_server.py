@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import email.utils
 import json
+import re
 import socket
 import struct
 import sys
@@ -39,6 +40,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from labels.captioner import ACTION_NAMES, parse_caption  # noqa: E402
+from labels.preferences import PREFERENCES  # noqa: E402
 from labels.prompts import CAPTION_PREFIX, COUNT_PREFIX, PREFERENCE_PREFIX, TASK_PREFIX  # noqa: E402
 from labels.rules import critic_scores, expert_action, preference_verdicts, suggestions  # noqa: E402
 
@@ -240,6 +242,13 @@ class TeacherServer:
                 k = int(line[len(COUNT_PREFIX):])
             elif line.startswith(PREFERENCE_PREFIX):
                 preference = line[len(PREFERENCE_PREFIX):].strip()
+        if not task:  # a base prompt (labels/prompts.py base_prompt): the last scene, the question names the task
+            lines = user.splitlines()
+            caption = next((line[len(CAPTION_PREFIX):] for line in reversed(lines) if line.startswith(CAPTION_PREFIX)), "")
+            fields = {'{"action"': "expert", '{"scores"': "critic", '{"suggestions"': "suggest", '{"verdicts"': "prefer"}
+            task = next((t for f, t in fields.items() if lines and f in lines[-1]), "")
+            k = int(re.search(r"(\d+) short", lines[-1])[1]) if task == "suggest" else 3
+            preference = next((p for p, text in PREFERENCES.items() if task == "prefer" and text in lines[-1]), "")
         fmt = body.get("response_format")
         fmt_type = fmt.get("type") if isinstance(fmt, dict) else None
         # a request refused for its response_format never reaches the model: it uses up no injected

@@ -97,3 +97,46 @@ def experiment_runs_sql(experiment: str) -> str:
 
 PIPELINE_RUNS_SQL = ("SELECT stage, config FROM runs WHERE stage IN ('rollout', 'label') AND status = 'ok' "
                      "ORDER BY started_at")
+
+
+_SLOTS = {
+    "lane": r"regexp_extract(s.caption, 'You are in the (.*?) of [0-9]+ lanes', 1)",
+    "speed": r"regexp_extract(s.caption, 'driving at an? ([a-z]+) speed', 1)",
+    "changing lanes": r"CASE WHEN s.caption LIKE '%speed, changing lanes.%' THEN 'yes' ELSE 'no' END",
+    "ahead": r"regexp_extract(s.caption, 'In your lane ([^.]*)\.', 1)",
+    "left": r"regexp_extract(s.caption, 'To your left ([^.]*)\.', 1)",
+    "right": r"regexp_extract(s.caption, 'To your right ([^.]*)\.', 1)",
+}
+"""The caption's slots, read off the caption in the captioner's own words (coarse granularity)."""
+
+
+def teacher_agreement_sql(teacher: str, prompt_version: str, reference: str, reference_version: str) -> str:
+    """Per caption slot and value: states both teachers labelled, and how often their expert actions agree."""
+    parts = " UNION ALL ".join(f"SELECT {_q(name)} AS slot, {expr} AS value, a.action AS action, b.action AS ref "
+                               f"FROM pair a JOIN states s USING (state_key) JOIN ref b USING (state_key)"
+                               for name, expr in {"all states": "'all'", **_SLOTS}.items())
+    return f"""WITH pair AS (SELECT state_key, action FROM expert_actions
+              WHERE teacher = {_q(teacher)} AND prompt_version = {_q(prompt_version)}),
+ref AS (SELECT state_key, action FROM expert_actions
+        WHERE teacher = {_q(reference)} AND prompt_version = {_q(reference_version)})
+SELECT slot, value, count(*) AS states, 100 * avg(CASE WHEN action = ref THEN 1 ELSE 0 END) AS agreement,
+       mode(action) AS usual_action, mode(ref) AS usual_reference_action
+FROM ({parts}) GROUP BY slot, value ORDER BY slot <> 'all states', slot, states DESC, value"""
+
+
+def teacher_throughput_sql(teacher: str) -> str:
+    """Per prompt version and task: calls, how many failed and why, tokens, and the rates at the server's latency.
+
+    The rates divide by the summed latency of the calls that have one (a batch import has none):
+    the labelling time of one request at a time, as the llama.cpp recipe runs it (retries' backoff
+    included)."""
+    timed = "FILTER (WHERE latency_ms > 0)"
+    seconds = f"(nullif(sum(latency_ms) {timed}, 0) / 1000)"
+    return f"""SELECT prompt_version, split_part(task, ':', 1) AS task, count(*) AS calls,
+       count(*) FILTER (WHERE status = 'ok') AS ok,
+       string_agg(DISTINCT reason, ', ') FILTER (WHERE status = 'failed') AS failed_because,
+       coalesce(sum(prompt_tokens), 0) AS prompt_tokens, coalesce(sum(completion_tokens), 0) AS completion_tokens,
+       median(latency_ms) {timed} AS median_ms, count(*) {timed} / {seconds} AS calls_per_s,
+       coalesce(sum(completion_tokens) {timed}, 0) / {seconds} AS completion_tokens_per_s,
+       (coalesce(sum(prompt_tokens) {timed}, 0) + coalesce(sum(completion_tokens) {timed}, 0)) / {seconds} AS tokens_per_s
+FROM teacher_calls WHERE teacher = {_q(teacher)} GROUP BY ALL ORDER BY prompt_version, task"""

@@ -13,6 +13,12 @@ from labels.store.errors import StoreError
 from labels.store.schema import ACTION_COUNT_COLUMNS, EVALUATION_COLUMNS, ROUND_COLUMNS
 
 
+def http_teachers(cells: list[dict], evaluations: list[dict]) -> list[str]:
+    """The LLM (``http:``) teachers that cells trained on or that evaluations followed (``teacher:http:...``)."""
+    return sorted({c["teacher"] for c in cells if (c.get("teacher") or "").startswith("http:")}
+                  | {e["policy"][len("teacher:"):] for e in evaluations if e["policy"].startswith("teacher:http:")})
+
+
 class Results:
     """What the stages record about their runs and what the report reads back."""
 
@@ -149,7 +155,7 @@ class Results:
         refs = sorted({rid for r in runs for rid in (json.loads(r["config"]).get("references") or {}).values()})
         # the rollout and label runs behind the labels: the report names their commands
         runs += rows("SELECT * FROM runs WHERE stage IN ('rollout', 'label') AND status = 'ok' ORDER BY started_at", [])
-        return {
+        data = {
             "format": "llmppo-results-1",
             "experiment": experiment,
             "schema_version": self.schema_version(),
@@ -161,6 +167,30 @@ class Results:
                 "OR run_id IN (SELECT unnest(?::VARCHAR[])) ORDER BY run_id, policy, episode", [experiment, refs]),
             "runs": runs,
         }
+        data["teacher_labels"] = self._export_teacher_labels(data, rows)
+        return data
+
+    LABEL_TABLES = ("states", "expert_actions", "critic_scores", "suggestions", "action_similarity", "preferences",
+                    "teacher_calls")
+    """What an LLM teacher's labels are in the store: they travel with the results, because a fresh
+    clone cannot ask that server again (the rules and shuffled labels are remade by `llmppo label`)."""
+
+    def _export_teacher_labels(self, data: dict, rows) -> dict[str, list[dict]]:
+        """Every label and call of the http teachers the exported cells trained on or evaluations followed."""
+        teachers = http_teachers(data["experiment_cells"], data["evaluations"])
+        if not teachers:
+            return {}
+        out = {}
+        for table in self.LABEL_TABLES:
+            if table == "states":
+                sql = ("SELECT * FROM states WHERE state_key IN (SELECT state_key FROM teacher_calls "
+                       "WHERE teacher IN (SELECT unnest(?::VARCHAR[]))) ORDER BY state_key")
+            else:
+                # a call's prompt is rebuilt from its prompt version and the caption: not exported
+                cols, order = ("* EXCLUDE (prompt)", "call_id") if table == "teacher_calls" else ("*", "ALL")
+                sql = f"SELECT {cols} FROM {table} WHERE teacher IN (SELECT unnest(?::VARCHAR[])) ORDER BY {order}"
+            out[table] = rows(sql, [teachers])
+        return out
 
     def import_experiment(self, data: dict) -> dict[str, int]:
         """Add an exported experiment's rows, in one transaction; rows already here are kept.
@@ -174,22 +204,34 @@ class Results:
         with self.transaction():
             for table in self.RESULT_TABLES:
                 rows = data.get(table) or []
-                before = self.con.execute(f"SELECT count(*) FROM {table}").fetchall()[0][0]
-                if rows:
-                    if table == "runs":  # no key: add only runs not here yet
-                        rows = [r for r in rows if not self.con.execute(
-                            "SELECT count(*) FROM runs WHERE run_id = ? AND stage = ?",
-                            [r["run_id"], r["stage"]]).fetchall()[0][0]]
-                    if rows:
-                        self.con.register("_import", pa.Table.from_pylist(rows))
-                        try:
-                            cols = ", ".join(rows[0])
-                            conflict = "" if table == "runs" else " ON CONFLICT DO NOTHING"
-                            self.con.execute(f"INSERT INTO {table} ({cols}) SELECT {cols} FROM _import{conflict}")
-                        finally:
-                            self.con.unregister("_import")
-                added[table] = self.con.execute(f"SELECT count(*) FROM {table}").fetchall()[0][0] - before
+                if table == "runs":  # no key: add only runs not here yet
+                    rows = [r for r in rows if not self.con.execute(
+                        "SELECT count(*) FROM runs WHERE run_id = ? AND stage = ?", [r["run_id"], r["stage"]]).fetchall()[0][0]]
+                added[table] = self._insert_rows(table, rows, conflict=table != "runs")
+            for table, rows in (data.get("teacher_labels") or {}).items():
+                if table not in self.LABEL_TABLES:
+                    raise StoreError(f"unknown label table {table!r} in the results file")
+                added[table] = self._insert_rows(table, rows)
         return added
+
+    def _insert_rows(self, table: str, rows: list[dict], conflict: bool = True) -> int:
+        """Insert exported rows (a row whose key is here already is kept as it is); returns rows added."""
+        if not rows:
+            return 0
+        known = {c for (c,) in self.con.execute(
+            "SELECT column_name FROM information_schema.columns WHERE table_name = ?", [table]).fetchall()}
+        if set(rows[0]) - known:
+            raise StoreError(f"the results file's {table} rows have columns this store does not: "
+                             f"{', '.join(sorted(set(rows[0]) - known))}")
+        before = self.con.execute(f"SELECT count(*) FROM {table}").fetchall()[0][0]
+        self.con.register("_import", pa.Table.from_pylist(rows))
+        try:
+            cols = ", ".join(rows[0])
+            on_conflict = " ON CONFLICT DO NOTHING" if conflict else ""
+            self.con.execute(f"INSERT INTO {table} ({cols}) SELECT {cols} FROM _import{on_conflict}")
+        finally:
+            self.con.unregister("_import")
+        return self.con.execute(f"SELECT count(*) FROM {table}").fetchall()[0][0] - before
 
     def has_evaluation(self, run_id: str, policy: str, episodes: int) -> bool:
         n = self.con.execute(

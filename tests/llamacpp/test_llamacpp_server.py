@@ -20,6 +20,7 @@ import httpx
 import pytest
 
 from labels.store import LabelStore
+from pipeline.llm_server import MODEL_ALIAS, LlmServerConfig, build_ready
 
 pytestmark = pytest.mark.llamacpp
 
@@ -33,21 +34,16 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
-def llama_server(tmp_path_factory):
-    """``python -m llama_cpp.server`` on 127.0.0.1 with the tiny model, an API key and one alias."""
-    pytest.importorskip("llama_cpp.server.app", reason="llama-cpp-python[server] is not installed (make test-llamacpp)")
-    pytest.importorskip("gguf")
-    sys.path.insert(0, str(Path(__file__).parent))
-    from tiny_gguf import write
-
-    folder = tmp_path_factory.mktemp("llamacpp")
-    model = write(folder / "tiny.gguf")
+def serve(folder: Path, model: Path, alias: str, *extra: str):
+    """``python -m llama_cpp.server`` of the shared build (`llmppo llm build`) on 127.0.0.1; (process, base, log)."""
+    cfg = LlmServerConfig()
+    if not build_ready(cfg):
+        pytest.skip(f"llama-cpp-python[server] is not built in {cfg.venv} (make test-llamacpp builds it)")
     port = free_port()
     log = open(folder / "server.log", "w")
-    proc = subprocess.Popen([sys.executable, "-m", "llama_cpp.server", "--model", str(model), "--model_alias", "tiny",
+    proc = subprocess.Popen([str(cfg.python), "-m", "llama_cpp.server", "--model", str(model), "--model_alias", alias,
                              "--host", "127.0.0.1", "--port", str(port), "--n_ctx", "4096", "--n_threads", "1",
-                             "--chat_format", "chatml", "--api_key", KEY],
+                             "--api_key", KEY, *extra],
                             stdout=log, stderr=subprocess.STDOUT, cwd=folder)
     base = f"http://127.0.0.1:{port}/v1"
     deadline = time.time() + 120
@@ -61,7 +57,33 @@ def llama_server(tmp_path_factory):
             log.close()
             pytest.fail(f"llama_cpp.server did not start:\n{(folder / 'server.log').read_text()[-3000:]}")
         time.sleep(0.5)
+    return proc, base, log
+
+
+@pytest.fixture(scope="module")
+def llama_server(tmp_path_factory):
+    """The tiny random-weight model, an API key and one alias."""
+    pytest.importorskip("gguf")
+    sys.path.insert(0, str(Path(__file__).parent))
+    from tiny_gguf import write
+
+    folder = tmp_path_factory.mktemp("llamacpp")
+    proc, base, log = serve(folder, write(folder / "tiny.gguf"), "tiny", "--chat_format", "chatml")
     yield base, folder / "server.log"
+    proc.terminate()
+    proc.wait(timeout=30)
+    log.close()
+
+
+@pytest.fixture(scope="module")
+def gemma_server(tmp_path_factory):
+    """Gemma 3 270M as `make llm-server` assembled it (skipped where it did not)."""
+    cfg = LlmServerConfig()
+    if not cfg.model.exists():
+        pytest.skip(f"no {cfg.model} (make llm-server assembles it)")
+    folder = tmp_path_factory.mktemp("gemma")
+    proc, base, log = serve(folder, cfg.model, MODEL_ALIAS)
+    yield base
     proc.terminate()
     proc.wait(timeout=30)
     log.close()
@@ -134,3 +156,24 @@ def test_missing_key_stops_at_once(labelled_copy, llama_server):
     for path in Path(labelled_copy).rglob("*"):
         if path.is_file():
             assert KEY.encode() not in path.read_bytes(), path
+
+
+@pytest.mark.parametrize("prompts", ["base", "chat"])
+def test_gemma_labels_only_valid_answers_and_the_exit_code_tells_the_truth(labelled_copy, gemma_server, prompts):
+    code, err = label(labelled_copy, gemma_server, "--model", MODEL_ALIAS, "--structured", "json_object",
+                      "--prompts", prompts, "--for", "il,rs", "--concurrency", "1", "--max-attempts", "1")
+    print(err)
+    teacher = f"http:{MODEL_ALIAS}"
+    calls = q(labelled_copy, f"select status, reason, task from teacher_calls where teacher = '{teacher}'")
+    states = q(labelled_copy, "select count(*) from states")[0][0]
+    assert len(calls) == 2 * states and {c[2] for c in calls} == {"expert", "critic"}
+    experts = q(labelled_copy, f"select action from expert_actions where teacher = '{teacher}'")
+    critics = q(labelled_copy, f"select state_key, count(*), min(score), max(score) from critic_scores "
+                               f"where teacher = '{teacher}' group by 1")
+    ok = sum(c[0] == "ok" for c in calls)
+    assert ok == len(experts) + len(critics) and ok > 0  # a real model answers (most) states
+    assert all(0 <= a <= 4 for (a,) in experts)
+    assert all(n == 5 and -1 <= lo <= hi <= 1 for _, n, lo, hi in critics)
+    failed = [c for c in calls if c[0] == "failed"]
+    assert all(c[1] in ("bad answer", "cut off") for c in failed), failed[:3]
+    assert code == (1 if failed else 0), err

@@ -30,3 +30,44 @@ def test_export_import_roundtrip_and_resume(labelled_copy, tmp_path):
 
     shutil.rmtree(labelled_copy / "models" / "exp")
     assert experiment.run(cfg, log=lambda m: None)["ran"] == 0
+
+
+def test_an_llm_teachers_labels_travel_with_the_results_and_report_the_same(labelled_copy, teacher_server, tmp_path):
+    """A fresh clone cannot ask the server again: the http teacher's labels and calls come with the file."""
+    from labels.http_teacher import HttpTeacherConfig
+    from labels.store import LabelStore
+    from pipeline import label
+    from pipeline.report_llm import LLM_HEADING, llm_lines
+
+    home = str(labelled_copy)
+    http = HttpTeacherConfig(base_url=teacher_server.base_url, model="test", concurrency=4)
+    label.run(label.LabelConfig(home=home, teacher="http", tasks=["expert"], http=http), log=lambda m: None)
+    cfg = experiment.ExperimentConfig(home=home, name="llm", methods=["bc"], seeds=[0], env_id="highway-fast-v0",
+                                      timesteps=64, eval_episodes=2, curve_every=64, curve_episodes=1, jobs=1,
+                                      teacher="http:test")
+    experiment.run(cfg, log=lambda m: None)
+    path = tmp_path / "llm.json"
+    results.export(results.ResultsConfig(home=home, experiment="llm", path=str(path)), log=lambda m: None)
+    moved = json.loads(path.read_text())["teacher_labels"]
+    with LabelStore(labelled_copy / "labels.duckdb", read_only=True) as s:
+        n_states = s.query("select count(*) from states")[1][0][0]
+    assert len(moved["expert_actions"]) == len(moved["teacher_calls"]) == len(moved["states"]) == n_states
+    assert {r["teacher"] for r in moved["expert_actions"]} == {"http:test"}  # never the rules' (remade by label)
+
+    fresh = tmp_path / "fresh"
+    added = results.import_(results.ResultsConfig(home=str(fresh), path=str(path)), log=lambda m: None)
+    assert added["expert_actions"] == added["states"] == n_states
+    a, b = report.collect_for(home, "llm"), report.collect_for(str(fresh), "llm")
+    assert a["llm"][0]["throughput"] == b["llm"][0]["throughput"]
+    [t] = a["llm"]
+    assert t["teacher"] == "http:test" and [r["calls"] for r in t["throughput"]] == [n_states]
+    [agreement] = t["agreement"]
+    overall = agreement["rows"][0]
+    assert agreement["prompt_version"] == "expert-1"
+    assert (overall["slot"], overall["states"], overall["agreement"]) == ("all states", n_states, 100.0)  # it answers as the rules
+    assert sum(r["states"] for r in agreement["rows"] if r["slot"] == "speed") == n_states
+    assert b["llm"][0]["agreement"][0]["rows"] == []  # no rules labels in the fresh home until `llmppo label`
+    assert "run `llmppo label`" in "\n".join(llm_lines(b["llm"]))
+    text = "\n".join(llm_lines(a["llm"]))
+    assert text.startswith(LLM_HEADING) and "| all states | all | %d | 100.0 |" % n_states in text
+    assert all(r.get("prompt") is None for r in moved["teacher_calls"])  # rebuilt from the version, not shipped
