@@ -90,7 +90,7 @@ report: setup
 # rewrite README.md's results section from the store: the experiments whose finished cells are
 # committed as results/<name>.json, imported first (a no-op for cells the store has), so that a
 # fresh clone regenerates the README's numbers; the first one's report goes to reports/
-README_EXPERIMENTS ?= main main25k backbones25k transfer transfer-kinematics transfer-shuffled obs-scene obs-kinematics select-scene
+README_EXPERIMENTS ?= main main25k backbones25k transfer transfer-kinematics transfer-shuffled obs-scene obs-kinematics select-scene llm
 readme: setup
 	for e in $(README_EXPERIMENTS); do $(LLMPPO) results import results/$$e.json || exit 1; done
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(LLMPPO) report $(foreach e,$(README_EXPERIMENTS),--experiment $(e)) \
