@@ -1,8 +1,10 @@
-"""The label stage against a real llama.cpp server: llama-cpp-python[server] 0.3.36 (opt-in).
+"""The label stage against a real llama.cpp server: llama-cpp-python[server] 0.3.36 (opt-in), two models.
 
 Run with ``make test-llamacpp`` (tests/llamacpp/run.sh builds llama-cpp-python from its sdist
-first). The model is a tiny random-weight llama written by tiny_gguf.py, so its answers are
-nonsense: what is checked is the protocol. ``auto`` settles on json_object (the server
+first, shared with ``make llm-server``). The first model is a tiny random-weight llama written by
+tiny_gguf.py, so its answers are nonsense: what is checked is the protocol. The second is Gemma 3
+270M where ``make llm-server`` assembled it: a real model labels only valid answers through the
+grammar, under the chat and base prompt sets, and the exit code says whether every label exists. ``auto`` settles on json_object (the server
 answers HTTP 500 to json_schema), every stored label is valid, every other call is failed
 with its reason and not retried in vain, and the exit code says whether every label exists.
 """
