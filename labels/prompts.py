@@ -249,7 +249,7 @@ def _suggestions(value, k: int) -> list[str]:
         raise ParseError(f"suggestions must be a list of exactly {k} sentences, got {value!r}")
     if not all(isinstance(t, str) and t.strip() and len(t) <= 300 for t in value):
         raise ParseError("every suggestion must be a non-empty sentence of at most 300 characters")
-    return [t.strip() for t in value]
+    return [" ".join(t.split()) for t in value]
 
 
 def _verdicts(value) -> list[bool]:
@@ -271,7 +271,7 @@ def parse_answer(task: str, text: str, k: int = 3) -> dict[str, object]:
     ``{"suggest": sentences}`` or ``{"prefer": verdicts}``.
     """
     try:
-        obj = json.loads(text)
+        obj = json.loads(text, strict=False)  # a raw newline inside a string (a grammar lets one through) is kept
     except (json.JSONDecodeError, TypeError) as exc:
         raise ParseError(f"not a JSON object: {exc}") from None
     if not isinstance(obj, dict):

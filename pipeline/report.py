@@ -30,6 +30,7 @@ from labels.store.report_sql import (
     methods_sql,
     references_sql,
 )
+from labels.prompts import DEFAULT_PROMPT_SET
 from labels.vocab import ACTION_NAMES, CURVE, DEFAULT_POLICY_OBS, EVAL_RANGES
 from pipeline import methods as registry
 from pipeline.common import Artifacts, BadInput, atomic_write_text
@@ -163,8 +164,12 @@ def pipeline_commands(store: LabelStore) -> list[str]:
         else:
             if c.get("dry_run") or c.get("export_batch"):
                 continue
+            asked = f"--for {','.join(c['for_methods'])}" if c.get("for_methods") else f"--tasks {','.join(c['tasks'])}"
+            http = c.get("http") or {}
+            server = (f" --model {http['model']} --prompts {http.get('prompts', DEFAULT_PROMPT_SET)}"
+                      if c["teacher"] == "http" else "")
             cmd = (f"llmppo label --teacher shuffled --from {c['source']}" if c.get("source")
-                   else f"llmppo label --teacher {c['teacher']} --tasks {','.join(c['tasks'])}")
+                   else f"llmppo label --teacher {c['teacher']}{server} {asked}")
         if cmd not in commands:
             commands.append(cmd)
     return commands
@@ -848,8 +853,8 @@ def readme_section(reports: list[dict], readme_command: str) -> str:
         parts += [f"### Experiment `{r['data']['experiment']}`", "", table, "",
                   f"The paper's Table 1 columns, SR against speed, learning curves, sample efficiency, sweeps, the "
                   f"PRLL ablation and the teacher cost: [{rel}]({rel}).", ""]
-        parts += [line.replace("## ", "#### ", 1) if line.startswith("### ") else line.replace("## ", "### ", 1)
-                  if line.startswith("## ") else line for line in llm_lines(r["data"].get("llm") or [], sql=False)]
+        parts += ["#" + line if line.startswith("##") else line  # one level below the report's
+                  for line in llm_lines(r["data"].get("llm") or [], sql=False)]
     return "\n".join(parts + [README_END])
 
 

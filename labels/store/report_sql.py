@@ -95,8 +95,10 @@ def experiment_runs_sql(experiment: str) -> str:
             "ORDER BY finished_at")
 
 
-PIPELINE_RUNS_SQL = ("SELECT stage, config FROM runs WHERE stage IN ('rollout', 'label') AND status = 'ok' "
-                     "ORDER BY started_at")
+PIPELINE_RUNS = "stage IN ('rollout', 'label') AND status IN ('ok', 'incomplete')"
+"""The runs behind a store's trajectories and labels (incomplete: labels stored, some calls failed);
+results files carry them, and the report names their commands."""
+PIPELINE_RUNS_SQL = f"SELECT stage, config FROM runs WHERE {PIPELINE_RUNS} ORDER BY started_at"
 
 
 _SLOTS = {

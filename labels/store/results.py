@@ -10,6 +10,7 @@ import pyarrow as pa
 
 from labels.store.connection import _now, _sql_str
 from labels.store.errors import StoreError
+from labels.store.report_sql import PIPELINE_RUNS
 from labels.store.schema import ACTION_COUNT_COLUMNS, EVALUATION_COLUMNS, ROUND_COLUMNS
 
 
@@ -154,7 +155,7 @@ class Results:
                     [experiment])
         refs = sorted({rid for r in runs for rid in (json.loads(r["config"]).get("references") or {}).values()})
         # the rollout and label runs behind the labels: the report names their commands
-        runs += rows("SELECT * FROM runs WHERE stage IN ('rollout', 'label') AND status = 'ok' ORDER BY started_at", [])
+        runs += rows(f"SELECT * FROM runs WHERE {PIPELINE_RUNS} ORDER BY started_at", [])
         data = {
             "format": "llmppo-results-1",
             "experiment": experiment,

@@ -73,3 +73,11 @@ def test_base_sets_keep_a_small_model_inside_the_schema():
     assert prompts.parse_answer("critic", every_step) == {"critic": [float(x) for x in prompts.SCORE_STEPS]}
     items = prompts.answer_schema("suggest", 3, "base")["properties"]["suggestions"]["items"]
     assert items["maxLength"] == prompts.SHORT_SUGGESTION < 300
+
+
+def test_a_raw_newline_inside_a_suggestion_is_an_answer_not_a_failure():
+    """llama-cpp-python's grammar lets control characters into strings: 50 of 50 Gemma suggest calls had one."""
+    text = '{"suggestions": ["slow\ndown", "keep  right", "brake"]}'
+    assert prompts.parse_answer("suggest", text) == {"suggest": ["slow down", "keep right", "brake"]}
+    with pytest.raises(prompts.ParseError, match="not a JSON object"):
+        prompts.parse_answer("suggest", '{"suggestions": ["slow down", "keep right", "brake"]')

@@ -59,6 +59,8 @@ def test_an_llm_teachers_labels_travel_with_the_results_and_report_the_same(labe
     assert added["expert_actions"] == added["states"] == n_states
     a, b = report.collect_for(home, "llm"), report.collect_for(str(fresh), "llm")
     assert a["llm"][0]["throughput"] == b["llm"][0]["throughput"]
+    line = "llmppo label --teacher http --model test --prompts chat --tasks expert"
+    assert line in a["pipeline"] and a["pipeline"] == b["pipeline"]  # the README's commands, the same on a fresh clone
     [t] = a["llm"]
     assert t["teacher"] == "http:test" and [r["calls"] for r in t["throughput"]] == [n_states]
     [agreement] = t["agreement"]
