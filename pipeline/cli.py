@@ -21,7 +21,7 @@ from labels.vocab import (CURVE, DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, E
 from pipeline import defaults
 from pipeline.methods import ALGOS, DEFAULT_ALGO, METHOD_NAMES
 from pipeline.common import BadInput
-from pipeline.llm_server import DEFAULT_PORT as LLM_PORT, DEFAULT_PROMPTS as LLM_PROMPTS, LlmServerConfig
+from pipeline.llm_server import DEFAULT_PORT as LLM_PORT, DEFAULT_PROMPTS as LLM_PROMPTS, LlmServerConfig, LlmServerError
 
 ALGO_NAMES = tuple(ALGOS)
 
@@ -354,9 +354,7 @@ LlmCache = Annotated[Optional[Path], typer.Option("--cache", envvar="LLMPPO_LLM_
 LlmPort = Annotated[int, typer.Option("--port", envvar="LLMPPO_LLM_PORT", help="Port on 127.0.0.1.")]
 
 
-def _llm_config(cache: Path | None, port: int, **kw):
-    from pipeline.llm_server import LlmServerConfig
-
+def _llm_config(cache: Path | None, port: int, **kw) -> LlmServerConfig:
     return LlmServerConfig(cache=str(cache or ""), port=port, **kw)
 
 
@@ -510,8 +508,7 @@ def run() -> None:
         err("interrupted")
         sys.exit(130)
     except Exception as exc:  # noqa: BLE001  (the CLI's last line of defence)
-        kind = "error" if isinstance(exc, StoreError) or type(exc).__name__ == "LlmServerError" else \
-            f"error ({type(exc).__name__})"
+        kind = "error" if isinstance(exc, (StoreError, LlmServerError)) else f"error ({type(exc).__name__})"
         _fail(1, f"{kind}: " + " ".join(str(exc).split()))
 
 

@@ -114,6 +114,12 @@ def test_a_stale_pid_file_is_not_a_server(cfg):
 def test_cli_exit_codes(tmp_path):
     r = llmppo(tmp_path, "llm", "start", "--cache", str(tmp_path / "c"), "--port", "0")
     assert r.exit_code == 2 and r.stderr.strip() == "error: --port must be in 1..65535, got 0"
+    with socket.socket() as other:  # a failed start: exit 1, one line, no exception class name
+        other.bind(("127.0.0.1", 0))
+        other.listen()
+        busy = str(other.getsockname()[1])
+        r = llmppo(tmp_path, "llm", "start", "--cache", str(tmp_path / "c"), "--port", busy)
+    assert r.exit_code == 1 and r.stderr.startswith(f"error: port {busy} on 127.0.0.1 is busy"), r.stderr
     r = llmppo(tmp_path, "llm", "stop", "--cache", str(tmp_path / "c"), "--port", "8999")
     assert r.exit_code == 0 and "no server running on port 8999" in r.stderr
 
