@@ -13,9 +13,13 @@ ROLLOUT_TIMESTEPS ?= $(TIMESTEPS)
 EPISODES ?= 40
 EVAL_EPISODES ?= 50
 METHODS ?= il rs bc
-TASKS ?= expert,critic,suggest,prefer
-# label what these methods need instead of TASKS (llmppo label --for), e.g. LABEL_FOR=il,rs,ellm,prll
-LABEL_FOR ?=
+# make label asks what the methods trained here need (llmppo label --for: METHODS and EXP_METHODS),
+# e.g. LABEL_FOR=il,rs,ellm,prll; TASKS=expert,critic,... asks those tasks instead
+COMMA := ,
+EMPTY :=
+SPACE := $(EMPTY) $(EMPTY)
+LABEL_FOR ?= $(subst $(SPACE),$(COMMA),$(sort $(filter-out baseline,$(METHODS) $(EXP_METHODS))))
+TASKS ?=
 SEED ?= 0
 JOBS ?= 2
 SIM ?= fast
@@ -59,7 +63,7 @@ rollout: setup
 		--granularity $(GRANULARITY) --policy-obs $(POLICY_OBS)
 
 label: setup
-	$(LLMPPO) label $(if $(LABEL_FOR),--for $(LABEL_FOR),--tasks $(TASKS))
+	$(LLMPPO) label $(if $(TASKS),--tasks $(TASKS),--for $(LABEL_FOR))
 
 # label the learner's own states (DAgger-style); `make retrain` afterwards trains on every round's labels
 rounds: rollout label

@@ -35,11 +35,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
 
-from pipeline import label, methods, retrain, rollout  # noqa: E402
-from trainer.algos import make_model  # noqa: E402
-from trainer.callbacks import GuidanceLogger  # noqa: E402
-from trainer.env import make_vec_env  # noqa: E402
-from trainer.prll import SimilarityLookup  # noqa: E402
+from pipeline import methods  # noqa: E402
+from pipeline.stages import label, retrain, rollout  # noqa: E402
+from trainer.algos.registry import make_model  # noqa: E402
+from trainer.eval.callbacks import GuidanceLogger  # noqa: E402
+from trainer.envs.factory import make_vec_env  # noqa: E402
+from trainer.algos.prll_ppo import SimilarityLookup  # noqa: E402
 
 
 def steps_per_s(cfg: retrain.RetrainConfig, table, guided: bool) -> tuple[float, float]:
@@ -67,7 +68,7 @@ def accounting(cfg: retrain.RetrainConfig, table, repeats: int = 15) -> dict:
     Updates alternate plain / PRLL on the same model and buffer; each is the fastest of
     ``repeats`` (the run least disturbed by the other jobs on this machine).
     """
-    from trainer.algos import BACKBONES
+    from trainer.algos.registry import BACKBONES
 
     cfg = replace(cfg, **{cfg.algo: replace(cfg.algo_config, learning_rate=0.0)})
     b = BACKBONES[cfg.algo]

@@ -30,13 +30,14 @@ import pyarrow.parquet as pq  # noqa: E402
 from labels.vocab import ROLLOUT  # noqa: E402
 import torch  # noqa: E402
 
-from labels.captioner import Captioner, CaptionerConfig  # noqa: E402
-from pipeline import defaults, label, retrain, rollout  # noqa: E402
-from trainer.callbacks import GuidanceLogger  # noqa: E402
-from trainer.env import lanes_count, make_env, make_vec_env  # noqa: E402
-from trainer.guidance import CriticShaping, ImitationBonus  # noqa: E402
-from trainer.prll import PRLLPPO, SimilarityLookup  # noqa: E402
-from trainer.ppo import PPOConfig, make_ppo  # noqa: E402
+from labels.caption.scene import Captioner, CaptionerConfig  # noqa: E402
+from pipeline import defaults  # noqa: E402
+from pipeline.stages import label, retrain, rollout  # noqa: E402
+from trainer.eval.callbacks import GuidanceLogger  # noqa: E402
+from trainer.envs.factory import lanes_count, make_env, make_vec_env  # noqa: E402
+from trainer.guidance.wrappers import CriticShaping, ImitationBonus  # noqa: E402
+from trainer.algos.prll_ppo import PRLLPPO, SimilarityLookup  # noqa: E402
+from trainer.algos.ppo import PPOConfig, make_ppo  # noqa: E402
 
 
 def bare_loop(model, env_id: str, episodes: range) -> int:

@@ -32,9 +32,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from labels.store import LabelStore  # noqa: E402
 from labels.store.report_sql import ROUNDS_SQL  # noqa: E402
 from labels.vocab import GRANULARITIES  # noqa: E402
-from pipeline import defaults, label, report, retrain, rollout, rounds  # noqa: E402
-from pipeline.common import Artifacts  # noqa: E402
-from trainer.guidance import MISS_POLICIES  # noqa: E402
+from pipeline import defaults  # noqa: E402
+from pipeline.report import markdown as report  # noqa: E402
+from pipeline.stages import label, retrain, rollout, rounds  # noqa: E402
+from pipeline.infra.common import Artifacts  # noqa: E402
+from trainer.guidance.wrappers import MISS_POLICIES  # noqa: E402
 
 
 def hit_rates(card: dict) -> tuple[float, float]:

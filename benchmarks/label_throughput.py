@@ -19,11 +19,11 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from labels.http_teacher import HttpTeacher, HttpTeacherConfig  # noqa: E402
-from labels.journal import AnswerJournal  # noqa: E402
+from labels.teachers.http import HttpTeacher, HttpTeacherConfig  # noqa: E402
+from labels.teachers.journal import AnswerJournal  # noqa: E402
 from labels.store import LabelStore  # noqa: E402
-from labels.teacher import LabelRequest  # noqa: E402
-from pipeline.label import LabelConfig, _ask_streaming  # noqa: E402
+from labels.teachers.base import LabelRequest  # noqa: E402
+from pipeline.stages.label import LabelConfig, _ask_streaming  # noqa: E402
 
 CAPTION = ("You are in the middle lane of 3 lanes, driving at a fast speed. In your lane a car is dangerously "
            "close ahead. To your left the lane is free. To your right the lane is occupied.")

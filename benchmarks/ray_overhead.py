@@ -23,7 +23,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline import experiment, label, rollout  # noqa: E402
+from pipeline.stages import experiment, label, rollout  # noqa: E402
 
 
 def grid(home: Path, backend: str, args) -> dict:

@@ -4,7 +4,7 @@ Every figure is a ratio measured in this one run, stock and fast alternating so 
 machine's drift hits both alike (absolute times here are noisy, +-50%):
 
 1. PPO training (highway-v0): plain SB3 PPO on stock highway-env against our trainer
-   (``trainer.ppo.make_ppo`` on ``make_vec_env(sim="fast")``), same hyperparameters and
+   (``trainer.algos.ppo.make_ppo`` on ``make_vec_env(sim="fast")``), same hyperparameters and
    seed, ``--ppo-rounds`` rounds of ``--ppo-steps`` steps each, alternating. Both train
    exactly the same weights (checked after every round), so the ratio is pure speed.
 2. The fast model trains on to ``--policy-steps`` (untimed): the trained policy below.
@@ -32,8 +32,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from labels.vocab import EVALUATION  # noqa: E402
-from trainer.env import EPISODE_STEPS  # noqa: E402
-from trainer.sim_check import first_difference, fixed_actions, record, record_policy, sb3_policy  # noqa: E402
+from trainer.envs.factory import EPISODE_STEPS  # noqa: E402
+from trainer.envs.fastsim.equivalence import first_difference, fixed_actions, record, record_policy, sb3_policy  # noqa: E402
 
 PAPER_ENV = "highway-v0"
 FLOORS = {"highway-v0": 10.0, "highway-fast-v0": 1.5, "ppo": 8.0}  # issue #17 (highway-v0, PPO); issue #5
@@ -58,8 +58,8 @@ def measure_ppo(rounds: int, steps: int):
     """Alternating PPO rounds; returns (stock s, fast s, steps each, weights identical, fast model)."""
     import torch
 
-    from trainer.env import make_vec_env
-    from trainer.ppo import make_ppo
+    from trainer.envs.factory import make_vec_env
+    from trainer.algos.ppo import make_ppo
 
     models, envs, rng_states, seconds = {}, {}, {}, {"stock": 0.0, "fast": 0.0}
     for sim in ("stock", "fast"):

@@ -13,7 +13,7 @@ from typing import Sequence
 
 import numpy as np
 
-from labels.captioner import ACTION_SENTENCES
+from labels.caption.scene import ACTION_SENTENCES
 
 ENCODER = "all-MiniLM-L6-v2"
 

@@ -28,9 +28,19 @@ ACTION_SENTENCES = (
 """The action captioner: one sentence per action, used in prompts and in PRLL similarity."""
 
 
-def prefer_task(preference: str) -> str:
-    """``teacher_calls.task`` of a prefer call: the preference is part of the task."""
-    return f"prefer:{preference}"
+PREFER_PREFIX = "prefer:"
+
+
+def call_task(task: str, preference: str | None = None) -> str:
+    """``teacher_calls.task`` of a call: the task, with the preference for a prefer call ("prefer:cautious-1")."""
+    return f"{PREFER_PREFIX}{preference}" if task == "prefer" and preference else task
+
+
+def split_call_task(task: str) -> tuple[str, str | None]:
+    """``call_task``'s inverse: ("prefer", "cautious-1") for "prefer:cautious-1", (task, None) otherwise."""
+    if task.startswith(PREFER_PREFIX):
+        return "prefer", task[len(PREFER_PREFIX):]
+    return task, None
 
 
 @dataclass(frozen=True)
@@ -59,7 +69,7 @@ VALIDATION = SeedRange("validation", 30_000)
 CURVE = SeedRange("curve", 40_000)
 """Learning-curve points during training."""
 ROUND_EPISODES = 1_000
-"""Labelling round r (pipeline/rounds.py) rolls out episodes r * ROUND_EPISODES + i of ``ROLLOUT``;
+"""Labelling round r (pipeline/stages/rounds.py) rolls out episodes r * ROUND_EPISODES + i of ``ROLLOUT``;
 round 0 is the rollout stage's own (episodes 0..), so no two rounds share a seed."""
 
 
@@ -87,6 +97,8 @@ _check_disjoint()
 
 # ---------------------------------------------------------------- the protocol's envs
 SUPPORTED_ENVS = ("highway-v0", "highway-fast-v0")
+LANES = {"highway-v0": 4, "highway-fast-v0": 3}
+"""Lanes of each env's road (stock highway-env configs): the captioner needs them to read an observation."""
 DEFAULT_ENV = "highway-v0"
 """The paper's env, for every stage and for the results (issue 10); highway-fast-v0 stays available."""
 EPISODE_STEPS = 30
@@ -94,9 +106,11 @@ EPISODE_STEPS = 30
 SIMS = ("fast", "stock")
 DEFAULT_SIM = "fast"
 GRANULARITIES = ("coarse", "fine")
+DEFAULT_GRANULARITY = "coarse"
+"""The caption granularity every stage uses unless told otherwise (``--granularity``)."""
 POLICY_OBSERVATIONS = ("kinematics", "scene")
 """What a policy sees (``--policy-obs``): highway-env's Kinematics observation, or ``scene``: the same
-observation plus the captioner's slots of it (labels/captioner.py ``scene_vector``), what the teacher saw."""
+observation plus the captioner's slots of it (labels/caption/scene.py ``scene_vector``), what the teacher saw."""
 DEFAULT_POLICY_OBS = "scene"
 """Chosen on the validation seeds (baseline and il, 3 seeds each at 25000 steps; README, "Choosing the policy
 observation"). Kinematics models keep their identities: a model's card names its observation only when it

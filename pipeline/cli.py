@@ -15,13 +15,14 @@ from typing import Annotated, Optional
 
 import typer
 
-from labels.prompts import DEFAULT_PROMPT_SET
+from labels.teachers.prompts import DEFAULT_PROMPT_SET
 from labels.vocab import (CURVE, DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS, EVALUATION, POLICY_OBSERVATIONS,
                           SUPPORTED_ENVS, VALIDATION)
 from pipeline import defaults
 from pipeline.methods import ALGOS, DEFAULT_ALGO, METHOD_NAMES
-from pipeline.common import BadInput
-from pipeline.llm_server import DEFAULT_PORT as LLM_PORT, DEFAULT_PROMPTS as LLM_PROMPTS, LlmServerConfig, LlmServerError
+from pipeline.infra.common import BadInput
+from pipeline.infra.llm_server import DEFAULT_PORT as LLM_PORT, DEFAULT_PROMPTS as LLM_PROMPTS, LlmServerConfig, LlmServerError
+from labels.vocab import DEFAULT_GRANULARITY
 
 ALGO_NAMES = tuple(ALGOS)
 
@@ -65,12 +66,12 @@ def rollout(
     seed: Seed = 0,
     max_steps: MaxSteps = EPISODE_STEPS,
     deterministic: Annotated[bool, typer.Option(help="Greedy actions instead of sampled ones.")] = False,
-    granularity: Granularity = "coarse",
+    granularity: Granularity = DEFAULT_GRANULARITY,
     sim: Sim = DEFAULT_SIM,
     policy_obs: PolicyObs = DEFAULT_POLICY_OBS,
 ) -> None:
     """Train (or reuse) the baseline PPO, roll it out, write trajectories/run=<id>/part-<n>.parquet."""
-    from pipeline.rollout import RolloutConfig, run
+    from pipeline.stages.rollout import RolloutConfig, run
 
     run(RolloutConfig(home=str(home), env_id=env, timesteps=timesteps, episodes=episodes, seed=seed,
                       max_steps=max_steps, deterministic=deterministic, granularity=granularity, sim=sim,
@@ -82,7 +83,7 @@ def label(
     home: Home = Path("artifacts"),
     teacher: Annotated[str, typer.Option(envvar="LLMPPO_TEACHER", help="rules (embedded, not an LLM), http (an OpenAI-compatible server) or shuffled (a control: --from's labels permuted across states, no call).")] = "rules",
     source: Annotated[Optional[str], typer.Option("--from", help="shuffled: the teacher whose expert and critic labels are permuted into teacher shuffled:<name>.")] = None,
-    tasks: Annotated[str, typer.Option(envvar="LLMPPO_TASKS", help="Comma-separated tasks: expert,critic,suggest,prefer (the last two are PRLL's).")] = "expert,critic",
+    tasks: Annotated[str, typer.Option(envvar="LLMPPO_TASKS", help="Comma-separated tasks: expert,critic,suggest,prefer (the last two are PRLL's).")] = ",".join(defaults.LABEL_TASKS),
     for_methods: Annotated[Optional[str], typer.Option("--for", envvar="LLMPPO_LABEL_FOR", help="Ask what these methods need, e.g. il,rs,ellm,prll (replaces --tasks): each task once per state, ELLM's suggestions at every state, PRLL's only inside --gate.")] = None,
     k: Annotated[int, typer.Option("--k", envvar="LLMPPO_K", help="PRLL: suggestions per state.")] = 3,
     preference: Annotated[list[str], typer.Option("--preference", envvar="LLMPPO_PREFERENCE", help="PRLL: preference(s) to ask about (cautious, urgent); repeat for several.")] = [defaults.PREFERENCE],
@@ -113,12 +114,12 @@ def label(
     if teacher == "shuffled" or source is not None:
         if teacher != "shuffled":
             raise BadInput("--from goes with --teacher shuffled")
-        from pipeline import shuffle
+        from pipeline.stages import shuffle
 
         shuffle.run(str(home), source or "", log=err)
         return
-    from labels.http_teacher import HttpTeacherConfig, TeacherUnavailable
-    from pipeline.label import LabelConfig, run
+    from labels.teachers.http import HttpTeacherConfig, TeacherUnavailable
+    from pipeline.stages.label import LabelConfig, run
 
     http = HttpTeacherConfig(base_url=base_url, model=model, concurrency=concurrency, deadline_s=deadline,
                              max_attempts=max_attempts, structured=structured, joint=joint, breaker=breaker,
@@ -167,7 +168,7 @@ def retrain(
     algo: Annotated[str, typer.Option("--algo", envvar="LLMPPO_ALGO",
                                       help=f"Backbone: {' | '.join(ALGO_NAMES)} (sac drives with ContinuousAction); "
                                            "models are named <method>-<algo> off PPO.")] = DEFAULT_ALGO,
-    granularity: Granularity = "coarse",
+    granularity: Granularity = DEFAULT_GRANULARITY,
     name: Annotated[Optional[str], typer.Option(help="Model name under models/ (one method only).")] = None,
     jobs: Annotated[int, typer.Option(envvar="LLMPPO_JOBS", help="Methods trained side by side (processes).")] = 1,
     force: Annotated[bool, typer.Option(help="Train even if an up-to-date model exists.")] = False,
@@ -176,7 +177,7 @@ def retrain(
     policy_obs: PolicyObs = DEFAULT_POLICY_OBS,
 ) -> None:
     """Train PPO (or DQN, SAC: --algo) with guidance looked up in the label store; the teacher is never called."""
-    from pipeline.retrain import RetrainConfig, run
+    from pipeline.stages.retrain import RetrainConfig, run
 
     methods = [m for item in method for m in item.replace(",", " ").split()]
     if name and len(methods) > 1:
@@ -202,7 +203,7 @@ def rounds(
     episodes: Annotated[int, typer.Option("--episodes", envvar="LLMPPO_EPISODES", help="Episodes of the retrained policy rolled out per round (seeds of its own).")] = defaults.ROLLOUT_EPISODES,
     teacher: Annotated[str, typer.Option("--teacher", help="rules, or http:<model> (the server at --base-url).")] = "rules",
     base_url: Annotated[Optional[str], typer.Option(envvar="LLMPPO_BASE_URL", help="The http teacher's server, including /v1.")] = None,
-    granularity: Granularity = "coarse",
+    granularity: Granularity = DEFAULT_GRANULARITY,
     on_miss: OnMiss = "none",
     training_misses: Annotated[bool, typer.Option(help="Also label the states each round's training found no label for.")] = True,
     name: Annotated[Optional[str], typer.Option("--name", help="Series name (rounds.series); default <method>-<granularity>-s<seed> (<method>-<algo>-... off PPO).")] = None,
@@ -216,7 +217,7 @@ def rounds(
     teacher calls). The teacher is asked once per key over all rounds; re-running costs 0
     calls, and a killed round resumes. Needs `llmppo rollout` and `llmppo label` first.
     """
-    from pipeline.rounds import RoundIncomplete, RoundsConfig, run
+    from pipeline.stages.rounds import RoundIncomplete, RoundsConfig, run
 
     try:
         run(RoundsConfig(home=str(home), rounds=rounds, method=method, env_id=env, timesteps=timesteps, seed=seed,
@@ -238,14 +239,14 @@ def evaluate(
     seeds: EvalSeeds = "evaluation",
     max_steps: MaxSteps = EPISODE_STEPS,
     policy: Annotated[Optional[list[str]], typer.Option("--policy", help="Model name, teacher:rules (teacher:<name> for stored teachers) or ref:always-slower / ref:always-idle / ref:random; repeat; default: all of them.")] = None,
-    granularity: Granularity = "coarse",
+    granularity: Granularity = DEFAULT_GRANULARITY,
     jobs: Annotated[int, typer.Option(envvar="LLMPPO_JOBS", help="Policies evaluated side by side (processes).")] = 1,
     sim: Sim = DEFAULT_SIM,
     backend: Backend = defaults.BACKEND,
     ray_address: RayAddress = None,
 ) -> None:
     """Evaluate every policy, the teachers and the reference drivers on the same seeds; rank by env return."""
-    from pipeline.evaluate import EvaluateConfig, run
+    from pipeline.stages.evaluate import EvaluateConfig, run
 
     result = run(EvaluateConfig(home=str(home), env_id=env, episodes=episodes, max_steps=max_steps,
                                 policies=list(policy or []), granularity=granularity, sim=sim, seed_range=seeds),
@@ -274,7 +275,7 @@ def experiment(
     curve_every: Annotated[int, typer.Option(help=f"Learning-curve interval in env steps (0: timesteps/{defaults.CURVE_POINTS}).")] = 0,
     curve_episodes: Annotated[int, typer.Option(help=f"Episodes per learning-curve point (seeds {CURVE.base}+i).")] = defaults.CURVE_EPISODES,
     teacher: Annotated[str, typer.Option("--teacher", help="Whose labels to use: rules, or http:<model>.")] = "rules",
-    granularity: Granularity = "coarse",
+    granularity: Granularity = DEFAULT_GRANULARITY,
     sim: Sim = DEFAULT_SIM,
     jobs: Annotated[int, typer.Option(envvar="LLMPPO_JOBS", help="Cells trained side by side (processes; with --backend ray and no address, the local Ray's CPUs).")] = defaults.JOBS,
     on_miss: OnMiss = "none",
@@ -289,7 +290,7 @@ def experiment(
     reports/report.md. --backend ray runs the cells as Ray tasks (README, "Ray cluster"):
     the same numbers, this process still the only writer of the store.
     """
-    from pipeline.experiment import ExperimentConfig, parse_sweep, run
+    from pipeline.stages.experiment import ExperimentConfig, parse_sweep, run
 
     try:
         seed_list = [int(s) for s in _split([seeds])]
@@ -312,7 +313,7 @@ def report(
 ) -> None:
     """Write reports/report.md and figures from the store: Table 1 beside the paper, learning
     curves, sample efficiency, sweeps, the PRLL ablation and the teacher cost. Trains nothing."""
-    from pipeline.report import ReportConfig, run
+    from pipeline.report.markdown import ReportConfig, run
 
     names = _split(experiment) or ["main"]
     run(ReportConfig(home=str(home), experiment=names[0], also=names[1:], out=str(out),
@@ -331,7 +332,7 @@ def results_export(
     out: Annotated[Path, typer.Option("--out", help="Results file to write.")] = Path("results/main.json"),
 ) -> None:
     """Write an experiment's cells, learning curves and evaluations (no models) to a JSON file."""
-    from pipeline.results import ResultsConfig, export
+    from pipeline.infra.results_io import ResultsConfig, export
 
     export(ResultsConfig(home=str(home), experiment=experiment, path=str(out)), log=err)
 
@@ -342,7 +343,7 @@ def results_import(
     home: Home = Path("artifacts"),
 ) -> None:
     """Add an exported experiment to this home; `llmppo experiment` then skips its finished cells."""
-    from pipeline.results import ResultsConfig, import_
+    from pipeline.infra.results_io import ResultsConfig, import_
 
     import_(ResultsConfig(home=str(home), path=str(path)), log=err)
 
@@ -361,7 +362,7 @@ def _llm_config(cache: Path | None, port: int, **kw) -> LlmServerConfig:
 @llm_app.command("build")
 def llm_build(cache: LlmCache = None) -> None:
     """Compile llama-cpp-python and its server from the sdist into its own venv (once; 12-25 min on 2 cores)."""
-    from pipeline.llm_server import build
+    from pipeline.infra.llm_server import build
 
     build(_llm_config(cache, LLM_PORT), log=err)
 
@@ -373,7 +374,7 @@ def llm_start(
     threads: Annotated[int, typer.Option(envvar="LLMPPO_LLM_THREADS", help="CPU threads of the model (2 only on otherwise idle cores: llama.cpp's threads spin).")] = LlmServerConfig.threads,
 ) -> None:
     """Build if needed, assemble the GGUF, start the server in the background; prints the label line."""
-    from pipeline.llm_server import start
+    from pipeline.infra.llm_server import start
 
     start(_llm_config(cache, port, threads=threads), log=err)
 
@@ -389,8 +390,8 @@ def llm_label(
     """Label the home's states with the served model: what il, rs and prll need (make label-llm)."""
     import os
 
-    from labels.http_teacher import API_KEY_VARS
-    from pipeline.llm_server import label_command, label_options
+    from labels.teachers.http import API_KEY_VARS
+    from pipeline.infra.llm_server import label_command, label_options
 
     cfg = _llm_config(cache, port)
     err("llm: " + label_command(cfg, prompts) + (" --retry-failed" if retry_failed else ""))
@@ -404,7 +405,7 @@ def llm_label(
 @llm_app.command("stop")
 def llm_stop(cache: LlmCache = None, port: LlmPort = LLM_PORT) -> None:
     """Stop the server that `llmppo llm start` started (by its pid file); nothing else is touched."""
-    from pipeline.llm_server import stop
+    from pipeline.infra.llm_server import stop
 
     stop(_llm_config(cache, port), log=err)
 
@@ -425,7 +426,7 @@ def sql(
 
     if format not in ("table", "csv", "json"):
         raise BadInput(f"unknown format {format!r}; use table, csv or json")
-    from pipeline.common import Artifacts
+    from pipeline.infra.common import Artifacts
 
     art = Artifacts(home)
     with LabelStore(art.store, sandbox=True) as store:

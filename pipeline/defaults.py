@@ -4,7 +4,7 @@ This module imports nothing heavy, so ``llmppo --help`` stays fast. The Makefile
 a few of them in its own syntax; tests/pipeline/test_defaults.py fails when they drift.
 """
 
-from labels.preferences import DEFAULT_PREFERENCE
+from labels.teachers.preferences import DEFAULT_PREFERENCE
 
 TIMESTEPS = 10000
 """PPO training budget of retrain and of every experiment cell [env steps] on highway-v0.
@@ -15,6 +15,8 @@ from 2.5k to 12.8k steps and peaks near 25k (benchmarks/baseline_budget.py, one 
 "Choosing the budget"), so results at this budget compare methods early in training."""
 ROLLOUT_TIMESTEPS = TIMESTEPS
 """The rollout's baseline PPO: the same budget, so `make retrain`'s baseline row is a fair one."""
+LABEL_TASKS = ("expert", "critic")
+"""What ``llmppo label`` asks without ``--tasks`` or ``--for``: il, rs and bc's labels (``make label`` asks ``--for`` its methods)."""
 ROLLOUT_EPISODES = 40
 """Episodes rolled out (and so labelled)."""
 EVAL_EPISODES = 50
@@ -33,7 +35,7 @@ ROUNDS = 3
 JOBS = 2
 """Trainings or evaluations side by side (processes): this machine has 2 cores."""
 BACKEND = "local"
-"""Where cells and evaluations run: local (a process pool on this machine) or ray (pipeline/backends.py)."""
+"""Where cells and evaluations run: local (a process pool on this machine) or ray (pipeline/infra/backends.py)."""
 
 # The guidance weights of the methods (RetrainConfig and `llmppo retrain` read them; an
 # experiment's --sweep varies them). A weight chosen by comparing runs is chosen on the
@@ -43,7 +45,7 @@ BETA = 0.3
 ALPHA = 0.2
 """Imitation penalty ratio alpha: a non-expert action costs beta * alpha (eq. 1)."""
 BETA_SCHEDULE = "linear"
-"""How beta decays over training (trainer/guidance.py SCHEDULES)."""
+"""How beta decays over training (trainer/guidance/wrappers.py SCHEDULES)."""
 BETA_FINAL = 0.25
 """beta at the end of training, as a fraction of beta. Chosen on the validation seeds for the default
 policy observation, scene (experiment ``select-scene``, README "Choosing the schedules on the scene"); on
@@ -64,7 +66,7 @@ default of the authors' goal wrapper (their Crafter config uses 0.99 for open ge
 chosen on the validation seeds (README, "ELLM")."""
 KICK_LAMBDA = 1.0
 """bc+ppo: weight of the cross-entropy to the teacher's action after the value warm-up, decaying
-linearly to KICK_FINAL * KICK_LAMBDA by the end of training (trainer/kickstart.py)."""
+linearly to KICK_FINAL * KICK_LAMBDA by the end of training (trainer/algos/kickstart.py)."""
 KICK_FINAL = 0.25
 """bc+ppo: the cross-entropy weight at the end of training, as a fraction of KICK_LAMBDA. Chosen on the
 validation seeds (experiment ``select-scene``, README "Choosing the schedules on the scene")."""

@@ -44,33 +44,33 @@ class Term:
 
 
 def _imitation(cfg, table):
-    from trainer.guidance import ImitationBonus
+    from trainer.guidance.wrappers import ImitationBonus
 
     return lambda env: ImitationBonus(env, table, cfg.timesteps, cfg.beta, cfg.alpha, cfg.beta_schedule,
                                       cfg.beta_final)
 
 
 def _shaping(cfg, table):
-    from trainer.guidance import CriticShaping
+    from trainer.guidance.wrappers import CriticShaping
 
     return lambda env: CriticShaping(env, table, cfg.timesteps, cfg.shaping_gamma)
 
 
 def _ellm(cfg, table):
-    from trainer.guidance import SimilarityReward
+    from trainer.guidance.wrappers import SimilarityReward
 
     return lambda env: SimilarityReward(env, table, cfg.timesteps, cfg.ellm_weight, cfg.ellm_threshold)
 
 
 def _preference(cfg, table):
-    from trainer.guidance import PreferenceReward
+    from trainer.guidance.wrappers import PreferenceReward
 
     return lambda env: PreferenceReward(env, table, cfg.timesteps, cfg.sigma)
 
 
 # LLM-PPO Driver's terms are defined on the five meta-actions (an expert action, a score per
 # action); PRLL's and ELLM's reach SAC's continuous actions through the action captioner
-# (labels/action_captioner.py), as PRLL ran its own method on SAC.
+# (labels/caption/action.py), as PRLL ran its own method on SAC.
 DISCRETE = ("ppo", "dqn")
 TERMS = {
     t.name: t
@@ -121,9 +121,9 @@ class Method:
     """Where it comes from."""
     learner: str = "rl"
     """How the model is trained: rl (the backbone on the env, with the terms), bc (behaviour cloning of
-    the expert labels on the stored trajectory steps: no env step, trainer/bc.py), dagger (bc on the
+    the expert labels on the stored trajectory steps: no env step, trainer/algos/bc.py), dagger (bc on the
     aggregate of labelling rounds with bc as the learner, run by the experiment stage) or kickstart (bc
-    first, then PPO with a value warm-up and a decaying cross-entropy to the teacher, trainer/kickstart.py)."""
+    first, then PPO with a value warm-up and a decaying cross-entropy to the teacher, trainer/algos/kickstart.py)."""
 
     @property
     def parts(self) -> list[Term]:
@@ -162,7 +162,7 @@ class Method:
 
     def check_algo(self, algo: str) -> None:
         """BadInput unless every term of the method is defined on this backbone."""
-        from pipeline.common import BadInput
+        from pipeline.infra.common import BadInput
 
         if algo not in ALGOS:
             raise BadInput(f"unknown algo {algo!r}; use one of {', '.join(ALGOS)}")
@@ -216,7 +216,7 @@ def label_plan(names: list[str]) -> tuple[list[str], list[str]]:
     """What ``llmppo label --for NAMES`` asks: (the union of the methods' tasks in task order, the tasks of
     those that are needed at every state). A task some method needs everywhere is asked everywhere, once;
     a gated method still applies its gate when it trains."""
-    from labels.teacher import PRLL_TASKS, TASKS
+    from labels.teachers.base import PRLL_TASKS, TASKS
 
     needs: dict[str, bool] = {}
     for name in names:
@@ -227,7 +227,7 @@ def label_plan(names: list[str]) -> tuple[list[str], list[str]]:
 
 
 def get(name: str) -> Method:
-    from pipeline.common import BadInput
+    from pipeline.infra.common import BadInput
 
     if name not in METHODS:
         raise BadInput(f"unknown method {name!r}; use one of {', '.join(METHODS)}")

@@ -23,7 +23,7 @@ def store(tmp_path):
 @pytest.fixture(scope="session")
 def env_observations() -> list[np.ndarray]:
     """Observations from real highway-fast-v0 episodes under a fixed random action sequence."""
-    from trainer.env import make_env
+    from trainer.envs.factory import make_env
 
     env = make_env("highway-fast-v0")
     rng = np.random.default_rng(0)
@@ -46,7 +46,7 @@ def tiny_home(tmp_path_factory) -> Path:
     The fast env: these tests check the pipeline, not driving; pass env_id="highway-fast-v0" to
     every stage that reads this home (retraining refuses labels of another captioner).
     """
-    from pipeline import label, rollout
+    from pipeline.stages import label, rollout
 
     home = tmp_path_factory.mktemp("home")
     rollout.run(rollout.RolloutConfig(home=str(home), env_id="highway-fast-v0", timesteps=256, episodes=4,
@@ -97,6 +97,6 @@ def server_as():
 def quick_bootstrap(monkeypatch):
     """200 bootstrap resamples instead of the report's 2000: the tests check intervals against cases with
     known answers, not their last digit, and the suite stays within its time budget."""
-    from pipeline import stats
+    from pipeline.report import stats
 
     monkeypatch.setattr(stats, "REPS", 200)

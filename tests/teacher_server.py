@@ -39,10 +39,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from labels.captioner import ACTION_NAMES, parse_caption  # noqa: E402
-from labels.preferences import PREFERENCES  # noqa: E402
-from labels.prompts import CAPTION_PREFIX, COUNT_PREFIX, PREFERENCE_PREFIX, TASK_PREFIX  # noqa: E402
-from labels.rules import critic_scores, expert_action, preference_verdicts, suggestions  # noqa: E402
+from labels.caption.scene import ACTION_NAMES, parse_caption  # noqa: E402
+from labels.teachers.preferences import PREFERENCES  # noqa: E402
+from labels.teachers.prompts import CAPTION_PREFIX, COUNT_PREFIX, PREFERENCE_PREFIX, TASK_PREFIX  # noqa: E402
+from labels.teachers.rules import critic_scores, expert_action, preference_verdicts, suggestions  # noqa: E402
 
 
 def rules_content(task: str, caption: str, k: int = 3, preference: str = "") -> str:
@@ -242,7 +242,7 @@ class TeacherServer:
                 k = int(line[len(COUNT_PREFIX):])
             elif line.startswith(PREFERENCE_PREFIX):
                 preference = line[len(PREFERENCE_PREFIX):].strip()
-        if not task:  # a base prompt (labels/prompts.py base_prompt): the last scene, the question names the task
+        if not task:  # a base prompt (labels/teachers/prompts.py base_prompt): the last scene, the question names the task
             lines = user.splitlines()
             caption = next((line[len(CAPTION_PREFIX):] for line in reversed(lines) if line.startswith(CAPTION_PREFIX)), "")
             fields = {'{"action"': "expert", '{"scores"': "critic", '{"suggestions"': "suggest", '{"verdicts"': "prefer"}

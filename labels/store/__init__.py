@@ -17,7 +17,7 @@ from __future__ import annotations
 from labels.store.connection import SANDBOX, StoreConnection
 from labels.store.errors import BadQueryError, BadStoreError, ReadOnlyQueryError, StoreBusyError, StoreError
 from labels.store.labels_io import LabelIO, ShuffledIO, labels_digest
-from labels.store.results import Results
+from labels.store.exchange import Results
 from labels.store.schema import ACTION_COUNT_COLUMNS, EVALUATION_COLUMNS, MIGRATIONS, SCHEMA_VERSION, TASK_TABLES
 
 

@@ -11,7 +11,7 @@ import pyarrow as pa
 
 from labels.store.connection import _now, _sql_str
 from labels.store.schema import TASK_TABLES
-from labels.teacher import TeacherAnswer, validate
+from labels.teachers.base import TeacherAnswer, validate
 from labels.vocab import ACTION_NAMES
 
 
@@ -280,7 +280,7 @@ class LabelIO:
 
     def load_state_features(self, keys: Sequence[str]) -> dict:
         """State key -> ``SceneFeatures`` from the ``states`` table (the candidates of ``--on-miss nearest``)."""
-        from labels.nearest import scene_from_dict
+        from labels.table import scene_from_dict
 
         if not keys:
             return {}

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from labels import action_captioner as ac
+from labels.caption import action as ac
 from labels.vocab import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, SLOWER
 
 
@@ -26,7 +26,7 @@ def test_caption_and_meta_action(action, text, meta):
 
 def test_meta_actions_reads_every_row_as_meta_action_does():
     """The array version on random actions and on every threshold, both signs."""
-    from labels.action_captioner import ACCEL_HARD, ACCEL_HOLD, STEER_HARD, STEER_STRAIGHT, meta_actions
+    from labels.caption.action import ACCEL_HARD, ACCEL_HOLD, STEER_HARD, STEER_STRAIGHT, meta_actions
 
     edges = [0.0, STEER_STRAIGHT, STEER_HARD, ACCEL_HOLD, ACCEL_HARD, 1.0]
     values = sorted({s * e for e in edges for s in (1, -1)} | {np.nextafter(e, 0) * s for e in edges for s in (1, -1)})

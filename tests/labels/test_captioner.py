@@ -4,7 +4,7 @@ import sys
 import numpy as np
 import pytest
 
-from labels.captioner import (
+from labels.caption.scene import (
     ACTION_SENTENCES,
     Captioner,
     CaptionerConfig,
@@ -70,7 +70,7 @@ def test_keys_identical_across_processes(env_observations):
     obs = np.stack(env_observations[:20])
     here = [Captioner().key(o) for o in obs]
     code = (
-        "import sys, numpy as np; from labels.captioner import Captioner;"
+        "import sys, numpy as np; from labels.caption.scene import Captioner;"
         "obs = np.frombuffer(sys.stdin.buffer.read(), dtype=np.float32).reshape(-1, 5, 5);"
         "print('\\n'.join(Captioner().key(o) for o in obs))"
     )

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from labels.captioner import (
+from labels.caption.scene import (
     Captioner,
     CaptionerConfig,
     caption,

@@ -2,7 +2,7 @@
 
 import pytest
 
-from labels.captioner import (
+from labels.caption.scene import (
     Captioner,
     CaptionerConfig,
     coarse_slots,

@@ -7,10 +7,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from labels.captioner import Captioner, CaptionerConfig, LaneView, SceneFeatures, caption, state_key
-from labels.nearest import NearestLabels, distance, scene_from_dict
-from trainer.env import make_env
-from trainer.guidance import ImitationBonus, LabelTable
+from labels.caption.scene import Captioner, CaptionerConfig, LaneView, SceneFeatures, caption, state_key
+from labels.table import NearestLabels, distance, scene_from_dict
+from trainer.envs.factory import make_env
+from trainer.guidance.wrappers import ImitationBonus, LabelTable
 
 FREE = LaneView(True)
 NONE = LaneView(False)

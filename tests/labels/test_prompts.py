@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from labels import prompts, rules
-from labels.captioner import ACTION_NAMES, parse_caption
+from labels.teachers import prompts, rules
+from labels.caption.scene import ACTION_NAMES, parse_caption
 from labels.store import LabelStore
 
 TASKS = ("expert", "critic", "suggest", "prefer")
@@ -45,8 +45,8 @@ def test_fewshot_examples_are_captions_the_rules_answer_with_every_action():
 
 
 def test_label_with_base_prompts_stores_them_under_their_versions(labelled_copy, teacher_server):
-    from labels.http_teacher import HttpTeacherConfig
-    from pipeline.label import LabelConfig, run
+    from labels.teachers.http import HttpTeacherConfig
+    from pipeline.stages.label import LabelConfig, run
 
     http = HttpTeacherConfig(base_url=teacher_server.base_url, model="test", concurrency=4, prompts="base-fewshot-rules")
     summary = run(LabelConfig(home=str(labelled_copy), teacher="http", tasks=["expert"], http=http), log=lambda _: None)

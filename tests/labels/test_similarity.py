@@ -3,8 +3,8 @@ import itertools
 import numpy as np
 import pytest
 
-from labels.captioner import ACTION_SENTENCES
-from labels.rules import expert_action, suggestions
+from labels.caption.scene import ACTION_SENTENCES
+from labels.teachers.rules import expert_action, suggestions
 from labels.similarity import SentenceEncoder, max_cosine
 
 

@@ -5,7 +5,7 @@ import time
 import pytest
 
 from labels.store import SCHEMA_VERSION, LabelStore, ReadOnlyQueryError, StoreBusyError, StoreError
-from labels.teacher import AnswerError, LabelRequest, TeacherAnswer
+from labels.teachers.base import AnswerError, LabelRequest, TeacherAnswer
 
 
 def answers(keys, task="expert", value=1, ok=True):

@@ -25,7 +25,7 @@ def test_the_stored_rows_carry_the_seeds_of_their_range(labelled_copy):
     import pyarrow.parquet as pq
 
     from labels.store import LabelStore
-    from pipeline import evaluate
+    from pipeline.stages import evaluate
 
     home = labelled_copy
     rollout = pq.read_table(sorted((home / "trajectories").glob("run=*"))[0]).to_pydict()
@@ -43,7 +43,9 @@ def test_the_stored_rows_carry_the_seeds_of_their_range(labelled_copy):
 
 
 def test_action_vocabulary_is_shared():
-    from labels import captioner, prompts, store
+    from labels.caption import scene as captioner
+    from labels.teachers import prompts
+    from labels import store
 
     assert captioner.ACTION_NAMES is vocab.ACTION_NAMES and prompts.ACTION_NAMES is vocab.ACTION_NAMES
     assert store.ACTION_COUNT_COLUMNS == tuple(f"n_{a.lower()}" for a in vocab.ACTION_NAMES)

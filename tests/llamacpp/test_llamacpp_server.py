@@ -22,7 +22,7 @@ import httpx
 import pytest
 
 from labels.store import LabelStore
-from pipeline.llm_server import MODEL_ALIAS, LlmServerConfig, build_ready
+from pipeline.infra.llm_server import MODEL_ALIAS, LlmServerConfig, build_ready
 
 pytestmark = pytest.mark.llamacpp
 

@@ -30,16 +30,30 @@ def test_makefile_defaults_equal_the_python_ones():
     assert make_default("ROUNDS") == str(defaults.ROUNDS)
     assert make_default("ROUND_METHOD") in methods.METHODS and methods.METHODS[make_default("ROUND_METHOD")].uses_labels
     assert make_default("GRANULARITY") in vocab.GRANULARITIES
-    from trainer.guidance import MISS_POLICIES
+    from trainer.guidance.wrappers import MISS_POLICIES
 
     assert make_default("ON_MISS") == MISS_POLICIES[0]
     assert make_default("POLICY_OBS") == vocab.DEFAULT_POLICY_OBS
 
 
+def test_make_label_asks_what_the_makefiles_methods_need():
+    """make label's --for is the union of METHODS and EXP_METHODS (no four-task list of its own)."""
+    import subprocess
+
+    out = subprocess.run(["make", "-n", "-s", "label"], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parents[2], env={"PATH": "/usr/bin:/bin", "LLMPPO_HOME": "x"}).stdout
+    asked = re.search(r"llmppo label --for (\S+)", out).group(1).split(",")
+    wanted = set(make_default("METHODS").split()) | set(make_default("EXP_METHODS").split())
+    assert set(asked) == wanted - {"baseline"} and "prll" in asked  # the PRLL tasks, inside the gate
+    tasks, ungated = methods.label_plan(asked)
+    assert set(tasks) == {"expert", "critic", "suggest", "prefer"} and not ungated
+
+
 def test_cli_defaults_come_from_the_stage_defaults():
     import inspect
 
-    from pipeline import cli, evaluate, experiment, retrain, rollout
+    from pipeline import cli
+    from pipeline.stages import evaluate, experiment, retrain, rollout
 
     def default(fn, name):
         return inspect.signature(fn).parameters[name].default
@@ -58,7 +72,8 @@ def test_guidance_weights_are_defined_once():
     """`llmppo retrain` and RetrainConfig read the guidance weights from pipeline/defaults.py."""
     import inspect
 
-    from pipeline import cli, retrain
+    from pipeline import cli
+    from pipeline.stages import retrain
 
     weights = {"beta": defaults.BETA, "alpha": defaults.ALPHA, "beta_schedule": defaults.BETA_SCHEDULE,
                "beta_final": defaults.BETA_FINAL, "shaping_gamma": defaults.SHAPING_GAMMA,
@@ -72,9 +87,9 @@ def test_guidance_weights_are_defined_once():
     for name, value in weights.items():
         assert params[name].default == value, name
         assert getattr(retrain.RetrainConfig, name) == value, name
-    from trainer.prll import PRLLPPO
-    from trainer.prll_dqn import PRLLDQN
-    from trainer.prll_sac import PRLLSAC
+    from trainer.algos.prll_ppo import PRLLPPO
+    from trainer.algos.prll_dqn import PRLLDQN
+    from trainer.algos.prll_sac import PRLLSAC
 
     assert default(cli.label, "preference") == [defaults.PREFERENCE]
     for algo in (PRLLPPO, PRLLDQN, PRLLSAC):  # SB3 gives every argument a default; these restate ours
@@ -88,7 +103,8 @@ names = json.loads(sys.argv[1])
 for i, name in enumerate(names):  # a value no literal default could equal by chance
     value = getattr(defaults, name.upper())
     setattr(defaults, name.upper(), 0.123456 + i if isinstance(value, float) else f"sentinel-{i}")
-from pipeline import cli, retrain
+from pipeline import cli
+from pipeline.stages import retrain
 params = inspect.signature(cli.retrain).parameters
 print(json.dumps({n: [params[n].default, getattr(retrain.RetrainConfig, n), getattr(defaults, n.upper())]
                   for n in names}))

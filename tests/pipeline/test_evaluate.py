@@ -3,8 +3,8 @@
 import pytest
 
 from labels.store import LabelStore
-from pipeline import evaluate
-from pipeline.common import BadInput
+from pipeline.stages import evaluate
+from pipeline.infra.common import BadInput
 
 ENV = "highway-fast-v0"  # the fast env: these tests check bookkeeping, not driving
 

@@ -16,8 +16,10 @@ import numpy as np
 import pytest
 
 from labels.store import LabelStore
-from pipeline import defaults, experiment, report
-from pipeline.common import BadInput
+from pipeline import defaults
+from pipeline.stages import experiment
+from pipeline.report import markdown as report
+from pipeline.infra.common import BadInput
 
 TINY = dict(env_id="highway-fast-v0", timesteps=256, curve_every=128, curve_episodes=2, eval_episodes=4)
 
@@ -228,7 +230,7 @@ def test_sample_efficiency_and_verdicts():
     assert report.compare(_method_row("il", 23.0, 70.0, 1.0), base, "env_return") == {"gap": 3.0, "spread": 2.0,
                                                                                        "beyond": True}
     # env return is judged by the interval of the IQM difference over seeds (rliable), SR by the spread
-    from pipeline import stats
+    from pipeline.report import stats
 
     seeds = [19.0, 20.0, 21.0]
     up, same, down = (stats.judge([x + d for x in seeds], seeds) for d in (3.0, 0.0, -5.0))
@@ -301,7 +303,7 @@ def test_kill_midway_then_rerun_finishes_only_the_rest(labelled_copy):
             break
     os.kill(proc.pid, signal.SIGKILL)  # the driver only, as an OOM kill or `kill -9 <pid>` does
     proc.wait()
-    # its spawned workers notice and exit (pipeline/backends.py die_with_parent), not train on unrecorded
+    # its spawned workers notice and exit (pipeline/infra/backends.py die_with_parent), not train on unrecorded
     deadline = time.time() + 20
     while _group_members(proc.pid) and time.time() < deadline:
         time.sleep(0.2)
@@ -373,7 +375,7 @@ def test_backbone_table_from_prll_systems(tmp_path):
 @pytest.mark.slow
 def test_prll_systems_grid_on_three_backbones_end_to_end(labelled_copy, tmp_path):
     """ELLM, PRLL and plain on PPO, DQN and SAC over two seeds, on one label store: trained, evaluated, reported."""
-    from pipeline import label
+    from pipeline.stages import label
 
     home = labelled_copy
     label.run(label.LabelConfig(home=str(home), tasks=["suggest", "prefer"]), log=lambda m: None)

@@ -17,9 +17,9 @@ import pytest
 from click.testing import CliRunner
 from cli_runner import EntryPoint
 
-from labels.http_teacher import HttpTeacherConfig
+from labels.teachers.http import HttpTeacherConfig
 from labels.store import LabelStore
-from pipeline.label import LabelConfig, run
+from pipeline.stages.label import LabelConfig, run
 from teacher_server import TeacherServer
 
 REPO = Path(__file__).resolve().parents[2]
@@ -134,7 +134,7 @@ def test_batch_export_and_import(labelled_copy, teacher_server, tmp_path):
 
 
 def test_bad_batch_file_changes_nothing(labelled_copy, teacher_server, tmp_path):
-    from pipeline.common import BadInput
+    from pipeline.infra.common import BadInput
 
     bad = tmp_path / "bad.jsonl"
     bad.write_text('{"custom_id": "expert|expert-1|nope", "response": {"status_code": 200, "body": {}}}\n')
@@ -339,8 +339,8 @@ def test_sigkill_mid_run_then_resume(labelled_copy, teacher_server):
 
 
 def test_retrain_reads_http_labels_by_teacher_and_prompt_version(labelled_copy, teacher_server):
-    from pipeline.common import Artifacts, BadInput
-    from pipeline.retrain import RetrainConfig, load_labels
+    from pipeline.infra.common import Artifacts, BadInput
+    from pipeline.stages.retrain import RetrainConfig, load_labels
 
     run(http_cfg(labelled_copy, teacher_server), log=QUIET)
     art = Artifacts(str(labelled_copy))

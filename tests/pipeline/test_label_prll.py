@@ -4,12 +4,12 @@ from pathlib import Path
 
 import numpy as np
 
-from labels.captioner import ACTION_SENTENCES
-from labels.gates import passes
-from labels.http_teacher import HttpTeacherConfig
+from labels.caption.scene import ACTION_SENTENCES
+from labels.teachers.gates import passes
+from labels.teachers.http import HttpTeacherConfig
 from labels.similarity import SentenceEncoder, max_cosine
 from labels.store import LabelStore
-from pipeline.label import LabelConfig, run
+from pipeline.stages.label import LabelConfig, run
 
 QUIET = lambda m: None  # noqa: E731
 
@@ -81,7 +81,8 @@ def test_label_for_ellm_and_prll_asks_suggestions_everywhere_and_preferences_in_
     """One suggest call per state (ELLM needs them all, PRLL's gated ones are among them), preferences only
     inside the gate; each call row says the gate it was asked under; ELLM trains with no gated lookup,
     PRLL with its gate; the report counts each method's calls."""
-    from pipeline import report, retrain
+    from pipeline.report import markdown as report
+    from pipeline.stages import retrain
 
     home = str(labelled_copy)
     env = "highway-fast-v0"

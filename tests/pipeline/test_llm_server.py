@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import llm_server
-from pipeline.llm_server import LlmServerConfig, LlmServerError
+from pipeline.infra import llm_server
+from pipeline.infra.llm_server import LlmServerConfig, LlmServerError
 from tests.cli_runner import llmppo
 
 FAKE_SERVER = '''
@@ -133,8 +133,8 @@ def test_the_real_model_starts_answers_one_call_and_stops():
     """Where `make llm-server` has built and assembled everything: one real call, a few seconds."""
     import httpx
 
-    from labels.http_teacher import HttpTeacher, HttpTeacherConfig
-    from labels.prompts import FEWSHOT_CAPTIONS, parse_answer
+    from labels.teachers.http import HttpTeacher, HttpTeacherConfig
+    from labels.teachers.prompts import FEWSHOT_CAPTIONS, parse_answer
 
     cfg = LlmServerConfig(cache=REAL.cache, port=free_port(), start_timeout_s=60)
     pid = llm_server.start(cfg, log=lambda _: None)

@@ -25,7 +25,8 @@ def toy_method(monkeypatch):
 
 
 def test_a_registry_only_method_trains_evaluates_and_reports(toy_method, labelled_copy, tmp_path):
-    from pipeline import experiment, report
+    from pipeline.stages import experiment
+    from pipeline.report import markdown as report
 
     env = "highway-fast-v0"
     cfg = experiment.ExperimentConfig(home=str(labelled_copy), name="toy", methods=["baseline", "toy"], seeds=[0],
@@ -42,8 +43,8 @@ def test_a_registry_only_method_trains_evaluates_and_reports(toy_method, labelle
 
 
 def test_backbones_and_their_names():
-    from pipeline.common import BadInput
-    from trainer.algos import BACKBONES
+    from pipeline.infra.common import BadInput
+    from trainer.algos.registry import BACKBONES
 
     assert set(BACKBONES) == set(methods.ALGOS)
     assert all(set(t.algos) <= set(methods.ALGOS) for t in methods.TERMS.values())

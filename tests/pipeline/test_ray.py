@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from labels.store import LabelStore
-from pipeline import evaluate, experiment
+from pipeline.stages import evaluate, experiment
 
 pytestmark = pytest.mark.ray
 
@@ -109,8 +109,8 @@ def _cells(home: Path) -> list[tuple]:
 
 def test_a_failing_task_raises_its_own_error(ray_cluster):
     """A task's BadInput reaches the driver as that BadInput (exit 2, one line), not Ray's wrapper."""
-    from pipeline.backends import open_backend
-    from pipeline.common import BadInput, check_positive
+    from pipeline.infra.backends import open_backend
+    from pipeline.infra.common import BadInput, check_positive
 
     with open_backend("ray", 2) as backend:
         results = backend.map_unordered(check_positive, [("jobs", 1), ("jobs", 0)])

@@ -2,7 +2,7 @@
 
 import pyarrow.parquet as pq
 
-from pipeline import rollout
+from pipeline.stages import rollout
 
 
 def test_two_fresh_homes_give_identical_run_ids_and_rows(tmp_path):

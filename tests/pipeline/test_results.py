@@ -2,7 +2,9 @@
 
 import json
 
-from pipeline import experiment, report, results
+from pipeline.stages import experiment
+from pipeline.report import markdown as report
+from pipeline.infra import results_io as results
 
 
 def test_export_import_roundtrip_and_resume(labelled_copy, tmp_path):
@@ -34,10 +36,10 @@ def test_export_import_roundtrip_and_resume(labelled_copy, tmp_path):
 
 def test_an_llm_teachers_labels_travel_with_the_results_and_report_the_same(labelled_copy, teacher_server, tmp_path):
     """A fresh clone cannot ask the server again: the http teacher's labels and calls come with the file."""
-    from labels.http_teacher import HttpTeacherConfig
+    from labels.teachers.http import HttpTeacherConfig
     from labels.store import LabelStore
-    from pipeline import label
-    from pipeline.report_llm import LLM_HEADING, llm_lines
+    from pipeline.stages import label
+    from pipeline.report.llm import LLM_HEADING, llm_lines
 
     home = str(labelled_copy)
     http = HttpTeacherConfig(base_url=teacher_server.base_url, model="test", concurrency=4)

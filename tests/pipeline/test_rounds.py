@@ -8,9 +8,10 @@ import pytest
 
 from labels.store import LabelStore
 from labels.store.report_sql import ROUNDS_SQL
-from pipeline import report, rounds
-from pipeline.retrain import RetrainConfig, describe, train
-from pipeline.common import Artifacts, BadInput
+from pipeline.report import markdown as report
+from pipeline.stages import rounds
+from pipeline.stages.retrain import RetrainConfig, describe, train
+from pipeline.infra.common import Artifacts, BadInput
 
 TINY = dict(env_id="highway-fast-v0", timesteps=256, episodes=2, policy_obs="kinematics")  # the series' names
 
@@ -126,7 +127,7 @@ def test_rounds_on_sac_label_the_continuous_learners_own_states(labelled_copy):
     """rounds --algo sac (issue 16): SAC's retraining, its misses (the regulariser's too) and its rollout."""
     import pyarrow.parquet as pq
 
-    from pipeline import label
+    from pipeline.stages import label
 
     home = labelled_copy
     label.run(label.LabelConfig(home=str(home), tasks=["suggest", "prefer"]), log=lambda m: None)
@@ -157,8 +158,8 @@ def test_rounds_on_sac_label_the_continuous_learners_own_states(labelled_copy):
 
 def test_rounds_keep_the_gate_of_the_labels_they_extend(labelled_copy):
     """After `label --gate all`, a round asks its new keys under `all` too, not under the default gate."""
-    from labels.gates import passes
-    from pipeline import label
+    from labels.teachers.gates import passes
+    from pipeline.stages import label
 
     home = labelled_copy
     label.run(label.LabelConfig(home=str(home), tasks=["expert", "critic", "prefer"], gate="all"), log=lambda m: None)
@@ -173,7 +174,7 @@ def test_rounds_keep_the_gate_of_the_labels_they_extend(labelled_copy):
 
 
 def test_a_rollout_longer_than_a_round_would_share_round_1s_seeds(labelled_copy):
-    from pipeline.rollout import RolloutConfig
+    from pipeline.stages.rollout import RolloutConfig
 
     with pytest.raises(BadInput, match="would share its seeds"):
         RolloutConfig(home=str(labelled_copy), episodes=1001).validate()

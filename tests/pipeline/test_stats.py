@@ -1,9 +1,9 @@
-"""The report's statistics (pipeline/stats.py, rliable) against cases with known answers."""
+"""The report's statistics (pipeline/report/stats.py, rliable) against cases with known answers."""
 
 import numpy as np
 import pytest
 
-from pipeline import stats
+from pipeline.report import stats
 
 
 def test_iqm_is_the_mean_of_the_middle_half():

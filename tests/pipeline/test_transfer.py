@@ -8,11 +8,11 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from labels.captioner import Captioner, CaptionerConfig, coarse_slots, kinematics, scene_vector
-from labels.rules import RulesTeacher
+from labels.caption.scene import Captioner, CaptionerConfig, coarse_slots, kinematics, scene_vector
+from labels.teachers.rules import RulesTeacher
 from labels.store import LabelStore
-from pipeline import evaluate, retrain, shuffle
-from pipeline.common import BadInput
+from pipeline.stages import evaluate, retrain, shuffle
+from pipeline.infra.common import BadInput
 
 FAST = "highway-fast-v0"
 
@@ -53,7 +53,7 @@ def test_two_states_with_one_caption_have_one_scene_tail_and_different_captions_
 
 
 def test_scene_env_wraps_outside_the_guidance_and_the_policy_sees_the_slots():
-    from trainer.env import SceneObservation, make_env
+    from trainer.envs.factory import SceneObservation, make_env
 
     env = make_env(FAST, policy_obs="scene")
     assert isinstance(env, SceneObservation) and env.observation_space.shape == (25 + 16,)
@@ -123,12 +123,12 @@ def test_bc_on_the_scene_copies_every_label_it_trained_on(labelled_copy):
     assert card["env_steps"]["rollouts"] == q(home, "SELECT count(*) FROM trajectories")[0][0]
     assert card["env_steps"]["policy_training"] == 256  # the baseline that rolled the data out
     # its greedy action is the label on every training step (agreement recomputed here, not read back)
-    from trainer.algos import load_model
+    from trainer.algos.registry import load_model
 
     model = load_model("ppo", str(home / "models" / "bc.zip"))
     captioner = Captioner(CaptionerConfig(3, "coarse"))
     expert = dict(q(home, "SELECT state_key, action FROM expert_actions WHERE teacher = 'rules'"))
-    from trainer.bc import heldout_keys
+    from trainer.algos.bc import heldout_keys
 
     held = heldout_keys(expert, cfg.bc.holdout, cfg.seed)
     rows = q(home, "SELECT obs, state_key FROM trajectories")
@@ -143,7 +143,7 @@ def test_bc_on_the_scene_copies_every_label_it_trained_on(labelled_copy):
 
 
 def test_bc_is_deterministic_and_heldout_keys_are_a_fixed_share():
-    from trainer.bc import heldout_keys
+    from trainer.algos.bc import heldout_keys
 
     keys = [f"k{i}" for i in range(50)]
     assert heldout_keys(keys, 0.2, 0) == heldout_keys(list(reversed(keys)), 0.2, 0)
@@ -217,7 +217,7 @@ TINY = dict(env_id=FAST, timesteps=256, curve_every=128, curve_episodes=2, eval_
 
 
 def test_dagger_cells_run_their_rounds_and_clone_the_aggregate(labelled_copy):
-    from pipeline import experiment
+    from pipeline.stages import experiment
 
     home = labelled_copy
     cfg = experiment.ExperimentConfig(home=str(home), name="tr", methods=["dagger"], seeds=[0], jobs=1,
@@ -242,7 +242,7 @@ def test_dagger_cells_run_their_rounds_and_clone_the_aggregate(labelled_copy):
 
 @pytest.mark.slow  # two grids of two PPO cells with curves (~11 s): make test-slow
 def test_kickstarted_cells_start_from_bc_and_an_identical_training_is_reused(labelled_copy):
-    from pipeline import experiment
+    from pipeline.stages import experiment
 
     home = labelled_copy
     grid = dict(methods=["baseline", "bc+ppo"], seeds=[0], jobs=1, **TINY)
@@ -262,7 +262,7 @@ def test_kickstarted_cells_start_from_bc_and_an_identical_training_is_reused(lab
 
 def test_a_cloning_cell_trains_where_the_trajectories_are_out_of_reach(labelled_copy):
     """A Ray worker gets the cell's model files only: the parent reads the cloned steps and ships them."""
-    from pipeline import experiment
+    from pipeline.stages import experiment
 
     home = labelled_copy
     cfg = experiment.ExperimentConfig(home=str(home), name="ray", methods=["bc", "il"], seeds=[0], jobs=1, **TINY)
@@ -284,8 +284,8 @@ def test_a_sweep_point_that_becomes_the_default_is_adopted_by_its_training_confi
     of another name, reuses that model instead of training it again."""
     from dataclasses import replace
 
-    from pipeline import experiment
-    from pipeline.common import Artifacts
+    from pipeline.stages import experiment
+    from pipeline.infra.common import Artifacts
 
     home = labelled_copy
     grid = experiment.ExperimentConfig(home=str(home), name="val", methods=["baseline", "bc+ppo"], seeds=[0],

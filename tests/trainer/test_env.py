@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from trainer.env import env_config, make_env, make_vec_env
+from trainer.envs.factory import env_config, make_env, make_vec_env
 
 
 @pytest.mark.parametrize("env_id", ["highway-fast-v0"])

@@ -1,4 +1,4 @@
-"""The whole-frame kernels (trainer/fast_kernels.py, fast_frame.py) against highway-env's own code."""
+"""The whole-frame kernels (trainer/envs/fastsim/kernels.py, fast_frame.py) against highway-env's own code."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ from highway_env import utils
 from highway_env.road.road import Road
 from highway_env.vehicle.behavior import IDMVehicle
 
-from trainer import fast_frame, fast_kernels
-from trainer.env import make_env
-from trainer.sim_check import cautious_policy, first_difference, fixed_actions, record, record_policy
+from trainer.envs.fastsim import frame as fast_frame, kernels as fast_kernels
+from trainer.envs.factory import make_env
+from trainer.envs.fastsim.equivalence import cautious_policy, first_difference, fixed_actions, record, record_policy
 
 
 def _fast_scene(seed: int, steps: int = 4):

@@ -12,10 +12,10 @@ import pytest
 from highway_env.road.road import Road
 from highway_env.vehicle.behavior import IDMVehicle
 
-from trainer import fast_sim
-from trainer.env import make_env
-from trainer.fast_sim import FastRoad, FastRoadNetwork, HighwayVersionError, check_highway_version, scalar_clip
-from trainer.sim_check import first_difference, fixed_actions, record
+from trainer.envs.fastsim import road as fast_sim
+from trainer.envs.factory import make_env
+from trainer.envs.fastsim.road import FastRoad, FastRoadNetwork, HighwayVersionError, check_highway_version, scalar_clip
+from trainer.envs.fastsim.equivalence import first_difference, fixed_actions, record
 
 SEEDS = [0, 1, 2, 3, 4]
 
@@ -152,14 +152,14 @@ def test_collision_broad_phase_matches_stock():
 
 
 def test_registered_ids_are_not_confused_with_stock():
-    assert gym.spec("llmppo/highway-v0-fastsim").entry_point == "trainer.fast_sim:FastHighwayEnv"
+    assert gym.spec("llmppo/highway-v0-fastsim").entry_point == "trainer.envs.fastsim.road:FastHighwayEnv"
     assert make_env("highway-fast-v0").unwrapped.config["lanes_count"] == 3
 
 
 def test_axis_aligned_lane_projects_like_stock_bit_for_bit():
     from highway_env.road.lane import StraightLane
 
-    from trainer.fast_sim import AxisAlignedLane
+    from trainer.envs.fastsim.road import AxisAlignedLane
 
     rng = np.random.default_rng(1)
     special = [0.0, -0.0, 4.0, -4.0, 1e-300, -1e-300, 1e300, np.inf, -np.inf, np.nan]
@@ -181,8 +181,8 @@ def test_ppo_trains_the_same_model_on_either_simulator():
     """Why --sim is not part of a run's identity: same trajectories, so the same weights."""
     import torch
 
-    from trainer.env import make_vec_env
-    from trainer.ppo import PPOConfig, make_ppo
+    from trainer.envs.factory import make_vec_env
+    from trainer.algos.ppo import PPOConfig, make_ppo
 
     weights = []
     for sim in ("stock", "fast"):
@@ -206,7 +206,7 @@ def test_fast_core_refuses_a_numpy_that_rounds_differently(monkeypatch):
 
 def _policy_pair(args):
     seed, policy = args
-    from trainer.sim_check import record_policy
+    from trainer.envs.fastsim.equivalence import record_policy
 
     return record_policy("highway-v0", "stock", seed, policy), record_policy("highway-v0", "fast", seed, policy)
 
@@ -215,9 +215,9 @@ def _policy_pair(args):
 def test_fast_equals_stock_on_full_policy_driven_highway_v0_episodes():
     """Full-length closed-loop episodes (issue #17): 6 seeds under an observation-driven rule,
     then 3 under a PPO trained 1024 steps on the fast core (about 2 minutes on 2 cores)."""
-    from trainer.env import make_vec_env
-    from trainer.ppo import PPOConfig, make_ppo
-    from trainer.sim_check import cautious_policy, record_policy, sb3_policy
+    from trainer.envs.factory import make_vec_env
+    from trainer.algos.ppo import PPOConfig, make_ppo
+    from trainer.envs.fastsim.equivalence import cautious_policy, record_policy, sb3_policy
 
     seeds = [10_000 + k for k in range(6)]
     with ProcessPoolExecutor(2, mp_context=mp.get_context("spawn")) as pool:

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from labels.captioner import Captioner
-from trainer.env import make_env
-from trainer.guidance import CriticShaping, ImitationBonus, LabelTable, PreferenceReward, SimilarityReward, decay
+from labels.caption.scene import Captioner
+from trainer.envs.factory import make_env
+from trainer.guidance.wrappers import CriticShaping, ImitationBonus, LabelTable, PreferenceReward, SimilarityReward, decay
 
 ACTIONS = [3, 1, 0, 4, 2, 1, 1, 3, 2, 0]
 IMITATION = {"beta": 0.3, "alpha": 0.2, "schedule": "linear", "final": 0.5}
@@ -140,7 +140,7 @@ def test_ellm_reads_the_column_of_the_action_taken():
 
 
 def test_ellm_reads_a_continuous_action_as_its_captioned_meta_action():
-    from labels.action_captioner import meta_action
+    from labels.caption.action import meta_action
     from labels.vocab import LANE_RIGHT, SLOWER
 
     env, cap = make_env("highway-fast-v0", actions="continuous"), Captioner()

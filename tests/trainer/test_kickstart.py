@@ -5,9 +5,9 @@ import torch as th
 from stable_baselines3 import PPO
 
 from labels.vocab import N_ACTIONS
-from trainer.env import make_vec_env
-from trainer.kickstart import KickstartPPO
-from trainer.ppo import PPOConfig, make_ppo, weights_sha256
+from trainer.envs.factory import make_vec_env
+from trainer.algos.kickstart import KickstartPPO
+from trainer.algos.ppo import PPOConfig, make_ppo, weights_sha256
 
 from upstream import FAVOURED, assert_upstream_plus_marked_lines
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import torch
 
-from trainer.callbacks import LearningCurve
-from trainer.env import make_env, make_vec_env
-from trainer.ppo import PPOConfig, make_ppo
+from trainer.eval.callbacks import LearningCurve
+from trainer.envs.factory import make_env, make_vec_env
+from trainer.algos.ppo import PPOConfig, make_ppo
 
 
 def _train(with_curve: bool):
@@ -24,7 +24,7 @@ def test_curve_points_and_identical_training():
     assert [p["timesteps"] for p in curve.points] == [0, 64, 128, 192]
     # the last point is the trained policy on the curve seeds 40000+i: run those episodes here by hand
     from labels.vocab import CURVE
-    from trainer.metrics import run_episode
+    from trainer.eval.metrics import run_episode
 
     env = make_env("highway-fast-v0")
     by_hand = [run_episode(env, curved, seed=CURVE.seed(i)) for i in range(2)]

@@ -1,14 +1,14 @@
-"""Reference drivers and teachers followed through their labels (trainer/policies.py)."""
+"""Reference drivers and teachers followed through their labels (trainer/eval/policies.py)."""
 
 import numpy as np
 import pyarrow.parquet as pq
 
-from labels.captioner import Captioner, CaptionerConfig
+from labels.caption.scene import Captioner, CaptionerConfig
 from labels.store import LabelStore
 from labels.vocab import IDLE, SLOWER
-from trainer.env import make_env
-from trainer.metrics import run_episode
-from trainer.policies import REFERENCE_POLICIES, LabelPolicy, RandomPolicy, RulesPolicy
+from trainer.envs.factory import make_env
+from trainer.eval.metrics import run_episode
+from trainer.eval.policies import REFERENCE_POLICIES, LabelPolicy, RandomPolicy, RulesPolicy
 
 
 def test_rules_policy_is_the_stored_labels(tiny_home):

@@ -3,12 +3,12 @@ import pytest
 import torch as th
 from stable_baselines3 import PPO
 
-from labels.captioner import Captioner
+from labels.caption.scene import Captioner
 from labels.vocab import N_ACTIONS
-from trainer.env import make_env, make_vec_env
-from trainer.guidance import LabelTable
-from trainer.ppo import PPOConfig, make_ppo
-from trainer.prll import PRLLPPO, PRLLRolloutBuffer, SimilarityLookup
+from trainer.envs.factory import make_env, make_vec_env
+from trainer.guidance.wrappers import LabelTable
+from trainer.algos.ppo import PPOConfig, make_ppo
+from trainer.algos.prll_ppo import PRLLPPO, PRLLRolloutBuffer, SimilarityLookup
 
 from upstream import FAVOURED, FavourOne, assert_upstream_plus_marked_lines
 

@@ -8,9 +8,9 @@ import torch as th
 from stable_baselines3 import DQN
 from stable_baselines3.common.buffers import ReplayBuffer
 
-from trainer.env import make_vec_env
-from trainer.prll_dqn import DQNConfig, PRLLDQN, expected_similarity, make_dqn
-from trainer.prll_replay import PRLLReplayBuffer
+from trainer.envs.factory import make_vec_env
+from trainer.algos.prll_dqn import DQNConfig, PRLLDQN, expected_similarity, make_dqn
+from trainer.algos.buffers import PRLLReplayBuffer
 from upstream import FAVOURED, FavourOne, assert_upstream_plus_marked_lines, marked_diff
 
 SMALL = DQNConfig(learning_starts=32, batch_size=32, target_update_interval=32)

@@ -8,10 +8,10 @@ import pytest
 import torch as th
 from stable_baselines3 import SAC
 
-from labels.action_captioner import meta_action
+from labels.caption.action import meta_action
 from labels.vocab import N_ACTIONS
-from trainer.env import make_vec_env
-from trainer.prll_sac import PRLLSAC, SACConfig, make_sac, region_probabilities
+from trainer.envs.factory import make_vec_env
+from trainer.algos.prll_sac import PRLLSAC, SACConfig, make_sac, region_probabilities
 from upstream import FAVOURED, FavourOne, assert_upstream_plus_marked_lines
 
 SMALL = SACConfig(learning_starts=32, batch_size=32)
@@ -40,7 +40,7 @@ def test_region_masses_match_the_captioner_on_samples():
 def test_region_masses_match_200k_squashed_samples_at_the_edges():
     """Monte Carlo at the hard cases: a mean on a threshold, a very wide and a very narrow std, saturated
     means. 200k tanh-squashed samples per case, read by the captioner itself; within 0.003."""
-    from labels import action_captioner as ac
+    from labels.caption import action as ac
 
     on_edges = [np.arctanh(ac.ACCEL_HOLD), np.arctanh(ac.STEER_STRAIGHT)]
     cases = [(on_edges, [0.1, 0.01]), ([0.0, 0.0], [7.0, 7.0]), ([0.3, -0.01], [0.001, 0.001]),
@@ -58,7 +58,7 @@ def test_region_masses_match_200k_squashed_samples_at_the_edges():
 def reference_region_probabilities(mean: th.Tensor, std: th.Tensor) -> th.Tensor:
     """The masses written column by column, as before the op-lean rewrite (the second version, commit 17e7084:
     one CDF call for the four edges)."""
-    from labels import action_captioner as ac
+    from labels.caption import action as ac
     from labels.vocab import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, SLOWER
 
     edges = th.tensor(np.arctanh([-ac.STEER_STRAIGHT, ac.STEER_STRAIGHT, -ac.ACCEL_HOLD, ac.ACCEL_HOLD]), dtype=th.float32)

@@ -1,0 +1,62 @@
+"""Results files: an experiment's finished cells, curves and evaluations in a small JSON file.
+
+Compute is what limits the evidence here (2 cores), so results must accumulate across
+sessions and machines: ``export`` writes what the store holds for an experiment (no models,
+no labels, no trajectories), ``import`` adds it to another home. An imported cell counts as
+finished for ``llmppo experiment`` when its config and labels digest match (its model file
+is not there: it was trained elsewhere), so a later run adds cells without redoing or
+losing the earlier ones; ``llmppo report`` reads imported rows like any other.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from labels.store import LabelStore, StoreError
+from pipeline.infra.common import Artifacts, BadInput, atomic_write_json
+
+
+@dataclass
+class ResultsConfig:
+    """Settings of ``llmppo results export|import``."""
+
+    home: str = "artifacts"
+    experiment: str = "main"
+    path: str = "results/main.json"
+    """The results file to write (export) or read (import)."""
+
+
+def export(cfg: ResultsConfig, log=print) -> dict:
+    art = Artifacts(cfg.home)
+    if not art.store.exists():
+        raise BadInput(f"no label store at {art.store}; nothing to export")
+    with LabelStore(art.store, read_only=True) as store:
+        data = store.export_experiment(cfg.experiment)
+    if not data["experiment_cells"]:
+        raise BadInput(f"experiment {cfg.experiment!r} has no finished cells in {art.store}")
+    atomic_write_json(Path(cfg.path), data)
+    counts = {t: len(data[t]) for t in LabelStore.RESULT_TABLES}
+    log(f"results: wrote {cfg.path} ({', '.join(f'{n} {t}' for t, n in counts.items())})")
+    return counts
+
+
+def import_(cfg: ResultsConfig, log=print) -> dict:
+    path = Path(cfg.path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise BadInput(f"no results file {path}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise BadInput(f"{path} is not a results file: {exc}") from None
+    if not isinstance(data, dict):
+        raise BadInput(f"{path} is not a results file")
+    art = Artifacts(cfg.home)
+    try:
+        with LabelStore(art.store) as store:
+            added = store.import_experiment(data)
+    except StoreError as exc:
+        raise BadInput(f"{path}: {exc}") from None
+    log(f"results: imported {path} into {art.store} ({', '.join(f'{n} new {t}' for t, n in added.items())})")
+    return added

@@ -1,0 +1,336 @@
+"""Stage 4, evaluate: every policy on the same fixed seeds, with what a braking policy cannot game.
+
+Policies: the PPO models under ``models/`` (baseline, il, rs, ...), each teacher followed
+through its labels (``teacher:rules``, ``teacher:http:...``) and the reference drivers
+(``ref:always-slower``, ``ref:always-idle``, ``ref:random``). The references run every
+time: on highway-v0 always-SLOWER scores SR 100% and SS_mean 30, so the paper's columns
+alone would rank a brake pedal first. Every row also shows the env's own return (the
+objective highway-env defines: speed, right lane, no crash), mean speed, distance and the
+action mix; tables rank by env return.
+
+Each (policy, identity, protocol) gets a run id; its episodes are stored in
+``evaluations`` and never recomputed, so re-running only prints the table.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from contextlib import closing
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+from labels.caption.scene import Captioner, CaptionerConfig
+from labels.teachers.rules import RULES_VERSION
+from labels.store import LabelStore, StoreError
+from labels.vocab import ACTION_NAMES, EVAL_RANGES
+from pipeline.infra import backends
+from pipeline import defaults, methods
+from pipeline.infra.common import check_env_and_sim, Artifacts, BadInput, check_positive, check_protocol, config_hash, model_identity
+from trainer.envs.factory import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, lanes_count, make_env, policy_captioner, policy_obs_of
+from trainer.eval.metrics import run_episode
+from trainer.eval.policies import REFERENCE_POLICIES
+from labels.vocab import DEFAULT_GRANULARITY
+
+RULES_POLICY = "teacher:rules"
+TEACHER_PREFIX = "teacher:"
+REFERENCE_PREFIX = "ref:"
+REFERENCES = [REFERENCE_PREFIX + name for name in REFERENCE_POLICIES]
+PAPER_TABLE1 = {  # LLM-PPO Driver, Table 1 (highway-v0): SR %, SS_mean, SS_min
+    "baseline": (70.0, 25.16, 2),
+    "rs": (76.0, 27.22, 6),
+    "il": (82.0, 27.85, 8),
+}
+REFERENCE_LABELS = {
+    "ref:always-slower": "reference: always SLOWER",
+    "ref:always-idle": "reference: always IDLE",
+    "ref:random": "reference: uniform random",
+}
+
+
+def policy_label(policy: str) -> str:
+    """A policy's row name in tables and figures."""
+    if policy in REFERENCE_LABELS:
+        return REFERENCE_LABELS[policy]
+    if policy.startswith(TEACHER_PREFIX):
+        return f"teacher {policy[len(TEACHER_PREFIX):]} via its labels"
+    return methods.display(policy)
+
+
+def is_reference(policy: str) -> bool:
+    """References and teachers: the rows a trained policy is read against."""
+    return policy.startswith((REFERENCE_PREFIX, TEACHER_PREFIX))
+
+
+@dataclass
+class EvaluateConfig:
+    """Settings of the evaluate stage."""
+
+    home: str = "artifacts"
+    env_id: str = DEFAULT_ENV
+    episodes: int = defaults.EVAL_EPISODES
+    """Evaluation episodes per policy, on the evaluation seeds 10000 + i (labels/vocab.py), the same for all."""
+    max_steps: int = EPISODE_STEPS
+    policies: list[str] = field(default_factory=list)
+    """Policies: model names under models/, teacher:<name>, ref:<name>; default: every model, teacher and reference."""
+    granularity: str = DEFAULT_GRANULARITY
+    """Captioner granularity the teacher policies read."""
+    sim: str = DEFAULT_SIM
+    """Simulator: fast (exact fast core, the default) or stock (highway-env's own code).
+    Both give the same trajectories, so the choice is not part of any run's identity."""
+    references: bool = True
+    """Evaluate the reference drivers and teachers too (the experiment stage turns this off per cell)."""
+    seed_range: str = "evaluation"
+    """evaluation (seeds 10000+i: the numbers to report) or validation (30000+i: where settings are chosen)."""
+
+    @property
+    def seeds(self):
+        return EVAL_RANGES[self.seed_range]
+
+    def validate(self) -> None:
+        check_env_and_sim(self.env_id, self.sim)
+        check_positive("episodes", self.episodes)
+        check_protocol(self.max_steps, granularity=self.granularity)
+        if self.seed_range not in EVAL_RANGES:
+            raise BadInput(f"unknown seed range {self.seed_range!r}; use {' or '.join(EVAL_RANGES)}")
+        if self.episodes > self.seeds.size:
+            raise BadInput(f"episodes must be at most {self.seeds.size} (the {self.seed_range} seed range)")
+
+    @property
+    def captioner(self) -> Captioner:
+        return Captioner(CaptionerConfig(lanes_count(self.env_id), self.granularity))
+
+
+def store_teachers(cfg: EvaluateConfig, art: Artifacts) -> list[str]:
+    """Teachers with expert labels under this env's captioner, besides the rules (always there)."""
+    if not art.store.exists():
+        return []
+    try:
+        with LabelStore(art.store, read_only=True) as store:
+            found = store.expert_teachers(cfg.captioner.version)
+    except StoreError:
+        return []
+    return [TEACHER_PREFIX + t for t in found if t != "rules"]
+
+
+def discover_policies(cfg: EvaluateConfig, art: Artifacts) -> list[str]:
+    if cfg.policies:
+        known = set(REFERENCES) | {RULES_POLICY} | set(store_teachers(cfg, art))
+        for p in cfg.policies:
+            if p.startswith((REFERENCE_PREFIX, TEACHER_PREFIX)):
+                if p not in known:
+                    raise BadInput(f"unknown policy {p!r}; references and teachers here: {', '.join(sorted(known))}")
+            elif not art.model(p).exists():
+                raise BadInput(f"no model {art.model(p)}; train it with `llmppo retrain` or drop it from --policy")
+        return list(cfg.policies)
+    found = sorted(p.stem for p in art.models.glob("*.zip")) if art.models.exists() else []
+    extra = [RULES_POLICY, *store_teachers(cfg, art), *REFERENCES] if cfg.references else []
+    return sorted(found, key=methods.rank) + extra
+
+
+def eval_run_id(cfg: EvaluateConfig, art: Artifacts, policy: str) -> str:
+    if policy == RULES_POLICY:
+        identity = f"rules:{RULES_VERSION}:{cfg.captioner.version}"
+    elif policy.startswith(TEACHER_PREFIX):
+        identity = f"labels:{policy}:{cfg.captioner.version}:{_teacher_labels(cfg, art, policy)[1]}"
+    elif policy.startswith(REFERENCE_PREFIX):
+        identity = policy
+    else:
+        identity = model_identity(art, policy)
+    return "eval-" + config_hash({"policy": policy, "identity": identity, "env": cfg.env_id, "episodes": cfg.episodes,
+                                  "max_steps": cfg.max_steps, "seed_base": cfg.seeds.base})
+
+
+def _teacher_labels(cfg: EvaluateConfig, art: Artifacts, policy: str) -> tuple[dict[str, int], str]:
+    """A stored teacher's expert labels (its only prompt version) and their digest."""
+    from labels.store import labels_digest
+
+    teacher = policy[len(TEACHER_PREFIX):]
+    with LabelStore(art.store, read_only=True) as store:
+        pvs = store.prompt_versions("expert", teacher)
+        if len(pvs) != 1:
+            raise BadInput(f"teacher {teacher!r} has expert labels under {len(pvs)} prompt versions; cannot pick one")
+        expert = store.load_expert(teacher, pvs[0])
+    return expert, labels_digest(expert, {})
+
+
+def make_agent(cfg: EvaluateConfig, policy: str, expert: dict[str, int] | None = None):
+    """The object with ``predict`` that drives ``policy``; ``expert``: a stored teacher's labels, read already."""
+    if policy == RULES_POLICY:
+        from trainer.eval.policies import RulesPolicy
+
+        return RulesPolicy(cfg.captioner)
+    if policy.startswith(TEACHER_PREFIX):
+        from trainer.eval.policies import LabelPolicy
+
+        if expert is None:
+            expert = _teacher_labels(cfg, Artifacts(cfg.home), policy)[0]
+        return LabelPolicy(cfg.captioner, expert)
+    if policy.startswith(REFERENCE_PREFIX):
+        return REFERENCE_POLICIES[policy[len(REFERENCE_PREFIX):]]()
+    from trainer.algos.registry import load_model
+
+    return load_model(model_algo(Artifacts(cfg.home), policy), str(Artifacts(cfg.home).model(policy)))
+
+
+def model_training(art: Artifacts, policy: str) -> dict:
+    """A saved model's recorded training config ({} for references, teachers and a model without a readable card)."""
+    import json
+
+    if policy.startswith((REFERENCE_PREFIX, TEACHER_PREFIX)):
+        return {}
+    try:
+        return json.loads(art.model_card(policy).read_text()).get("training") or {}
+    except (OSError, ValueError):
+        return {}  # a model without a readable card: SB3's PPO on Kinematics, as before backbones
+
+
+def model_algo(art: Artifacts, policy: str) -> str:
+    """The backbone a saved model was trained with, as its card records it (PPO when it names none)."""
+    return model_training(art, policy).get("algo", methods.DEFAULT_ALGO)
+
+
+def policy_env(cfg: EvaluateConfig, policy: str, agent=None):
+    """The evaluation env of ``policy``: its backbone's actions and the observation it was trained on.
+
+    A scene model sees the caption's slots of its own granularity; on a road that captions
+    otherwise (another lane count), or when the model's input does not fit the env's, BadInput names both.
+    """
+    art = Artifacts(cfg.home)
+    training = model_training(art, policy)
+    actions = methods.ALGOS[training.get("algo", methods.DEFAULT_ALGO)].actions  # SAC drives with ContinuousAction
+    policy_obs, granularity = policy_obs_of(training)
+    if policy_obs == "scene" and training.get("env_id", cfg.env_id) != cfg.env_id:
+        trained = policy_captioner(training["env_id"], granularity).version
+        here = policy_captioner(cfg.env_id, granularity).version
+        raise BadInput(f"model {policy} sees the scene observation captioned {trained}, but {cfg.env_id} "
+                       f"captions {here}: evaluate it on {training['env_id']}")
+    env = make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim, actions=actions, policy_obs=policy_obs,
+                   granularity=granularity)
+    space = getattr(agent, "observation_space", None)
+    if space is not None and tuple(space.shape) != tuple(env.observation_space.shape):
+        env.close()
+        raise BadInput(f"model {policy} takes observations of shape {tuple(space.shape)}, but its recorded policy "
+                       f"observation {policy_obs!r} on {cfg.env_id} gives {tuple(env.observation_space.shape)}")
+    return env
+
+
+def evaluate_policy(cfg: EvaluateConfig, policy: str, run_id: str, expert: dict[str, int] | None = None) -> list[dict]:
+    """Run ``cfg.episodes`` deterministic episodes of one policy; return evaluation rows."""
+    import torch
+
+    torch.set_num_threads(1)
+    agent = make_agent(cfg, policy, expert)
+    env = policy_env(cfg, policy, agent)
+    rows = []
+    for i in range(cfg.episodes):
+        r = run_episode(env, agent, seed=cfg.seeds.seed(i), episode=i)
+        rows.append({"run_id": run_id, "policy": policy, "env_id": cfg.env_id, "max_steps": cfg.max_steps} | r.row())
+    env.close()
+    return rows
+
+
+def evaluate_shipped(cfg: EvaluateConfig, policy: str, run_id: str, files: dict[str, bytes],
+                     expert: dict[str, int] | None) -> list[dict]:
+    """``evaluate_policy`` where the driver's disk may be out of reach (a Ray task on another
+    machine): the model comes as bytes into a scratch home, a stored teacher's labels as a dict."""
+    with tempfile.TemporaryDirectory(prefix="llmppo-eval-") as scratch:
+        backends.unpack(Path(scratch), files)
+        return evaluate_policy(replace(cfg, home=scratch), policy, run_id, expert)
+
+
+NORM_FLOOR = REFERENCE_PREFIX + "always-slower"
+NORM_TOP = RULES_POLICY
+"""The normalised score's anchors, on the same seeds: 0 is braking, 1 the teacher followed through its labels."""
+
+
+def normalised_score(env_return: float, floor: float | None, top: float | None) -> float | None:
+    """(return - always-SLOWER's) / (the teacher's - always-SLOWER's); None without both anchors or a window."""
+    if floor is None or top is None or top == floor:
+        return None
+    return (env_return - floor) / (top - floor)
+
+
+def anchors(rows: list[dict]) -> tuple[float | None, float | None]:
+    """The mean env returns of always-SLOWER and of the rules teacher among summary rows (None if absent)."""
+    by = {r["policy"]: r["mean_return"] for r in rows}
+    return by.get(NORM_FLOOR), by.get(NORM_TOP)
+
+
+TABLE_HEADER = (f"{'policy':<38} {'return':>7} {'norm':>5} {'SR%':>6} {'speed':>6} {'dist m':>7} {'SS_min':>6} {'SS_mean':>7}  "
+                f"action mix % ({'/'.join(a.replace('LANE_', '') for a in ACTION_NAMES)})")
+
+
+def format_row(label: str, r: dict, norm: float | None = None) -> str:
+    mix = "/".join(f"{100 * x:.0f}" for x in r["action_mix"])
+    norm_text = "-" if norm is None else f"{norm:.2f}"
+    return (f"{label:<38} {r['mean_return']:>7.2f} {norm_text:>5} {r['sr']:>6.1f} {r['mean_speed']:>6.2f} {r['distance']:>7.1f} "
+            f"{r['ss_min']:>6} {r['ss_mean']:>7.2f}  {mix}")
+
+
+def format_table(rows: list[dict], env_id: str, max_steps: int) -> str:
+    """Trained policies ranked by env return, then the references and teachers on the same seeds."""
+    trained = sorted((r for r in rows if not is_reference(r["policy"])), key=lambda r: -r["mean_return"])
+    refs = sorted((r for r in rows if is_reference(r["policy"])), key=lambda r: -r["mean_return"])
+    episodes = sorted({r["episodes"] for r in rows})
+    lines = [
+        f"Evaluation on {env_id}: {'/'.join(map(str, episodes))} episodes of at most {max_steps} steps, the same "
+        "seeds for every policy; ranked by env return (highway-env's own reward, no guidance term)",
+        TABLE_HEADER,
+    ]
+    floor, top = anchors(rows)
+    lines += [format_row(policy_label(r["policy"]), r, normalised_score(r["mean_return"], floor, top)) for r in trained]
+    if refs:
+        lines.append("-- on the same seeds:")
+        lines += [format_row(policy_label(r["policy"]), r, normalised_score(r["mean_return"], floor, top)) for r in refs]
+    paper = "; ".join(f"{m} SR {sr:.0f}% SS_mean {ss:.2f} SS_min {mn}" for m, (sr, ss, mn) in PAPER_TABLE1.items())
+    lines.append("(norm = (return - always SLOWER's) / (the rules teacher's via its labels - always SLOWER's): "
+                 "0 is braking, 1 the teacher)")
+    lines.append(f"(paper, LLM-PPO Driver Table 1, highway-v0: {paper}. SR% = episodes without a crash; "
+                 "always SLOWER reaches SR 100% there, so read SR beside return and speed)")
+    return "\n".join(lines)
+
+
+def run(cfg: EvaluateConfig, jobs: int = 1, log=print, backend: str = defaults.BACKEND,
+        ray_address: str | None = None) -> dict:
+    """Evaluate the policies not evaluated yet with this protocol, on ``backend``; return the table."""
+    cfg.validate()
+    backends.check(backend, ray_address)
+    check_positive("jobs", jobs)
+    discover_policies(cfg, Artifacts(cfg.home))  # bad input fails before a Ray starts
+    with backends.open_backend(backend, jobs, ray_address, log=log) as opened:
+        return run_on(cfg, opened, log)
+
+
+def run_on(cfg: EvaluateConfig, backend, log=print) -> dict:
+    """``run`` on a backend that is open already (the experiment stage's)."""
+    cfg.validate()
+    art = Artifacts(cfg.home)
+    policies = discover_policies(cfg, art)
+    run_ids = {p: eval_run_id(cfg, art, p) for p in policies}
+    with LabelStore(art.store) as store:
+        todo = [p for p in policies if not store.has_evaluation(run_ids[p], p, cfg.episodes)]
+    started = time.time()
+    if todo:
+        log(f"evaluate: {len(todo)} of {len(policies)} policies x {cfg.episodes} episodes on {cfg.env_id}")
+        if backend.ships_files:
+            rel = Artifacts("")
+            calls = [(cfg, p, run_ids[p],
+                      {} if is_reference(p) else backends.pack(art.home, [str(rel.model(p)), str(rel.model_card(p))]),
+                      _teacher_labels(cfg, art, p)[0] if p.startswith(TEACHER_PREFIX) and p != RULES_POLICY else None)
+                     for p in todo]
+            fn = evaluate_shipped
+        else:
+            calls, fn = [(cfg, p, run_ids[p]) for p in todo], evaluate_policy
+        with closing(backend.map_unordered(fn, calls)) as results:
+            for rows in results:  # each policy as it finishes: a crash loses only the unfinished
+                with LabelStore(art.store) as store:
+                    store.add_evaluations(rows)
+                log(f"evaluate: {rows[0]['policy']} done")
+    else:
+        log("evaluate: every policy already evaluated with this protocol; printing the stored results")
+    with LabelStore(art.store) as store:
+        summary = {r["policy"]: r for r in store.evaluation_summary(list(run_ids.values()))}
+    rows = [summary[p] for p in policies if p in summary]
+    table = format_table(rows, cfg.env_id, cfg.max_steps)
+    return {"rows": rows, "run_ids": run_ids, "table": table, "seconds": round(time.time() - started, 1)}

@@ -1,0 +1,509 @@
+"""Experiment stage: a grid of methods x training seeds x swept settings, on one label store.
+
+Every cell is one retraining (pipeline/stages/retrain.py) with a learning curve, then the same
+final evaluation for all (pipeline/stages/evaluate.py: seeds 10000+i, greedy actions). All cells
+share the baseline rollout and the label store that ``make rollout label`` built, the
+budget and the evaluation seeds, so their numbers are comparable.
+
+Resumable: a cell is finished when ``experiment_cells`` has it with the same config,
+labels and model file; it is then skipped. A killed cell left no model (models are
+renamed into place when complete), so it is trained again. Cells run ``jobs`` at a time
+in worker processes, or as Ray tasks on a cluster (pipeline/infra/backends.py); either way only
+this process writes to the store (one transaction per cell), and the numbers are the same.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import sys
+import tempfile
+import time
+from contextlib import closing
+from dataclasses import dataclass, field, replace
+from datetime import datetime, timezone
+from pathlib import Path
+
+from tqdm import tqdm
+
+from labels.store import LabelStore, StoreBusyError
+from pipeline.infra.common import check_env_and_sim, Artifacts, BadInput, check_positive, check_protocol, config_hash, file_sha256
+from labels.vocab import EVAL_RANGES
+from pipeline.infra import backends
+from pipeline import defaults, methods
+from pipeline.stages import evaluate
+from pipeline.stages.evaluate import EvaluateConfig, eval_run_id, evaluate_policy
+from pipeline.stages.retrain import CurveSpec, RetrainConfig, load_labels, train
+from trainer.envs.factory import DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS
+from labels.vocab import DEFAULT_GRANULARITY
+
+SWEEPABLE = methods.sweepable()
+
+
+def parse_sweep(text: str) -> tuple[str, list[float]]:
+    """``"alpha=0.1,0.2,0.5"`` -> ("alpha", [0.1, 0.2, 0.5])."""
+    name, sep, values = text.partition("=")
+    name = name.strip()
+    if not sep or name not in SWEEPABLE:
+        raise BadInput(f"bad sweep {text!r}; use <setting>=<v1>,<v2>,... with setting one of {', '.join(SWEEPABLE)}")
+    try:
+        parsed = [float(v) for v in values.replace(" ", ",").split(",") if v.strip()]
+    except ValueError:
+        raise BadInput(f"bad sweep {text!r}: values must be numbers") from None
+    if not parsed:
+        raise BadInput(f"bad sweep {text!r}: no values")
+    if not all(math.isfinite(v) for v in parsed):
+        raise BadInput(f"bad sweep {text!r}: values must be finite numbers")
+    return name, parsed
+
+
+@dataclass
+class ExperimentConfig:
+    """Settings of the experiment stage."""
+
+    home: str = "artifacts"
+    name: str = "main"
+    """Experiment name: models go to models/exp/<name>/, rows to experiment_cells."""
+    methods: list[str] = field(default_factory=lambda: list(defaults.EXPERIMENT_METHODS))
+    algos: list[str] = field(default_factory=lambda: [methods.DEFAULT_ALGO])
+    """Backbones (pipeline/methods.py ALGOS); each method runs on those it is defined on, its cells
+    named ``<method>-<algo>-s<seed>`` off PPO (and their method column ``<method>-<algo>``)."""
+    seeds: list[int] = field(default_factory=lambda: list(defaults.EXPERIMENT_SEEDS))
+    sweeps: dict[str, list[float]] = field(default_factory=dict)
+    """Setting -> values; each value is a cell per seed for every listed method that uses it."""
+    env_id: str = DEFAULT_ENV
+    timesteps: int = defaults.TIMESTEPS
+    """PPO budget of every cell (env steps)."""
+    max_steps: int = EPISODE_STEPS
+    eval_episodes: int = defaults.EVAL_EPISODES
+    """Final evaluation episodes per cell (the evaluation seeds 10000+i, the same for every cell and reference)."""
+    curve_every: int = 0
+    """Learning-curve interval in env steps; 0 picks timesteps / 5 (defaults.CURVE_POINTS)."""
+    eval_seeds: str = "evaluation"
+    """Final evaluation on the evaluation seeds (to report) or the validation seeds (to choose settings on)."""
+    curve_episodes: int = defaults.CURVE_EPISODES
+    """Learning-curve episodes per point (the curve seeds 40000+i, labels/vocab.py)."""
+    teacher: str = "rules"
+    granularity: str = DEFAULT_GRANULARITY
+    sim: str = DEFAULT_SIM
+    jobs: int = defaults.JOBS
+    """Cells trained side by side (processes); 2 uses both cores of this machine. With ``ray`` and
+    no address: the CPUs of the local Ray it starts (on a cluster, Ray's CPUs decide)."""
+    policy_obs: str = DEFAULT_POLICY_OBS
+    """What every cell's policy sees, the baseline's included (RetrainConfig.policy_obs): one per grid."""
+    dagger_rounds: int = defaults.ROUNDS
+    """dagger cells: labelling rounds with bc as the learner; the cell clones the aggregate of all of them."""
+    dagger_episodes: int = defaults.ROLLOUT_EPISODES
+    """dagger cells: episodes rolled out (and labelled) per round."""
+    on_miss: str = "none"
+    """Every cell's miss policy (RetrainConfig.on_miss): part of each guided cell's config when not none."""
+    backend: str = defaults.BACKEND
+    """local (a process pool on this machine) or ray (Ray tasks); not part of any cell's identity:
+    both give the same numbers."""
+    ray_address: str | None = None
+    """Ray cluster to join (``auto``, ``host:6379``, ``ray://host:10001``); none: start a local Ray."""
+
+    def validate(self) -> None:
+        if not self.name or not self.name.replace("-", "").replace("_", "").isalnum():
+            raise BadInput(f"bad experiment name {self.name!r}: use letters, digits, - and _")
+        unknown = [m for m in self.methods if m not in methods.METHODS]
+        if unknown or not self.methods:
+            raise BadInput(f"unknown method(s) {', '.join(unknown) or '(none)'}; use {', '.join(methods.METHODS)}")
+        if not self.algos or len(set(self.algos)) != len(self.algos) or not set(self.algos) <= set(methods.ALGOS):
+            raise BadInput(f"algos must be distinct backbones of {', '.join(methods.ALGOS)}, got {self.algos}")
+        for m in self.methods:
+            if not any(self.algos_of(m)):
+                methods.get(m).check_algo(self.algos[0])  # raises: the method runs on none of them
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds) or any(s < 0 for s in self.seeds):
+            raise BadInput(f"seeds must be distinct non-negative integers, got {self.seeds}")
+        check_env_and_sim(self.env_id, self.sim)
+        for n in ("timesteps", "eval_episodes", "curve_episodes", "jobs", "dagger_rounds", "dagger_episodes"):
+            check_positive(n, getattr(self, n))
+        backends.check(self.backend, self.ray_address)
+        check_protocol(self.max_steps, granularity=self.granularity)
+        if self.eval_seeds not in EVAL_RANGES:
+            raise BadInput(f"unknown seed range {self.eval_seeds!r}; use {' or '.join(EVAL_RANGES)}")
+        if self.curve_every < 0:
+            raise BadInput("curve_every must be >= 0")
+        others = [m for m in self.methods if m != "dagger" and methods.get(m).uses_labels]
+        if "dagger" in self.methods and others:
+            raise BadInput(f"dagger labels the states of its own rounds, and those labels would reach {', '.join(others)}: "
+                           "run dagger as an experiment of its own, in a copy of the home (README, Transfer)")
+        for setting in self.sweeps:
+            if setting not in SWEEPABLE:
+                raise BadInput(f"cannot sweep {setting!r}; use one of {', '.join(SWEEPABLE)}")
+            if not SWEEPABLE[setting][1] & set(self.methods):
+                raise BadInput(f"no method in the grid uses {setting} "
+                               f"(it applies to {', '.join(sorted(SWEEPABLE[setting][1]))})")
+
+    def algos_of(self, method: str) -> list[str]:
+        """The grid's backbones this method is defined on."""
+        parts = methods.get(method).parts
+        return [a for a in self.algos if all(a in t.algos for t in parts)]
+
+    @property
+    def curve(self) -> CurveSpec:
+        return CurveSpec(self.curve_every or max(self.timesteps // defaults.CURVE_POINTS, 1), self.curve_episodes)
+
+
+@dataclass
+class Cell:
+    name: str
+    method: str
+    seed: int
+    setting: str | None
+    value: float | None
+    retrain: RetrainConfig
+
+
+def plan(cfg: ExperimentConfig) -> list[Cell]:
+    """Every cell of the grid, defaults first; a swept value equal to the default is that cell."""
+    cells: list[Cell] = []
+    base = RetrainConfig(home=cfg.home, env_id=cfg.env_id, timesteps=cfg.timesteps, max_steps=cfg.max_steps,
+                         teacher=cfg.teacher, granularity=cfg.granularity, sim=cfg.sim, on_miss=cfg.on_miss,
+                         policy_obs=cfg.policy_obs)
+    for method, algo in [(m, a) for a in cfg.algos for m in cfg.methods if a in cfg.algos_of(m)]:
+        on = methods.model_name(method, algo)  # the cell's method column: the method on its backbone
+        for seed in cfg.seeds:
+            name = f"{on}-s{seed}"
+            data_runs = frozenset() if method == "dagger" else None  # prepare_dagger fills in its rounds' runs
+            cells.append(Cell(name, on, seed, None, None,
+                              replace(base, method=method, algo=algo, seed=seed, name=f"exp/{cfg.name}/{name}",
+                                      data_runs=data_runs)))
+    for setting, values in cfg.sweeps.items():
+        field_name, users = SWEEPABLE[setting]
+        for method, algo in [(m, a) for a in cfg.algos for m in cfg.methods if m in users and a in cfg.algos_of(m)]:
+            on = methods.model_name(method, algo)
+            for value in values:
+                if value == getattr(base, field_name):
+                    continue  # the default cell already is this point
+                for seed in cfg.seeds:
+                    name = f"{on}-s{seed}-{setting}={value:g}"
+                    rc = replace(base, method=method, algo=algo, seed=seed, name=f"exp/{cfg.name}/{name}",
+                                 **{field_name: value})
+                    cells.append(Cell(name, on, seed, setting, value, rc))
+    for c in cells:
+        c.retrain.validate()
+    return cells
+
+
+def cell_config(cfg: ExperimentConfig, cell: Cell, labels_digest: str | None, data_digest: str | None = None) -> dict:
+    """What makes a finished cell reusable: training config, labels (and for a cloning method the steps it
+    clones), curve and evaluation protocol."""
+    return {
+        "training": cell.retrain.training_config() | ({"data": data_digest} if data_digest else {}),
+        "labels_digest": labels_digest,
+        "curve": cfg.curve.to_dict(),
+        "eval": {"episodes": cfg.eval_episodes, "max_steps": cfg.max_steps, "env_id": cfg.env_id}
+        | ({"seeds": cfg.eval_seeds} if cfg.eval_seeds != "evaluation" else {}),
+    } | ({"dagger": {"rounds": cfg.dagger_rounds, "episodes": cfg.dagger_episodes}} if cell.method == "dagger" else {})
+
+
+def _eval_config(cfg: ExperimentConfig, cell: Cell) -> EvaluateConfig:
+    return EvaluateConfig(home=cfg.home, env_id=cfg.env_id, episodes=cfg.eval_episodes, max_steps=cfg.max_steps,
+                          policies=[cell.retrain.model_name], granularity=cfg.granularity, sim=cfg.sim,
+                          seed_range=cfg.eval_seeds)
+
+
+def cell_inputs(cells: list[Cell], labels: dict[str, tuple], art: Artifacts) -> dict[str, dict]:
+    """Per cell, what its training reads from the home besides the labels, read here in the parent (a
+    worker on a Ray cluster has no trajectories): a cloning method's data, a guided method's label cost."""
+    from pipeline.stages import cloning
+
+    out, loaded = {}, {}
+    for c in cells:
+        spec, table = c.retrain.spec, labels[c.method][0]
+        data = cost = None
+        if spec.learner != "rl":
+            key = (c.method, c.retrain.data_runs)
+            if key not in loaded:
+                loaded[key] = cloning.load(art, table, c.retrain.policy_obs, c.retrain.data_runs)
+            data = loaded[key]
+        elif spec.uses_labels:
+            cost = cloning.label_data_cost(art, table.captioner.version)
+        out[c.name] = {"data": data, "label_cost": cost}
+    return out
+
+
+def run_cell(cfg: ExperimentConfig, cell: Cell, labels, inputs: dict | None = None) -> dict:
+    """Train (or reuse) the cell's model with its learning curve, then evaluate it.
+
+    It never opens the store: ``labels`` were read by the parent, which also writes the
+    results, so workers and parent never contend for the DuckDB file lock.
+    """
+    import torch
+
+    torch.set_num_threads(1)
+    started = time.time()
+    result = train(cell.retrain, log=lambda msg: None, curve=cfg.curve, progress=False, labels=labels,
+                   **(inputs or {}))
+    ev = _eval_config(cfg, cell)
+    art = Artifacts(cfg.home)
+    run_id = eval_run_id(ev, art, cell.retrain.model_name)
+    rows = evaluate_policy(ev, cell.retrain.model_name, run_id)
+    return {"cell": cell.name, "card": result["card"], "trained": not result["skipped"], "eval_run_id": run_id,
+            "evaluations": rows, "seconds": round(time.time() - started, 2)}
+
+
+def label_counts(card: dict) -> dict:
+    """A guided cell's lookups over all its terms: exact hits, nearest hits, misses and lookups
+    outside the critical gate (None without labels; gated None on cards from before it was counted)."""
+    g = card.get("guidance") or {}
+    if not card.get("teacher") or not g:
+        return {"label_hits": None, "label_nearest": None, "label_misses": None, "label_gated": None}
+    return {"label_hits": sum(g.get("hits", {}).values()), "label_nearest": sum((g.get("nearest") or {}).values()),
+            "label_misses": sum(g.get("misses", {}).values()),
+            "label_gated": sum(g["gated"].values()) if "gated" in g else None}
+
+
+def backfill_gated(store: LabelStore, experiment: str, recorded: dict[str, dict], art: Artifacts) -> int:
+    """Give finished cells recorded before ``label_gated`` existed their count, from their model's card.
+
+    Only where the card describes the recorded model and counted gated lookups; cells whose
+    cards did not (they counted such lookups as misses) keep NULL, and the report says so.
+    """
+    filled = 0
+    for name, row in recorded.items():
+        if row["label_gated"] is not None or row["label_hits"] is None:
+            continue
+        try:
+            card = json.loads(art.model_card(row["model"]).read_text())
+        except (OSError, ValueError):
+            continue
+        gated = label_counts(card)["label_gated"]
+        if card.get("model_sha256") == row["model_sha256"] and gated is not None:
+            store.set_cell_gated(experiment, name, gated)
+            filled += 1
+    return filled
+
+
+def cell_files(cell: Cell) -> list[str]:
+    """What a cell writes under the home, relative to it: its logs, then its model, then the model's card."""
+    rel, name = Artifacts(""), cell.retrain.model_name
+    return [str(rel.logs / name), str(rel.model(name)), str(rel.model_card(name))]
+
+
+def run_cell_shipped(cfg: ExperimentConfig, cell: Cell, labels, files: dict[str, bytes], inputs: dict | None = None) -> dict:
+    """``run_cell`` where the driver's disk may be out of reach (a Ray task on another machine).
+
+    The cell runs in a scratch home of its own, given the cell's model and card from the
+    driver's home (so an up-to-date model is reused, as on the local backend); what it
+    wrote comes back as bytes, and the driver writes it into its home.
+    """
+    with tempfile.TemporaryDirectory(prefix="llmppo-cell-") as scratch:
+        backends.unpack(Path(scratch), files)
+        here = replace(cell, retrain=replace(cell.retrain, home=scratch))
+        result = run_cell(replace(cfg, home=scratch), here, labels, inputs)
+        result["files"] = backends.pack(Path(scratch), cell_files(cell))
+    return result
+
+
+def adopt_trained(art: Artifacts, cell: Cell, labels_digest: str | None, log) -> str | None:
+    """Copy in a model another experiment trained with this cell's very config, instead of training it again.
+
+    A validation grid and a reporting grid train the same weights for the same seeds; only the
+    evaluation seeds differ. The candidate is any experiment's cell whose card records this training
+    config and labels digest: a cell of the same name first, then any other (a validation sweep's point
+    that became the default, say); ``train`` then checks the rest (prompt versions, the cloned data, the
+    learning-curve spec) and trains afresh if anything differs. Returns the source.
+    """
+    target = art.model(cell.retrain.model_name)
+    if not (art.models / "exp").exists():
+        return None
+    wanted = cell.retrain.training_config()
+
+    def fits(card_path: Path) -> dict | None:
+        try:
+            card = json.loads(card_path.read_text())
+        except (OSError, ValueError):
+            return None
+        training = {k: v for k, v in (card.get("training") or {}).items() if k not in ("prompt_versions", "data")}
+        source = card_path.with_suffix(".zip")
+        if (training != wanted or card.get("labels_digest") != labels_digest or not source.exists()
+                or file_sha256(source) != card.get("model_sha256")):
+            return None
+        return card
+
+    own_card = art.model_card(cell.retrain.model_name)
+    if target.exists() and fits(own_card) is not None:
+        return None  # up to date: train() keeps it
+    same_name = sorted((art.models / "exp").glob(f"*/{cell.name}.json"))
+    others = sorted(p for p in (art.models / "exp").glob("*/*.json") if p not in same_name)
+    for card_path in same_name + others:
+        if card_path == own_card:
+            continue
+        card = fits(card_path)
+        if card is None:
+            continue
+        source = card_path.with_suffix(".zip")
+        from pipeline.infra.common import atomic_write_bytes, atomic_write_json
+
+        atomic_write_bytes(target, source.read_bytes())
+        atomic_write_json(art.model_card(cell.retrain.model_name),
+                          card | {"name": cell.retrain.model_name, "adopted_from": card["name"]})
+        log(f"experiment: cell {cell.name}: the same training as {card['name']}; its model is reused")
+        return card["name"]
+    return None
+
+
+def prepare_dagger(cfg: ExperimentConfig, cells: list[Cell], log) -> None:
+    """Run the labelling rounds of every dagger cell (bc as the learner: roll out, label the new states,
+    clone again) and point the cell at the aggregate of the rollout's and its rounds' steps.
+
+    Runs here, in the process that owns the store, before any worker starts: rounds call the teacher.
+    Resumable as rounds are: a recorded round with the same config is skipped.
+    """
+    from pipeline.stages.rounds import RoundsConfig, config_id_of, run as run_rounds, runs_before, trajectory_runs
+
+    for cell in cells:
+        if cell.method != "dagger":
+            continue
+        rc = RoundsConfig(home=cfg.home, rounds=cfg.dagger_rounds, method="bc", env_id=cfg.env_id, timesteps=cfg.timesteps,
+                          seed=cell.seed, max_steps=cfg.max_steps, episodes=cfg.dagger_episodes, teacher=cfg.teacher,
+                          granularity=cfg.granularity, sim=cfg.sim, policy_obs=cfg.policy_obs,
+                          name=f"{cfg.name}-dagger-s{cell.seed}")
+        run_rounds(rc, log=log)
+        runs = runs_before(trajectory_runs(Artifacts(cfg.home)), rc.series, cfg.dagger_rounds + 1, config_id_of(rc))
+        cell.retrain = replace(cell.retrain, data_runs=frozenset(r["run_id"] for r in runs))
+
+
+def _labels(cells: list[Cell], art: Artifacts) -> dict[str, tuple]:
+    """The labels each method trains on, read once per method (read-only); fails fast if missing."""
+    labels = {}
+    for cell in cells:
+        if cell.method not in labels:
+            labels[cell.method] = load_labels(cell.retrain, art)
+    return labels
+
+
+def open_store_waiting(path, log, wait_s: float = 120.0) -> LabelStore:
+    """Open the store for writing, waiting while another process (say `llmppo sql`) holds it.
+
+    An experiment runs for an hour; a reader that peeks at the store meanwhile must not
+    make it lose a finished cell.
+    """
+    deadline = time.time() + wait_s
+    delay = 0.2
+    while True:
+        try:
+            return LabelStore(path)
+        except StoreBusyError:
+            if time.time() > deadline:
+                raise
+            log(f"experiment: the store is busy; retrying in {delay:.1f} s")
+            time.sleep(delay)
+            delay = min(delay * 2, 5.0)
+
+
+def evaluate_references(cfg: ExperimentConfig, backend, log) -> dict[str, str]:
+    """The teachers and reference drivers on the cells' evaluation seeds; policy -> eval run id.
+
+    Stored like any evaluation (a second run finds them and runs nothing); the report reads
+    the run ids from the experiment's ``runs`` row, so every table shows them beside the cells.
+    """
+    ev = EvaluateConfig(home=cfg.home, env_id=cfg.env_id, episodes=cfg.eval_episodes, max_steps=cfg.max_steps,
+                        granularity=cfg.granularity, sim=cfg.sim, seed_range=cfg.eval_seeds)
+    art = Artifacts(cfg.home)
+    ev.policies = [evaluate.RULES_POLICY, *evaluate.store_teachers(ev, art), *evaluate.REFERENCES]
+    return evaluate.run_on(ev, backend, log=log)["run_ids"]
+
+
+def run(cfg: ExperimentConfig, log=print) -> dict:
+    """Run every cell that is not finished yet; return counts, and each cell's wall time in seconds."""
+    cfg.validate()
+    art = Artifacts(cfg.home)
+    cells = plan(cfg)
+    prepare_dagger(cfg, cells, log)
+    labels = _labels(cells, art)
+    inputs = cell_inputs(cells, labels, art)
+    wanted = {c.name: cell_config(cfg, c, labels[c.method][0].digest or None,
+                                  inputs[c.name]["data"].digest if inputs[c.name]["data"] else None) for c in cells}
+    with LabelStore(art.store) as store:
+        recorded = store.experiment_cells(cfg.name)
+        if backfill_gated(store, cfg.name, recorded, art):
+            recorded = store.experiment_cells(cfg.name)
+    done = []
+    for c in cells:
+        row, model = recorded.get(c.name), art.model(c.retrain.model_name)
+        # a model that is not here was trained elsewhere and imported (pipeline/infra/results_io.py); a
+        # killed cell leaves no row, so only a row without its model means "imported"
+        if row and row["config"] == wanted[c.name] and (not model.exists() or file_sha256(model) == row["model_sha256"]):
+            done.append(c.name)
+    todo = [c for c in cells if c.name not in done]
+    by_name = {c.name: c for c in cells}
+    started = time.time()
+    trained = 0
+    cell_seconds: dict[str, float] = {}
+
+    with backends.open_backend(cfg.backend, cfg.jobs, cfg.ray_address, log=log) as backend:
+        where = (f"{min(cfg.jobs, max(len(todo), 1))} at a time" if cfg.backend == "local"
+                 else f"as {backend.describe()}")
+        backbones = f" x {len(cfg.algos)} backbones" if len(cfg.algos) > 1 else ""
+        log(f"experiment {cfg.name}: {len(cells)} cells ({len(cfg.methods)} methods{backbones} x {len(cfg.seeds)} seeds"
+            f"{', sweeps ' + ', '.join(cfg.sweeps) if cfg.sweeps else ''}), {len(done)} finished, "
+            f"{len(todo)} to run, {where}; {cfg.timesteps} steps each on {cfg.env_id}")
+        bar = tqdm(total=len(cells), initial=len(done), desc=f"experiment {cfg.name}", unit="cell", file=sys.stderr,
+                   disable=None)
+
+        def record(result: dict) -> None:
+            nonlocal trained
+            cell = by_name[result["cell"]]
+            card = result["card"]
+            if "files" in result:  # a shipped cell: its model and logs land here before its row does
+                if result["trained"]:
+                    shutil.rmtree(art.logs / cell.retrain.model_name, ignore_errors=True)  # as train() does
+                backends.unpack(art.home, result.pop("files"))
+            row = {
+                "experiment": cfg.name, "cell": cell.name, "method": cell.method, "seed": cell.seed,
+                "setting": cell.setting, "value": cell.value, "model": cell.retrain.model_name,
+                "model_sha256": card["model_sha256"], "eval_run_id": result["eval_run_id"], "env_id": cfg.env_id,
+                "timesteps": cfg.timesteps, "teacher": card.get("teacher"), "config": wanted[cell.name],
+                "train_seconds": card.get("train_seconds"),
+                "env_steps": (sum(card["env_steps"].values()) if card.get("env_steps")  # cards before it: baseline only
+                              else card["training"].get("timesteps") if not card.get("teacher") else None),
+                **label_counts(card),
+            }
+            with open_store_waiting(art.store, log) as store:
+                store.record_cell(row, card["learning_curve"]["points"], result["evaluations"])
+            trained += result["trained"]
+            cell_seconds[cell.name] = result["seconds"]
+            bar.update(1)
+            bar.set_postfix_str(cell.name)
+            episodes = result["evaluations"]
+            sr = 100 * sum(not r["crashed"] for r in episodes) / max(len(episodes), 1)
+            log(f"experiment {cfg.name}: cell {cell.name} recorded ({'trained' if result['trained'] else 'model reused'}"
+                f", SR {sr:.0f}% over {len(episodes)} episodes, {result['seconds']:.1f} s)")
+
+        for c in todo:
+            adopt_trained(art, c, labels[c.method][0].digest or None, log)
+        # the labels go to the workers once per method (Ray: one copy in the object store)
+        shared = {m: backend.share(table) for m, table in labels.items()}
+        if backend.ships_files:
+            calls = [(cfg, c, shared[c.method], backends.pack(art.home, cell_files(c)[1:]), inputs[c.name]) for c in todo]
+            fn = run_cell_shipped
+        else:
+            calls = [(cfg, c, shared[c.method], inputs[c.name]) for c in todo]
+            fn = run_cell
+        try:
+            with closing(backend.map_unordered(fn, calls)) as results:  # closing: a failure starts nothing new
+                for result in results:
+                    record(result)
+        finally:
+            bar.close()
+        references = evaluate_references(cfg, backend, log)
+    with open_store_waiting(art.store, log) as store:
+        store.record_run("experiment-" + config_hash({"name": cfg.name, "cells": wanted}), "experiment",
+                         {"name": cfg.name, "methods": cfg.methods, "seeds": cfg.seeds, "sweeps": cfg.sweeps,
+                          **({"algos": cfg.algos} if cfg.algos != [methods.DEFAULT_ALGO] else {}),
+                          "timesteps": cfg.timesteps, "env_id": cfg.env_id, "eval_episodes": cfg.eval_episodes,
+                          "curve": cfg.curve.to_dict(), "teacher": cfg.teacher, "cells": len(cells),
+                          "eval_seeds": cfg.eval_seeds,
+                          "policy_obs": cfg.policy_obs,
+                          "ran": len(todo), "references": references},
+                         datetime.fromtimestamp(started, timezone.utc), "ok", 0)
+    seconds = round(time.time() - started, 1)
+    log(f"experiment {cfg.name}: {len(todo)} cells run ({trained} trained) in {seconds} s; "
+        f"`llmppo report --experiment {cfg.name}` writes the report")
+    return {"cells": len(cells), "skipped": len(done), "ran": len(todo), "trained": trained, "seconds": seconds,
+            "cell_seconds": cell_seconds}

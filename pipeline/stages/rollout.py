@@ -1,0 +1,329 @@
+"""Stage 1, rollout: train (or reuse) a baseline PPO, roll it out, write steps to Parquet.
+
+Output: ``trajectories/run=<run_id>/part-<n>.parquet``, one row per env step with the
+columns of design.md and the ``state_key`` of the observation the action was taken in.
+The run id is a hash of the config and the baseline model's bytes, so a second run with
+the same inputs finds its parts and writes nothing; a killed run resumes at the first
+missing part (each part is written to a hidden temp file and renamed).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from tqdm import tqdm
+
+from labels.caption import action as action_captioner
+from labels.caption.scene import Captioner, CaptionerConfig
+from labels.vocab import ROLLOUT, ROUND_EPISODES
+from pipeline import defaults
+from pipeline.infra.common import (
+    Artifacts,
+    BadInput,
+    atomic_write_json,
+    check_env_and_sim,
+    check_positive,
+    check_protocol,
+    config_hash,
+    file_sha256,
+    temp_path_for,
+    to_jsonable,
+    versions,
+)
+from labels.caption.scene import kinematics
+from trainer.envs.factory import (DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS, check_policy_obs, env_config,
+                         lanes_count, make_env, make_vec_env, policy_obs_identity)
+from trainer.algos.ppo import PPOConfig, make_ppo, weights_sha256
+from labels.vocab import DEFAULT_GRANULARITY
+
+
+SCHEMA = pa.schema(
+    [
+        ("run_id", pa.string()),
+        ("episode", pa.int32()),
+        ("step", pa.int32()),
+        ("seed", pa.int64()),
+        ("obs", pa.list_(pa.float32())),
+        ("action", pa.int8()),
+        ("reward", pa.float32()),
+        ("terminated", pa.bool_()),
+        ("truncated", pa.bool_()),
+        ("crashed", pa.bool_()),
+        ("speed", pa.float32()),
+        ("lane", pa.int8()),
+        ("state_key", pa.string()),
+    ]
+)
+
+
+@dataclass
+class RolloutConfig:
+    """Settings of the rollout stage."""
+
+    home: str = "artifacts"
+    """Artifacts folder (LLMPPO_HOME)."""
+    env_id: str = DEFAULT_ENV
+    """highway-v0 (default, the paper's env) or highway-fast-v0."""
+    timesteps: int = defaults.ROLLOUT_TIMESTEPS
+    """Env steps to train the baseline PPO for (when models/baseline.zip is missing or stale)."""
+    episodes: int = defaults.ROLLOUT_EPISODES
+    """Episodes to roll out and write."""
+    seed: int = 0
+    """Training seed of the baseline PPO."""
+    max_steps: int = EPISODE_STEPS
+    """Policy steps per episode at most (the paper: 30)."""
+    episodes_per_part: int = 10
+    """Episodes per Parquet part file (the unit of resume)."""
+    deterministic: bool = False
+    """Roll out the baseline's greedy action; sampling (the default) covers more states to label."""
+    granularity: str = DEFAULT_GRANULARITY
+    """Captioner granularity for the state keys: coarse | fine."""
+    sim: str = DEFAULT_SIM
+    """Simulator: fast (exact fast core, the default) or stock (highway-env's own code).
+    Both give the same trajectories, so the choice is not part of any run's identity."""
+    policy_obs: str = DEFAULT_POLICY_OBS
+    """What the baseline policy sees: kinematics or scene (plus the caption's slots). The Parquet ``obs``
+    column is the Kinematics observation either way; a scene run's identity names it."""
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+    def validate(self) -> None:
+        check_env_and_sim(self.env_id, self.sim)
+        try:
+            check_policy_obs(self.policy_obs)
+        except ValueError as exc:
+            raise BadInput(str(exc)) from None
+        for name in ("timesteps", "episodes", "episodes_per_part"):
+            check_positive(name, getattr(self, name))
+        check_protocol(self.max_steps, self.seed, self.granularity)
+        if self.episodes > ROUND_EPISODES:
+            raise BadInput(f"episodes must be at most {ROUND_EPISODES}: labelling round 1 rolls out episodes "
+                           f"{ROUND_EPISODES}+i of the rollout seeds, so a longer rollout would share its seeds")
+
+
+def identity_config(cfg: RolloutConfig) -> dict:
+    """The settings that make a rollout what it is: not where it is stored, not which simulator."""
+    d = {k: v for k, v in to_jsonable(cfg).items() if k not in ("sim", "policy_obs")} | {"home": None}
+    return d | policy_obs_identity(cfg.policy_obs, cfg.granularity)
+
+
+def baseline_training_config(cfg: RolloutConfig) -> dict:
+    return {
+        "method": "baseline",
+        "env_id": cfg.env_id,
+        "timesteps": cfg.timesteps,
+        "seed": cfg.seed,
+        "max_steps": cfg.max_steps,
+        "ppo": cfg.ppo.to_dict(),
+    } | policy_obs_identity(cfg.policy_obs, cfg.granularity)
+
+
+def ensure_baseline(cfg: RolloutConfig, art: Artifacts, log=print):
+    """Load models/baseline.zip if it was trained with this config, else train and save it."""
+    from stable_baselines3 import PPO
+
+    from trainer.eval.callbacks import GuidanceLogger
+    from trainer.eval.progress import TrainingProgress
+
+    wanted = baseline_training_config(cfg)
+    path, card_path = art.model("baseline"), art.model_card("baseline")
+    if path.exists() and card_path.exists():
+        card = json.loads(card_path.read_text())
+        if card.get("training") == wanted:
+            if file_sha256(path) != card.get("model_sha256"):
+                raise BadInput(f"{path} does not match the sha256 its card {card_path.name} records (changed or "
+                               "corrupt); delete both files to train the baseline again")
+            log(f"rollout: reusing {path} (trained with the same config)")
+            model = PPO.load(str(path), device="cpu")
+            card.setdefault("weights_sha256", weights_sha256(model))
+            return model, card
+        log(f"rollout: {path} was trained with another config; training a new baseline")
+    started = time.time()
+    venv = make_vec_env(cfg.env_id, n_envs=1, seed=cfg.seed, max_steps=cfg.max_steps, sim=cfg.sim,
+                        policy_obs=cfg.policy_obs, granularity=cfg.granularity)
+    model = make_ppo(venv, seed=cfg.seed, config=cfg.ppo)
+    stats = GuidanceLogger()
+    model.learn(cfg.timesteps, callback=[stats, TrainingProgress(cfg.timesteps, "baseline PPO")])
+    venv.close()
+    tmp = temp_path_for(path)
+    model.save(str(tmp))
+    os.replace(tmp, path)  # the temp name ends in .tmp, so SB3 does not append .zip
+    card = {
+        "name": "baseline",
+        "training": wanted,
+        "versions": versions(),
+        "teacher": None,
+        "labels_digest": None,
+        "policy_obs": cfg.policy_obs,
+        "train_seconds": round(time.time() - started, 1),
+        "model_sha256": file_sha256(path),
+        "weights_sha256": weights_sha256(model),
+    }
+    atomic_write_json(card_path, card)
+    log(f"rollout: trained baseline PPO for {cfg.timesteps} steps in {card['train_seconds']} s -> {path}")
+    return model, card
+
+
+def _part_table(rows: dict, metadata: dict) -> pa.Table:
+    return pa.Table.from_pydict(rows, schema=SCHEMA.with_metadata({k: json.dumps(v) for k, v in metadata.items()}))
+
+
+def roll_out_part(model, cfg: RolloutConfig, run_id: str, episodes: range, captioner: Captioner) -> dict:
+    """Roll out the given episodes; return Parquet columns. Seeds make it repeatable."""
+    # A SAC policy drives with ContinuousAction; its ``action`` column holds the meta-action its
+    # action caption reads as (labels/caption/action.py), so the column means one thing for all.
+    continuous = isinstance(model.action_space, gym.spaces.Box)
+    env = make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim, actions="continuous" if continuous else "discrete",
+                   policy_obs=cfg.policy_obs, granularity=cfg.granularity)
+    model.set_random_seed(cfg.seed * 1_000_003 + episodes.start)  # sampled actions repeat per part
+    cols = {name: [] for name in SCHEMA.names}
+    for episode in episodes:
+        seed = ROLLOUT.seed(episode)
+        obs, _ = env.reset(seed=seed)
+        done, step = False, 0
+        while not done:
+            key, _, features = captioner.describe(obs)
+            action, _ = model.predict(obs, deterministic=cfg.deterministic)
+            next_obs, reward, terminated, truncated, info = env.step(action if continuous else int(action))
+            action = action_captioner.meta_action(action) if continuous else action
+            for name, value in (
+                ("run_id", run_id), ("episode", episode), ("step", step), ("seed", seed),
+                ("obs", kinematics(obs)), ("action", int(action)), ("reward", float(reward)),
+                ("terminated", bool(terminated)), ("truncated", bool(truncated)),
+                ("crashed", bool(info.get("crashed", False))), ("speed", float(info.get("speed", 0.0))),
+                ("lane", features.lane), ("state_key", key),
+            ):
+                cols[name].append(value)
+            obs, step, done = next_obs, step + 1, terminated or truncated
+    env.close()
+    cols["obs"] = [np.asarray(o, dtype=np.float32) for o in cols["obs"]]
+    return cols
+
+
+def run(cfg: RolloutConfig, log=print) -> dict:
+    """Train or reuse the baseline, then write every missing Parquet part of this run."""
+    cfg.validate()
+    art = Artifacts(cfg.home)
+    model, card = ensure_baseline(cfg, art, log)
+    summary = roll_out_policy(model, card["weights_sha256"], "baseline", cfg, art, log=log)
+    _record_run(art, summary["run_id"], cfg, summary, log)
+    return summary
+
+
+def roll_out_policy(model, weights_sha256: str, policy: str, cfg: RolloutConfig, art: Artifacts,
+                    first_episode: int = 0, extra: dict | None = None, log=print) -> dict:
+    """Write every missing part of a rollout of ``model``: episodes ``first_episode + i`` of the rollout seeds.
+
+    The run id hashes the config, the policy's weights, the captioner version and the first
+    episode, so a second call finds its parts and writes nothing. Labelling rounds
+    (pipeline/stages/rounds.py) roll out their retrained policies through here, on episodes of
+    their own (``labels.vocab.round_first_episode``); ``extra`` goes into the metadata.
+    """
+    captioner = Captioner(CaptionerConfig(lanes_count(cfg.env_id), cfg.granularity))
+    identity = {"config": identity_config(cfg), "weights": weights_sha256, "captioner": captioner.version}
+    if first_episode:
+        identity["first_episode"] = first_episode
+    if extra:  # a labelling round's rollout belongs to its series and config, even at equal weights
+        identity["extra"] = extra
+    run_id = "rollout-" + config_hash(identity)
+    out_dir = art.trajectories / f"run={run_id}"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    metadata = {
+        "env_id": cfg.env_id,
+        "env_config": env_config(cfg.env_id, cfg.max_steps),
+        "captioner_version": captioner.version,
+        "versions": versions(),
+        "policy": policy,
+        "weights_sha256": weights_sha256,
+        **({"first_episode": first_episode} if first_episode else {}),
+        **(extra or {}),
+    }
+    atomic_write_json(out_dir / "_config.json", {"run_id": run_id, "config": to_jsonable(cfg), **metadata})
+    last = first_episode + cfg.episodes
+    parts = [range(s, min(s + cfg.episodes_per_part, last)) for s in range(first_episode, last, cfg.episodes_per_part)]
+    written = skipped = steps = 0
+    started = time.time()
+    bar = tqdm(total=cfg.episodes, desc=f"rollout {policy}", unit="ep", file=sys.stderr, disable=None)
+    for n, episodes in enumerate(parts):
+        path = out_dir / f"part-{n:05d}.parquet"
+        if path.exists():
+            skipped += 1
+            bar.update(len(episodes))
+            continue
+        cols = roll_out_part(model, cfg, run_id, episodes, captioner)
+        tmp = temp_path_for(path)
+        pq.write_table(_part_table(cols, metadata), tmp)
+        os.replace(tmp, path)
+        written += 1
+        steps += len(cols["step"])
+        bar.update(len(episodes))
+    bar.close()
+    seconds = time.time() - started
+    summary = {
+        "run_id": run_id,
+        "parts_written": written,
+        "parts_skipped": skipped,
+        "steps_written": steps,
+        "seconds": round(seconds, 1),
+        "path": str(out_dir),
+    }
+    atomic_write_json(out_dir / "_summary.json", summary)
+    if written == 0:
+        log(f"rollout: {run_id} is complete ({skipped} parts); nothing to do")
+    else:
+        log(f"rollout: wrote {written} parts ({steps} steps, {steps / max(seconds, 1e-9):.1f} steps/s) to {out_dir}")
+    return summary
+
+
+def write_states(states: dict[str, tuple], run_id: str, cfg: RolloutConfig, art: Artifacts, metadata: dict) -> Path:
+    """Write single env steps (no whole episodes) as a one-part trajectory run, atomically.
+
+    ``states``: state key -> (obs, action, reward, terminated, truncated, crashed, speed,
+    episode, step), e.g. the first step of each key a retraining found no label for. The
+    rows have ``seed`` -1 (training episodes are not seeded one by one) and are what the
+    label stage needs: a state key and its observation. A state only PRLL's regulariser
+    missed has no step record: action, episode and step -1 (nothing reads them).
+    """
+    captioner = Captioner(CaptionerConfig(lanes_count(cfg.env_id), cfg.granularity))
+    out_dir = art.trajectories / f"run={run_id}"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    metadata = {"env_id": cfg.env_id, "env_config": env_config(cfg.env_id, cfg.max_steps),
+                "captioner_version": captioner.version, "versions": versions(), **metadata}
+    atomic_write_json(out_dir / "_config.json", {"run_id": run_id, "config": to_jsonable(cfg), **metadata})
+    cols = {name: [] for name in SCHEMA.names}
+    for key in sorted(states):
+        obs, action, reward, terminated, truncated, crashed, speed, episode, step = states[key]
+        key2, _, features = captioner.describe(obs)
+        if key2 != key:
+            raise ValueError(f"state {key} recaptions as {key2}: not this run's captioner")
+        for name, value in (("run_id", run_id), ("episode", episode), ("step", step), ("seed", -1),
+                            ("obs", np.asarray(kinematics(obs), dtype=np.float32)), ("action", int(action)),
+                            ("reward", float(reward)), ("terminated", bool(terminated)),
+                            ("truncated", bool(truncated)), ("crashed", bool(crashed)), ("speed", float(speed)),
+                            ("lane", features.lane), ("state_key", key)):
+            cols[name].append(value)
+    path = out_dir / "part-00000.parquet"
+    tmp = temp_path_for(path)
+    pq.write_table(_part_table(cols, metadata), tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def _record_run(art: Artifacts, run_id: str, cfg: RolloutConfig, summary: dict, log) -> None:
+    from labels.store import LabelStore, StoreBusyError
+    from datetime import datetime, timezone
+
+    try:
+        with LabelStore(art.store) as store:
+            store.record_run(run_id, "rollout", to_jsonable(cfg) | {"summary": summary},
+                             datetime.now(timezone.utc), "ok")
+    except StoreBusyError as exc:
+        log(f"rollout: warning: run not recorded in the store ({exc})")

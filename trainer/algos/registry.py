@@ -1,0 +1,47 @@
+"""The training backbones' classes, keyed by the names of ``pipeline.methods.ALGOS``.
+
+One table says, per backbone, which SB3 class trains it plain, which subclass carries
+PRLL's regulariser, and how a seeded model is built; retrain builds from it and evaluate
+loads with it (tests/trainer/test_algos.py checks the keys against the registry).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+from stable_baselines3 import DQN, PPO, SAC
+from stable_baselines3.common.base_class import BaseAlgorithm
+
+from trainer.algos.ppo import make_ppo
+from trainer.algos.prll_ppo import PRLLPPO
+from trainer.algos.prll_dqn import PRLLDQN, make_dqn
+from trainer.algos.prll_sac import PRLLSAC, make_sac
+
+
+@dataclass(frozen=True)
+class Backbone:
+    plain: type[BaseAlgorithm]
+    prll: type[BaseAlgorithm]
+    make: Callable[..., BaseAlgorithm]
+    """``make(venv, seed=..., config=..., algo=cls, **extra)``."""
+
+
+BACKBONES = {
+    "ppo": Backbone(PPO, PRLLPPO, make_ppo),
+    "dqn": Backbone(DQN, PRLLDQN, make_dqn),
+    "sac": Backbone(SAC, PRLLSAC, make_sac),
+}
+
+
+def make_model(algo: str, venv, seed: int, config, prll_alpha: float, similarity_fn=None):
+    """A seeded model of backbone ``algo``; with ``similarity_fn``, its PRLL subclass at weight ``prll_alpha``."""
+    b = BACKBONES[algo]
+    if similarity_fn is None:
+        return b.make(venv, seed=seed, config=config)
+    return b.make(venv, seed=seed, config=config, algo=b.prll, prll_alpha=prll_alpha, similarity_fn=similarity_fn)
+
+
+def load_model(algo: str, path: str) -> BaseAlgorithm:
+    """A saved model, loaded as its plain class (the regulariser only acts in ``train``)."""
+    return BACKBONES[algo].plain.load(path, device="cpu")

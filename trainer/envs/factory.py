@@ -1,0 +1,181 @@
+"""Env factory: the one place that builds highway-env environments and their config.
+
+Every stage (rollout, retrain, evaluate) asks this module for its envs, so the paper's
+protocol (episodes of at most 30 policy steps) holds everywhere.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import gymnasium as gym
+import highway_env  # noqa: F401  (registers the highway-* envs)
+import numpy as np
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
+
+from labels.caption.scene import Captioner, CaptionerConfig
+from labels.vocab import (LANES, DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS, KINEMATICS_SIZE,  # noqa: F401
+                          POLICY_OBSERVATIONS, SIMS, SUPPORTED_ENVS)
+from labels.vocab import DEFAULT_GRANULARITY
+
+# Our registrations of the fast core (trainer/envs/fastsim/road.py): same env, same trajectories.
+FAST_SIM_IDS = {"highway-v0": "llmppo/highway-v0-fastsim", "highway-fast-v0": "llmppo/highway-fast-v0-fastsim"}
+gym.register(FAST_SIM_IDS["highway-v0"], entry_point="trainer.envs.fastsim.road:FastHighwayEnv")
+gym.register(FAST_SIM_IDS["highway-fast-v0"], entry_point="trainer.envs.fastsim.road:FastHighwayEnvFast")
+
+
+ACTION_TYPES = {"discrete": "DiscreteMetaAction", "continuous": "ContinuousAction"}
+"""Our name -> highway-env's action type. DiscreteMetaAction is the env's default (PPO, DQN);
+ContinuousAction is (acceleration, steering) in [-1, 1]^2 (SAC, labels/caption/action.py)."""
+
+
+POLICY_FREQUENCY = 1
+"""Policy steps per simulated second (highway-env's default): a step is 1 s, an episode of 30 steps 30 s."""
+
+def env_config(env_id: str, max_steps: int = EPISODE_STEPS, actions: str = "discrete") -> dict:
+    """The highway-env config we run with, on top of the env's own defaults.
+
+    Only the episode length (and, for SAC, the action type) is changed; everything else
+    (lanes, traffic, reward weights) is the stock env so results stay comparable with the papers.
+    """
+    if env_id not in SUPPORTED_ENVS:
+        raise ValueError(f"unknown env {env_id!r}; use one of {', '.join(SUPPORTED_ENVS)}")
+    if actions not in ACTION_TYPES:
+        raise ValueError(f"unknown action type {actions!r}; use one of {', '.join(ACTION_TYPES)}")
+    config = {
+        "duration": max_steps,  # [s]; policy_frequency is 1 Hz, so also [policy steps]
+        "policy_frequency": POLICY_FREQUENCY,  # [Hz]
+    }
+    if actions != "discrete":  # the discrete config stays the stock one, key for key
+        config["action"] = {"type": ACTION_TYPES[actions]}  # ranges: acceleration +-5 m/s^2, steering +-pi/4 rad
+    return config
+
+
+def lanes_count(env_id: str) -> int:
+    """Lanes of the env's road (the captioner needs it to read the observation)."""
+    return LANES[env_id]
+
+
+def check_sim(sim: str) -> None:
+    if sim not in SIMS:
+        raise ValueError(f"unknown simulator {sim!r}; use one of {', '.join(SIMS)}")
+    if sim == "fast":
+        from trainer.envs.fastsim.road import check_highway_version
+
+        check_highway_version()
+
+
+class SceneObservation(gym.ObservationWrapper):
+    """The ``scene`` policy observation: Kinematics flattened, then the captioner's slots of it.
+
+    The captioner computes both the caption and these slots from the same features
+    (labels/caption/scene.py ``Captioner.scene``), so the policy sees exactly what the teacher saw.
+    It is the outermost wrapper: guidance wrappers inside it read the plain Kinematics observation.
+    """
+
+    def __init__(self, env: gym.Env, captioner: Captioner) -> None:
+        super().__init__(env)
+        self.captioner = captioner
+        size = int(np.prod(env.observation_space.shape)) + scene_size(captioner)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (size,), np.float32)
+
+    def observation(self, observation):
+        return policy_observation(observation, "scene", self.captioner)
+
+
+def policy_observation(kinematics: np.ndarray, policy_obs: str, captioner: Captioner) -> np.ndarray:
+    """What a policy of ``policy_obs`` sees for one Kinematics observation (5 x 5 or flattened):
+    the env's own 5 x 5 array, or the scene vector. Behaviour cloning builds its inputs with it too."""
+    if policy_obs == "scene":
+        return captioner.scene(kinematics)
+    return np.asarray(kinematics, dtype=np.float32).reshape(5, 5)
+
+
+def scene_size(captioner: Captioner) -> int:
+    """Floats ``scene_vector`` adds for this captioner's lanes and granularity."""
+    return len(captioner.scene(np.zeros(KINEMATICS_SIZE, np.float32))) - KINEMATICS_SIZE
+
+
+def check_policy_obs(policy_obs: str) -> None:
+    if policy_obs not in POLICY_OBSERVATIONS:
+        raise ValueError(f"unknown policy observation {policy_obs!r}; use one of {', '.join(POLICY_OBSERVATIONS)}")
+
+
+def policy_captioner(env_id: str, granularity: str) -> Captioner:
+    return Captioner(CaptionerConfig(lanes_count(env_id), granularity))
+
+
+def policy_obs_identity(policy_obs: str, granularity: str) -> dict:
+    """A policy observation's entry in a model's recorded identity: none for Kinematics (every model
+    trained before the setting existed stays valid), else the observation and its caption granularity."""
+    check_policy_obs(policy_obs)
+    return {} if policy_obs == "kinematics" else {"policy_obs": policy_obs, "policy_granularity": granularity}
+
+
+def policy_obs_of(training: dict) -> tuple[str, str]:
+    """``policy_obs_identity``'s inverse: (policy observation, granularity) of a recorded training config."""
+    return training.get("policy_obs", "kinematics"), training.get("policy_granularity", DEFAULT_GRANULARITY)
+
+
+def make_env(
+    env_id: str,
+    max_steps: int = EPISODE_STEPS,
+    wrap: Callable[[gym.Env], gym.Env] | None = None,
+    sim: str = DEFAULT_SIM,
+    actions: str = "discrete",
+    policy_obs: str = "kinematics",
+    granularity: str = DEFAULT_GRANULARITY,
+) -> gym.Env:
+    """One env with the config above, an explicit step limit and optional guidance wrappers.
+
+    ``sim="fast"`` runs the exact fast core (trainer/envs/fastsim/road.py: the same trajectories as
+    stock highway-env, verified by tests/trainer/test_fast_sim.py); ``"stock"`` runs
+    highway-env's own code. ``max_episode_steps`` duplicates highway-env's own ``duration``
+    check on purpose: it makes the limit hold in policy steps even if a config sets
+    another policy frequency. ``actions="continuous"`` gives ContinuousAction (SAC); the
+    fast core runs it too (same trajectories, tests/trainer/test_env.py). ``policy_obs="scene"``
+    adds ``SceneObservation`` outside the guidance wrappers, captioned at ``granularity``; the default
+    is the env's own observation (the stages pass the policy observation of their config).
+    """
+    config = env_config(env_id, max_steps, actions)  # also validates env_id
+    check_sim(sim)
+    check_policy_obs(policy_obs)
+    registered = FAST_SIM_IDS[env_id] if sim == "fast" else env_id
+    env = gym.make(registered, config=config, max_episode_steps=max_steps)
+    if wrap is not None:
+        env = wrap(env)
+    if policy_obs == "scene":
+        env = SceneObservation(env, policy_captioner(env_id, granularity))
+    return env
+
+
+def make_vec_env(
+    env_id: str,
+    n_envs: int = 1,
+    seed: int = 0,
+    max_steps: int = EPISODE_STEPS,
+    wrap: Callable[[gym.Env], gym.Env] | None = None,
+    subproc: bool = False,
+    sim: str = DEFAULT_SIM,
+    actions: str = "discrete",
+    policy_obs: str = "kinematics",
+    granularity: str = DEFAULT_GRANULARITY,
+) -> VecEnv:
+    """A seeded VecEnv of ``n_envs`` monitored envs; SubprocVecEnv only when asked.
+
+    On this 2-core machine two envs in subprocesses gained almost nothing (CPU steal):
+    running two trainings side by side is the better use of the cores.
+    """
+
+    def _init() -> gym.Env:
+        return Monitor(make_env(env_id, max_steps, wrap, sim, actions, policy_obs, granularity),
+                       info_keywords=("crashed",))
+
+    check_sim(sim)  # fail here, not inside a subprocess
+    check_policy_obs(policy_obs)
+    fns = [_init] * n_envs
+    venv = SubprocVecEnv(fns, start_method="spawn") if subproc and n_envs > 1 else DummyVecEnv(fns)
+    venv.seed(seed)
+    return venv
+

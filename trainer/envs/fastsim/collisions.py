@@ -1,0 +1,68 @@
+"""The collision broad phase of the fast simulator (trainer/envs/fastsim/road.py): which vehicle pairs
+need highway-env's own ``handle_collisions``, in the stock (i, j > i) order.
+
+A pair left out is one for which the stock check provably does nothing: its spherical
+pre-check fails (by more than ``margin``, far above rounding), or one vehicle's axes
+separate the two rectangles (``fast_kernels.rectangles_apart``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from trainer.envs.fastsim import kernels as fast_kernels
+
+
+def all_candidate_pairs(vehicles: list, dt: float, position: np.ndarray, speed: np.ndarray, margin: float) -> list:
+    """The pairs that may pass the stock spherical pre-check, from all pair distances."""
+    diagonal = np.array([v.diagonal for v in vehicles])
+    reach = np.abs(speed) * dt
+    checks = np.array([v.check_collisions for v in vehicles])
+    collidable = np.array([v.collidable for v in vehicles])
+    delta = position[None, :, :] - position[:, None, :]
+    distance = np.sqrt((delta**2).sum(axis=-1))
+    radius = (diagonal[:, None] + diagonal[None, :]) / 2 + reach[:, None] + margin
+    maybe = ~(distance > radius)  # NaN distances stay candidates, as in the stock check
+    maybe &= checks[:, None] | checks[None, :]
+    maybe &= collidable[:, None] & collidable[None, :]
+    maybe = np.triu(maybe, k=1)
+    return list(zip(*(index.tolist() for index in np.nonzero(maybe))))
+
+
+def close_pairs(vehicles: list, dt: float, position: np.ndarray, speed: np.ndarray, margin: float) -> list:
+    """The pairs that may pass the stock pre-check *and* its rectangle test, sorted.
+
+    Finite positions only. A pair more than the largest pre-check radius apart in x
+    is further apart than that in distance: the sweep over the x-sorted vehicles
+    stops there. The rest get the pre-check with ``margin`` in plain floats
+    (conservative, so libm's rounding does not matter), then
+    ``fast_kernels.rectangles_apart``'s separating-axis bound.
+    """
+    xs, ys = position[:, 0].tolist(), position[:, 1].tolist()
+    speeds = speed.tolist()
+    diagonal = [v.diagonal for v in vehicles]
+    window = max(diagonal) + max(abs(s) for s in speeds) * dt + margin
+    order = sorted(range(len(vehicles)), key=xs.__getitem__)
+    pairs = []
+    for rank, a in enumerate(order):
+        xa = xs[a]
+        for b in order[rank + 1:]:
+            if xs[b] - xa > window:
+                break
+            i, j = (a, b) if a < b else (b, a)
+            vi, vj = vehicles[i], vehicles[j]
+            if not ((vi.check_collisions or vj.check_collisions) and vi.collidable and vj.collidable):
+                continue
+            reach = (diagonal[i] + diagonal[j]) / 2 + abs(speeds[i]) * dt + margin
+            if math.hypot(xs[j] - xs[i], ys[j] - ys[i]) > reach:
+                continue
+            if fast_kernels.rectangles_apart(
+                (xs[i], ys[i], float(vi.heading), speeds[i], vi.LENGTH / 2, vi.WIDTH / 2),
+                (xs[j], ys[j], float(vj.heading), speeds[j], vj.LENGTH / 2, vj.WIDTH / 2), dt, margin,
+            ):
+                continue
+            pairs.append((i, j))
+    pairs.sort()
+    return pairs

@@ -1,0 +1,309 @@
+"""One simulation frame for all vehicles at once: IDM/MOBIL's steering and acceleration,
+the bicycle kinematics and the closest-lane update, on arrays (trainer/envs/fastsim/kernels.py).
+
+``FastRoad`` (trainer/envs/fastsim/road.py) calls ``act`` and ``step`` instead of looping over its
+vehicles when ``FastRoad._frame_batchable`` allows it. Each function gathers the
+per-vehicle inputs in road order, calls each kernel once, and writes every result back
+with the type the stock code leaves (speed a Python float, heading a numpy float64,
+position updated in place), so anything reading a vehicle sees what stock would show.
+Per-vehicle code that stays in Python (decisions, neighbour lookups, ``clip_actions``) is
+highway-env's own or fast_sim.py's exact versions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from highway_env import utils
+from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
+from highway_env.vehicle.kinematics import Vehicle
+
+from highway_env.road.lane import AbstractLane
+
+from trainer.envs.fastsim import kernels as fast_kernels
+from trainer.envs.fastsim.vehicle import FastIDMVehicle, scalar_clip
+
+IDM_CONSTANTS = frozenset({
+    "TAU_PURSUIT", "KP_LATERAL", "KP_HEADING", "LENGTH", "MAX_STEERING_ANGLE", "ACC_MAX",
+    "COMFORT_ACC_MAX", "COMFORT_ACC_MIN", "DISTANCE_WANTED", "TIME_WANTED",
+    "POLITENESS", "LANE_CHANGE_MIN_ACC_GAIN", "LANE_CHANGE_MAX_BRAKING_IMPOSED", "LANE_CHANGE_DELAY",
+})
+"""Read from the class here; a vehicle that overrides one of them keeps the per-vehicle path."""
+PLAIN_KINDS = (MDPVehicle, ControlledVehicle, Vehicle)
+"""Vehicle kinds whose own act() runs in road order and whose step is ``Vehicle.step``."""
+
+
+def _free_ratio(ego, clip) -> float:
+    """``IDMVehicle.acceleration``'s ``max(v, 0) / |not_zero(v0)|``, v0 clipped to the lane's limit."""
+    target_speed = getattr(ego, "target_speed", 0)
+    lane = ego.lane
+    if lane and lane.speed_limit is not None:
+        target_speed = clip(target_speed, 0, lane.speed_limit)
+    return max(ego.speed, 0) / abs(utils.not_zero(target_speed))
+
+
+
+def on_lane_sorted(lane: AbstractLane, s: np.ndarray, lateral: np.ndarray) -> np.ndarray:
+    """Rows whose coordinates pass ``lane.on_lane(..., margin=1)``, sorted by (s, row):
+    ``on_lane``'s own comparisons, and ``lexsort`` is stable with -0.0 tying 0.0 as in
+    Python's sort."""
+    with np.errstate(invalid="ignore"):
+        on = (np.abs(lateral) <= lane.width_at(0) / 2 + 1) & (-lane.VEHICLE_LENGTH <= s)
+        on &= s < lane.length + lane.VEHICLE_LENGTH
+    rows = np.flatnonzero(on)
+    return rows[np.lexsort((rows, s[rows]))]
+
+
+class Frame:
+    """What the vehicles' act() read in one frame, computed once for all of them.
+
+    Positions, speeds, headings, lanes and target speeds do not change while vehicles act
+    (an act() changes its own target lane, timer and action only), so the frame's
+    directions and velocities (``RoadObject.direction``, ``Vehicle.velocity``), every
+    vehicle's coordinates on every lane (``fast_kernels.axis_lane_coordinates``, the
+    expression of ``AxisAlignedLane.local_coordinates``) and IDM's free-road ratios are
+    the numbers the stock per-vehicle calls would compute.
+    """
+
+    def __init__(self, road) -> None:
+        vehicles = road.vehicles
+        self.row_of = {id(v): k for k, v in enumerate(vehicles)}
+        self.heading = np.array([v.heading for v in vehicles], dtype=float)
+        self.speed = np.array([v.speed for v in vehicles], dtype=float)
+        self.direction = np.stack([np.cos(self.heading), np.sin(self.heading)], axis=1)
+        self.velocity = self.speed[:, None] * self.direction
+        self.position = np.array([v.position for v in vehicles], dtype=float)
+        self.lanes = road.network.axis_lanes()
+        self.column = {index: k for k, (index, *_) in enumerate(self.lanes)}
+        starts = np.array([(sx, sy) for _, _, sx, sy, _, _ in self.lanes], dtype=float)
+        self.s, self.lateral = fast_kernels.axis_lane_coordinates(  # (vehicle, lane) tables
+            self.position[:, :1], self.position[:, 1:], starts[None, :, 0], starts[None, :, 1])
+        self.s_rows = self.s.tolist()
+        self.lane_heading = np.array([heading for *_, heading in self.lanes], dtype=float)
+        self._tables: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.ratio = self._free_ratios(vehicles)
+
+    @staticmethod
+    def _free_ratios(vehicles) -> list:
+        """``_free_ratio`` of every vehicle; in numpy when all lanes share one speed limit."""
+        limits = {v.lane.speed_limit if v.lane else None for v in vehicles}
+        if len(limits) != 1 or None in limits:
+            return [_free_ratio(v, scalar_clip) for v in vehicles]
+        target = np.array([getattr(v, "target_speed", 0) for v in vehicles], dtype=float)
+        speed = np.array([v.speed for v in vehicles], dtype=float)
+        limit = limits.pop()
+        with np.errstate(all="ignore"):
+            clipped = np.clip(target, 0, limit)
+            return (np.where(0 > speed, 0.0, speed) / np.abs(fast_kernels.not_zero(clipped))).tolist()
+
+    def free_ratio(self, ego) -> float:
+        return self.ratio[self.row_of[id(ego)]]
+
+    def table(self, column: int) -> tuple[np.ndarray, np.ndarray]:
+        """The lane's on-lane vehicles as (s, row), sorted by (s, row): ``_lane_table``."""
+        table = self._tables.get(column)
+        if table is None:
+            rows = on_lane_sorted(self.lanes[column][1], self.s[:, column], self.lateral[:, column])
+            table = self._tables[column] = (self.s[rows, column], rows)
+        return table
+
+    def fronts(self, column: int, rows: np.ndarray) -> np.ndarray:
+        """``FastRoad.neighbour_vehicles(v, lane)[0]`` as a row (-1 for None) for the vehicles
+        at ``rows``: the same bisections, ties broken alike (the last of equal s, skipping the
+        vehicle itself), for all of them at once."""
+        s_sorted, on = self.table(column)
+        m = len(on)
+        if m == 0:
+            return np.full(len(rows), -1)
+        s = self.s[rows, column]
+        start = np.searchsorted(s_sorted, s, side="left")
+        itself = np.zeros(len(rows), dtype=bool)
+        inside = start < m
+        itself[inside] = on[start[inside]] == rows[inside]
+        j = start + itself
+        found = j < m
+        last = np.searchsorted(s_sorted, s_sorted[np.minimum(j, m - 1)], side="right") - 1
+        front = np.where(on[last] != rows, on[last], on[np.maximum(last - 1, 0)])
+        return np.where(found, front, -1)
+
+    def lane_distance(self, ego, other) -> float:
+        """``ego.lane_distance_to(other)``: along the ego's lane."""
+        s = self.s_rows
+        column = self.column[ego.lane_index]
+        return s[self.row_of[id(other)]][column] - s[self.row_of[id(ego)]][column]
+
+
+def mobil_decisions(road, frame: Frame) -> dict:
+    """``IDMVehicle.mobil`` for every (vehicle, side lane) that ``change_lane_policy`` will
+    ask about this frame, as {(id(vehicle), lane_index): bool}.
+
+    Which vehicles ask is predicted from their state before the frame (not changing lane,
+    timer due, lane reachable, moving); a wrong guess only costs time, since
+    ``FastIDMVehicle.mobil`` computes what it does not find. The answers are exact because
+    MOBIL reads only positions, speeds, headings, lanes and target speeds (and the route,
+    so vehicles with one are left out), and no act() of the frame changes those: the
+    vehicles acted before it in road order changed their target lanes, timers and actions
+    only.
+    """
+    idm = FastIDMVehicle
+    network = road.network
+    vehicles = road.vehicles
+    asks = []
+    for v in vehicles:
+        if (type(v) is idm and not v.crashed and v.enable_lane_change and not v.route
+                and v.lane_index == v.target_lane_index and utils.do_every(idm.LANE_CHANGE_DELAY, v.timer)
+                and not np.abs(v.speed) < 1):
+            lanes = [lane for lane in network.side_lanes(v.lane_index) if network.get_lane(lane).is_reachable_from(v.position)]
+            if lanes:
+                asks.append((v, lanes))
+    if not asks:
+        return {}
+    requests = []  # (ego, front or None, delta of the asking vehicle): one acceleration() each
+
+    def ask(ego, front, delta):
+        requests.append((ego, front, delta))
+        return len(requests) - 1
+
+    plans = []
+    for v, lanes in asks:
+        old_preceding, old_following = road.neighbour_vehicles(v)
+        self_a = ask(v, old_preceding, v.DELTA)
+        old_following_a = ask(old_following, v, v.DELTA)
+        old_following_pred_a = ask(old_following, old_preceding, v.DELTA)
+        for lane_index in lanes:
+            new_preceding, new_following = road.neighbour_vehicles(v, lane_index)
+            plans.append((v, lane_index, ask(new_following, new_preceding, v.DELTA), ask(new_following, v, v.DELTA),
+                          ask(v, new_preceding, v.DELTA), self_a, old_following_a, old_following_pred_a))
+
+    speed, direction, velocity, row_of = frame.speed, frame.direction, frame.velocity, frame.row_of
+    live = [k for k, (ego, _, _) in enumerate(requests) if ego]  # acceleration(None, ...) is 0
+    pairs = [k for k in live if requests[k][1]]
+    with np.errstate(all="ignore"):
+        free = fast_kernels.free_road_accelerations(
+            np.array([frame.free_ratio(requests[k][0]) for k in live], dtype=float),
+            np.array([requests[k][2] for k in live], dtype=float), idm.COMFORT_ACC_MAX,
+        ).tolist()
+        terms = []
+        if pairs:
+            e = np.array([row_of[id(requests[k][0])] for k in pairs])
+            f = np.array([row_of[id(requests[k][1])] for k in pairs])
+            distance = [frame.lane_distance(requests[k][0], requests[k][1]) for k in pairs]
+            terms = fast_kernels.interaction_terms(
+                speed[e], np.array(distance, dtype=float), velocity[e], velocity[f], direction[e],
+                idm.COMFORT_ACC_MAX, idm.DISTANCE_WANTED, idm.TIME_WANTED, idm.COMFORT_ACC_MIN,
+            ).tolist()
+    value = [0] * len(requests)
+    for k, a in zip(live, free):
+        value[k] = a
+    for k, t in zip(pairs, terms):
+        value[k] = value[k] - t
+
+    decisions = {}
+    for v, lane_index, nf_a, nf_pred_a, self_pred_a, self_a, of_a, of_pred_a in plans:
+        new_following_a, new_following_pred_a = value[nf_a], value[nf_pred_a]
+        if new_following_pred_a < -idm.LANE_CHANGE_MAX_BRAKING_IMPOSED:
+            decisions[(id(v), lane_index)] = False
+            continue
+        jerk = value[self_pred_a] - value[self_a] + idm.POLITENESS * (
+            new_following_pred_a - new_following_a + value[of_pred_a] - value[of_a]
+        )
+        decisions[(id(v), lane_index)] = not jerk < idm.LANE_CHANGE_MIN_ACC_GAIN
+    return decisions
+
+
+def act(road, deferred: list, frame: Frame) -> None:
+    """Steering and IDM acceleration of the IDM vehicles in ``deferred`` (not crashed, their
+    follow_road and MOBIL already run), as ``IDMVehicle.act`` computes them, all at once.
+
+    Lanes are axis-aligned ``StraightLane``s, so ``heading_at`` is the lane's heading
+    whatever its argument. ``min(a, b)`` keeps a unless ``b < a``: ``np.where(b < a, b, a)``.
+    """
+    idm = FastIDMVehicle
+    row_of, column = frame.row_of, frame.column
+    rows = np.array([row_of[id(v)] for v in deferred])
+    own = np.array([column[v.lane_index] for v in deferred])
+    target = np.array([column[v.target_lane_index] for v in deferred])
+    changing = own != target
+    delta = np.array([v.DELTA for v in deferred], dtype=float)
+    ratio = np.array(frame.ratio, dtype=float)[rows]
+
+    front = np.empty(len(rows), dtype=int)
+    front_target = np.full(len(rows), -1)
+    for c in np.unique(own).tolist():
+        at = np.flatnonzero(own == c)
+        front[at] = frame.fronts(c, rows[at])
+    for c in np.unique(target[changing]).tolist():
+        at = np.flatnonzero(changing & (target == c))
+        front_target[at] = frame.fronts(c, rows[at])
+
+    with np.errstate(all="ignore"):  # stock numpy scalars warn, and go on, alike
+        steering = fast_kernels.steering_angles(
+            frame.lateral[rows, target], frame.lane_heading[target], frame.speed[rows], frame.heading[rows],
+            idm.KP_LATERAL, idm.KP_HEADING, idm.LENGTH / 2, idm.MAX_STEERING_ANGLE,
+        )
+        steering = np.clip(steering, -idm.MAX_STEERING_ANGLE, idm.MAX_STEERING_ANGLE)  # act()'s own clip
+        free = fast_kernels.free_road_accelerations(ratio, delta, idm.COMFORT_ACC_MAX)
+        own_s = frame.s[rows, own]
+        accelerations = []
+        for fronts in (front, front_target):
+            has = fronts >= 0
+            acceleration = free.copy()
+            if has.any():
+                e, f = rows[has], fronts[has]
+                acceleration[has] = free[has] - fast_kernels.interaction_terms(
+                    frame.speed[e], frame.s[f, own[has]] - own_s[has], frame.velocity[e], frame.velocity[f],
+                    frame.direction[e], idm.COMFORT_ACC_MAX, idm.DISTANCE_WANTED, idm.TIME_WANTED, idm.COMFORT_ACC_MIN,
+                )
+            accelerations.append(acceleration)
+        on_lane, on_target = accelerations
+        acceleration = np.where(changing & (on_target < on_lane), on_target, on_lane)
+        acceleration = np.clip(acceleration, -idm.ACC_MAX, idm.ACC_MAX)
+
+    for v, steer, acc in zip(deferred, steering.tolist(), acceleration.tolist()):
+        v.action = {"steering": steer, "acceleration": acc}
+
+
+def step(road, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """``Vehicle.step`` (with ``IDMVehicle``'s timer) for every vehicle, then the closest
+    lanes; returns the new positions and speeds for the collision broad phase."""
+    idm = FastIDMVehicle
+    vehicles = road.vehicles
+    steering, acceleration, half_length = [], [], []
+    for v in vehicles:
+        if type(v) is idm:
+            v.timer += dt
+        v.clip_actions()
+        steering.append(v.action["steering"])
+        acceleration.append(v.action["acceleration"])
+        half_length.append(v.LENGTH / 2)
+    old_position = np.array([v.position for v in vehicles], dtype=float)
+    speed = [v.speed for v in vehicles]
+    with np.errstate(all="ignore"):
+        dx, dy, heading = fast_kernels.bicycle_steps(
+            np.array(steering, dtype=float), np.array([v.heading for v in vehicles], dtype=float),
+            np.array(speed, dtype=float), np.array(half_length, dtype=float), dt,
+        )
+        x = (old_position[:, 0] + dx).tolist()
+        y = (old_position[:, 1] + dy).tolist()
+    headings = list(heading)  # numpy float64, as stock's heading += np.float64
+    new_speed = []
+    for k, v in enumerate(vehicles):
+        position = v.position
+        position[0] = x[k]
+        position[1] = y[k]
+        if v.impact is not None:
+            position += v.impact
+            v.crashed = True
+            v.impact = None
+        v.heading = headings[k]
+        v.speed += acceleration[k] * dt
+        new_speed.append(v.speed)
+    position = np.array([v.position for v in vehicles], dtype=float)
+    lanes = road.network.axis_lanes()
+    with np.errstate(all="ignore"):
+        closest = fast_kernels.closest_axis_lanes(
+            position[:, 0], position[:, 1], heading, [entry[2:] for entry in lanes]
+        ).tolist()
+    for v, k in zip(vehicles, closest):  # Vehicle.on_state_update (no history: checked)
+        v.lane_index = lanes[k][0]
+        v.lane = lanes[k][1]
+    return position, np.array(new_speed, dtype=float)

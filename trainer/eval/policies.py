@@ -1,0 +1,82 @@
+"""Policies other than PPO models, with SB3's ``predict`` signature so evaluation treats all alike.
+
+Reference policies are evaluated on the same seeds as every trained policy, every time, so
+that a table can never show a trained driver without what trivial drivers score beside it
+(issue 10: always-SLOWER scores SR 100% and SS_mean 30 on highway-v0).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from labels.caption.scene import Captioner
+from labels.teachers.rules import RulesTeacher
+from labels.vocab import IDLE, N_ACTIONS, SLOWER
+
+
+class ConstantPolicy:
+    """Always the same action (always-SLOWER, always-IDLE)."""
+
+    def __init__(self, action: int) -> None:
+        self.action = np.int64(action)
+
+    def predict(self, obs, deterministic: bool = True):
+        return self.action, None
+
+
+class RandomPolicy:
+    """Uniformly random actions from its own generator, re-seeded with each episode's seed.
+
+    highway-env rebuilds its action space on ``reset()``, so ``action_space.seed()`` would be
+    lost; our own ``default_rng`` makes the episode repeatable in any process.
+    """
+
+    def __init__(self) -> None:
+        self.rng = np.random.default_rng(0)
+
+    def reset(self, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def predict(self, obs, deterministic: bool = True):
+        return np.int64(self.rng.integers(N_ACTIONS)), None
+
+
+class RulesPolicy:
+    """The rules teacher followed through its own labels: caption the state, take its expert action.
+
+    The rules are a pure function of the caption, so this is exactly what following the
+    stored ``expert_actions`` row of each state key gives (tests/trainer/test_policies.py
+    checks it against the store): the most imitation of the teacher can copy.
+    """
+
+    def __init__(self, captioner: Captioner) -> None:
+        self.captioner = captioner
+        self.teacher = RulesTeacher()
+
+    def predict(self, obs: np.ndarray, deterministic: bool = True):
+        return np.int64(self.teacher.act(self.captioner.caption(obs))), None
+
+
+class LabelPolicy:
+    """Any teacher followed through its stored expert labels; a key without one gets IDLE.
+
+    For teachers that cannot run at evaluation time (an LLM server); misses are counted.
+    """
+
+    def __init__(self, captioner: Captioner, expert: dict[str, int], miss_action: int = IDLE) -> None:
+        self.captioner, self.expert, self.miss_action = captioner, expert, miss_action
+        self.hits = self.misses = 0
+
+    def predict(self, obs: np.ndarray, deterministic: bool = True):
+        action = self.expert.get(self.captioner.key(obs))
+        self.hits += action is not None
+        self.misses += action is None
+        return np.int64(self.miss_action if action is None else action), None
+
+
+REFERENCE_POLICIES = {
+    "always-slower": lambda: ConstantPolicy(SLOWER),
+    "always-idle": lambda: ConstantPolicy(IDLE),
+    "random": RandomPolicy,
+}
+"""Name -> factory of the trivial drivers shown beside every evaluation."""

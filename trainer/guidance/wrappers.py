@@ -1,0 +1,278 @@
+"""Guidance wrappers: labels looked up by state key, added to the reward as named terms.
+
+No teacher is ever constructed here. A ``LabelTable`` is loaded from the store once; each
+step the wrapper captions the observation the action was taken in, looks its key up, and
+adds one term. A miss adds nothing and is counted, unless the table's miss policy is
+``nearest`` (``labels/table.py``): then the closest labelled state's label is used and
+counted as a *nearest hit*, apart from exact hits. Each wrapper writes its term under
+``info["guidance"][name]``, its exact hit under ``info["label_hit"][name]`` and a nearest
+hit under ``info["label_nearest"][name]``, so the terms are visible in tests and in the
+logger (``guidance/imitation``, ``guidance/shaping``). PRLL's terms apply only inside its
+critical-step gate; a lookup outside it is ``info["label_gated"][name]``, neither a
+hit nor a miss (``LabelTable.lookup``), even where the store has a label for another method.
+``gated_term`` marks them.
+
+The weights have no defaults here: a method's settings are defined once, in
+``pipeline/defaults.py``, and ``pipeline/methods.py`` passes them. Example::
+
+    env = ImitationBonus(make_env("highway-fast-v0"), table, total_steps=5000, beta=0.3, alpha=0.2,
+                         schedule="linear", final=0.5)
+    obs, _ = env.reset(seed=0)
+    obs, reward, terminated, truncated, info = env.step(1)
+    info["guidance"]["imitation"]  # +beta_t if 1 was the expert action, -beta_t*alpha if not
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+
+from labels.caption import action as action_captioner
+from labels.caption.scene import Captioner, SceneFeatures, coarse_slots
+from labels.teachers.gates import GATES
+from labels.table import NearestLabels
+
+SCHEDULES = ("constant", "linear", "exponential")
+MISS_POLICIES = ("none", "nearest")
+"""What a label miss gets in retraining: nothing (``none``), or the nearest labelled state's label."""
+
+
+def decay(schedule: str, progress: float, final: float) -> float:
+    """Weight multiplier at training progress p in [0, 1], going from 1 to ``final``.
+
+    constant: 1 throughout; linear: 1 - (1 - final) * p; exponential: final ** p (geometric).
+    The default ``final`` is pipeline/defaults.py BETA_FINAL (0: the bonus is gone by the
+    end of training), chosen on the validation seeds.
+    """
+    p = min(max(progress, 0.0), 1.0)
+    if not 0.0 <= final <= 1.0:
+        raise ValueError(f"the final decay ratio must be in [0, 1], got {final}")
+    if schedule == "constant":
+        return 1.0
+    if schedule == "linear":
+        return 1.0 - (1.0 - final) * p
+    if schedule == "exponential":
+        return final**p if final > 0 else (1.0 if p == 0 else 0.0)
+    raise ValueError(f"unknown schedule {schedule!r}; use one of {SCHEDULES}")
+
+
+@dataclass
+class LabelTable:
+    """The labels of one teacher, in memory: expert action and critic scores per state key."""
+
+    captioner: Captioner
+    expert: dict[str, int] = field(default_factory=dict)
+    critic: dict[str, np.ndarray] = field(default_factory=dict)
+    similarity: dict[str, np.ndarray] = field(default_factory=dict)
+    """PRLL: T(s, .) per key, the max cosine of each action's sentence to the suggestions."""
+    verdicts: dict[str, np.ndarray] = field(default_factory=dict)
+    """PRLL: yes/no per action under one preference."""
+    suggestions: dict[str, tuple[tuple[str, ...], np.ndarray]] = field(default_factory=dict)
+    """ELLM: per key, the suggestions' texts and their cosine to each action's sentence (k x 5)."""
+    digest: str = ""
+    on_miss: str = "none"
+    """Miss policy (MISS_POLICIES)."""
+    state_features: dict[str, SceneFeatures] = field(default_factory=dict)
+    """Features of the labelled keys, the candidates of ``nearest`` (from the store's ``states``)."""
+    gate: str | None = None
+    """The gate PRLL's labels were asked under: its terms, and ``nearest`` for them, apply only inside it."""
+
+    def __post_init__(self) -> None:
+        if self.on_miss not in MISS_POLICIES:
+            raise ValueError(f"unknown miss policy {self.on_miss!r}; use one of {', '.join(MISS_POLICIES)}")
+        self._indexes: dict[str, NearestLabels] = {}
+        self._borrowed: dict[tuple[str, str], str | None] = {}
+        self._gate_cache: dict[str, bool] = {}
+
+    def lookup(self, task: str, key: str, obs, gated: bool = False) -> tuple[object | None, str]:
+        """The label of ``task`` (a field: expert | critic | similarity | verdicts | suggestions) for the state
+        ``obs`` whose key is ``key``: (label, "hit"), (the nearest labelled state's label, "nearest"),
+        (None, "miss"), or, for a ``gated`` term outside the gate PRLL's labels were asked under,
+        (None, "gated"): no term by design, counted apart so that a hit rate measures the labels that could
+        exist. The gate comes first: a label another method asked for outside it does not reach PRLL."""
+        if gated and self.gate is not None and obs is not None and not self._inside_gate(key, obs):
+            return None, "gated"  # PRLL has no term here by design (not a miss: nothing to label)
+        rows = getattr(self, task)
+        row = rows.get(key)
+        if row is not None:
+            return row, "hit"
+        if self.on_miss == "none" or not rows:
+            return None, "miss"
+        if (task, key) not in self._borrowed:  # the answer depends on the key alone: decide once
+            self._borrowed[(task, key)] = self._nearest_key(task, key, self.captioner.features(obs))
+        borrowed = self._borrowed[(task, key)]
+        return (None, "miss") if borrowed is None else (rows[borrowed], "nearest")
+
+    def _inside_gate(self, key: str, obs) -> bool:
+        """Whether the state passes the gate PRLL's labels were asked under (decided once per key)."""
+        inside = self._gate_cache.get(key)
+        if inside is None:
+            inside = self._gate_cache[key] = GATES[self.gate](coarse_slots(self.captioner.features(obs)))
+        return inside
+
+    def _nearest_key(self, task: str, key: str, f: SceneFeatures) -> str | None:
+        if task not in self._indexes:
+            self._indexes[task] = NearestLabels({k: self.state_features[k] for k in getattr(self, task)
+                                                 if k in self.state_features}, self.captioner.config.granularity)
+        found = self._indexes[task].nearest(key, f)
+        return found[0] if found else None
+
+
+class LabelGuidance(gym.Wrapper):
+    """Base wrapper: remembers the key of the current observation, adds ``term(key, action)``.
+
+    Subclasses set ``name`` and ``task`` (the LabelTable field they read) and implement
+    ``value(row, action)``; ``term`` returns None on a label miss. The labels are per
+    meta-action; under ``ContinuousAction`` (SAC) the action is first read as the meta-action
+    its caption paraphrases (labels/caption/action.py), so every reward term works on
+    either action space.
+    """
+
+    name = "guidance"
+    task = "expert"
+    gated_term = False
+    """True for PRLL's terms: they apply only inside the critical-step gate (pipeline/methods.py Term.gated)."""
+
+    def __init__(self, env: gym.Env, table: LabelTable, total_steps: int) -> None:
+        super().__init__(env)
+        self.table = table
+        self.total_steps = max(int(total_steps), 1)
+        self.steps = 0
+        self.hits = 0
+        self.nearest = 0
+        self.misses = 0
+        self.gated = 0
+        """Lookups of a gated task outside its gate (LabelTable.lookup): neither hits nor misses."""
+        self._key: str | None = None
+        self._continuous = isinstance(env.action_space, gym.spaces.Box)
+        self._obs = None
+        self.missed: dict[str, tuple] = {}
+        """State key -> its first step without its own label (a miss or a nearest hit): (obs, action,
+        reward, terminated, truncated, crashed, speed, episode, step). The learner's own unlabelled
+        states, which labelling rounds label next."""
+        self._episode = -1
+        self._t = 0
+
+    def value(self, row, action: int) -> float:
+        raise NotImplementedError
+
+    def term(self, key: str, action: int, obs=None) -> tuple[float | None, str]:
+        """(the term for ``action`` in the state of ``key``, "hit" | "nearest" | "miss" | "gated"); None on a
+        miss or outside the gate (see LabelTable.lookup)."""
+        row, source = self.table.lookup(self.task, key, obs, self.gated_term)
+        return (None if row is None else self.value(row, action)), source
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self._key, self._obs = self.table.captioner.key(obs), obs
+        self._episode, self._t = self._episode + 1, 0
+        return obs, info
+
+    def step(self, action):
+        key = self._key
+        meta = action_captioner.meta_action(action) if self._continuous else int(action)
+        value, source = self.term(key, meta, self._obs)
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.hits += source == "hit"
+        self.nearest += source == "nearest"
+        self.misses += source == "miss"
+        self.gated += source == "gated"
+        if source in ("miss", "nearest") and key not in self.missed:  # a nearest hit is still a state without a label
+            self.missed[key] = (self._obs, meta, float(reward), terminated, truncated,
+                                bool(info.get("crashed", False)), float(info.get("speed", 0.0)), self._episode, self._t)
+        self.steps += 1
+        self._t += 1
+        info.setdefault("guidance", {})[self.name] = 0.0 if value is None else value
+        info.setdefault("label_hit", {})[self.name] = source == "hit"
+        info.setdefault("label_nearest", {})[self.name] = source == "nearest"
+        info.setdefault("label_gated", {})[self.name] = source == "gated"
+        info["state_key"] = key
+        self._key, self._obs = self.table.captioner.key(obs), obs
+        return obs, reward + (0.0 if value is None else value), terminated, truncated, info
+
+
+class ImitationBonus(LabelGuidance):
+    """LLM-PPO Driver eq. 1: ``r + beta_t * 1[a = a*] - beta_t * alpha * 1[a != a*]``."""
+
+    name = "imitation"
+    task = "expert"
+
+    def __init__(self, env, table, total_steps, beta: float, alpha: float, schedule: str, final: float):
+        super().__init__(env, table, total_steps)
+        decay(schedule, 0.0, final)  # fail now on a bad schedule, not at the first step
+        self.beta, self.alpha, self.schedule, self.final = beta, alpha, schedule, final
+
+    def beta_t(self) -> float:
+        return self.beta * decay(self.schedule, self.steps / self.total_steps, self.final)
+
+    def value(self, expert, action):
+        beta = self.beta_t()
+        return beta if action == expert else -beta * self.alpha
+
+
+class CriticShaping(LabelGuidance):
+    """LLM-PPO Driver eq. 2: ``r + gamma * score(s, a)`` with the teacher's score in [-1, 1]."""
+
+    name = "shaping"
+    task = "critic"
+
+    def __init__(self, env, table, total_steps, gamma: float):
+        super().__init__(env, table, total_steps)
+        self.gamma = gamma
+
+    def value(self, scores, action):
+        return self.gamma * float(scores[action])
+
+
+class PreferenceReward(LabelGuidance):
+    """PRLL eq. 8-10: ``r + sigma * 1[verdict(s, a) = yes]`` for the chosen preference."""
+
+    name = "preference"
+    task = "verdicts"
+    gated_term = True
+
+    def __init__(self, env, table: LabelTable, total_steps: int, sigma: float) -> None:
+        super().__init__(env, table, total_steps)
+        if not 0.0 <= sigma <= 1.0:
+            raise ValueError("sigma must be in [0, 1]")
+        self.sigma = sigma
+
+    def value(self, verdicts, action):
+        return self.sigma * float(verdicts[action])
+
+
+class SimilarityReward(LabelGuidance):
+    """ELLM (Du et al. 2023), PRLL's baseline: reward for doing what the LLM suggested, as published.
+
+    The step's reward is ``weight * max cos(action sentence, g)`` over the state's suggestions g whose
+    cosine exceeds ``threshold`` and that were not achieved earlier in the episode; the closest such g
+    then counts as achieved until the episode ends (the authors' ``novelty_bonus``), and a step with no
+    such g pays 0. As in the authors' default, the "caption of what the agent did" is the action's own
+    sentence, and suggestions are asked at every state (``llmppo label --for ellm``); unlike them, the
+    term adds to the env reward instead of replacing it (their pretraining has no task reward).
+    """
+
+    name = "ellm"
+    task = "suggestions"
+
+    def __init__(self, env, table: LabelTable, total_steps: int, weight: float, threshold: float) -> None:
+        super().__init__(env, table, total_steps)
+        self.weight, self.threshold = weight, threshold
+        self.achieved: set[str] = set()
+        """The suggestions achieved in this episode: each pays once."""
+
+    def reset(self, **kwargs):
+        self.achieved = set()
+        return super().reset(**kwargs)
+
+    def value(self, row, action):
+        texts, cosines = row
+        best, goal = 0.0, None
+        for text, cos in zip(texts, cosines[:, action]):
+            if cos > self.threshold and cos > best and text not in self.achieved:
+                best, goal = float(cos), text
+        if goal is not None:
+            self.achieved.add(goal)
+        return self.weight * best
