@@ -1,7 +1,7 @@
 """Where does the baseline stop improving? PPO on the env reward alone, evaluated on the
 validation seeds (labels/vocab.py: never the evaluation seeds) every ``--every`` steps.
 
-The experiment's training budget is read off this curve (issue 10): the first budget after
+The experiment's training budget is read off this curve: the first budget after
 which env return and SR stop rising beyond their noise. Prints one row per point and a
 JSON line at the end; the figures behind the README's choice come from this command.
 

@@ -1,4 +1,4 @@
-"""Label coverage (issue 15): the hit rate of retraining before and after labelling rounds, coarse and fine.
+"""Label coverage: the hit rate of retraining before and after labelling rounds, coarse and fine.
 
 For each granularity, in its own home under ``--root``: roll out the baseline (reused from
 ``--baseline-from`` when given, so every home labels the same policy's states), label
@@ -7,7 +7,7 @@ retrain il on every round's labels with held-out training seeds (``--holdout-see
 the rounds' seed 0), with ``--on-miss none`` and ``nearest``. Prints the rounds table (what
 ``llmppo report`` shows) and the held-out hit rates, and writes them to ``--out`` as JSON.
 
-``--method prll --algo sac`` measures PRLL's labels on a SAC learner's own states (issue 16):
+``--method prll --algo sac`` measures PRLL's labels on a SAC learner's own states:
 the rounds retrain SAC, and PRLL's lookups outside its critical-step gate are reported as a
 share of their own ("gated"), not as misses.
 
@@ -36,7 +36,7 @@ from pipeline import defaults  # noqa: E402
 from pipeline.report import markdown as report  # noqa: E402
 from pipeline.stages import label, retrain, rollout, rounds  # noqa: E402
 from pipeline.infra.common import Artifacts  # noqa: E402
-from trainer.guidance.wrappers import MISS_POLICIES  # noqa: E402
+from labels.table import MISS_POLICIES  # noqa: E402
 
 
 def hit_rates(card: dict) -> tuple[float, float]:

@@ -8,7 +8,7 @@ and the ratio printed is the median of the per-round ratios: this shared machine
 drifts by 20% within a minute (benchmarks/bench.py). Per-cell wall times (train + final
 evaluation, measured inside the worker) are what the README's scaling argument reads.
 
-Target (issue 14): ray wall / local wall <= 1.1.
+Target: ray wall / local wall <= 1.1.
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ machine's drift hits both alike (absolute times here are noisy, +-50%):
    (deterministic actions), stock and fast alternating, every observation, action, reward
    and end flag compared bit for bit; time inside reset() and step() only.
 4. The cProfile of ``--profile-episodes`` such fast episodes: top entries by own time.
-5. highway-fast-v0: the fixed random action sequences of issue #5 (episodes crash early).
+5. highway-fast-v0: fixed random action sequences (episodes crash early).
 
 Exit code 1 if any trajectory or weight differs or a ratio is under its floor.
 
@@ -36,7 +36,7 @@ from trainer.envs.factory import EPISODE_STEPS  # noqa: E402
 from trainer.envs.fastsim.equivalence import first_difference, fixed_actions, record, record_policy, sb3_policy  # noqa: E402
 
 PAPER_ENV = "highway-v0"
-FLOORS = {"highway-v0": 10.0, "highway-fast-v0": 1.5, "ppo": 8.0}  # issue #17 (highway-v0, PPO); issue #5
+FLOORS = {"highway-v0": 10.0, "highway-fast-v0": 1.5, "ppo": 8.0}  # the speed-ups each part of the fast core was accepted at
 POLICY_SEED_BASE = EVALUATION.base  # labels/vocab.py: episodes the policy never trained on
 
 

@@ -1,9 +1,8 @@
 """The declared miss policy ``nearest``: a missed state borrows the label of the closest labelled one.
 
-Issue 15: a miss used to add nothing, silently, and the share of misses differed by method,
-so methods were compared on different amounts of guidance. ``--on-miss nearest`` fills a
-miss with the label of the labelled state whose caption is closest, and every card, log
-and report counts those *nearest hits* apart from exact hits.
+``LabelTable`` holds one teacher's labels for training. A miss adds nothing by default;
+``--on-miss nearest`` fills it with the label of the labelled state whose caption is closest,
+and every card, log and report counts those *nearest hits* apart from exact hits.
 
 The distance is defined on what the caption shows, never on the raw observation, so it is
 a function of the two state keys alone (and can be cached per key):
@@ -27,9 +26,15 @@ labelled states of the same captioner version (retraining refuses any other vers
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import numpy as np
 
-from labels.caption.scene import LaneView, SceneFeatures, coarse_slots
+from labels.caption.scene import Captioner, LaneView, SceneFeatures, coarse_slots
+from labels.teachers.gates import GATES
+
+MISS_POLICIES = ("none", "nearest")
+"""What a label miss gets in retraining: nothing (``none``), or the nearest labelled state's label."""
 
 SPEED_BANDS = ("slow", "moderate", "fast")
 AHEAD = ("clear", "closing", "close")
@@ -163,3 +168,65 @@ class NearestLabels:
             found = (self.keys[i], float(d[i]))
         self._cache[key] = found
         return found
+
+
+@dataclass
+class LabelTable:
+    """The labels of one teacher, in memory: expert action and critic scores per state key."""
+
+    captioner: Captioner
+    expert: dict[str, int] = field(default_factory=dict)
+    critic: dict[str, np.ndarray] = field(default_factory=dict)
+    similarity: dict[str, np.ndarray] = field(default_factory=dict)
+    """PRLL: T(s, .) per key, the max cosine of each action's sentence to the suggestions."""
+    preferences: dict[str, np.ndarray] = field(default_factory=dict)
+    """PRLL: yes/no per action under one preference."""
+    suggestions: dict[str, tuple[tuple[str, ...], np.ndarray]] = field(default_factory=dict)
+    """ELLM: per key, the suggestions' texts and their cosine to each action's sentence (k x 5)."""
+    digest: str = ""
+    on_miss: str = "none"
+    """Miss policy (MISS_POLICIES)."""
+    state_features: dict[str, SceneFeatures] = field(default_factory=dict)
+    """Features of the labelled keys, the candidates of ``nearest`` (from the store's ``states``)."""
+    gate: str | None = None
+    """The gate PRLL's labels were asked under: its terms, and ``nearest`` for them, apply only inside it."""
+
+    def __post_init__(self) -> None:
+        if self.on_miss not in MISS_POLICIES:
+            raise ValueError(f"unknown miss policy {self.on_miss!r}; use one of {', '.join(MISS_POLICIES)}")
+        self._indexes: dict[str, NearestLabels] = {}
+        self._borrowed: dict[tuple[str, str], str | None] = {}
+        self._gate_cache: dict[str, bool] = {}
+
+    def lookup(self, task: str, key: str, obs, gated: bool = False) -> tuple[object | None, str]:
+        """The label of ``task`` (a field: expert | critic | similarity | preferences | suggestions) for the state
+        ``obs`` whose key is ``key``: (label, "hit"), (the nearest labelled state's label, "nearest"),
+        (None, "miss"), or, for a ``gated`` term outside the gate PRLL's labels were asked under,
+        (None, "gated"): no term by design, counted apart so that a hit rate measures the labels that could
+        exist. The gate comes first: a label another method asked for outside it does not reach PRLL."""
+        if gated and self.gate is not None and obs is not None and not self._inside_gate(key, obs):
+            return None, "gated"  # PRLL has no term here by design (not a miss: nothing to label)
+        rows = getattr(self, task)
+        row = rows.get(key)
+        if row is not None:
+            return row, "hit"
+        if self.on_miss == "none" or not rows:
+            return None, "miss"
+        if (task, key) not in self._borrowed:  # the answer depends on the key alone: decide once
+            self._borrowed[(task, key)] = self._nearest_key(task, key, self.captioner.features(obs))
+        borrowed = self._borrowed[(task, key)]
+        return (None, "miss") if borrowed is None else (rows[borrowed], "nearest")
+
+    def _inside_gate(self, key: str, obs) -> bool:
+        """Whether the state passes the gate PRLL's labels were asked under (decided once per key)."""
+        inside = self._gate_cache.get(key)
+        if inside is None:
+            inside = self._gate_cache[key] = GATES[self.gate](coarse_slots(self.captioner.features(obs)))
+        return inside
+
+    def _nearest_key(self, task: str, key: str, f: SceneFeatures) -> str | None:
+        if task not in self._indexes:
+            self._indexes[task] = NearestLabels({k: self.state_features[k] for k in getattr(self, task)
+                                                 if k in self.state_features}, self.captioner.config.granularity)
+        found = self._indexes[task].nearest(key, f)
+        return found[0] if found else None

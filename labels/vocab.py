@@ -4,10 +4,10 @@ It lives in ``labels`` (the bottom layer) so that ``trainer`` and ``pipeline`` c
 it without breaking the one-way layering. Nothing here imports anything of ours.
 
 - The five highway-env ``DiscreteMetaAction`` actions, their names and sentences.
-- The seed ranges of the protocol. They are disjoint, checked at import time: the
-  learning-curve seeds once equalled the rollout's, so curves were measured on the
-  very episodes that had been labelled (issue 10). Any setting chosen by comparing
-  runs must be chosen on ``VALIDATION`` seeds, never on ``EVALUATION`` ones.
+- The seed ranges of the protocol, disjoint (checked at import time), so that no curve or
+  evaluation runs on episodes that were labelled. Any setting chosen by comparing runs is
+  chosen on ``VALIDATION`` seeds, never on ``EVALUATION`` ones.
+- The envs, their lanes, the simulators, granularities, policy observations and call tasks.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 ACTION_NAMES = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
-"""highway-env DiscreteMetaAction order (design.md, The five actions)."""
+"""highway-env's ``DiscreteMetaAction`` order."""
 N_ACTIONS = len(ACTION_NAMES)
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(N_ACTIONS)
 ACTION_SENTENCES = (
@@ -100,7 +100,7 @@ SUPPORTED_ENVS = ("highway-v0", "highway-fast-v0")
 LANES = {"highway-v0": 4, "highway-fast-v0": 3}
 """Lanes of each env's road (stock highway-env configs): the captioner needs them to read an observation."""
 DEFAULT_ENV = "highway-v0"
-"""The paper's env, for every stage and for the results (issue 10); highway-fast-v0 stays available."""
+"""The paper's env, for every stage and for the results; highway-fast-v0 stays available."""
 EPISODE_STEPS = 30
 """Policy steps per episode at most: the paper's protocol."""
 SIMS = ("fast", "stock")

@@ -28,10 +28,9 @@ CURVE_EPISODES = 10
 CURVE_POINTS = 5
 """Learning-curve points after step 0 when no interval is given (one every timesteps / 5)."""
 EXPERIMENT_METHODS = ("baseline", "il", "rs", "prll")
-"""The headline grid (issue 10): what 2 cores can train at 5 seeds; the other methods run at 3 seeds
-in a second experiment (README)."""
+"""The headline grid: what 2 cores can train at 5 seeds."""
 ROUNDS = 3
-"""Labelling rounds after round 0 (`llmppo rounds`): issue 15 asks for coverage within three."""
+"""Labelling rounds after round 0 (`llmppo rounds`): three reach the coverage the README reports."""
 JOBS = 2
 """Trainings or evaluations side by side (processes): this machine has 2 cores."""
 BACKEND = "local"

@@ -9,13 +9,11 @@ Two granularities share one feature extractor:
 
 - ``coarse`` (default): only what a driver needs to choose a meta-action (own lane, speed
   band, danger ahead, whether each side lane is usable). Few distinct keys, high hit rate.
-- ``fine``: gap and closing-speed bands for each lane. More detail, far more keys. Since
-  revision 3 it shows only distinctions that can change a decision now (``fine_view``): a car
-  we would not reach within 8 s is "not closing in" whether or not we creep up on it, and
-  shown only within 50 m of our lane or 25 m of a side lane, and a side lane blocked by a
-  car beside us or one moving into it shows only that. Revision 2 had 4775 keys on the 7443
-  states of its labelling rounds (revision 3: 2233), and three rounds could not cover its
-  long tail (issue 15: 85.6% hits; revision 3: 96.6%).
+- ``fine``: gap and closing-speed bands for each lane. More detail, far more keys. It shows
+  only distinctions that can change a decision now (``fine_view``): a car we would not reach
+  within 8 s is "not closing in" whether or not we creep up on it, and is shown only within
+  50 m of our lane or 25 m of a side lane; a side lane blocked by a car beside us or one
+  moving into it shows only that.
 """
 
 from __future__ import annotations
@@ -30,11 +28,11 @@ from labels import vocab
 from labels.vocab import DEFAULT_GRANULARITY
 
 CAPTIONER_REVISION = 2
-"""2: time-to-collision and headway bands, cars approaching from behind in side lanes, cars
-cutting in (issue 10: revision 1's bands merged states that need different actions)."""
+"""Coarse revision: time-to-collision and headway bands, cars approaching from behind in side
+lanes, cars cutting in."""
 REVISIONS = {"coarse": CAPTIONER_REVISION, "fine": 3}
-"""Each granularity's revision, part of its version string. fine 3: ``fine_view`` (issue 15).
-Coarse captions did not change, so coarse keys (and every coarse store) stay valid."""
+"""Each granularity's revision, part of its version string (fine: ``fine_view``); a new revision
+makes new keys, so a store's labels are never read under another one."""
 GRANULARITIES = vocab.GRANULARITIES
 
 # Normalisation of highway-env's Kinematics observation (normalize=True, absolute=False):

@@ -21,7 +21,7 @@ SANDBOX = {
     "lock_configuration": True,  # and no statement can turn any of it back on
 }
 """DuckDB's own protections for user SQL (``llmppo sql``): a statement filter can be walked
-around (issue 12); the engine's switches cannot. Trajectories reach such a connection as an
+around; the engine's switches cannot. Trajectories reach such a connection as an
 Arrow dataset that Python scans, so DuckDB needs no file access for them."""
 
 
@@ -136,7 +136,7 @@ class StoreConnection:
         """Make ``trajectories`` this home's Parquet parts, for this connection only; False if there are none.
 
         Resolved at open time and never stored in the file, so a moved or copied home reads
-        its own files (issue 12). The parts are an Arrow dataset that Python scans: a
+        its own files. The parts are an Arrow dataset that Python scans: a
         sandboxed connection reads them without any file access of DuckDB's own.
         """
         import pyarrow.dataset as ds

@@ -250,7 +250,7 @@ class LabelIO:
         return {key: (tuple(texts), np.stack([vectors[t] for t in texts]) @ actions.T)
                 for key, texts in rows if all(t in vectors for t in texts)}
 
-    def load_verdicts(self, teacher: str, prompt_version: str, preference: str) -> dict[str, np.ndarray]:
+    def load_preferences(self, teacher: str, prompt_version: str, preference: str) -> dict[str, np.ndarray]:
         return self._per_action("preferences", "verdict", teacher, prompt_version, bool, preference)
 
     def prompt_versions(self, task: str, teacher: str) -> list[str]:

@@ -185,7 +185,7 @@ MIGRATIONS.append((
 
 MIGRATIONS.append((
     7,
-    "Labelling rounds (issue 15): per round the policy rolled out, new keys, teacher calls, training hit rate",
+    "Labelling rounds: per round the policy rolled out, new keys, teacher calls, training hit rate",
     """
     CREATE TABLE rounds (
         series VARCHAR NOT NULL,

@@ -18,7 +18,7 @@ class BadInput(Exception):
 
 
 class Artifacts:
-    """The folder layout under ``LLMPPO_HOME`` (design.md, Artifacts)."""
+    """The folder layout under ``LLMPPO_HOME`` (README, Artifacts)."""
 
     def __init__(self, home: str | Path) -> None:
         self.home = Path(home)

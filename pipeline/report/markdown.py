@@ -101,7 +101,7 @@ def collect(store: LabelStore, experiment: str) -> dict:
         "teacher_calls": teacher_calls,
         "prll_task_calls": _rows(store, TEACHER_STATES_SQL),
         "label_gates": {t: store.label_gate(t) for t in {r["teacher"] for r in teacher_calls}},
-        # read-only opens do not migrate: a store from before issue 15 has no coverage columns yet,
+        # read-only opens do not migrate: an older store has no coverage columns yet,
         # one from before migration 9 no gated count
         "coverage": (_rows(store, coverage_sql(experiment, has_gated=store.schema_version() >= 9))
                      if store.schema_version() >= 8 else []),
@@ -809,7 +809,7 @@ def coverage_lines(data: dict) -> list[str]:
              "|---|---|---|---|---|---|"]
     for r in data.get("coverage") or []:
         if not r["cells_counted"]:
-            lines.append(f"| {r['method']} | {r['cells']} | not recorded (cells from before issue 15) | | | |")
+            lines.append(f"| {r['method']} | {r['cells']} | not recorded (cells from an older version) | | | |")
             continue
         gated = (f"{_num(r['gated_share'])} ({r['cells_gated_counted']} cells)" if r.get("cells_gated_counted")
                  else "not recorded")

@@ -29,7 +29,6 @@ from datetime import datetime, timezone
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
@@ -46,7 +45,7 @@ from labels.teachers.preferences import DEFAULT_PREFERENCE
 from labels.teachers.preferences import resolve as resolve_preference
 from labels.similarity import fill_similarities
 from labels import vocab
-from pipeline import defaults
+from pipeline import defaults, trajectories
 from labels.teachers.base import MAX_SUGGESTIONS, PRLL_TASKS, TASKS, LabelRequest
 from labels.vocab import split_call_task
 from pipeline.infra.common import Artifacts, BadInput, atomic_write_bytes, atomic_write_json, check_positive, to_jsonable
@@ -135,12 +134,6 @@ def make_teacher(cfg: LabelConfig):
     return HttpTeacher(cfg.http)
 
 
-COLUMN_TYPES = {  # what the label stage reads, as pipeline/stages/rollout.py's SCHEMA writes it (that module needs torch)
-    "obs": lambda t: t == pa.list_(pa.float32()),
-    "state_key": pa.types.is_string,
-    "episode": pa.types.is_integer,
-    "step": pa.types.is_integer,
-}
 
 
 def read_trajectory_metadata(art: Artifacts) -> list[dict]:
@@ -155,10 +148,10 @@ def read_trajectory_metadata(art: Artifacts) -> list[dict]:
             pq.ParquetFile(path).metadata  # footer readable
         except Exception as exc:  # pyarrow raises several types for corrupt files
             raise BadInput(f"corrupt Parquet file {path}: {exc}") from None
-        missing = {"state_key", "obs", "run_id", "episode", "step"} - set(schema.names)
+        missing = set(trajectories.READ_BY_LABEL) - set(schema.names)
         if missing:
             raise BadInput(f"{path} lacks the columns {sorted(missing)}; it was not written by llmppo rollout")
-        wrong = {name: str(schema.field(name).type) for name, ok in COLUMN_TYPES.items() if not ok(schema.field(name).type)}
+        wrong = trajectories.wrong_types(schema)
         if wrong:
             raise BadInput(f"{path}: columns of the wrong type ({', '.join(f'{k} is {v}' for k, v in wrong.items())}; "
                            "obs must be list<float32>, state_key a string); it was not written by llmppo rollout")

@@ -29,7 +29,8 @@ from pipeline.infra.common import check_env_and_sim, Artifacts, BadInput, atomic
 from trainer.envs.factory import (DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS, check_policy_obs, lanes_count,
                          make_env, make_vec_env, policy_obs_identity)
 from labels.teachers.preferences import resolve as resolve_preference
-from trainer.guidance.wrappers import MISS_POLICIES, SCHEDULES, LabelTable
+from trainer.guidance.wrappers import SCHEDULES
+from labels.table import MISS_POLICIES, LabelTable
 from trainer.algos.prll_ppo import SimilarityLookup
 from trainer.algos.bc import BCConfig
 from trainer.algos.ppo import PPOConfig
@@ -245,7 +246,7 @@ def load_labels(cfg: RetrainConfig, art: Artifacts) -> tuple[LabelTable, dict[st
                 "expert": lambda: store.load_expert(cfg.teacher, pv),
                 "critic": lambda: store.load_critic(cfg.teacher, pv),
                 "suggest": lambda: store.load_similarity(cfg.teacher, pv),
-                "prefer": lambda: store.load_verdicts(cfg.teacher, pv, cfg.preference),
+                "prefer": lambda: store.load_preferences(cfg.teacher, pv, cfg.preference),
             }[task]()
             if not loaded[task]:
                 what = {"suggest": "similarity (run label with --tasks suggest)",
@@ -271,9 +272,9 @@ def load_labels(cfg: RetrainConfig, art: Artifacts) -> tuple[LabelTable, dict[st
             keys = set().union(*(rows.keys() for rows in loaded.values()))
             state_features = store.load_state_features(sorted(keys))
     expert, critic = loaded["expert"], loaded["critic"]
-    similarity, verdicts = loaded["suggest"], loaded["prefer"]
-    digest = labels_digest(expert, critic, similarity, verdicts, suggestions)
-    table = LabelTable(captioner, expert, critic, similarity, verdicts, suggestions, digest, cfg.on_miss,
+    similarity, preferences = loaded["suggest"], loaded["prefer"]
+    digest = labels_digest(expert, critic, similarity, preferences, suggestions)
+    table = LabelTable(captioner, expert, critic, similarity, preferences, suggestions, digest, cfg.on_miss,
                        state_features, gate)
     return table, versions_used
 
@@ -387,7 +388,7 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
         "teacher": cfg.teacher if cfg.uses_labels else None,
         "labels_digest": table.digest or None,
         "labels_loaded": {"expert": len(table.expert), "critic": len(table.critic),
-                          "similarity": len(table.similarity), "verdicts": len(table.verdicts)},
+                          "similarity": len(table.similarity), "preferences": len(table.preferences)},
         "prompt_versions": prompt_versions,
         "captioner": table.captioner.version,
         "policy_obs": cfg.policy_obs,
@@ -425,7 +426,7 @@ def build_model(cfg: RetrainConfig, venv, table: LabelTable):
     return model, lookup, kick
 
 
-def missed_states(venv, lookup: SimilarityLookup | None = None) -> dict[str, tuple]:
+def missed_states(venv, lookup: SimilarityLookup | None = None) -> dict:
     """The first missed step of every state key the guidance wrappers (or PRLL's regulariser) found no label for.
 
     A state only the regulariser missed has no step record (it sees observations in batches):
@@ -433,7 +434,7 @@ def missed_states(venv, lookup: SimilarityLookup | None = None) -> dict[str, tup
     """
     import gymnasium as gym
 
-    from trainer.guidance.wrappers import LabelGuidance
+    from trainer.guidance.wrappers import LabelGuidance, MissedStep
 
     missed: dict[str, tuple] = {}
     for env in venv.envs:
@@ -443,7 +444,7 @@ def missed_states(venv, lookup: SimilarityLookup | None = None) -> dict[str, tup
                     missed.setdefault(key, step)
             env = env.env
     for key, obs in (lookup.missed.items() if lookup is not None else ()):
-        missed.setdefault(key, (obs, -1, 0.0, False, False, False, 0.0, -1, -1))
+        missed.setdefault(key, MissedStep(obs, -1, 0.0, False, False, False, 0.0, -1, -1))
     return missed
 
 

@@ -1,7 +1,7 @@
 """Stage 1, rollout: train (or reuse) a baseline PPO, roll it out, write steps to Parquet.
 
 Output: ``trajectories/run=<run_id>/part-<n>.parquet``, one row per env step with the
-columns of design.md and the ``state_key`` of the observation the action was taken in.
+columns of ``pipeline/trajectories.py`` and the ``state_key`` of the observation the action was taken in.
 The run id is a hash of the config and the baseline model's bytes, so a second run with
 the same inputs finds its parts and writes nothing; a killed run resumes at the first
 missing part (each part is written to a hidden temp file and renamed).
@@ -17,15 +17,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import gymnasium as gym
-import numpy as np
-import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from labels.caption import action as action_captioner
 from labels.caption.scene import Captioner, CaptionerConfig
 from labels.vocab import ROLLOUT, ROUND_EPISODES
-from pipeline import defaults
+from pipeline import defaults, trajectories
 from pipeline.infra.common import (
     Artifacts,
     BadInput,
@@ -39,30 +37,10 @@ from pipeline.infra.common import (
     to_jsonable,
     versions,
 )
-from labels.caption.scene import kinematics
 from trainer.envs.factory import (DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS, check_policy_obs, env_config,
                          lanes_count, make_env, make_vec_env, policy_obs_identity)
 from trainer.algos.ppo import PPOConfig, make_ppo, weights_sha256
 from labels.vocab import DEFAULT_GRANULARITY
-
-
-SCHEMA = pa.schema(
-    [
-        ("run_id", pa.string()),
-        ("episode", pa.int32()),
-        ("step", pa.int32()),
-        ("seed", pa.int64()),
-        ("obs", pa.list_(pa.float32())),
-        ("action", pa.int8()),
-        ("reward", pa.float32()),
-        ("terminated", pa.bool_()),
-        ("truncated", pa.bool_()),
-        ("crashed", pa.bool_()),
-        ("speed", pa.float32()),
-        ("lane", pa.int8()),
-        ("state_key", pa.string()),
-    ]
-)
 
 
 @dataclass
@@ -172,10 +150,6 @@ def ensure_baseline(cfg: RolloutConfig, art: Artifacts, log=print):
     return model, card
 
 
-def _part_table(rows: dict, metadata: dict) -> pa.Table:
-    return pa.Table.from_pydict(rows, schema=SCHEMA.with_metadata({k: json.dumps(v) for k, v in metadata.items()}))
-
-
 def roll_out_part(model, cfg: RolloutConfig, run_id: str, episodes: range, captioner: Captioner) -> dict:
     """Roll out the given episodes; return Parquet columns. Seeds make it repeatable."""
     # A SAC policy drives with ContinuousAction; its ``action`` column holds the meta-action its
@@ -184,7 +158,7 @@ def roll_out_part(model, cfg: RolloutConfig, run_id: str, episodes: range, capti
     env = make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim, actions="continuous" if continuous else "discrete",
                    policy_obs=cfg.policy_obs, granularity=cfg.granularity)
     model.set_random_seed(cfg.seed * 1_000_003 + episodes.start)  # sampled actions repeat per part
-    cols = {name: [] for name in SCHEMA.names}
+    cols = trajectories.empty_columns()
     for episode in episodes:
         seed = ROLLOUT.seed(episode)
         obs, _ = env.reset(seed=seed)
@@ -194,17 +168,12 @@ def roll_out_part(model, cfg: RolloutConfig, run_id: str, episodes: range, capti
             action, _ = model.predict(obs, deterministic=cfg.deterministic)
             next_obs, reward, terminated, truncated, info = env.step(action if continuous else int(action))
             action = action_captioner.meta_action(action) if continuous else action
-            for name, value in (
-                ("run_id", run_id), ("episode", episode), ("step", step), ("seed", seed),
-                ("obs", kinematics(obs)), ("action", int(action)), ("reward", float(reward)),
-                ("terminated", bool(terminated)), ("truncated", bool(truncated)),
-                ("crashed", bool(info.get("crashed", False))), ("speed", float(info.get("speed", 0.0))),
-                ("lane", features.lane), ("state_key", key),
-            ):
-                cols[name].append(value)
+            trajectories.add_row(cols, run_id=run_id, episode=episode, step=step, seed=seed, obs=obs, action=action,
+                                 reward=reward, terminated=terminated, truncated=truncated,
+                                 crashed=info.get("crashed", False), speed=info.get("speed", 0.0),
+                                 features=features, key=key)
             obs, step, done = next_obs, step + 1, terminated or truncated
     env.close()
-    cols["obs"] = [np.asarray(o, dtype=np.float32) for o in cols["obs"]]
     return cols
 
 
@@ -260,7 +229,7 @@ def roll_out_policy(model, weights_sha256: str, policy: str, cfg: RolloutConfig,
             continue
         cols = roll_out_part(model, cfg, run_id, episodes, captioner)
         tmp = temp_path_for(path)
-        pq.write_table(_part_table(cols, metadata), tmp)
+        pq.write_table(trajectories.part_table(cols, metadata), tmp)
         os.replace(tmp, path)
         written += 1
         steps += len(cols["step"])
@@ -286,8 +255,7 @@ def roll_out_policy(model, weights_sha256: str, policy: str, cfg: RolloutConfig,
 def write_states(states: dict[str, tuple], run_id: str, cfg: RolloutConfig, art: Artifacts, metadata: dict) -> Path:
     """Write single env steps (no whole episodes) as a one-part trajectory run, atomically.
 
-    ``states``: state key -> (obs, action, reward, terminated, truncated, crashed, speed,
-    episode, step), e.g. the first step of each key a retraining found no label for. The
+    ``states``: state key -> its ``MissedStep`` (trainer/guidance/wrappers.py), e.g. the first step of each key a retraining found no label for. The
     rows have ``seed`` -1 (training episodes are not seeded one by one) and are what the
     label stage needs: a state key and its observation. A state only PRLL's regulariser
     missed has no step record: action, episode and step -1 (nothing reads them).
@@ -298,21 +266,19 @@ def write_states(states: dict[str, tuple], run_id: str, cfg: RolloutConfig, art:
     metadata = {"env_id": cfg.env_id, "env_config": env_config(cfg.env_id, cfg.max_steps),
                 "captioner_version": captioner.version, "versions": versions(), **metadata}
     atomic_write_json(out_dir / "_config.json", {"run_id": run_id, "config": to_jsonable(cfg), **metadata})
-    cols = {name: [] for name in SCHEMA.names}
+    cols = trajectories.empty_columns()
     for key in sorted(states):
-        obs, action, reward, terminated, truncated, crashed, speed, episode, step = states[key]
-        key2, _, features = captioner.describe(obs)
+        missed = states[key]
+        key2, _, features = captioner.describe(missed.obs)
         if key2 != key:
             raise ValueError(f"state {key} recaptions as {key2}: not this run's captioner")
-        for name, value in (("run_id", run_id), ("episode", episode), ("step", step), ("seed", -1),
-                            ("obs", np.asarray(kinematics(obs), dtype=np.float32)), ("action", int(action)),
-                            ("reward", float(reward)), ("terminated", bool(terminated)),
-                            ("truncated", bool(truncated)), ("crashed", bool(crashed)), ("speed", float(speed)),
-                            ("lane", features.lane), ("state_key", key)):
-            cols[name].append(value)
+        trajectories.add_row(cols, run_id=run_id, episode=missed.episode, step=missed.step, seed=-1, obs=missed.obs,
+                             action=missed.action, reward=missed.reward, terminated=missed.terminated,
+                             truncated=missed.truncated, crashed=missed.crashed, speed=missed.speed,
+                             features=features, key=key)
     path = out_dir / "part-00000.parquet"
     tmp = temp_path_for(path)
-    pq.write_table(_part_table(cols, metadata), tmp)
+    pq.write_table(trajectories.part_table(cols, metadata), tmp)
     os.replace(tmp, path)
     return path
 

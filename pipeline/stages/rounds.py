@@ -1,4 +1,4 @@
-"""Labelling rounds (DAgger-style, issue 15): label the states the *learner* visits, not only the baseline's.
+"""Labelling rounds (DAgger-style): label the states the *learner* visits, not only the baseline's.
 
 The label cache helps only where it has labels, and a retrained policy drives into states
 the baseline never saw. Round 0 is what ``llmppo rollout`` and ``llmppo label`` made.

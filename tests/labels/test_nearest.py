@@ -10,7 +10,8 @@ import pytest
 from labels.caption.scene import Captioner, CaptionerConfig, LaneView, SceneFeatures, caption, state_key
 from labels.table import NearestLabels, distance, scene_from_dict
 from trainer.envs.factory import make_env
-from trainer.guidance.wrappers import ImitationBonus, LabelTable
+from trainer.guidance.wrappers import ImitationBonus
+from labels.table import LabelTable
 
 FREE = LaneView(True)
 NONE = LaneView(False)

@@ -30,7 +30,7 @@ def test_makefile_defaults_equal_the_python_ones():
     assert make_default("ROUNDS") == str(defaults.ROUNDS)
     assert make_default("ROUND_METHOD") in methods.METHODS and methods.METHODS[make_default("ROUND_METHOD")].uses_labels
     assert make_default("GRANULARITY") in vocab.GRANULARITIES
-    from trainer.guidance.wrappers import MISS_POLICIES
+    from labels.table import MISS_POLICIES
 
     assert make_default("ON_MISS") == MISS_POLICIES[0]
     assert make_default("POLICY_OBS") == vocab.DEFAULT_POLICY_OBS

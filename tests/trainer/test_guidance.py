@@ -3,7 +3,8 @@ import pytest
 
 from labels.caption.scene import Captioner
 from trainer.envs.factory import make_env
-from trainer.guidance.wrappers import CriticShaping, ImitationBonus, LabelTable, PreferenceReward, SimilarityReward, decay
+from trainer.guidance.wrappers import CriticShaping, ImitationBonus, PreferenceReward, SimilarityReward, decay
+from labels.table import LabelTable
 
 ACTIONS = [3, 1, 0, 4, 2, 1, 1, 3, 2, 0]
 IMITATION = {"beta": 0.3, "alpha": 0.2, "schedule": "linear", "final": 0.5}
@@ -89,7 +90,7 @@ def test_preference_reward_arithmetic():
     env, cap = make_env("highway-fast-v0"), Captioner()
     obs, _ = env.reset(seed=1)
     verdicts = {cap.key(obs): np.array([False, True, False, False, True])}
-    wrapped = PreferenceReward(make_env("highway-fast-v0"), LabelTable(cap, verdicts=verdicts), 10, sigma=0.5)
+    wrapped = PreferenceReward(make_env("highway-fast-v0"), LabelTable(cap, preferences=verdicts), 10, sigma=0.5)
     wrapped.reset(seed=1)
     _, r0, *_ = env.step(1)
     _, r, _, _, info = wrapped.step(1)

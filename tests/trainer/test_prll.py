@@ -6,7 +6,7 @@ from stable_baselines3 import PPO
 from labels.caption.scene import Captioner
 from labels.vocab import N_ACTIONS
 from trainer.envs.factory import make_env, make_vec_env
-from trainer.guidance.wrappers import LabelTable
+from labels.table import LabelTable
 from trainer.algos.ppo import PPOConfig, make_ppo
 from trainer.algos.prll_ppo import PRLLPPO, PRLLRolloutBuffer, SimilarityLookup
 

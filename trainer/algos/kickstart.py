@@ -23,7 +23,8 @@ from stable_baselines3.common.utils import explained_variance
 from torch.nn import functional as F
 
 from labels.vocab import N_ACTIONS
-from trainer.guidance.wrappers import LabelTable, decay
+from trainer.guidance.wrappers import decay
+from labels.table import LabelTable
 from trainer.algos.prll_ppo import PRLLRolloutBuffer
 
 

@@ -64,7 +64,7 @@ def weights_sha256(model: PPO) -> str:
     """A hash of the policy's weights alone, for identities that must repeat across runs.
 
     An SB3 zip also holds the wall-clock start time of training, so two identical trainings
-    give different file hashes (issue 12); their weights are bit for bit the same.
+    give different file hashes; their weights are bit for bit the same.
     """
     import hashlib
 

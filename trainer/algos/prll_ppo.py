@@ -26,7 +26,7 @@ from stable_baselines3.common.utils import explained_variance
 from torch.nn import functional as F
 
 from labels.vocab import N_ACTIONS
-from trainer.guidance.wrappers import LabelTable
+from labels.table import LabelTable
 
 
 class SimilarityLookup:

@@ -2,7 +2,7 @@
 
 One table says, per backbone, which SB3 class trains it plain, which subclass carries
 PRLL's regulariser, and how a seeded model is built; retrain builds from it and evaluate
-loads with it (tests/trainer/test_algos.py checks the keys against the registry).
+loads with it.
 """
 
 from __future__ import annotations

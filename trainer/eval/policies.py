@@ -1,8 +1,8 @@
 """Policies other than PPO models, with SB3's ``predict`` signature so evaluation treats all alike.
 
 Reference policies are evaluated on the same seeds as every trained policy, every time, so
-that a table can never show a trained driver without what trivial drivers score beside it
-(issue 10: always-SLOWER scores SR 100% and SS_mean 30 on highway-v0).
+that a table never shows a trained driver without what trivial drivers score beside it
+(always SLOWER never crashes: SR alone cannot tell it from a good driver).
 """
 
 from __future__ import annotations

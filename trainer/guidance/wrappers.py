@@ -24,19 +24,29 @@ The weights have no defaults here: a method's settings are defined once, in
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import gymnasium as gym
 import numpy as np
 
 from labels.caption import action as action_captioner
-from labels.caption.scene import Captioner, SceneFeatures, coarse_slots
-from labels.teachers.gates import GATES
-from labels.table import NearestLabels
+from labels.table import LabelTable
+
+class MissedStep(NamedTuple):
+    """The first step of a state key that had no label: what the label stage needs to ask about it later."""
+
+    obs: np.ndarray
+    action: int
+    reward: float
+    terminated: bool
+    truncated: bool
+    crashed: bool
+    speed: float
+    episode: int
+    step: int
+
 
 SCHEDULES = ("constant", "linear", "exponential")
-MISS_POLICIES = ("none", "nearest")
-"""What a label miss gets in retraining: nothing (``none``), or the nearest labelled state's label."""
 
 
 def decay(schedule: str, progress: float, final: float) -> float:
@@ -56,68 +66,6 @@ def decay(schedule: str, progress: float, final: float) -> float:
     if schedule == "exponential":
         return final**p if final > 0 else (1.0 if p == 0 else 0.0)
     raise ValueError(f"unknown schedule {schedule!r}; use one of {SCHEDULES}")
-
-
-@dataclass
-class LabelTable:
-    """The labels of one teacher, in memory: expert action and critic scores per state key."""
-
-    captioner: Captioner
-    expert: dict[str, int] = field(default_factory=dict)
-    critic: dict[str, np.ndarray] = field(default_factory=dict)
-    similarity: dict[str, np.ndarray] = field(default_factory=dict)
-    """PRLL: T(s, .) per key, the max cosine of each action's sentence to the suggestions."""
-    verdicts: dict[str, np.ndarray] = field(default_factory=dict)
-    """PRLL: yes/no per action under one preference."""
-    suggestions: dict[str, tuple[tuple[str, ...], np.ndarray]] = field(default_factory=dict)
-    """ELLM: per key, the suggestions' texts and their cosine to each action's sentence (k x 5)."""
-    digest: str = ""
-    on_miss: str = "none"
-    """Miss policy (MISS_POLICIES)."""
-    state_features: dict[str, SceneFeatures] = field(default_factory=dict)
-    """Features of the labelled keys, the candidates of ``nearest`` (from the store's ``states``)."""
-    gate: str | None = None
-    """The gate PRLL's labels were asked under: its terms, and ``nearest`` for them, apply only inside it."""
-
-    def __post_init__(self) -> None:
-        if self.on_miss not in MISS_POLICIES:
-            raise ValueError(f"unknown miss policy {self.on_miss!r}; use one of {', '.join(MISS_POLICIES)}")
-        self._indexes: dict[str, NearestLabels] = {}
-        self._borrowed: dict[tuple[str, str], str | None] = {}
-        self._gate_cache: dict[str, bool] = {}
-
-    def lookup(self, task: str, key: str, obs, gated: bool = False) -> tuple[object | None, str]:
-        """The label of ``task`` (a field: expert | critic | similarity | verdicts | suggestions) for the state
-        ``obs`` whose key is ``key``: (label, "hit"), (the nearest labelled state's label, "nearest"),
-        (None, "miss"), or, for a ``gated`` term outside the gate PRLL's labels were asked under,
-        (None, "gated"): no term by design, counted apart so that a hit rate measures the labels that could
-        exist. The gate comes first: a label another method asked for outside it does not reach PRLL."""
-        if gated and self.gate is not None and obs is not None and not self._inside_gate(key, obs):
-            return None, "gated"  # PRLL has no term here by design (not a miss: nothing to label)
-        rows = getattr(self, task)
-        row = rows.get(key)
-        if row is not None:
-            return row, "hit"
-        if self.on_miss == "none" or not rows:
-            return None, "miss"
-        if (task, key) not in self._borrowed:  # the answer depends on the key alone: decide once
-            self._borrowed[(task, key)] = self._nearest_key(task, key, self.captioner.features(obs))
-        borrowed = self._borrowed[(task, key)]
-        return (None, "miss") if borrowed is None else (rows[borrowed], "nearest")
-
-    def _inside_gate(self, key: str, obs) -> bool:
-        """Whether the state passes the gate PRLL's labels were asked under (decided once per key)."""
-        inside = self._gate_cache.get(key)
-        if inside is None:
-            inside = self._gate_cache[key] = GATES[self.gate](coarse_slots(self.captioner.features(obs)))
-        return inside
-
-    def _nearest_key(self, task: str, key: str, f: SceneFeatures) -> str | None:
-        if task not in self._indexes:
-            self._indexes[task] = NearestLabels({k: self.state_features[k] for k in getattr(self, task)
-                                                 if k in self.state_features}, self.captioner.config.granularity)
-        found = self._indexes[task].nearest(key, f)
-        return found[0] if found else None
 
 
 class LabelGuidance(gym.Wrapper):
@@ -180,8 +128,9 @@ class LabelGuidance(gym.Wrapper):
         self.misses += source == "miss"
         self.gated += source == "gated"
         if source in ("miss", "nearest") and key not in self.missed:  # a nearest hit is still a state without a label
-            self.missed[key] = (self._obs, meta, float(reward), terminated, truncated,
-                                bool(info.get("crashed", False)), float(info.get("speed", 0.0)), self._episode, self._t)
+            self.missed[key] = MissedStep(self._obs, meta, float(reward), terminated, truncated,
+                                          bool(info.get("crashed", False)), float(info.get("speed", 0.0)),
+                                          self._episode, self._t)
         self.steps += 1
         self._t += 1
         info.setdefault("guidance", {})[self.name] = 0.0 if value is None else value
@@ -230,7 +179,7 @@ class PreferenceReward(LabelGuidance):
     """PRLL eq. 8-10: ``r + sigma * 1[verdict(s, a) = yes]`` for the chosen preference."""
 
     name = "preference"
-    task = "verdicts"
+    task = "preferences"
     gated_term = True
 
     def __init__(self, env, table: LabelTable, total_steps: int, sigma: float) -> None:
