@@ -37,7 +37,8 @@ from trainer.eval.callbacks import GuidanceLogger  # noqa: E402
 from trainer.envs.factory import lanes_count, make_env, make_vec_env  # noqa: E402
 from trainer.guidance.wrappers import CriticShaping, ImitationBonus  # noqa: E402
 from trainer.algos.prll_ppo import PRLLPPO, SimilarityLookup  # noqa: E402
-from trainer.algos.ppo import PPOConfig, make_ppo  # noqa: E402
+from trainer.algos.ppo import make_ppo  # noqa: E402
+from trainer.algos.hyperparams import PPOConfig
 
 
 def bare_loop(model, env_id: str, episodes: range) -> int:

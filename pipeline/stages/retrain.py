@@ -33,9 +33,9 @@ from trainer.guidance.wrappers import SCHEDULES
 from labels.table import MISS_POLICIES, LabelTable
 from trainer.algos.prll_ppo import SimilarityLookup
 from trainer.algos.bc import BCConfig
-from trainer.algos.ppo import PPOConfig
-from trainer.algos.prll_dqn import DQNConfig
-from trainer.algos.prll_sac import SACConfig
+from trainer.algos.hyperparams import PPOConfig
+from trainer.algos.hyperparams import DQNConfig
+from trainer.algos.hyperparams import SACConfig
 from labels.vocab import DEFAULT_GRANULARITY
 
 

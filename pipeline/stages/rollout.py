@@ -39,7 +39,8 @@ from pipeline.infra.common import (
 )
 from trainer.envs.factory import (DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS, check_policy_obs, env_config,
                          lanes_count, make_env, make_vec_env, policy_obs_identity)
-from trainer.algos.ppo import PPOConfig, make_ppo, weights_sha256
+from trainer.algos.ppo import make_ppo, weights_sha256
+from trainer.algos.hyperparams import PPOConfig
 from labels.vocab import DEFAULT_GRANULARITY
 
 

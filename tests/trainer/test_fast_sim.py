@@ -182,7 +182,8 @@ def test_ppo_trains_the_same_model_on_either_simulator():
     import torch
 
     from trainer.envs.factory import make_vec_env
-    from trainer.algos.ppo import PPOConfig, make_ppo
+    from trainer.algos.ppo import make_ppo
+    from trainer.algos.hyperparams import PPOConfig
 
     weights = []
     for sim in ("stock", "fast"):
@@ -216,7 +217,8 @@ def test_fast_equals_stock_on_full_policy_driven_highway_v0_episodes():
     """Full-length closed-loop episodes (issue #17): 6 seeds under an observation-driven rule,
     then 3 under a PPO trained 1024 steps on the fast core (about 2 minutes on 2 cores)."""
     from trainer.envs.factory import make_vec_env
-    from trainer.algos.ppo import PPOConfig, make_ppo
+    from trainer.algos.ppo import make_ppo
+    from trainer.algos.hyperparams import PPOConfig
     from trainer.envs.fastsim.equivalence import cautious_policy, record_policy, sb3_policy
 
     seeds = [10_000 + k for k in range(6)]

@@ -7,7 +7,8 @@ from stable_baselines3 import PPO
 from labels.vocab import N_ACTIONS
 from trainer.envs.factory import make_vec_env
 from trainer.algos.kickstart import KickstartPPO
-from trainer.algos.ppo import PPOConfig, make_ppo, weights_sha256
+from trainer.algos.ppo import make_ppo, weights_sha256
+from trainer.algos.hyperparams import PPOConfig
 
 from upstream import FAVOURED, assert_upstream_plus_marked_lines
 

@@ -6,7 +6,8 @@ import torch
 
 from trainer.eval.callbacks import LearningCurve
 from trainer.envs.factory import make_env, make_vec_env
-from trainer.algos.ppo import PPOConfig, make_ppo
+from trainer.algos.ppo import make_ppo
+from trainer.algos.hyperparams import PPOConfig
 
 
 def _train(with_curve: bool):

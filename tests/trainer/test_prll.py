@@ -7,7 +7,8 @@ from labels.caption.scene import Captioner
 from labels.vocab import N_ACTIONS
 from trainer.envs.factory import make_env, make_vec_env
 from labels.table import LabelTable
-from trainer.algos.ppo import PPOConfig, make_ppo
+from trainer.algos.ppo import make_ppo
+from trainer.algos.hyperparams import PPOConfig
 from trainer.algos.prll_ppo import PRLLPPO, PRLLRolloutBuffer, SimilarityLookup
 
 from upstream import FAVOURED, FavourOne, assert_upstream_plus_marked_lines

@@ -11,7 +11,8 @@ from stable_baselines3 import SAC
 from labels.caption.action import meta_action
 from labels.vocab import N_ACTIONS
 from trainer.envs.factory import make_vec_env
-from trainer.algos.prll_sac import PRLLSAC, SACConfig, make_sac, region_probabilities
+from trainer.algos.prll_sac import PRLLSAC, make_sac, region_probabilities
+from trainer.algos.hyperparams import SACConfig
 from upstream import FAVOURED, FavourOne, assert_upstream_plus_marked_lines
 
 SMALL = SACConfig(learning_starts=32, batch_size=32)

@@ -1,38 +1,12 @@
-"""PPO construction with the hyperparameters we use for highway-env, in one place.
-
-The defaults follow highway-env's own SB3 PPO example (scripts/sb3_highway_ppo.py):
-short horizon (gamma 0.8), 256x256 MLP, lr 5e-4, batch 64, 10 epochs; n_steps is smaller
-so that small budgets still get many updates.
-"""
+"""PPO construction (hyperparameters: trainer/algos/hyperparams.py) and the weights' digest."""
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
 
 import torch
+from trainer.algos.hyperparams import PPOConfig
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecEnv
-
-
-@dataclass(frozen=True)
-class PPOConfig:
-    """PPO hyperparameters (SB3 names)."""
-
-    n_steps: int = 256
-    """Steps per env per rollout; an update happens every n_steps * n_envs steps."""
-    batch_size: int = 64
-    n_epochs: int = 10
-    learning_rate: float = 5e-4
-    gamma: float = 0.8
-    """Discount; highway rewards are dense and short-horizon."""
-    gae_lambda: float = 0.95
-    ent_coef: float = 0.0
-    net_arch: tuple[int, ...] = (256, 256)
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["net_arch"] = list(self.net_arch)
-        return d
 
 
 def make_ppo(env: VecEnv, seed: int, config: PPOConfig | None = None, verbose: int = 0,

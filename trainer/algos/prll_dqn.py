@@ -23,38 +23,15 @@ in ``trainer.algos.buffers.PRLLReplayBuffer``.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch as th
+from trainer.algos.hyperparams import DQNConfig
 from stable_baselines3 import DQN
 from stable_baselines3.common.vec_env import VecEnv
 from torch.nn import functional as F
 
 from trainer.algos.buffers import PRLLReplayBuffer
-
-
-@dataclass(frozen=True)
-class DQNConfig:
-    """DQN hyperparameters (SB3 names), from highway-env's own example (scripts/sb3_highway_dqn.py)."""
-
-    learning_rate: float = 5e-4
-    buffer_size: int = 15000
-    learning_starts: int = 200
-    """Env steps of random actions before the first update."""
-    batch_size: int = 32
-    gamma: float = 0.8
-    """Discount; the same short horizon as PPO's."""
-    train_freq: int = 1
-    gradient_steps: int = 1
-    target_update_interval: int = 50
-    exploration_fraction: float = 0.7
-    net_arch: tuple[int, ...] = (256, 256)
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["net_arch"] = list(self.net_arch)
-        return d
 
 
 def make_dqn(env: VecEnv, seed: int, config: DQNConfig | None = None, algo: type[DQN] = DQN, verbose: int = 0,

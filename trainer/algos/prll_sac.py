@@ -31,11 +31,11 @@ added lines marked ``# PRLL`` (tests/trainer/test_prll_sac.py diffs the two); T 
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from trainer.algos.hyperparams import SACConfig
 from stable_baselines3 import SAC
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.common.vec_env import VecEnv
@@ -44,28 +44,6 @@ from torch.nn import functional as F
 from labels.caption import action as ac
 from labels.vocab import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, N_ACTIONS, SLOWER
 from trainer.algos.buffers import PRLLReplayBuffer
-
-
-@dataclass(frozen=True)
-class SACConfig:
-    """SAC hyperparameters (SB3 names): SB3's defaults, with PPO's and DQN's discount,
-    network and a replay buffer sized like DQN's."""
-
-    learning_rate: float = 3e-4
-    buffer_size: int = 15000
-    learning_starts: int = 200
-    """Env steps of random actions before the first update."""
-    batch_size: int = 256
-    tau: float = 0.005
-    gamma: float = 0.8
-    train_freq: int = 1
-    gradient_steps: int = 1
-    net_arch: tuple[int, ...] = (256, 256)
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["net_arch"] = list(self.net_arch)
-        return d
 
 
 def make_sac(env: VecEnv, seed: int, config: SACConfig | None = None, algo: type[SAC] = SAC, verbose: int = 0,

@@ -1,0 +1,77 @@
+"""The hyperparameters of every backbone (SB3 names), in one place, as rl-zoo keeps them.
+
+PPO and DQN follow highway-env's own SB3 examples (its scripts/sb3_highway_ppo.py and
+sb3_highway_dqn.py): short horizon (gamma 0.8), 256x256 MLP; PPO's n_steps is smaller so
+that small budgets still get many updates. SAC takes SB3's defaults with the same discount,
+network and a replay buffer sized like DQN's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyperparameters (SB3 names)."""
+
+    n_steps: int = 256
+    """Steps per env per rollout; an update happens every n_steps * n_envs steps."""
+    batch_size: int = 64
+    n_epochs: int = 10
+    learning_rate: float = 5e-4
+    gamma: float = 0.8
+    """Discount; highway rewards are dense and short-horizon."""
+    gae_lambda: float = 0.95
+    ent_coef: float = 0.0
+    net_arch: tuple[int, ...] = (256, 256)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["net_arch"] = list(self.net_arch)
+        return d
+
+
+@dataclass(frozen=True)
+class DQNConfig:
+    """DQN hyperparameters (SB3 names)."""
+
+    learning_rate: float = 5e-4
+    buffer_size: int = 15000
+    learning_starts: int = 200
+    """Env steps of random actions before the first update."""
+    batch_size: int = 32
+    gamma: float = 0.8
+    """Discount; the same short horizon as PPO's."""
+    train_freq: int = 1
+    gradient_steps: int = 1
+    target_update_interval: int = 50
+    exploration_fraction: float = 0.7
+    net_arch: tuple[int, ...] = (256, 256)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["net_arch"] = list(self.net_arch)
+        return d
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """SAC hyperparameters (SB3 names): SB3's defaults, with PPO's and DQN's discount,
+    network and a replay buffer sized like DQN's."""
+
+    learning_rate: float = 3e-4
+    buffer_size: int = 15000
+    learning_starts: int = 200
+    """Env steps of random actions before the first update."""
+    batch_size: int = 256
+    tau: float = 0.005
+    gamma: float = 0.8
+    train_freq: int = 1
+    gradient_steps: int = 1
+    net_arch: tuple[int, ...] = (256, 256)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["net_arch"] = list(self.net_arch)
+        return d
