@@ -91,14 +91,18 @@ experiment: rollout label $(if $(filter ray,$(BACKEND)),setup-ray)
 report: setup
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(LLMPPO) report --experiment $(EXPERIMENT) --out reports
 
-# rewrite README.md's results section from the store: the experiments whose finished cells are
-# committed as results/<name>.json, imported first (a no-op for cells the store has), so that a
-# fresh clone regenerates the README's numbers; the first one's report goes to reports/
+# rewrite the results sections from the store: docs/results.md every experiment of README_EXPERIMENTS,
+# README.md the headline one. Their finished cells are committed as results/<name>.json and imported
+# first (a no-op for cells the store has), so a fresh clone regenerates the numbers; the first
+# experiment's report goes to reports/, the others' to reports/<name>/
+HEADLINE_EXPERIMENT ?= transfer
 README_EXPERIMENTS ?= main main25k backbones25k transfer transfer-kinematics transfer-shuffled obs-scene obs-kinematics select-scene llm
 readme: setup
 	for e in $(README_EXPERIMENTS); do $(LLMPPO) results import results/$$e.json || exit 1; done
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(LLMPPO) report $(foreach e,$(README_EXPERIMENTS),--experiment $(e)) \
-		--out reports --readme README.md
+		--out reports --readme docs/results.md
+	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(LLMPPO) report --experiment $(HEADLINE_EXPERIMENT) \
+		--out reports/$(HEADLINE_EXPERIMENT) --readme README.md
 
 # the default suite on both cores (pytest-xdist); TEST_JOBS=0 runs it in one process
 TEST_JOBS ?= 2

@@ -112,9 +112,8 @@ POLICY_OBSERVATIONS = ("kinematics", "scene")
 """What a policy sees (``--policy-obs``): highway-env's Kinematics observation, or ``scene``: the same
 observation plus the captioner's slots of it (labels/caption/scene.py ``scene_vector``), what the teacher saw."""
 DEFAULT_POLICY_OBS = "scene"
-"""Chosen on the validation seeds (baseline and il, 3 seeds each at 25000 steps; README, "Choosing the policy
-observation"). Kinematics models keep their identities: a model's card names its observation only when it
-is not Kinematics."""
+"""Chosen on the validation seeds (docs/experiments.md). A model's card names its observation only when it
+is not Kinematics, so Kinematics models keep their identities."""
 KINEMATICS_SIZE = 25
 """Floats of the flattened Kinematics observation (5 vehicles x 5 features): the head of every policy
 observation, so a caption, and a state key, read the same from either."""

@@ -287,7 +287,7 @@ def experiment(
 
     Needs `llmppo rollout` and `llmppo label` first (make experiment runs both). A finished
     cell is skipped, a killed one trained again. `llmppo report` turns the results into
-    reports/report.md. --backend ray runs the cells as Ray tasks (README, "Ray cluster"):
+    reports/report.md. --backend ray runs the cells as Ray tasks (docs/ray.md):
     the same numbers, this process still the only writer of the store.
     """
     from pipeline.stages.experiment import ExperimentConfig, parse_sweep, run

@@ -7,12 +7,8 @@ a few of them in its own syntax; tests/pipeline/test_defaults.py fails when they
 from labels.teachers.preferences import DEFAULT_PREFERENCE
 
 TIMESTEPS = 10000
-"""PPO training budget of retrain and of every experiment cell [env steps] on highway-v0.
-
-What 2 cores can train for 5 seeds x 4 methods in a session (the grid took 50 minutes). It is
-short of where the baseline stops improving: on the validation seeds its env return is flat
-from 2.5k to 12.8k steps and peaks near 25k (benchmarks/baseline_budget.py, one seed; README
-"Choosing the budget"), so results at this budget compare methods early in training."""
+"""PPO training budget of retrain [env steps]: what 2 cores train for 5 seeds x 4 methods in a session,
+short of where the baseline stops improving (docs/experiments.md, "Choosing the budget")."""
 ROLLOUT_TIMESTEPS = TIMESTEPS
 """The rollout's baseline PPO: the same budget, so `make retrain`'s baseline row is a fair one."""
 LABEL_TASKS = ("expert", "critic")
@@ -30,7 +26,7 @@ CURVE_POINTS = 5
 EXPERIMENT_METHODS = ("baseline", "il", "rs", "prll")
 """The headline grid: what 2 cores can train at 5 seeds."""
 ROUNDS = 3
-"""Labelling rounds after round 0 (`llmppo rounds`): three reach the coverage the README reports."""
+"""Labelling rounds after round 0 (`llmppo rounds`)."""
 JOBS = 2
 """Trainings or evaluations side by side (processes): this machine has 2 cores."""
 BACKEND = "local"
@@ -46,9 +42,8 @@ ALPHA = 0.2
 BETA_SCHEDULE = "linear"
 """How beta decays over training (trainer/guidance/wrappers.py SCHEDULES)."""
 BETA_FINAL = 0.25
-"""beta at the end of training, as a fraction of beta. Chosen on the validation seeds for the default
-policy observation, scene (experiment ``select-scene``, README "Choosing the schedules on the scene"); on
-Kinematics the same choice gave 0 (experiment ``beta``), which the Kinematics rows were trained with."""
+"""beta at the end of training, as a fraction of beta; chosen on the validation seeds for the scene
+observation (docs/experiments.md, "Choosing the schedules on the scene")."""
 SHAPING_GAMMA = 0.3
 """Reward-shaping weight gamma (LLM-PPO eq. 2)."""
 PRLL_ALPHA = 0.1
@@ -60,15 +55,14 @@ PREFERENCE = DEFAULT_PREFERENCE
 ELLM_WEIGHT = 1.0
 """ELLM similarity reward weight (ELLM adds T at weight 1)."""
 ELLM_THRESHOLD = 0.5
-"""ELLM: a suggestion counts as achieved, and pays its cosine, only above this similarity. 0.5 is the
-default of the authors' goal wrapper (their Crafter config uses 0.99 for open generation); not yet
-chosen on the validation seeds (README, "ELLM")."""
+"""ELLM: a suggestion counts as achieved, and pays its cosine, only above this similarity (the authors'
+goal wrapper's default; docs/methods.md, "ELLM")."""
 KICK_LAMBDA = 1.0
 """bc+ppo: weight of the cross-entropy to the teacher's action after the value warm-up, decaying
 linearly to KICK_FINAL * KICK_LAMBDA by the end of training (trainer/algos/kickstart.py)."""
 KICK_FINAL = 0.25
-"""bc+ppo: the cross-entropy weight at the end of training, as a fraction of KICK_LAMBDA. Chosen on the
-validation seeds (experiment ``select-scene``, README "Choosing the schedules on the scene")."""
+"""bc+ppo: the cross-entropy weight at the end of training, as a fraction of KICK_LAMBDA; chosen on the
+validation seeds (docs/experiments.md, "Choosing the schedules on the scene")."""
 KICK_WARMUP = 0.08
 """bc+ppo: the share of the training budget spent on value-only updates first (2000 of 25000 steps), counted
 in the budget."""

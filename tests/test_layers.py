@@ -44,7 +44,25 @@ def test_every_document_the_source_cites_exists():
         for path in sorted((ROOT / layer).rglob("*.py")):
             for cited in re.findall(r"(?<![\w/.])((?:[\w-]+/)*[\w-]+\.(?:md|py))\b", path.read_text()):
                 ours = cited.split("/")[0] in (*MAY_IMPORT, "tests", "benchmarks", "docs", "results", "reports")
-                if ours or ("/" not in cited and cited.endswith(".md")):
+                if ours or ("/" not in cited and cited.endswith(".md") and cited != "report.md"):  # an output name
                     if not (ROOT / cited).exists():
                         missing.append(f"{path.relative_to(ROOT)} cites {cited}")
     assert not missing, missing
+
+
+def test_transactions_only_through_the_store():
+    """``BEGIN`` appears once in the source: in ``labels/store/connection.py``'s ``transaction()``."""
+    begins = [f"{path.relative_to(ROOT)}:{n}" for layer in MAY_IMPORT for path in sorted((ROOT / layer).rglob("*.py"))
+              for n, line in enumerate(path.read_text().splitlines(), 1) if "BEGIN TRANSACTION" in line.upper()]
+    assert len(begins) == 1 and begins[0].startswith("labels/store/connection.py"), begins
+
+
+def test_no_source_cites_an_issue_number():
+    """History lives in the README and results/, not in the source (upstream's own "GH issue" notes stay)."""
+    import re
+
+    cited = [f"{path.relative_to(ROOT)}:{n}" for layer in (*MAY_IMPORT, "benchmarks")
+             for path in sorted((ROOT / layer).rglob("*.py"))
+             for n, line in enumerate(path.read_text().splitlines(), 1)
+             if re.search(r"\bissue #?\d", line, re.I) and not re.search(r"GH issue|/issues/", line)]
+    assert not cited, cited

@@ -77,8 +77,7 @@ class Results:
         A cell that was run before (another config, or a retrained model) is replaced.
         """
         now = _now()
-        self.con.execute("BEGIN TRANSACTION")
-        try:
+        with self.transaction():
             key = [cell["experiment"], cell["cell"]]
             self.con.execute("DELETE FROM learning_curves WHERE experiment = ? AND cell = ?", key)
             self.con.execute("DELETE FROM experiment_cells WHERE experiment = ? AND cell = ?", key)
@@ -98,10 +97,6 @@ class Results:
                     key + [cell["model_sha256"], p["timesteps"], p["episodes"], p["sr"], p["ss_mean"],
                            p["ss_min"], p["mean_speed"], now, p.get("mean_return")],
                 )
-            self.con.execute("COMMIT")
-        except Exception:
-            self.con.execute("ROLLBACK")
-            raise
 
     def set_cell_gated(self, experiment: str, cell: str, gated: int) -> None:
         """Fill ``label_gated`` of a cell recorded before the column existed (from its model card)."""

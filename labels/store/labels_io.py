@@ -116,17 +116,12 @@ class LabelIO:
                 suggestions.extend((key, teacher, pv, i, text, now) for i, text in enumerate(a.value))
             elif task == "prefer":
                 verdicts.extend((key, teacher, pv, a.request.preference, i, bool(v), now) for i, v in enumerate(a.value))
-        self.con.execute("BEGIN TRANSACTION")
-        try:
+        with self.transaction():
             self._insert("teacher_calls", list(calls.values()))
             self._insert("expert_actions", experts)
             self._insert("critic_scores", critics)
             self._insert("suggestions", suggestions)
             self._insert("preferences", verdicts)
-            self.con.execute("COMMIT")
-        except Exception:
-            self.con.execute("ROLLBACK")
-            raise
         return {"calls": len(calls), "failed": sum(1 for c in calls.values() if c[8] == "failed"),
                 "answers": len(answers), "labelled": sum(a.ok for a in answers)}
 
@@ -212,13 +207,8 @@ class LabelIO:
         """Max cosine over the k suggestions per (state, action), one transaction."""
         now = _now()
         flat = [(k, teacher, prompt_version, a, float(v[a]), encoder, now) for k, v in rows.items() for a in range(5)]
-        self.con.execute("BEGIN TRANSACTION")
-        try:
+        with self.transaction():
             self._insert("action_similarity", flat)
-            self.con.execute("COMMIT")
-        except Exception:
-            self.con.execute("ROLLBACK")
-            raise
 
     def _per_action(self, table: str, column: str, teacher: str, prompt_version: str, dtype,
                     preference: str | None = None) -> dict[str, np.ndarray]:

@@ -18,7 +18,7 @@ class BadInput(Exception):
 
 
 class Artifacts:
-    """The folder layout under ``LLMPPO_HOME`` (README, Artifacts)."""
+    """The folder layout under ``LLMPPO_HOME`` (docs/store.md)."""
 
     def __init__(self, home: str | Path) -> None:
         self.home = Path(home)

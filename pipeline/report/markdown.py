@@ -839,16 +839,17 @@ def experiment_command(run: dict | None) -> str | None:
             f"--curve-episodes {run['curve']['episodes']} {sweeps}".rstrip())
 
 
-def readme_section(reports: list[dict], readme_command: str) -> str:
-    """The README's results: per experiment, its command, Table 1 and the verdict, and a link."""
+def readme_section(reports: list[dict], readme_command: str, base: Path = Path(".")) -> str:
+    """The README's results: per experiment, its command, Table 1 and the verdict, and a link (relative to
+    ``base``, the folder of the file the section goes into)."""
     pipeline = list(dict.fromkeys(c for r in reports for c in r["data"]["pipeline"]))
     parts = [README_BEGIN, "", "Generated from the label store by:", "", "```", *pipeline,
              *[c for r in reports for c in r["commands"]], readme_command, "```", ""]
     for r in reports:
         table = r["markdown"].split(HEADLINE, 1)[1].split("\n## ", 1)[0].strip()
-        rel = r["path"].as_posix()
+        rel = Path(os.path.relpath(r["path"], base)).as_posix()
         # the report's figures sit beside it: point the README's copy of its links there
-        folder = r["path"].parent.as_posix()
+        folder = Path(os.path.relpath(r["path"].parent, base)).as_posix()
         table = re.sub(r"\]\(([^)/:]+\.png)\)", lambda m: f"]({folder}/{m.group(1)})", table)
         parts += [f"### Experiment `{r['data']['experiment']}`", "", table, "",
                   f"The paper's Table 1 columns, SR against speed, learning curves, sample efficiency, sweeps, the "
@@ -887,6 +888,7 @@ def run(cfg: ReportConfig, log=print) -> dict:
         reports = [report_one(store, name, Path(cfg.out) / ("" if i == 0 else name), log) for i, name in enumerate(names)]
     if cfg.readme:
         flags = " ".join(f"--experiment {n}" for n in names)
-        update_readme(Path(cfg.readme), readme_section(reports, f"llmppo report {flags} --readme {Path(cfg.readme).name}"))
+        readme = Path(cfg.readme)
+        update_readme(readme, readme_section(reports, f"llmppo report {flags} --readme {cfg.readme}", readme.parent))
         log(f"report: updated the results section of {cfg.readme}")
     return reports[0] | {"others": reports[1:]}

@@ -129,7 +129,7 @@ class ExperimentConfig:
         others = [m for m in self.methods if m != "dagger" and methods.get(m).uses_labels]
         if "dagger" in self.methods and others:
             raise BadInput(f"dagger labels the states of its own rounds, and those labels would reach {', '.join(others)}: "
-                           "run dagger as an experiment of its own, in a copy of the home (README, Transfer)")
+                           "run dagger as an experiment of its own, in a copy of the home (docs/experiments.md)")
         for setting in self.sweeps:
             if setting not in SWEEPABLE:
                 raise BadInput(f"cannot sweep {setting!r}; use one of {', '.join(SWEEPABLE)}")

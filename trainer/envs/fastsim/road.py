@@ -1,54 +1,12 @@
-"""An exact, faster simulation core for highway-env's highway-v0 and highway-fast-v0.
+"""The fast core's road: highway-env's ``Road``, ``RoadNetwork`` and envs, bit for bit, faster.
 
-Stock highway-env spends most of a step in two all-pairs loops (profile of 20 highway-v0
-steps: 10.6 s of 21.8 s in ``Road.neighbour_vehicles``, 4.8 s in collision checks):
-
-* every IDM/MOBIL vehicle asks for its front and rear neighbours on a lane, several times
-  per frame, and each question projects *every* vehicle onto that lane;
-* every pair of vehicles gets a Python collision check, even 300 m apart.
-
-``FastRoad`` answers both questions with the same arithmetic on fewer inputs, so the
-trajectories stay bit-for-bit those of stock highway-env:
-
-* Neighbours. Positions only change in ``Road.step``; between two steps each vehicle's
-  lane coordinates are the same number however often they are asked for. The first
-  question about a lane in a frame projects every vehicle onto it *with highway-env's own
-  ``local_coordinates``/``on_lane``* and keeps the on-lane ones sorted; later questions
-  are a bisection. Ties are broken as the stock loop breaks them (front: the last equal
-  vehicle in road order; rear: the first).
-* Collisions. A numpy broad phase computes all pair distances at once and keeps only the
-  pairs that could pass highway-env's own spherical pre-check (with a 1 mm margin, far
-  above rounding error); those pairs go through highway-env's own ``handle_collisions``
-  in the stock iteration order. A pair rejected by the pre-check has no side effects in
-  stock highway-env, so skipping it changes nothing.
-
-Four smaller parts follow the next hot spots of the profile, each exact for its own reason
-(see its docstring): ``FastRoadNetwork`` skips lanes that cannot be the closest,
-``AxisAlignedLane`` projects onto +x lanes in plain floats, ``FastIDMVehicle`` uses
-``scalar_clip`` for ``np.clip``, and ``FastKinematicObservation`` builds the observation
-without pandas.
-
-Part two (issue #17) takes the per-vehicle numpy-on-scalars out of a frame: on an
-all-axis-aligned road ``FastRoad.act`` and ``step`` run the frame as whole-frame batches
-(trainer/envs/fastsim/frame.py, kernels and their start-up check in trainer/envs/fastsim/kernels.py):
-MOBIL answers, IDM steering and acceleration, the bicycle kinematics and the closest-lane
-update each become a few numpy calls on arrays, with the stock expressions in the stock
-order; the decisions that read what earlier vehicles decided stay sequential. This rests
-on one platform property, checked once per process: numpy's loops give an element the
-same bits alone or anywhere in an array (``fast_kernels.batch_problem``); where it fails,
-the per-vehicle path above runs instead. The collision broad phase became an x-sorted
-sweep, and pairs that one vehicle's axes clearly separate skip the polygon test
-(``fast_kernels.rectangles_apart``). Measured by ``benchmarks/sim_speed.py`` on full
-policy-driven highway-v0 episodes and on PPO training.
-
-Anything this module does not know how to do exactly (connected-lane neighbour search, a
-lane given as an object, collisions with road objects) falls back to the stock code. The
-lane tables are rebuilt at the start of every ``act`` and after every ``step``; code that
-moves vehicles by hand between the two sees stale neighbours.
-
-The equivalence holds for the pinned highway-env version only: ``check_highway_version``
-refuses another one, or a numpy whose rounding the scalar parts do not match, instead of
-silently diverging (tests/trainer/test_fast_sim.py).
+``FastRoad`` answers neighbour queries from per-frame lane tables (built once a frame,
+bisected after), keeps only collision pairs that can pass highway-env's own pre-check, and
+runs each frame as whole-frame batches (``frame.py``) when every vehicle and lane allows it.
+``FastRoadNetwork`` skips lanes that cannot be the closest, ``AxisAlignedLane`` projects onto
++x lanes in plain floats. Each shortcut is exact for the reason its docstring gives; anything
+this module cannot do exactly falls back to the stock code, and ``check_highway_version``
+refuses a highway-env or numpy it was not verified against. How and why: docs/simulator.md.
 """
 
 from __future__ import annotations
