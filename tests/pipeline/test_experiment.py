@@ -187,9 +187,9 @@ def test_readme_section_is_replaced_and_stable(experiment_home, tmp_path):
     assert "old" not in first and "before" in first and "after" in first
     assert "| PPO baseline | 2 |" in first and "highway-fast-v0, budget 256 env steps" in first
     assert "reference: always SLOWER" in first
-    # the figure links point at the report's folder (the README sits elsewhere) and the file is there
+    # the figure links point at the report's folder, relative to the README's own, and the file is there
     link = re.search(r"!\[SR against speed\]\(([^)]+)\)", first).group(1)
-    assert link == f"{(tmp_path / 'reports').as_posix()}/sr_vs_speed.png" and Path(link).exists()
+    assert link == "reports/sr_vs_speed.png" and (readme.parent / link).exists()
     report.run(cfg, log=lambda m: None)
     assert readme.read_text() == first
     readme.write_text("no markers here\n")
