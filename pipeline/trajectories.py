@@ -29,9 +29,13 @@ SCHEMA = pa.schema(
         ("speed", pa.float32()),
         ("lane", pa.int8()),
         ("state_key", pa.string()),
+        ("caption", pa.string()),
+        ("features", pa.string()),
     ]
 )
-"""One row per env step: the observation (Kinematics) the action was taken in, and its state key."""
+"""One row per env step: the observation (Kinematics) the action was taken in, its state key, and what the
+label stage needs of it: its caption and its scene features (JSON, ``SceneFeatures.to_dict``), so that no
+observation is captioned twice. Parts written before the last two columns are captioned when labelled."""
 
 READ_BY_LABEL = ("run_id", "episode", "step", "obs", "state_key")
 """The columns the label stage reads (a part without them was not written by llmppo rollout)."""
@@ -53,13 +57,15 @@ def empty_columns() -> dict[str, list]:
 
 
 def add_row(cols: dict[str, list], *, run_id: str, episode: int, step: int, seed: int, obs, action: int, reward: float,
-            terminated: bool, truncated: bool, crashed: bool, speed: float, features: SceneFeatures, key: str) -> None:
+            terminated: bool, truncated: bool, crashed: bool, speed: float, features: SceneFeatures, key: str,
+            caption: str) -> None:
     """Append one step, typed as ``SCHEMA`` stores it (``obs``: the Kinematics part of a policy observation)."""
     for name, value in (("run_id", run_id), ("episode", episode), ("step", step), ("seed", seed),
                         ("obs", np.asarray(kinematics(obs), dtype=np.float32)), ("action", int(action)),
                         ("reward", float(reward)), ("terminated", bool(terminated)), ("truncated", bool(truncated)),
                         ("crashed", bool(crashed)), ("speed", float(speed)), ("lane", features.lane),
-                        ("state_key", key)):
+                        ("state_key", key), ("caption", caption),
+                        ("features", json.dumps(features.to_dict(), sort_keys=True))):
         cols[name].append(value)
 
 

@@ -135,12 +135,17 @@ class StoreConnection:
         sandboxed connection reads them without any file access of DuckDB's own.
         """
         import pyarrow.dataset as ds
+        import pyarrow.parquet as pq
 
         files = sorted(str(p) for p in Path(trajectories_dir).glob("run=*/part-*.parquet"))
         if not files:
             return False
         try:
-            dataset = ds.dataset(files, format="parquet", partitioning="hive", partition_base_dir=str(trajectories_dir))
+            found = ds.dataset(files, format="parquet", partitioning="hive", partition_base_dir=str(trajectories_dir))
+            # parts written by different versions may differ in columns: the view has them all (NULL where absent)
+            schema = pa.unify_schemas([found.schema, *(pq.read_schema(f).remove_metadata() for f in files)])
+            dataset = ds.dataset(files, schema=schema, format="parquet", partitioning="hive",
+                                 partition_base_dir=str(trajectories_dir))
         except (pa.ArrowException, OSError) as exc:
             raise BadStoreError(f"cannot read the trajectories under {trajectories_dir}: {exc}") from None
         self.con.register("trajectories", dataset)

@@ -21,14 +21,17 @@ class LabelIO:
     def pending_states(
         self, tasks: Sequence[str], teacher: str, prompt_version: str, retry_failed: bool = False,
         call_task: str | None = None, preference: str | None = None,
-    ) -> list[tuple[str, np.ndarray]]:
+    ) -> list[tuple[str, np.ndarray, str | None, str | None]]:
         """Distinct state keys in ``trajectories`` that lack a label of any of ``tasks``.
 
-        Returns one observation per key (the earliest step seen) so the caller can caption
-        it. Keys whose call for ``call_task`` (default: the one task) failed are skipped
+        Returns, per key, the earliest step's observation, caption and features (JSON; None
+        for parts written before those columns, whose observation the caller captions). Keys whose call for ``call_task`` (default: the one task) failed are skipped
         unless ``retry_failed``; once the failure is recorded, only --retry-failed asks again.
         """
         call_task = call_task or tasks[0]
+        columns = {c for (c, *_) in self.con.execute("DESCRIBE trajectories").fetchall()}
+        described = ("arg_min(t.caption, (t.run_id, t.episode, t.step)), arg_min(t.features, (t.run_id, t.episode, t.step))"
+                     if {"caption", "features"} <= columns else "NULL, NULL")
         pref = f" AND preference = {_sql_str(preference)}" if preference else ""
         missing = " OR ".join(
             f"t.state_key NOT IN (SELECT state_key FROM {TASK_TABLES[t]} WHERE teacher = $teacher "
@@ -48,7 +51,7 @@ class LabelIO:
         )
         rows = self.con.execute(
             f"""
-            SELECT t.state_key, arg_min(t.obs, (t.run_id, t.episode, t.step)) AS obs
+            SELECT t.state_key, arg_min(t.obs, (t.run_id, t.episode, t.step)) AS obs, {described}
             FROM trajectories t
             WHERE ({missing})
             {failed_filter}
@@ -57,7 +60,7 @@ class LabelIO:
             """,
             {"teacher": teacher, "pv": prompt_version},
         ).fetchall()
-        return [(key, np.asarray(obs, dtype=np.float32)) for key, obs in rows]
+        return [(key, np.asarray(obs, dtype=np.float32), caption, features) for key, obs, caption, features in rows]
 
     def distinct_trajectory_keys(self) -> int:
         return self.con.execute("SELECT count(DISTINCT state_key) FROM trajectories").fetchall()[0][0]

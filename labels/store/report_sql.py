@@ -75,7 +75,7 @@ FROM rounds ORDER BY series, round"""
 TEACHER_SQL = """SELECT teacher, task, count(*) AS calls, count(*) FILTER (WHERE status = 'ok') AS ok,
        coalesce(sum(prompt_tokens), 0) AS prompt_tokens, coalesce(sum(completion_tokens), 0) AS completion_tokens
 FROM teacher_calls GROUP BY ALL ORDER BY teacher, task"""
-TEACHER_STATES_SQL = """SELECT c.teacher, c.task, s.caption, count(*) AS calls, count(*) FILTER (WHERE c.status = 'ok') AS ok,
+TEACHER_STATES_SQL = """SELECT c.teacher, c.task, s.caption, s.features::VARCHAR AS features, count(*) AS calls, count(*) FILTER (WHERE c.status = 'ok') AS ok,
        coalesce(sum(c.prompt_tokens), 0) AS prompt_tokens, coalesce(sum(c.completion_tokens), 0) AS completion_tokens
 FROM teacher_calls c JOIN states s USING (state_key)
 WHERE c.task = 'suggest' OR c.task LIKE 'prefer:%' GROUP BY ALL ORDER BY ALL"""

@@ -28,6 +28,9 @@ class LabelRequest:
     """``prefer`` only: the preference id (e.g. ``cautious-1``, see labels/teachers/preferences.py)."""
     gate: str | None = None
     """PRLL tasks: the gate the state was asked under (``all`` when asked at every state); recorded per call."""
+    slots: dict | None = field(default=None, compare=False, repr=False)
+    """The state's coarse slots (``coarse_slots`` of its features, what the caption shows): the rules teacher
+    and the gates read them instead of parsing the caption back. None for a request rebuilt from a file."""
 
 
 @dataclass

@@ -1,7 +1,7 @@
 """Critical-step gates: which states PRLL asks the teacher about (PRLL asks only at critical steps).
 
-A gate reads the coarse slots of a caption (so it works from the caption alone, like the
-teacher). States outside the gate get no suggestion, similarity or preference label, and
+A gate reads the coarse slots of a state (``coarse_slots`` of its features: what its caption
+shows, so it decides from what the teacher sees). States outside the gate get no suggestion, similarity or preference label, and
 so no PRLL term during retraining.
 """
 
@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from typing import Callable
 
-from labels.caption.scene import parse_caption
 
 
 def _critical(s: dict) -> bool:
@@ -31,7 +30,8 @@ GATES: dict[str, Callable[[dict], bool]] = {
 DEFAULT_GATE = "critical"
 
 
-def passes(gate: str, caption: str) -> bool:
+def passes(gate: str, slots: dict) -> bool:
+    """Whether a state with these coarse slots is inside the gate."""
     if gate not in GATES:
         raise ValueError(f"unknown gate {gate!r}; use one of {', '.join(GATES)}")
-    return GATES[gate](parse_caption(caption))
+    return GATES[gate](slots)

@@ -112,15 +112,16 @@ class RulesTeacher:
         """``teacher_calls.task``: the preference is part of a prefer call's task."""
         return call_task(req.task, req.preference)
 
-    def act(self, caption: str) -> int:
-        return expert_action(parse_caption(caption))
+    def act(self, slots: dict) -> int:
+        """The expert action for a state's coarse slots (``coarse_slots`` of its features)."""
+        return expert_action(slots)
 
     def answer(self, requests: Sequence[LabelRequest]) -> list[TeacherAnswer]:
         out = []
         for req in requests:
             start = time.perf_counter()
             try:
-                slots = parse_caption(req.caption)
+                slots = req.slots if req.slots is not None else parse_caption(req.caption)
                 if req.task == "expert":
                     value = validate("expert", expert_action(slots))
                     response = json.dumps({"action": value})

@@ -276,11 +276,14 @@ def teacher_cost(data: dict) -> list[dict]:
     A task the method reads only inside PRLL's gate counts the calls at states inside that gate (the
     states it can use); a task read at every state counts every call, so PRLL and ELLM differ where
     ``llmppo label --for ellm,prll`` asked ELLM's suggestions outside the gate."""
+    from labels.caption.scene import coarse_slots
+    from labels.table import scene_from_dict
     from labels.teachers.gates import DEFAULT_GATE, passes
 
     teacher = next((m["teacher"] for m in data["methods"] if m["teacher"]), None)
     gate = (data.get("label_gates") or {}).get(teacher) or DEFAULT_GATE
-    inside = [r for r in data.get("prll_task_calls", []) if r["teacher"] == teacher and passes(gate, r["caption"])]
+    inside = [r for r in data.get("prll_task_calls", []) if r["teacher"] == teacher and r["features"]
+              and passes(gate, coarse_slots(scene_from_dict(json.loads(r["features"]))))]
     out = []
     for m in sorted(data["methods"], key=lambda m: _method_rank(m["method"])):
         needs = registry.method_of(m["method"]).label_needs

@@ -32,7 +32,8 @@ from pathlib import Path
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
-from labels.caption.scene import Captioner, CaptionerConfig
+from labels.caption.scene import Captioner, CaptionerConfig, coarse_slots, state_key
+from labels.table import scene_from_dict
 from labels.teachers.http_errors import error_message
 from labels.teachers.http import HttpTeacher, HttpTeacherConfig, TeacherUnavailable
 from labels.teachers.journal import AnswerJournal
@@ -211,20 +212,33 @@ def plan_requests(store: LabelStore, teacher, captioner, cfg: LabelConfig,
     gate_stats = gate_stats if gate_stats is not None else {}
     for wire_task, preference, pending in groups:
         call_task = vocab.call_task(wire_task, preference)
-        for key, obs in pending:
+        for key, obs, text, features_json in pending:
             if key not in states:
-                k, text, features = captioner.describe(obs)
-                if k != key:
-                    raise StoreError(f"state key {key} does not match its observation's caption; the trajectories "
-                                     "were written by another captioner; roll out again")
-                states[key] = (key, captioner.version, text, features.to_dict())
+                states[key] = described_state(captioner, key, obs, text, features_json)
+            _, _, text, features = states[key]
+            slots = coarse_slots(scene_from_dict(features))
             gate = request_gate(cfg, wire_task)
-            if gate is not None and not gate_passes(gate, states[key][2]):
+            if gate is not None and not gate_passes(gate, slots):
                 gate_stats[call_task] = gate_stats.get(call_task, 0) + 1
                 continue
-            requests.append(LabelRequest(key, states[key][2], wire_task, preference, gate))
+            requests.append(LabelRequest(key, text, wire_task, preference, gate, slots))
     store.add_states(list(states.values()))
     return requests
+
+
+def described_state(captioner: Captioner, key: str, obs, text: str | None, features_json: str | None) -> tuple:
+    """A ``states`` row: the caption and features the rollout wrote beside the key, or, for a part written
+    before it did, the observation captioned here. Either way the key must be the caption's."""
+    if text is not None and features_json is not None:
+        if state_key(captioner.version, text) != key:
+            raise StoreError(f"state key {key} is not its caption's under {captioner.version}; the trajectories "
+                             "were written by another captioner; roll out again")
+        return key, captioner.version, text, json.loads(features_json)
+    k, text, features = captioner.describe(obs)
+    if k != key:
+        raise StoreError(f"state key {key} does not match its observation's caption; the trajectories "
+                         "were written by another captioner; roll out again")
+    return key, captioner.version, text, features.to_dict()
 
 
 def request_gate(cfg: LabelConfig, task: str) -> str | None:
@@ -241,15 +255,16 @@ def missing_requests(store: LabelStore, teacher, cfg: LabelConfig) -> list[Label
     Every pending state was captioned into ``states`` by the plan, so the stored captions do.
     """
     groups = pending_groups(store, teacher, cfg, retry_failed=True)
-    captions = store.captions(list({key for _, _, pending in groups for key, _ in pending}))
+    keys = list({key for _, _, pending in groups for key, *_ in pending})
+    captions, features = store.captions(keys), store.load_state_features(keys)
     out = []
     for wire_task, preference, pending in groups:
-        for key, _ in pending:
-            text = captions.get(key, "")
+        for key, *_ in pending:
+            slots = coarse_slots(features[key]) if key in features else None
             gate = request_gate(cfg, wire_task)
-            if gate is not None and not gate_passes(gate, text):
+            if gate is not None and slots is not None and not gate_passes(gate, slots):
                 continue
-            out.append(LabelRequest(key, text, wire_task, preference, gate))
+            out.append(LabelRequest(key, captions.get(key, ""), wire_task, preference, gate, slots))
     return out
 
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 import multiprocessing
 
-from labels.caption.scene import Captioner, CaptionerConfig
+from labels.caption.scene import Captioner, CaptionerConfig, coarse_slots
 from pipeline.infra.backends import die_with_parent
 from labels.teachers.gates import DEFAULT_GATE
 from labels.teachers.gates import passes as gate_passes
@@ -266,8 +266,9 @@ def load_labels(cfg: RetrainConfig, art: Artifacts) -> tuple[LabelTable, dict[st
             gate = store.label_gate(cfg.teacher) or DEFAULT_GATE  # outside it is "gated", not a miss
             for task, gated in cfg.spec.label_needs.items():
                 if gated and loaded[task]:  # rows asked outside the gate for ELLM are not PRLL's: drop them,
-                    captions = store.captions(list(loaded[task]))  # so its labels (and digest) stay its own
-                    loaded[task] = {k: v for k, v in loaded[task].items() if gate_passes(gate, captions.get(k, ""))}
+                    features = store.load_state_features(list(loaded[task]))  # so its labels (and digest) stay its own
+                    loaded[task] = {k: v for k, v in loaded[task].items()
+                                    if k in features and gate_passes(gate, coarse_slots(features[k]))}
         if cfg.on_miss == "nearest":
             keys = set().union(*(rows.keys() for rows in loaded.values()))
             state_features = store.load_state_features(sorted(keys))

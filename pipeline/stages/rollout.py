@@ -165,14 +165,14 @@ def roll_out_part(model, cfg: RolloutConfig, run_id: str, episodes: range, capti
         obs, _ = env.reset(seed=seed)
         done, step = False, 0
         while not done:
-            key, _, features = captioner.describe(obs)
+            key, text, features = captioner.describe(obs)
             action, _ = model.predict(obs, deterministic=cfg.deterministic)
             next_obs, reward, terminated, truncated, info = env.step(action if continuous else int(action))
             action = action_captioner.meta_action(action) if continuous else action
             trajectories.add_row(cols, run_id=run_id, episode=episode, step=step, seed=seed, obs=obs, action=action,
                                  reward=reward, terminated=terminated, truncated=truncated,
                                  crashed=info.get("crashed", False), speed=info.get("speed", 0.0),
-                                 features=features, key=key)
+                                 features=features, key=key, caption=text)
             obs, step, done = next_obs, step + 1, terminated or truncated
     env.close()
     return cols
@@ -270,13 +270,13 @@ def write_states(states: dict[str, tuple], run_id: str, cfg: RolloutConfig, art:
     cols = trajectories.empty_columns()
     for key in sorted(states):
         missed = states[key]
-        key2, _, features = captioner.describe(missed.obs)
+        key2, text, features = captioner.describe(missed.obs)
         if key2 != key:
             raise ValueError(f"state {key} recaptions as {key2}: not this run's captioner")
         trajectories.add_row(cols, run_id=run_id, episode=missed.episode, step=missed.step, seed=-1, obs=missed.obs,
                              action=missed.action, reward=missed.reward, terminated=missed.terminated,
                              truncated=missed.truncated, crashed=missed.crashed, speed=missed.speed,
-                             features=features, key=key)
+                             features=features, key=key, caption=text)
     path = out_dir / "part-00000.parquet"
     tmp = temp_path_for(path)
     pq.write_table(trajectories.part_table(cols, metadata), tmp)

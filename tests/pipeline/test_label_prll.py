@@ -4,7 +4,7 @@ from pathlib import Path
 
 import numpy as np
 
-from labels.caption.scene import ACTION_SENTENCES
+from labels.caption.scene import ACTION_SENTENCES, parse_caption
 from labels.teachers.gates import passes
 from labels.teachers.http import HttpTeacherConfig
 from labels.similarity import SentenceEncoder, max_cosine
@@ -23,7 +23,7 @@ def test_rules_prll_labels_for_gated_states_only(labelled_copy):
     cfg = LabelConfig(home=str(labelled_copy), tasks=["suggest", "prefer"], preferences=["cautious", "urgent"])
     first = run(cfg, log=QUIET)
     captions = dict(q(labelled_copy, "select state_key, caption from states"))
-    gated = {k for k, c in captions.items() if passes("critical", c)}
+    gated = {k for k, c in captions.items() if passes("critical", parse_caption(c))}
     assert 0 < len(gated) < len(captions)  # the gate saves calls on this rollout
     assert first["gated_out"]["suggest"] == len(captions) - len(gated)
     assert first["calls"] == 3 * len(gated)  # suggest + two preferences, gated states only
@@ -91,7 +91,7 @@ def test_label_for_ellm_and_prll_asks_suggestions_everywhere_and_preferences_in_
                                       retrain.Artifacts(home))[0].digest
     second = run(LabelConfig(home=home, for_methods=["ellm", "prll"]), log=QUIET)
     captions = dict(q(home, "select state_key, caption from states"))
-    gated = {k for k, c in captions.items() if passes("critical", c)}
+    gated = {k for k, c in captions.items() if passes("critical", parse_caption(c))}
     assert 0 < len(gated) < len(captions)
     # PRLL's labels came first; ELLM adds only the suggestions outside the gate, and PRLL's table is unchanged
     assert prll_only["calls"] == 2 * len(gated) and second["calls"] == len(captions) - len(gated)

@@ -158,6 +158,7 @@ def test_rounds_on_sac_label_the_continuous_learners_own_states(labelled_copy):
 
 def test_rounds_keep_the_gate_of_the_labels_they_extend(labelled_copy):
     """After `label --gate all`, a round asks its new keys under `all` too, not under the default gate."""
+    from labels.caption.scene import parse_caption
     from labels.teachers.gates import passes
     from pipeline.stages import label
 
@@ -168,7 +169,7 @@ def test_rounds_keep_the_gate_of_the_labels_they_extend(labelled_copy):
     new = dict(q(home, "SELECT s.state_key, s.caption FROM states s WHERE s.state_key NOT IN "
                        f"(SELECT unnest([{', '.join(repr(k) for k in before)}]))"))
     preferred = {k for (k,) in q(home, "SELECT DISTINCT state_key FROM preferences")}
-    outside = [k for k, caption in new.items() if not passes("critical", caption)]
+    outside = [k for k, caption in new.items() if not passes("critical", parse_caption(caption))]
     assert outside, "the round found no state outside the critical gate: the test would prove nothing"
     assert set(new) <= preferred  # every new key, the non-critical ones included, has its verdicts
 

@@ -195,7 +195,7 @@ def test_the_rules_teacher_reads_only_the_slots_so_the_scene_holds_its_whole_inp
     captioner, rules = Captioner(CaptionerConfig(3, "coarse")), RulesTeacher()
     by_tail = {}
     for obs in env_observations:
-        by_tail.setdefault(captioner.scene(obs)[25:].tobytes(), set()).add(rules.act(captioner.caption(obs)))
+        by_tail.setdefault(captioner.scene(obs)[25:].tobytes(), set()).add(rules.act(coarse_slots(captioner.features(obs))))
     assert all(len(actions) == 1 for actions in by_tail.values())
 
 

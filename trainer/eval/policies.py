@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from labels.caption.scene import Captioner
+from labels.caption.scene import Captioner, coarse_slots
 from labels.teachers.rules import RulesTeacher
 from labels.vocab import IDLE, N_ACTIONS, SLOWER
 
@@ -54,7 +54,7 @@ class RulesPolicy:
         self.teacher = RulesTeacher()
 
     def predict(self, obs: np.ndarray, deterministic: bool = True):
-        return np.int64(self.teacher.act(self.captioner.caption(obs))), None
+        return np.int64(self.teacher.act(coarse_slots(self.captioner.features(obs)))), None
 
 
 class LabelPolicy:
