@@ -687,6 +687,26 @@ def render(data: dict, figures: dict[str, str], command: str | None) -> str:
         *headline(data),
         *([f"![IQM env return with 95% intervals]({figures['iqm']})", ""] if "iqm" in figures else []),
         f"![SR against speed]({figures['sr_speed']})", "",
+    ]
+    lines += _table1_lines(data)
+    lines += _curve_lines(figures)
+    lines += _efficiency_lines(data)
+    lines += _sweep_lines(data, figures)
+    lines += _ablation_lines(data, figures)
+    lines += _systems_lines(data)
+    lines += _cost_lines(data)
+    lines += ["", *llm_lines(data.get("llm") or [])]
+    lines += coverage_lines(data)
+    lines += _grid_lines(data, run)
+    lines += ["", "## The SQL behind the tables", "", "```sql", methods_sql(data["experiment"]), "```", "",
+              "```sql", references_sql(run.get("references") or {}), "```", ""]
+    return "\n".join(lines)
+
+
+def _table1_lines(data: dict) -> list[str]:
+    """Table 1: the paper's columns for every method and reference, beside the paper's rows."""
+    lines: list[str] = []
+    lines += [
         "## Table 1: the paper's columns beside the paper",
         "",
         "| method | env | budget (steps) | teacher | seeds | SS_min | SS_mean | SR % |",
@@ -704,12 +724,24 @@ def render(data: dict, figures: dict[str, str], command: str | None) -> str:
     for method, (sr, ss_mean, ss_min) in PAPER_TABLE1.items():
         lines.append(f"| {names[method]} | highway-v0 | paper's | paper's LLM | 1 | {ss_min} | {ss_mean:.2f} | {sr:.0f} |")
     lines.append("")
+    return lines
+
+
+def _curve_lines(figures: dict[str, str]) -> list[str]:
+    """The learning-curve figures."""
+    lines: list[str] = []
     if "curves_return" in figures:
         lines += ["## Learning curves", "",
                   f"Greedy episodes on the curve seeds ({CURVE.base}+i, apart from the rollout's and the "
                   "evaluation's) during training; a point at step t is the policy trained on t steps.", ""]
         lines += [f"![learning curves, {role}]({figures[role]})" + "\n"
                   for role in ("curves_return", "curves", "curves_speed", "curves_ss") if role in figures]
+    return lines
+
+
+def _efficiency_lines(data: dict) -> list[str]:
+    """Steps until a method's mean curve reaches its baseline's final return."""
+    lines: list[str] = []
     reach = sample_efficiency(data["mean_curves"])
     if reach:
         lines += ["## Sample efficiency", "",
@@ -721,6 +753,12 @@ def render(data: dict, figures: dict[str, str], command: str | None) -> str:
             lines.append(f"| {method} | {plain_of(method)} | {target:.2f} | "
                          f"{steps if steps is not None else 'not reached'} |")
         lines.append("")
+    return lines
+
+
+def _sweep_lines(data: dict, figures: dict[str, str]) -> list[str]:
+    """Every swept setting's points."""
+    lines: list[str] = []
     sweeps = data["sweeps"]
     if sweeps:
         lines += ["## Sweeps", "", f"![sweeps]({figures['sweeps']})", "",
@@ -733,6 +771,12 @@ def render(data: dict, figures: dict[str, str], command: str | None) -> str:
                                  f" | {_pm(p['sr'], p['sr_std'])} | {_pm(p['mean_speed'], p['mean_speed_std'])}"
                                  f" | {_pm(p['distance'], p['distance_std'], 0)} | {p['seeds']} |")
         lines.append("")
+    return lines
+
+
+def _ablation_lines(data: dict, figures: dict[str, str]) -> list[str]:
+    """PRLL's ablation rows."""
+    lines: list[str] = []
     if "ablation" in figures:
         by_method = {m["method"]: m for m in data["methods"]}
         lines += ["## PRLL ablation", "", f"![PRLL ablation]({figures['ablation']})", "",
@@ -743,6 +787,12 @@ def render(data: dict, figures: dict[str, str], command: str | None) -> str:
                 lines.append(f"| {label} | {_pm(m['env_return'], m['env_return_std'], 2)} | {_pm(m['sr'], m['sr_std'])}"
                              f" | {_pm(m['mean_speed'], m['mean_speed_std'], 2)} |")
         lines.append("")
+    return lines
+
+
+def _systems_lines(data: dict) -> list[str]:
+    """PRLL against ELLM and the plain algorithm per backbone."""
+    lines: list[str] = []
     systems = backbone_systems(data)
     if systems:
         lines += ["## PRLL's systems per backbone", "",
@@ -759,6 +809,12 @@ def render(data: dict, figures: dict[str, str], command: str | None) -> str:
                          f"{_pm(m['env_return'], m['env_return_std'], 2)} | {_pm(m['sr'], m['sr_std'])} | "
                          f"{_pm(m['mean_speed'], m['mean_speed_std'], 2)} | {m['seeds']} | {gap} |")
         lines.append("")
+    return lines
+
+
+def _cost_lines(data: dict) -> list[str]:
+    """The teacher calls behind each method's labels."""
+    lines: list[str] = []
     lines += ["## Teacher cost", "",
               "Calls made once, at labelling, for the tasks each method reads; retraining looks labels up "
               f"(teacher calls recorded by retrain and experiment runs: {data['retrain_calls']}). The rules "
@@ -768,8 +824,12 @@ def render(data: dict, figures: dict[str, str], command: str | None) -> str:
     for r in cost:
         lines.append(f"| {r['method']} | {r['tasks']} | {r['calls']} | {r['ok']} | {r['tokens']} |")
     lines += prll_against_ellm(cost)
-    lines += ["", *llm_lines(data.get("llm") or [])]
-    lines += coverage_lines(data)
+    return lines
+
+
+def _grid_lines(data: dict, run: dict) -> list[str]:
+    """Every cell of the grid."""
+    lines: list[str] = []
     lines += ["", "## Grid", "",
               f"{len(data['cells'])} cells; curve every {run.get('curve', {}).get('every', '?')} steps on "
               f"{run.get('curve', {}).get('episodes', '?')} episodes (seeds {CURVE.base}+i).", "",
@@ -778,9 +838,7 @@ def render(data: dict, figures: dict[str, str], command: str | None) -> str:
     for c in data["cells"]:
         lines.append(f"| {c['cell']} | {c['env_return']:.2f} | {c['sr']:.1f} | {c['mean_speed']:.2f} | {c['ss_min']} | "
                      f"{c['ss_mean']:.2f} | {_mix(c)} | {c['episodes']} |")
-    lines += ["", "## The SQL behind the tables", "", "```sql", methods_sql(data["experiment"]), "```", "",
-              "```sql", references_sql(run.get("references") or {}), "```", ""]
-    return "\n".join(lines)
+    return lines
 
 
 def rounds_table(rows: list[dict]) -> list[str]:
