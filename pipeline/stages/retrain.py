@@ -23,9 +23,9 @@ from pipeline.infra.backends import die_with_parent
 from labels.teachers.gates import DEFAULT_GATE
 from labels.teachers.gates import passes as gate_passes
 from labels.vocab import CURVE
-from pipeline import defaults, methods
+from pipeline import cards, defaults, methods
 from labels.store import LabelStore, StoreBusyError, labels_digest
-from pipeline.infra.common import check_env_and_sim, Artifacts, BadInput, atomic_write_json, check_model_name, check_positive, check_protocol, file_sha256, temp_path_for, to_jsonable, versions
+from pipeline.infra.common import check_env_and_sim, Artifacts, BadInput, atomic_write_json, check_model_name, check_positive, check_protocol, file_sha256, temp_path_for, to_jsonable
 from trainer.envs.factory import (DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS, check_policy_obs, lanes_count,
                          make_env, make_vec_env, policy_obs_identity)
 from labels.teachers.preferences import resolve as resolve_preference
@@ -184,9 +184,10 @@ class RetrainConfig:
     def training_config(self) -> dict:
         algo = methods.algo_identity(self.algo)
         seen = policy_obs_identity(self.policy_obs, self.granularity)
-        if self.method == "baseline":  # the same card as the rollout's baseline, so it is reused, not redone
-            return {"method": "baseline", "env_id": self.env_id, "timesteps": self.timesteps, "seed": self.seed,
-                    "max_steps": self.max_steps, self.algo: self.algo_config.to_dict()} | algo | seen
+        if self.method == "baseline":  # the rollout's baseline's identity, so either reuses the other's model
+            return cards.baseline_identity(env_id=self.env_id, timesteps=self.timesteps, seed=self.seed,
+                                           max_steps=self.max_steps, algo=self.algo, algo_config=self.algo_config,
+                                           policy_obs_identity=seen)
         d = to_jsonable(self) | {self.algo: self.algo_config.to_dict()}
         for k in ("home", "name", "force", "sim", "only_keys", "data_runs", "algo", "policy_obs", "bc",
                   *(set(methods.ALGOS) - {self.algo})):
@@ -382,30 +383,24 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
     model.save(str(tmp))
     os.replace(tmp, path)
     guidance = stats.summary()
-    card = {
-        "name": cfg.model_name,
-        "training": wanted,
-        "versions": versions(),
-        "teacher": cfg.teacher if cfg.uses_labels else None,
-        "labels_digest": table.digest or None,
-        "labels_loaded": {"expert": len(table.expert), "critic": len(table.critic),
+    card = cards.model_card(
+        name=cfg.model_name, training=wanted, teacher=cfg.teacher if cfg.uses_labels else None,
+        labels_digest=table.digest or None, path=path, weights_sha256=weights_sha256(model), train_seconds=seconds,
+        labels_loaded= {"expert": len(table.expert), "critic": len(table.critic),
                           "similarity": len(table.similarity), "preferences": len(table.preferences)},
-        "prompt_versions": prompt_versions,
-        "captioner": table.captioner.version,
-        "policy_obs": cfg.policy_obs,
-        "guidance": guidance,
-        "sim": cfg.sim,
-        "learning_curve": ({"spec": wanted_curve, "points": learning_curve.points} if learning_curve
-                           else {"spec": wanted_curve, "points": []} if curve else None),
+        prompt_versions=prompt_versions,
+        captioner=table.captioner.version,
+        policy_obs=cfg.policy_obs,
+        guidance=guidance,
+        sim=cfg.sim,
+        learning_curve=({"spec": wanted_curve, "points": learning_curve.points} if learning_curve
+                        else {"spec": wanted_curve, "points": []} if curve else None),
         **({"bc": cloned, "data_runs": data.runs} if cloned else {}),
-        "env_steps": {"training": 0 if cfg.spec.clones else cfg.timesteps,
-                      **(data.env_steps if data else label_cost or {})},
-        "train_seconds": round(seconds, 1),
-        "steps_per_second": None if cfg.spec.clones else round(cfg.timesteps / seconds, 2),
-        "model_sha256": file_sha256(path),
-        "weights_sha256": weights_sha256(model),
-        "started_at": started_at.isoformat(),
-    }
+        env_steps={"training": 0 if cfg.spec.clones else cfg.timesteps,
+                   **(data.env_steps if data else label_cost or {})},
+        steps_per_second=None if cfg.spec.clones else round(cfg.timesteps / seconds, 2),
+        started_at=started_at.isoformat(),
+    )
     atomic_write_json(card_path, card)
     return {"name": cfg.model_name, "skipped": False, "card": card, "missed_states": missed}
 

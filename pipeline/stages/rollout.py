@@ -23,7 +23,7 @@ from tqdm import tqdm
 from labels.caption import action as action_captioner
 from labels.caption.scene import Captioner, CaptionerConfig
 from labels.vocab import ROLLOUT, ROUND_EPISODES
-from pipeline import defaults, trajectories
+from pipeline import cards, defaults, trajectories
 from pipeline.infra.common import (
     Artifacts,
     BadInput,
@@ -95,14 +95,9 @@ def identity_config(cfg: RolloutConfig) -> dict:
 
 
 def baseline_training_config(cfg: RolloutConfig) -> dict:
-    return {
-        "method": "baseline",
-        "env_id": cfg.env_id,
-        "timesteps": cfg.timesteps,
-        "seed": cfg.seed,
-        "max_steps": cfg.max_steps,
-        "ppo": cfg.ppo.to_dict(),
-    } | policy_obs_identity(cfg.policy_obs, cfg.granularity)
+    return cards.baseline_identity(env_id=cfg.env_id, timesteps=cfg.timesteps, seed=cfg.seed, max_steps=cfg.max_steps,
+                                   algo="ppo", algo_config=cfg.ppo,
+                                   policy_obs_identity=policy_obs_identity(cfg.policy_obs, cfg.granularity))
 
 
 def ensure_baseline(cfg: RolloutConfig, art: Artifacts, log=print):
@@ -135,17 +130,9 @@ def ensure_baseline(cfg: RolloutConfig, art: Artifacts, log=print):
     tmp = temp_path_for(path)
     model.save(str(tmp))
     os.replace(tmp, path)  # the temp name ends in .tmp, so SB3 does not append .zip
-    card = {
-        "name": "baseline",
-        "training": wanted,
-        "versions": versions(),
-        "teacher": None,
-        "labels_digest": None,
-        "policy_obs": cfg.policy_obs,
-        "train_seconds": round(time.time() - started, 1),
-        "model_sha256": file_sha256(path),
-        "weights_sha256": weights_sha256(model),
-    }
+    card = cards.model_card(name="baseline", training=wanted, teacher=None, labels_digest=None, path=path,
+                            weights_sha256=weights_sha256(model), train_seconds=time.time() - started,
+                            policy_obs=cfg.policy_obs)
     atomic_write_json(card_path, card)
     log(f"rollout: trained baseline PPO for {cfg.timesteps} steps in {card['train_seconds']} s -> {path}")
     return model, card
