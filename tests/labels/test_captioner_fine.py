@@ -1,4 +1,4 @@
-"""Fine captioner revision 3 (issue 15): fine_view merges what no decision now needs, and only that."""
+"""Fine captioner revision 3: fine_view merges what no decision now needs, and only that."""
 
 import pytest
 
@@ -68,6 +68,9 @@ def test_a_side_lane_blocked_beside_us_shows_only_that():
     with_car_ahead = obs(1, 25, [beside, (30.0, 2, 15.0)])
     assert FINE.key(with_car_ahead) == FINE.key(obs(1, 25, [beside]))
     assert "Right lane: a car right beside us." in fine_caption(with_car_ahead)
+    # the features say so too (what the nearest-label distance reads), not only the text
+    right = fine_view(extract_features(with_car_ahead, 4)).right
+    assert (right.beside, right.ahead_gap, right.ahead_ttc) == (True, "none", "none")
 
 
 def test_cut_in_survives_a_blocked_side_lane():
