@@ -409,6 +409,31 @@ def evaluate_references(cfg: ExperimentConfig, backend, log) -> dict[str, str]:
     return evaluate.run_on(ev, backend, log=log)["run_ids"]
 
 
+def cell_row(cfg: ExperimentConfig, cell: Cell, card: dict, eval_run_id: str, config: dict) -> dict:
+    """A finished cell's ``experiment_cells`` row, from its model card."""
+    return {
+        "experiment": cfg.name, "cell": cell.name, "method": cell.method, "seed": cell.seed,
+        "setting": cell.setting, "value": cell.value, "model": cell.retrain.model_name,
+        "model_sha256": card["model_sha256"], "eval_run_id": eval_run_id, "env_id": cfg.env_id,
+        "timesteps": cfg.timesteps, "teacher": card.get("teacher"), "config": config,
+        "train_seconds": card.get("train_seconds"),
+        "env_steps": (sum(card["env_steps"].values()) if card.get("env_steps")  # cards before it: baseline only
+                      else card["training"].get("timesteps") if not card.get("teacher") else None),
+        **label_counts(card),
+    }
+
+
+def run_row(cfg: ExperimentConfig, cells: int, ran: int, references: dict) -> dict:
+    """The experiment's ``runs`` row config: its command line and the reference drivers' run ids."""
+    return {"name": cfg.name, "methods": cfg.methods, "seeds": cfg.seeds, "sweeps": cfg.sweeps,
+            **({"algos": cfg.algos} if cfg.algos != [methods.DEFAULT_ALGO] else {}),
+            "timesteps": cfg.timesteps, "env_id": cfg.env_id, "eval_episodes": cfg.eval_episodes,
+            "curve": cfg.curve.to_dict(), "teacher": cfg.teacher, "cells": cells,
+            "eval_seeds": cfg.eval_seeds,
+            "policy_obs": cfg.policy_obs,
+            "ran": ran, "references": references}
+
+
 def run(cfg: ExperimentConfig, log=print) -> dict:
     """Run every cell that is not finished yet; return counts, and each cell's wall time in seconds."""
     cfg.validate()
@@ -454,18 +479,9 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
                 if result["trained"]:
                     shutil.rmtree(art.logs / cell.retrain.model_name, ignore_errors=True)  # as train() does
                 backends.unpack(art.home, result.pop("files"))
-            row = {
-                "experiment": cfg.name, "cell": cell.name, "method": cell.method, "seed": cell.seed,
-                "setting": cell.setting, "value": cell.value, "model": cell.retrain.model_name,
-                "model_sha256": card["model_sha256"], "eval_run_id": result["eval_run_id"], "env_id": cfg.env_id,
-                "timesteps": cfg.timesteps, "teacher": card.get("teacher"), "config": wanted[cell.name],
-                "train_seconds": card.get("train_seconds"),
-                "env_steps": (sum(card["env_steps"].values()) if card.get("env_steps")  # cards before it: baseline only
-                              else card["training"].get("timesteps") if not card.get("teacher") else None),
-                **label_counts(card),
-            }
             with open_store_waiting(art.store, log) as store:
-                store.record_cell(row, card["learning_curve"]["points"], result["evaluations"])
+                store.record_cell(cell_row(cfg, cell, card, result["eval_run_id"], wanted[cell.name]),
+                                  card["learning_curve"]["points"], result["evaluations"])
             trained += result["trained"]
             cell_seconds[cell.name] = result["seconds"]
             bar.update(1)
@@ -494,13 +510,7 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
         references = evaluate_references(cfg, backend, log)
     with open_store_waiting(art.store, log) as store:
         store.record_run("experiment-" + config_hash({"name": cfg.name, "cells": wanted}), "experiment",
-                         {"name": cfg.name, "methods": cfg.methods, "seeds": cfg.seeds, "sweeps": cfg.sweeps,
-                          **({"algos": cfg.algos} if cfg.algos != [methods.DEFAULT_ALGO] else {}),
-                          "timesteps": cfg.timesteps, "env_id": cfg.env_id, "eval_episodes": cfg.eval_episodes,
-                          "curve": cfg.curve.to_dict(), "teacher": cfg.teacher, "cells": len(cells),
-                          "eval_seeds": cfg.eval_seeds,
-                          "policy_obs": cfg.policy_obs,
-                          "ran": len(todo), "references": references},
+                         run_row(cfg, len(cells), len(todo), references),
                          datetime.fromtimestamp(started, timezone.utc), "ok", 0)
     seconds = round(time.time() - started, 1)
     log(f"experiment {cfg.name}: {len(todo)} cells run ({trained} trained) in {seconds} s; "
