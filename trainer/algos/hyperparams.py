@@ -11,8 +11,17 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 
+class _Recorded:
+    """What a card records of a config: its fields, the network as a list (JSON has no tuples)."""
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["net_arch"] = list(self.net_arch)
+        return d
+
+
 @dataclass(frozen=True)
-class PPOConfig:
+class PPOConfig(_Recorded):
     """PPO hyperparameters (SB3 names)."""
 
     n_steps: int = 256
@@ -26,14 +35,9 @@ class PPOConfig:
     ent_coef: float = 0.0
     net_arch: tuple[int, ...] = (256, 256)
 
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["net_arch"] = list(self.net_arch)
-        return d
-
 
 @dataclass(frozen=True)
-class DQNConfig:
+class DQNConfig(_Recorded):
     """DQN hyperparameters (SB3 names)."""
 
     learning_rate: float = 5e-4
@@ -49,14 +53,9 @@ class DQNConfig:
     exploration_fraction: float = 0.7
     net_arch: tuple[int, ...] = (256, 256)
 
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["net_arch"] = list(self.net_arch)
-        return d
-
 
 @dataclass(frozen=True)
-class SACConfig:
+class SACConfig(_Recorded):
     """SAC hyperparameters (SB3 names): SB3's defaults, with PPO's and DQN's discount,
     network and a replay buffer sized like DQN's."""
 
@@ -70,8 +69,3 @@ class SACConfig:
     train_freq: int = 1
     gradient_steps: int = 1
     net_arch: tuple[int, ...] = (256, 256)
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["net_arch"] = list(self.net_arch)
-        return d
