@@ -63,7 +63,7 @@ rollout: setup
 		--granularity $(GRANULARITY) --policy-obs $(POLICY_OBS)
 
 label: setup
-	$(LLMPPO) label $(if $(TASKS),--tasks $(TASKS),--for $(LABEL_FOR))
+	$(LLMPPO) label $(if $(TASKS),--tasks $(TASKS),$(if $(LABEL_FOR),--for $(LABEL_FOR)))
 
 # label the learner's own states (DAgger-style); `make retrain` afterwards trains on every round's labels
 rounds: rollout label

@@ -143,7 +143,8 @@ class StoreConnection:
         try:
             found = ds.dataset(files, format="parquet", partitioning="hive", partition_base_dir=str(trajectories_dir))
             # parts written by different versions may differ in columns: the view has them all (NULL where absent)
-            schema = pa.unify_schemas([found.schema, *(pq.read_schema(f).remove_metadata() for f in files)])
+            schema = pa.unify_schemas([found.schema, *(pq.read_schema(f).remove_metadata() for f in files)],
+                                      promote_options="permissive")
             dataset = ds.dataset(files, schema=schema, format="parquet", partitioning="hive",
                                  partition_base_dir=str(trajectories_dir))
         except (pa.ArrowException, OSError) as exc:

@@ -30,7 +30,9 @@ class LabelIO:
         """
         call_task = call_task or tasks[0]
         columns = {c for (c, *_) in self.con.execute("DESCRIBE trajectories").fetchall()}
-        described = ("arg_min(t.caption, (t.run_id, t.episode, t.step)), arg_min(t.features, (t.run_id, t.episode, t.step))"
+        # all three from the key's first step (arg_min_null: a NULL caption of an older part is that step's)
+        described = ("arg_min_null(t.caption, (t.run_id, t.episode, t.step)), "
+                     "arg_min_null(t.features, (t.run_id, t.episode, t.step))"
                      if {"caption", "features"} <= columns else "NULL, NULL")
         pref = f" AND preference = {_sql_str(preference)}" if preference else ""
         missing = " OR ".join(

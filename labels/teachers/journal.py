@@ -20,7 +20,7 @@ from labels.teachers.base import LabelRequest, TeacherAnswer
 
 class AnswerJournal:
     def __init__(self, path: str | Path) -> None:
-        """``path`` names the journal, e.g. ``labels.teachers.journal.jsonl``; segments go beside it."""
+        """``path`` names the journal, e.g. ``labels.journal.jsonl``; segments go beside it."""
         self.path = Path(path)
         self._segment = 0
         self._f = None

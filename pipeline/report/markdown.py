@@ -950,6 +950,7 @@ def run(cfg: ReportConfig, log=print) -> dict:
     if cfg.readme:
         flags = " ".join(f"--experiment {n}" for n in names)
         readme = Path(cfg.readme)
-        update_readme(readme, readme_section(reports, f"llmppo report {flags} --readme {cfg.readme}", readme.parent))
+        out = "" if Path(cfg.out) == Path(ReportConfig.out) else f" --out {cfg.out}"
+        update_readme(readme, readme_section(reports, f"llmppo report {flags}{out} --readme {cfg.readme}", readme.parent))
         log(f"report: updated the results section of {cfg.readme}")
     return reports[0] | {"others": reports[1:]}

@@ -173,6 +173,8 @@ def captioner_for(art: Artifacts, runs: list[dict] | None = None) -> Captioner:
     meta = check_one_captioner(runs if runs is not None else read_trajectory_metadata(art))
     version = str(meta["captioner_version"])
     granularity = version.split("-")[1]
+    if meta.get("env_id") not in vocab.LANES:
+        raise BadInput(f"trajectories of env {meta.get('env_id')!r}; this program captions {', '.join(vocab.LANES)}")
     lanes = vocab.LANES[meta["env_id"]]
     captioner = Captioner(CaptionerConfig(lanes, granularity))
     if captioner.version != meta["captioner_version"]:
@@ -278,7 +280,7 @@ def run(cfg: LabelConfig, log=print) -> dict:
     started = time.time()
     totals = {"calls": 0, "failed": 0, "labelled": 0, "prompt_tokens": 0, "completion_tokens": 0}
     with LabelStore(art.store) as store:
-        journal = AnswerJournal(art.home / "labels.teachers.journal.jsonl")
+        journal = AnswerJournal(art.home / "labels.journal.jsonl")
         replayed = journal.replay(store)
         if replayed:
             log(f"label: recovered {replayed} answers an interrupted run had received but not committed")

@@ -47,6 +47,9 @@ def test_make_label_asks_what_the_makefiles_methods_need():
     assert set(asked) == wanted - {"baseline"} and "prll" in asked  # the PRLL tasks, inside the gate
     tasks, ungated = methods.label_plan(asked)
     assert set(tasks) == {"expert", "critic", "suggest", "prefer"} and not ungated
+    empty = subprocess.run(["make", "-n", "-s", "label", "LABEL_FOR="], capture_output=True, text=True, check=True,
+                           cwd=Path(__file__).resolve().parents[2], env={"PATH": "/usr/bin:/bin"}).stdout
+    assert re.search(r"llmppo label\s*$", empty, re.M)  # nothing to ask --for: the CLI's default tasks
 
 
 def test_cli_defaults_come_from_the_stage_defaults():

@@ -85,3 +85,24 @@ def test_a_caption_of_another_captioner_is_refused(labelled_copy):
                    parts[0])
     with pytest.raises(label.StoreError, match="is not its caption's"):
         label.run(label.LabelConfig(home=str(home)), log=lambda m: None)
+
+
+def test_trajectories_of_an_unknown_env_are_refused_in_one_line(tiny_home):
+    from pipeline.infra.common import Artifacts
+
+    runs = label.read_trajectory_metadata(Artifacts(str(tiny_home)))
+    with pytest.raises(label.BadInput, match="trajectories of env 'racetrack-v0'"):
+        label.captioner_for(Artifacts(str(tiny_home)), [{**runs[0], "env_id": "racetrack-v0"}])
+
+
+def test_parts_whose_integer_widths_differ_read_as_one_view(tiny_home, tmp_path):
+    home = tmp_path / "home"
+    shutil.copytree(tiny_home, home)
+    parts = sorted(home.glob("trajectories/run=*/part-*.parquet"))
+    table = pq.read_table(parts[-1])
+    index = table.schema.get_field_index("episode")
+    wider = table.set_column(index, "episode", table.column("episode").cast("int64"))
+    pq.write_table(wider.replace_schema_metadata(table.schema.metadata), parts[-1])
+    with LabelStore(home / "labels.duckdb", read_only=True) as store:
+        assert store.attach_trajectories(home / "trajectories")
+        assert store.query("SELECT count(*) FROM trajectories")[1][0][0] == len(_rows(tiny_home))

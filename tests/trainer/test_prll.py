@@ -112,3 +112,36 @@ def test_alpha_zero_trains_the_same_weights_as_plain_ppo(n_envs, timesteps):
     assert not all(th.equal(init[k], weights[k]) for k in init)  # ... training moved the weights ...
     different = [k for k in weights if not th.equal(weights[k], prll_weights[k])]
     assert not different, f"alpha = 0 changed {different}"  # ... to exactly the same place
+
+
+def test_a_model_whose_buffer_class_moved_still_loads(tmp_path):
+    """A zip names its rollout buffer's class by module path; one saved before the class moved must still load
+    to act (evaluate, rounds)."""
+    import sys
+    import types
+
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.buffers import RolloutBuffer
+
+    from trainer.algos.registry import load_model
+
+    gone = types.ModuleType("llmppo_gone_buffers")
+
+    class MovedBuffer(RolloutBuffer):
+        pass
+
+    MovedBuffer.__module__ = gone.__name__
+    MovedBuffer.__qualname__ = "MovedBuffer"
+    gone.MovedBuffer = MovedBuffer
+    sys.modules[gone.__name__] = gone
+    try:
+        model = PPO("MlpPolicy", gym.make("CartPole-v1"), n_steps=32, batch_size=32, rollout_buffer_class=MovedBuffer)
+        model.save(tmp_path / "old.zip")
+    finally:
+        del sys.modules[gone.__name__]
+    with pytest.raises(ModuleNotFoundError):
+        PPO.load(tmp_path / "old.zip")
+    loaded = load_model("ppo", str(tmp_path / "old.zip"))
+    obs = np.zeros(4, dtype=np.float32)
+    assert loaded.predict(obs, deterministic=True)[0] == model.predict(obs, deterministic=True)[0]

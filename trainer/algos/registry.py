@@ -42,6 +42,11 @@ def make_model(algo: str, venv, seed: int, config, prll_alpha: float, similarity
     return b.make(venv, seed=seed, config=config, algo=b.prll, prll_alpha=prll_alpha, similarity_fn=similarity_fn)
 
 
+BUFFER_CLASSES = {"rollout_buffer_class": None, "replay_buffer_class": None}
+"""Loaded as the backbone's defaults: a zip names its PRLL buffer by module path, which a model saved
+before the buffers moved cannot resolve; acting never touches a buffer."""
+
+
 def load_model(algo: str, path: str) -> BaseAlgorithm:
-    """A saved model, loaded as its plain class (the regulariser only acts in ``train``)."""
-    return BACKBONES[algo].plain.load(path, device="cpu")
+    """A saved model, loaded as its plain class to act (the regulariser and its buffer only matter in ``train``)."""
+    return BACKBONES[algo].plain.load(path, device="cpu", custom_objects=BUFFER_CLASSES)
