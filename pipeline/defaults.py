@@ -58,10 +58,9 @@ PREFERENCE = DEFAULT_PREFERENCE
 """PRLL preference whose verdicts prll-rs rewards (and that the label stage asks about)."""
 ELLM_WEIGHT = 1.0
 """ELLM similarity reward weight (ELLM adds T at weight 1)."""
-ELLM_THRESHOLD = 0.5
-"""ELLM: a suggestion counts as achieved, and pays its cosine, only above this similarity. 0.5 is the
-default of the authors' goal wrapper (their Crafter config uses 0.99 for open generation); not yet
-chosen on the validation seeds (README, "ELLM")."""
+ELLM_THRESHOLD = 0.75
+"""ELLM: a suggestion counts as achieved, and pays its cosine, only above this similarity; chosen on the
+validation seeds between the authors' wrapper default 0.5 and 0.75 (experiment ``select-ellm``)."""
 KICK_LAMBDA = 1.0
 """bc+ppo: weight of the cross-entropy to the teacher's action after the value warm-up, decaying
 linearly to KICK_FINAL * KICK_LAMBDA by the end of training (trainer/kickstart.py)."""
