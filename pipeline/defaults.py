@@ -54,9 +54,9 @@ PREFERENCE = DEFAULT_PREFERENCE
 """PRLL preference whose verdicts prll-rs rewards (and that the label stage asks about)."""
 ELLM_WEIGHT = 1.0
 """ELLM similarity reward weight (ELLM adds T at weight 1)."""
-ELLM_THRESHOLD = 0.5
-"""ELLM: a suggestion counts as achieved, and pays its cosine, only above this similarity (the authors'
-goal wrapper's default; docs/methods.md, "ELLM")."""
+ELLM_THRESHOLD = 0.75
+"""ELLM: a suggestion counts as achieved, and pays its cosine, only above this similarity; chosen on the
+validation seeds between the authors' wrapper default 0.5 and 0.75 (docs/experiments.md, "ELLM's threshold")."""
 KICK_LAMBDA = 1.0
 """bc+ppo: weight of the cross-entropy to the teacher's action after the value warm-up, decaying
 linearly to KICK_FINAL * KICK_LAMBDA by the end of training (trainer/algos/kickstart.py)."""
