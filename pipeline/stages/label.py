@@ -280,13 +280,7 @@ def run(cfg: LabelConfig, log=print) -> dict:
     started = time.time()
     totals = {"calls": 0, "failed": 0, "labelled": 0, "prompt_tokens": 0, "completion_tokens": 0}
     with LabelStore(art.store) as store:
-        journal = AnswerJournal(art.home / "labels.journal.jsonl")
-        replayed = journal.replay(store)
-        if replayed:
-            log(f"label: recovered {replayed} answers an interrupted run had received but not committed")
-        abandoned = store.abandon_stale_runs("label")  # we hold the write lock: no other label run is alive
-        if abandoned:
-            log(f"label: marked {abandoned} earlier label run(s) that never finished (killed) as abandoned in `runs`")
+        journal = recover(store, art, log)
         if not store.attach_trajectories(art.trajectories):
             raise BadInput(f"no trajectories under {art.trajectories}")
         gated_out: dict[str, int] = {}
@@ -336,21 +330,40 @@ def run(cfg: LabelConfig, log=print) -> dict:
                "complete": not missing, "missing": missing,
                "store": counts, "seconds": round(seconds, 2)}
     atomic_write_json(art.runs / f"{run_id}.json", {"config": to_jsonable(cfg), "summary": summary})
-    if not requests:
+    log_summary(summary, cfg, asked=bool(requests), log=log)
+    return summary
+
+
+def recover(store: LabelStore, art: Artifacts, log) -> AnswerJournal:
+    """Store what an interrupted run received but did not commit, and mark killed runs abandoned."""
+    journal = AnswerJournal(art.home / "labels.journal.jsonl")
+    replayed = journal.replay(store)
+    if replayed:
+        log(f"label: recovered {replayed} answers an interrupted run had received but not committed")
+    abandoned = store.abandon_stale_runs("label")  # we hold the write lock: no other label run is alive
+    if abandoned:
+        log(f"label: marked {abandoned} earlier label run(s) that never finished (killed) as abandoned in `runs`")
+    return journal
+
+
+def log_summary(summary: dict, cfg: LabelConfig, asked: bool, log) -> None:
+    """The run's closing lines: what it asked and cost, what the store holds, and what is missing."""
+    missing, teacher, counts = summary["missing"], summary["teacher"], summary["store"]
+    if not asked:
         if missing:
-            log(f"label: 0 teacher calls: no state is new to {teacher.name}, but {_n_missing(missing)} requested "
+            log(f"label: 0 teacher calls: no state is new to {teacher}, but {_n_missing(missing)} requested "
                 "labels are missing because their earlier calls failed (below); --retry-failed asks them again")
         else:
-            log(f"label: every state already has a {teacher.name} label for {', '.join(cfg.tasks)}; 0 teacher calls")
+            log(f"label: every state already has a {teacher} label for {', '.join(cfg.tasks)}; 0 teacher calls")
     else:
-        tokens = totals["prompt_tokens"] + totals["completion_tokens"]
-        log(f"label: {totals['calls']} teacher calls ({totals['failed']} failed), {tokens} tokens "
-            f"({totals['prompt_tokens']} prompt), {seconds:.1f} s; {distinct} distinct state keys in the trajectories; "
-            f"store has {counts['expert_actions']} expert, {counts['critic_scores'] // 5} critic, "
-            f"{counts['action_similarity'] // 5} similarity and {counts['preferences'] // 5} preference labels")
+        tokens = summary["prompt_tokens"] + summary["completion_tokens"]
+        log(f"label: {summary['calls']} teacher calls ({summary['failed']} failed), {tokens} tokens "
+            f"({summary['prompt_tokens']} prompt), {summary['seconds']:.1f} s; {summary['distinct_state_keys']} "
+            f"distinct state keys in the trajectories; store has {counts['expert_actions']} expert, "
+            f"{counts['critic_scores'] // 5} critic, {counts['action_similarity'] // 5} similarity and "
+            f"{counts['preferences'] // 5} preference labels")
     if missing:
         log_missing(missing, log)
-    return summary
 
 
 def _preflight(store, teacher: HttpTeacher, first: LabelRequest, totals: dict, log) -> None:
