@@ -303,7 +303,7 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
     ``labels`` is what ``load_labels`` returns, for callers that already read the store; ``data``
     (pipeline/stages/cloning.py) and ``label_cost`` likewise, for callers that read the trajectories already.
     """
-    from trainer.eval.callbacks import GuidanceLogger, LearningCurve
+    from trainer.eval.callbacks import GuidanceLogger
     from trainer.algos.ppo import weights_sha256
     from trainer.eval.progress import TrainingProgress
 
@@ -321,15 +321,10 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
         wanted["data"] = data.digest
     else:
         data = None
-    if not cfg.force and path.exists() and card_path.exists():
-        card = json.loads(card_path.read_text())
-        has_curve = not curve or (card.get("learning_curve") or {}).get("spec") == wanted_curve
-        if card.get("training") == wanted and card.get("labels_digest") == (table.digest or None) and has_curve:
-            if file_sha256(path) != card.get("model_sha256"):
-                raise BadInput(f"{path} does not match the sha256 its card {card_path.name} records (changed or "
-                               "corrupt); train it again with --force")
-            log(f"retrain: {path} is up to date (same config and labels); use --force to train again")
-            return {"name": cfg.model_name, "skipped": True, "card": card}
+    card = None if cfg.force else up_to_date_card(art, cfg.model_name, wanted, table.digest or None, wanted_curve)
+    if card is not None:
+        log(f"retrain: {path} is up to date (same config and labels); use --force to train again")
+        return {"name": cfg.model_name, "skipped": True, "card": card}
     started_at = datetime.now(timezone.utc)
     started = time.time()
     venv = make_vec_env(cfg.env_id, n_envs=1, seed=cfg.seed, max_steps=cfg.max_steps, wrap=cfg.spec.wrapper(cfg, table),
@@ -339,18 +334,8 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
     callbacks = [stats]
     if progress:
         callbacks.append(TrainingProgress(cfg.timesteps, f"retrain {cfg.model_name}", position))
-    learning_curve = None
-    if curve and not cfg.spec.clones:
-        import shutil
-
-        from stable_baselines3.common.logger import configure
-
-        log_dir = art.logs / cfg.model_name
-        shutil.rmtree(log_dir, ignore_errors=True)  # the logs describe the model being trained now
-        model.set_logger(configure(str(log_dir), ["csv", "tensorboard"]))
-        learning_curve = LearningCurve(lambda: make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim, actions=cfg.actions,
-                                                        policy_obs=cfg.policy_obs, granularity=cfg.granularity),
-                                       curve.every, curve.episodes)
+    learning_curve = curve_callback(cfg, art, model, curve) if curve and not cfg.spec.clones else None
+    if learning_curve is not None:
         callbacks.append(learning_curve)
     if label_cost is None and cfg.uses_labels and data is None:  # what the labels' states cost to visit
         from pipeline.stages.cloning import label_data_cost
@@ -403,6 +388,38 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
     )
     atomic_write_json(card_path, card)
     return {"name": cfg.model_name, "skipped": False, "card": card, "missed_states": missed}
+
+
+def up_to_date_card(art: Artifacts, name: str, wanted: dict, labels_digest: str | None, wanted_curve: dict | None):
+    """The saved model's card if it was trained with this config, these labels and this curve, else None; a model
+    file its card does not describe is an error (changed or corrupt)."""
+    path, card_path = art.model(name), art.model_card(name)
+    if not (path.exists() and card_path.exists()):
+        return None
+    card = json.loads(card_path.read_text())
+    has_curve = wanted_curve is None or (card.get("learning_curve") or {}).get("spec") == wanted_curve
+    if card.get("training") != wanted or card.get("labels_digest") != labels_digest or not has_curve:
+        return None
+    if file_sha256(path) != card.get("model_sha256"):
+        raise BadInput(f"{path} does not match the sha256 its card {card_path.name} records (changed or "
+                       "corrupt); train it again with --force")
+    return card
+
+
+def curve_callback(cfg: RetrainConfig, art: Artifacts, model, curve: CurveSpec):
+    """The learning curve's callback; SB3's logger writes its points as CSV and TensorBoard events."""
+    import shutil
+
+    from stable_baselines3.common.logger import configure
+
+    from trainer.eval.callbacks import LearningCurve
+
+    log_dir = art.logs / cfg.model_name
+    shutil.rmtree(log_dir, ignore_errors=True)  # the logs describe the model being trained now
+    model.set_logger(configure(str(log_dir), ["csv", "tensorboard"]))
+    return LearningCurve(lambda: make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim, actions=cfg.actions,
+                                          policy_obs=cfg.policy_obs, granularity=cfg.granularity),
+                         curve.every, curve.episodes)
 
 
 def build_model(cfg: RetrainConfig, venv, table: LabelTable):
