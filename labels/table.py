@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from labels.caption.scene import Captioner, LaneView, SceneFeatures, coarse_slots
+from labels.caption.scene import Captioner, SceneFeatures, coarse_slots
 from labels.teachers.gates import GATES
 
 MISS_POLICIES = ("none", "nearest")
@@ -80,12 +80,6 @@ FINE_FEATURES = (
     *_lane_features("right", False),
 )
 FEATURES = {"coarse": COARSE_FEATURES, "fine": FINE_FEATURES}
-
-
-def scene_from_dict(d: dict) -> SceneFeatures:
-    """The ``states.features`` JSON of the store back into ``SceneFeatures``."""
-    lanes = {k: LaneView(**d[k]) for k in ("own", "left", "right")}
-    return SceneFeatures(d["lanes_count"], d["lane"], d["speed_band"], d["speed_mps"], d["changing_lanes"], **lanes)
 
 
 def _ordinal(value, kind) -> float:

@@ -8,10 +8,11 @@ reuses the other's model.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from pipeline import methods
-from pipeline.infra.common import file_sha256, versions
+from pipeline.infra.common import Artifacts, BadInput, file_sha256, versions
 
 
 def baseline_identity(*, env_id: str, timesteps: int, seed: int, max_steps: int, algo: str, algo_config,
@@ -27,3 +28,20 @@ def model_card(*, name: str, training: dict, teacher: str | None, labels_digest:
     return {"name": name, "training": training, "versions": versions(), "teacher": teacher,
             "labels_digest": labels_digest, **details, "train_seconds": round(train_seconds, 1),
             "model_sha256": file_sha256(path), "weights_sha256": weights_sha256}
+
+
+def up_to_date_card(art: Artifacts, name: str, wanted: dict, labels_digest: str | None, wanted_curve: dict | None,
+                    remedy: str):
+    """The saved model's card if it was trained with this config, these labels and this curve, else None; a model
+    file its card does not describe is an error (changed or corrupt)."""
+    path, card_path = art.model(name), art.model_card(name)
+    if not (path.exists() and card_path.exists()):
+        return None
+    card = json.loads(card_path.read_text())
+    has_curve = wanted_curve is None or (card.get("learning_curve") or {}).get("spec") == wanted_curve
+    if card.get("training") != wanted or card.get("labels_digest") != labels_digest or not has_curve:
+        return None
+    if file_sha256(path) != card.get("model_sha256"):
+        raise BadInput(f"{path} does not match the sha256 its card {card_path.name} records (changed or "
+                       f"corrupt); {remedy}")
+    return card

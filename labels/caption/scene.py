@@ -100,6 +100,12 @@ class SceneFeatures:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    @classmethod
+    def from_dict(cls, d: dict) -> "SceneFeatures":
+        """``to_dict``'s inverse (the Parquet ``features`` column, the store's ``states.features``)."""
+        lanes = {k: LaneView(**d[k]) for k in ("own", "left", "right")}
+        return cls(d["lanes_count"], d["lane"], d["speed_band"], d["speed_mps"], d["changing_lanes"], **lanes)
+
 
 @dataclass(frozen=True)
 class CaptionerConfig:

@@ -14,10 +14,12 @@ from labels.store.report_sql import PIPELINE_RUNS
 from labels.store.schema import ACTION_COUNT_COLUMNS, EVALUATION_COLUMNS, ROUND_COLUMNS
 
 
-def http_teachers(cells: list[dict], evaluations: list[dict]) -> list[str]:
-    """The LLM (``http:``) teachers that cells trained on or that evaluations followed (``teacher:http:...``)."""
-    return sorted({c["teacher"] for c in cells if (c.get("teacher") or "").startswith("http:")}
-                  | {e["policy"][len("teacher:"):] for e in evaluations if e["policy"].startswith("teacher:http:")})
+def http_teachers(cells: list[dict]) -> list[str]:
+    """The LLM (``http:``) teachers an experiment's cells trained on: the experiment their labels belong to.
+
+    Another experiment's reference rows may follow such a teacher (evaluate follows every teacher in the
+    store); its evaluation rows travel with that experiment, its labels and report section do not."""
+    return sorted({c["teacher"] for c in cells if (c.get("teacher") or "").startswith("http:")})
 
 
 class Results:
@@ -172,8 +174,8 @@ class Results:
     clone cannot ask that server again (the rules and shuffled labels are remade by `llmppo label`)."""
 
     def _export_teacher_labels(self, data: dict, rows) -> dict[str, list[dict]]:
-        """Every label and call of the http teachers the exported cells trained on or evaluations followed."""
-        teachers = http_teachers(data["experiment_cells"], data["evaluations"])
+        """Every label and call of the http teachers the exported cells trained on."""
+        teachers = http_teachers(data["experiment_cells"])
         if not teachers:
             return {}
         out = {}

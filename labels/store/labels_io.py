@@ -275,13 +275,13 @@ class LabelIO:
 
     def load_state_features(self, keys: Sequence[str]) -> dict:
         """State key -> ``SceneFeatures`` from the ``states`` table (the candidates of ``--on-miss nearest``)."""
-        from labels.table import scene_from_dict
+        from labels.caption.scene import SceneFeatures
 
         if not keys:
             return {}
         rows = self.con.execute("SELECT state_key, features FROM states WHERE list_contains(?, state_key)",
                                 [list(keys)]).fetchall()
-        return {k: scene_from_dict(json.loads(f)) for k, f in rows if f}
+        return {k: SceneFeatures.from_dict(json.loads(f)) for k, f in rows if f}
 
     def label_gate(self, teacher: str) -> str | None:
         """The critical-step gate of this teacher's latest label run that asked a PRLL task, if any."""

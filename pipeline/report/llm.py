@@ -17,14 +17,14 @@ from labels.vocab import ACTION_NAMES
 LLM_HEADING = "## A real LLM, on a CPU"
 
 
-def collect_llm(store: LabelStore, cells: list[dict], references: list[dict]) -> list[dict]:
+def collect_llm(store: LabelStore, cells: list[dict]) -> list[dict]:
     """Per LLM teacher and expert prompt version: agreement with the rules per caption slot; its calls per task."""
     def rows(sql: str) -> list[dict]:
         names, values = store.query(sql)
         return [dict(zip(names, v)) for v in values]
 
     out = []
-    for teacher in http_teachers(cells, references):
+    for teacher in http_teachers(cells):
         out.append({"teacher": teacher, "throughput_sql": teacher_throughput_sql(teacher), "agreement": []})
         out[-1]["throughput"] = rows(out[-1]["throughput_sql"])
         for pv in store.prompt_versions("expert", teacher):

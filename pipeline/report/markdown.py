@@ -90,7 +90,7 @@ def collect(store: LabelStore, experiment: str) -> dict:
     curves = _rows(store, curves_sql(experiment))
     teacher_calls = _rows(store, TEACHER_SQL)
     return derive({
-        "llm": collect_llm(store, cells, references),
+        "llm": collect_llm(store, cells),
         "experiment": experiment,
         "cells": cells,
         "methods": sorted(by_method.values(), key=lambda m: -m["env_return"]),
@@ -277,13 +277,13 @@ def teacher_cost(data: dict) -> list[dict]:
     states it can use); a task read at every state counts every call, so PRLL and ELLM differ where
     ``llmppo label --for ellm,prll`` asked ELLM's suggestions outside the gate."""
     from labels.caption.scene import coarse_slots
-    from labels.table import scene_from_dict
+    from labels.caption.scene import SceneFeatures
     from labels.teachers.gates import DEFAULT_GATE, passes
 
     teacher = next((m["teacher"] for m in data["methods"] if m["teacher"]), None)
     gate = (data.get("label_gates") or {}).get(teacher) or DEFAULT_GATE
     inside = [r for r in data.get("prll_task_calls", []) if r["teacher"] == teacher and r["features"]
-              and passes(gate, coarse_slots(scene_from_dict(json.loads(r["features"]))))]
+              and passes(gate, coarse_slots(SceneFeatures.from_dict(json.loads(r["features"]))))]
     out = []
     for m in sorted(data["methods"], key=lambda m: _method_rank(m["method"])):
         needs = registry.method_of(m["method"]).label_needs

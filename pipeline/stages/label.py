@@ -32,8 +32,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
-from labels.caption.scene import Captioner, CaptionerConfig, coarse_slots, state_key
-from labels.table import scene_from_dict
+from labels.caption.scene import Captioner, CaptionerConfig, SceneFeatures, coarse_slots, state_key
 from labels.teachers.http_errors import error_message
 from labels.teachers.http import HttpTeacher, HttpTeacherConfig, TeacherUnavailable
 from labels.teachers.journal import AnswerJournal
@@ -210,15 +209,15 @@ def plan_requests(store: LabelStore, teacher, captioner, cfg: LabelConfig,
     ``cfg.ungated`` asks them at every state (``request_gate``).
     """
     groups = groups if groups is not None else pending_groups(store, teacher, cfg, cfg.retry_failed)
-    requests, states = [], {}
+    requests, states, slots_of = [], {}, {}
     gate_stats = gate_stats if gate_stats is not None else {}
     for wire_task, preference, pending in groups:
         call_task = vocab.call_task(wire_task, preference)
         for key, obs, text, features_json in pending:
             if key not in states:
                 states[key] = described_state(captioner, key, obs, text, features_json)
-            _, _, text, features = states[key]
-            slots = coarse_slots(scene_from_dict(features))
+                slots_of[key] = coarse_slots(SceneFeatures.from_dict(states[key][3]))
+            text, slots = states[key][2], slots_of[key]
             gate = request_gate(cfg, wire_task)
             if gate is not None and not gate_passes(gate, slots):
                 gate_stats[call_task] = gate_stats.get(call_task, 0) + 1

@@ -9,7 +9,6 @@ is not trained again.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import time
@@ -25,7 +24,7 @@ from labels.teachers.gates import passes as gate_passes
 from labels.vocab import CURVE
 from pipeline import cards, defaults, methods
 from labels.store import LabelStore, StoreBusyError, labels_digest
-from pipeline.infra.common import check_env_and_sim, Artifacts, BadInput, atomic_write_json, check_model_name, check_positive, check_protocol, file_sha256, temp_path_for, to_jsonable
+from pipeline.infra.common import check_env_and_sim, Artifacts, BadInput, atomic_write_json, check_model_name, check_positive, check_protocol, temp_path_for, to_jsonable
 from trainer.envs.factory import (DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS, check_policy_obs, lanes_count,
                          make_env, make_vec_env, policy_obs_identity)
 from labels.teachers.preferences import resolve as resolve_preference
@@ -321,7 +320,8 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
         wanted["data"] = data.digest
     else:
         data = None
-    card = None if cfg.force else up_to_date_card(art, cfg.model_name, wanted, table.digest or None, wanted_curve)
+    card = None if cfg.force else cards.up_to_date_card(art, cfg.model_name, wanted, table.digest or None,
+                                                        wanted_curve, remedy="train it again with --force")
     if card is not None:
         log(f"retrain: {path} is up to date (same config and labels); use --force to train again")
         return {"name": cfg.model_name, "skipped": True, "card": card}
@@ -371,8 +371,8 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
     card = cards.model_card(
         name=cfg.model_name, training=wanted, teacher=cfg.teacher if cfg.uses_labels else None,
         labels_digest=table.digest or None, path=path, weights_sha256=weights_sha256(model), train_seconds=seconds,
-        labels_loaded= {"expert": len(table.expert), "critic": len(table.critic),
-                          "similarity": len(table.similarity), "preferences": len(table.preferences)},
+        labels_loaded={"expert": len(table.expert), "critic": len(table.critic),
+                       "similarity": len(table.similarity), "preferences": len(table.preferences)},
         prompt_versions=prompt_versions,
         captioner=table.captioner.version,
         policy_obs=cfg.policy_obs,
@@ -388,22 +388,6 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
     )
     atomic_write_json(card_path, card)
     return {"name": cfg.model_name, "skipped": False, "card": card, "missed_states": missed}
-
-
-def up_to_date_card(art: Artifacts, name: str, wanted: dict, labels_digest: str | None, wanted_curve: dict | None):
-    """The saved model's card if it was trained with this config, these labels and this curve, else None; a model
-    file its card does not describe is an error (changed or corrupt)."""
-    path, card_path = art.model(name), art.model_card(name)
-    if not (path.exists() and card_path.exists()):
-        return None
-    card = json.loads(card_path.read_text())
-    has_curve = wanted_curve is None or (card.get("learning_curve") or {}).get("spec") == wanted_curve
-    if card.get("training") != wanted or card.get("labels_digest") != labels_digest or not has_curve:
-        return None
-    if file_sha256(path) != card.get("model_sha256"):
-        raise BadInput(f"{path} does not match the sha256 its card {card_path.name} records (changed or "
-                       "corrupt); train it again with --force")
-    return card
 
 
 def curve_callback(cfg: RetrainConfig, art: Artifacts, model, curve: CurveSpec):

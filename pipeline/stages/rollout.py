@@ -9,7 +9,6 @@ missing part (each part is written to a hidden temp file and renamed).
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 import time
@@ -32,7 +31,6 @@ from pipeline.infra.common import (
     check_positive,
     check_protocol,
     config_hash,
-    file_sha256,
     temp_path_for,
     to_jsonable,
     versions,
@@ -109,16 +107,13 @@ def ensure_baseline(cfg: RolloutConfig, art: Artifacts, log=print):
 
     wanted = baseline_training_config(cfg)
     path, card_path = art.model("baseline"), art.model_card("baseline")
+    card = cards.up_to_date_card(art, "baseline", wanted, None, None, remedy="delete both files to train the baseline again")
+    if card is not None:
+        log(f"rollout: reusing {path} (trained with the same config)")
+        model = PPO.load(str(path), device="cpu")
+        card.setdefault("weights_sha256", weights_sha256(model))
+        return model, card
     if path.exists() and card_path.exists():
-        card = json.loads(card_path.read_text())
-        if card.get("training") == wanted:
-            if file_sha256(path) != card.get("model_sha256"):
-                raise BadInput(f"{path} does not match the sha256 its card {card_path.name} records (changed or "
-                               "corrupt); delete both files to train the baseline again")
-            log(f"rollout: reusing {path} (trained with the same config)")
-            model = PPO.load(str(path), device="cpu")
-            card.setdefault("weights_sha256", weights_sha256(model))
-            return model, card
         log(f"rollout: {path} was trained with another config; training a new baseline")
     started = time.time()
     venv = make_vec_env(cfg.env_id, n_envs=1, seed=cfg.seed, max_steps=cfg.max_steps, sim=cfg.sim,

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from labels.caption.scene import Captioner, CaptionerConfig, LaneView, SceneFeatures, caption, state_key
-from labels.table import NearestLabels, distance, scene_from_dict
+from labels.table import NearestLabels, distance
 from trainer.envs.factory import make_env
 from trainer.guidance.wrappers import ImitationBonus
 from labels.table import LabelTable
@@ -59,7 +59,7 @@ def test_nearest_picks_the_closest_label_and_breaks_ties_by_key():
 
 def test_store_features_round_trip():
     f = replace(CLEAR_MIDDLE, left=BLOCKED, own=CLOSE)
-    assert scene_from_dict(f.to_dict()) == f
+    assert SceneFeatures.from_dict(f.to_dict()) == f
 
 
 def test_table_lookup_sources_and_the_gate():

@@ -71,6 +71,16 @@ def test_an_llm_teachers_labels_travel_with_the_results_and_report_the_same(labe
     assert (overall["slot"], overall["states"], overall["agreement"]) == ("all states", n_states, 100.0)  # it answers as the rules
     assert sum(r["states"] for r in agreement["rows"] if r["slot"] == "speed") == n_states
     assert b["llm"][0]["agreement"][0]["rows"] == []  # no rules labels in the fresh home until `llmppo label`
+    # an experiment on the rules' labels in the same home follows the http teacher among its references
+    # (evaluate follows every teacher in the store): its rows travel, the teacher's labels and section do not
+    plain = experiment.ExperimentConfig(home=home, name="plain", methods=["bc"], seeds=[0], env_id="highway-fast-v0",
+                                        timesteps=64, eval_episodes=2, curve_every=64, curve_episodes=1, jobs=1)
+    experiment.run(plain, log=lambda m: None)
+    followed = report.collect_for(home, "plain")
+    assert any(r["policy"] == "teacher:http:test" for r in followed["references"]) and followed["llm"] == []
+    results.export(results.ResultsConfig(home=home, experiment="plain", path=str(tmp_path / "plain.json")),
+                   log=lambda m: None)
+    assert not json.loads((tmp_path / "plain.json").read_text()).get("teacher_labels")
     assert "run `llmppo label`" in "\n".join(llm_lines(b["llm"]))
     text = "\n".join(llm_lines(a["llm"]))
     assert text.startswith(LLM_HEADING) and "| all states | all | %d | 100.0 |" % n_states in text

@@ -9,9 +9,8 @@ import shutil
 import pyarrow.parquet as pq
 import pytest
 
-from labels.caption.scene import Captioner, caption, coarse_slots, parse_caption, state_key
+from labels.caption.scene import Captioner, SceneFeatures, caption, coarse_slots, parse_caption, state_key
 from labels.store import LabelStore
-from labels.table import scene_from_dict
 from pipeline import trajectories
 from pipeline.stages import label
 
@@ -31,7 +30,7 @@ def test_every_stored_row_has_a_caption_its_features_and_its_key_agree_on(tiny_h
     rows = _rows(tiny_home)
     assert rows and set(trajectories.SCHEMA.names) <= set(rows[0])
     for row in rows:
-        features = scene_from_dict(json.loads(row["features"]))
+        features = SceneFeatures.from_dict(json.loads(row["features"]))
         assert caption(features, granularity) == row["caption"]  # the text is the features'
         assert state_key(version, row["caption"]) == row["state_key"]  # the key is the text's
         assert coarse_slots(features) == parse_caption(row["caption"])  # what gates and the rules read
