@@ -70,7 +70,7 @@ def test_batched_mobil_matches_stock_mobil():
         road = env.road
         for v in road.vehicles[1:]:
             v.timer = 2.0  # every vehicle due to decide this frame
-        decisions = fast_frame.mobil_decisions(road, road._start_frame())
+        decisions = fast_frame.mobil_decisions(road, road._start_frame(road._batch_state()))
         road._frame = None
         assert len(decisions) > 20
         for v in road.vehicles[1:]:

@@ -61,39 +61,39 @@ class Frame:
     directions and velocities (``RoadObject.direction``, ``Vehicle.velocity``), every
     vehicle's coordinates on every lane (``fast_kernels.axis_lane_coordinates``, the
     expression of ``AxisAlignedLane.local_coordinates``) and IDM's free-road ratios are
-    the numbers the stock per-vehicle calls would compute.
+    the numbers the stock per-vehicle calls would compute. They are read from the road's
+    ``RoadState`` (trainer/envs/fastsim/state.py), which the frame shares, not copies.
     """
 
     def __init__(self, road) -> None:
-        vehicles = road.vehicles
-        self.row_of = {id(v): k for k, v in enumerate(vehicles)}
-        self.heading = np.array([v.heading for v in vehicles], dtype=float)
-        self.speed = np.array([v.speed for v in vehicles], dtype=float)
+        state = self.state = road._state
+        self.row_of = state.row_of
+        self.heading = state.heading
+        self.speed = state.speed
         self.direction = np.stack([np.cos(self.heading), np.sin(self.heading)], axis=1)
         self.velocity = self.speed[:, None] * self.direction
-        self.position = np.array([v.position for v in vehicles], dtype=float)
-        self.lanes = road.network.axis_lanes()
-        self.column = {index: k for k, (index, *_) in enumerate(self.lanes)}
+        self.position = state.position
+        self.lanes = state.lanes
+        self.column = state.column
         starts = np.array([(sx, sy) for _, _, sx, sy, _, _ in self.lanes], dtype=float)
         self.s, self.lateral = fast_kernels.axis_lane_coordinates(  # (vehicle, lane) tables
             self.position[:, :1], self.position[:, 1:], starts[None, :, 0], starts[None, :, 1])
         self.s_rows = self.s.tolist()
         self.lane_heading = np.array([heading for *_, heading in self.lanes], dtype=float)
         self._tables: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self.ratio = self._free_ratios(vehicles)
+        self.ratio = self._free_ratios(state)
 
     @staticmethod
-    def _free_ratios(vehicles) -> list:
+    def _free_ratios(state) -> np.ndarray:
         """``_free_ratio`` of every vehicle; in numpy when all lanes share one speed limit."""
-        limits = {v.lane.speed_limit if v.lane else None for v in vehicles}
+        limits = set(state.speed_limit)
         if len(limits) != 1 or None in limits:
-            return [_free_ratio(v, scalar_clip) for v in vehicles]
-        target = np.array([getattr(v, "target_speed", 0) for v in vehicles], dtype=float)
-        speed = np.array([v.speed for v in vehicles], dtype=float)
+            return np.array([_free_ratio(v, scalar_clip) for v in state.vehicles], dtype=float)
         limit = limits.pop()
+        speed = state.speed
         with np.errstate(all="ignore"):
-            clipped = np.clip(target, 0, limit)
-            return (np.where(0 > speed, 0.0, speed) / np.abs(fast_kernels.not_zero(clipped))).tolist()
+            clipped = np.clip(state.target_speed, 0, limit)
+            return np.where(0 > speed, 0.0, speed) / np.abs(fast_kernels.not_zero(clipped))
 
     def free_ratio(self, ego) -> float:
         return self.ratio[self.row_of[id(ego)]]
@@ -146,15 +146,17 @@ def mobil_decisions(road, frame: Frame) -> dict:
     """
     idm = FastIDMVehicle
     network = road.network
-    vehicles = road.vehicles
+    state = frame.state
+    vehicles = state.vehicles
+    with np.errstate(invalid="ignore"):
+        due = (state.is_idm & ~state.crashed & state.lane_change & ~state.has_route & (state.lane == state.target)
+               & (idm.LANE_CHANGE_DELAY < state.timer) & ~(np.abs(state.speed) < 1))
     asks = []
-    for v in vehicles:
-        if (type(v) is idm and not v.crashed and v.enable_lane_change and not v.route
-                and v.lane_index == v.target_lane_index and utils.do_every(idm.LANE_CHANGE_DELAY, v.timer)
-                and not np.abs(v.speed) < 1):
-            lanes = [lane for lane in network.side_lanes(v.lane_index) if network.get_lane(lane).is_reachable_from(v.position)]
-            if lanes:
-                asks.append((v, lanes))
+    for row in np.flatnonzero(due).tolist():
+        v = vehicles[row]
+        lanes = [lane for lane in network.side_lanes(v.lane_index) if network.get_lane(lane).is_reachable_from(v.position)]
+        if lanes:
+            asks.append((v, lanes))
     if not asks:
         return {}
     requests = []  # (ego, front or None, delta of the asking vehicle): one acceleration() each
@@ -210,21 +212,46 @@ def mobil_decisions(road, frame: Frame) -> dict:
     return decisions
 
 
-def act(road, deferred: list, frame: Frame) -> None:
-    """Steering and IDM acceleration of the IDM vehicles in ``deferred`` (not crashed, their
-    follow_road and MOBIL already run), as ``IDMVehicle.act`` computes them, all at once.
+def decide(road, frame: Frame) -> None:
+    """The sequential part of a frame's act(), in road order: the other vehicles' own act(),
+    and for each IDM vehicle ``follow_road`` and ``change_lane_policy`` where they can
+    change anything (``follow_road`` only past its lane's end; ``change_lane_policy``
+    only during a lane change or when its timer is due, as ``utils.do_every``). A vehicle
+    that is skipped would have changed nothing, so the others see the stock sequence."""
+    state = frame.state
+    vehicles = state.vehicles
+    delay = FastIDMVehicle.LANE_CHANGE_DELAY
+    live = state.is_idm & ~state.crashed
+    rows = np.arange(len(vehicles))
+    with np.errstate(invalid="ignore"):
+        follow = live & (frame.s[rows, state.target] > state.lane_end[state.target])
+        due = live & state.lane_change & ((state.lane != state.target) | (delay < state.timer))
+    for row in np.flatnonzero(follow | due | ~state.is_idm).tolist():
+        v = vehicles[row]
+        if not state.is_idm[row]:
+            v.act()
+            continue
+        if follow[row]:
+            v.follow_road()
+        if v.enable_lane_change and (v.lane_index != v.target_lane_index or delay < v.timer):
+            v.change_lane_policy()
+
+
+def act(road, rows: np.ndarray, frame: Frame) -> None:
+    """Steering and IDM acceleration of the IDM vehicles at ``rows`` (not crashed, their
+    follow_road and MOBIL already run), as ``IDMVehicle.act`` computes them, all at once,
+    into the road state's action arrays.
 
     Lanes are axis-aligned ``StraightLane``s, so ``heading_at`` is the lane's heading
     whatever its argument. ``min(a, b)`` keeps a unless ``b < a``: ``np.where(b < a, b, a)``.
     """
     idm = FastIDMVehicle
-    row_of, column = frame.row_of, frame.column
-    rows = np.array([row_of[id(v)] for v in deferred])
-    own = np.array([column[v.lane_index] for v in deferred])
-    target = np.array([column[v.target_lane_index] for v in deferred])
+    state = frame.state
+    own = state.lane[rows]
+    target = state.target[rows]
     changing = own != target
-    delta = np.array([v.DELTA for v in deferred], dtype=float)
-    ratio = np.array(frame.ratio, dtype=float)[rows]
+    delta = state.delta[rows]
+    ratio = frame.ratio[rows]
 
     front = np.empty(len(rows), dtype=int)
     front_target = np.full(len(rows), -1)
@@ -257,53 +284,66 @@ def act(road, deferred: list, frame: Frame) -> None:
         on_lane, on_target = accelerations
         acceleration = np.where(changing & (on_target < on_lane), on_target, on_lane)
         acceleration = np.clip(acceleration, -idm.ACC_MAX, idm.ACC_MAX)
-
-    for v, steer, acc in zip(deferred, steering.tolist(), acceleration.tolist()):
-        v.action = {"steering": steer, "acceleration": acc}
+    state.steer[rows] = steering
+    state.acc[rows] = acceleration
 
 
 def step(road, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """``Vehicle.step`` (with ``IDMVehicle``'s timer) for every vehicle, then the closest
-    lanes; returns the new positions and speeds for the collision broad phase."""
-    idm = FastIDMVehicle
-    vehicles = road.vehicles
-    steering, acceleration, half_length = [], [], []
-    for v in vehicles:
-        if type(v) is idm:
-            v.timer += dt
+    """``Vehicle.step`` (with ``IDMVehicle``'s timer and ``clip_actions``) for every vehicle
+    of the road's ``RoadState``, then the closest lanes; the other vehicles' rows are
+    written back to them. Returns the positions and speeds for the collision broad phase.
+
+    ``clip_actions`` per element: a crashed vehicle steers 0 and brakes by its speed, then
+    ``min``/``max`` against the speed bounds keep the action unless the bound is beyond it.
+    """
+    state = road._state
+    vehicles = state.vehicles
+    idm = state.is_idm
+    state.timer[idm] += dt
+    for row in state.plain_rows:
+        v = vehicles[row]
         v.clip_actions()
-        steering.append(v.action["steering"])
-        acceleration.append(v.action["acceleration"])
-        half_length.append(v.LENGTH / 2)
-    old_position = np.array([v.position for v in vehicles], dtype=float)
-    speed = [v.speed for v in vehicles]
+        state.steer[row] = v.action["steering"]
+        state.acc[row] = v.action["acceleration"]
+    speed = state.speed
     with np.errstate(all="ignore"):
-        dx, dy, heading = fast_kernels.bicycle_steps(
-            np.array(steering, dtype=float), np.array([v.heading for v in vehicles], dtype=float),
-            np.array(speed, dtype=float), np.array(half_length, dtype=float), dt,
-        )
-        x = (old_position[:, 0] + dx).tolist()
-        y = (old_position[:, 1] + dy).tolist()
-    headings = list(heading)  # numpy float64, as stock's heading += np.float64
-    new_speed = []
-    for k, v in enumerate(vehicles):
-        position = v.position
-        position[0] = x[k]
-        position[1] = y[k]
+        crashed = idm & state.crashed
+        state.steer[crashed] = 0.0
+        state.acc[crashed] = -1.0 * speed[crashed]
+        above = 1.0 * (state.max_speed - speed)
+        below = 1.0 * (state.min_speed - speed)
+        fast, slow = speed > state.max_speed, speed < state.min_speed
+        acc = state.acc
+        acc[:] = np.where(idm & fast & (above < acc), above, acc)
+        acc[:] = np.where(idm & ~fast & slow & (below > acc), below, acc)
+        dx, dy, heading = fast_kernels.bicycle_steps(state.steer, state.heading, speed, state.half_length, dt)
+        position = state.position
+        position[:, 0] += dx
+        position[:, 1] += dy
+    hit = idm & state.has_impact
+    if hit.any():
+        position[hit] += state.impact[hit]
+        state.crashed[hit] = True
+        state.has_impact[hit] = False
+    state.heading[:] = heading
+    speed += acc * dt
+    lanes = state.lanes
+    with np.errstate(all="ignore"):
+        state.lane[:] = fast_kernels.closest_axis_lanes(
+            position[:, 0], position[:, 1], heading, [entry[2:] for entry in lanes])
+    for row in state.plain_rows:  # Vehicle.step's writes, in its order (no history: checked)
+        v = vehicles[row]
+        v.position[0] = position[row, 0]
+        v.position[1] = position[row, 1]
         if v.impact is not None:
-            position += v.impact
+            v.position += v.impact
             v.crashed = True
             v.impact = None
-        v.heading = headings[k]
-        v.speed += acceleration[k] * dt
-        new_speed.append(v.speed)
-    position = np.array([v.position for v in vehicles], dtype=float)
-    lanes = road.network.axis_lanes()
-    with np.errstate(all="ignore"):
-        closest = fast_kernels.closest_axis_lanes(
-            position[:, 0], position[:, 1], heading, [entry[2:] for entry in lanes]
-        ).tolist()
-    for v, k in zip(vehicles, closest):  # Vehicle.on_state_update (no history: checked)
-        v.lane_index = lanes[k][0]
-        v.lane = lanes[k][1]
-    return position, np.array(new_speed, dtype=float)
+            position[row] = v.position
+            state.crashed[row] = True
+        v.heading = heading[row]
+        v.speed += v.action["acceleration"] * dt
+        speed[row] = v.speed
+        v.lane_index = lanes[state.lane[row]][0]
+        v.lane = lanes[state.lane[row]][1]
+    return position, speed

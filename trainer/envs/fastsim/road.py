@@ -25,6 +25,7 @@ from highway_env.vehicle.objects import Landmark, RoadObject
 from trainer.envs.fastsim import collisions as fast_collisions, frame as frame_batch, kernels as fast_kernels
 from trainer.envs.fastsim.frame import on_lane_sorted
 from trainer.envs.fastsim.observation import FastKinematicObservation
+from trainer.envs.fastsim.state import RoadState
 from trainer.envs.fastsim.vehicle import FAST_IDM_PATH, STOCK_IDM_PATH, FastIDMVehicle, scalar_clip
 
 VERIFIED_HIGHWAY_ENV = "1.12.1"
@@ -130,6 +131,7 @@ class FastRoadNetwork(RoadNetwork):
         super().add_lane(_from, _to, lane)
         self.__dict__.pop("_lanes", None)
         self.__dict__.pop("_axis", None)
+        self.__dict__.pop("_column", None)
 
     def axis_lanes(self) -> list | None:
         """[(index, lane, start_x, start_y, length, heading)] in the stock search order, or
@@ -140,6 +142,12 @@ class FastRoadNetwork(RoadNetwork):
             if lanes and all(type(lane) is AxisAlignedLane for _, lane, *_ in lanes):
                 self._axis = [(index, lane, lane._sx, lane._sy, lane.length, lane.heading) for index, lane, *_ in lanes]
         return self._axis
+
+    def axis_column(self) -> dict:
+        """{lane index: its position in ``axis_lanes()``} ({} unless all lanes are axis-aligned)."""
+        if "_column" not in self.__dict__:
+            self._column = {index: k for k, (index, *_) in enumerate(self.axis_lanes() or [])}
+        return self._column
 
     def _lane_list(self) -> list | None:
         """[(index, lane, start_x, start_y, lateral_x, lateral_y)], or None if not all straight."""
@@ -177,6 +185,9 @@ class FastRoadNetwork(RoadNetwork):
 
 class FastRoad(Road):
     """``Road`` with cached lane projections and a vectorised collision broad phase."""
+
+    _state = None  # RoadState: the vehicles as arrays while frames run as batches
+    _batchable = None  # _frame_batchable(), asked again each policy step
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -275,7 +286,8 @@ class FastRoad(Road):
 
     def act(self) -> None:
         self._cache_token = None  # build lane tables from the positions this frame acts on
-        if not self._frame_batchable():
+        state = self._batch_state()
+        if state is None:
             super().act()
             return
         # IDM/MOBIL in two passes. The decisions (follow_road, MOBIL) stay sequential in
@@ -283,41 +295,56 @@ class FastRoad(Road):
         # frame. Steering and IDM acceleration read only positions, speeds, headings and
         # the vehicle's own target lane, none of which any act() changes, so they can wait
         # for the whole frame and run as one batch.
-        frame = self._start_frame()
+        frame = self._start_frame(state)
         try:
             self._mobil = frame_batch.mobil_decisions(self, frame)
-            s_rows, column, ends = frame.s_rows, frame.column, self._lane_ends
-            delay = FastIDMVehicle.LANE_CHANGE_DELAY
-            deferred = []
-            for row, v in enumerate(self.vehicles):
-                if type(v) is FastIDMVehicle:
-                    if v.crashed:
-                        continue
-                    target = column[v.target_lane_index]
-                    if s_rows[row][target] > ends[target]:  # follow_road's after_end, else it does nothing
-                        v.follow_road()
-                    # change_lane_policy returns at once, changing nothing, unless a lane change
-                    # is under way or the timer is due (utils.do_every)
-                    if v.enable_lane_change and (v.lane_index != v.target_lane_index or delay < v.timer):
-                        v.change_lane_policy()
-                    deferred.append(v)
-                else:
-                    v.act()
+            frame_batch.decide(self, frame)
             self._mobil = None
-            if deferred:
-                frame_batch.act(self, deferred, frame)
+            rows = np.flatnonzero(state.is_idm & ~state.crashed)
+            if len(rows):
+                frame_batch.act(self, rows, frame)
         finally:
             self._mobil = self._frame = None
 
-    def _start_frame(self):
+    def _batch_state(self) -> RoadState | None:
+        """The attached ``RoadState`` if this frame runs as batches, else None (every vehicle
+        detached, the per-vehicle path). Built again when the road's vehicles change."""
+        state = self._state
+        if state is not None and not state.matches(self.vehicles):
+            self._release_state()
+            state = None
+        if self._batchable is None:
+            self._batchable = self._frame_batchable()
+        if not self._batchable:
+            self._release_state()
+            return None
+        if state is None:
+            state = self._state = RoadState(self.vehicles, self.network.axis_lanes())
+            state.attach()
+        return state
+
+    def _release_state(self) -> None:
+        if self._state is not None:
+            self._state.detach()
+        self._state = None
+        self._batchable = None
+
+    def new_policy_step(self) -> None:
+        """Ask ``_frame_batchable`` again and re-read what frames do not change (the env
+        calls this before each policy step)."""
+        self._batchable = None
+        if self._state is not None:
+            self._state.refresh_constants()
+
+    def _start_frame(self, state: RoadState):
         """The frame's shared arrays (fast_frame.Frame); lane tables and neighbour queries
         read its coordinates until act() ends."""
+        state.pull_plain()
         frame = frame_batch.Frame(self)
         self._lane_cache.clear()
         self._cache_token = (len(self.vehicles), len(self.objects))
         self._positions = frame.position
         self._frame = frame
-        self._lane_ends = [lane.length - lane.VEHICLE_LENGTH / 2 for _, lane, *_ in frame.lanes]
         return frame
 
     def step(self, dt: float) -> None:
@@ -325,7 +352,7 @@ class FastRoad(Road):
         if self.objects:  # obstacles interleave with vehicle pairs: keep the stock loop
             super().step(dt)
             return
-        if self._frame_batchable():
+        if self._batch_state() is not None:
             position, speed = frame_batch.step(self, dt)
             self._handle_vehicle_collisions(dt, position, speed)
             return
@@ -351,6 +378,9 @@ class FastRoad(Road):
                 if not frame_batch.IDM_CONSTANTS.isdisjoint(v.__dict__):
                     return False
             elif kind not in frame_batch.PLAIN_KINDS:
+                return False
+            columns = self.network.axis_column()
+            if v.lane_index not in columns or getattr(v, "target_lane_index", v.lane_index) not in columns:
                 return False
         return True
 
@@ -390,6 +420,12 @@ class _FastSimulation:
         if type(self.observation_type) is KinematicObservation and FastKinematicObservation.supports(config):
             self.observation_type = FastKinematicObservation(self, **config)
             self.observation_space = self.observation_type.space()
+
+
+    def step(self, action):
+        if isinstance(self.road, FastRoad):
+            self.road.new_policy_step()
+        return super().step(action)
 
 
 class FastHighwayEnv(_FastSimulation, HighwayEnv):

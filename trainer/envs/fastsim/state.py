@@ -1,0 +1,96 @@
+"""``RoadState``: the vehicles of one ``FastRoad`` as arrays, one row per vehicle in road order.
+
+While a road runs its frames as batches (trainer/envs/fastsim/frame.py) the changing state of
+its ``FastIDMVehicle``s lives here and nowhere else: the vehicles read and write it through
+their properties (trainer/envs/fastsim/vehicle.py), so a frame updates all of them with one
+numpy call per quantity instead of a Python loop. Other vehicles (the ego's ``MDPVehicle``)
+keep their own attributes; their rows are copied in before a frame acts (``pull_plain``)
+and written back after it steps. Values are stored as float64, the type stock arithmetic
+gives them, so every number is the one the stock objects would hold.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from trainer.envs.fastsim.vehicle import FastIDMVehicle
+
+
+class RoadState:
+    """Arrays of the road's vehicles; ``attach`` moves the IDM vehicles' state into them."""
+
+    def __init__(self, vehicles: list, lanes: list) -> None:
+        n = len(vehicles)
+        self.vehicles = list(vehicles)
+        self.lanes = lanes  # FastRoadNetwork.axis_lanes(): (index, lane, sx, sy, length, heading)
+        self.column = {index: k for k, (index, *_) in enumerate(lanes)}
+        self.row_of = {id(v): k for k, v in enumerate(vehicles)}
+        self.is_idm = np.array([type(v) is FastIDMVehicle for v in vehicles], dtype=bool)
+        self.idm_rows = np.flatnonzero(self.is_idm)
+        self.plain_rows = np.flatnonzero(~self.is_idm).tolist()
+        self.position = np.array([v.position for v in vehicles], dtype=float).reshape(n, 2)
+        self.speed = np.array([v.speed for v in vehicles], dtype=float)
+        self.heading = np.array([v.heading for v in vehicles], dtype=float)
+        self.timer = np.array([getattr(v, "timer", 0.0) for v in vehicles], dtype=float)
+        self.crashed = np.array([v.crashed for v in vehicles], dtype=bool)
+        self.lane = np.array([self.column[v.lane_index] for v in vehicles], dtype=np.intp)
+        self.target = np.array([self.column[getattr(v, "target_lane_index", v.lane_index)] for v in vehicles],
+                               dtype=np.intp)
+        self.steer = np.array([v.action["steering"] for v in vehicles], dtype=float)
+        self.acc = np.array([v.action["acceleration"] for v in vehicles], dtype=float)
+        self.has_impact = np.array([v.impact is not None for v in vehicles], dtype=bool)
+        self.impact = np.array([v.impact if v.impact is not None else (0.0, 0.0) for v in vehicles],
+                               dtype=float).reshape(n, 2)
+        self.refresh_constants()
+
+    def refresh_constants(self) -> None:
+        """What no frame changes, read again from the objects (once a policy step)."""
+        vehicles = self.vehicles
+        self.delta = np.array([getattr(v, "DELTA", 0.0) for v in vehicles], dtype=float)
+        self.target_speed = np.array([getattr(v, "target_speed", 0) for v in vehicles], dtype=float)
+        self.lane_change = np.array([bool(getattr(v, "enable_lane_change", False)) for v in vehicles], dtype=bool)
+        self.has_route = np.array([bool(getattr(v, "route", None)) for v in vehicles], dtype=bool)
+        self.half_length = np.array([v.LENGTH / 2 for v in vehicles], dtype=float)
+        self.max_speed = np.array([v.MAX_SPEED for v in vehicles], dtype=float)
+        self.min_speed = np.array([v.MIN_SPEED for v in vehicles], dtype=float)
+        self.speed_limit = [lane.speed_limit for _, lane, *_ in self.lanes]
+        self.lane_end = np.array([lane.length - lane.VEHICLE_LENGTH / 2 for _, lane, *_ in self.lanes])
+
+    def matches(self, vehicles: list) -> bool:
+        """Whether the road still holds exactly these vehicles, in this order."""
+        return vehicles == self.vehicles
+
+    def attach(self) -> None:
+        for row in self.idm_rows.tolist():
+            v = self.vehicles[row]
+            for name in _ATTRIBUTES:
+                v.__dict__.pop(name, None)
+            v._soa, v._row = self, row
+
+    def detach(self) -> None:
+        """Hand each IDM vehicle its state back as plain attributes (the stock code's own)."""
+        for row in self.idm_rows.tolist():
+            v = self.vehicles[row]
+            values = {name: getattr(v, name) for name in _ATTRIBUTES}
+            values["position"] = values["position"].copy()
+            if values["impact"] is not None:
+                values["impact"] = values["impact"].copy()
+            del v._soa, v._row
+            v.__dict__.update(values)
+
+    def pull_plain(self) -> None:
+        """Copy the other vehicles' state into their rows (they may have changed since the last frame)."""
+        for row in self.plain_rows:
+            v = self.vehicles[row]
+            self.position[row] = v.position
+            self.speed[row] = v.speed
+            self.heading[row] = v.heading
+            self.crashed[row] = v.crashed
+            self.lane[row] = self.column[v.lane_index]
+            self.target[row] = self.column[getattr(v, "target_lane_index", v.lane_index)]
+            self.target_speed[row] = getattr(v, "target_speed", 0)
+
+
+_ATTRIBUTES = ("position", "speed", "heading", "timer", "crashed", "impact", "action", "lane_index", "lane",
+               "target_lane_index")
+"""The FastIDMVehicle properties backed by the arrays."""
