@@ -33,6 +33,8 @@ ROUND_METHOD ?= il
 GRANULARITY ?= coarse
 # what the policies see: kinematics (highway-env's observation) or scene (plus the caption's slots)
 POLICY_OBS ?= scene
+# envs a training steps at once (one batch on the fast simulator); empty: the CLI's default (pipeline/defaults.py)
+N_ENVS ?=
 ON_MISS ?= none
 # where the grid's cells run: local (processes) or ray (a local Ray, or RAY_ADDRESS's cluster)
 BACKEND ?= local
@@ -73,7 +75,7 @@ rounds: rollout label
 
 retrain: setup
 	$(LLMPPO) retrain $(foreach m,$(METHODS),--method $(m)) --env $(ENV) --timesteps $(TIMESTEPS) --seed $(SEED) --jobs $(JOBS) --sim $(SIM) --on-miss $(ON_MISS) \
-		--granularity $(GRANULARITY) --policy-obs $(POLICY_OBS)
+		--granularity $(GRANULARITY) --policy-obs $(POLICY_OBS) $(if $(N_ENVS),--n-envs $(N_ENVS))
 	$(LLMPPO) evaluate --env $(ENV) --episodes $(EVAL_EPISODES) --jobs $(JOBS) --sim $(SIM) --granularity $(GRANULARITY)
 
 evaluate: setup
@@ -86,7 +88,7 @@ experiment: rollout label $(if $(filter ray,$(BACKEND)),setup-ray)
 		$(foreach s,$(SWEEPS),--sweep $(s)) --env $(ENV) --timesteps $(TIMESTEPS) \
 		--eval-episodes $(EVAL_EPISODES) --jobs $(JOBS) --sim $(SIM) --backend $(BACKEND) \
 		$(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS)) --on-miss $(ON_MISS) --granularity $(GRANULARITY) \
-		--policy-obs $(POLICY_OBS)
+		--policy-obs $(POLICY_OBS) $(if $(N_ENVS),--n-envs $(N_ENVS))
 
 report: setup
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(LLMPPO) report --experiment $(EXPERIMENT) --out reports

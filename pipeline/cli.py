@@ -44,6 +44,7 @@ EvalSeeds = Annotated[str, typer.Option("--eval-seeds", envvar="LLMPPO_EVAL_SEED
 OnMiss = Annotated[str, typer.Option("--on-miss", envvar="LLMPPO_ON_MISS", help="A state without a label gets: none (no guidance term, a miss) or nearest (the closest labelled state's label by the caption's features, counted apart as a nearest hit).")]
 Backend = Annotated[str, typer.Option("--backend", envvar="LLMPPO_BACKEND", help="Where the work runs: local (processes on this machine) or ray (Ray tasks; needs the ray extra).")]
 RayAddress = Annotated[Optional[str], typer.Option("--ray-address", envvar="LLMPPO_RAY_ADDRESS", help="Ray cluster to join: auto (this node's, as under `ray job submit`), host:6379 or ray://host:10001; unset: --backend ray starts a local Ray with --jobs CPUs.")]
+NEnvs = Annotated[int, typer.Option("--n-envs", envvar="LLMPPO_N_ENVS", help="Envs trained on at once; on the fast simulator they step as one batch (the same trajectory per env). PPO's rollout per env is n_steps / n-envs, so each update sees as many steps. Recorded in the model's identity when not 1.")]
 PolicyObs = Annotated[str, typer.Option("--policy-obs", envvar="LLMPPO_POLICY_OBS", help=f"What the policy sees: {' or '.join(POLICY_OBSERVATIONS)} (highway-env's Kinematics observation plus the caption's slots at --granularity: what the teacher saw). Recorded in the model's card; evaluate reads it from there.")]
 MaxSteps = Annotated[int, typer.Option("--max-steps", envvar="LLMPPO_MAX_STEPS", help="Policy steps per episode at most (paper: 30).")]
 
@@ -175,6 +176,7 @@ def retrain(
     sim: Sim = DEFAULT_SIM,
     on_miss: OnMiss = "none",
     policy_obs: PolicyObs = DEFAULT_POLICY_OBS,
+    n_envs: NEnvs = defaults.N_ENVS,
 ) -> None:
     """Train PPO (or DQN, SAC: --algo) with guidance looked up in the label store; the teacher is never called."""
     from pipeline.stages.retrain import RetrainConfig, run
@@ -187,7 +189,7 @@ def retrain(
                         beta_schedule=beta_schedule, beta_final=beta_final, shaping_gamma=shaping_gamma, prll_alpha=prll_alpha, sigma=sigma, preference=preference,
                         ellm_weight=ellm_weight, ellm_threshold=ellm_threshold, algo=algo, granularity=granularity, name=name, force=force, sim=sim,
                         on_miss=on_miss, policy_obs=policy_obs, kick_lambda=kick_lambda, kick_final=kick_final,
-                        kick_warmup=kick_warmup)
+                        kick_warmup=kick_warmup, n_envs=n_envs)
     run(cfg, methods=methods, jobs=jobs, log=err)
 
 
@@ -282,6 +284,7 @@ def experiment(
     backend: Backend = defaults.BACKEND,
     ray_address: RayAddress = None,
     policy_obs: PolicyObs = DEFAULT_POLICY_OBS,
+    n_envs: NEnvs = defaults.N_ENVS,
 ) -> None:
     """Train and evaluate a grid of methods x seeds x sweeps on the stored labels; resumable.
 
@@ -301,7 +304,8 @@ def experiment(
                          algos=_split([algos]), sweeps=sweeps, env_id=env, timesteps=timesteps, max_steps=max_steps,
                          eval_episodes=eval_episodes, curve_every=curve_every, curve_episodes=curve_episodes,
                          teacher=teacher, granularity=granularity, sim=sim, jobs=jobs, eval_seeds=eval_seeds,
-                         on_miss=on_miss, backend=backend, ray_address=ray_address, policy_obs=policy_obs), log=err)
+                         on_miss=on_miss, backend=backend, ray_address=ray_address, policy_obs=policy_obs,
+                         n_envs=n_envs), log=err)
 
 
 @app.command()

@@ -66,3 +66,8 @@ validation seeds (docs/experiments.md, "Choosing the schedules on the scene").""
 KICK_WARMUP = 0.08
 """bc+ppo: the share of the training budget spent on value-only updates first (2000 of 25000 steps), counted
 in the budget."""
+
+N_ENVS = 1
+"""Envs a training steps at once (``--n-envs``): above 1, PPO's rollout per env shrinks so that
+an update still sees ``PPOConfig.n_steps`` steps, and the fast simulator steps the envs as one
+batch (trainer/envs/batched.py)."""

@@ -92,6 +92,8 @@ class ExperimentConfig:
     no address: the CPUs of the local Ray it starts (on a cluster, Ray's CPUs decide)."""
     policy_obs: str = DEFAULT_POLICY_OBS
     """What every cell's policy sees, the baseline's included (RetrainConfig.policy_obs): one per grid."""
+    n_envs: int = defaults.N_ENVS
+    """Envs every cell trains on at once (RetrainConfig.n_envs), the baseline's included."""
     dagger_rounds: int = defaults.ROUNDS
     """dagger cells: labelling rounds with bc as the learner; the cell clones the aggregate of all of them."""
     dagger_episodes: int = defaults.ROLLOUT_EPISODES
@@ -162,7 +164,7 @@ def plan(cfg: ExperimentConfig) -> list[Cell]:
     cells: list[Cell] = []
     base = RetrainConfig(home=cfg.home, env_id=cfg.env_id, timesteps=cfg.timesteps, max_steps=cfg.max_steps,
                          teacher=cfg.teacher, granularity=cfg.granularity, sim=cfg.sim, on_miss=cfg.on_miss,
-                         policy_obs=cfg.policy_obs)
+                         policy_obs=cfg.policy_obs, n_envs=cfg.n_envs)
     for method, algo in [(m, a) for a in cfg.algos for m in cfg.methods if a in cfg.algos_of(m)]:
         on = methods.model_name(method, algo)  # the cell's method column: the method on its backbone
         for seed in cfg.seeds:
@@ -431,6 +433,7 @@ def run_row(cfg: ExperimentConfig, cells: int, ran: int, references: dict) -> di
             "curve": cfg.curve.to_dict(), "teacher": cfg.teacher, "cells": cells,
             "eval_seeds": cfg.eval_seeds,
             "policy_obs": cfg.policy_obs,
+            **({"n_envs": cfg.n_envs} if cfg.n_envs != defaults.N_ENVS else {}),
             "ran": ran, "references": references}
 
 

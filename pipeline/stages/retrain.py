@@ -100,6 +100,9 @@ class RetrainConfig:
     policy_obs: str = DEFAULT_POLICY_OBS
     """What the policy sees: kinematics (highway-env's observation) or scene (plus the caption's slots,
     at ``granularity``); part of the model's identity when not kinematics."""
+    n_envs: int = defaults.N_ENVS
+    """Envs stepped at once (one batch on the fast simulator); PPO's per-env rollout is
+    ``ppo.n_steps // n_envs``, so the update size stays. Part of the identity when not 1."""
     only_keys: frozenset[str] | None = None
     """Train on the labels of these state keys only (labelling rounds: the keys of earlier rounds)."""
     data_runs: frozenset[str] | None = None
@@ -113,6 +116,12 @@ class RetrainConfig:
         methods.get(self.method).check_algo(self.algo)
         check_env_and_sim(self.env_id, self.sim)
         check_positive("timesteps", self.timesteps)
+        if self.n_envs < 1:
+            raise BadInput(f"--n-envs must be at least 1, got {self.n_envs}")
+        if self.n_envs > 1 and self.algo != "ppo":
+            raise BadInput(f"--n-envs above 1 trains PPO backbones only so far, not {self.algo}")
+        if self.ppo.n_steps % self.n_envs:
+            raise BadInput(f"--n-envs must divide PPO's n_steps ({self.ppo.n_steps}), got {self.n_envs}")
         check_protocol(self.max_steps, self.seed, self.granularity)
         if self.name is not None:
             check_model_name(self.name)
@@ -165,7 +174,9 @@ class RetrainConfig:
 
     @property
     def algo_config(self):
-        """The hyperparameters of this config's backbone."""
+        """The hyperparameters of this config's backbone (PPO's per-env rollout for ``n_envs``)."""
+        if self.algo == "ppo" and self.n_envs > 1:
+            return replace(self.ppo, n_steps=self.ppo.n_steps // self.n_envs)
         return getattr(self, self.algo)
 
     @property
@@ -185,9 +196,9 @@ class RetrainConfig:
         seen = policy_obs_identity(self.policy_obs, self.granularity)
         if self.method == "baseline":  # the rollout's baseline's identity, so either reuses the other's model
             return cards.baseline_identity(env_id=self.env_id, timesteps=self.timesteps, seed=self.seed,
-                                           max_steps=self.max_steps, algo=self.algo, algo_config=self.algo_config,
-                                           policy_obs_identity=seen)
-        d = to_jsonable(self) | {self.algo: self.algo_config.to_dict()}
+                                           max_steps=self.max_steps, algo=self.algo, algo_config=getattr(self, self.algo),
+                                           policy_obs_identity=seen) | self._n_envs_identity()
+        d = to_jsonable(self) | {self.algo: getattr(self, self.algo).to_dict()}
         for k in ("home", "name", "force", "sim", "only_keys", "data_runs", "algo", "policy_obs", "bc",
                   *(set(methods.ALGOS) - {self.algo})):
             d.pop(k)
@@ -206,8 +217,11 @@ class RetrainConfig:
                 d.pop(name)
         return d
 
+    def _n_envs_identity(self) -> dict:
+        return {} if self.n_envs == 1 else {"n_envs": self.n_envs}
 
-IDENTITY_OMITS = {"on_miss": "none", "kick_final": 0.0}
+
+IDENTITY_OMITS = {"on_miss": "none", "kick_final": 0.0, "n_envs": 1}
 """Settings a training identity leaves out at these values: the behaviour before the setting existed."""
 
 
@@ -327,7 +341,7 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
         return {"name": cfg.model_name, "skipped": True, "card": card}
     started_at = datetime.now(timezone.utc)
     started = time.time()
-    venv = make_vec_env(cfg.env_id, n_envs=1, seed=cfg.seed, max_steps=cfg.max_steps, wrap=cfg.spec.wrapper(cfg, table),
+    venv = make_vec_env(cfg.env_id, n_envs=cfg.n_envs, seed=cfg.seed, max_steps=cfg.max_steps, wrap=cfg.spec.wrapper(cfg, table),
                          sim=cfg.sim, actions=cfg.actions, policy_obs=cfg.policy_obs, granularity=cfg.granularity)
     model, lookup, kick = build_model(cfg, venv, table)
     stats = GuidanceLogger()
@@ -418,7 +432,7 @@ def build_model(cfg: RetrainConfig, venv, table: LabelTable):
     from trainer.algos.ppo import make_ppo
 
     kick = ExpertLookup(table)
-    model = make_ppo(venv, seed=cfg.seed, config=cfg.ppo, algo=KickstartPPO, kick_lambda=cfg.kick_lambda,
+    model = make_ppo(venv, seed=cfg.seed, config=cfg.algo_config, algo=KickstartPPO, kick_lambda=cfg.kick_lambda,
                      kick_final=cfg.kick_final, warmup_steps=cfg.warmup_steps, total_steps=cfg.timesteps, expert_fn=kick)
     return model, lookup, kick
 

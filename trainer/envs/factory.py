@@ -162,7 +162,8 @@ def make_vec_env(
     policy_obs: str = "kinematics",
     granularity: str = DEFAULT_GRANULARITY,
 ) -> VecEnv:
-    """A seeded VecEnv of ``n_envs`` monitored envs; SubprocVecEnv only when asked.
+    """A seeded VecEnv of ``n_envs`` monitored envs; SubprocVecEnv only when asked. Several envs
+    on the fast simulator step as one batch (``BatchedVecEnv``: the same trajectories per env).
 
     On this 2-core machine two envs in subprocesses gained almost nothing (CPU steal):
     running two trainings side by side is the better use of the cores.
@@ -174,8 +175,17 @@ def make_vec_env(
 
     check_sim(sim)  # fail here, not inside a subprocess
     check_policy_obs(policy_obs)
+    if n_envs < 1:
+        raise ValueError(f"n_envs must be at least 1, got {n_envs}")
     fns = [_init] * n_envs
-    venv = SubprocVecEnv(fns, start_method="spawn") if subproc and n_envs > 1 else DummyVecEnv(fns)
+    if subproc and n_envs > 1:
+        venv = SubprocVecEnv(fns, start_method="spawn")
+    elif sim == "fast" and n_envs > 1:
+        from trainer.envs.batched import BatchedVecEnv
+
+        venv = BatchedVecEnv(fns)
+    else:
+        venv = DummyVecEnv(fns)
     venv.seed(seed)
     return venv
 

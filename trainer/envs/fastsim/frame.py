@@ -240,19 +240,20 @@ def decide(road, frame: Frame) -> None:
 def act(road, rows: np.ndarray, frame: Frame) -> None:
     """Steering and IDM acceleration of the IDM vehicles at ``rows`` (not crashed, their
     follow_road and MOBIL already run), as ``IDMVehicle.act`` computes them, all at once,
-    into the road state's action arrays.
+    into the road state's action arrays."""
+    steering, acceleration = act_kernels(act_inputs(frame, rows))
+    frame.state.steer[rows] = steering
+    frame.state.acc[rows] = acceleration
 
-    Lanes are axis-aligned ``StraightLane``s, so ``heading_at`` is the lane's heading
-    whatever its argument. ``min(a, b)`` keeps a unless ``b < a``: ``np.where(b < a, b, a)``.
-    """
-    idm = FastIDMVehicle
+
+def act_inputs(frame: Frame, rows: np.ndarray) -> dict:
+    """What ``act_kernels`` needs for the vehicles at ``rows``: per vehicle, and per (vehicle,
+    front vehicle) pair on its own lane and, while changing lanes, on its target lane.
+    Every entry is element-wise, so the inputs of several roads can be concatenated."""
     state = frame.state
     own = state.lane[rows]
     target = state.target[rows]
     changing = own != target
-    delta = state.delta[rows]
-    ratio = frame.ratio[rows]
-
     front = np.empty(len(rows), dtype=int)
     front_target = np.full(len(rows), -1)
     for c in np.unique(own).tolist():
@@ -261,77 +262,118 @@ def act(road, rows: np.ndarray, frame: Frame) -> None:
     for c in np.unique(target[changing]).tolist():
         at = np.flatnonzero(changing & (target == c))
         front_target[at] = frame.fronts(c, rows[at])
+    inputs = {
+        "lateral": frame.lateral[rows, target], "lane_heading": frame.lane_heading[target],
+        "speed": frame.speed[rows], "heading": frame.heading[rows], "ratio": frame.ratio[rows],
+        "delta": state.delta[rows], "changing": changing,
+    }
+    own_s = frame.s[rows, own]
+    for name, fronts in (("own", front), ("target", front_target)):
+        has = fronts >= 0
+        e, f = rows[has], fronts[has]
+        inputs[f"{name}_has"] = has
+        inputs[f"{name}_speed"] = frame.speed[e]
+        inputs[f"{name}_distance"] = frame.s[f, own[has]] - own_s[has]
+        inputs[f"{name}_velocity"] = frame.velocity[e]
+        inputs[f"{name}_front_velocity"] = frame.velocity[f]
+        inputs[f"{name}_direction"] = frame.direction[e]
+    return inputs
 
+
+def act_kernels(x: dict) -> tuple[np.ndarray, np.ndarray]:
+    """``IDMVehicle.act``'s steering and acceleration from ``act_inputs`` (of one road or
+    several, concatenated).
+
+    Lanes are axis-aligned ``StraightLane``s, so ``heading_at`` is the lane's heading
+    whatever its argument. ``min(a, b)`` keeps a unless ``b < a``: ``np.where(b < a, b, a)``.
+    """
+    idm = FastIDMVehicle
     with np.errstate(all="ignore"):  # stock numpy scalars warn, and go on, alike
         steering = fast_kernels.steering_angles(
-            frame.lateral[rows, target], frame.lane_heading[target], frame.speed[rows], frame.heading[rows],
+            x["lateral"], x["lane_heading"], x["speed"], x["heading"],
             idm.KP_LATERAL, idm.KP_HEADING, idm.LENGTH / 2, idm.MAX_STEERING_ANGLE,
         )
         steering = np.clip(steering, -idm.MAX_STEERING_ANGLE, idm.MAX_STEERING_ANGLE)  # act()'s own clip
-        free = fast_kernels.free_road_accelerations(ratio, delta, idm.COMFORT_ACC_MAX)
-        own_s = frame.s[rows, own]
+        free = fast_kernels.free_road_accelerations(x["ratio"], x["delta"], idm.COMFORT_ACC_MAX)
         accelerations = []
-        for fronts in (front, front_target):
-            has = fronts >= 0
+        for name in ("own", "target"):
+            has = x[f"{name}_has"]
             acceleration = free.copy()
             if has.any():
-                e, f = rows[has], fronts[has]
                 acceleration[has] = free[has] - fast_kernels.interaction_terms(
-                    frame.speed[e], frame.s[f, own[has]] - own_s[has], frame.velocity[e], frame.velocity[f],
-                    frame.direction[e], idm.COMFORT_ACC_MAX, idm.DISTANCE_WANTED, idm.TIME_WANTED, idm.COMFORT_ACC_MIN,
+                    x[f"{name}_speed"], x[f"{name}_distance"], x[f"{name}_velocity"], x[f"{name}_front_velocity"],
+                    x[f"{name}_direction"], idm.COMFORT_ACC_MAX, idm.DISTANCE_WANTED, idm.TIME_WANTED,
+                    idm.COMFORT_ACC_MIN,
                 )
             accelerations.append(acceleration)
         on_lane, on_target = accelerations
-        acceleration = np.where(changing & (on_target < on_lane), on_target, on_lane)
+        acceleration = np.where(x["changing"] & (on_target < on_lane), on_target, on_lane)
         acceleration = np.clip(acceleration, -idm.ACC_MAX, idm.ACC_MAX)
-    state.steer[rows] = steering
-    state.acc[rows] = acceleration
+    return steering, acceleration
+
+
+STEP_ARRAYS = ("steer", "acc", "speed", "heading", "half_length", "position", "max_speed", "min_speed", "is_idm",
+               "crashed", "has_impact", "impact", "lane")
+"""The RoadState arrays ``step_kernels`` reads and writes."""
 
 
 def step(road, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """``Vehicle.step`` (with ``IDMVehicle``'s timer and ``clip_actions``) for every vehicle
     of the road's ``RoadState``, then the closest lanes; the other vehicles' rows are
-    written back to them. Returns the positions and speeds for the collision broad phase.
-
-    ``clip_actions`` per element: a crashed vehicle steers 0 and brakes by its speed, then
-    ``min``/``max`` against the speed bounds keep the action unless the bound is beyond it.
-    """
+    written back to them. Returns the positions and speeds for the collision broad phase."""
     state = road._state
-    vehicles = state.vehicles
-    idm = state.is_idm
-    state.timer[idm] += dt
+    step_begin(state, dt)
+    step_kernels(state, dt, state.lanes)
+    return step_end(state, dt)
+
+
+def step_begin(state, dt: float) -> None:
+    """The IDM timers, and ``clip_actions`` of the vehicles that keep their own attributes."""
+    state.timer[state.is_idm] += dt
     for row in state.plain_rows:
-        v = vehicles[row]
+        v = state.vehicles[row]
         v.clip_actions()
         state.steer[row] = v.action["steering"]
         state.acc[row] = v.action["acceleration"]
-    speed = state.speed
+
+
+def step_kernels(x, dt: float, lanes: list) -> None:
+    """The element-wise part of ``Vehicle.step`` on ``STEP_ARRAYS`` (a RoadState, or several
+    concatenated), in place: the IDM vehicles' ``clip_actions`` (a crashed vehicle steers 0
+    and brakes by its speed; ``min``/``max`` against the speed bounds keep the action unless
+    the bound is beyond it), the bicycle model, impacts, and the closest lanes."""
+    idm, speed = x.is_idm, x.speed
     with np.errstate(all="ignore"):
-        crashed = idm & state.crashed
-        state.steer[crashed] = 0.0
-        state.acc[crashed] = -1.0 * speed[crashed]
-        above = 1.0 * (state.max_speed - speed)
-        below = 1.0 * (state.min_speed - speed)
-        fast, slow = speed > state.max_speed, speed < state.min_speed
-        acc = state.acc
+        crashed = idm & x.crashed
+        x.steer[crashed] = 0.0
+        x.acc[crashed] = -1.0 * speed[crashed]
+        above = 1.0 * (x.max_speed - speed)
+        below = 1.0 * (x.min_speed - speed)
+        fast, slow = speed > x.max_speed, speed < x.min_speed
+        acc = x.acc
         acc[:] = np.where(idm & fast & (above < acc), above, acc)
         acc[:] = np.where(idm & ~fast & slow & (below > acc), below, acc)
-        dx, dy, heading = fast_kernels.bicycle_steps(state.steer, state.heading, speed, state.half_length, dt)
-        position = state.position
+        dx, dy, heading = fast_kernels.bicycle_steps(x.steer, x.heading, speed, x.half_length, dt)
+        position = x.position
         position[:, 0] += dx
         position[:, 1] += dy
-    hit = idm & state.has_impact
+    hit = idm & x.has_impact
     if hit.any():
-        position[hit] += state.impact[hit]
-        state.crashed[hit] = True
-        state.has_impact[hit] = False
-    state.heading[:] = heading
+        position[hit] += x.impact[hit]
+        x.crashed[hit] = True
+        x.has_impact[hit] = False
+    x.heading[:] = heading
     speed += acc * dt
-    lanes = state.lanes
     with np.errstate(all="ignore"):
-        state.lane[:] = fast_kernels.closest_axis_lanes(
+        x.lane[:] = fast_kernels.closest_axis_lanes(
             position[:, 0], position[:, 1], heading, [entry[2:] for entry in lanes])
-    for row in state.plain_rows:  # Vehicle.step's writes, in its order (no history: checked)
+
+
+def step_end(state, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """``Vehicle.step``'s writes for the vehicles that keep their own attributes, in its order
+    (no history: checked); returns the positions and speeds."""
+    vehicles, position, speed, lanes = state.vehicles, state.position, state.speed, state.lanes
+    for row in state.plain_rows:
         v = vehicles[row]
         v.position[0] = position[row, 0]
         v.position[1] = position[row, 1]
@@ -341,7 +383,7 @@ def step(road, dt: float) -> tuple[np.ndarray, np.ndarray]:
             v.impact = None
             position[row] = v.position
             state.crashed[row] = True
-        v.heading = heading[row]
+        v.heading = state.heading[row]
         v.speed += v.action["acceleration"] * dt
         speed[row] = v.speed
         v.lane_index = lanes[state.lane[row]][0]

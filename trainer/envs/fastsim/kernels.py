@@ -145,8 +145,8 @@ def rectangles_apart(a, b, dt, margin) -> bool:
 
 # -- the start-up check ----------------------------------------------------------------
 
-LENGTHS = (1, 2, 3, 7, 8, 9, 17, 50)
-"""Array lengths the kernels are checked at: around SIMD widths (2, 4, 8 doubles), and a frame's 50 vehicles."""
+LENGTHS = (1, 2, 3, 7, 8, 9, 17, 50, 300)
+"""Array lengths the kernels are checked at: around SIMD widths (2, 4, 8 doubles), a frame's 50 vehicles, and a batch of several envs' (300)."""
 
 
 def _same(a, b) -> bool:

@@ -422,10 +422,21 @@ class _FastSimulation:
             self.observation_space = self.observation_type.space()
 
 
+    _presimulated = None  # (steps, action) after a batch (trainer/envs/fastsim/batch.py) ran this step's frames
+
     def step(self, action):
-        if isinstance(self.road, FastRoad):
+        if self._presimulated is None and isinstance(self.road, FastRoad):
             self.road.new_policy_step()
         return super().step(action)
+
+    def _simulate(self, action=None) -> None:
+        done = self._presimulated
+        if done is None:
+            super()._simulate(action)
+            return
+        self._presimulated = None
+        if done[0] != self.steps or not np.array_equal(done[1], action):
+            raise RuntimeError("the batch simulated frames for another step or action than this step's")
 
 
 class FastHighwayEnv(_FastSimulation, HighwayEnv):
