@@ -10,7 +10,7 @@ from highway_env import utils
 from highway_env.road.road import Road
 from highway_env.vehicle.behavior import IDMVehicle
 
-from trainer.envs.fastsim import frame as fast_frame, kernels as fast_kernels
+from trainer.envs.fastsim import frame as fast_frame, idm as fast_idm, kernels as fast_kernels
 from trainer.envs.factory import make_env
 from trainer.envs.fastsim.equivalence import cautious_policy, first_difference, fixed_actions, record, record_policy
 
@@ -54,13 +54,34 @@ def test_batched_fronts_match_stock_neighbours_including_ties(seed):
     vehicles[5].position[0] = vehicles[7].position[0]  # ties: equal longitudinal positions
     vehicles[9].position[0] = vehicles[7].position[0]
     vehicles[11].position[:] = vehicles[12].position  # and a pair at the very same place
-    frame = fast_frame.Frame(road)
+    frame = fast_frame.Frame(road=road)
     rows = np.arange(len(vehicles))
     for column, (lane_index, *_) in enumerate(frame.lanes):
         fronts = frame.fronts(column, rows)
         for v, front in zip(vehicles, fronts.tolist()):
             want, _ = Road.neighbour_vehicles(road, v, lane_index)
             assert (vehicles[front] if front >= 0 else None) is want, (seed, lane_index)
+
+
+def test_one_lane_index_of_several_roads_gives_each_vehicle_its_stock_neighbours_including_ties():
+    roads = []
+    for seed in (0, 1, 2):
+        road = _fast_scene(seed).road
+        vehicles = road.vehicles
+        vehicles[5].position[0] = vehicles[7].position[0]  # ties: equal longitudinal positions
+        vehicles[9].position[0] = vehicles[7].position[0]
+        vehicles[11].position[:] = vehicles[12].position  # a pair at the very same place
+        vehicles[3].position[0] = 0.0 if seed else -0.0  # and a signed zero
+        roads.append(road)
+    batch = fast_frame.BatchFrame([road._batch_state() for road in roads])
+    rows = np.arange(len(batch.road_of))
+    for column, (lane_index, *_) in enumerate(batch.lanes):
+        fronts, rears = batch.neighbours(np.full(len(rows), column), rows)
+        for row, front, rear in zip(rows.tolist(), fronts.tolist(), rears.tolist()):
+            v = batch.vehicle(row)
+            want = Road.neighbour_vehicles(v.road, v, lane_index)
+            got = tuple(batch.vehicle(r) if r >= 0 else None for r in (front, rear))
+            assert got[0] is want[0] and got[1] is want[1], (row, lane_index)
 
 
 def test_batched_mobil_matches_stock_mobil():
@@ -70,8 +91,7 @@ def test_batched_mobil_matches_stock_mobil():
         road = env.road
         for v in road.vehicles[1:]:
             v.timer = 2.0  # every vehicle due to decide this frame
-        decisions = fast_frame.mobil_decisions(road, road._start_frame(road._batch_state()))
-        road._frame = None
+        decisions = fast_idm.mobil_decisions(fast_frame.BatchFrame([road._batch_state()]))
         assert len(decisions) > 20
         for v in road.vehicles[1:]:
             for lane_index in road.network.side_lanes(v.lane_index):

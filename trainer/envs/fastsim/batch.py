@@ -14,39 +14,38 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from trainer.envs.fastsim import frame as frame_batch
+from trainer.envs.fastsim import frame as frame_batch, idm
 
 
 def act_roads(roads: list) -> None:
-    """``FastRoad.act`` for every road, the batchable ones' kernels as one call."""
-    jobs = []
+    """``FastRoad.act`` for every road: the batchable ones as one ``BatchFrame`` per lane
+    geometry (MOBIL answers and IDM for all their vehicles at once), each road's sequential
+    decisions in its own road order; the others per vehicle."""
+    groups: dict = {}
     for road in roads:
         road._cache_token = None
         state = road._batch_state()
         if state is None:
             road.act()
         else:
-            jobs.append((road, road._start_frame(state)))
-    try:
-        inputs = []
-        for road, frame in jobs:
-            road._mobil = frame_batch.mobil_decisions(road, frame)
-            frame_batch.decide(road, frame)
-            road._mobil = None
-            rows = np.flatnonzero(frame.state.is_idm & ~frame.state.crashed)
-            inputs.append((frame.state, rows, frame_batch.act_inputs(frame, rows)))
-        if inputs:
-            merged = {key: np.concatenate([x[key] for _, _, x in inputs]) for key in inputs[0][2]}
-            steering, acceleration = frame_batch.act_kernels(merged)
-            start = 0
-            for state, rows, _ in inputs:
-                end = start + len(rows)
-                state.steer[rows] = steering[start:end]
-                state.acc[rows] = acceleration[start:end]
-                start = end
-    finally:
-        for road, _ in jobs:
-            road._mobil = road._frame = None
+            groups.setdefault(_geometry(state.lanes), []).append(road)
+    for group in groups.values():
+        states = [road._state for road in group]
+        for state in states:
+            state.pull_plain()
+        batch = frame_batch.BatchFrame(states)
+        try:
+            for road, frame in zip(group, batch.frames):
+                road._begin_frame(frame)
+            answers = idm.mobil_decisions(batch)
+            for road, frame in zip(group, batch.frames):
+                road._mobil = answers
+                frame_batch.decide(road, frame)
+                road._mobil = None
+            idm.act(batch)
+        finally:
+            for road in group:
+                road._mobil = road._frame = None
 
 
 def step_roads(roads: list, dt: float) -> None:
@@ -63,7 +62,7 @@ def step_roads(roads: list, dt: float) -> None:
     if not states:
         return
     lanes = states[0][1].lanes
-    if all(_same_geometry(state.lanes, lanes) for _, state in states):
+    if all(_geometry(state.lanes) == _geometry(lanes) for _, state in states):
         merged = SimpleNamespace(**{name: np.concatenate([getattr(s, name) for _, s in states])
                                     for name in frame_batch.STEP_ARRAYS})
         frame_batch.step_kernels(merged, dt, lanes)
@@ -81,9 +80,9 @@ def step_roads(roads: list, dt: float) -> None:
         road._handle_vehicle_collisions(dt, position, speed)
 
 
-def _same_geometry(lanes: list, other: list) -> bool:
-    """Whether two roads' axis lanes have the same (start, length, heading), lane by lane."""
-    return len(lanes) == len(other) and all(a[2:] == b[2:] for a, b in zip(lanes, other))
+def _geometry(lanes: list) -> tuple:
+    """A road's axis lanes as (start, length, heading) lane by lane: roads with equal ones batch together."""
+    return tuple(tuple(entry[2:]) for entry in lanes)
 
 
 def simulate(envs: list, actions: list) -> None:

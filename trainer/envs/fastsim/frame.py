@@ -53,47 +53,153 @@ def on_lane_sorted(lane: AbstractLane, s: np.ndarray, lateral: np.ndarray) -> np
     return rows[np.lexsort((rows, s[rows]))]
 
 
-class Frame:
-    """What the vehicles' act() read in one frame, computed once for all of them.
+class BatchFrame:
+    """What the vehicles' act() read in one frame, computed once for all vehicles of one or
+    several roads (``RoadState``s, trainer/envs/fastsim/state.py, of roads with the same lanes).
 
     Positions, speeds, headings, lanes and target speeds do not change while vehicles act
     (an act() changes its own target lane, timer and action only), so the frame's
     directions and velocities (``RoadObject.direction``, ``Vehicle.velocity``), every
     vehicle's coordinates on every lane (``fast_kernels.axis_lane_coordinates``, the
     expression of ``AxisAlignedLane.local_coordinates``) and IDM's free-road ratios are
-    the numbers the stock per-vehicle calls would compute. They are read from the road's
-    ``RoadState`` (trainer/envs/fastsim/state.py), which the frame shares, not copies.
+    the numbers the stock per-vehicle calls would compute. Rows are the roads' rows one road
+    after the other; ``frames[k]`` is road k's own view (``Frame``).
     """
 
-    def __init__(self, road) -> None:
-        state = self.state = road._state
-        self.row_of = state.row_of
-        self.heading = state.heading
-        self.speed = state.speed
+    def __init__(self, states: list) -> None:
+        self.states = states
+        sizes = [len(state.vehicles) for state in states]
+        self.offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.intp)
+        self.road_of = np.repeat(np.arange(len(states)), sizes)
+        join = (lambda name: getattr(states[0], name)) if len(states) == 1 else (
+            lambda name: np.concatenate([getattr(state, name) for state in states]))
+        for name in ("heading", "speed", "position", "lane", "is_idm", "crashed", "delta", "timer", "lane_change",
+                     "has_route", "target_speed"):
+            setattr(self, name, join(name))
         self.direction = np.stack([np.cos(self.heading), np.sin(self.heading)], axis=1)
         self.velocity = self.speed[:, None] * self.direction
-        self.position = state.position
-        self.lanes = state.lanes
-        self.column = state.column
+        self.lanes = states[0].lanes
         starts = np.array([(sx, sy) for _, _, sx, sy, _, _ in self.lanes], dtype=float)
         self.s, self.lateral = fast_kernels.axis_lane_coordinates(  # (vehicle, lane) tables
             self.position[:, :1], self.position[:, 1:], starts[None, :, 0], starts[None, :, 1])
-        self.s_rows = self.s.tolist()
         self.lane_heading = np.array([heading for *_, heading in self.lanes], dtype=float)
-        self._tables: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self.ratio = self._free_ratios(state)
+        self.ratio = self._free_ratios()
+        self.frames = [Frame(self, k) for k in range(len(states))]
+        self._index = None
 
-    @staticmethod
-    def _free_ratios(state) -> np.ndarray:
+    def _free_ratios(self) -> np.ndarray:
         """``_free_ratio`` of every vehicle; in numpy when all lanes share one speed limit."""
-        limits = set(state.speed_limit)
+        limits = set(self.states[0].speed_limit)
         if len(limits) != 1 or None in limits:
-            return np.array([_free_ratio(v, scalar_clip) for v in state.vehicles], dtype=float)
+            return np.array([_free_ratio(v, scalar_clip) for state in self.states for v in state.vehicles], dtype=float)
         limit = limits.pop()
-        speed = state.speed
+        speed = self.speed
         with np.errstate(all="ignore"):
-            clipped = np.clip(state.target_speed, 0, limit)
+            clipped = np.clip(self.target_speed, 0, limit)
             return np.where(0 > speed, 0.0, speed) / np.abs(fast_kernels.not_zero(clipped))
+
+    def vehicle(self, row: int):
+        k = int(self.road_of[row])
+        return self.states[k].vehicles[row - self.offsets[k]]
+
+    def neighbours(self, columns: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``FastRoad.neighbour_vehicles(v, lane)`` as rows (-1 for None) for the vehicles at
+        ``rows``, each on the lane at the same place of ``columns``: (fronts, rears)."""
+        if self._index is None:
+            self._index = LaneIndex(self)
+        return self._index.neighbours(columns, rows)
+
+
+class LaneIndex:
+    """Every (road, lane) table of a ``BatchFrame`` in one sorted array, for neighbour queries
+    on all lanes of all roads at once.
+
+    An entry is a vehicle on a lane (``on_lane``'s own comparisons, margin 1), keyed by
+    (road, lane, rank of its s) in one integer: the ranks come from ``np.unique`` of every s
+    of the frame, which ties -0.0 with 0.0 as Python's comparisons do, so the order is the
+    stock (s, road order) sort of each lane table. A frame with a NaN coordinate keeps the
+    lane tables one at a time (``Frame.fronts`` / ``rears``).
+    """
+
+    def __init__(self, batch: BatchFrame) -> None:
+        self.batch = batch
+        s = batch.s
+        self.nan = bool(np.isnan(s).any())
+        if self.nan:
+            return
+        n_lanes = len(batch.lanes)
+        width = np.array([lane.width_at(0) / 2 + 1 for _, lane, *_ in batch.lanes])
+        length = np.array([lane.length + lane.VEHICLE_LENGTH for _, lane, *_ in batch.lanes])
+        back = np.array([-lane.VEHICLE_LENGTH for _, lane, *_ in batch.lanes])
+        on = (np.abs(batch.lateral) <= width) & (back <= s) & (s < length)
+        unique, rank = np.unique(s, return_inverse=True)
+        self.span = len(unique) + 1
+        group = batch.road_of[:, None] * n_lanes + np.arange(n_lanes)[None, :]
+        self.key = group * self.span + rank.reshape(s.shape)
+        rows, columns = np.nonzero(on)
+        keys = self.key[rows, columns]
+        order = np.lexsort((rows, keys))
+        self.sorted_keys, self.on = keys[order], rows[order]
+        self.n_lanes = n_lanes
+
+    def neighbours(self, columns: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self.nan:
+            return self._one_lane_at_a_time(columns, rows)
+        keys, on, m = self.sorted_keys, self.on, len(self.on)
+        if m == 0:
+            return np.full(len(rows), -1), np.full(len(rows), -1)
+        group = self.batch.road_of[rows] * self.n_lanes + columns
+        start = np.searchsorted(keys, self.key[rows, columns], side="left")
+        begin = np.searchsorted(keys, group * self.span, side="left")
+        end = np.searchsorted(keys, (group + 1) * self.span, side="left")
+        # front: the smallest s >= the vehicle's, the last of equal ones, skipping the vehicle
+        itself = (start < end) & (on[np.minimum(start, m - 1)] == rows)
+        j = start + itself
+        last = np.searchsorted(keys, keys[np.minimum(j, m - 1)], side="right") - 1
+        front = np.where(on[last] != rows, on[last], on[np.maximum(last - 1, 0)])
+        front = np.where(j < end, front, -1)
+        # rear: the largest s below the vehicle's, the first of equal ones
+        first = np.searchsorted(keys, keys[np.maximum(start - 1, 0)], side="left")
+        rear = np.where(start > begin, on[first], -1)
+        return front, rear
+
+    def _one_lane_at_a_time(self, columns, rows):
+        batch = self.batch
+        front, rear = np.empty(len(rows), dtype=np.intp), np.empty(len(rows), dtype=np.intp)
+        for k, frame in enumerate(batch.frames):
+            base = batch.offsets[k]
+            for c in np.unique(columns).tolist():
+                at = np.flatnonzero((columns == c) & (batch.road_of[rows] == k))
+                if len(at):
+                    f, r = frame.fronts(c, rows[at] - base), frame.rears(c, rows[at] - base)
+                    front[at] = np.where(f >= 0, f + base, -1)
+                    rear[at] = np.where(r >= 0, r + base, -1)
+        return front, rear
+
+
+class Frame:
+    """One road's view of a ``BatchFrame``: its rows of every array (no copies), and its lane
+    tables for the neighbour questions asked one vehicle at a time (``FastRoad.neighbour_vehicles``)."""
+
+    def __init__(self, batch: BatchFrame | None = None, k: int = 0, road=None) -> None:
+        if batch is None:  # one road alone
+            batch = BatchFrame([road._state])
+        lo, hi = batch.offsets[k], batch.offsets[k + 1]
+        self.batch, self.offset = batch, lo
+        state = self.state = batch.states[k]
+        self.row_of = state.row_of
+        self.lanes, self.column = state.lanes, state.column
+        for name in ("heading", "speed", "position", "direction", "velocity", "s", "lateral", "ratio"):
+            setattr(self, name, getattr(batch, name)[lo:hi])
+        self.lane_heading = batch.lane_heading
+        self._tables: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._s_rows = None
+
+    @property
+    def s_rows(self) -> list:
+        if self._s_rows is None:
+            self._s_rows = self.s.tolist()
+        return self._s_rows
 
     def free_ratio(self, ego) -> float:
         return self.ratio[self.row_of[id(ego)]]
@@ -125,91 +231,22 @@ class Frame:
         front = np.where(on[last] != rows, on[last], on[np.maximum(last - 1, 0)])
         return np.where(found, front, -1)
 
+    def rears(self, column: int, rows: np.ndarray) -> np.ndarray:
+        """``FastRoad.neighbour_vehicles(v, lane)[1]`` as a row (-1 for None) for the vehicles at
+        ``rows``: the largest s below the vehicle's, the *first* of equal ones (the vehicle
+        itself, at its own s, is never below it)."""
+        s_sorted, on = self.table(column)
+        if len(on) == 0:
+            return np.full(len(rows), -1)
+        start = np.searchsorted(s_sorted, self.s[rows, column], side="left")
+        first = np.searchsorted(s_sorted, s_sorted[np.maximum(start - 1, 0)], side="left")
+        return np.where(start > 0, on[first], -1)
+
     def lane_distance(self, ego, other) -> float:
         """``ego.lane_distance_to(other)``: along the ego's lane."""
         s = self.s_rows
         column = self.column[ego.lane_index]
         return s[self.row_of[id(other)]][column] - s[self.row_of[id(ego)]][column]
-
-
-def mobil_decisions(road, frame: Frame) -> dict:
-    """``IDMVehicle.mobil`` for every (vehicle, side lane) that ``change_lane_policy`` will
-    ask about this frame, as {(id(vehicle), lane_index): bool}.
-
-    Which vehicles ask is predicted from their state before the frame (not changing lane,
-    timer due, lane reachable, moving); a wrong guess only costs time, since
-    ``FastIDMVehicle.mobil`` computes what it does not find. The answers are exact because
-    MOBIL reads only positions, speeds, headings, lanes and target speeds (and the route,
-    so vehicles with one are left out), and no act() of the frame changes those: the
-    vehicles acted before it in road order changed their target lanes, timers and actions
-    only.
-    """
-    idm = FastIDMVehicle
-    network = road.network
-    state = frame.state
-    vehicles = state.vehicles
-    with np.errstate(invalid="ignore"):
-        due = (state.is_idm & ~state.crashed & state.lane_change & ~state.has_route & (state.lane == state.target)
-               & (idm.LANE_CHANGE_DELAY < state.timer) & ~(np.abs(state.speed) < 1))
-    asks = []
-    for row in np.flatnonzero(due).tolist():
-        v = vehicles[row]
-        lanes = [lane for lane in network.side_lanes(v.lane_index) if network.get_lane(lane).is_reachable_from(v.position)]
-        if lanes:
-            asks.append((v, lanes))
-    if not asks:
-        return {}
-    requests = []  # (ego, front or None, delta of the asking vehicle): one acceleration() each
-
-    def ask(ego, front, delta):
-        requests.append((ego, front, delta))
-        return len(requests) - 1
-
-    plans = []
-    for v, lanes in asks:
-        old_preceding, old_following = road.neighbour_vehicles(v)
-        self_a = ask(v, old_preceding, v.DELTA)
-        old_following_a = ask(old_following, v, v.DELTA)
-        old_following_pred_a = ask(old_following, old_preceding, v.DELTA)
-        for lane_index in lanes:
-            new_preceding, new_following = road.neighbour_vehicles(v, lane_index)
-            plans.append((v, lane_index, ask(new_following, new_preceding, v.DELTA), ask(new_following, v, v.DELTA),
-                          ask(v, new_preceding, v.DELTA), self_a, old_following_a, old_following_pred_a))
-
-    speed, direction, velocity, row_of = frame.speed, frame.direction, frame.velocity, frame.row_of
-    live = [k for k, (ego, _, _) in enumerate(requests) if ego]  # acceleration(None, ...) is 0
-    pairs = [k for k in live if requests[k][1]]
-    with np.errstate(all="ignore"):
-        free = fast_kernels.free_road_accelerations(
-            np.array([frame.free_ratio(requests[k][0]) for k in live], dtype=float),
-            np.array([requests[k][2] for k in live], dtype=float), idm.COMFORT_ACC_MAX,
-        ).tolist()
-        terms = []
-        if pairs:
-            e = np.array([row_of[id(requests[k][0])] for k in pairs])
-            f = np.array([row_of[id(requests[k][1])] for k in pairs])
-            distance = [frame.lane_distance(requests[k][0], requests[k][1]) for k in pairs]
-            terms = fast_kernels.interaction_terms(
-                speed[e], np.array(distance, dtype=float), velocity[e], velocity[f], direction[e],
-                idm.COMFORT_ACC_MAX, idm.DISTANCE_WANTED, idm.TIME_WANTED, idm.COMFORT_ACC_MIN,
-            ).tolist()
-    value = [0] * len(requests)
-    for k, a in zip(live, free):
-        value[k] = a
-    for k, t in zip(pairs, terms):
-        value[k] = value[k] - t
-
-    decisions = {}
-    for v, lane_index, nf_a, nf_pred_a, self_pred_a, self_a, of_a, of_pred_a in plans:
-        new_following_a, new_following_pred_a = value[nf_a], value[nf_pred_a]
-        if new_following_pred_a < -idm.LANE_CHANGE_MAX_BRAKING_IMPOSED:
-            decisions[(id(v), lane_index)] = False
-            continue
-        jerk = value[self_pred_a] - value[self_a] + idm.POLITENESS * (
-            new_following_pred_a - new_following_a + value[of_pred_a] - value[of_a]
-        )
-        decisions[(id(v), lane_index)] = not jerk < idm.LANE_CHANGE_MIN_ACC_GAIN
-    return decisions
 
 
 def decide(road, frame: Frame) -> None:
@@ -235,81 +272,6 @@ def decide(road, frame: Frame) -> None:
             v.follow_road()
         if v.enable_lane_change and (v.lane_index != v.target_lane_index or delay < v.timer):
             v.change_lane_policy()
-
-
-def act(road, rows: np.ndarray, frame: Frame) -> None:
-    """Steering and IDM acceleration of the IDM vehicles at ``rows`` (not crashed, their
-    follow_road and MOBIL already run), as ``IDMVehicle.act`` computes them, all at once,
-    into the road state's action arrays."""
-    steering, acceleration = act_kernels(act_inputs(frame, rows))
-    frame.state.steer[rows] = steering
-    frame.state.acc[rows] = acceleration
-
-
-def act_inputs(frame: Frame, rows: np.ndarray) -> dict:
-    """What ``act_kernels`` needs for the vehicles at ``rows``: per vehicle, and per (vehicle,
-    front vehicle) pair on its own lane and, while changing lanes, on its target lane.
-    Every entry is element-wise, so the inputs of several roads can be concatenated."""
-    state = frame.state
-    own = state.lane[rows]
-    target = state.target[rows]
-    changing = own != target
-    front = np.empty(len(rows), dtype=int)
-    front_target = np.full(len(rows), -1)
-    for c in np.unique(own).tolist():
-        at = np.flatnonzero(own == c)
-        front[at] = frame.fronts(c, rows[at])
-    for c in np.unique(target[changing]).tolist():
-        at = np.flatnonzero(changing & (target == c))
-        front_target[at] = frame.fronts(c, rows[at])
-    inputs = {
-        "lateral": frame.lateral[rows, target], "lane_heading": frame.lane_heading[target],
-        "speed": frame.speed[rows], "heading": frame.heading[rows], "ratio": frame.ratio[rows],
-        "delta": state.delta[rows], "changing": changing,
-    }
-    own_s = frame.s[rows, own]
-    for name, fronts in (("own", front), ("target", front_target)):
-        has = fronts >= 0
-        e, f = rows[has], fronts[has]
-        inputs[f"{name}_has"] = has
-        inputs[f"{name}_speed"] = frame.speed[e]
-        inputs[f"{name}_distance"] = frame.s[f, own[has]] - own_s[has]
-        inputs[f"{name}_velocity"] = frame.velocity[e]
-        inputs[f"{name}_front_velocity"] = frame.velocity[f]
-        inputs[f"{name}_direction"] = frame.direction[e]
-    return inputs
-
-
-def act_kernels(x: dict) -> tuple[np.ndarray, np.ndarray]:
-    """``IDMVehicle.act``'s steering and acceleration from ``act_inputs`` (of one road or
-    several, concatenated).
-
-    Lanes are axis-aligned ``StraightLane``s, so ``heading_at`` is the lane's heading
-    whatever its argument. ``min(a, b)`` keeps a unless ``b < a``: ``np.where(b < a, b, a)``.
-    """
-    idm = FastIDMVehicle
-    with np.errstate(all="ignore"):  # stock numpy scalars warn, and go on, alike
-        steering = fast_kernels.steering_angles(
-            x["lateral"], x["lane_heading"], x["speed"], x["heading"],
-            idm.KP_LATERAL, idm.KP_HEADING, idm.LENGTH / 2, idm.MAX_STEERING_ANGLE,
-        )
-        steering = np.clip(steering, -idm.MAX_STEERING_ANGLE, idm.MAX_STEERING_ANGLE)  # act()'s own clip
-        free = fast_kernels.free_road_accelerations(x["ratio"], x["delta"], idm.COMFORT_ACC_MAX)
-        accelerations = []
-        for name in ("own", "target"):
-            has = x[f"{name}_has"]
-            acceleration = free.copy()
-            if has.any():
-                acceleration[has] = free[has] - fast_kernels.interaction_terms(
-                    x[f"{name}_speed"], x[f"{name}_distance"], x[f"{name}_velocity"], x[f"{name}_front_velocity"],
-                    x[f"{name}_direction"], idm.COMFORT_ACC_MAX, idm.DISTANCE_WANTED, idm.TIME_WANTED,
-                    idm.COMFORT_ACC_MIN,
-                )
-            accelerations.append(acceleration)
-        on_lane, on_target = accelerations
-        acceleration = np.where(x["changing"] & (on_target < on_lane), on_target, on_lane)
-        acceleration = np.clip(acceleration, -idm.ACC_MAX, idm.ACC_MAX)
-    return steering, acceleration
 
 
 STEP_ARRAYS = ("steer", "acc", "speed", "heading", "half_length", "position", "max_speed", "min_speed", "is_idm",

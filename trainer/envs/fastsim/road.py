@@ -22,7 +22,7 @@ from highway_env.road.lane import StraightLane
 from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.objects import Landmark, RoadObject
 
-from trainer.envs.fastsim import collisions as fast_collisions, frame as frame_batch, kernels as fast_kernels
+from trainer.envs.fastsim import batch as fast_batch, collisions as fast_collisions, frame as frame_batch, kernels as fast_kernels
 from trainer.envs.fastsim.frame import on_lane_sorted
 from trainer.envs.fastsim.observation import FastKinematicObservation
 from trainer.envs.fastsim.state import RoadState
@@ -285,26 +285,16 @@ class FastRoad(Road):
     # -- dynamics and collisions -----------------------------------------------------
 
     def act(self) -> None:
+        """IDM/MOBIL in two passes (trainer/envs/fastsim/batch.py ``act_roads``). The decisions
+        (follow_road, MOBIL) stay sequential in road order: a vehicle's abort check reads the
+        target lanes chosen before it this frame. Steering and IDM acceleration read only
+        positions, speeds, headings and the vehicle's own target lane, none of which any
+        act() changes, so they wait for the whole frame and run as one batch."""
         self._cache_token = None  # build lane tables from the positions this frame acts on
-        state = self._batch_state()
-        if state is None:
+        if self._batch_state() is None:
             super().act()
             return
-        # IDM/MOBIL in two passes. The decisions (follow_road, MOBIL) stay sequential in
-        # road order: a vehicle's abort check reads the target lanes chosen before it this
-        # frame. Steering and IDM acceleration read only positions, speeds, headings and
-        # the vehicle's own target lane, none of which any act() changes, so they can wait
-        # for the whole frame and run as one batch.
-        frame = self._start_frame(state)
-        try:
-            self._mobil = frame_batch.mobil_decisions(self, frame)
-            frame_batch.decide(self, frame)
-            self._mobil = None
-            rows = np.flatnonzero(state.is_idm & ~state.crashed)
-            if len(rows):
-                frame_batch.act(self, rows, frame)
-        finally:
-            self._mobil = self._frame = None
+        fast_batch.act_roads([self])
 
     def _batch_state(self) -> RoadState | None:
         """The attached ``RoadState`` if this frame runs as batches, else None (every vehicle
@@ -336,16 +326,12 @@ class FastRoad(Road):
         if self._state is not None:
             self._state.refresh_constants()
 
-    def _start_frame(self, state: RoadState):
-        """The frame's shared arrays (fast_frame.Frame); lane tables and neighbour queries
-        read its coordinates until act() ends."""
-        state.pull_plain()
-        frame = frame_batch.Frame(self)
+    def _begin_frame(self, frame) -> None:
+        """Lane tables and neighbour queries read ``frame``'s coordinates until act() ends."""
         self._lane_cache.clear()
         self._cache_token = (len(self.vehicles), len(self.objects))
         self._positions = frame.position
         self._frame = frame
-        return frame
 
     def step(self, dt: float) -> None:
         self._cache_token = None  # positions move: every lane table is stale

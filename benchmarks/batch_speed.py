@@ -1,0 +1,165 @@
+"""Speed of N fast highway-v0 envs stepped as one batch (trainer/envs/batched.py), per core.
+
+Every figure is a ratio measured in this one run, its parts alternating round by round so
+that the machine's drift hits all alike (absolute times here are noisy, +-50%):
+
+1. Simulator: one stock highway-env env against ``BatchedVecEnv`` at each N of ``--n``,
+   all driven by the same closed-loop rule (``cautious_policy``), env steps per second.
+   Env 0 of every batch has the stock env's seed, so its trajectory must be the stock one,
+   bit for bit, over the steps both ran (checked).
+2. PPO training: plain SB3 PPO on stock highway-env (1 env) against our trainer on N batched
+   fast envs (``n_steps / N`` per env: the same update size), env steps per second,
+   timed end to end: env and model construction included.
+3. Peak memory of a short training at each N, each in a fresh process (ratio to N = 1).
+4. The cProfile of the largest batch: what is left.
+
+    .venv/bin/python benchmarks/batch_speed.py
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import json
+import pstats
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from trainer.envs.fastsim.equivalence import cautious_policy  # noqa: E402
+
+ENV = "highway-v0"
+SEED = 20000
+
+
+def _venv(sim: str, n: int):
+    from trainer.envs.factory import make_vec_env
+
+    return make_vec_env(ENV, n_envs=n, seed=SEED, sim=sim)
+
+
+def drive(venv, steps: int) -> tuple[float, list[bytes]]:
+    """``steps`` vector steps of the closed-loop rule; (seconds, env 0's observations as bytes)."""
+    started = time.perf_counter()
+    obs = venv.reset()
+    first = [obs[0].tobytes()]
+    for _ in range(steps):
+        actions = np.array([cautious_policy(o) for o in obs])
+        obs, _, dones, infos = venv.step(actions)
+        first.append((infos[0]["terminal_observation"] if dones[0] else obs[0]).tobytes())
+    return time.perf_counter() - started, first
+
+
+def measure_simulator(ns: list[int], steps: int, rounds: int) -> tuple[dict, bool]:
+    seconds = {"stock": 0.0, **{n: 0.0 for n in ns}}
+    env_steps = {"stock": 0, **{n: 0 for n in ns}}
+    same = True
+    for r in range(rounds):
+        t, stock_trace = drive(_venv("stock", 1), steps)
+        seconds["stock"] += t
+        env_steps["stock"] += steps
+        for n in ns:
+            vec_steps = max(steps, 4 * steps // n)  # enough env steps that small N is timed as long
+            t, trace = drive(_venv("fast", n), vec_steps)
+            seconds[n] += t
+            env_steps[n] += vec_steps * n
+            same &= trace[: steps + 1] == stock_trace
+        line = ", ".join(f"N={n} {env_steps[n] / seconds[n]:.1f}" for n in ns)
+        print(f"  simulator round {r + 1}: stock {env_steps['stock'] / seconds['stock']:.1f}, {line} env steps/s "
+              "(cumulative)", flush=True)
+    return {k: env_steps[k] / seconds[k] for k in seconds}, same
+
+
+def _train(sim: str, n: int, steps: int) -> float:
+    """Seconds to build the envs and the PPO model and train ``steps`` env steps."""
+    from dataclasses import replace
+
+    from trainer.algos.hyperparams import PPOConfig
+    from trainer.algos.ppo import make_ppo
+
+    started = time.perf_counter()
+    venv = _venv(sim, n)
+    config = PPOConfig()
+    model = make_ppo(venv, seed=0, config=replace(config, n_steps=config.n_steps // n))
+    model.learn(steps)
+    venv.close()
+    return time.perf_counter() - started
+
+
+def measure_ppo(ns: list[int], stock_steps: int, fast_steps: int, rounds: int) -> dict:
+    seconds = {"stock": 0.0, **{n: 0.0 for n in ns}}
+    for r in range(rounds):
+        seconds["stock"] += _train("stock", 1, stock_steps)
+        for n in ns:
+            seconds[n] += _train("fast", n, fast_steps)
+        rates = {k: (stock_steps if k == "stock" else fast_steps) * (r + 1) / s for k, s in seconds.items()}
+        print("  ppo round {}: ".format(r + 1) + ", ".join(f"{k} {v:.1f}" for k, v in rates.items())
+              + " steps/s (cumulative)", flush=True)
+    return rates
+
+
+def peak_memory(n: int, steps: int) -> int:
+    """Peak resident memory [KiB] of a fresh process that trains ``steps`` at ``n`` envs."""
+    code = ("import resource, sys; sys.path.insert(0, %r); from benchmarks.batch_speed import _train; "
+            "_train('fast', %d, %d); print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)") % (str(ROOT), n, steps)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
+    return int(out.stdout.strip().splitlines()[-1])
+
+
+def profile(n: int, steps: int, top: int = 15) -> str:
+    venv = _venv("fast", n)
+    profiler = cProfile.Profile()
+    profiler.enable()
+    drive(venv, steps)
+    profiler.disable()
+    out = io.StringIO()
+    pstats.Stats(profiler, stream=out).sort_stats("tottime").print_stats(top)
+    lines = [line.replace(str(ROOT) + "/", "") for line in out.getvalue().splitlines() if line.strip()]
+    start = next(i for i, line in enumerate(lines) if line.lstrip().startswith("ncalls"))
+    return "\n".join("  " + line for line in [lines[0].strip()] + lines[start:])
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", default="1,4,8,16", help="batch sizes (default 1,4,8,16)")
+    ap.add_argument("--steps", type=int, default=60, help="stock simulator steps per round (default 60)")
+    ap.add_argument("--rounds", type=int, default=2, help="alternating rounds (default 2)")
+    ap.add_argument("--ppo-stock-steps", type=int, default=256, help="stock PPO steps per round (default 256)")
+    ap.add_argument("--ppo-steps", type=int, default=2048, help="fast PPO steps per round and N (default 2048)")
+    ap.add_argument("--out", type=Path, help="also write the figures as JSON here")
+    args = ap.parse_args()
+    ns = [int(n) for n in args.n.split(",")]
+    load = Path("/proc/loadavg").read_text().split()[0] if Path("/proc/loadavg").exists() else "?"
+    print(f"{ENV}, per core (one process), load average {load} at the start", flush=True)
+
+    sim, same = measure_simulator(ns, args.steps, args.rounds)
+    print("simulator, env steps/s against one stock env: " + ", ".join(
+        f"N={n} {sim[n] / sim['stock']:.2f}x ({sim[n]:.1f})" for n in ns)
+        + f"; stock {sim['stock']:.1f}; env 0 of every batch {'identical to' if same else 'DIFFERS from'} stock",
+        flush=True)
+    ppo = measure_ppo(ns, args.ppo_stock_steps, args.ppo_steps, args.rounds)
+    print("PPO training (start-up included) against plain SB3 PPO on one stock env: " + ", ".join(
+        f"n_envs={n} {ppo[n] / ppo['stock']:.2f}x ({ppo[n]:.1f})" for n in ns) + f"; stock {ppo['stock']:.1f} steps/s",
+        flush=True)
+    memory = {n: peak_memory(n, 512) for n in (ns[0], ns[-1])}
+    print(f"peak memory of a 512-step training: N={ns[-1]} / N={ns[0]} {memory[ns[-1]] / memory[ns[0]]:.2f}x "
+          f"({memory[ns[-1]] // 1024} MiB / {memory[ns[0]] // 1024} MiB)", flush=True)
+    print(f"profile of {4 * args.steps // ns[-1]} vector steps at N={ns[-1]}, top 15 by own time:")
+    print(profile(ns[-1], max(4 * args.steps // ns[-1], 8)), flush=True)
+    if args.out:
+        args.out.write_text(json.dumps({"load": load, "simulator": {str(k): v for k, v in sim.items()},
+                                        "ppo": {str(k): v for k, v in ppo.items()},
+                                        "peak_memory_kib": {str(k): v for k, v in memory.items()},
+                                        "identical": same}, indent=1))
+    return 0 if same else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

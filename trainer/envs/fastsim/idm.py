@@ -1,0 +1,136 @@
+"""IDM and MOBIL for every vehicle of a ``BatchFrame`` (trainer/envs/fastsim/frame.py) at once:
+the MOBIL answers ``change_lane_policy`` will ask for, then steering and acceleration.
+
+Each function gathers its inputs for all vehicles of all roads of the batch (rows are the
+batch's), finds every front and rear vehicle in one ``LaneIndex`` query, and calls each
+kernel of trainer/envs/fastsim/kernels.py once, with the stock expressions in the stock order.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from trainer.envs.fastsim import kernels as fast_kernels
+from trainer.envs.fastsim.frame import BatchFrame
+from trainer.envs.fastsim.vehicle import FastIDMVehicle
+
+
+def accelerations(batch: BatchFrame, ego: np.ndarray, front: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """``IDMVehicle.acceleration(ego, front)`` per element, ``delta`` being the DELTA of the
+    vehicle that asks; ego -1 is None (0), front -1 is no front (the free-road term only)."""
+    value = np.zeros(len(ego))
+    live = ego >= 0
+    pair = live & (front >= 0)
+    with np.errstate(all="ignore"):
+        value[live] = fast_kernels.free_road_accelerations(batch.ratio[ego[live]], delta[live],
+                                                           FastIDMVehicle.COMFORT_ACC_MAX)
+        if pair.any():
+            e, f = ego[pair], front[pair]
+            along = batch.lane[e]  # lane_distance_to: along the ego's own lane
+            value[pair] = value[pair] - _interaction(batch, e, f, batch.s[f, along] - batch.s[e, along])
+    return value
+
+
+def _interaction(batch: BatchFrame, e: np.ndarray, f: np.ndarray, distance: np.ndarray) -> np.ndarray:
+    idm = FastIDMVehicle
+    return fast_kernels.interaction_terms(
+        batch.speed[e], distance, batch.velocity[e], batch.velocity[f], batch.direction[e],
+        idm.COMFORT_ACC_MAX, idm.DISTANCE_WANTED, idm.TIME_WANTED, idm.COMFORT_ACC_MIN,
+    )
+
+
+def mobil_decisions(batch: BatchFrame) -> dict:
+    """``IDMVehicle.mobil`` for every (vehicle, side lane) that ``change_lane_policy`` will
+    ask about this frame, as {(id(vehicle), lane_index): bool}.
+
+    Which vehicles ask is predicted from their state before the frame (not changing lane,
+    timer due, lane reachable, moving); a wrong guess only costs time, since
+    ``FastIDMVehicle.mobil`` computes what it does not find. The answers are exact because
+    MOBIL reads only positions, speeds, headings, lanes and target speeds (and the route,
+    so vehicles with one are left out), and no act() of the frame changes those: the
+    vehicles acted before it in road order changed their target lanes, timers and actions
+    only.
+    """
+    idm = FastIDMVehicle
+    with np.errstate(invalid="ignore"):
+        due = (batch.is_idm & ~batch.crashed & batch.lane_change & ~batch.has_route
+               & (batch.lane == np.concatenate([state.target for state in batch.states]))
+               & (idm.LANE_CHANGE_DELAY < batch.timer) & ~(np.abs(batch.speed) < 1))
+    asks, asking = [], []
+    for row in np.flatnonzero(due).tolist():
+        v = batch.vehicle(row)
+        network = v.road.network
+        lanes = [lane for lane in network.side_lanes(v.lane_index) if network.get_lane(lane).is_reachable_from(v.position)]
+        if lanes:
+            asks.append((v, lanes))
+            asking.append(row)
+    if not asks:
+        return {}
+    asking = np.array(asking, dtype=np.intp)
+    column = batch.states[0].column
+    plan_ask = np.array([k for k, (_, lanes) in enumerate(asks) for _ in lanes], dtype=np.intp)
+    plan_lane = np.array([column[lane] for _, lanes in asks for lane in lanes], dtype=np.intp)
+    plan_row = asking[plan_ask]
+    n = len(asking)
+    fronts, rears = batch.neighbours(np.concatenate([batch.lane[asking], plan_lane]), np.concatenate([asking, plan_row]))
+    old_preceding, old_following = fronts[:n], rears[:n]
+    new_preceding, new_following = fronts[n:], rears[n:]
+    # mobil's acceleration() calls: self_a, old_following_a, old_following_pred_a per asking
+    # vehicle, then new_following_a, new_following_pred_a, self_pred_a per (vehicle, lane)
+    ego = np.concatenate([asking, old_following, old_following, new_following, new_following, plan_row])
+    front = np.concatenate([old_preceding, asking, old_preceding, new_preceding, plan_row, new_preceding])
+    delta = np.concatenate([np.tile(batch.delta[asking], 3), np.tile(batch.delta[plan_row], 3)])
+    value = accelerations(batch, ego, front, delta)
+    m = len(plan_row)
+    self_a, old_following_a, old_following_pred_a = (value[k * n:(k + 1) * n][plan_ask] for k in range(3))
+    new_following_a, new_following_pred_a, self_pred_a = (value[3 * n + k * m:3 * n + (k + 1) * m] for k in range(3))
+    with np.errstate(all="ignore"):
+        jerk = self_pred_a - self_a + idm.POLITENESS * (
+            new_following_pred_a - new_following_a + old_following_pred_a - old_following_a
+        )
+        change = ~(new_following_pred_a < -idm.LANE_CHANGE_MAX_BRAKING_IMPOSED) & ~(jerk < idm.LANE_CHANGE_MIN_ACC_GAIN)
+    lanes = [lane for _, lanes in asks for lane in lanes]
+    return {(id(asks[k][0]), lane): answer for k, lane, answer in zip(plan_ask.tolist(), lanes, change.tolist())}
+
+
+def act(batch: BatchFrame) -> None:
+    """Steering and IDM acceleration of every IDM vehicle that is not crashed (its
+    follow_road and MOBIL already run: target lanes are read now), as ``IDMVehicle.act``
+    computes them, into each road state's action arrays.
+
+    Lanes are axis-aligned ``StraightLane``s, so ``heading_at`` is the lane's heading
+    whatever its argument. ``min(a, b)`` keeps a unless ``b < a``: ``np.where(b < a, b, a)``.
+    """
+    idm = FastIDMVehicle
+    rows = np.flatnonzero(batch.is_idm & ~batch.crashed)
+    if not len(rows):
+        return
+    target_all = np.concatenate([state.target for state in batch.states])
+    own, target = batch.lane[rows], target_all[rows]
+    changing = own != target
+    fronts, _ = batch.neighbours(np.concatenate([own, target[changing]]), np.concatenate([rows, rows[changing]]))
+    front = fronts[:len(rows)]
+    front_target = np.full(len(rows), -1)
+    front_target[changing] = fronts[len(rows):]
+    with np.errstate(all="ignore"):  # stock numpy scalars warn, and go on, alike
+        steering = fast_kernels.steering_angles(
+            batch.lateral[rows, target], batch.lane_heading[target], batch.speed[rows], batch.heading[rows],
+            idm.KP_LATERAL, idm.KP_HEADING, idm.LENGTH / 2, idm.MAX_STEERING_ANGLE,
+        )
+        steering = np.clip(steering, -idm.MAX_STEERING_ANGLE, idm.MAX_STEERING_ANGLE)  # act()'s own clip
+        free = fast_kernels.free_road_accelerations(batch.ratio[rows], batch.delta[rows], idm.COMFORT_ACC_MAX)
+        own_s = batch.s[rows, own]
+        on_lane, on_target = free.copy(), free.copy()
+        for acceleration, ahead in ((on_lane, front), (on_target, front_target)):
+            has = ahead >= 0
+            if has.any():
+                e, f = rows[has], ahead[has]
+                acceleration[has] = free[has] - _interaction(batch, e, f, batch.s[f, own[has]] - own_s[has])
+        acceleration = np.where(changing & (on_target < on_lane), on_target, on_lane)
+        acceleration = np.clip(acceleration, -idm.ACC_MAX, idm.ACC_MAX)
+    road = batch.road_of[rows]
+    for k, state in enumerate(batch.states):
+        mine = road == k
+        local = rows[mine] - batch.offsets[k]
+        state.steer[local] = steering[mine]
+        state.acc[local] = acceleration[mine]
