@@ -76,8 +76,8 @@ def step_roads(roads: list, dt: float) -> None:
         for _, state in states:
             frame_batch.step_kernels(state, dt, state.lanes)
     for road, state in states:
-        position, speed = frame_batch.step_end(state, dt)
-        road._handle_vehicle_collisions(dt, position, speed)
+        frame_batch.step_end(state, dt)
+        road._handle_batched_collisions(dt, state)
 
 
 def _geometry(lanes: list) -> tuple:

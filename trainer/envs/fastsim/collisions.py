@@ -66,3 +66,32 @@ def close_pairs(vehicles: list, dt: float, position: np.ndarray, speed: np.ndarr
             pairs.append((i, j))
     pairs.sort()
     return pairs
+
+
+def close_pairs_of(state, dt: float, margin: float) -> np.ndarray:
+    """``close_pairs`` for a ``RoadState`` (trainer/envs/fastsim/state.py), in numpy: the same
+    conservative tests on the state's arrays, as sorted (i, j > i) rows. Each test only
+    drops a pair whose stock check is certain to do nothing (by more than ``margin``), so
+    numpy's rounding, not libm's, is as good as the plain floats'."""
+    position, speed = state.position, state.speed
+    x, y = position[:, 0], position[:, 1]
+    n = len(x)
+    order = np.argsort(x, kind="stable")
+    xs = x[order]
+    window = state.diagonal.max() + np.abs(speed).max() * dt + margin
+    end = np.searchsorted(xs, xs + window, side="right")
+    count = np.maximum(end - np.arange(n) - 1, 0)
+    a_rank = np.repeat(np.arange(n), count)
+    b_rank = a_rank + 1 + np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+    a, b = order[a_rank], order[b_rank]
+    i, j = np.minimum(a, b), np.maximum(a, b)
+    keep = (state.checks[i] | state.checks[j]) & state.collidable[i] & state.collidable[j]
+    reach = (state.diagonal[i] + state.diagonal[j]) / 2 + np.abs(speed[i]) * dt + margin
+    keep &= ~(np.hypot(x[j] - x[i], y[j] - y[i]) > reach)
+    i, j = i[keep], j[keep]
+    apart = fast_kernels.rectangles_apart_arrays(
+        (x[i], y[i], state.heading[i], speed[i], state.half_length[i], state.half_width[i]),
+        (x[j], y[j], state.heading[j], speed[j], state.half_length[j], state.half_width[j]), dt, margin)
+    i, j = i[~apart], j[~apart]
+    order = np.lexsort((j, i))
+    return np.stack([i[order], j[order]], axis=1)

@@ -143,6 +143,22 @@ def rectangles_apart(a, b, dt, margin) -> bool:
     return along > margin or across > margin
 
 
+def rectangles_apart_arrays(a, b, dt, margin) -> np.ndarray:
+    """``rectangles_apart`` per element, on arrays (the same conservative bound)."""
+    xa, ya, ha, va, la, wa = a
+    xb, yb, hb, vb, lb, wb = b
+    cos_a, sin_a = np.cos(ha), np.sin(ha)
+    cos_b, sin_b = np.cos(hb), np.sin(hb)
+    dh = hb - ha
+    abs_cos, abs_sin = np.abs(np.cos(dh)), np.abs(np.sin(dh))
+    rx, ry = xb - xa, yb - ya
+    sx, sy = (va * cos_a - vb * cos_b) * dt, (va * sin_a - vb * sin_b) * dt
+    along = np.abs(rx * cos_a + ry * sin_a) - np.abs(sx * cos_a + sy * sin_a) - (la + lb * abs_cos + wb * abs_sin)
+    across = np.abs(ry * cos_a - rx * sin_a) - np.abs(sy * cos_a - sx * sin_a) - (wa + lb * abs_sin + wb * abs_cos)
+    with np.errstate(invalid="ignore"):
+        return (along > margin) | (across > margin)
+
+
 # -- the start-up check ----------------------------------------------------------------
 
 LENGTHS = (1, 2, 3, 7, 8, 9, 17, 50, 300)

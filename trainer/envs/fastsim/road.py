@@ -338,9 +338,10 @@ class FastRoad(Road):
         if self.objects:  # obstacles interleave with vehicle pairs: keep the stock loop
             super().step(dt)
             return
-        if self._batch_state() is not None:
-            position, speed = frame_batch.step(self, dt)
-            self._handle_vehicle_collisions(dt, position, speed)
+        state = self._batch_state()
+        if state is not None:
+            frame_batch.step(self, dt)
+            self._handle_batched_collisions(dt, state)
             return
         for vehicle in self.vehicles:
             vehicle.step(dt)
@@ -369,6 +370,18 @@ class FastRoad(Road):
             if v.lane_index not in columns or getattr(v, "target_lane_index", v.lane_index) not in columns:
                 return False
         return True
+
+    def _handle_batched_collisions(self, dt: float, state: RoadState) -> None:
+        """The collisions of a batched frame: candidate pairs from the state's arrays, then
+        highway-env's own ``handle_collisions`` for each, in the stock order."""
+        if len(state.vehicles) < 2:
+            return
+        if not (state.stock_collisions and np.isfinite(state.position).all()):
+            self._handle_vehicle_collisions(dt, state.position, state.speed)
+            return
+        vehicles = state.vehicles
+        for i, j in fast_collisions.close_pairs_of(state, dt, COLLISION_MARGIN).tolist():
+            vehicles[i].handle_collisions(vehicles[j], dt)
 
     def _handle_vehicle_collisions(self, dt: float, position=None, speed=None) -> None:
         vehicles = self.vehicles

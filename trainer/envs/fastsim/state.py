@@ -12,6 +12,7 @@ gives them, so every number is the one the stock objects would hold.
 from __future__ import annotations
 
 import numpy as np
+from highway_env.vehicle.objects import RoadObject
 
 from trainer.envs.fastsim.vehicle import FastIDMVehicle
 
@@ -53,6 +54,13 @@ class RoadState:
         self.half_length = np.array([v.LENGTH / 2 for v in vehicles], dtype=float)
         self.max_speed = np.array([v.MAX_SPEED for v in vehicles], dtype=float)
         self.min_speed = np.array([v.MIN_SPEED for v in vehicles], dtype=float)
+        self.diagonal = np.array([v.diagonal for v in vehicles], dtype=float)
+        self.half_width = np.array([v.WIDTH / 2 for v in vehicles], dtype=float)
+        self.collidable = np.array([bool(v.collidable) for v in vehicles], dtype=bool)
+        self.checks = np.array([bool(v.check_collisions) for v in vehicles], dtype=bool)
+        self.stock_collisions = all(type(v)._is_colliding is RoadObject._is_colliding
+                                    and type(v).polygon is RoadObject.polygon for v in vehicles)
+        """Whether every vehicle collides by highway-env's own rectangles (collisions.close_pairs_of)."""
         self.speed_limit = [lane.speed_limit for _, lane, *_ in self.lanes]
         self.lane_end = np.array([lane.length - lane.VEHICLE_LENGTH / 2 for _, lane, *_ in self.lanes])
 
