@@ -28,7 +28,7 @@ from pipeline.infra import backends
 from pipeline import defaults, methods
 from pipeline.infra.common import check_env_and_sim, Artifacts, BadInput, check_positive, check_protocol, config_hash, model_identity
 from trainer.envs.factory import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, lanes_count, make_env, policy_captioner, policy_obs_of
-from trainer.eval.metrics import run_episode
+from trainer.eval.metrics import batch_size, run_episodes
 from trainer.eval.policies import REFERENCE_POLICIES
 from labels.vocab import DEFAULT_GRANULARITY
 
@@ -221,13 +221,13 @@ def evaluate_policy(cfg: EvaluateConfig, policy: str, run_id: str, expert: dict[
 
     torch.set_num_threads(1)
     agent = make_agent(cfg, policy, expert)
-    env = policy_env(cfg, policy, agent)
-    rows = []
-    for i in range(cfg.episodes):
-        r = run_episode(env, agent, seed=cfg.seeds.seed(i), episode=i)
-        rows.append({"run_id": run_id, "policy": policy, "env_id": cfg.env_id, "max_steps": cfg.max_steps} | r.row())
-    env.close()
-    return rows
+    envs = [policy_env(cfg, policy, agent)]
+    envs += [policy_env(cfg, policy, agent) for _ in range(batch_size(agent, cfg.episodes) - 1)]
+    results = run_episodes(envs, agent, [cfg.seeds.seed(i) for i in range(cfg.episodes)])
+    for env in envs:
+        env.close()
+    return [{"run_id": run_id, "policy": policy, "env_id": cfg.env_id, "max_steps": cfg.max_steps} | r.row()
+            for r in results]
 
 
 def evaluate_shipped(cfg: EvaluateConfig, policy: str, run_id: str, files: dict[str, bytes],

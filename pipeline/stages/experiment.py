@@ -34,7 +34,8 @@ from pipeline.infra import backends
 from pipeline import defaults, methods
 from pipeline.stages import evaluate
 from pipeline.stages.evaluate import EvaluateConfig, eval_run_id, evaluate_policy
-from pipeline.stages.retrain import CurveSpec, RetrainConfig, load_labels, train
+from pipeline.stages.retrain import CurveSpec, RetrainConfig, check_n_envs, load_labels, train
+from trainer.algos.hyperparams import PPOConfig
 from trainer.envs.factory import DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS
 from labels.vocab import DEFAULT_GRANULARITY
 
@@ -123,6 +124,7 @@ class ExperimentConfig:
         for n in ("timesteps", "eval_episodes", "curve_episodes", "jobs", "dagger_rounds", "dagger_episodes"):
             check_positive(n, getattr(self, n))
         backends.check(self.backend, self.ray_address)
+        check_n_envs(self.n_envs, self.algos, PPOConfig().n_steps)
         check_protocol(self.max_steps, granularity=self.granularity)
         if self.eval_seeds not in EVAL_RANGES:
             raise BadInput(f"unknown seed range {self.eval_seeds!r}; use {' or '.join(EVAL_RANGES)}")

@@ -116,12 +116,7 @@ class RetrainConfig:
         methods.get(self.method).check_algo(self.algo)
         check_env_and_sim(self.env_id, self.sim)
         check_positive("timesteps", self.timesteps)
-        if self.n_envs < 1:
-            raise BadInput(f"--n-envs must be at least 1, got {self.n_envs}")
-        if self.n_envs > 1 and self.algo != "ppo":
-            raise BadInput(f"--n-envs above 1 trains PPO backbones only so far, not {self.algo}")
-        if self.ppo.n_steps % self.n_envs:
-            raise BadInput(f"--n-envs must divide PPO's n_steps ({self.ppo.n_steps}), got {self.n_envs}")
+        check_n_envs(self.n_envs, [self.algo], self.ppo.n_steps)
         check_protocol(self.max_steps, self.seed, self.granularity)
         if self.name is not None:
             check_model_name(self.name)
@@ -219,6 +214,17 @@ class RetrainConfig:
 
     def _n_envs_identity(self) -> dict:
         return {} if self.n_envs == 1 else {"n_envs": self.n_envs}
+
+
+def check_n_envs(n_envs: int, algos: list[str], n_steps: int) -> None:
+    """``--n-envs``: at least 1, above 1 on PPO only (for now), and a divisor of PPO's n_steps
+    (each env's rollout is n_steps / n_envs, so an update sees as many steps as with 1)."""
+    if n_envs < 1:
+        raise BadInput(f"--n-envs must be at least 1, got {n_envs}")
+    if n_envs > 1 and set(algos) != {"ppo"}:
+        raise BadInput(f"--n-envs above 1 trains PPO backbones only so far, not {', '.join(sorted(set(algos) - {'ppo'}))}")
+    if n_steps % n_envs:
+        raise BadInput(f"--n-envs must divide PPO's n_steps ({n_steps}), got {n_envs}")
 
 
 IDENTITY_OMITS = {"on_miss": "none", "kick_final": 0.0, "n_envs": 1}

@@ -66,6 +66,12 @@ BAD_INPUT = [
     pytest.param(("experiment", "--backend", "spark"), "unknown backend 'spark'; use local or ray", id="experiment-unknown-backend"),
     pytest.param(("evaluate", "--backend", "spark"), "unknown backend", id="evaluate-unknown-backend"),
     pytest.param(("experiment", "--ray-address", "auto"), "needs --backend ray", id="experiment-address-without-ray"),
+    pytest.param(("retrain", "-m", "il", "--n-envs", "0"), "--n-envs must be at least 1, got 0", id="retrain-n-envs-0"),
+    pytest.param(("retrain", "-m", "il", "--n-envs", "-2"), "--n-envs must be at least 1", id="retrain-n-envs-negative"),
+    pytest.param(("retrain", "-m", "il", "--n-envs", "3"), "must divide PPO's n_steps (256)", id="retrain-n-envs-3"),
+    pytest.param(("retrain", "-m", "il", "--algo", "dqn", "--n-envs", "2"), "PPO backbones only",
+                 id="retrain-n-envs-dqn"),
+    pytest.param(("experiment", "--n-envs", "0"), "--n-envs must be at least 1", id="experiment-n-envs-0"),
 ]
 
 

@@ -76,3 +76,26 @@ def test_a_step_whose_frames_the_batch_did_not_simulate_is_refused():
     base._presimulated = (base.steps, 3)  # frames for FASTER
     with pytest.raises(RuntimeError, match="another step or action"):
         venv.envs[0].step(1)
+
+
+class _ObservationHash:
+    """A deterministic policy whose action is a function of the whole observation: varied,
+    closed-loop and crash-prone (every action, lane changes included)."""
+
+    def predict(self, obs, deterministic: bool = True):
+        return int(abs(float(np.asarray(obs, dtype=np.float64).sum())) * 1e4) % 5, None
+
+
+@pytest.mark.parametrize("env_id,episodes", [("highway-fast-v0", 12), ("highway-v0", 4)])
+def test_episodes_run_as_one_batch_are_the_episodes_run_one_by_one(env_id, episodes):
+    from trainer.eval.metrics import batch_size, run_episode, run_episodes
+
+    policy = _ObservationHash()
+    seeds = [10_000 + i for i in range(episodes)]
+    alone = make_env(env_id, 30, policy_obs="scene")
+    one_by_one = [run_episode(alone, policy, seed, i) for i, seed in enumerate(seeds)]
+    envs = [make_env(env_id, 30, policy_obs="scene") for _ in range(batch_size(policy, episodes) // 2)]
+    assert len(envs) == episodes // 2  # so episodes also start on envs freed by ended ones
+    assert run_episodes(envs, policy, seeds) == one_by_one
+    assert len({r.survival_steps for r in one_by_one}) > 1
+    assert sum(sum(r.action_counts[k] for r in one_by_one) > 0 for k in range(5)) >= 4

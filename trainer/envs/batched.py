@@ -35,14 +35,35 @@ class BatchedVecEnv(DummyVecEnv):
 
     def step_wait(self):
         actions = [self.actions[i] for i in range(self.num_envs)]
-        batch.simulate(self.bases, actions)
-        for base, action in zip(self.bases, actions):
-            base._presimulated = (base.steps, action)
+        presimulate(self.bases, actions)
         try:
             return super().step_wait()
         finally:
             for base in self.bases:
                 base._presimulated = None
+
+
+def presimulate(bases: list, actions: list) -> None:
+    """Run this policy step's frames of every base env as one batch; each env's own ``step``
+    then finds them done (and checks that they are the ones it asks for)."""
+    batch.simulate(bases, actions)
+    for base, action in zip(bases, actions):
+        base._presimulated = (base.steps, action)
+
+
+def step_envs(envs: list, actions: list) -> list[tuple]:
+    """``env.step(action)`` for each env, the frames of the fast ones of one kind simulated as
+    one batch first; each result is the one the env gives alone."""
+    bases = [env.unwrapped for env in envs]
+    batchable = (len(envs) > 1 and len({type(b) for b in bases}) == 1 and isinstance(bases[0], _FastSimulation)
+                 and isinstance(bases[0].road, FastRoad) and not any(_transforms_actions(env) for env in envs))
+    if batchable:
+        presimulate(bases, actions)
+    try:
+        return [env.step(action) for env, action in zip(envs, actions)]
+    finally:
+        for base in bases:
+            base._presimulated = None
 
 
 def _frames(config: dict) -> tuple:

@@ -92,7 +92,7 @@ class LearningCurve(BaseCallback):
 
     Each point (SR%, SS_mean, SS_min at an env step count) goes to SB3's logger under
     ``curve/*`` (so to CSV and TensorBoard when those formats are configured) and stays on
-    ``self.points`` for the ``learning_curves`` table. It uses its own env and greedy
+    ``self.points`` for the ``learning_curves`` table. It uses its own envs (one batch) and greedy
     actions, which draw no random numbers, so training is the same with or without it.
     """
 
@@ -102,15 +102,15 @@ class LearningCurve(BaseCallback):
             raise ValueError("learning curve: every and episodes must be > 0")
         self.make_eval_env, self.every, self.episodes, self.seed_base = make_eval_env, every, episodes, seed_base
         self.points: list[dict] = []
-        self._env = None
+        self._envs = None
         self._next = 0
 
     def _evaluate(self) -> None:
-        from trainer.eval.metrics import run_episode
+        from trainer.eval.metrics import batch_size, run_episodes
 
-        if self._env is None:
-            self._env = self.make_eval_env()
-        results = [run_episode(self._env, self.model, seed=self.seed_base + i, episode=i) for i in range(self.episodes)]
+        if self._envs is None:
+            self._envs = [self.make_eval_env() for _ in range(batch_size(self.model, self.episodes))]
+        results = run_episodes(self._envs, self.model, [self.seed_base + i for i in range(self.episodes)])
         steps = [r.survival_steps for r in results]
         point = {
             "timesteps": int(self.num_timesteps),
@@ -143,5 +143,5 @@ class LearningCurve(BaseCallback):
     def _on_training_end(self) -> None:
         if not self.points or self.points[-1]["timesteps"] != self.num_timesteps:
             self._evaluate()
-        if self._env is not None:
-            self._env.close()
+        for env in self._envs or []:
+            env.close()

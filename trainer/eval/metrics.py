@@ -36,27 +36,85 @@ class EpisodeResult:
                 "distance": self.distance, **dict(zip(ACTION_COUNT_COLUMNS, self.action_counts))}
 
 
-def run_episode(env, policy, seed: int, episode: int = 0, deterministic: bool = True) -> EpisodeResult:
-    """Run one episode with ``policy.predict`` and record what the paper measures and more."""
-    obs, _ = env.reset(seed=seed)
-    if hasattr(policy, "reset"):
-        policy.reset(seed)  # reference policies with their own random numbers start afresh
-    start_x = float(env.unwrapped.vehicle.position[0])
-    steps, crashed, speeds, total = 0, False, [], 0.0
-    counts = [0] * N_ACTIONS
-    done = False
-    while not done:
-        action, _ = policy.predict(obs, deterministic=deterministic)
+class _Episode:
+    """What one episode accumulates, step by step."""
+
+    def __init__(self, env, policy, seed: int, episode: int):
+        self.env, self.seed, self.episode = env, seed, episode
+        self.obs, _ = env.reset(seed=seed)
+        if hasattr(policy, "reset"):
+            policy.reset(seed)  # reference policies with their own random numbers start afresh
+        self.start_x = float(env.unwrapped.vehicle.position[0])
+        self.steps, self.crashed, self.speeds, self.total = 0, False, [], 0.0
+        self.counts = [0] * N_ACTIONS
+
+    def act(self, policy, deterministic: bool):
+        action, _ = policy.predict(self.obs, deterministic=deterministic)
         if np.size(action) > 1:  # ContinuousAction (SAC): step with the array itself
-            counts[meta_action(action)] += 1
+            self.counts[meta_action(action)] += 1
         else:
             action = int(action)
-            counts[action] += 1
-        obs, reward, terminated, truncated, info = env.step(action)
-        steps += 1
-        total += float(reward)
-        speeds.append(float(info.get("speed", 0.0)))
-        crashed = crashed or bool(info.get("crashed", False))
-        done = terminated or truncated
-    distance = float(env.unwrapped.vehicle.position[0]) - start_x
-    return EpisodeResult(episode, seed, steps, crashed, float(np.mean(speeds)), total, distance, tuple(counts))
+            self.counts[action] += 1
+        return action
+
+    def record(self, step: tuple) -> bool:
+        """Take one step's result; True once the episode has ended."""
+        self.obs, reward, terminated, truncated, info = step
+        self.steps += 1
+        self.total += float(reward)
+        self.speeds.append(float(info.get("speed", 0.0)))
+        self.crashed = self.crashed or bool(info.get("crashed", False))
+        return terminated or truncated
+
+    def result(self) -> EpisodeResult:
+        distance = float(self.env.unwrapped.vehicle.position[0]) - self.start_x
+        return EpisodeResult(self.episode, self.seed, self.steps, self.crashed, float(np.mean(self.speeds)), self.total,
+                             distance, tuple(self.counts))
+
+
+def run_episode(env, policy, seed: int, episode: int = 0, deterministic: bool = True) -> EpisodeResult:
+    """Run one episode with ``policy.predict`` and record what the paper measures and more."""
+    run = _Episode(env, policy, seed, episode)
+    while not run.record(env.step(run.act(policy, deterministic))):
+        pass
+    return run.result()
+
+
+EVAL_BATCH = 50
+"""Evaluation episodes run at once (their frames one batch on the fast simulator): a whole
+50-episode evaluation, or a learning-curve point."""
+
+
+def batch_size(policy, episodes: int) -> int:
+    """How many envs ``run_episodes`` can use for this policy: one for a policy with random
+    numbers of its own per episode, else up to ``EVAL_BATCH``."""
+    return 1 if hasattr(policy, "reset") else max(1, min(episodes, EVAL_BATCH))
+
+
+def run_episodes(envs: list, policy, seeds: list[int], deterministic: bool = True) -> list[EpisodeResult]:
+    """``run_episode`` for every seed (episode i has seeds[i]), on as many envs at once as
+    ``envs`` holds: their frames step as one batch (trainer/envs/batched.py ``step_envs``),
+    the policy still sees one observation at a time, so every episode is the one it is alone.
+    A policy with its own random numbers per episode (``reset``) runs them one by one."""
+    if hasattr(policy, "reset") or len(envs) == 1:
+        return [run_episode(envs[0], policy, seed, i, deterministic) for i, seed in enumerate(seeds)]
+    from trainer.envs.batched import step_envs
+
+    queue = list(enumerate(seeds))
+    running = [_Episode(env, policy, seed, i) for env, (i, seed) in zip(envs, queue)]
+    queue = queue[len(running):]
+    results = []
+    while running:
+        actions = [run.act(policy, deterministic) for run in running]
+        steps = step_envs([run.env for run in running], actions)
+        still = []
+        for run, step in zip(running, steps):
+            if not run.record(step):
+                still.append(run)
+                continue
+            results.append(run.result())
+            if queue:
+                i, seed = queue.pop(0)
+                still.append(_Episode(run.env, policy, seed, i))
+        running = still
+    return sorted(results, key=lambda r: r.episode)

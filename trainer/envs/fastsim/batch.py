@@ -14,7 +14,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from trainer.envs.fastsim import frame as frame_batch, idm
+from trainer.envs.fastsim import collisions as fast_collisions, frame as frame_batch, idm
+from trainer.envs.fastsim.collisions import COLLISION_MARGIN
 
 
 def act_roads(roads: list) -> None:
@@ -75,9 +76,14 @@ def step_roads(roads: list, dt: float) -> None:
     else:
         for _, state in states:
             frame_batch.step_kernels(state, dt, state.lanes)
-    for road, state in states:
+    for _, state in states:
         frame_batch.step_end(state, dt)
-        road._handle_batched_collisions(dt, state)
+    together = [(road, state) for road, state in states if road._collides_in_batch(state)]
+    pairs = dict(zip((id(road) for road, _ in together),
+                     fast_collisions.close_pairs_of([state for _, state in together], dt, COLLISION_MARGIN)
+                     if together else []))
+    for road, state in states:
+        road._handle_batched_collisions(dt, state, pairs.get(id(road)))
 
 
 def _geometry(lanes: list) -> tuple:

@@ -14,6 +14,10 @@ import numpy as np
 
 from trainer.envs.fastsim import kernels as fast_kernels
 
+COLLISION_MARGIN = 1e-3
+"""Broad-phase slack [m]: pairs closer than the pre-check radius plus this go to the exact
+check. Rounding differences between numpy's vectorised and scalar norms are ~1e-12 m."""
+
 
 def all_candidate_pairs(vehicles: list, dt: float, position: np.ndarray, speed: np.ndarray, margin: float) -> list:
     """The pairs that may pass the stock spherical pre-check, from all pair distances."""
@@ -68,30 +72,46 @@ def close_pairs(vehicles: list, dt: float, position: np.ndarray, speed: np.ndarr
     return pairs
 
 
-def close_pairs_of(state, dt: float, margin: float) -> np.ndarray:
-    """``close_pairs`` for a ``RoadState`` (trainer/envs/fastsim/state.py), in numpy: the same
-    conservative tests on the state's arrays, as sorted (i, j > i) rows. Each test only
+COLLISION_ARRAYS = ("position", "speed", "heading", "diagonal", "half_length", "half_width", "checks", "collidable")
+"""The RoadState arrays ``close_pairs_of`` reads."""
+
+
+def close_pairs_of(states: list, dt: float, margin: float) -> list[np.ndarray]:
+    """``close_pairs`` for each ``RoadState`` (trainer/envs/fastsim/state.py) of a batch, in
+    numpy and in one pass over all of them: each road's sorted (i, j > i) rows. Each test only
     drops a pair whose stock check is certain to do nothing (by more than ``margin``), so
-    numpy's rounding, not libm's, is as good as the plain floats'."""
-    position, speed = state.position, state.speed
-    x, y = position[:, 0], position[:, 1]
+    numpy's rounding, not libm's, is as good as the plain floats'. The roads are laid end to
+    end along x, far enough apart that no pair spans two of them (finite positions only)."""
+    x_all = [state.position[:, 0] for state in states]
+    a = {name: np.concatenate([getattr(state, name) for state in states]) for name in COLLISION_ARRAYS}
+    sizes = [len(x) for x in x_all]
+    road_of = np.repeat(np.arange(len(states)), sizes)
+    x, y, speed = a["position"][:, 0], a["position"][:, 1], a["speed"]
+    window = a["diagonal"].max() + np.abs(speed).max() * dt + margin
+    spacing = 2 * (np.abs(x).max() + window) + 1
+    laid = x + road_of * spacing  # only for the sweep window: rounding here is far below margin
+    order = np.argsort(laid, kind="stable")
+    xs = laid[order]
     n = len(x)
-    order = np.argsort(x, kind="stable")
-    xs = x[order]
-    window = state.diagonal.max() + np.abs(speed).max() * dt + margin
     end = np.searchsorted(xs, xs + window, side="right")
     count = np.maximum(end - np.arange(n) - 1, 0)
     a_rank = np.repeat(np.arange(n), count)
     b_rank = a_rank + 1 + np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
-    a, b = order[a_rank], order[b_rank]
-    i, j = np.minimum(a, b), np.maximum(a, b)
-    keep = (state.checks[i] | state.checks[j]) & state.collidable[i] & state.collidable[j]
-    reach = (state.diagonal[i] + state.diagonal[j]) / 2 + np.abs(speed[i]) * dt + margin
+    first, second = order[a_rank], order[b_rank]
+    i, j = np.minimum(first, second), np.maximum(first, second)
+    checks, collidable, diagonal = a["checks"], a["collidable"], a["diagonal"]
+    keep = (road_of[i] == road_of[j]) & (checks[i] | checks[j]) & collidable[i] & collidable[j]
+    reach = (diagonal[i] + diagonal[j]) / 2 + np.abs(speed[i]) * dt + margin
     keep &= ~(np.hypot(x[j] - x[i], y[j] - y[i]) > reach)
     i, j = i[keep], j[keep]
+    heading, half_length, half_width = a["heading"], a["half_length"], a["half_width"]
     apart = fast_kernels.rectangles_apart_arrays(
-        (x[i], y[i], state.heading[i], speed[i], state.half_length[i], state.half_width[i]),
-        (x[j], y[j], state.heading[j], speed[j], state.half_length[j], state.half_width[j]), dt, margin)
+        (x[i], y[i], heading[i], speed[i], half_length[i], half_width[i]),
+        (x[j], y[j], heading[j], speed[j], half_length[j], half_width[j]), dt, margin)
     i, j = i[~apart], j[~apart]
     order = np.lexsort((j, i))
-    return np.stack([i[order], j[order]], axis=1)
+    i, j = i[order], j[order]
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    bounds = np.searchsorted(i, offsets)
+    return [np.stack([i[lo:hi] - base, j[lo:hi] - base], axis=1)
+            for lo, hi, base in zip(bounds[:-1], bounds[1:], offsets[:-1])]

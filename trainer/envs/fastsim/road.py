@@ -23,15 +23,13 @@ from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.objects import Landmark, RoadObject
 
 from trainer.envs.fastsim import batch as fast_batch, collisions as fast_collisions, frame as frame_batch, kernels as fast_kernels
+from trainer.envs.fastsim.collisions import COLLISION_MARGIN
 from trainer.envs.fastsim.frame import on_lane_sorted
 from trainer.envs.fastsim.observation import FastKinematicObservation
 from trainer.envs.fastsim.state import RoadState
 from trainer.envs.fastsim.vehicle import FAST_IDM_PATH, STOCK_IDM_PATH, FastIDMVehicle, scalar_clip
 
 VERIFIED_HIGHWAY_ENV = "1.12.1"
-# Broad-phase slack [m]: pairs closer than the pre-check radius plus this go to the exact
-# check. Rounding differences between numpy's vectorised and scalar norms are ~1e-12 m.
-COLLISION_MARGIN = 1e-3
 # Lane-pruning slack [m]: a lane is skipped only if its lateral offset, computed in plain
 # floats, exceeds the best exact distance by more than this.
 LANE_MARGIN = 1e-6
@@ -371,17 +369,24 @@ class FastRoad(Road):
                 return False
         return True
 
-    def _handle_batched_collisions(self, dt: float, state: RoadState) -> None:
-        """The collisions of a batched frame: candidate pairs from the state's arrays, then
-        highway-env's own ``handle_collisions`` for each, in the stock order."""
+    def _handle_batched_collisions(self, dt: float, state: RoadState, pairs: np.ndarray | None = None) -> None:
+        """The collisions of a batched frame: highway-env's own ``handle_collisions`` for each
+        candidate pair of the state's arrays (``pairs``, or computed here), in the stock order."""
         if len(state.vehicles) < 2:
             return
-        if not (state.stock_collisions and np.isfinite(state.position).all()):
-            self._handle_vehicle_collisions(dt, state.position, state.speed)
-            return
+        if pairs is None:
+            if not self._collides_in_batch(state):
+                self._handle_vehicle_collisions(dt, state.position, state.speed)
+                return
+            pairs = fast_collisions.close_pairs_of([state], dt, COLLISION_MARGIN)[0]
         vehicles = state.vehicles
-        for i, j in fast_collisions.close_pairs_of(state, dt, COLLISION_MARGIN).tolist():
+        for i, j in pairs.tolist():
             vehicles[i].handle_collisions(vehicles[j], dt)
+
+    @staticmethod
+    def _collides_in_batch(state: RoadState) -> bool:
+        """Whether the state's broad phase may run in numpy with other roads' (``close_pairs_of``)."""
+        return len(state.vehicles) >= 2 and state.stock_collisions and bool(np.isfinite(state.position).all())
 
     def _handle_vehicle_collisions(self, dt: float, position=None, speed=None) -> None:
         vehicles = self.vehicles

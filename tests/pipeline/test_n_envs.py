@@ -1,0 +1,52 @@
+"""--n-envs: training on N envs stepped as one batch (trainer/envs/batched.py), recorded in the identity."""
+
+from __future__ import annotations
+
+import json
+
+import torch
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from pipeline.stages import retrain
+from trainer.algos.hyperparams import PPOConfig
+from trainer.algos.ppo import make_ppo
+from trainer.envs.batched import BatchedVecEnv
+from trainer.envs.factory import make_env
+
+FAST = "highway-fast-v0"
+
+
+def test_n_envs_is_in_the_identity_only_when_not_1_and_keeps_the_update_size():
+    one = retrain.RetrainConfig(method="il", env_id=FAST)
+    eight = retrain.RetrainConfig(method="il", env_id=FAST, n_envs=8)
+    assert "n_envs" not in one.training_config()
+    assert eight.training_config() == one.training_config() | {"n_envs": 8}  # ppo.n_steps stays the update size
+    assert eight.algo_config.n_steps * 8 == one.algo_config.n_steps == PPOConfig().n_steps
+    base = retrain.RetrainConfig(method="baseline", env_id=FAST)
+    assert retrain.RetrainConfig(method="baseline", env_id=FAST, n_envs=4).training_config() == \
+        base.training_config() | {"n_envs": 4}
+
+
+def test_ppo_on_a_batch_trains_the_weights_of_ppo_on_the_same_envs_stepped_one_by_one():
+    def fns():
+        return [lambda: Monitor(make_env(FAST, 30), info_keywords=("crashed",))] * 4
+
+    models = []
+    for venv in (DummyVecEnv(fns()), BatchedVecEnv(fns())):
+        venv.seed(5)
+        model = make_ppo(venv, seed=5, config=PPOConfig(n_steps=32))
+        model.learn(256)
+        models.append(model)
+    pairs = zip(models[0].policy.state_dict().values(), models[1].policy.state_dict().values())
+    assert all(torch.equal(a, b) for a, b in pairs)
+
+
+def test_retrain_on_a_batch_records_it_and_a_second_run_trains_nothing(labelled_copy):
+    cfg = retrain.RetrainConfig(home=str(labelled_copy), method="il", env_id=FAST, timesteps=256, n_envs=4)
+    first = retrain.run(cfg, log=lambda m: None)
+    card = json.loads((labelled_copy / "models" / "il.json").read_text())
+    assert card["training"]["n_envs"] == 4 and card["env_steps"]["training"] == 256
+    assert sum(card["guidance"]["hits"].values()) + sum(card["guidance"]["misses"].values()) >= 256
+    second = retrain.run(cfg, log=lambda m: None)
+    assert not any(r["skipped"] for r in first) and all(r["skipped"] for r in second)
