@@ -159,8 +159,11 @@ bench-coverage: setup
 bench-ray: setup-ray
 	$(BIN)/python benchmarks/ray_overhead.py
 
+# the fast core against stock highway-env (identical trajectories), then N envs as one batch: simulator
+# and PPO training steps/s per core at N = 1, 4, 8, 16, peak memory, and the profile of what is left
 bench-sim: setup
 	$(BIN)/python benchmarks/sim_speed.py --episodes 20
+	$(BIN)/python benchmarks/batch_speed.py --out results/batch_speed.json
 
 clean:
 	rm -rf $(LLMPPO_HOME)

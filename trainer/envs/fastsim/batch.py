@@ -87,8 +87,10 @@ def step_roads(roads: list, dt: float) -> None:
 
 
 def _geometry(lanes: list) -> tuple:
-    """A road's axis lanes as (start, length, heading) lane by lane: roads with equal ones batch together."""
-    return tuple(tuple(entry[2:]) for entry in lanes)
+    """A road's axis lanes (index, start, length, heading, width, speed limit, forbidden) lane by
+    lane: roads with equal ones batch together."""
+    return tuple((entry[0], *entry[2:], lane.width, lane.speed_limit, lane.forbidden) for entry in lanes
+                 for lane in (entry[1],))
 
 
 def simulate(envs: list, actions: list) -> None:

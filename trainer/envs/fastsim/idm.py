@@ -56,20 +56,20 @@ def mobil_decisions(batch: BatchFrame) -> dict:
         due = (batch.is_idm & ~batch.crashed & batch.lane_change & ~batch.has_route
                & (batch.lane == np.concatenate([state.target for state in batch.states]))
                & (idm.LANE_CHANGE_DELAY < batch.timer) & ~(np.abs(batch.speed) < 1))
-    asks, asking = [], []
-    for row in np.flatnonzero(due).tolist():
-        v = batch.vehicle(row)
-        network = v.road.network
-        lanes = [lane for lane in network.side_lanes(v.lane_index) if network.get_lane(lane).is_reachable_from(v.position)]
-        if lanes:
-            asks.append((v, lanes))
-            asking.append(row)
-    if not asks:
+    rows = np.flatnonzero(due)
+    state = batch.states[0]
+    sides = state.side_columns[batch.lane[rows]]  # (asking row, left / right): the lane's side lanes
+    width, end, forbidden = (state.reach[:, k] for k in range(3))
+    lane = np.maximum(sides, 0)
+    s, lateral = batch.s[rows[:, None], lane], batch.lateral[rows[:, None], lane]
+    with np.errstate(invalid="ignore"):  # is_reachable_from, on the frame's coordinates
+        reachable = (sides >= 0) & (forbidden[lane] == 0) & (np.abs(lateral) <= width[lane]) & (0 <= s) & (s < end[lane])
+    ask_of_plan, side_of_plan = np.nonzero(reachable)  # row-major: by vehicle, then left before right
+    if not len(ask_of_plan):
         return {}
-    asking = np.array(asking, dtype=np.intp)
-    column = batch.states[0].column
-    plan_ask = np.array([k for k, (_, lanes) in enumerate(asks) for _ in lanes], dtype=np.intp)
-    plan_lane = np.array([column[lane] for _, lanes in asks for lane in lanes], dtype=np.intp)
+    asking, plan_ask = np.unique(ask_of_plan, return_inverse=True)
+    asking = rows[asking]
+    plan_lane = sides[ask_of_plan, side_of_plan]
     plan_row = asking[plan_ask]
     n = len(asking)
     fronts, rears = batch.neighbours(np.concatenate([batch.lane[asking], plan_lane]), np.concatenate([asking, plan_row]))
@@ -89,8 +89,9 @@ def mobil_decisions(batch: BatchFrame) -> dict:
             new_following_pred_a - new_following_a + old_following_pred_a - old_following_a
         )
         change = ~(new_following_pred_a < -idm.LANE_CHANGE_MAX_BRAKING_IMPOSED) & ~(jerk < idm.LANE_CHANGE_MIN_ACC_GAIN)
-    lanes = [lane for _, lanes in asks for lane in lanes]
-    return {(id(asks[k][0]), lane): answer for k, lane, answer in zip(plan_ask.tolist(), lanes, change.tolist())}
+    lanes = batch.lanes
+    return {(id(batch.vehicle(row)), lanes[c][0]): answer
+            for row, c, answer in zip(plan_row.tolist(), plan_lane.tolist(), change.tolist())}
 
 
 def act(batch: BatchFrame) -> None:

@@ -62,7 +62,17 @@ class RoadState:
                                     and type(v).polygon is RoadObject.polygon for v in vehicles)
         """Whether every vehicle collides by highway-env's own rectangles (collisions.close_pairs_of)."""
         self.speed_limit = [lane.speed_limit for _, lane, *_ in self.lanes]
+        self.side_columns = np.array([self._sides(index, vehicles) for index, *_ in self.lanes], dtype=np.intp)
+        """Per lane, the columns of ``network.side_lanes`` in its order (left, right), -1 for none."""
+        self.reach = np.array([(2 * lane.width_at(0), lane.length + lane.VEHICLE_LENGTH, bool(lane.forbidden))
+                               for _, lane, *_ in self.lanes], dtype=float)
+        """Per lane, ``is_reachable_from``'s bounds: lateral width, longitudinal end, forbidden."""
         self.lane_end = np.array([lane.length - lane.VEHICLE_LENGTH / 2 for _, lane, *_ in self.lanes])
+
+    def _sides(self, lane_index, vehicles) -> list[int]:
+        network = vehicles[0].road.network if vehicles else None
+        sides = [self.column[side] for side in network.side_lanes(lane_index)] if network else []
+        return (sides + [-1, -1])[:2]
 
     def matches(self, vehicles: list) -> bool:
         """Whether the road still holds exactly these vehicles, in this order."""
