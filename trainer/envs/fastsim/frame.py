@@ -86,6 +86,8 @@ class BatchFrame:
         self.ratio = self._free_ratios()
         self.frames = [Frame(self, k) for k in range(len(states))]
         self._index = None
+        self.asked: set = set()  # rows whose MOBIL answers idm.mobil_decisions computed, and
+        self.plans: dict = {}  # their reachable side lanes with the answers
 
     def _free_ratios(self) -> np.ndarray:
         """``_free_ratio`` of every vehicle; in numpy when all lanes share one speed limit."""
@@ -253,10 +255,14 @@ def decide(road, frame: Frame) -> None:
     """The sequential part of a frame's act(), in road order: the other vehicles' own act(),
     and for each IDM vehicle ``follow_road`` and ``change_lane_policy`` where they can
     change anything (``follow_road`` only past its lane's end; ``change_lane_policy``
-    only during a lane change or when its timer is due, as ``utils.do_every``). A vehicle
-    that is skipped would have changed nothing, so the others see the stock sequence."""
+    only during a lane change or when its timer is due, as ``utils.do_every``). During a
+    lane change the call only checks for an abort, which needs another vehicle heading for
+    the same lane from another one: the state's arrays hold every target lane as set so far
+    this frame (the other vehicles' rows are refreshed after their act), so a change with no
+    such vehicle is not called. A vehicle that is skipped would have changed nothing, so the
+    others see the stock sequence."""
     state = frame.state
-    vehicles = state.vehicles
+    vehicles, column = state.vehicles, state.column
     delay = FastIDMVehicle.LANE_CHANGE_DELAY
     live = state.is_idm & ~state.crashed
     rows = np.arange(len(vehicles))
@@ -267,11 +273,29 @@ def decide(road, frame: Frame) -> None:
         v = vehicles[row]
         if not state.is_idm[row]:
             v.act()
+            state.target[row] = column[getattr(v, "target_lane_index", v.lane_index)]
             continue
         if follow[row]:
             v.follow_road()
-        if v.enable_lane_change and (v.lane_index != v.target_lane_index or delay < v.timer):
-            v.change_lane_policy()
+        if not v.enable_lane_change:
+            continue
+        target = state.target[row]
+        if state.lane[row] != target:
+            others = (state.target == target) & (state.lane != target) & state.is_controlled
+            others[row] = False
+            if others.any():
+                v.change_lane_policy()
+        elif delay < v.timer:
+            asked = frame.offset + row
+            if asked not in frame.batch.asked:
+                v.change_lane_policy()
+                continue
+            # change_lane_policy's timer branch with the frame's MOBIL answers: the timer
+            # restarts, and each reachable side lane MOBIL recommends becomes the target
+            state.timer[row] = 0
+            for side, recommended in frame.batch.plans.get(asked, ()):
+                if recommended:
+                    state.target[row] = side
 
 
 STEP_ARRAYS = ("steer", "acc", "speed", "heading", "half_length", "position", "max_speed", "min_speed", "is_idm",

@@ -45,7 +45,9 @@ def mobil_decisions(batch: BatchFrame) -> dict:
 
     Which vehicles ask is predicted from their state before the frame (not changing lane,
     timer due, lane reachable, moving); a wrong guess only costs time, since
-    ``FastIDMVehicle.mobil`` computes what it does not find. The answers are exact because
+    ``FastIDMVehicle.mobil`` computes what it does not find. ``batch.asked`` keeps the rows
+    predicted, ``batch.plans`` each one's reachable side lanes with their answers, in
+    ``side_lanes`` order (what ``frame.decide`` applies). The answers are exact because
     MOBIL reads only positions, speeds, headings, lanes and target speeds (and the route,
     so vehicles with one are left out), and no act() of the frame changes those: the
     vehicles acted before it in road order changed their target lanes, timers and actions
@@ -57,6 +59,7 @@ def mobil_decisions(batch: BatchFrame) -> dict:
                & (batch.lane == np.concatenate([state.target for state in batch.states]))
                & (idm.LANE_CHANGE_DELAY < batch.timer) & ~(np.abs(batch.speed) < 1))
     rows = np.flatnonzero(due)
+    batch.asked, batch.plans = set(rows.tolist()), {}
     state = batch.states[0]
     sides = state.side_columns[batch.lane[rows]]  # (asking row, left / right): the lane's side lanes
     width, end, forbidden = (state.reach[:, k] for k in range(3))
@@ -90,8 +93,11 @@ def mobil_decisions(batch: BatchFrame) -> dict:
         )
         change = ~(new_following_pred_a < -idm.LANE_CHANGE_MAX_BRAKING_IMPOSED) & ~(jerk < idm.LANE_CHANGE_MIN_ACC_GAIN)
     lanes = batch.lanes
-    return {(id(batch.vehicle(row)), lanes[c][0]): answer
-            for row, c, answer in zip(plan_row.tolist(), plan_lane.tolist(), change.tolist())}
+    answers = {}
+    for row, c, answer in zip(plan_row.tolist(), plan_lane.tolist(), change.tolist()):
+        answers[(id(batch.vehicle(row)), lanes[c][0])] = answer
+        batch.plans.setdefault(row, []).append((c, answer))
+    return answers
 
 
 def act(batch: BatchFrame) -> None:

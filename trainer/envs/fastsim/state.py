@@ -12,6 +12,7 @@ gives them, so every number is the one the stock objects would hold.
 from __future__ import annotations
 
 import numpy as np
+from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.objects import RoadObject
 
 from trainer.envs.fastsim.vehicle import FastIDMVehicle
@@ -27,6 +28,8 @@ class RoadState:
         self.column = {index: k for k, (index, *_) in enumerate(lanes)}
         self.row_of = {id(v): k for k, v in enumerate(vehicles)}
         self.is_idm = np.array([type(v) is FastIDMVehicle for v in vehicles], dtype=bool)
+        self.is_controlled = np.array([isinstance(v, ControlledVehicle) for v in vehicles], dtype=bool)
+        """Who ``change_lane_policy``'s abort check looks at (``isinstance(v, ControlledVehicle)``)."""
         self.idm_rows = np.flatnonzero(self.is_idm)
         self.plain_rows = np.flatnonzero(~self.is_idm).tolist()
         self.position = np.array([v.position for v in vehicles], dtype=float).reshape(n, 2)
