@@ -105,12 +105,17 @@ def measure_ppo(ns: list[int], stock_steps: int, fast_steps: int, rounds: int) -
     return rates
 
 
-def peak_memory(n: int, steps: int) -> int:
-    """Peak resident memory [KiB] of a fresh process that trains ``steps`` at ``n`` envs."""
-    code = ("import resource, sys; sys.path.insert(0, %r); from benchmarks.batch_speed import _train; "
-            "_train('fast', %d, %d); print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)") % (str(ROOT), n, steps)
+def peak_memory(n: int, steps: int) -> tuple[int, int]:
+    """Memory of a fresh process that trains ``steps`` at ``n`` envs [KiB]: its peak resident
+    set (imports included), and the peak of what the training itself allocates in Python and
+    numpy (``tracemalloc``, from env construction on)."""
+    code = ("import resource, sys, tracemalloc; sys.path.insert(0, %r); from benchmarks.batch_speed import _train; "
+            "import torch, stable_baselines3, highway_env; tracemalloc.start(); _train('fast', %d, %d); "
+            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, tracemalloc.get_traced_memory()[1] // 1024)"
+            ) % (str(ROOT), n, steps)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
-    return int(out.stdout.strip().splitlines()[-1])
+    rss, traced = out.stdout.strip().splitlines()[-1].split()
+    return int(rss), int(traced)
 
 
 def profile(n: int, steps: int, top: int = 15) -> str:
@@ -149,8 +154,10 @@ def main() -> int:
         f"n_envs={n} {ppo[n] / ppo['stock']:.2f}x ({ppo[n]:.1f})" for n in ns) + f"; stock {ppo['stock']:.1f} steps/s",
         flush=True)
     memory = {n: peak_memory(n, 512) for n in (ns[0], ns[-1])}
-    print(f"peak memory of a 512-step training: N={ns[-1]} / N={ns[0]} {memory[ns[-1]] / memory[ns[0]]:.2f}x "
-          f"({memory[ns[-1]] // 1024} MiB / {memory[ns[0]] // 1024} MiB)", flush=True)
+    (rss_hi, traced_hi), (rss_lo, traced_lo) = memory[ns[-1]], memory[ns[0]]
+    print(f"peak memory of a 512-step training, N={ns[-1]} / N={ns[0]}: process {rss_hi / rss_lo:.2f}x "
+          f"({rss_hi // 1024} / {rss_lo // 1024} MiB, imports included), what the training allocates "
+          f"{traced_hi / traced_lo:.2f}x ({traced_hi // 1024} / {traced_lo // 1024} MiB)", flush=True)
     print(f"profile of {4 * args.steps // ns[-1]} vector steps at N={ns[-1]}, top 15 by own time:")
     print(profile(ns[-1], max(4 * args.steps // ns[-1], 8)), flush=True)
     if args.out:

@@ -50,3 +50,30 @@ def test_retrain_on_a_batch_records_it_and_a_second_run_trains_nothing(labelled_
     assert sum(card["guidance"]["hits"].values()) + sum(card["guidance"]["misses"].values()) >= 256
     second = retrain.run(cfg, log=lambda m: None)
     assert not any(r["skipped"] for r in first) and all(r["skipped"] for r in second)
+
+
+def test_guidance_terms_on_a_batch_are_those_of_the_envs_stepped_one_by_one(labelled_copy):
+    import numpy as np
+
+    from pipeline.infra.common import Artifacts
+    from trainer.envs.fastsim.equivalence import fixed_actions
+
+    cfg = retrain.RetrainConfig(home=str(labelled_copy), method="il+rs", env_id=FAST, policy_obs="scene")
+    table, _ = retrain.load_labels(cfg, Artifacts(cfg.home))
+    wrap = cfg.spec.wrapper(cfg, table)
+
+    def fns():
+        return [lambda: Monitor(make_env(FAST, 30, wrap=wrap, policy_obs="scene"), info_keywords=("crashed",))] * 3
+
+    plain, batched = DummyVecEnv(fns()), BatchedVecEnv(fns())
+    plain.seed(2), batched.seed(2)
+    assert plain.reset().tobytes() == batched.reset().tobytes()
+    actions = np.array([fixed_actions(300 + i, 40) for i in range(3)]).T
+    terms = 0
+    for step in actions:
+        a, b = plain.step(step), batched.step(step)
+        assert a[0].tobytes() == b[0].tobytes() and a[1].tobytes() == b[1].tobytes() and (a[2] == b[2]).all()
+        for ia, ib in zip(a[3], b[3]):
+            assert ia["guidance"] == ib["guidance"] and ia.get("state_key") == ib.get("state_key")
+            terms += len(ia["guidance"])
+    assert terms >= 2 * 3 * 40  # imitation and shaping, every step
