@@ -74,7 +74,7 @@ class BatchFrame:
         join = (lambda name: getattr(states[0], name)) if len(states) == 1 else (
             lambda name: np.concatenate([getattr(state, name) for state in states]))
         for name in ("heading", "speed", "position", "lane", "is_idm", "crashed", "delta", "timer", "lane_change",
-                     "has_route", "target_speed"):
+                     "has_route", "target_speed", "controlled"):
             setattr(self, name, join(name))
         self.direction = np.stack([np.cos(self.heading), np.sin(self.heading)], axis=1)
         self.velocity = self.speed[:, None] * self.direction
@@ -272,7 +272,10 @@ def decide(road, frame: Frame) -> None:
     for row in np.flatnonzero(follow | due | ~state.is_idm).tolist():
         v = vehicles[row]
         if not state.is_idm[row]:
-            v.act()
+            if state.controlled[row]:
+                v.follow_road()  # ControlledVehicle.act(None)'s first line; its control runs in idm.act
+            else:
+                v.act()
             state.target[row] = column[getattr(v, "target_lane_index", v.lane_index)]
             continue
         if follow[row]:

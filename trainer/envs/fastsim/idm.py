@@ -101,16 +101,19 @@ def mobil_decisions(batch: BatchFrame) -> dict:
 
 
 def act(batch: BatchFrame) -> None:
-    """Steering and IDM acceleration of every IDM vehicle that is not crashed (its
-    follow_road and MOBIL already run: target lanes are read now), as ``IDMVehicle.act``
-    computes them, into each road state's action arrays.
+    """Steering and acceleration of every IDM vehicle that is not crashed (its follow_road
+    and MOBIL already run: target lanes are read now), as ``IDMVehicle.act`` computes them,
+    into each road state's action arrays; and of every ``Controlled`` vehicle (the ego), as
+    ``ControlledVehicle.act`` without a meta-action computes them (the same steering
+    control, ``speed_control`` for the acceleration), into its own ``action``.
 
     Lanes are axis-aligned ``StraightLane``s, so ``heading_at`` is the lane's heading
     whatever its argument. ``min(a, b)`` keeps a unless ``b < a``: ``np.where(b < a, b, a)``.
     """
     idm = FastIDMVehicle
     rows = np.flatnonzero(batch.is_idm & ~batch.crashed)
-    if not len(rows):
+    egos = np.flatnonzero(batch.controlled)
+    if not len(rows) and not len(egos):
         return
     target_all = np.concatenate([state.target for state in batch.states])
     own, target = batch.lane[rows], target_all[rows]
@@ -119,12 +122,16 @@ def act(batch: BatchFrame) -> None:
     front = fronts[:len(rows)]
     front_target = np.full(len(rows), -1)
     front_target[changing] = fronts[len(rows):]
+    steered = np.concatenate([rows, egos])
+    steered_target = target_all[steered]
     with np.errstate(all="ignore"):  # stock numpy scalars warn, and go on, alike
         steering = fast_kernels.steering_angles(
-            batch.lateral[rows, target], batch.lane_heading[target], batch.speed[rows], batch.heading[rows],
-            idm.KP_LATERAL, idm.KP_HEADING, idm.LENGTH / 2, idm.MAX_STEERING_ANGLE,
+            batch.lateral[steered, steered_target], batch.lane_heading[steered_target], batch.speed[steered],
+            batch.heading[steered], idm.KP_LATERAL, idm.KP_HEADING, idm.LENGTH / 2, idm.MAX_STEERING_ANGLE,
         )
         steering = np.clip(steering, -idm.MAX_STEERING_ANGLE, idm.MAX_STEERING_ANGLE)  # act()'s own clip
+        ego_steering, steering = steering[len(rows):], steering[:len(rows)]
+        ego_acceleration = idm.KP_A * (batch.target_speed[egos] - batch.speed[egos])  # speed_control
         free = fast_kernels.free_road_accelerations(batch.ratio[rows], batch.delta[rows], idm.COMFORT_ACC_MAX)
         own_s = batch.s[rows, own]
         on_lane, on_target = free.copy(), free.copy()
@@ -141,3 +148,5 @@ def act(batch: BatchFrame) -> None:
         local = rows[mine] - batch.offsets[k]
         state.steer[local] = steering[mine]
         state.acc[local] = acceleration[mine]
+    for row, steer, acc in zip(egos.tolist(), ego_steering, ego_acceleration):
+        batch.vehicle(row).action = {"steering": steer, "acceleration": acc}  # Vehicle.act

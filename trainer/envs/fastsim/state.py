@@ -12,7 +12,7 @@ gives them, so every number is the one the stock objects would hold.
 from __future__ import annotations
 
 import numpy as np
-from highway_env.vehicle.controller import ControlledVehicle
+from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
 from highway_env.vehicle.objects import RoadObject
 
 from trainer.envs.fastsim.vehicle import FastIDMVehicle
@@ -29,6 +29,8 @@ class RoadState:
         self.row_of = {id(v): k for k, v in enumerate(vehicles)}
         self.is_idm = np.array([type(v) is FastIDMVehicle for v in vehicles], dtype=bool)
         self.is_controlled = np.array([isinstance(v, ControlledVehicle) for v in vehicles], dtype=bool)
+        self.controlled = np.array([_acts_as_controlled(v) for v in vehicles], dtype=bool)
+        """Vehicles whose act() without a meta-action is ``ControlledVehicle.act``'s control alone (the ego)."""
         """Who ``change_lane_policy``'s abort check looks at (``isinstance(v, ControlledVehicle)``)."""
         self.idm_rows = np.flatnonzero(self.is_idm)
         self.plain_rows = np.flatnonzero(~self.is_idm).tolist()
@@ -110,6 +112,16 @@ class RoadState:
             self.lane[row] = self.column[v.lane_index]
             self.target[row] = self.column[getattr(v, "target_lane_index", v.lane_index)]
             self.target_speed[row] = getattr(v, "target_speed", 0)
+
+
+STEERING_CONSTANTS = ("KP_LATERAL", "KP_HEADING", "LENGTH", "MAX_STEERING_ANGLE", "KP_A")
+
+
+def _acts_as_controlled(v) -> bool:
+    """Whether ``frame.decide`` may leave ``v``'s act() to the batch (``idm.act``): a stock
+    ``MDPVehicle`` or ``ControlledVehicle`` whose control constants are the IDM vehicles'."""
+    return (type(v) in (MDPVehicle, ControlledVehicle)
+            and all(getattr(v, name) == getattr(FastIDMVehicle, name) for name in STEERING_CONSTANTS))
 
 
 _ATTRIBUTES = ("position", "speed", "heading", "timer", "crashed", "impact", "action", "lane_index", "lane",
