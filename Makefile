@@ -62,7 +62,7 @@ setup-ray: $(VENV)/.installed-ray
 
 rollout: setup
 	$(LLMPPO) rollout --env $(ENV) --timesteps $(ROLLOUT_TIMESTEPS) --episodes $(EPISODES) --seed $(SEED) --sim $(SIM) \
-		--granularity $(GRANULARITY) --policy-obs $(POLICY_OBS)
+		--granularity $(GRANULARITY) --policy-obs $(POLICY_OBS) $(if $(N_ENVS),--n-envs $(N_ENVS))
 
 label: setup
 	$(LLMPPO) label $(if $(TASKS),--tasks $(TASKS),$(if $(LABEL_FOR),--for $(LABEL_FOR)))

@@ -16,10 +16,12 @@ from pipeline.infra.common import Artifacts, BadInput, file_sha256, versions
 
 
 def baseline_identity(*, env_id: str, timesteps: int, seed: int, max_steps: int, algo: str, algo_config,
-                      policy_obs_identity: dict) -> dict:
-    """The training identity of a plain (unguided) model."""
+                      policy_obs_identity: dict, n_envs: int = 1) -> dict:
+    """The training identity of a plain (unguided) model; ``n_envs`` only when not 1 (models
+    trained before the setting existed stay valid)."""
     return ({"method": "baseline", "env_id": env_id, "timesteps": timesteps, "seed": seed, "max_steps": max_steps,
-             algo: algo_config.to_dict()} | methods.algo_identity(algo) | policy_obs_identity)
+             algo: algo_config.to_dict()} | methods.algo_identity(algo) | policy_obs_identity
+            | ({"n_envs": n_envs} if n_envs != 1 else {}))
 
 
 def model_card(*, name: str, training: dict, teacher: str | None, labels_digest: str | None, path: Path,

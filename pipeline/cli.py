@@ -70,13 +70,14 @@ def rollout(
     granularity: Granularity = DEFAULT_GRANULARITY,
     sim: Sim = DEFAULT_SIM,
     policy_obs: PolicyObs = DEFAULT_POLICY_OBS,
+    n_envs: NEnvs = defaults.N_ENVS,
 ) -> None:
     """Train (or reuse) the baseline PPO, roll it out, write trajectories/run=<id>/part-<n>.parquet."""
     from pipeline.stages.rollout import RolloutConfig, run
 
     run(RolloutConfig(home=str(home), env_id=env, timesteps=timesteps, episodes=episodes, seed=seed,
                       max_steps=max_steps, deterministic=deterministic, granularity=granularity, sim=sim,
-                      policy_obs=policy_obs), log=err)
+                      policy_obs=policy_obs, n_envs=n_envs), log=err)
 
 
 @app.command()

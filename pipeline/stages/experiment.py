@@ -28,13 +28,14 @@ from pathlib import Path
 from tqdm import tqdm
 
 from labels.store import LabelStore, StoreBusyError
-from pipeline.infra.common import check_env_and_sim, Artifacts, BadInput, check_positive, check_protocol, config_hash, file_sha256
+from pipeline.infra.common import (check_env_and_sim, Artifacts, BadInput, check_n_envs, check_positive, check_protocol,
+                                   config_hash, file_sha256)
 from labels.vocab import EVAL_RANGES
 from pipeline.infra import backends
 from pipeline import defaults, methods
 from pipeline.stages import evaluate
 from pipeline.stages.evaluate import EvaluateConfig, eval_run_id, evaluate_policy
-from pipeline.stages.retrain import CurveSpec, RetrainConfig, check_n_envs, load_labels, train
+from pipeline.stages.retrain import CurveSpec, RetrainConfig, load_labels, train
 from trainer.algos.hyperparams import PPOConfig
 from trainer.envs.factory import DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS
 from labels.vocab import DEFAULT_GRANULARITY

@@ -24,7 +24,8 @@ from labels.teachers.gates import passes as gate_passes
 from labels.vocab import CURVE
 from pipeline import cards, defaults, methods
 from labels.store import LabelStore, StoreBusyError, labels_digest
-from pipeline.infra.common import check_env_and_sim, Artifacts, BadInput, atomic_write_json, check_model_name, check_positive, check_protocol, temp_path_for, to_jsonable
+from pipeline.infra.common import (check_env_and_sim, Artifacts, BadInput, atomic_write_json, check_model_name, check_n_envs,
+                                   check_positive, check_protocol, temp_path_for, to_jsonable)
 from trainer.envs.factory import (DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS, check_policy_obs, lanes_count,
                          make_env, make_vec_env, policy_obs_identity)
 from labels.teachers.preferences import resolve as resolve_preference
@@ -192,7 +193,7 @@ class RetrainConfig:
         if self.method == "baseline":  # the rollout's baseline's identity, so either reuses the other's model
             return cards.baseline_identity(env_id=self.env_id, timesteps=self.timesteps, seed=self.seed,
                                            max_steps=self.max_steps, algo=self.algo, algo_config=getattr(self, self.algo),
-                                           policy_obs_identity=seen) | self._n_envs_identity()
+                                           policy_obs_identity=seen, n_envs=self.n_envs)
         d = to_jsonable(self) | {self.algo: getattr(self, self.algo).to_dict()}
         for k in ("home", "name", "force", "sim", "only_keys", "data_runs", "algo", "policy_obs", "bc",
                   *(set(methods.ALGOS) - {self.algo})):
@@ -211,20 +212,6 @@ class RetrainConfig:
             if name in d and d[name] == value:
                 d.pop(name)
         return d
-
-    def _n_envs_identity(self) -> dict:
-        return {} if self.n_envs == 1 else {"n_envs": self.n_envs}
-
-
-def check_n_envs(n_envs: int, algos: list[str], n_steps: int) -> None:
-    """``--n-envs``: at least 1, above 1 on PPO only (for now), and a divisor of PPO's n_steps
-    (each env's rollout is n_steps / n_envs, so an update sees as many steps as with 1)."""
-    if n_envs < 1:
-        raise BadInput(f"--n-envs must be at least 1, got {n_envs}")
-    if n_envs > 1 and set(algos) != {"ppo"}:
-        raise BadInput(f"--n-envs above 1 trains PPO backbones only so far, not {', '.join(sorted(set(algos) - {'ppo'}))}")
-    if n_steps % n_envs:
-        raise BadInput(f"--n-envs must divide PPO's n_steps ({n_steps}), got {n_envs}")
 
 
 IDENTITY_OMITS = {"on_miss": "none", "kick_final": 0.0, "n_envs": 1}

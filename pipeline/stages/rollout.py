@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import gymnasium as gym
@@ -28,6 +28,7 @@ from pipeline.infra.common import (
     BadInput,
     atomic_write_json,
     check_env_and_sim,
+    check_n_envs,
     check_positive,
     check_protocol,
     config_hash,
@@ -70,10 +71,13 @@ class RolloutConfig:
     policy_obs: str = DEFAULT_POLICY_OBS
     """What the baseline policy sees: kinematics or scene (plus the caption's slots). The Parquet ``obs``
     column is the Kinematics observation either way; a scene run's identity names it."""
+    n_envs: int = defaults.N_ENVS
+    """Envs the baseline trains on at once (one batch on the fast simulator; RetrainConfig.n_envs)."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def validate(self) -> None:
         check_env_and_sim(self.env_id, self.sim)
+        check_n_envs(self.n_envs, ["ppo"], self.ppo.n_steps)
         try:
             check_policy_obs(self.policy_obs)
         except ValueError as exc:
@@ -88,14 +92,15 @@ class RolloutConfig:
 
 def identity_config(cfg: RolloutConfig) -> dict:
     """The settings that make a rollout what it is: not where it is stored, not which simulator."""
-    d = {k: v for k, v in to_jsonable(cfg).items() if k not in ("sim", "policy_obs")} | {"home": None}
-    return d | policy_obs_identity(cfg.policy_obs, cfg.granularity)
+    d = {k: v for k, v in to_jsonable(cfg).items() if k not in ("sim", "policy_obs", "n_envs")} | {"home": None}
+    return d | policy_obs_identity(cfg.policy_obs, cfg.granularity) | ({"n_envs": cfg.n_envs} if cfg.n_envs != 1 else {})
 
 
 def baseline_training_config(cfg: RolloutConfig) -> dict:
     return cards.baseline_identity(env_id=cfg.env_id, timesteps=cfg.timesteps, seed=cfg.seed, max_steps=cfg.max_steps,
                                    algo="ppo", algo_config=cfg.ppo,
-                                   policy_obs_identity=policy_obs_identity(cfg.policy_obs, cfg.granularity))
+                                   policy_obs_identity=policy_obs_identity(cfg.policy_obs, cfg.granularity),
+                                   n_envs=cfg.n_envs)
 
 
 def ensure_baseline(cfg: RolloutConfig, art: Artifacts, log=print):
@@ -116,9 +121,9 @@ def ensure_baseline(cfg: RolloutConfig, art: Artifacts, log=print):
     if path.exists() and card_path.exists():
         log(f"rollout: {path} was trained with another config; training a new baseline")
     started = time.time()
-    venv = make_vec_env(cfg.env_id, n_envs=1, seed=cfg.seed, max_steps=cfg.max_steps, sim=cfg.sim,
+    venv = make_vec_env(cfg.env_id, n_envs=cfg.n_envs, seed=cfg.seed, max_steps=cfg.max_steps, sim=cfg.sim,
                         policy_obs=cfg.policy_obs, granularity=cfg.granularity)
-    model = make_ppo(venv, seed=cfg.seed, config=cfg.ppo)
+    model = make_ppo(venv, seed=cfg.seed, config=replace(cfg.ppo, n_steps=cfg.ppo.n_steps // cfg.n_envs))
     stats = GuidanceLogger()
     model.learn(cfg.timesteps, callback=[stats, TrainingProgress(cfg.timesteps, "baseline PPO")])
     venv.close()

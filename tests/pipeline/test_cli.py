@@ -72,6 +72,7 @@ BAD_INPUT = [
     pytest.param(("retrain", "-m", "il", "--algo", "dqn", "--n-envs", "2"), "PPO backbones only",
                  id="retrain-n-envs-dqn"),
     pytest.param(("experiment", "--n-envs", "0"), "--n-envs must be at least 1", id="experiment-n-envs-0"),
+    pytest.param(("rollout", "--n-envs", "0"), "--n-envs must be at least 1", id="rollout-n-envs-0"),
 ]
 
 

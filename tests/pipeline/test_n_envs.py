@@ -77,3 +77,16 @@ def test_guidance_terms_on_a_batch_are_those_of_the_envs_stepped_one_by_one(labe
             assert ia["guidance"] == ib["guidance"] and ia.get("state_key") == ib.get("state_key")
             terms += len(ia["guidance"])
     assert terms >= 2 * 3 * 40  # imitation and shaping, every step
+
+
+def test_the_rollout_baseline_on_a_batch_is_the_retrain_baseline_and_its_run_identity_names_it():
+    from pipeline.stages import rollout
+
+    one = rollout.RolloutConfig(env_id=FAST)
+    four = rollout.RolloutConfig(env_id=FAST, n_envs=4)
+    assert rollout.identity_config(four) == rollout.identity_config(one) | {"n_envs": 4}
+    assert "n_envs" not in rollout.identity_config(one)  # rollouts made before the setting keep their run ids
+    for n in (1, 4):
+        assert rollout.baseline_training_config(rollout.RolloutConfig(env_id=FAST, n_envs=n)) == \
+            retrain.RetrainConfig(method="baseline", env_id=FAST, n_envs=n,
+                                  timesteps=rollout.RolloutConfig().timesteps).training_config()
