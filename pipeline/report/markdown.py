@@ -32,7 +32,7 @@ from labels.store.report_sql import (
 )
 from labels.teachers.prompts import DEFAULT_PROMPT_SET
 from labels.vocab import ACTION_NAMES, CURVE, DEFAULT_POLICY_OBS, EVAL_RANGES
-from pipeline import methods as registry
+from pipeline import defaults, methods as registry
 from pipeline.infra.common import Artifacts, BadInput, atomic_write_text
 from pipeline.report import stats
 from pipeline.stages.evaluate import PAPER_TABLE1, anchors, normalised_score, policy_label
@@ -160,7 +160,8 @@ def pipeline_commands(store: LabelStore) -> list[str]:
             seen = c.get("policy_obs", "kinematics")
             cmd = (f"llmppo rollout --env {c['env_id']} --timesteps {c['timesteps']} --episodes {c['episodes']} "
                    f"--seed {c['seed']} --granularity {c['granularity']}"
-                   + (f" --policy-obs {seen}" if seen != DEFAULT_POLICY_OBS else ""))
+                   + (f" --policy-obs {seen}" if seen != DEFAULT_POLICY_OBS else "")
+                   + (f" --n-envs {c['n_envs']}" if c.get("n_envs", 1) != defaults.N_ENVS else ""))
         else:
             if c.get("dry_run") or c.get("export_batch"):
                 continue
@@ -894,6 +895,7 @@ def experiment_command(run: dict | None) -> str | None:
     seen = run.get("policy_obs", "kinematics")  # runs from before the setting drove on Kinematics
     algos += f" --policy-obs {seen}" if seen != DEFAULT_POLICY_OBS else ""
     algos += f" --teacher {run['teacher']}" if run.get("teacher", "rules") != "rules" else ""
+    algos += f" --n-envs {run['n_envs']}" if run.get("n_envs", 1) != defaults.N_ENVS else ""
     return (f"llmppo experiment --name {run['name']} --methods {','.join(run['methods'])}{algos}{seeds} "
             f"--seeds {','.join(map(str, run['seeds']))} --env {run['env_id']} --timesteps {run['timesteps']} "
             f"--eval-episodes {run['eval_episodes']} --curve-every {run['curve']['every']} "

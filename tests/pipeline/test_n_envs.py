@@ -90,3 +90,12 @@ def test_the_rollout_baseline_on_a_batch_is_the_retrain_baseline_and_its_run_ide
         assert rollout.baseline_training_config(rollout.RolloutConfig(env_id=FAST, n_envs=n)) == \
             retrain.RetrainConfig(method="baseline", env_id=FAST, n_envs=n,
                                   timesteps=rollout.RolloutConfig().timesteps).training_config()
+
+
+def test_the_generated_commands_name_n_envs_when_it_is_not_the_default():
+    from pipeline.report.markdown import experiment_command
+
+    run = {"name": "x", "methods": ["il"], "seeds": [0], "env_id": FAST, "timesteps": 256, "eval_episodes": 2,
+           "curve": {"every": 128, "episodes": 1}, "policy_obs": "scene"}
+    assert "--n-envs" not in experiment_command(run)
+    assert " --n-envs 8 " in experiment_command(run | {"n_envs": 8})
