@@ -471,10 +471,10 @@ def _sr_vs_speed(plt, data: dict):
     """
     fig, ax = plt.subplots(figsize=(8, 5.5))
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    defaults = [c for c in data["cells"] if c["setting"] is None]
+    default_cells = [c for c in data["cells"] if c["setting"] is None]
     for i, m in enumerate(sorted(data["methods"], key=lambda m: _method_rank(m["method"]))):
         color = colors[i % len(colors)]
-        pts = [c for c in defaults if c["method"] == m["method"]]
+        pts = [c for c in default_cells if c["method"] == m["method"]]
         ax.scatter([c["mean_speed"] for c in pts], [c["sr"] for c in pts], color=color, alpha=0.45, s=22)
         ax.scatter([m["mean_speed"]], [m["sr"]], color=color, s=140, marker="D", edgecolor="black",
                    label=f"{m['method']} (mean of {m['seeds']})")
