@@ -82,6 +82,12 @@ def test_one_lane_index_of_several_roads_gives_each_vehicle_its_stock_neighbours
             want = Road.neighbour_vehicles(v.road, v, lane_index)
             got = tuple(batch.vehicle(r) if r >= 0 else None for r in (front, rear))
             assert got[0] is want[0] and got[1] is want[1], (row, lane_index)
+    # a frame with a NaN coordinate asks the lane tables one at a time: the same answers
+    columns = np.repeat(np.arange(len(batch.lanes)), len(rows))
+    everyone = np.tile(rows, len(batch.lanes))
+    index = batch._index
+    for got, want in zip(index._one_lane_at_a_time(columns, everyone), index.neighbours(columns, everyone)):
+        assert np.array_equal(got, want)
 
 
 def test_batched_mobil_matches_stock_mobil():
@@ -122,19 +128,24 @@ def test_rectangles_apart_only_where_the_stock_test_is_certain():
 
     env = _fast_scene(0, 1)
     rng = np.random.default_rng(0)
-    a, b = Vehicle(env.road, [0.0, 0.0]), Vehicle(env.road, [0.0, 0.0])
-    apart = 0
+    pairs = []
     for _ in range(3000):
+        a, b = Vehicle(env.road, [0.0, 0.0]), Vehicle(env.road, [0.0, 0.0])
         a.position = np.array([rng.uniform(0, 1000), rng.uniform(0, 12)])
         b.position = a.position + rng.uniform(-8, 8, 2)
         a.heading, b.heading = rng.normal(0, 0.3, 2)
         a.speed, b.speed = rng.uniform(-5, 40, 2)
-        dt = 1 / 15
-        said = fast_kernels.rectangles_apart(
-            (*a.position, a.heading, a.speed, a.LENGTH / 2, a.WIDTH / 2),
-            (*b.position, b.heading, b.speed, b.LENGTH / 2, b.WIDTH / 2), dt, 1e-3,
-        )
-        if said:
+        pairs.append((a, b))
+    dt = 1 / 15
+
+    def columns(vs):
+        return tuple(np.array(x, dtype=float) for x in zip(*[(*v.position, v.heading, v.speed, v.LENGTH / 2,
+                                                                v.WIDTH / 2) for v in vs]))
+
+    said = fast_kernels.rectangles_apart_arrays(columns([a for a, _ in pairs]), columns([b for _, b in pairs]), dt, 1e-3)
+    apart = 0
+    for (a, b), is_apart in zip(pairs, said.tolist()):
+        if is_apart:
             apart += 1
             intersecting, will_intersect, _ = utils.are_polygons_intersecting(
                 a.polygon(), b.polygon(), a.velocity * dt, b.velocity * dt)

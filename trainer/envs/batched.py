@@ -21,17 +21,10 @@ class BatchedVecEnv(DummyVecEnv):
 
     def __init__(self, env_fns: list) -> None:
         super().__init__(env_fns)
-        bases = [env.unwrapped for env in self.envs]
-        kinds = {type(base) for base in bases}
-        if len(kinds) != 1 or not issubclass(kinds.pop(), _FastSimulation):
-            names = sorted({base.spec.id if base.spec else type(base).__name__ for base in bases})
-            raise ValueError(f"a batch steps copies of one fast env, got {', '.join(names)}")
-        if any(_frames(base.config) != _frames(bases[0].config) for base in bases):
-            raise ValueError("a batch's envs must share simulation and policy frequencies")
-        for env in self.envs:
-            if _transforms_actions(env):
-                raise ValueError(f"{env} changes actions on their way to the simulator; it cannot be batched")
-        self.bases = bases
+        problem = batch_problem(self.envs)
+        if problem:
+            raise ValueError(problem)
+        self.bases = [env.unwrapped for env in self.envs]
 
     def step_wait(self):
         actions = [self.actions[i] for i in range(self.num_envs)]
@@ -55,15 +48,29 @@ def step_envs(envs: list, actions: list) -> list[tuple]:
     """``env.step(action)`` for each env, the frames of the fast ones of one kind simulated as
     one batch first; each result is the one the env gives alone."""
     bases = [env.unwrapped for env in envs]
-    batchable = (len(envs) > 1 and len({type(b) for b in bases}) == 1 and isinstance(bases[0], _FastSimulation)
-                 and isinstance(bases[0].road, FastRoad) and not any(_transforms_actions(env) for env in envs))
-    if batchable:
+    if len(envs) > 1 and batch_problem(envs) is None and isinstance(bases[0].road, FastRoad):
         presimulate(bases, actions)
     try:
         return [env.step(action) for env, action in zip(envs, actions)]
     finally:
         for base in bases:
             base._presimulated = None
+
+
+def batch_problem(envs: list) -> str | None:
+    """Why these envs cannot simulate as one batch, or None: they must be copies of one fast
+    env with one frame rate, and no wrapper may change actions on their way to it."""
+    bases = [env.unwrapped for env in envs]
+    kinds = {type(base) for base in bases}
+    if len(kinds) != 1 or not issubclass(kinds.pop(), _FastSimulation):
+        names = sorted({base.spec.id if base.spec else type(base).__name__ for base in bases})
+        return f"a batch steps copies of one fast env, got {', '.join(names)}"
+    if any(_frames(base.config) != _frames(bases[0].config) for base in bases):
+        return "a batch's envs must share simulation and policy frequencies"
+    for env in envs:
+        if _transforms_actions(env):
+            return f"{env} changes actions on their way to the simulator; it cannot be batched"
+    return None
 
 
 def _frames(config: dict) -> tuple:

@@ -3,12 +3,12 @@ need highway-env's own ``handle_collisions``, in the stock (i, j > i) order.
 
 A pair left out is one for which the stock check provably does nothing: its spherical
 pre-check fails (by more than ``margin``, far above rounding), or one vehicle's axes
-separate the two rectangles (``fast_kernels.rectangles_apart``).
+separate the two rectangles (``fast_kernels.rectangles_apart_arrays``).
 """
 
 from __future__ import annotations
 
-import math
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -35,41 +35,15 @@ def all_candidate_pairs(vehicles: list, dt: float, position: np.ndarray, speed: 
     return list(zip(*(index.tolist() for index in np.nonzero(maybe))))
 
 
-def close_pairs(vehicles: list, dt: float, position: np.ndarray, speed: np.ndarray, margin: float) -> list:
-    """The pairs that may pass the stock pre-check *and* its rectangle test, sorted.
-
-    Finite positions only. A pair more than the largest pre-check radius apart in x
-    is further apart than that in distance: the sweep over the x-sorted vehicles
-    stops there. The rest get the pre-check with ``margin`` in plain floats
-    (conservative, so libm's rounding does not matter), then
-    ``fast_kernels.rectangles_apart``'s separating-axis bound.
-    """
-    xs, ys = position[:, 0].tolist(), position[:, 1].tolist()
-    speeds = speed.tolist()
-    diagonal = [v.diagonal for v in vehicles]
-    window = max(diagonal) + max(abs(s) for s in speeds) * dt + margin
-    order = sorted(range(len(vehicles)), key=xs.__getitem__)
-    pairs = []
-    for rank, a in enumerate(order):
-        xa = xs[a]
-        for b in order[rank + 1:]:
-            if xs[b] - xa > window:
-                break
-            i, j = (a, b) if a < b else (b, a)
-            vi, vj = vehicles[i], vehicles[j]
-            if not ((vi.check_collisions or vj.check_collisions) and vi.collidable and vj.collidable):
-                continue
-            reach = (diagonal[i] + diagonal[j]) / 2 + abs(speeds[i]) * dt + margin
-            if math.hypot(xs[j] - xs[i], ys[j] - ys[i]) > reach:
-                continue
-            if fast_kernels.rectangles_apart(
-                (xs[i], ys[i], float(vi.heading), speeds[i], vi.LENGTH / 2, vi.WIDTH / 2),
-                (xs[j], ys[j], float(vj.heading), speeds[j], vj.LENGTH / 2, vj.WIDTH / 2), dt, margin,
-            ):
-                continue
-            pairs.append((i, j))
-    pairs.sort()
-    return pairs
+def vehicle_arrays(vehicles: list, position: np.ndarray, speed: np.ndarray) -> SimpleNamespace:
+    """``COLLISION_ARRAYS`` of vehicles that keep their own attributes (a frame off the batch path)."""
+    return SimpleNamespace(
+        position=position, speed=speed, heading=np.array([v.heading for v in vehicles], dtype=float),
+        diagonal=np.array([v.diagonal for v in vehicles], dtype=float),
+        half_length=np.array([v.LENGTH / 2 for v in vehicles], dtype=float),
+        half_width=np.array([v.WIDTH / 2 for v in vehicles], dtype=float),
+        checks=np.array([bool(v.check_collisions) for v in vehicles], dtype=bool),
+        collidable=np.array([bool(v.collidable) for v in vehicles], dtype=bool))
 
 
 COLLISION_ARRAYS = ("position", "speed", "heading", "diagonal", "half_length", "half_width", "checks", "collidable")
@@ -77,11 +51,16 @@ COLLISION_ARRAYS = ("position", "speed", "heading", "diagonal", "half_length", "
 
 
 def close_pairs_of(states: list, dt: float, margin: float) -> list[np.ndarray]:
-    """``close_pairs`` for each ``RoadState`` (trainer/envs/fastsim/state.py) of a batch, in
-    numpy and in one pass over all of them: each road's sorted (i, j > i) rows. Each test only
-    drops a pair whose stock check is certain to do nothing (by more than ``margin``), so
-    numpy's rounding, not libm's, is as good as the plain floats'. The roads are laid end to
-    end along x, far enough apart that no pair spans two of them (finite positions only)."""
+    """The pairs of each road that may pass the stock pre-check *and* its rectangle test, as
+    sorted (i, j > i) rows, for the ``COLLISION_ARRAYS`` of several roads (``RoadState``s,
+    trainer/envs/fastsim/state.py, or ``vehicle_arrays``) in one pass. Finite positions only.
+
+    A pair further apart in x than the largest pre-check radius is further apart than that
+    in distance, so an x-sorted sweep stops there; the rest get the pre-check with
+    ``margin``, then ``fast_kernels.rectangles_apart_arrays``'s separating-axis bound. Each
+    test only drops a pair whose stock check is certain to do nothing (by more than
+    ``margin``), so numpy's rounding cannot matter. The roads are laid end to end along x,
+    far enough apart that no pair spans two of them."""
     x_all = [state.position[:, 0] for state in states]
     a = {name: np.concatenate([getattr(state, name) for state in states]) for name in COLLISION_ARRAYS}
     sizes = [len(x) for x in x_all]

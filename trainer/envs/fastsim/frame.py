@@ -46,11 +46,18 @@ def on_lane_sorted(lane: AbstractLane, s: np.ndarray, lateral: np.ndarray) -> np
     """Rows whose coordinates pass ``lane.on_lane(..., margin=1)``, sorted by (s, row):
     ``on_lane``'s own comparisons, and ``lexsort`` is stable with -0.0 tying 0.0 as in
     Python's sort."""
-    with np.errstate(invalid="ignore"):
-        on = (np.abs(lateral) <= lane.width_at(0) / 2 + 1) & (-lane.VEHICLE_LENGTH <= s)
-        on &= s < lane.length + lane.VEHICLE_LENGTH
-    rows = np.flatnonzero(on)
+    rows = np.flatnonzero(on_lanes([lane], s[:, None], lateral[:, None])[:, 0])
     return rows[np.lexsort((rows, s[rows]))]
+
+
+def on_lanes(lanes: list, s: np.ndarray, lateral: np.ndarray) -> np.ndarray:
+    """``lane.on_lane(..., margin=1)``'s own comparisons, from the (vehicle, lane) coordinate
+    tables ``s`` and ``lateral`` of ``lanes``."""
+    half_width = np.array([lane.width_at(0) / 2 + 1 for lane in lanes])
+    back = np.array([-lane.VEHICLE_LENGTH for lane in lanes])
+    end = np.array([lane.length + lane.VEHICLE_LENGTH for lane in lanes])
+    with np.errstate(invalid="ignore"):
+        return (np.abs(lateral) <= half_width) & (back <= s) & (s < end)
 
 
 class BatchFrame:
@@ -100,6 +107,10 @@ class BatchFrame:
             clipped = np.clip(self.target_speed, 0, limit)
             return np.where(0 > speed, 0.0, speed) / np.abs(fast_kernels.not_zero(clipped))
 
+    def targets(self) -> np.ndarray:
+        """Every row's target lane column now (``frame.decide`` changes them during act())."""
+        return np.concatenate([state.target for state in self.states])
+
     def vehicle(self, row: int):
         k = int(self.road_of[row])
         return self.states[k].vehicles[row - self.offsets[k]]
@@ -130,10 +141,7 @@ class LaneIndex:
         if self.nan:
             return
         n_lanes = len(batch.lanes)
-        width = np.array([lane.width_at(0) / 2 + 1 for _, lane, *_ in batch.lanes])
-        length = np.array([lane.length + lane.VEHICLE_LENGTH for _, lane, *_ in batch.lanes])
-        back = np.array([-lane.VEHICLE_LENGTH for _, lane, *_ in batch.lanes])
-        on = (np.abs(batch.lateral) <= width) & (back <= s) & (s < length)
+        on = on_lanes([lane for _, lane, *_ in batch.lanes], s, batch.lateral)
         unique, rank = np.unique(s, return_inverse=True)
         self.span = len(unique) + 1
         group = batch.road_of[:, None] * n_lanes + np.arange(n_lanes)[None, :]
@@ -191,9 +199,7 @@ class Frame:
         state = self.state = batch.states[k]
         self.row_of = state.row_of
         self.lanes, self.column = state.lanes, state.column
-        for name in ("heading", "speed", "position", "direction", "velocity", "s", "lateral", "ratio"):
-            setattr(self, name, getattr(batch, name)[lo:hi])
-        self.lane_heading = batch.lane_heading
+        self.position, self.s, self.lateral = batch.position[lo:hi], batch.s[lo:hi], batch.lateral[lo:hi]
         self._tables: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._s_rows = None
 
@@ -202,9 +208,6 @@ class Frame:
         if self._s_rows is None:
             self._s_rows = self.s.tolist()
         return self._s_rows
-
-    def free_ratio(self, ego) -> float:
-        return self.ratio[self.row_of[id(ego)]]
 
     def table(self, column: int) -> tuple[np.ndarray, np.ndarray]:
         """The lane's on-lane vehicles as (s, row), sorted by (s, row): ``_lane_table``."""
@@ -243,12 +246,6 @@ class Frame:
         start = np.searchsorted(s_sorted, self.s[rows, column], side="left")
         first = np.searchsorted(s_sorted, s_sorted[np.maximum(start - 1, 0)], side="left")
         return np.where(start > 0, on[first], -1)
-
-    def lane_distance(self, ego, other) -> float:
-        """``ego.lane_distance_to(other)``: along the ego's lane."""
-        s = self.s_rows
-        column = self.column[ego.lane_index]
-        return s[self.row_of[id(other)]][column] - s[self.row_of[id(ego)]][column]
 
 
 def decide(road, frame: Frame) -> None:

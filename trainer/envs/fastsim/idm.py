@@ -56,7 +56,7 @@ def mobil_decisions(batch: BatchFrame) -> dict:
     idm = FastIDMVehicle
     with np.errstate(invalid="ignore"):
         due = (batch.is_idm & ~batch.crashed & batch.lane_change & ~batch.has_route
-               & (batch.lane == np.concatenate([state.target for state in batch.states]))
+               & (batch.lane == batch.targets())
                & (idm.LANE_CHANGE_DELAY < batch.timer) & ~(np.abs(batch.speed) < 1))
     rows = np.flatnonzero(due)
     batch.asked, batch.plans = set(rows.tolist()), {}
@@ -115,7 +115,7 @@ def act(batch: BatchFrame) -> None:
     egos = np.flatnonzero(batch.controlled)
     if not len(rows) and not len(egos):
         return
-    target_all = np.concatenate([state.target for state in batch.states])
+    target_all = batch.targets()
     own, target = batch.lane[rows], target_all[rows]
     changing = own != target
     fronts, _ = batch.neighbours(np.concatenate([own, target[changing]]), np.concatenate([rows, rows[changing]]))

@@ -32,7 +32,6 @@ Only a NaN's sign bit is not compared: nothing in highway-env can observe it.
 from __future__ import annotations
 
 import functools
-import math
 
 import numpy as np
 from highway_env import utils
@@ -115,10 +114,10 @@ def closest_axis_lanes(px, py, heading, lanes):
     return np.argmin(distances, axis=1)
 
 
-def rectangles_apart(a, b, dt, margin) -> bool:
-    """Whether one of vehicle a's two axes separates the rectangles of a and b by more
-    than ``margin``, even after a moves by its displacement relative to b; ``a`` and ``b``
-    are (x, y, heading, speed, half_length, half_width).
+def rectangles_apart_arrays(a, b, dt, margin) -> np.ndarray:
+    """Per pair, whether one of vehicle a's two axes separates the rectangles of a and b by
+    more than ``margin``, even after a moves by its displacement relative to b; ``a`` and
+    ``b`` are (x, y, heading, speed, half_length, half_width) arrays.
 
     ``utils.are_polygons_intersecting`` tests the edge normals of both polygons, a's among
     them; on an axis where both the static and the swept intervals are apart, it clears
@@ -127,24 +126,9 @@ def rectangles_apart(a, b, dt, margin) -> bool:
     a's axes is ``l |cos dh| + w |sin dh|`` and ``l |sin dh| + w |cos dh|``) and the sweep
     is bounded by the whole relative displacement. The stock polygons differ from these
     exact rectangles by rounding (~1e-11 m at 10 km), far below ``margin``: this decides
-    only a test whose stock answer is then certain, so libm's rounding cannot matter.
+    only a test whose stock answer is then certain, so rounding cannot matter.
     NaN gives False (the pair keeps the stock check).
     """
-    xa, ya, ha, va, la, wa = a
-    xb, yb, hb, vb, lb, wb = b
-    cos_a, sin_a = math.cos(ha), math.sin(ha)
-    cos_b, sin_b = math.cos(hb), math.sin(hb)
-    dh = hb - ha
-    abs_cos, abs_sin = abs(math.cos(dh)), abs(math.sin(dh))
-    rx, ry = xb - xa, yb - ya
-    sx, sy = (va * cos_a - vb * cos_b) * dt, (va * sin_a - vb * sin_b) * dt
-    along = abs(rx * cos_a + ry * sin_a) - abs(sx * cos_a + sy * sin_a) - (la + lb * abs_cos + wb * abs_sin)
-    across = abs(ry * cos_a - rx * sin_a) - abs(sy * cos_a - sx * sin_a) - (wa + lb * abs_sin + wb * abs_cos)
-    return along > margin or across > margin
-
-
-def rectangles_apart_arrays(a, b, dt, margin) -> np.ndarray:
-    """``rectangles_apart`` per element, on arrays (the same conservative bound)."""
     xa, ya, ha, va, la, wa = a
     xb, yb, hb, vb, lb, wb = b
     cos_a, sin_a = np.cos(ha), np.sin(ha)

@@ -355,6 +355,7 @@ class FastRoad(Road):
             return False
         if fast_kernels.batch_problem() is not None:
             return False
+        columns = self.network.axis_column()
         for v in self.vehicles:
             kind = type(v)
             if v.road is not self:
@@ -364,7 +365,6 @@ class FastRoad(Road):
                     return False
             elif kind not in frame_batch.PLAIN_KINDS:
                 return False
-            columns = self.network.axis_column()
             if v.lane_index not in columns or getattr(v, "target_lane_index", v.lane_index) not in columns:
                 return False
         return True
@@ -397,7 +397,8 @@ class FastRoad(Road):
             speed = np.array([v.speed for v in vehicles], dtype=float)
         if np.isfinite(position).all() and all(type(v)._is_colliding is RoadObject._is_colliding
                                                and type(v).polygon is RoadObject.polygon for v in vehicles):
-            pairs = fast_collisions.close_pairs(vehicles, dt, position, speed, COLLISION_MARGIN)
+            arrays = fast_collisions.vehicle_arrays(vehicles, position, speed)
+            pairs = fast_collisions.close_pairs_of([arrays], dt, COLLISION_MARGIN)[0].tolist()
         else:
             pairs = fast_collisions.all_candidate_pairs(vehicles, dt, position, speed, COLLISION_MARGIN)
         for i, j in pairs:  # (i, j > i) row-major: the stock order
@@ -424,7 +425,6 @@ class _FastSimulation:
         if type(self.observation_type) is KinematicObservation and FastKinematicObservation.supports(config):
             self.observation_type = FastKinematicObservation(self, **config)
             self.observation_space = self.observation_type.space()
-
 
     _presimulated = None  # (steps, action) after a batch (trainer/envs/fastsim/batch.py) ran this step's frames
 

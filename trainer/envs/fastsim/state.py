@@ -29,9 +29,9 @@ class RoadState:
         self.row_of = {id(v): k for k, v in enumerate(vehicles)}
         self.is_idm = np.array([type(v) is FastIDMVehicle for v in vehicles], dtype=bool)
         self.is_controlled = np.array([isinstance(v, ControlledVehicle) for v in vehicles], dtype=bool)
+        """Who ``change_lane_policy``'s abort check looks at (``isinstance(v, ControlledVehicle)``)."""
         self.controlled = np.array([_acts_as_controlled(v) for v in vehicles], dtype=bool)
         """Vehicles whose act() without a meta-action is ``ControlledVehicle.act``'s control alone (the ego)."""
-        """Who ``change_lane_policy``'s abort check looks at (``isinstance(v, ControlledVehicle)``)."""
         self.idm_rows = np.flatnonzero(self.is_idm)
         self.plain_rows = np.flatnonzero(~self.is_idm).tolist()
         self.position = np.array([v.position for v in vehicles], dtype=float).reshape(n, 2)
