@@ -62,11 +62,11 @@ def step_roads(roads: list, dt: float) -> None:
         states.append((road, state))
     if not states:
         return
-    lanes = states[0][1].lanes
-    if all(_geometry(state.lanes) == _geometry(lanes) for _, state in states):
+    first = states[0][1]
+    if all(_geometry(state.lanes) == _geometry(first.lanes) for _, state in states):
         merged = SimpleNamespace(**{name: np.concatenate([getattr(s, name) for _, s in states])
                                     for name in frame_batch.STEP_ARRAYS})
-        frame_batch.step_kernels(merged, dt, lanes)
+        frame_batch.step_kernels(merged, dt, first.geometry)
         start = 0
         for _, state in states:
             end = start + len(state.vehicles)
@@ -75,7 +75,7 @@ def step_roads(roads: list, dt: float) -> None:
             start = end
     else:
         for _, state in states:
-            frame_batch.step_kernels(state, dt, state.lanes)
+            frame_batch.step_kernels(state, dt, state.geometry)
     for _, state in states:
         frame_batch.step_end(state, dt)
     together = [(road, state) for road, state in states if road._collides_in_batch(state)]

@@ -61,14 +61,20 @@ def close_pairs_of(states: list, dt: float, margin: float) -> list[np.ndarray]:
     test only drops a pair whose stock check is certain to do nothing (by more than
     ``margin``), so numpy's rounding cannot matter. The roads are laid end to end along x,
     far enough apart that no pair spans two of them."""
-    x_all = [state.position[:, 0] for state in states]
-    a = {name: np.concatenate([getattr(state, name) for state in states]) for name in COLLISION_ARRAYS}
-    sizes = [len(x) for x in x_all]
+    alone = len(states) == 1
+    if alone:
+        a = {name: getattr(states[0], name) for name in COLLISION_ARRAYS}
+    else:
+        a = {name: np.concatenate([getattr(state, name) for state in states]) for name in COLLISION_ARRAYS}
+    sizes = [len(state.position) for state in states]
     road_of = np.repeat(np.arange(len(states)), sizes)
     x, y, speed = a["position"][:, 0], a["position"][:, 1], a["speed"]
     window = a["diagonal"].max() + np.abs(speed).max() * dt + margin
-    spacing = 2 * (np.abs(x).max() + window) + 1
-    laid = x + road_of * spacing  # only for the sweep window: rounding here is far below margin
+    if alone:
+        laid = x
+    else:
+        spacing = 2 * (np.abs(x).max() + window) + 1
+        laid = x + road_of * spacing  # only for the sweep window: rounding here is far below margin
     order = np.argsort(laid, kind="stable")
     xs = laid[order]
     n = len(x)
@@ -79,7 +85,9 @@ def close_pairs_of(states: list, dt: float, margin: float) -> list[np.ndarray]:
     first, second = order[a_rank], order[b_rank]
     i, j = np.minimum(first, second), np.maximum(first, second)
     checks, collidable, diagonal = a["checks"], a["collidable"], a["diagonal"]
-    keep = (road_of[i] == road_of[j]) & (checks[i] | checks[j]) & collidable[i] & collidable[j]
+    keep = (checks[i] | checks[j]) & collidable[i] & collidable[j]
+    if not alone:
+        keep &= road_of[i] == road_of[j]
     reach = (diagonal[i] + diagonal[j]) / 2 + np.abs(speed[i]) * dt + margin
     keep &= ~(np.hypot(x[j] - x[i], y[j] - y[i]) > reach)
     i, j = i[keep], j[keep]
@@ -90,6 +98,8 @@ def close_pairs_of(states: list, dt: float, margin: float) -> list[np.ndarray]:
     i, j = i[~apart], j[~apart]
     order = np.lexsort((j, i))
     i, j = i[order], j[order]
+    if alone:
+        return [np.stack([i, j], axis=1)]
     offsets = np.concatenate([[0], np.cumsum(sizes)])
     bounds = np.searchsorted(i, offsets)
     return [np.stack([i[lo:hi] - base, j[lo:hi] - base], axis=1)

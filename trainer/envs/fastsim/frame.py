@@ -20,6 +20,7 @@ from highway_env.vehicle.kinematics import Vehicle
 from highway_env.road.lane import AbstractLane
 
 from trainer.envs.fastsim import kernels as fast_kernels
+from trainer.envs.fastsim.state import lane_bounds
 from trainer.envs.fastsim.vehicle import FastIDMVehicle, scalar_clip
 
 IDM_CONSTANTS = frozenset({
@@ -46,16 +47,14 @@ def on_lane_sorted(lane: AbstractLane, s: np.ndarray, lateral: np.ndarray) -> np
     """Rows whose coordinates pass ``lane.on_lane(..., margin=1)``, sorted by (s, row):
     ``on_lane``'s own comparisons, and ``lexsort`` is stable with -0.0 tying 0.0 as in
     Python's sort."""
-    rows = np.flatnonzero(on_lanes([lane], s[:, None], lateral[:, None])[:, 0])
+    rows = np.flatnonzero(on_lanes(lane_bounds([lane]), s[:, None], lateral[:, None])[:, 0])
     return rows[np.lexsort((rows, s[rows]))]
 
 
-def on_lanes(lanes: list, s: np.ndarray, lateral: np.ndarray) -> np.ndarray:
+def on_lanes(bounds: tuple, s: np.ndarray, lateral: np.ndarray) -> np.ndarray:
     """``lane.on_lane(..., margin=1)``'s own comparisons, from the (vehicle, lane) coordinate
-    tables ``s`` and ``lateral`` of ``lanes``."""
-    half_width = np.array([lane.width_at(0) / 2 + 1 for lane in lanes])
-    back = np.array([-lane.VEHICLE_LENGTH for lane in lanes])
-    end = np.array([lane.length + lane.VEHICLE_LENGTH for lane in lanes])
+    tables ``s`` and ``lateral`` and the lanes' ``lane_bounds``."""
+    half_width, back, end = bounds
     with np.errstate(invalid="ignore"):
         return (np.abs(lateral) <= half_width) & (back <= s) & (s < end)
 
@@ -75,33 +74,37 @@ class BatchFrame:
 
     def __init__(self, states: list) -> None:
         self.states = states
-        sizes = [len(state.vehicles) for state in states]
-        self.offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.intp)
-        self.road_of = np.repeat(np.arange(len(states)), sizes)
+        if len(states) == 1:
+            n = len(states[0].vehicles)
+            self.offsets, self.road_of = np.array([0, n], dtype=np.intp), np.zeros(n, dtype=np.intp)
+        else:
+            sizes = [len(state.vehicles) for state in states]
+            self.offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.intp)
+            self.road_of = np.repeat(np.arange(len(states)), sizes)
         join = (lambda name: getattr(states[0], name)) if len(states) == 1 else (
             lambda name: np.concatenate([getattr(state, name) for state in states]))
         for name in ("heading", "speed", "position", "lane", "is_idm", "crashed", "delta", "timer", "lane_change",
                      "has_route", "target_speed", "controlled"):
             setattr(self, name, join(name))
-        self.direction = np.stack([np.cos(self.heading), np.sin(self.heading)], axis=1)
+        self.direction = np.empty((len(self.heading), 2))
+        self.direction[:, 0], self.direction[:, 1] = np.cos(self.heading), np.sin(self.heading)
         self.velocity = self.speed[:, None] * self.direction
         self.lanes = states[0].lanes
-        starts = np.array([(sx, sy) for _, _, sx, sy, _, _ in self.lanes], dtype=float)
+        start_x, start_y, _, self.lane_heading = states[0].geometry
         self.s, self.lateral = fast_kernels.axis_lane_coordinates(  # (vehicle, lane) tables
-            self.position[:, :1], self.position[:, 1:], starts[None, :, 0], starts[None, :, 1])
-        self.lane_heading = np.array([heading for *_, heading in self.lanes], dtype=float)
+            self.position[:, :1], self.position[:, 1:], start_x[None, :], start_y[None, :])
         self.ratio = self._free_ratios()
         self.frames = [Frame(self, k) for k in range(len(states))]
         self._index = None
+        self._own = None
         self.asked: set = set()  # rows whose MOBIL answers idm.mobil_decisions computed, and
         self.plans: dict = {}  # their reachable side lanes with the answers
 
     def _free_ratios(self) -> np.ndarray:
         """``_free_ratio`` of every vehicle; in numpy when all lanes share one speed limit."""
-        limits = set(self.states[0].speed_limit)
-        if len(limits) != 1 or None in limits:
+        limit = self.states[0].shared_speed_limit
+        if limit is None:
             return np.array([_free_ratio(v, scalar_clip) for state in self.states for v in state.vehicles], dtype=float)
-        limit = limits.pop()
         speed = self.speed
         with np.errstate(all="ignore"):
             clipped = np.clip(self.target_speed, 0, limit)
@@ -122,6 +125,20 @@ class BatchFrame:
             self._index = LaneIndex(self)
         return self._index.neighbours(columns, rows)
 
+    def neighbours_and_own(self, columns: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``neighbours(columns, rows)``, asked in one pass with every row's own lane, whose
+        answers ``own_neighbours`` then gives without another (no act() changes a lane)."""
+        n = len(self.lane)
+        fronts, rears = self.neighbours(np.concatenate([self.lane, columns]), np.concatenate([np.arange(n), rows]))
+        self._own = fronts[:n], rears[:n]
+        return fronts[n:], rears[n:]
+
+    def own_neighbours(self) -> tuple[np.ndarray, np.ndarray]:
+        """``neighbours`` of every row on its own lane: (fronts, rears)."""
+        if self._own is None:
+            self._own = self.neighbours(self.lane, np.arange(len(self.lane)))
+        return self._own
+
 
 class LaneIndex:
     """Every (road, lane) table of a ``BatchFrame`` in one sorted array, for neighbour queries
@@ -141,7 +158,7 @@ class LaneIndex:
         if self.nan:
             return
         n_lanes = len(batch.lanes)
-        on = on_lanes([lane for _, lane, *_ in batch.lanes], s, batch.lateral)
+        on = on_lanes(batch.states[0].bounds, s, batch.lateral)
         unique, rank = np.unique(s, return_inverse=True)
         self.span = len(unique) + 1
         group = batch.road_of[:, None] * n_lanes + np.arange(n_lanes)[None, :]
@@ -309,7 +326,7 @@ def step(road, dt: float) -> tuple[np.ndarray, np.ndarray]:
     written back to them. Returns the positions and speeds for the collision broad phase."""
     state = road._state
     step_begin(state, dt)
-    step_kernels(state, dt, state.lanes)
+    step_kernels(state, dt, state.geometry)
     return step_end(state, dt)
 
 
@@ -323,11 +340,12 @@ def step_begin(state, dt: float) -> None:
         state.acc[row] = v.action["acceleration"]
 
 
-def step_kernels(x, dt: float, lanes: list) -> None:
+def step_kernels(x, dt: float, geometry: tuple) -> None:
     """The element-wise part of ``Vehicle.step`` on ``STEP_ARRAYS`` (a RoadState, or several
     concatenated), in place: the IDM vehicles' ``clip_actions`` (a crashed vehicle steers 0
     and brakes by its speed; ``min``/``max`` against the speed bounds keep the action unless
-    the bound is beyond it), the bicycle model, impacts, and the closest lanes."""
+    the bound is beyond it), the bicycle model, impacts, and the closest lanes (``geometry``:
+    the lanes' ``RoadState.geometry``)."""
     idm, speed = x.is_idm, x.speed
     with np.errstate(all="ignore"):
         crashed = idm & x.crashed
@@ -351,8 +369,7 @@ def step_kernels(x, dt: float, lanes: list) -> None:
     x.heading[:] = heading
     speed += acc * dt
     with np.errstate(all="ignore"):
-        x.lane[:] = fast_kernels.closest_axis_lanes(
-            position[:, 0], position[:, 1], heading, [entry[2:] for entry in lanes])
+        x.lane[:] = fast_kernels.closest_axis_lanes(position[:, 0], position[:, 1], heading, geometry)
 
 
 def step_end(state, dt: float) -> tuple[np.ndarray, np.ndarray]:

@@ -70,19 +70,22 @@ def mobil_decisions(batch: BatchFrame) -> dict:
     ask_of_plan, side_of_plan = np.nonzero(reachable)  # row-major: by vehicle, then left before right
     if not len(ask_of_plan):
         return {}
-    asking, plan_ask = np.unique(ask_of_plan, return_inverse=True)
-    asking = rows[asking]
+    first = np.empty(len(ask_of_plan), dtype=bool)  # np.unique of the sorted ask_of_plan, with its inverse
+    first[:1] = True
+    first[1:] = ask_of_plan[1:] != ask_of_plan[:-1]
+    asking, plan_ask = rows[ask_of_plan[first]], np.cumsum(first) - 1
     plan_lane = sides[ask_of_plan, side_of_plan]
     plan_row = asking[plan_ask]
     n = len(asking)
-    fronts, rears = batch.neighbours(np.concatenate([batch.lane[asking], plan_lane]), np.concatenate([asking, plan_row]))
-    old_preceding, old_following = fronts[:n], rears[:n]
-    new_preceding, new_following = fronts[n:], rears[n:]
+    new_preceding, new_following = batch.neighbours_and_own(plan_lane, plan_row)
+    own_front, own_rear = batch.own_neighbours()
+    old_preceding, old_following = own_front[asking], own_rear[asking]
     # mobil's acceleration() calls: self_a, old_following_a, old_following_pred_a per asking
     # vehicle, then new_following_a, new_following_pred_a, self_pred_a per (vehicle, lane)
     ego = np.concatenate([asking, old_following, old_following, new_following, new_following, plan_row])
     front = np.concatenate([old_preceding, asking, old_preceding, new_preceding, plan_row, new_preceding])
-    delta = np.concatenate([np.tile(batch.delta[asking], 3), np.tile(batch.delta[plan_row], 3)])
+    delta_asking, delta_plan = batch.delta[asking], batch.delta[plan_row]
+    delta = np.concatenate([delta_asking, delta_asking, delta_asking, delta_plan, delta_plan, delta_plan])
     value = accelerations(batch, ego, front, delta)
     m = len(plan_row)
     self_a, old_following_a, old_following_pred_a = (value[k * n:(k + 1) * n][plan_ask] for k in range(3))
@@ -118,10 +121,10 @@ def act(batch: BatchFrame) -> None:
     target_all = batch.targets()
     own, target = batch.lane[rows], target_all[rows]
     changing = own != target
-    fronts, _ = batch.neighbours(np.concatenate([own, target[changing]]), np.concatenate([rows, rows[changing]]))
-    front = fronts[:len(rows)]
+    front = batch.own_neighbours()[0][rows]
     front_target = np.full(len(rows), -1)
-    front_target[changing] = fronts[len(rows):]
+    if changing.any():
+        front_target[changing] = batch.neighbours(target[changing], rows[changing])[0]
     steered = np.concatenate([rows, egos])
     steered_target = target_all[steered]
     with np.errstate(all="ignore"):  # stock numpy scalars warn, and go on, alike

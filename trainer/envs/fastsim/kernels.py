@@ -96,21 +96,22 @@ def axis_lane_coordinates(px, py, sx, sy):
 
 def closest_axis_lanes(px, py, heading, lanes):
     """``RoadNetwork.get_closest_lane_index`` on axis-aligned lanes: the position in
-    ``lanes`` ((start_x, start_y, length, lane_heading) each) of each vehicle's closest lane.
+    ``lanes`` ((start_x, start_y, length, lane_heading) arrays, one entry per lane) of each
+    vehicle's closest lane.
 
     ``distance_with_heading`` is ``abs(r) + max(s - length, 0) + max(0 - s, 0) + 1.0 *
     angle``; Python's ``max(x, 0)`` keeps x unless ``0 > x`` (so NaN and -0.0 stay), which
-    is what ``np.where(0 > x, 0.0, x)`` does. ``argmin`` picks the first minimum (or the
-    first NaN), row by row as over the stock list.
+    is what ``np.where(0 > x, 0.0, x)`` does. Every operation is an IEEE one, so the
+    (vehicle, lane) table is computed in one pass. ``argmin`` picks the first minimum (or
+    the first NaN), row by row as over the stock list.
     """
-    distances = np.empty((len(px), len(lanes)))
-    for k, (sx, sy, length, lane_heading) in enumerate(lanes):
-        s, r = axis_lane_coordinates(px, py, sx, sy)
-        angle = np.abs(wrap_to_pi(heading - lane_heading))
-        past_end = s - length
-        before_start = 0 - s
-        distances[:, k] = (np.abs(r) + np.where(0 > past_end, 0.0, past_end)
-                           + np.where(0 > before_start, 0.0, before_start) + 1.0 * angle)
+    sx, sy, length, lane_heading = lanes
+    s, r = axis_lane_coordinates(px[:, None], py[:, None], sx[None, :], sy[None, :])
+    angle = np.abs(wrap_to_pi(heading[:, None] - lane_heading[None, :]))
+    past_end = s - length[None, :]
+    before_start = 0 - s
+    distances = (np.abs(r) + np.where(0 > past_end, 0.0, past_end)
+                 + np.where(0 > before_start, 0.0, before_start) + 1.0 * angle)
     return np.argmin(distances, axis=1)
 
 

@@ -18,6 +18,13 @@ from highway_env.vehicle.objects import RoadObject
 from trainer.envs.fastsim.vehicle import FastIDMVehicle
 
 
+def lane_bounds(lanes: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``lane.on_lane(..., margin=1)``'s bounds per lane: half width plus the margin, back and end."""
+    return (np.array([lane.width_at(0) / 2 + 1 for lane in lanes]),
+            np.array([-lane.VEHICLE_LENGTH for lane in lanes]),
+            np.array([lane.length + lane.VEHICLE_LENGTH for lane in lanes]))
+
+
 class RoadState:
     """Arrays of the road's vehicles; ``attach`` moves the IDM vehicles' state into them."""
 
@@ -26,6 +33,10 @@ class RoadState:
         self.vehicles = list(vehicles)
         self.lanes = lanes  # FastRoadNetwork.axis_lanes(): (index, lane, sx, sy, length, heading)
         self.column = {index: k for k, (index, *_) in enumerate(lanes)}
+        self.geometry = tuple(np.array([entry[k] for entry in lanes], dtype=float) for k in range(2, 6))
+        """(start x, start y, length, heading) arrays, one entry per lane (``closest_axis_lanes``)."""
+        self.bounds = lane_bounds([lane for _, lane, *_ in lanes])
+        """``frame.on_lanes``' bounds of the lanes."""
         self.row_of = {id(v): k for k, v in enumerate(vehicles)}
         self.is_idm = np.array([type(v) is FastIDMVehicle for v in vehicles], dtype=bool)
         self.is_controlled = np.array([isinstance(v, ControlledVehicle) for v in vehicles], dtype=bool)
@@ -66,7 +77,9 @@ class RoadState:
         self.stock_collisions = all(type(v)._is_colliding is RoadObject._is_colliding
                                     and type(v).polygon is RoadObject.polygon for v in vehicles)
         """Whether every vehicle collides by highway-env's own rectangles (collisions.close_pairs_of)."""
-        self.speed_limit = [lane.speed_limit for _, lane, *_ in self.lanes]
+        limits = {lane.speed_limit for _, lane, *_ in self.lanes}
+        self.shared_speed_limit = next(iter(limits)) if len(limits) == 1 else None
+        """The speed limit every lane has (None if they differ or have none): ``BatchFrame``'s free-road ratios."""
         self.side_columns = np.array([self._sides(index, vehicles) for index, *_ in self.lanes], dtype=np.intp)
         """Per lane, the columns of ``network.side_lanes`` in its order (left, right), -1 for none."""
         self.reach = np.array([(2 * lane.width_at(0), lane.length + lane.VEHICLE_LENGTH, bool(lane.forbidden))
