@@ -75,13 +75,13 @@ def close_pairs_of(states: list, dt: float, margin: float) -> list[np.ndarray]:
     else:
         spacing = 2 * (np.abs(x).max() + window) + 1
         laid = x + road_of * spacing  # only for the sweep window: rounding here is far below margin
-    order = np.argsort(laid, kind="stable")
+    order = laid.argsort(kind="stable")
     xs = laid[order]
     n = len(x)
-    end = np.searchsorted(xs, xs + window, side="right")
+    end = xs.searchsorted(xs + window, side="right")
     count = np.maximum(end - np.arange(n) - 1, 0)
     a_rank = np.repeat(np.arange(n), count)
-    b_rank = a_rank + 1 + np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+    b_rank = a_rank + 1 + np.arange(count.sum()) - np.repeat(count.cumsum() - count, count)
     first, second = order[a_rank], order[b_rank]
     i, j = np.minimum(first, second), np.maximum(first, second)
     checks, collidable, diagonal = a["checks"], a["collidable"], a["diagonal"]
@@ -101,6 +101,6 @@ def close_pairs_of(states: list, dt: float, margin: float) -> list[np.ndarray]:
     if alone:
         return [np.stack([i, j], axis=1)]
     offsets = np.concatenate([[0], np.cumsum(sizes)])
-    bounds = np.searchsorted(i, offsets)
+    bounds = i.searchsorted(offsets)
     return [np.stack([i[lo:hi] - base, j[lo:hi] - base], axis=1)
             for lo, hi, base in zip(bounds[:-1], bounds[1:], offsets[:-1])]

@@ -107,7 +107,7 @@ class BatchFrame:
             return np.array([_free_ratio(v, scalar_clip) for state in self.states for v in state.vehicles], dtype=float)
         speed = self.speed
         with np.errstate(all="ignore"):
-            clipped = np.clip(self.target_speed, 0, limit)
+            clipped = self.target_speed.clip(0, limit)
             return np.where(0 > speed, 0.0, speed) / np.abs(fast_kernels.not_zero(clipped))
 
     def targets(self) -> np.ndarray:
@@ -176,17 +176,17 @@ class LaneIndex:
         if m == 0:
             return np.full(len(rows), -1), np.full(len(rows), -1)
         group = self.batch.road_of[rows] * self.n_lanes + columns
-        start = np.searchsorted(keys, self.key[rows, columns], side="left")
-        begin = np.searchsorted(keys, group * self.span, side="left")
-        end = np.searchsorted(keys, (group + 1) * self.span, side="left")
+        start = keys.searchsorted(self.key[rows, columns], side="left")
+        begin = keys.searchsorted(group * self.span, side="left")
+        end = keys.searchsorted((group + 1) * self.span, side="left")
         # front: the smallest s >= the vehicle's, the last of equal ones, skipping the vehicle
         itself = (start < end) & (on[np.minimum(start, m - 1)] == rows)
         j = start + itself
-        last = np.searchsorted(keys, keys[np.minimum(j, m - 1)], side="right") - 1
+        last = keys.searchsorted(keys[np.minimum(j, m - 1)], side="right") - 1
         front = np.where(on[last] != rows, on[last], on[np.maximum(last - 1, 0)])
         front = np.where(j < end, front, -1)
         # rear: the largest s below the vehicle's, the first of equal ones
-        first = np.searchsorted(keys, keys[np.maximum(start - 1, 0)], side="left")
+        first = keys.searchsorted(keys[np.maximum(start - 1, 0)], side="left")
         rear = np.where(start > begin, on[first], -1)
         return front, rear
 
@@ -243,13 +243,13 @@ class Frame:
         if m == 0:
             return np.full(len(rows), -1)
         s = self.s[rows, column]
-        start = np.searchsorted(s_sorted, s, side="left")
+        start = s_sorted.searchsorted(s, side="left")
         itself = np.zeros(len(rows), dtype=bool)
         inside = start < m
         itself[inside] = on[start[inside]] == rows[inside]
         j = start + itself
         found = j < m
-        last = np.searchsorted(s_sorted, s_sorted[np.minimum(j, m - 1)], side="right") - 1
+        last = s_sorted.searchsorted(s_sorted[np.minimum(j, m - 1)], side="right") - 1
         front = np.where(on[last] != rows, on[last], on[np.maximum(last - 1, 0)])
         return np.where(found, front, -1)
 
@@ -260,8 +260,8 @@ class Frame:
         s_sorted, on = self.table(column)
         if len(on) == 0:
             return np.full(len(rows), -1)
-        start = np.searchsorted(s_sorted, self.s[rows, column], side="left")
-        first = np.searchsorted(s_sorted, s_sorted[np.maximum(start - 1, 0)], side="left")
+        start = s_sorted.searchsorted(self.s[rows, column], side="left")
+        first = s_sorted.searchsorted(s_sorted[np.maximum(start - 1, 0)], side="left")
         return np.where(start > 0, on[first], -1)
 
 
@@ -283,7 +283,7 @@ def decide(road, frame: Frame) -> None:
     with np.errstate(invalid="ignore"):
         follow = live & (frame.s[rows, state.target] > state.lane_end[state.target])
         due = live & state.lane_change & ((state.lane != state.target) | (delay < state.timer))
-    for row in np.flatnonzero(follow | due | ~state.is_idm).tolist():
+    for row in (follow | due | ~state.is_idm).nonzero()[0].tolist():
         v = vehicles[row]
         if not state.is_idm[row]:
             if state.controlled[row]:

@@ -58,7 +58,7 @@ def mobil_decisions(batch: BatchFrame) -> dict:
         due = (batch.is_idm & ~batch.crashed & batch.lane_change & ~batch.has_route
                & (batch.lane == batch.targets())
                & (idm.LANE_CHANGE_DELAY < batch.timer) & ~(np.abs(batch.speed) < 1))
-    rows = np.flatnonzero(due)
+    rows = due.nonzero()[0]
     batch.asked, batch.plans = set(rows.tolist()), {}
     state = batch.states[0]
     sides = state.side_columns[batch.lane[rows]]  # (asking row, left / right): the lane's side lanes
@@ -73,7 +73,7 @@ def mobil_decisions(batch: BatchFrame) -> dict:
     first = np.empty(len(ask_of_plan), dtype=bool)  # np.unique of the sorted ask_of_plan, with its inverse
     first[:1] = True
     first[1:] = ask_of_plan[1:] != ask_of_plan[:-1]
-    asking, plan_ask = rows[ask_of_plan[first]], np.cumsum(first) - 1
+    asking, plan_ask = rows[ask_of_plan[first]], first.cumsum() - 1
     plan_lane = sides[ask_of_plan, side_of_plan]
     plan_row = asking[plan_ask]
     n = len(asking)
@@ -114,8 +114,8 @@ def act(batch: BatchFrame) -> None:
     whatever its argument. ``min(a, b)`` keeps a unless ``b < a``: ``np.where(b < a, b, a)``.
     """
     idm = FastIDMVehicle
-    rows = np.flatnonzero(batch.is_idm & ~batch.crashed)
-    egos = np.flatnonzero(batch.controlled)
+    rows = (batch.is_idm & ~batch.crashed).nonzero()[0]
+    egos = batch.controlled.nonzero()[0]
     if not len(rows) and not len(egos):
         return
     target_all = batch.targets()
@@ -132,7 +132,7 @@ def act(batch: BatchFrame) -> None:
             batch.lateral[steered, steered_target], batch.lane_heading[steered_target], batch.speed[steered],
             batch.heading[steered], idm.KP_LATERAL, idm.KP_HEADING, idm.LENGTH / 2, idm.MAX_STEERING_ANGLE,
         )
-        steering = np.clip(steering, -idm.MAX_STEERING_ANGLE, idm.MAX_STEERING_ANGLE)  # act()'s own clip
+        steering = steering.clip(-idm.MAX_STEERING_ANGLE, idm.MAX_STEERING_ANGLE)  # act()'s own clip
         ego_steering, steering = steering[len(rows):], steering[:len(rows)]
         ego_acceleration = idm.KP_A * (batch.target_speed[egos] - batch.speed[egos])  # speed_control
         free = fast_kernels.free_road_accelerations(batch.ratio[rows], batch.delta[rows], idm.COMFORT_ACC_MAX)
@@ -144,7 +144,7 @@ def act(batch: BatchFrame) -> None:
                 e, f = rows[has], ahead[has]
                 acceleration[has] = free[has] - _interaction(batch, e, f, batch.s[f, own[has]] - own_s[has])
         acceleration = np.where(changing & (on_target < on_lane), on_target, on_lane)
-        acceleration = np.clip(acceleration, -idm.ACC_MAX, idm.ACC_MAX)
+        acceleration = acceleration.clip(-idm.ACC_MAX, idm.ACC_MAX)
     road = batch.road_of[rows]
     for k, state in enumerate(batch.states):
         mine = road == k

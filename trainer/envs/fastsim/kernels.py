@@ -54,12 +54,12 @@ def steering_angles(lateral, future_heading, speed, heading, kp_lateral, kp_head
     lateral offset and lane heading ahead; the stock expressions in the stock order."""
     lateral_speed_command = -kp_lateral * lateral
     speed_nz = not_zero(speed)
-    heading_command = np.arcsin(np.clip(lateral_speed_command / speed_nz, -1, 1))
-    heading_ref = future_heading + np.clip(heading_command, -np.pi / 4, np.pi / 4)
+    heading_command = np.arcsin((lateral_speed_command / speed_nz).clip(-1, 1))
+    heading_ref = future_heading + heading_command.clip(-np.pi / 4, np.pi / 4)
     heading_rate_command = kp_heading * wrap_to_pi(heading_ref - heading)
-    slip_angle = np.arcsin(np.clip(half_length / speed_nz * heading_rate_command, -1, 1))
+    slip_angle = np.arcsin((half_length / speed_nz * heading_rate_command).clip(-1, 1))
     steering_angle = np.arctan(2 * np.tan(slip_angle))
-    return np.clip(steering_angle, -max_angle, max_angle)
+    return steering_angle.clip(-max_angle, max_angle)
 
 
 def free_road_accelerations(ratio, delta, comfort_acc_max):
@@ -197,11 +197,11 @@ def batch_problem() -> str | None:
         "sin": (np.sin, lambda x: np.sin(float(x)), (angle,)),
         "power(x, delta)": (np.power, lambda x, d: np.power(float(x), float(d)), (base, delta)),
         "power(x, 2)": (lambda x: np.power(x, 2), lambda x: np.power(float(x), 2), (ratio,)),
-        "clip(x, -1, 1)": (lambda x: np.clip(x, -1, 1), lambda x: np.clip(np.float64(x), -1, 1), (ratio,)),
-        "clip(x, -np.pi / 4, np.pi / 4)": (lambda x: np.clip(x, -np.pi / 4, np.pi / 4), lambda x: np.clip(np.float64(x), -np.pi / 4, np.pi / 4), (ratio,)),
-        "clip(x, -np.pi / 3, np.pi / 3)": (lambda x: np.clip(x, -np.pi / 3, np.pi / 3), lambda x: np.clip(np.float64(x), -np.pi / 3, np.pi / 3), (ratio,)),
-        "clip(x, -6.0, 6.0)": (lambda x: np.clip(x, -6.0, 6.0), lambda x: np.clip(np.float64(x), -6.0, 6.0), (ratio,)),
-        "clip(x, 0, 30)": (lambda x: np.clip(x, 0, 30), lambda x: np.clip(np.float64(x), 0, 30), (ratio,)),
+        "clip(x, -1, 1)": (lambda x: x.clip(-1, 1), lambda x: np.clip(np.float64(x), -1, 1), (ratio,)),
+        "clip(x, -np.pi / 4, np.pi / 4)": (lambda x: x.clip(-np.pi / 4, np.pi / 4), lambda x: np.clip(np.float64(x), -np.pi / 4, np.pi / 4), (ratio,)),
+        "clip(x, -np.pi / 3, np.pi / 3)": (lambda x: x.clip(-np.pi / 3, np.pi / 3), lambda x: np.clip(np.float64(x), -np.pi / 3, np.pi / 3), (ratio,)),
+        "clip(x, -6.0, 6.0)": (lambda x: x.clip(-6.0, 6.0), lambda x: np.clip(np.float64(x), -6.0, 6.0), (ratio,)),
+        "clip(x, 0, 30)": (lambda x: x.clip(0, 30), lambda x: np.clip(np.float64(x), 0, 30), (ratio,)),
         "wrap_to_pi": (wrap_to_pi, lambda x: utils.wrap_to_pi(np.float64(x)), (angle,)),
         "not_zero": (not_zero, lambda x: utils.not_zero(float(x)), (sample(rng.normal(0, 0.02, n)),)),
         "dot": (lambda a, b: np.vecdot(a, b), lambda a, b: np.dot(a, b), (vec, head)),
