@@ -18,6 +18,7 @@ from trainer.envs.fastsim import collisions as fast_collisions, frame as frame_b
 from trainer.envs.fastsim.collisions import COLLISION_MARGIN
 
 
+@frame_batch.FRAME_ERRORS
 def act_roads(roads: list) -> None:
     """``FastRoad.act`` for every road: the batchable ones as one ``BatchFrame`` per lane
     geometry (MOBIL answers and IDM for all their vehicles at once), each road's sequential
@@ -49,6 +50,7 @@ def act_roads(roads: list) -> None:
                 road._mobil = road._frame = None
 
 
+@frame_batch.FRAME_ERRORS
 def step_roads(roads: list, dt: float) -> None:
     """``FastRoad.step`` for every road, the batchable ones' kernels as one call."""
     states = []

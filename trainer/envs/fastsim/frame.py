@@ -23,6 +23,11 @@ from trainer.envs.fastsim import kernels as fast_kernels
 from trainer.envs.fastsim.state import lane_bounds
 from trainer.envs.fastsim.vehicle import FastIDMVehicle, scalar_clip
 
+FRAME_ERRORS = np.errstate(all="ignore")
+"""numpy's floating-point warnings during a frame (``batch.act_roads``, ``batch.step_roads``,
+``step``): off, once for the whole frame. Stock numpy scalars warn on the same NaN and inf
+and go on alike; the numbers do not depend on it."""
+
 IDM_CONSTANTS = frozenset({
     "TAU_PURSUIT", "KP_LATERAL", "KP_HEADING", "LENGTH", "MAX_STEERING_ANGLE", "ACC_MAX",
     "COMFORT_ACC_MAX", "COMFORT_ACC_MIN", "DISTANCE_WANTED", "TIME_WANTED",
@@ -55,8 +60,7 @@ def on_lanes(bounds: tuple, s: np.ndarray, lateral: np.ndarray) -> np.ndarray:
     """``lane.on_lane(..., margin=1)``'s own comparisons, from the (vehicle, lane) coordinate
     tables ``s`` and ``lateral`` and the lanes' ``lane_bounds``."""
     half_width, back, end = bounds
-    with np.errstate(invalid="ignore"):
-        return (np.abs(lateral) <= half_width) & (back <= s) & (s < end)
+    return (np.abs(lateral) <= half_width) & (back <= s) & (s < end)
 
 
 class BatchFrame:
@@ -106,9 +110,8 @@ class BatchFrame:
         if limit is None:
             return np.array([_free_ratio(v, scalar_clip) for state in self.states for v in state.vehicles], dtype=float)
         speed = self.speed
-        with np.errstate(all="ignore"):
-            clipped = self.target_speed.clip(0, limit)
-            return np.where(0 > speed, 0.0, speed) / np.abs(fast_kernels.not_zero(clipped))
+        clipped = self.target_speed.clip(0, limit)
+        return np.where(0 > speed, 0.0, speed) / np.abs(fast_kernels.not_zero(clipped))
 
     def targets(self) -> np.ndarray:
         """Every row's target lane column now (``frame.decide`` changes them during act())."""
@@ -280,9 +283,8 @@ def decide(road, frame: Frame) -> None:
     delay = FastIDMVehicle.LANE_CHANGE_DELAY
     live = state.is_idm & ~state.crashed
     rows = np.arange(len(vehicles))
-    with np.errstate(invalid="ignore"):
-        follow = live & (frame.s[rows, state.target] > state.lane_end[state.target])
-        due = live & state.lane_change & ((state.lane != state.target) | (delay < state.timer))
+    follow = live & (frame.s[rows, state.target] > state.lane_end[state.target])
+    due = live & state.lane_change & ((state.lane != state.target) | (delay < state.timer))
     for row in (follow | due | ~state.is_idm).nonzero()[0].tolist():
         v = vehicles[row]
         if not state.is_idm[row]:
@@ -320,6 +322,7 @@ STEP_ARRAYS = ("steer", "acc", "speed", "heading", "half_length", "position", "m
 """The RoadState arrays ``step_kernels`` reads and writes."""
 
 
+@FRAME_ERRORS
 def step(road, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """``Vehicle.step`` (with ``IDMVehicle``'s timer and ``clip_actions``) for every vehicle
     of the road's ``RoadState``, then the closest lanes; the other vehicles' rows are
@@ -347,20 +350,19 @@ def step_kernels(x, dt: float, geometry: tuple) -> None:
     the bound is beyond it), the bicycle model, impacts, and the closest lanes (``geometry``:
     the lanes' ``RoadState.geometry``)."""
     idm, speed = x.is_idm, x.speed
-    with np.errstate(all="ignore"):
-        crashed = idm & x.crashed
-        x.steer[crashed] = 0.0
-        x.acc[crashed] = -1.0 * speed[crashed]
-        above = 1.0 * (x.max_speed - speed)
-        below = 1.0 * (x.min_speed - speed)
-        fast, slow = speed > x.max_speed, speed < x.min_speed
-        acc = x.acc
-        acc[:] = np.where(idm & fast & (above < acc), above, acc)
-        acc[:] = np.where(idm & ~fast & slow & (below > acc), below, acc)
-        dx, dy, heading = fast_kernels.bicycle_steps(x.steer, x.heading, speed, x.half_length, dt)
-        position = x.position
-        position[:, 0] += dx
-        position[:, 1] += dy
+    crashed = idm & x.crashed
+    x.steer[crashed] = 0.0
+    x.acc[crashed] = -1.0 * speed[crashed]
+    above = 1.0 * (x.max_speed - speed)
+    below = 1.0 * (x.min_speed - speed)
+    fast, slow = speed > x.max_speed, speed < x.min_speed
+    acc = x.acc
+    acc[:] = np.where(idm & fast & (above < acc), above, acc)
+    acc[:] = np.where(idm & ~fast & slow & (below > acc), below, acc)
+    dx, dy, heading = fast_kernels.bicycle_steps(x.steer, x.heading, speed, x.half_length, dt)
+    position = x.position
+    position[:, 0] += dx
+    position[:, 1] += dy
     hit = idm & x.has_impact
     if hit.any():
         position[hit] += x.impact[hit]
@@ -368,8 +370,7 @@ def step_kernels(x, dt: float, geometry: tuple) -> None:
         x.has_impact[hit] = False
     x.heading[:] = heading
     speed += acc * dt
-    with np.errstate(all="ignore"):
-        x.lane[:] = fast_kernels.closest_axis_lanes(position[:, 0], position[:, 1], heading, geometry)
+    x.lane[:] = fast_kernels.closest_axis_lanes(position[:, 0], position[:, 1], heading, geometry)
 
 
 def step_end(state, dt: float) -> tuple[np.ndarray, np.ndarray]:

@@ -4,6 +4,7 @@ the MOBIL answers ``change_lane_policy`` will ask for, then steering and acceler
 Each function gathers its inputs for all vehicles of all roads of the batch (rows are the
 batch's), finds every front and rear vehicle in one ``LaneIndex`` query, and calls each
 kernel of trainer/envs/fastsim/kernels.py once, with the stock expressions in the stock order.
+They run inside a frame (trainer/envs/fastsim/batch.py), under its ``FRAME_ERRORS``.
 """
 
 from __future__ import annotations
@@ -21,13 +22,12 @@ def accelerations(batch: BatchFrame, ego: np.ndarray, front: np.ndarray, delta: 
     value = np.zeros(len(ego))
     live = ego >= 0
     pair = live & (front >= 0)
-    with np.errstate(all="ignore"):
-        value[live] = fast_kernels.free_road_accelerations(batch.ratio[ego[live]], delta[live],
-                                                           FastIDMVehicle.COMFORT_ACC_MAX)
-        if pair.any():
-            e, f = ego[pair], front[pair]
-            along = batch.lane[e]  # lane_distance_to: along the ego's own lane
-            value[pair] = value[pair] - _interaction(batch, e, f, batch.s[f, along] - batch.s[e, along])
+    value[live] = fast_kernels.free_road_accelerations(batch.ratio[ego[live]], delta[live],
+                                                       FastIDMVehicle.COMFORT_ACC_MAX)
+    if pair.any():
+        e, f = ego[pair], front[pair]
+        along = batch.lane[e]  # lane_distance_to: along the ego's own lane
+        value[pair] = value[pair] - _interaction(batch, e, f, batch.s[f, along] - batch.s[e, along])
     return value
 
 
@@ -54,10 +54,9 @@ def mobil_decisions(batch: BatchFrame) -> dict:
     only.
     """
     idm = FastIDMVehicle
-    with np.errstate(invalid="ignore"):
-        due = (batch.is_idm & ~batch.crashed & batch.lane_change & ~batch.has_route
-               & (batch.lane == batch.targets())
-               & (idm.LANE_CHANGE_DELAY < batch.timer) & ~(np.abs(batch.speed) < 1))
+    due = (batch.is_idm & ~batch.crashed & batch.lane_change & ~batch.has_route
+           & (batch.lane == batch.targets())
+           & (idm.LANE_CHANGE_DELAY < batch.timer) & ~(np.abs(batch.speed) < 1))
     rows = due.nonzero()[0]
     batch.asked, batch.plans = set(rows.tolist()), {}
     state = batch.states[0]
@@ -65,8 +64,8 @@ def mobil_decisions(batch: BatchFrame) -> dict:
     width, end, forbidden = (state.reach[:, k] for k in range(3))
     lane = np.maximum(sides, 0)
     s, lateral = batch.s[rows[:, None], lane], batch.lateral[rows[:, None], lane]
-    with np.errstate(invalid="ignore"):  # is_reachable_from, on the frame's coordinates
-        reachable = (sides >= 0) & (forbidden[lane] == 0) & (np.abs(lateral) <= width[lane]) & (0 <= s) & (s < end[lane])
+    # is_reachable_from, on the frame's coordinates
+    reachable = (sides >= 0) & (forbidden[lane] == 0) & (np.abs(lateral) <= width[lane]) & (0 <= s) & (s < end[lane])
     ask_of_plan, side_of_plan = np.nonzero(reachable)  # row-major: by vehicle, then left before right
     if not len(ask_of_plan):
         return {}
@@ -90,11 +89,10 @@ def mobil_decisions(batch: BatchFrame) -> dict:
     m = len(plan_row)
     self_a, old_following_a, old_following_pred_a = (value[k * n:(k + 1) * n][plan_ask] for k in range(3))
     new_following_a, new_following_pred_a, self_pred_a = (value[3 * n + k * m:3 * n + (k + 1) * m] for k in range(3))
-    with np.errstate(all="ignore"):
-        jerk = self_pred_a - self_a + idm.POLITENESS * (
-            new_following_pred_a - new_following_a + old_following_pred_a - old_following_a
-        )
-        change = ~(new_following_pred_a < -idm.LANE_CHANGE_MAX_BRAKING_IMPOSED) & ~(jerk < idm.LANE_CHANGE_MIN_ACC_GAIN)
+    jerk = self_pred_a - self_a + idm.POLITENESS * (
+        new_following_pred_a - new_following_a + old_following_pred_a - old_following_a
+    )
+    change = ~(new_following_pred_a < -idm.LANE_CHANGE_MAX_BRAKING_IMPOSED) & ~(jerk < idm.LANE_CHANGE_MIN_ACC_GAIN)
     lanes = batch.lanes
     answers = {}
     for row, c, answer in zip(plan_row.tolist(), plan_lane.tolist(), change.tolist()):
@@ -127,24 +125,23 @@ def act(batch: BatchFrame) -> None:
         front_target[changing] = batch.neighbours(target[changing], rows[changing])[0]
     steered = np.concatenate([rows, egos])
     steered_target = target_all[steered]
-    with np.errstate(all="ignore"):  # stock numpy scalars warn, and go on, alike
-        steering = fast_kernels.steering_angles(
-            batch.lateral[steered, steered_target], batch.lane_heading[steered_target], batch.speed[steered],
-            batch.heading[steered], idm.KP_LATERAL, idm.KP_HEADING, idm.LENGTH / 2, idm.MAX_STEERING_ANGLE,
-        )
-        steering = steering.clip(-idm.MAX_STEERING_ANGLE, idm.MAX_STEERING_ANGLE)  # act()'s own clip
-        ego_steering, steering = steering[len(rows):], steering[:len(rows)]
-        ego_acceleration = idm.KP_A * (batch.target_speed[egos] - batch.speed[egos])  # speed_control
-        free = fast_kernels.free_road_accelerations(batch.ratio[rows], batch.delta[rows], idm.COMFORT_ACC_MAX)
-        own_s = batch.s[rows, own]
-        on_lane, on_target = free.copy(), free.copy()
-        for acceleration, ahead in ((on_lane, front), (on_target, front_target)):
-            has = ahead >= 0
-            if has.any():
-                e, f = rows[has], ahead[has]
-                acceleration[has] = free[has] - _interaction(batch, e, f, batch.s[f, own[has]] - own_s[has])
-        acceleration = np.where(changing & (on_target < on_lane), on_target, on_lane)
-        acceleration = acceleration.clip(-idm.ACC_MAX, idm.ACC_MAX)
+    steering = fast_kernels.steering_angles(
+        batch.lateral[steered, steered_target], batch.lane_heading[steered_target], batch.speed[steered],
+        batch.heading[steered], idm.KP_LATERAL, idm.KP_HEADING, idm.LENGTH / 2, idm.MAX_STEERING_ANGLE,
+    )
+    steering = steering.clip(-idm.MAX_STEERING_ANGLE, idm.MAX_STEERING_ANGLE)  # act()'s own clip
+    ego_steering, steering = steering[len(rows):], steering[:len(rows)]
+    ego_acceleration = idm.KP_A * (batch.target_speed[egos] - batch.speed[egos])  # speed_control
+    free = fast_kernels.free_road_accelerations(batch.ratio[rows], batch.delta[rows], idm.COMFORT_ACC_MAX)
+    own_s = batch.s[rows, own]
+    on_lane, on_target = free.copy(), free.copy()
+    for acceleration, ahead in ((on_lane, front), (on_target, front_target)):
+        has = ahead >= 0
+        if has.any():
+            e, f = rows[has], ahead[has]
+            acceleration[has] = free[has] - _interaction(batch, e, f, batch.s[f, own[has]] - own_s[has])
+    acceleration = np.where(changing & (on_target < on_lane), on_target, on_lane)
+    acceleration = acceleration.clip(-idm.ACC_MAX, idm.ACC_MAX)
     road = batch.road_of[rows]
     for k, state in enumerate(batch.states):
         mine = road == k
