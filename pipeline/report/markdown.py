@@ -401,6 +401,8 @@ def verdict(m: dict, base: dict, judgement: stats.Judgement | None = None) -> st
     word = judgement.verdict
     head = (f"{'**' + word + '**' if word != 'not distinguishable' else word} on env return (IQM difference "
             f"{d.text()}, P(improvement) {p.text()})")
+    if judgement.near_call:
+        head += f", a near call (the interval ends within {stats.NEAR_CALL} of 0)"
     if sr["beyond"]:
         tail = f"SR {'higher' if sr['gap'] > 0 else 'lower'} beyond the spread ({sr['gap']:+.1f} points)"
     else:
@@ -605,7 +607,9 @@ def headline(data: dict) -> list[str]:
               f"{seeds.name} episodes per policy (seeds {seeds.base}+i, greedy actions), teacher "
               f"`{next((m['teacher'] for m in data['methods'] if m['teacher']), 'none')}`. A method is **better** "
               "(or **worse**) than its baseline only when the 95% interval of the IQM difference over training seeds "
-              "excludes 0; P(improvement) is the probability that a seed of the method beats a seed of the baseline. "
+              "excludes 0, *a near call* when that interval ends within "
+              f"{stats.NEAR_CALL} of 0 (about what the bootstrap alone moves it); P(improvement) is the probability "
+              "that a seed of the method beats a seed of the baseline. "
               "SR *beyond the spread*: the gap of the means exceeds the sum of the two standard deviations.", ""]
     judged = [(m, base_of[m["method"]]) for m in data["methods"]
               if base_of[m["method"]] is not None and m is not base_of[m["method"]]]
@@ -615,8 +619,9 @@ def headline(data: dict) -> list[str]:
                   if (j := data["judgements"].get(m["method"])) is not None and j.verdict == "better"
                   and m["sr"] >= base["sr"]]
         if better:
+            named = [m["method"] + (" (a near call)" if data["judgements"][m["method"]].near_call else "") for m in better]
             lines.append("Methods whose 95% interval of the IQM difference to their backbone's baseline excludes 0 "
-                         f"on the better side, with SR at least the baseline's: {', '.join(m['method'] for m in better)}.")
+                         f"on the better side, with SR at least the baseline's: {', '.join(named)}.")
         else:
             lines.append("**No method beats its backbone's baseline on env return with the 95% interval of the IQM "
                          "difference above 0 and SR at least the baseline's.** The action mix and the curves below "

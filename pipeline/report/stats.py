@@ -20,6 +20,9 @@ REPS = 2000
 interval move by up to ~0.15 between bootstrap seeds, and one judgement (three intervals) takes
 seconds on this machine; read an interval that ends within ~0.2 of 0 as a near call."""
 CONFIDENCE = 0.95
+NEAR_CALL = 0.2
+"""A better or worse verdict whose interval ends closer to 0 than this is reported as a near call: the
+bootstrap alone moves end points by about that much (REPS)."""
 BOOTSTRAP_SEED = 0
 """The bootstrap's own random seed, so a report repeats."""
 
@@ -95,6 +98,12 @@ class Judgement:
         if self.difference.high < 0:
             return "worse"
         return "not distinguishable"
+
+    @property
+    def near_call(self) -> bool:
+        """A better or worse verdict whose interval ends within ``NEAR_CALL`` of 0."""
+        d = self.difference
+        return (d.low > 0 and d.low < NEAR_CALL) or (d.high < 0 and d.high > -NEAR_CALL)
 
 
 def judge(scores, base) -> Judgement | None:

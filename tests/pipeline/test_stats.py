@@ -40,6 +40,17 @@ def test_a_shift_beyond_the_spread_is_better_and_the_interval_is_the_bootstrap_p
     assert j.improvement.point == 1.0
 
 
+def test_a_verdict_whose_interval_ends_near_0_is_a_near_call():
+    def judgement(low, high):
+        difference = stats.Interval((low + high) / 2, low, high)
+        return stats.Judgement(difference, difference, difference, difference)
+
+    assert judgement(0.16, 1.74).verdict == "better" and judgement(0.16, 1.74).near_call
+    assert judgement(-1.2, -0.05).verdict == "worse" and judgement(-1.2, -0.05).near_call
+    assert not judgement(0.45, 1.63).near_call and not judgement(-1.0, -0.3).near_call
+    assert not judgement(-0.1, 0.9).near_call  # not distinguishable is never a near call
+
+
 def test_fewer_than_two_seeds_cannot_be_judged():
     assert stats.judge([1.0], [0.0, 1.0]) is None
 
