@@ -17,10 +17,7 @@ from highway_env import utils
 from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
-from highway_env.road.lane import AbstractLane
-
 from trainer.envs.fastsim import kernels as fast_kernels
-from trainer.envs.fastsim.state import lane_bounds
 from trainer.envs.fastsim.vehicle import FastIDMVehicle, scalar_clip
 
 FRAME_ERRORS = np.errstate(all="ignore")
@@ -48,11 +45,11 @@ def _free_ratio(ego, clip) -> float:
 
 
 
-def on_lane_sorted(lane: AbstractLane, s: np.ndarray, lateral: np.ndarray) -> np.ndarray:
-    """Rows whose coordinates pass ``lane.on_lane(..., margin=1)``, sorted by (s, row):
-    ``on_lane``'s own comparisons, and ``lexsort`` is stable with -0.0 tying 0.0 as in
-    Python's sort."""
-    rows = np.flatnonzero(on_lanes(lane_bounds([lane]), s[:, None], lateral[:, None])[:, 0])
+def on_lane_sorted(bounds: tuple, s: np.ndarray, lateral: np.ndarray) -> np.ndarray:
+    """Rows whose coordinates on one lane pass its ``on_lane(..., margin=1)``, sorted by (s,
+    row): ``on_lanes`` with that lane's ``lane_bounds``, and ``lexsort`` is stable with -0.0
+    tying 0.0 as in Python's sort."""
+    rows = np.flatnonzero(on_lanes(bounds, s, lateral))
     return rows[np.lexsort((rows, s[rows]))]
 
 
@@ -233,7 +230,8 @@ class Frame:
         """The lane's on-lane vehicles as (s, row), sorted by (s, row): ``_lane_table``."""
         table = self._tables.get(column)
         if table is None:
-            rows = on_lane_sorted(self.lanes[column][1], self.s[:, column], self.lateral[:, column])
+            bounds = tuple(b[column:column + 1] for b in self.state.bounds)
+            rows = on_lane_sorted(bounds, self.s[:, column], self.lateral[:, column])
             table = self._tables[column] = (self.s[rows, column], rows)
         return table
 

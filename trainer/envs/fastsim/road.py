@@ -26,7 +26,7 @@ from trainer.envs.fastsim import batch as fast_batch, collisions as fast_collisi
 from trainer.envs.fastsim.collisions import COLLISION_MARGIN
 from trainer.envs.fastsim.frame import on_lane_sorted
 from trainer.envs.fastsim.observation import FastKinematicObservation
-from trainer.envs.fastsim.state import RoadState
+from trainer.envs.fastsim.state import RoadState, lane_bounds
 from trainer.envs.fastsim.vehicle import FAST_IDM_PATH, STOCK_IDM_PATH, FastIDMVehicle, scalar_clip
 
 VERIFIED_HIGHWAY_ENV = "1.12.1"
@@ -250,7 +250,7 @@ class FastRoad(Road):
         if self._positions is None:
             self._positions = np.array([v.position for v in vehicles], dtype=float)
         s, lateral = fast_kernels.axis_lane_coordinates(self._positions[:, 0], self._positions[:, 1], lane._sx, lane._sy)
-        rows = on_lane_sorted(lane, s, lateral)
+        rows = on_lane_sorted(lane_bounds([lane]), s, lateral)
         return s[rows].tolist(), [vehicles[k] for k in rows.tolist()]
 
     def neighbour_vehicles(self, vehicle, lane_index=None):
