@@ -10,8 +10,11 @@ that the machine's drift hits all alike (absolute times here are noisy, +-50%):
 2. PPO training: plain SB3 PPO on stock highway-env (1 env) against our trainer on N batched
    fast envs (``n_steps / N`` per env: the same update size), env steps per second,
    timed end to end: env and model construction included.
-3. Peak memory of a short training at each N, each in a fresh process (ratio to N = 1).
-4. The cProfile of the largest batch: what is left.
+3. DQN and SAC training (``--off-policy``) on N batched fast envs against the same on 1,
+   env steps per second, start-up included; at N envs each vector step takes N times the
+   gradient steps (``RetrainConfig.algo_config``), so the gradient work per env step stays.
+4. Peak memory of a short training at each N, each in a fresh process (ratio to N = 1).
+5. The cProfile of the largest batch: what is left.
 
     .venv/bin/python benchmarks/batch_speed.py
 """
@@ -39,10 +42,10 @@ ENV = "highway-v0"
 SEED = 20000
 
 
-def _venv(sim: str, n: int):
+def _venv(sim: str, n: int, actions: str = "discrete"):
     from trainer.envs.factory import make_vec_env
 
-    return make_vec_env(ENV, n_envs=n, seed=SEED, sim=sim)
+    return make_vec_env(ENV, n_envs=n, seed=SEED, sim=sim, actions=actions)
 
 
 def drive(venv, steps: int) -> tuple[float, list[bytes]]:
@@ -77,17 +80,17 @@ def measure_simulator(ns: list[int], steps: int, rounds: int) -> tuple[dict, boo
     return {k: env_steps[k] / seconds[k] for k in seconds}, same
 
 
-def _train(sim: str, n: int, steps: int) -> float:
-    """Seconds to build the envs and the PPO model and train ``steps`` env steps."""
-    from dataclasses import replace
-
-    from trainer.algos.hyperparams import PPOConfig
-    from trainer.algos.ppo import make_ppo
+def _train(sim: str, n: int, steps: int, algo: str = "ppo") -> float:
+    """Seconds to build the envs and the model of backbone ``algo`` and train ``steps`` env steps,
+    with the per-env hyperparameters retrain uses at ``n`` envs."""
+    from pipeline.methods import ALGOS
+    from pipeline.stages.retrain import RetrainConfig
+    from trainer.algos.registry import BACKBONES
 
     started = time.perf_counter()
-    venv = _venv(sim, n)
-    config = PPOConfig()
-    model = make_ppo(venv, seed=0, config=replace(config, n_steps=config.n_steps // n))
+    venv = _venv(sim, n, ALGOS[algo].actions)
+    config = RetrainConfig(method="baseline", algo=algo, env_id=ENV, n_envs=n).algo_config
+    model = BACKBONES[algo].make(venv, seed=0, config=config)
     model.learn(steps)
     venv.close()
     return time.perf_counter() - started
@@ -103,6 +106,19 @@ def measure_ppo(ns: list[int], stock_steps: int, fast_steps: int, rounds: int) -
         print("  ppo round {}: ".format(r + 1) + ", ".join(f"{k} {v:.1f}" for k, v in rates.items())
               + " steps/s (cumulative)", flush=True)
     return rates
+
+
+def measure_off_policy(algos: list[str], ns: list[int], steps: int, rounds: int) -> dict:
+    """Env steps/s of each off-policy backbone at each N (the first N is the reference)."""
+    seconds = {a: {n: 0.0 for n in ns} for a in algos}
+    for r in range(rounds):
+        for algo in algos:
+            for n in ns:
+                seconds[algo][n] += _train("fast", n, steps, algo)
+        print(f"  off-policy round {r + 1}: " + "; ".join(
+            f"{a} " + ", ".join(f"N={n} {steps * (r + 1) / s:.1f}" for n, s in seconds[a].items()) for a in algos)
+            + " steps/s (cumulative)", flush=True)
+    return {a: {n: steps * rounds / s for n, s in by_n.items()} for a, by_n in seconds.items()}
 
 
 def peak_memory(n: int, steps: int) -> tuple[int, int]:
@@ -138,6 +154,8 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=2, help="alternating rounds (default 2)")
     ap.add_argument("--ppo-stock-steps", type=int, default=256, help="stock PPO steps per round (default 256)")
     ap.add_argument("--ppo-steps", type=int, default=2048, help="fast PPO steps per round and N (default 2048)")
+    ap.add_argument("--off-policy", default="dqn,sac", help="off-policy backbones timed at N against 1 ('' for none)")
+    ap.add_argument("--off-policy-steps", type=int, default=1024, help="their env steps per round and N (default 1024)")
     ap.add_argument("--out", type=Path, help="also write the figures as JSON here")
     args = ap.parse_args()
     ns = [int(n) for n in args.n.split(",")]
@@ -153,6 +171,11 @@ def main() -> int:
     print("PPO training (start-up included) against plain SB3 PPO on one stock env: " + ", ".join(
         f"n_envs={n} {ppo[n] / ppo['stock']:.2f}x ({ppo[n]:.1f})" for n in ns) + f"; stock {ppo['stock']:.1f} steps/s",
         flush=True)
+    algos = [a for a in args.off_policy.split(",") if a]
+    off = measure_off_policy(algos, ns, args.off_policy_steps, args.rounds) if algos else {}
+    for algo, rates in off.items():
+        print(f"{algo.upper()} training (start-up included) on N batched envs against 1: " + ", ".join(
+            f"n_envs={n} {rates[n] / rates[ns[0]]:.2f}x ({rates[n]:.1f})" for n in ns) + " steps/s", flush=True)
     memory = {n: peak_memory(n, 512) for n in (ns[0], ns[-1])}
     (rss_hi, traced_hi), (rss_lo, traced_lo) = memory[ns[-1]], memory[ns[0]]
     print(f"peak memory of a 512-step training, N={ns[-1]} / N={ns[0]}: process {rss_hi / rss_lo:.2f}x "
@@ -163,6 +186,7 @@ def main() -> int:
     if args.out:
         args.out.write_text(json.dumps({"load": load, "simulator": {str(k): v for k, v in sim.items()},
                                         "ppo": {str(k): v for k, v in ppo.items()},
+                                        "off_policy": {a: {str(k): v for k, v in r.items()} for a, r in off.items()},
                                         "peak_memory_kib": {str(k): v for k, v in memory.items()},
                                         "identical": same}, indent=1))
     return 0 if same else 1

@@ -176,11 +176,9 @@ def check_model_name(name: str) -> None:
 
 
 def check_n_envs(n_envs: int, algos: list[str], n_steps: int) -> None:
-    """``--n-envs``: at least 1, above 1 on PPO only (for now), and a divisor of PPO's n_steps
-    (each env's rollout is n_steps / n_envs, so an update sees as many steps as with 1)."""
+    """``--n-envs``: at least 1 and, where PPO trains, a divisor of its n_steps (each env's
+    rollout is n_steps / n_envs, so an update sees as many steps as with 1)."""
     if n_envs < 1:
         raise BadInput(f"--n-envs must be at least 1, got {n_envs}")
-    if n_envs > 1 and set(algos) != {"ppo"}:
-        raise BadInput(f"--n-envs above 1 trains PPO backbones only so far, not {', '.join(sorted(set(algos) - {'ppo'}))}")
-    if n_steps % n_envs:
+    if "ppo" in algos and n_steps % n_envs:
         raise BadInput(f"--n-envs must divide PPO's n_steps ({n_steps}), got {n_envs}")

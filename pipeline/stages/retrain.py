@@ -170,10 +170,15 @@ class RetrainConfig:
 
     @property
     def algo_config(self):
-        """The hyperparameters of this config's backbone (PPO's per-env rollout for ``n_envs``)."""
-        if self.algo == "ppo" and self.n_envs > 1:
-            return replace(self.ppo, n_steps=self.ppo.n_steps // self.n_envs)
-        return getattr(self, self.algo)
+        """The hyperparameters of this config's backbone, per env for ``n_envs`` envs, so that the
+        updates per env step stay: PPO's rollout per env is n_steps / n_envs; DQN and SAC, whose
+        every vector step adds n_envs transitions, take n_envs times the gradient steps."""
+        config = getattr(self, self.algo)
+        if self.n_envs == 1:
+            return config
+        if self.algo == "ppo":
+            return replace(config, n_steps=config.n_steps // self.n_envs)
+        return replace(config, gradient_steps=config.gradient_steps * self.n_envs)
 
     @property
     def spec(self) -> methods.Method:

@@ -69,8 +69,8 @@ BAD_INPUT = [
     pytest.param(("retrain", "-m", "il", "--n-envs", "0"), "--n-envs must be at least 1, got 0", id="retrain-n-envs-0"),
     pytest.param(("retrain", "-m", "il", "--n-envs", "-2"), "--n-envs must be at least 1", id="retrain-n-envs-negative"),
     pytest.param(("retrain", "-m", "il", "--n-envs", "3"), "must divide PPO's n_steps (256)", id="retrain-n-envs-3"),
-    pytest.param(("retrain", "-m", "il", "--algo", "dqn", "--n-envs", "2"), "PPO backbones only",
-                 id="retrain-n-envs-dqn"),
+    pytest.param(("experiment", "--algos", "dqn,ppo", "--n-envs", "3"), "must divide PPO's n_steps (256)",
+                 id="experiment-n-envs-3-with-ppo"),
     pytest.param(("experiment", "--n-envs", "0"), "--n-envs must be at least 1", id="experiment-n-envs-0"),
     pytest.param(("rollout", "--n-envs", "0"), "--n-envs must be at least 1", id="rollout-n-envs-0"),
 ]

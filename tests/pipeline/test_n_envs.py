@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import json
 
+import pytest
 import torch
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from pipeline.stages import retrain
-from trainer.algos.hyperparams import PPOConfig
+from trainer.algos.hyperparams import DQNConfig, PPOConfig, SACConfig
 from trainer.algos.ppo import make_ppo
+from trainer.algos.prll_dqn import make_dqn
+from trainer.algos.prll_sac import make_sac
 from trainer.envs.batched import BatchedVecEnv
 from trainer.envs.factory import make_env
 
@@ -42,6 +45,32 @@ def test_ppo_on_a_batch_trains_the_weights_of_ppo_on_the_same_envs_stepped_one_b
     assert all(torch.equal(a, b) for a, b in pairs)
 
 
+def test_dqn_and_sac_on_n_envs_take_n_times_the_gradient_steps_so_updates_per_env_step_stay():
+    for algo, default in (("dqn", DQNConfig()), ("sac", SACConfig())):
+        one = retrain.RetrainConfig(method="baseline", algo=algo, env_id=FAST)
+        four = retrain.RetrainConfig(method="baseline", algo=algo, env_id=FAST, n_envs=4)
+        assert one.algo_config == default and four.algo_config.gradient_steps == 4 * default.gradient_steps
+        assert four.training_config() == one.training_config() | {"n_envs": 4}  # the recorded config stays the base one
+
+
+def test_dqn_and_sac_on_a_batch_train_the_weights_of_the_same_envs_stepped_one_by_one():
+    """SAC drives with ContinuousAction, so this also checks a batch of continuous-action envs."""
+    for make, actions, config in ((make_dqn, "discrete", DQNConfig(learning_starts=40, gradient_steps=3)),
+                                  (make_sac, "continuous", SACConfig(learning_starts=40, batch_size=32, gradient_steps=3))):
+        def fns():
+            return [lambda: Monitor(make_env(FAST, 30, actions=actions), info_keywords=("crashed",))] * 3
+
+        models = []
+        for venv in (DummyVecEnv(fns()), BatchedVecEnv(fns())):
+            venv.seed(3)
+            model = make(venv, seed=3, config=config)
+            model.learn(150)
+            models.append(model)
+        assert models[0]._n_updates == models[1]._n_updates == 3 * ((150 - 40) // 3 + 1)
+        pairs = list(zip(models[0].policy.state_dict().values(), models[1].policy.state_dict().values()))
+        assert pairs and all(torch.equal(a, b) for a, b in pairs)
+
+
 def test_retrain_on_a_batch_records_it_and_a_second_run_trains_nothing(labelled_copy):
     cfg = retrain.RetrainConfig(home=str(labelled_copy), method="il", env_id=FAST, timesteps=256, n_envs=4)
     first = retrain.run(cfg, log=lambda m: None)
@@ -50,6 +79,16 @@ def test_retrain_on_a_batch_records_it_and_a_second_run_trains_nothing(labelled_
     assert sum(card["guidance"]["hits"].values()) + sum(card["guidance"]["misses"].values()) >= 256
     second = retrain.run(cfg, log=lambda m: None)
     assert not any(r["skipped"] for r in first) and all(r["skipped"] for r in second)
+
+
+@pytest.mark.parametrize("method,algo", [("il", "dqn"), ("baseline", "sac")])
+def test_retrain_of_an_off_policy_backbone_on_a_batch_records_it(labelled_copy, method, algo):
+    cfg = retrain.RetrainConfig(home=str(labelled_copy), method=method, algo=algo, env_id=FAST, timesteps=256, n_envs=2)
+    retrain.run(cfg, log=lambda m: None)
+    card = json.loads((labelled_copy / "models" / f"{cfg.model_name}.json").read_text())
+    assert card["training"]["n_envs"] == 2 and card["training"][algo]["gradient_steps"] == 1
+    assert card["env_steps"]["training"] == 256
+    assert method == "baseline" or sum(card["guidance"]["hits"].values()) > 0
 
 
 def test_guidance_terms_on_a_batch_are_those_of_the_envs_stepped_one_by_one(labelled_copy):
