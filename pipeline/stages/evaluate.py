@@ -222,7 +222,7 @@ def evaluate_policy(cfg: EvaluateConfig, policy: str, run_id: str, expert: dict[
     torch.set_num_threads(1)
     agent = make_agent(cfg, policy, expert)
     envs = [policy_env(cfg, policy, agent)]
-    envs += [policy_env(cfg, policy, agent) for _ in range(batch_size(agent, cfg.episodes) - 1)]
+    envs += [policy_env(cfg, policy, agent) for _ in range(batch_size(cfg.episodes) - 1)]
     results = run_episodes(envs, agent, [cfg.seeds.seed(i) for i in range(cfg.episodes)])
     for env in envs:
         env.close()

@@ -86,15 +86,18 @@ class _ObservationHash:
         return int(abs(float(np.asarray(obs, dtype=np.float64).sum())) * 1e4) % 5, None
 
 
-@pytest.mark.parametrize("env_id,episodes", [("highway-fast-v0", 12), ("highway-v0", 4)])
-def test_episodes_run_as_one_batch_are_the_episodes_run_one_by_one(env_id, episodes):
+@pytest.mark.parametrize("env_id,episodes,random", [("highway-fast-v0", 12, False), ("highway-v0", 4, False),
+                                                     ("highway-fast-v0", 12, True)])
+def test_episodes_run_as_one_batch_are_the_episodes_run_one_by_one(env_id, episodes, random):
+    """Also for a policy with random numbers of its own per episode (the uniform random reference)."""
     from trainer.eval.metrics import batch_size, run_episode, run_episodes
+    from trainer.eval.policies import RandomPolicy
 
-    policy = _ObservationHash()
+    policy = RandomPolicy() if random else _ObservationHash()
     seeds = [10_000 + i for i in range(episodes)]
     alone = make_env(env_id, 30, policy_obs="scene")
     one_by_one = [run_episode(alone, policy, seed, i) for i, seed in enumerate(seeds)]
-    envs = [make_env(env_id, 30, policy_obs="scene") for _ in range(batch_size(policy, episodes) // 2)]
+    envs = [make_env(env_id, 30, policy_obs="scene") for _ in range(batch_size(episodes) // 2)]
     assert len(envs) == episodes // 2  # so episodes also start on envs freed by ended ones
     assert run_episodes(envs, policy, seeds) == one_by_one
     assert len({r.survival_steps for r in one_by_one}) > 1

@@ -109,7 +109,7 @@ class LearningCurve(BaseCallback):
         from trainer.eval.metrics import batch_size, run_episodes
 
         if self._envs is None:
-            self._envs = [self.make_eval_env() for _ in range(batch_size(self.model, self.episodes))]
+            self._envs = [self.make_eval_env() for _ in range(batch_size(self.episodes))]
         results = run_episodes(self._envs, self.model, [self.seed_base + i for i in range(self.episodes)])
         steps = [r.survival_steps for r in results]
         point = {

@@ -4,6 +4,7 @@ SQL over ``evaluations`` (LabelStore.evaluation_summary)."""
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,14 +43,16 @@ class _Episode:
     def __init__(self, env, policy, seed: int, episode: int):
         self.env, self.seed, self.episode = env, seed, episode
         self.obs, _ = env.reset(seed=seed)
-        if hasattr(policy, "reset"):
-            policy.reset(seed)  # reference policies with their own random numbers start afresh
+        self.policy = policy
+        if hasattr(policy, "reset"):  # a reference policy with random numbers of its own: each episode
+            self.policy = copy.deepcopy(policy)  # draws from its own copy, started afresh, so episodes
+            self.policy.reset(seed)  # that run side by side draw what they draw alone
         self.start_x = float(env.unwrapped.vehicle.position[0])
         self.steps, self.crashed, self.speeds, self.total = 0, False, [], 0.0
         self.counts = [0] * N_ACTIONS
 
-    def act(self, policy, deterministic: bool):
-        action, _ = policy.predict(self.obs, deterministic=deterministic)
+    def act(self, deterministic: bool):
+        action, _ = self.policy.predict(self.obs, deterministic=deterministic)
         if np.size(action) > 1:  # ContinuousAction (SAC): step with the array itself
             self.counts[meta_action(action)] += 1
         else:
@@ -75,7 +78,7 @@ class _Episode:
 def run_episode(env, policy, seed: int, episode: int = 0, deterministic: bool = True) -> EpisodeResult:
     """Run one episode with ``policy.predict`` and record what the paper measures and more."""
     run = _Episode(env, policy, seed, episode)
-    while not run.record(env.step(run.act(policy, deterministic))):
+    while not run.record(env.step(run.act(deterministic))):
         pass
     return run.result()
 
@@ -85,18 +88,16 @@ EVAL_BATCH = 50
 50-episode evaluation, or a learning-curve point."""
 
 
-def batch_size(policy, episodes: int) -> int:
-    """How many envs ``run_episodes`` can use for this policy: one for a policy with random
-    numbers of its own per episode, else up to ``EVAL_BATCH``."""
-    return 1 if hasattr(policy, "reset") else max(1, min(episodes, EVAL_BATCH))
+def batch_size(episodes: int) -> int:
+    """How many envs ``run_episodes`` uses for ``episodes`` episodes: up to ``EVAL_BATCH``."""
+    return max(1, min(episodes, EVAL_BATCH))
 
 
 def run_episodes(envs: list, policy, seeds: list[int], deterministic: bool = True) -> list[EpisodeResult]:
     """``run_episode`` for every seed (episode i has seeds[i]), on as many envs at once as
     ``envs`` holds: their frames step as one batch (trainer/envs/batched.py ``step_envs``),
-    the policy still sees one observation at a time, so every episode is the one it is alone.
-    A policy with its own random numbers per episode (``reset``) runs them one by one."""
-    if hasattr(policy, "reset") or len(envs) == 1:
+    the policy still sees one observation at a time, so every episode is the one it is alone."""
+    if len(envs) == 1:
         return [run_episode(envs[0], policy, seed, i, deterministic) for i, seed in enumerate(seeds)]
     from trainer.envs.batched import step_envs
 
@@ -105,7 +106,7 @@ def run_episodes(envs: list, policy, seeds: list[int], deterministic: bool = Tru
     queue = queue[len(running):]
     results = []
     while running:
-        actions = [run.act(policy, deterministic) for run in running]
+        actions = [run.act(deterministic) for run in running]
         steps = step_envs([run.env for run in running], actions)
         still = []
         for run, step in zip(running, steps):
