@@ -64,6 +64,25 @@ def test_grid_is_recorded_with_curves_evaluations_and_logs(experiment_home):
     assert q(home, "select sum(teacher_calls) from runs where stage = 'experiment'")[0][0] == 0
 
 
+def test_a_cell_trains_the_same_weights_in_a_worker_as_in_process(experiment_home, labelled_copy):
+    """experiment_home trained its cells in spawned workers (jobs 2); here the same cells run in
+    this process (jobs 1): the weights and the learning curves must repeat bit for bit."""
+    home, cfg, _ = experiment_home
+    here = experiment.ExperimentConfig(home=str(labelled_copy), name=cfg.name, methods=["baseline", "il"], seeds=[0],
+                                       jobs=1, **TINY)
+    experiment.run(here, log=lambda m: None)
+
+    def weights(h: Path, cell: str) -> str:
+        return json.loads((h / "models" / "exp" / cfg.name / f"{cell}.json").read_text())["weights_sha256"]
+
+    def curve(h: Path, cell: str):
+        return q(h, f"select timesteps, mean_return, sr from learning_curves where cell = '{cell}' order by timesteps")
+
+    for cell in ("baseline-s0", "il-s0"):
+        assert weights(labelled_copy, cell) == weights(home, cell)
+        assert curve(labelled_copy, cell) == curve(home, cell) and len(curve(home, cell)) >= 2
+
+
 def test_second_run_does_nothing(experiment_home):
     home, cfg, _ = experiment_home
     again = experiment.run(cfg, log=lambda m: None)
