@@ -33,7 +33,7 @@ from trainer.guidance.wrappers import SCHEDULES
 from labels.table import MISS_POLICIES, LabelTable
 from trainer.algos.prll_ppo import SimilarityLookup
 from trainer.algos.bc import BCConfig
-from trainer.algos.hyperparams import PPOConfig
+from trainer.algos.hyperparams import PPOConfig, per_env
 from trainer.algos.hyperparams import DQNConfig
 from trainer.algos.hyperparams import SACConfig
 from labels.vocab import DEFAULT_GRANULARITY
@@ -170,15 +170,8 @@ class RetrainConfig:
 
     @property
     def algo_config(self):
-        """The hyperparameters of this config's backbone, per env for ``n_envs`` envs, so that the
-        updates per env step stay: PPO's rollout per env is n_steps / n_envs; DQN and SAC, whose
-        every vector step adds n_envs transitions, take n_envs times the gradient steps."""
-        config = getattr(self, self.algo)
-        if self.n_envs == 1:
-            return config
-        if self.algo == "ppo":
-            return replace(config, n_steps=config.n_steps // self.n_envs)
-        return replace(config, gradient_steps=config.gradient_steps * self.n_envs)
+        """The hyperparameters of this config's backbone for its ``n_envs`` (``hyperparams.per_env``)."""
+        return per_env(getattr(self, self.algo), self.n_envs)
 
     @property
     def spec(self) -> methods.Method:

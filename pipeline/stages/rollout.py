@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 import sys
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import gymnasium as gym
@@ -39,7 +39,7 @@ from pipeline.infra.common import (
 from trainer.envs.factory import (DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS, check_policy_obs, env_config,
                          lanes_count, make_env, make_vec_env, policy_obs_identity)
 from trainer.algos.ppo import make_ppo, weights_sha256
-from trainer.algos.hyperparams import PPOConfig
+from trainer.algos.hyperparams import PPOConfig, per_env
 from labels.vocab import DEFAULT_GRANULARITY
 
 
@@ -123,7 +123,7 @@ def ensure_baseline(cfg: RolloutConfig, art: Artifacts, log=print):
     started = time.time()
     venv = make_vec_env(cfg.env_id, n_envs=cfg.n_envs, seed=cfg.seed, max_steps=cfg.max_steps, sim=cfg.sim,
                         policy_obs=cfg.policy_obs, granularity=cfg.granularity)
-    model = make_ppo(venv, seed=cfg.seed, config=replace(cfg.ppo, n_steps=cfg.ppo.n_steps // cfg.n_envs))
+    model = make_ppo(venv, seed=cfg.seed, config=per_env(cfg.ppo, cfg.n_envs))
     stats = GuidanceLogger()
     model.learn(cfg.timesteps, callback=[stats, TrainingProgress(cfg.timesteps, "baseline PPO")])
     venv.close()

@@ -8,7 +8,7 @@ network and a replay buffer sized like DQN's.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 
 class _Recorded:
@@ -69,3 +69,14 @@ class SACConfig(_Recorded):
     train_freq: int = 1
     gradient_steps: int = 1
     net_arch: tuple[int, ...] = (256, 256)
+
+
+def per_env(config: PPOConfig | DQNConfig | SACConfig, n_envs: int):
+    """``config`` for ``n_envs`` envs stepped at once, keeping the updates per env step: PPO's
+    rollout per env is n_steps / n_envs; DQN and SAC, whose every vector step adds n_envs
+    transitions, take n_envs times the gradient steps."""
+    if n_envs == 1:
+        return config
+    if isinstance(config, PPOConfig):
+        return replace(config, n_steps=config.n_steps // n_envs)
+    return replace(config, gradient_steps=config.gradient_steps * n_envs)
