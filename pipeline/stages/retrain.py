@@ -103,7 +103,8 @@ class RetrainConfig:
     at ``granularity``); part of the model's identity when not kinematics."""
     n_envs: int = defaults.N_ENVS
     """Envs stepped at once (one batch on the fast simulator); PPO's per-env rollout is
-    ``ppo.n_steps // n_envs``, so the update size stays. Part of the identity when not 1."""
+    ``ppo.n_steps // n_envs``, so the update size stays. Part of the identity when not 1, except
+    for cloning, which steps no env."""
     only_keys: frozenset[str] | None = None
     """Train on the labels of these state keys only (labelling rounds: the keys of earlier rounds)."""
     data_runs: frozenset[str] | None = None
@@ -196,8 +197,9 @@ class RetrainConfig:
         for k in ("home", "name", "force", "sim", "only_keys", "data_runs", "algo", "policy_obs", "bc",
                   *(set(methods.ALGOS) - {self.algo})):
             d.pop(k)
-        if self.spec.clones:  # no env step: the budget is the cloning's, not PPO's
+        if self.spec.clones:  # no env step: the budget is the cloning's, not PPO's, and no envs are stepped
             d.pop("timesteps")
+            d.pop("n_envs")
         if self.spec.learner != "rl":
             d["bc"] = self.bc.to_dict()
         d.update(algo)

@@ -29,6 +29,8 @@ def test_n_envs_is_in_the_identity_only_when_not_1_and_keeps_the_update_size():
     base = retrain.RetrainConfig(method="baseline", env_id=FAST)
     assert retrain.RetrainConfig(method="baseline", env_id=FAST, n_envs=4).training_config() == \
         base.training_config() | {"n_envs": 4}
+    for n in (1, 2, 8):  # bc steps no env: n_envs is not what makes a clone, nor a reason to clone again
+        assert "n_envs" not in retrain.RetrainConfig(method="bc", env_id=FAST, n_envs=n).training_config()
 
 
 def test_ppo_on_a_batch_trains_the_weights_of_ppo_on_the_same_envs_stepped_one_by_one():
@@ -138,3 +140,20 @@ def test_the_generated_commands_name_n_envs_when_it_is_not_the_default():
            "curve": {"every": 128, "episodes": 1}, "policy_obs": "scene"}
     assert "--n-envs" not in experiment_command(run)
     assert " --n-envs 8 " in experiment_command(run | {"n_envs": 8})
+
+
+def test_the_n_envs_choice_pairs_each_cell_with_its_1_env_twin_of_any_experiment():
+    from benchmarks.select_n_envs import pairs, table
+
+    def cell(experiment, method, seed, n_envs, ret, beta_final=0.25):
+        training = {"method": method, "seed": seed, "beta_final": beta_final, **({"n_envs": n_envs} if n_envs != 1 else {})}
+        return {"experiment": experiment, "cell": f"{method}-s{seed}", "method": method, "seed": seed, "sr": 90.0,
+                "config": json.dumps({"eval": {"seeds": "validation"}, "training": training}), "env_return": ret}
+
+    rows = [cell("a", "il", 0, 1, 25.0), cell("b", "il", 1, 1, 24.0), cell("b", "il", 0, 1, 20.0, beta_final=0.0),
+            cell("n", "il", 1, 2, 24.5), cell("n", "il", 0, 2, 25.5), cell("n", "baseline", 0, 2, 23.0),
+            cell("m", "il", 0, 8, 1.0)]
+    found, alone = pairs(rows, "n")
+    assert [(a["experiment"], b["seed"]) for a, b in found["il"]] == [("a", 0), ("b", 1)]  # same config, seed order
+    assert [r["method"] for r in alone] == ["baseline"]
+    assert "| il | 2 | 24.50 ± 0.71" in table(found, 2)[2] and "0.50 [" in table(found, 2)[2]

@@ -1,0 +1,101 @@
+"""Training on N envs against 1, on the validation seeds: is N a setting that learns as well?
+
+For every cell of the experiment that trained on N envs (``--n-envs N --eval-seeds validation``),
+the store is searched for a cell of any experiment with the same config apart from
+``training.n_envs`` (the same method, seed, budget, labels, observation and evaluation seeds), and
+the two are compared per method with the report's statistics (pipeline/report/stats.py, rliable):
+the IQM of the env return at each N, the IQM difference N - 1 with its 95% stratified bootstrap
+interval, and P(N > 1). A cell with no 1-env twin is listed, not compared.
+
+    .venv/bin/python benchmarks/select_n_envs.py --experiment select-nenvs2 [--home artifacts]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from labels.store import LabelStore  # noqa: E402
+from pipeline.infra.common import Artifacts  # noqa: E402
+from pipeline.report import stats  # noqa: E402
+
+CELLS = """SELECT c.experiment, c.cell, c.method, c.seed, c.config, avg(e.total_reward) AS env_return,
+       100 * avg(CASE WHEN e.crashed THEN 0 ELSE 1 END) AS sr
+FROM experiment_cells c JOIN evaluations e ON e.run_id = c.eval_run_id AND e.policy = c.model
+GROUP BY ALL"""
+
+
+def twin_key(config: str) -> str:
+    """A cell's config without the envs it trained on (absent means 1)."""
+    c = json.loads(config)
+    c["training"].pop("n_envs", None)
+    return json.dumps(c, sort_keys=True)
+
+
+def pairs(rows: list[dict], experiment: str) -> tuple[dict[str, list[tuple[dict, dict]]], list[dict]]:
+    """Method -> [(1-env cell, N-env cell)] in seed order, and the N-env cells without a twin."""
+    ones = {}
+    for r in rows:
+        if json.loads(r["config"])["training"].get("n_envs", 1) == 1:
+            ones.setdefault(twin_key(r["config"]), r)
+    found: dict[str, list[tuple[dict, dict]]] = {}
+    alone = []
+    for r in sorted((r for r in rows if r["experiment"] == experiment), key=lambda r: (r["method"], r["seed"])):
+        twin = ones.get(twin_key(r["config"]))
+        if twin is None:
+            alone.append(r)
+        else:
+            found.setdefault(r["method"], []).append((twin, r))
+    return found, alone
+
+
+def table(found: dict[str, list[tuple[dict, dict]]], n: int) -> list[str]:
+    lines = [f"| method | seeds | n_envs 1 | n_envs {n} | IQM difference {n} - 1 [95% CI] | P({n} > 1) [95% CI] |",
+             "|---|---|---|---|---|---|"]
+    for method, cells in found.items():
+        one = [round(a["env_return"], 9) for a, _ in cells]
+        many = [round(b["env_return"], 9) for _, b in cells]
+        j = stats.judge(many, one)
+
+        def side(k):
+            xs = [c[k]["env_return"] for c in cells]
+            srs = [c[k]["sr"] for c in cells]
+            mean = sum(xs) / len(xs)
+            std = (sum((x - mean) ** 2 for x in xs) / (len(xs) - 1)) ** 0.5 if len(xs) > 1 else 0.0
+            return f"{mean:.2f} ± {std:.2f} (SR {sum(srs) / len(srs):.1f}%; " + ", ".join(f"{x:.2f}" for x in xs) + ")"
+
+        diff = f"{j.difference.point:.2f} [{j.difference.low:.2f}, {j.difference.high:.2f}]" if j else "n/a"
+        p = f"{j.improvement.point:.2f} [{j.improvement.low:.2f}, {j.improvement.high:.2f}]" if j else "n/a"
+        lines.append(f"| {method} | {len(cells)} | {side(0)} | {side(1)} | {diff} | {p} |")
+    return lines
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--experiment", required=True, help="the experiment of the N-env cells")
+    parser.add_argument("--home", default="artifacts")
+    args = parser.parse_args()
+    with LabelStore(Artifacts(args.home).store, read_only=True) as store:
+        columns, values = store.query(CELLS)
+    rows = [dict(zip(columns, v)) for v in values]
+    found, alone = pairs(rows, args.experiment)
+    ns = {json.loads(b["config"])["training"].get("n_envs", 1) for cells in found.values() for _, b in cells}
+    if len(ns) != 1:
+        print(f"error: {args.experiment} has cells at n_envs {sorted(ns) or 'none'} with 1-env twins; want one N",
+              file=sys.stderr)
+        return 2
+    print("\n".join(table(found, ns.pop())))
+    for method, cells in found.items():
+        print(f"{method}: the 1-env twins are " + ", ".join(f"{a['experiment']}/{a['cell']}" for a, _ in cells))
+    for r in alone:
+        print(f"no 1-env twin for {r['cell']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
