@@ -27,7 +27,7 @@ from pipeline.report import stats  # noqa: E402
 CELLS = """SELECT c.experiment, c.cell, c.method, c.seed, c.config, avg(e.total_reward) AS env_return,
        100 * avg(CASE WHEN e.crashed THEN 0 ELSE 1 END) AS sr
 FROM experiment_cells c JOIN evaluations e ON e.run_id = c.eval_run_id AND e.policy = c.model
-GROUP BY ALL"""
+GROUP BY ALL ORDER BY c.experiment, c.cell"""
 
 
 def twin_key(config: str) -> str:
@@ -38,7 +38,8 @@ def twin_key(config: str) -> str:
 
 
 def pairs(rows: list[dict], experiment: str) -> tuple[dict[str, list[tuple[dict, dict]]], list[dict]]:
-    """Method -> [(1-env cell, N-env cell)] in seed order, and the N-env cells without a twin."""
+    """Method -> [(1-env cell, N-env cell)] in seed order, and the N-env cells without a twin. Where
+    several experiments hold the same 1-env training (an adopted model), the first by name is its twin."""
     ones = {}
     for r in rows:
         if json.loads(r["config"])["training"].get("n_envs", 1) == 1:
