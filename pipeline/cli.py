@@ -44,7 +44,7 @@ EvalSeeds = Annotated[str, typer.Option("--eval-seeds", envvar="LLMPPO_EVAL_SEED
 OnMiss = Annotated[str, typer.Option("--on-miss", envvar="LLMPPO_ON_MISS", help="A state without a label gets: none (no guidance term, a miss) or nearest (the closest labelled state's label by the caption's features, counted apart as a nearest hit).")]
 Backend = Annotated[str, typer.Option("--backend", envvar="LLMPPO_BACKEND", help="Where the work runs: local (processes on this machine) or ray (Ray tasks; needs the ray extra).")]
 RayAddress = Annotated[Optional[str], typer.Option("--ray-address", envvar="LLMPPO_RAY_ADDRESS", help="Ray cluster to join: auto (this node's, as under `ray job submit`), host:6379 or ray://host:10001; unset: --backend ray starts a local Ray with --jobs CPUs.")]
-NEnvs = Annotated[int, typer.Option("--n-envs", envvar="LLMPPO_N_ENVS", help="Envs trained on at once; on the fast simulator they step as one batch (the same trajectory per env). PPO's rollout per env is n_steps / n-envs, so each update sees as many steps. Recorded in the model's identity when not 1.")]
+NEnvs = Annotated[Optional[int], typer.Option("--n-envs", envvar="LLMPPO_N_ENVS", show_default=False, help=f"Envs trained on at once; on the fast simulator they step as one batch (the same trajectory per env). PPO's rollout per env is n_steps / n-envs, so each update sees as many steps; DQN and SAC take n-envs times the gradient steps per vector step. Default: each backbone's own ({', '.join(f'{a} {n}' for a, n in defaults.N_ENVS.items())}), chosen on the validation seeds. Recorded in the model's identity when not 1.")]
 PolicyObs = Annotated[str, typer.Option("--policy-obs", envvar="LLMPPO_POLICY_OBS", help=f"What the policy sees: {' or '.join(POLICY_OBSERVATIONS)} (highway-env's Kinematics observation plus the caption's slots at --granularity: what the teacher saw). Recorded in the model's card; evaluate reads it from there.")]
 MaxSteps = Annotated[int, typer.Option("--max-steps", envvar="LLMPPO_MAX_STEPS", help="Policy steps per episode at most (paper: 30).")]
 
@@ -70,14 +70,14 @@ def rollout(
     granularity: Granularity = DEFAULT_GRANULARITY,
     sim: Sim = DEFAULT_SIM,
     policy_obs: PolicyObs = DEFAULT_POLICY_OBS,
-    n_envs: NEnvs = defaults.N_ENVS,
+    n_envs: NEnvs = None,
 ) -> None:
     """Train (or reuse) the baseline PPO, roll it out, write trajectories/run=<id>/part-<n>.parquet."""
     from pipeline.stages.rollout import RolloutConfig, run
 
     run(RolloutConfig(home=str(home), env_id=env, timesteps=timesteps, episodes=episodes, seed=seed,
                       max_steps=max_steps, deterministic=deterministic, granularity=granularity, sim=sim,
-                      policy_obs=policy_obs, n_envs=n_envs), log=err)
+                      policy_obs=policy_obs, n_envs=defaults.n_envs_of("ppo", n_envs)), log=err)
 
 
 @app.command()
@@ -177,7 +177,7 @@ def retrain(
     sim: Sim = DEFAULT_SIM,
     on_miss: OnMiss = "none",
     policy_obs: PolicyObs = DEFAULT_POLICY_OBS,
-    n_envs: NEnvs = defaults.N_ENVS,
+    n_envs: NEnvs = None,
 ) -> None:
     """Train PPO (or DQN, SAC: --algo) with guidance looked up in the label store; the teacher is never called."""
     from pipeline.stages.retrain import RetrainConfig, run
@@ -285,7 +285,7 @@ def experiment(
     backend: Backend = defaults.BACKEND,
     ray_address: RayAddress = None,
     policy_obs: PolicyObs = DEFAULT_POLICY_OBS,
-    n_envs: NEnvs = defaults.N_ENVS,
+    n_envs: NEnvs = None,
 ) -> None:
     """Train and evaluate a grid of methods x seeds x sweeps on the stored labels; resumable.
 

@@ -67,7 +67,15 @@ KICK_WARMUP = 0.08
 """bc+ppo: the share of the training budget spent on value-only updates first (2000 of 25000 steps), counted
 in the budget."""
 
-N_ENVS = 1
-"""Envs a training steps at once (``--n-envs``): above 1, PPO's rollout per env shrinks so that
-an update still sees ``PPOConfig.n_steps`` steps, and the fast simulator steps the envs as one
-batch (trainer/envs/batched.py)."""
+N_ENVS = {"ppo": 2, "dqn": 1, "sac": 1}
+"""Envs a training of each backbone steps at once unless ``--n-envs`` says otherwise, as RL Zoo
+keeps ``n_envs`` among each algorithm's hyperparameters. Above 1, PPO's rollout per env shrinks
+so that an update still sees ``PPOConfig.n_steps`` steps (DQN and SAC take that many more
+gradient steps per vector step), and the fast simulator steps the envs as one batch
+(trainer/envs/batched.py). PPO's 2 was chosen on the validation seeds (docs/experiments.md,
+"Training on several envs at once"); DQN's and SAC's stay 1, no validation grid has chosen another."""
+
+
+def n_envs_of(algo: str, n_envs: int | None = None) -> int:
+    """``n_envs`` where given, else the default of backbone ``algo``."""
+    return N_ENVS[algo] if n_envs is None else n_envs

@@ -161,7 +161,7 @@ def pipeline_commands(store: LabelStore) -> list[str]:
             cmd = (f"llmppo rollout --env {c['env_id']} --timesteps {c['timesteps']} --episodes {c['episodes']} "
                    f"--seed {c['seed']} --granularity {c['granularity']}"
                    + (f" --policy-obs {seen}" if seen != DEFAULT_POLICY_OBS else "")
-                   + (f" --n-envs {c['n_envs']}" if c.get("n_envs", 1) != defaults.N_ENVS else ""))
+                   + (f" --n-envs {c['n_envs']}" if c.get("n_envs", 1) != defaults.N_ENVS["ppo"] else ""))
         else:
             if c.get("dry_run") or c.get("export_batch"):
                 continue
@@ -891,6 +891,19 @@ def coverage_lines(data: dict) -> list[str]:
     return lines
 
 
+def n_envs_option(run: dict) -> str:
+    """``--n-envs N`` where the run's cells did not train on their backbones' defaults of today; a run
+    whose backbones trained on different numbers that are not today's defaults cannot be one option,
+    and says so instead."""
+    used, algos = run.get("n_envs", 1), run.get("algos") or [registry.DEFAULT_ALGO]
+    by_algo = used if isinstance(used, dict) else {a: used for a in algos}
+    if all(defaults.N_ENVS[a] == n for a, n in by_algo.items()):
+        return ""
+    if len(set(by_algo.values())) == 1:
+        return f" --n-envs {next(iter(by_algo.values()))}"
+    return " (n_envs per backbone: " + ", ".join(f"{a} {n}" for a, n in by_algo.items()) + ")"
+
+
 def experiment_command(run: dict | None) -> str | None:
     if not run:
         return None
@@ -900,7 +913,7 @@ def experiment_command(run: dict | None) -> str | None:
     seen = run.get("policy_obs", "kinematics")  # runs from before the setting drove on Kinematics
     algos += f" --policy-obs {seen}" if seen != DEFAULT_POLICY_OBS else ""
     algos += f" --teacher {run['teacher']}" if run.get("teacher", "rules") != "rules" else ""
-    algos += f" --n-envs {run['n_envs']}" if run.get("n_envs", 1) != defaults.N_ENVS else ""
+    algos += n_envs_option(run)
     return (f"llmppo experiment --name {run['name']} --methods {','.join(run['methods'])}{algos}{seeds} "
             f"--seeds {','.join(map(str, run['seeds']))} --env {run['env_id']} --timesteps {run['timesteps']} "
             f"--eval-episodes {run['eval_episodes']} --curve-every {run['curve']['every']} "

@@ -94,8 +94,9 @@ class ExperimentConfig:
     no address: the CPUs of the local Ray it starts (on a cluster, Ray's CPUs decide)."""
     policy_obs: str = DEFAULT_POLICY_OBS
     """What every cell's policy sees, the baseline's included (RetrainConfig.policy_obs): one per grid."""
-    n_envs: int = defaults.N_ENVS
-    """Envs every cell trains on at once (RetrainConfig.n_envs), the baseline's included."""
+    n_envs: int | None = None
+    """Envs every cell trains on at once (RetrainConfig.n_envs), the baseline's included; None: each
+    cell's backbone's default (``defaults.N_ENVS``)."""
     dagger_rounds: int = defaults.ROUNDS
     """dagger cells: labelling rounds with bc as the learner; the cell clones the aggregate of all of them."""
     dagger_episodes: int = defaults.ROLLOUT_EPISODES
@@ -125,7 +126,8 @@ class ExperimentConfig:
         for n in ("timesteps", "eval_episodes", "curve_episodes", "jobs", "dagger_rounds", "dagger_episodes"):
             check_positive(n, getattr(self, n))
         backends.check(self.backend, self.ray_address)
-        check_n_envs(self.n_envs, self.algos, PPOConfig().n_steps)
+        for algo in self.algos:
+            check_n_envs(defaults.n_envs_of(algo, self.n_envs), [algo], PPOConfig().n_steps)
         check_protocol(self.max_steps, granularity=self.granularity)
         if self.eval_seeds not in EVAL_RANGES:
             raise BadInput(f"unknown seed range {self.eval_seeds!r}; use {' or '.join(EVAL_RANGES)}")
@@ -428,6 +430,15 @@ def cell_row(cfg: ExperimentConfig, cell: Cell, card: dict, eval_run_id: str, co
     }
 
 
+def run_n_envs(cfg: ExperimentConfig) -> dict:
+    """The run row's ``n_envs``: the envs its cells trained on, one number, or one per backbone where
+    the backbones' defaults differ; left out when 1 (the runs from before the setting)."""
+    used = {algo: defaults.n_envs_of(algo, cfg.n_envs) for algo in cfg.algos}
+    if set(used.values()) == {1}:
+        return {}
+    return {"n_envs": used.popitem()[1] if len(set(used.values())) == 1 else used}
+
+
 def run_row(cfg: ExperimentConfig, cells: int, ran: int, references: dict) -> dict:
     """The experiment's ``runs`` row config: its command line and the reference drivers' run ids."""
     return {"name": cfg.name, "methods": cfg.methods, "seeds": cfg.seeds, "sweeps": cfg.sweeps,
@@ -436,7 +447,7 @@ def run_row(cfg: ExperimentConfig, cells: int, ran: int, references: dict) -> di
             "curve": cfg.curve.to_dict(), "teacher": cfg.teacher, "cells": cells,
             "eval_seeds": cfg.eval_seeds,
             "policy_obs": cfg.policy_obs,
-            **({"n_envs": cfg.n_envs} if cfg.n_envs != defaults.N_ENVS else {}),
+            **run_n_envs(cfg),
             "ran": ran, "references": references}
 
 

@@ -101,10 +101,10 @@ class RetrainConfig:
     policy_obs: str = DEFAULT_POLICY_OBS
     """What the policy sees: kinematics (highway-env's observation) or scene (plus the caption's slots,
     at ``granularity``); part of the model's identity when not kinematics."""
-    n_envs: int = defaults.N_ENVS
-    """Envs stepped at once (one batch on the fast simulator); PPO's per-env rollout is
-    ``ppo.n_steps // n_envs``, so the update size stays. Part of the identity when not 1, except
-    for cloning, which steps no env."""
+    n_envs: int | None = None
+    """Envs stepped at once (one batch on the fast simulator); None: the backbone's default
+    (``defaults.N_ENVS``). PPO's per-env rollout is ``ppo.n_steps // n_envs``, so the update size
+    stays. Part of the identity when not 1 (``n_envs_used``), except for cloning, which steps no env."""
     only_keys: frozenset[str] | None = None
     """Train on the labels of these state keys only (labelling rounds: the keys of earlier rounds)."""
     data_runs: frozenset[str] | None = None
@@ -118,7 +118,7 @@ class RetrainConfig:
         methods.get(self.method).check_algo(self.algo)
         check_env_and_sim(self.env_id, self.sim)
         check_positive("timesteps", self.timesteps)
-        check_n_envs(self.n_envs, [self.algo], self.ppo.n_steps)
+        check_n_envs(self.n_envs_used, [self.algo], self.ppo.n_steps)
         check_protocol(self.max_steps, self.seed, self.granularity)
         if self.name is not None:
             check_model_name(self.name)
@@ -156,6 +156,11 @@ class RetrainConfig:
             raise BadInput(str(exc)) from None
 
     @property
+    def n_envs_used(self) -> int:
+        """``n_envs``, or the default of this config's backbone."""
+        return defaults.n_envs_of(self.algo, self.n_envs)
+
+    @property
     def warmup_steps(self) -> int:
         """bc+ppo's value-only env steps at the start."""
         return int(self.kick_warmup * self.timesteps)
@@ -172,7 +177,7 @@ class RetrainConfig:
     @property
     def algo_config(self):
         """The hyperparameters of this config's backbone for its ``n_envs`` (``hyperparams.per_env``)."""
-        return per_env(getattr(self, self.algo), self.n_envs)
+        return per_env(getattr(self, self.algo), self.n_envs_used)
 
     @property
     def spec(self) -> methods.Method:
@@ -192,8 +197,8 @@ class RetrainConfig:
         if self.method == "baseline":  # the rollout's baseline's identity, so either reuses the other's model
             return cards.baseline_identity(env_id=self.env_id, timesteps=self.timesteps, seed=self.seed,
                                            max_steps=self.max_steps, algo=self.algo, algo_config=getattr(self, self.algo),
-                                           policy_obs_identity=seen, n_envs=self.n_envs)
-        d = to_jsonable(self) | {self.algo: getattr(self, self.algo).to_dict()}
+                                           policy_obs_identity=seen, n_envs=self.n_envs_used)
+        d = to_jsonable(self) | {self.algo: getattr(self, self.algo).to_dict(), "n_envs": self.n_envs_used}
         for k in ("home", "name", "force", "sim", "only_keys", "data_runs", "algo", "policy_obs", "bc",
                   *(set(methods.ALGOS) - {self.algo})):
             d.pop(k)
@@ -334,7 +339,7 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
         return {"name": cfg.model_name, "skipped": True, "card": card}
     started_at = datetime.now(timezone.utc)
     started = time.time()
-    venv = make_vec_env(cfg.env_id, n_envs=cfg.n_envs, seed=cfg.seed, max_steps=cfg.max_steps, wrap=cfg.spec.wrapper(cfg, table),
+    venv = make_vec_env(cfg.env_id, n_envs=cfg.n_envs_used, seed=cfg.seed, max_steps=cfg.max_steps, wrap=cfg.spec.wrapper(cfg, table),
                          sim=cfg.sim, actions=cfg.actions, policy_obs=cfg.policy_obs, granularity=cfg.granularity)
     model, lookup, kick = build_model(cfg, venv, table)
     stats = GuidanceLogger()

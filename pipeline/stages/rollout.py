@@ -71,8 +71,8 @@ class RolloutConfig:
     policy_obs: str = DEFAULT_POLICY_OBS
     """What the baseline policy sees: kinematics or scene (plus the caption's slots). The Parquet ``obs``
     column is the Kinematics observation either way; a scene run's identity names it."""
-    n_envs: int = defaults.N_ENVS
-    """Envs the baseline trains on at once (one batch on the fast simulator; RetrainConfig.n_envs)."""
+    n_envs: int = defaults.N_ENVS["ppo"]
+    """Envs the baseline PPO trains on at once (one batch on the fast simulator; RetrainConfig.n_envs)."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def validate(self) -> None:

@@ -423,10 +423,11 @@ def test_experiment_commands_list_every_run_that_added_cells():
             base | {"methods": ["ellm"], "seeds": [0, 1, 2], "jobs": 1, "cells": 3, "ran": 1},
             base | {"methods": ["il"], "seeds": [0], "timesteps": 10000, "cells": 1, "ran": 1}]  # other settings
     commands = report.experiment_commands(runs)
-    # runs recorded before the policy observation existed drove on Kinematics, which is no longer the default
+    # runs recorded before the policy observation existed drove on Kinematics, and before n_envs on 1 env:
+    # neither is the default now
     assert [c.split("--methods ")[1].split(" --env")[0] for c in commands] == [
-        f"{m} --policy-obs kinematics --seeds {s}" for m, s in
+        f"{m} --policy-obs kinematics --n-envs 1 --seeds {s}" for m, s in
         (("baseline,prll", "0,1,2,3,4"), ("il,rs", "0,1,2,3,4"), ("ellm", "0,1,2"), ("il", "0"))]
-    scene = report.experiment_commands([r | {"policy_obs": "scene"} for r in runs])
-    assert all("--policy-obs" not in c for c in scene) and len(scene) == 4
+    scene = report.experiment_commands([r | {"policy_obs": "scene", "n_envs": 2} for r in runs])
+    assert all("--policy-obs" not in c and "--n-envs" not in c for c in scene) and len(scene) == 4
     assert report.experiment_commands([]) == []

@@ -9,7 +9,8 @@ import torch
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from pipeline.stages import retrain
+from pipeline import defaults, methods
+from pipeline.stages import experiment, retrain, rollout
 from trainer.algos.hyperparams import DQNConfig, PPOConfig, SACConfig
 from trainer.algos.ppo import make_ppo
 from trainer.algos.prll_dqn import make_dqn
@@ -21,16 +22,38 @@ FAST = "highway-fast-v0"
 
 
 def test_n_envs_is_in_the_identity_only_when_not_1_and_keeps_the_update_size():
-    one = retrain.RetrainConfig(method="il", env_id=FAST)
+    one = retrain.RetrainConfig(method="il", env_id=FAST, n_envs=1)
     eight = retrain.RetrainConfig(method="il", env_id=FAST, n_envs=8)
     assert "n_envs" not in one.training_config()
     assert eight.training_config() == one.training_config() | {"n_envs": 8}  # ppo.n_steps stays the update size
     assert eight.algo_config.n_steps * 8 == one.algo_config.n_steps == PPOConfig().n_steps
-    base = retrain.RetrainConfig(method="baseline", env_id=FAST)
+    base = retrain.RetrainConfig(method="baseline", env_id=FAST, n_envs=1)
     assert retrain.RetrainConfig(method="baseline", env_id=FAST, n_envs=4).training_config() == \
         base.training_config() | {"n_envs": 4}
+
+
+def test_without_n_envs_each_backbone_trains_on_its_own_default_and_cloning_records_none():
+    for algo in ("ppo", "dqn", "sac"):
+        default = retrain.RetrainConfig(method="baseline", algo=algo, env_id=FAST)
+        explicit = retrain.RetrainConfig(method="baseline", algo=algo, env_id=FAST, n_envs=defaults.N_ENVS[algo])
+        assert default.n_envs_used == defaults.N_ENVS[algo]
+        assert default.training_config() == explicit.training_config() and default.algo_config == explicit.algo_config
+    assert retrain.RetrainConfig(method="il", env_id=FAST).n_envs_used == defaults.N_ENVS["ppo"]
+    assert rollout.RolloutConfig().n_envs == defaults.N_ENVS["ppo"]  # the rollout's baseline is PPO's
     for n in (1, 2, 8):  # bc steps no env: n_envs is not what makes a clone, nor a reason to clone again
         assert "n_envs" not in retrain.RetrainConfig(method="bc", env_id=FAST, n_envs=n).training_config()
+    assert set(defaults.N_ENVS) == set(methods.ALGOS)
+    assert all(PPOConfig().n_steps % defaults.N_ENVS[a] == 0 for a in defaults.N_ENVS)
+
+
+def test_an_experiment_run_records_the_envs_its_cells_trained_on():
+    def row(algos, n_envs=None):
+        return experiment.run_n_envs(experiment.ExperimentConfig(name="x", methods=["baseline"], seeds=[0], algos=algos,
+                                                                 n_envs=n_envs))
+
+    assert row(["ppo"], 1) == {} and row(["dqn"]) == {}  # as the runs from before the setting
+    assert row(["ppo"]) == {"n_envs": defaults.N_ENVS["ppo"]} and row(["ppo", "dqn"], 4) == {"n_envs": 4}
+    assert row(["ppo", "dqn", "sac"]) == {"n_envs": {"ppo": 2, "dqn": 1, "sac": 1}}
 
 
 def test_ppo_on_a_batch_trains_the_weights_of_ppo_on_the_same_envs_stepped_one_by_one():
@@ -121,9 +144,7 @@ def test_guidance_terms_on_a_batch_are_those_of_the_envs_stepped_one_by_one(labe
 
 
 def test_the_rollout_baseline_on_a_batch_is_the_retrain_baseline_and_its_run_identity_names_it():
-    from pipeline.stages import rollout
-
-    one = rollout.RolloutConfig(env_id=FAST)
+    one = rollout.RolloutConfig(env_id=FAST, n_envs=1)
     four = rollout.RolloutConfig(env_id=FAST, n_envs=4)
     assert rollout.identity_config(four) == rollout.identity_config(one) | {"n_envs": 4}
     assert "n_envs" not in rollout.identity_config(one)  # rollouts made before the setting keep their run ids
@@ -138,8 +159,15 @@ def test_the_generated_commands_name_n_envs_when_it_is_not_the_default():
 
     run = {"name": "x", "methods": ["il"], "seeds": [0], "env_id": FAST, "timesteps": 256, "eval_episodes": 2,
            "curve": {"every": 128, "episodes": 1}, "policy_obs": "scene"}
-    assert "--n-envs" not in experiment_command(run)
+    ppo = defaults.N_ENVS["ppo"]
+    assert "--n-envs" not in experiment_command(run | {"n_envs": ppo})
     assert " --n-envs 8 " in experiment_command(run | {"n_envs": 8})
+    assert " --n-envs 1 " in experiment_command(run)  # a run from before the setting trained on 1
+    three = run | {"algos": ["ppo", "dqn", "sac"]}
+    assert "--n-envs" not in experiment_command(three | {"n_envs": dict(defaults.N_ENVS)})
+    assert " --n-envs 1 " in experiment_command(three)
+    assert "(n_envs per backbone: ppo 4, dqn 1, sac 1)" in experiment_command(three | {"n_envs": {"ppo": 4, "dqn": 1,
+                                                                                                  "sac": 1}})
 
 
 def test_the_n_envs_choice_pairs_each_cell_with_its_1_env_twin_of_any_experiment():
