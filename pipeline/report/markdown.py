@@ -161,7 +161,7 @@ def pipeline_commands(store: LabelStore) -> list[str]:
             cmd = (f"llmppo rollout --env {c['env_id']} --timesteps {c['timesteps']} --episodes {c['episodes']} "
                    f"--seed {c['seed']} --granularity {c['granularity']}"
                    + (f" --policy-obs {seen}" if seen != DEFAULT_POLICY_OBS else "")
-                   + (f" --n-envs {c['n_envs']}" if c.get("n_envs", 1) != defaults.N_ENVS["ppo"] else ""))
+                   + (f" --n-envs {c.get('n_envs', 1)}" if c.get("n_envs", 1) != defaults.N_ENVS["ppo"] else ""))
         else:
             if c.get("dry_run") or c.get("export_batch"):
                 continue

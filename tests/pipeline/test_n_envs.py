@@ -185,3 +185,18 @@ def test_the_n_envs_choice_pairs_each_cell_with_its_1_env_twin_of_any_experiment
     assert [(a["experiment"], b["seed"]) for a, b in found["il"]] == [("a", 0), ("b", 1)]  # same config, seed order
     assert [r["method"] for r in alone] == ["baseline"]
     assert "| il | 2 | 24.50 ± 0.71" in table(found, 2)[2] and "0.50 [" in table(found, 2)[2]
+
+
+def test_the_rollout_commands_behind_a_store_name_the_envs_its_baseline_trained_on(tmp_path):
+    from datetime import datetime, timezone
+
+    from labels.store import LabelStore
+    from pipeline.report.markdown import pipeline_commands
+
+    base = {"env_id": FAST, "timesteps": 256, "episodes": 2, "seed": 0, "granularity": "coarse", "policy_obs": "scene"}
+    with LabelStore(tmp_path / "labels.duckdb") as store:
+        for i, extra in enumerate(({}, {"n_envs": defaults.N_ENVS["ppo"]}, {"n_envs": 8})):  # {}: from before the setting
+            store.record_run(f"rollout-{i}", "rollout", base | extra, datetime.now(timezone.utc), "ok")
+        commands = pipeline_commands(store)
+    assert [c.split("--granularity coarse")[1] for c in commands] == [
+        " --n-envs 1" if defaults.N_ENVS["ppo"] != 1 else "", "", " --n-envs 8"]
