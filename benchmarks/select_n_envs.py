@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
 from pathlib import Path
 
@@ -66,9 +67,8 @@ def table(found: dict[str, list[tuple[dict, dict]]], n: int) -> list[str]:
         def side(k):
             xs = [c[k]["env_return"] for c in cells]
             srs = [c[k]["sr"] for c in cells]
-            mean = sum(xs) / len(xs)
-            std = (sum((x - mean) ** 2 for x in xs) / (len(xs) - 1)) ** 0.5 if len(xs) > 1 else 0.0
-            return f"{mean:.2f} ± {std:.2f} (SR {sum(srs) / len(srs):.1f}%; " + ", ".join(f"{x:.2f}" for x in xs) + ")"
+            std = statistics.stdev(xs) if len(xs) > 1 else 0.0
+            return f"{statistics.mean(xs):.2f} ± {std:.2f} (SR {statistics.mean(srs):.1f}%; " + ", ".join(f"{x:.2f}" for x in xs) + ")"
 
         diff = f"{j.difference.point:.2f} [{j.difference.low:.2f}, {j.difference.high:.2f}]" if j else "n/a"
         p = f"{j.improvement.point:.2f} [{j.improvement.low:.2f}, {j.improvement.high:.2f}]" if j else "n/a"

@@ -161,7 +161,7 @@ def pipeline_commands(store: LabelStore) -> list[str]:
             cmd = (f"llmppo rollout --env {c['env_id']} --timesteps {c['timesteps']} --episodes {c['episodes']} "
                    f"--seed {c['seed']} --granularity {c['granularity']}"
                    + (f" --policy-obs {seen}" if seen != DEFAULT_POLICY_OBS else "")
-                   + (f" --n-envs {c.get('n_envs', 1)}" if c.get("n_envs", 1) != defaults.N_ENVS["ppo"] else ""))
+                   + n_envs_option(c.get("n_envs", 1), ["ppo"]))  # the rollout's baseline is PPO
         else:
             if c.get("dry_run") or c.get("export_batch"):
                 continue
@@ -891,11 +891,10 @@ def coverage_lines(data: dict) -> list[str]:
     return lines
 
 
-def n_envs_option(run: dict) -> str:
-    """``--n-envs N`` where the run's cells did not train on their backbones' defaults of today; a run
-    whose backbones trained on different numbers that are not today's defaults cannot be one option,
-    and says so instead."""
-    used, algos = run.get("n_envs", 1), run.get("algos") or [registry.DEFAULT_ALGO]
+def n_envs_option(used: int | dict[str, int], algos: list[str]) -> str:
+    """``--n-envs N`` where a run's trainings (on backbones ``algos``; ``used``: one number, or one per
+    backbone) did not train on their backbones' defaults of today; a run whose backbones trained on
+    different numbers that are not today's defaults cannot be one option, and says so instead."""
     by_algo = used if isinstance(used, dict) else {a: used for a in algos}
     if all(defaults.N_ENVS[a] == n for a, n in by_algo.items()):
         return ""
@@ -913,7 +912,7 @@ def experiment_command(run: dict | None) -> str | None:
     seen = run.get("policy_obs", "kinematics")  # runs from before the setting drove on Kinematics
     algos += f" --policy-obs {seen}" if seen != DEFAULT_POLICY_OBS else ""
     algos += f" --teacher {run['teacher']}" if run.get("teacher", "rules") != "rules" else ""
-    algos += n_envs_option(run)
+    algos += n_envs_option(run.get("n_envs", 1), run.get("algos") or [registry.DEFAULT_ALGO])
     return (f"llmppo experiment --name {run['name']} --methods {','.join(run['methods'])}{algos}{seeds} "
             f"--seeds {','.join(map(str, run['seeds']))} --env {run['env_id']} --timesteps {run['timesteps']} "
             f"--eval-episodes {run['eval_episodes']} --curve-every {run['curve']['every']} "

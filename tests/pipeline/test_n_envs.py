@@ -53,7 +53,8 @@ def test_an_experiment_run_records_the_envs_its_cells_trained_on():
 
     assert row(["ppo"], 1) == {} and row(["dqn"]) == {}  # as the runs from before the setting
     assert row(["ppo"]) == {"n_envs": defaults.N_ENVS["ppo"]} and row(["ppo", "dqn"], 4) == {"n_envs": 4}
-    assert row(["ppo", "dqn", "sac"]) == {"n_envs": {"ppo": 2, "dqn": 1, "sac": 1}}
+    assert len(set(defaults.N_ENVS.values())) > 1  # else the next line's row is one number
+    assert row(["ppo", "dqn", "sac"]) == {"n_envs": {a: defaults.N_ENVS[a] for a in ("ppo", "dqn", "sac")}}
 
 
 def test_ppo_on_a_batch_trains_the_weights_of_ppo_on_the_same_envs_stepped_one_by_one():
