@@ -145,10 +145,11 @@ llm-stop: setup
 label-llm: setup
 	$(LLMPPO) llm label $(LLM_ARGS) $(if $(LLM_PROMPTS),--prompts $(LLM_PROMPTS))
 
+# BENCH_ARGS=--smoke: every script at tiny budgets (checks they run; their ratios mean nothing)
 bench: setup
-	$(BIN)/python benchmarks/sim_speed.py --episodes 20
-	$(BIN)/python benchmarks/bench.py --env $(ENV)
-	$(BIN)/python benchmarks/label_throughput.py
+	$(BIN)/python benchmarks/sim_speed.py --episodes 20 $(BENCH_ARGS)
+	$(BIN)/python benchmarks/bench.py --env $(ENV) $(BENCH_ARGS)
+	$(BIN)/python benchmarks/label_throughput.py $(BENCH_ARGS)
 
 # label coverage before and after labelling rounds, coarse and fine (about an hour at the defaults)
 bench-coverage: setup

@@ -37,10 +37,10 @@ import torch  # noqa: E402
 
 from pipeline import methods  # noqa: E402
 from pipeline.stages import label, retrain, rollout  # noqa: E402
-from trainer.algos.registry import make_model  # noqa: E402
-from trainer.eval.callbacks import GuidanceLogger  # noqa: E402
-from trainer.envs.factory import make_vec_env  # noqa: E402
 from trainer.algos.prll_ppo import SimilarityLookup  # noqa: E402
+from trainer.algos.registry import make_model  # noqa: E402
+from trainer.envs.factory import make_vec_env  # noqa: E402
+from trainer.eval.callbacks import GuidanceLogger  # noqa: E402
 
 
 def steps_per_s(cfg: retrain.RetrainConfig, table, guided: bool) -> tuple[float, float]:

@@ -15,9 +15,9 @@ import json
 import time
 
 from labels.vocab import VALIDATION
-from trainer.eval.callbacks import LearningCurve
-from trainer.envs.factory import DEFAULT_SIM, EPISODE_STEPS, make_env, make_vec_env
 from trainer.algos.ppo import make_ppo
+from trainer.envs.factory import DEFAULT_SIM, EPISODE_STEPS, make_env, make_vec_env
+from trainer.eval.callbacks import LearningCurve
 
 
 def main() -> None:

@@ -29,14 +29,14 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from labels.store import LabelStore  # noqa: E402
-from labels.store.report_sql import ROUNDS_SQL  # noqa: E402
+from labels.table import MISS_POLICIES  # noqa: E402
 from labels.vocab import GRANULARITIES  # noqa: E402
 from pipeline import defaults  # noqa: E402
-from pipeline.report import markdown as report  # noqa: E402
-from pipeline.stages import label, retrain, rollout, rounds  # noqa: E402
 from pipeline.infra.common import Artifacts  # noqa: E402
-from labels.table import MISS_POLICIES  # noqa: E402
+from pipeline.records import Store  # noqa: E402
+from pipeline.report import tables as report  # noqa: E402
+from pipeline.report.queries import ROUNDS_SQL  # noqa: E402
+from pipeline.stages import label, retrain, rollout, rounds  # noqa: E402
 
 
 def hit_rates(card: dict) -> tuple[float, float]:
@@ -77,7 +77,7 @@ def measure(home: Path, granularity: str, args, log) -> dict:
             holdout.append({"seed": seed, "on_miss": on_miss, "exact": exact, "nearest": near,
                             "keys_seen": g["distinct_keys_seen"],
                             "gated_share": gated_share(g)})
-    with LabelStore(art.store, read_only=True) as store:
+    with Store(art.store, read_only=True) as store:
         names, table = store.query(ROUNDS_SQL)
     return {"granularity": granularity, "rounds": [dict(zip(names, r)) for r in table], "holdout": holdout,
             "teacher_calls_per_round": [r["teacher_calls"] for r in rows]}

@@ -4,6 +4,8 @@ A local OpenAI-compatible server (tests/teacher_server.py, in its own process) a
 every request after a fixed latency. The label stage's real streaming path (journal on
 arrival, DuckDB commits in batches) sends N requests at concurrency C; the ideal is
 C / latency requests per second. Prints achieved / ideal (target >= 0.80 at C=16, 50 ms).
+``--smoke`` runs it at tiny budgets (its ratios mean nothing; tests/test_benchmarks.py runs it
+so the script cannot rot).
 """
 
 from __future__ import annotations
@@ -19,14 +21,18 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from labels.teachers.base import LabelRequest  # noqa: E402
 from labels.teachers.http import HttpTeacher, HttpTeacherConfig  # noqa: E402
 from labels.teachers.journal import AnswerJournal  # noqa: E402
-from labels.store import LabelStore  # noqa: E402
-from labels.teachers.base import LabelRequest  # noqa: E402
+from pipeline.records import Store  # noqa: E402
 from pipeline.stages.label import LabelConfig, _ask_streaming  # noqa: E402
 
 CAPTION = ("You are in the middle lane of 3 lanes, driving at a fast speed. In your lane a car is dangerously "
            "close ahead. To your left the lane is free. To your right the lane is occupied.")
+
+
+SMOKE = {"requests": 32, "latency": 0.01, "joint_states": 4}
+"""``--smoke``: the budgets of a run that only checks the script works (overriding the flags)."""
 
 
 def joint_saving(base_url: str, states: int = 50) -> None:
@@ -44,19 +50,23 @@ def joint_saving(base_url: str, states: int = 50) -> None:
           f"{t1} prompt tokens instead of {t0} ({t1 / t0:.2f}x)")
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--requests", type=int, default=800)
     p.add_argument("--concurrency", type=int, default=16)
     p.add_argument("--latency", type=float, default=0.05)
-    args = p.parse_args()
+    p.add_argument("--joint-states", type=int, default=50, help="states of the per-task against joint comparison")
+    p.add_argument("--smoke", action="store_true", help=f"tiny budgets, overriding the flags above: {SMOKE}")
+    args = p.parse_args(argv)
+    if args.smoke:
+        vars(args).update(SMOKE)
     server = subprocess.Popen([sys.executable, str(REPO / "tests" / "teacher_server.py"), "--latency", str(args.latency)],
                               stdout=subprocess.PIPE, text=True)
     try:
         base_url = server.stdout.readline().strip()
         teacher = HttpTeacher(HttpTeacherConfig(base_url=base_url, model="bench", concurrency=args.concurrency))
         requests = [LabelRequest(f"{i:032x}", CAPTION, "expert") for i in range(args.requests)]
-        with tempfile.TemporaryDirectory() as tmp, LabelStore(Path(tmp) / "labels.duckdb") as store:
+        with tempfile.TemporaryDirectory() as tmp, Store(Path(tmp) / "labels.duckdb") as store:
             journal = AnswerJournal(Path(tmp) / "journal.jsonl")
             totals = {"calls": 0, "failed": 0, "labelled": 0, "prompt_tokens": 0, "completion_tokens": 0}
             warm = [LabelRequest(f"w{i}", CAPTION, "expert") for i in range(args.concurrency)]
@@ -70,7 +80,7 @@ def main() -> None:
         print(f"label throughput: {achieved:.1f} req/s at concurrency {args.concurrency}, {args.latency * 1000:.0f} ms "
               f"server latency; ideal {ideal:.0f} req/s; achieved / ideal = {achieved / ideal:.3f} (target >= 0.80); "
               f"{totals['failed']} failed, {len(stored) - args.concurrency} of {args.requests} stored")
-        joint_saving(base_url)
+        joint_saving(base_url, args.joint_states)
     finally:
         server.terminate()
         server.wait()

@@ -21,8 +21,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from labels.store import LabelStore  # noqa: E402
+from pipeline import defaults  # noqa: E402
 from pipeline.infra.common import Artifacts  # noqa: E402
+from pipeline.records import Store  # noqa: E402
 from pipeline.report import stats  # noqa: E402
 
 CELLS = """SELECT c.experiment, c.cell, c.method, c.seed, c.config, avg(e.total_reward) AS env_return,
@@ -79,9 +80,9 @@ def table(found: dict[str, list[tuple[dict, dict]]], n: int) -> list[str]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--experiment", required=True, help="the experiment of the N-env cells")
-    parser.add_argument("--home", default="artifacts")
+    parser.add_argument("--home", default=defaults.HOME)
     args = parser.parse_args()
-    with LabelStore(Artifacts(args.home).store, read_only=True) as store:
+    with Store(Artifacts(args.home).store, read_only=True) as store:
         columns, values = store.query(CELLS)
     rows = [dict(zip(columns, v)) for v in values]
     found, alone = pairs(rows, args.experiment)

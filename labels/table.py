@@ -30,18 +30,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from labels.caption.scene import Captioner, SceneFeatures, coarse_slots
+from labels.caption.scene import (
+    AHEAD_STATES,
+    GAP_BANDS,
+    REAR_STATES,
+    SPEED_BANDS,
+    TTC_BANDS,
+    Captioner,
+    SceneFeatures,
+    coarse_slots,
+)
 from labels.teachers.gates import GATES
 
 MISS_POLICIES = ("none", "nearest")
 """What a label miss gets in retraining: nothing (``none``), or the nearest labelled state's label."""
-
-SPEED_BANDS = ("slow", "moderate", "fast")
-AHEAD = ("clear", "closing", "close")
-SIDE = ("none", "free", "blocked")
-GAPS = ("none", "far", "medium", "near", "close")
-TTCS = ("none", "long", "short", "imminent")
-REARS = ("none", "clear", "approaching")
 
 # (name, weight, kind): kind "cat" counts a difference as 1; otherwise kind is the feature's own
 # ordinal scale (a tuple of its values in order) or "num" (the value itself). Each feature has its
@@ -50,7 +52,7 @@ COARSE_FEATURES = (
     ("lane", 1.0, "num"),
     ("speed", 1.0, SPEED_BANDS),
     ("changing", 1.0, "cat"),
-    ("ahead", 4.0, AHEAD),
+    ("ahead", 4.0, AHEAD_STATES),
     ("left", 2.0, "cat"),
     ("right", 2.0, "cat"),
 )
@@ -60,10 +62,10 @@ def _lane_features(prefix: str, own: bool) -> tuple:
     safety = 4.0 if own else 2.0
     return (
         (f"{prefix}.exists", 2.0, "cat"),
-        (f"{prefix}.ahead_gap", safety, GAPS),
-        (f"{prefix}.ahead_ttc", safety, TTCS),
+        (f"{prefix}.ahead_gap", safety, GAP_BANDS),
+        (f"{prefix}.ahead_ttc", safety, TTC_BANDS),
         (f"{prefix}.headway_short", safety, "cat"),
-        (f"{prefix}.rear", 2.0, REARS),
+        (f"{prefix}.rear", 2.0, REAR_STATES),
         (f"{prefix}.beside", 2.0, "cat"),
         (f"{prefix}.cut_in", 4.0, "cat"),
         (f"{prefix}.merging", 2.0, "cat"),

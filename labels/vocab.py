@@ -114,6 +114,8 @@ observation plus the captioner's slots of it (labels/caption/scene.py ``scene_ve
 DEFAULT_POLICY_OBS = "scene"
 """Chosen on the validation seeds (docs/experiments.md). A model's card names its observation only when it
 is not Kinematics, so Kinematics models keep their identities."""
-KINEMATICS_SIZE = 25
+KINEMATICS_SHAPE = (5, 5)
+"""highway-env's Kinematics observation: the ego and its 4 nearest vehicles, 5 features each."""
+KINEMATICS_SIZE = KINEMATICS_SHAPE[0] * KINEMATICS_SHAPE[1]
 """Floats of the flattened Kinematics observation (5 vehicles x 5 features): the head of every policy
 observation, so a caption, and a state key, read the same from either."""

@@ -1,7 +1,10 @@
 """``llmppo``: a thin typer CLI over the stage functions (each stage is ``pipeline.<stage>.run``).
 
 Every option can also be set from an ``LLMPPO_*`` environment variable. Exit codes: 0 ok,
-1 the run failed, 2 bad usage or bad input (a one-line message, no traceback unless --debug).
+1 the run failed, 2 bad usage or bad input (a one-line message, no traceback unless --debug),
+130 Ctrl-C. What costs time to import is imported inside the command that needs it (the stages
+that import torch: 2.5 s; the http teacher's httpx and asyncio: 0.2 s), so ``llmppo --help``
+stays well under a second.
 """
 
 from __future__ import annotations
@@ -9,20 +12,47 @@ from __future__ import annotations
 import csv
 import io
 import json
+import os
 import sys
+import traceback
 from pathlib import Path
 from typing import Annotated, Optional
 
+import click
 import typer
 
+from labels.store import BadQueryError, BadStoreError, ReadOnlyQueryError, StoreBusyError, StoreError
+from labels.store.errors import BadSettingError
 from labels.teachers.prompts import DEFAULT_PROMPT_SET
-from labels.vocab import (CURVE, DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS, EVALUATION, POLICY_OBSERVATIONS,
-                          SUPPORTED_ENVS, VALIDATION)
+from labels.vocab import (
+    CURVE,
+    DEFAULT_ENV,
+    DEFAULT_GRANULARITY,
+    DEFAULT_POLICY_OBS,
+    DEFAULT_SIM,
+    EPISODE_STEPS,
+    EVALUATION,
+    POLICY_OBSERVATIONS,
+    SUPPORTED_ENVS,
+    VALIDATION,
+)
 from pipeline import defaults
+from pipeline.infra import llm_server
+from pipeline.infra.common import Artifacts, BadInput
+from pipeline.infra.llm_server import DEFAULT_PORT as LLM_PORT
+from pipeline.infra.llm_server import DEFAULT_PROMPTS as LLM_PROMPTS
+from pipeline.infra.llm_server import LlmServerConfig, LlmServerError
+from pipeline.infra.results_io import ResultsConfig
+from pipeline.infra.results_io import export as export_results
+from pipeline.infra.results_io import import_ as import_results
 from pipeline.methods import ALGOS, DEFAULT_ALGO, METHOD_NAMES
-from pipeline.infra.common import BadInput
-from pipeline.infra.llm_server import DEFAULT_PORT as LLM_PORT, DEFAULT_PROMPTS as LLM_PROMPTS, LlmServerConfig, LlmServerError
-from labels.vocab import DEFAULT_GRANULARITY
+from pipeline.records import Store
+from pipeline.stages import shuffle
+
+try:  # Typer 0.29 vendors click as typer._click; earlier ones use the installed click
+    from typer import _click as vendored_click
+except ImportError:
+    vendored_click = None
 
 ALGO_NAMES = tuple(ALGOS)
 
@@ -60,7 +90,7 @@ def err(msg: str) -> None:
 
 @app.command()
 def rollout(
-    home: Home = Path("artifacts"),
+    home: Home = Path(defaults.HOME),
     env: EnvId = DEFAULT_ENV,
     timesteps: Timesteps = defaults.ROLLOUT_TIMESTEPS,
     episodes: Annotated[int, typer.Option(envvar="LLMPPO_EPISODES", help="Episodes to roll out and write to Parquet.")] = defaults.ROLLOUT_EPISODES,
@@ -73,7 +103,7 @@ def rollout(
     n_envs: NEnvs = None,
 ) -> None:
     """Train (or reuse) the baseline PPO, roll it out, write trajectories/run=<id>/part-<n>.parquet."""
-    from pipeline.stages.rollout import RolloutConfig, run
+    from pipeline.stages.rollout import RolloutConfig, run  # here: it imports torch (--help stays fast)
 
     run(RolloutConfig(home=str(home), env_id=env, timesteps=timesteps, episodes=episodes, seed=seed,
                       max_steps=max_steps, deterministic=deterministic, granularity=granularity, sim=sim,
@@ -82,7 +112,7 @@ def rollout(
 
 @app.command()
 def label(
-    home: Home = Path("artifacts"),
+    home: Home = Path(defaults.HOME),
     teacher: Annotated[str, typer.Option(envvar="LLMPPO_TEACHER", help="rules (embedded, not an LLM), http (an OpenAI-compatible server) or shuffled (a control: --from's labels permuted across states, no call).")] = "rules",
     source: Annotated[Optional[str], typer.Option("--from", help="shuffled: the teacher whose expert and critic labels are permuted into teacher shuffled:<name>.")] = None,
     tasks: Annotated[str, typer.Option(envvar="LLMPPO_TASKS", help="Comma-separated tasks: expert,critic,suggest,prefer (the last two are PRLL's).")] = ",".join(defaults.LABEL_TASKS),
@@ -112,33 +142,45 @@ def label(
     the reason of their last failed call), or when the server cannot do the job (unreachable,
     key refused, unknown model, a run of failures): one line with the cause and what to do.
     The API key of the http teacher comes from LLMPPO_API_KEY (or OPENAI_API_KEY) only.
+    Ctrl-C keeps every answer received, says so in one line and exits 130; the same command
+    then asks only the rest. A second run on the same home stops at once with "store is busy"
+    (LLMPPO_STORE_WAIT=<seconds> makes it wait for the first).
     """
     if teacher == "shuffled" or source is not None:
         if teacher != "shuffled":
             raise BadInput("--from goes with --teacher shuffled")
-        from pipeline.stages import shuffle
-
         shuffle.run(str(home), source or "", log=err)
         return
-    from labels.teachers.http import HttpTeacherConfig, TeacherUnavailable
-    from pipeline.stages.label import LabelConfig, run
+    from labels.teachers.http import HttpTeacherConfig  # here: it imports httpx and asyncio (0.2 s; --help stays fast)
 
     http = HttpTeacherConfig(base_url=base_url, model=model, concurrency=concurrency, deadline_s=deadline,
                              max_attempts=max_attempts, structured=structured, joint=joint, breaker=breaker,
                              prompts=prompts)
+    _run_label(dict(home=str(home), teacher=teacher, tasks=[t.strip() for t in tasks.split(",") if t.strip()],
+                    for_methods=[m.strip() for m in (for_methods or "").split(",") if m.strip()],
+                    k=k, preferences=[p for item in preference for p in item.replace(",", " ").split()],
+                    gate=gate, batch_size=batch_size, commit_seconds=commit_seconds,
+                    retry_failed=retry_failed, dry_run=dry_run,
+                    export_batch=str(export_batch) if export_batch else None,
+                    import_batch=str(import_batch) if import_batch else None, http=http))
+
+
+def _run_label(settings: dict) -> None:
+    """The label stage with these LabelConfig settings, and its exit codes: 1 when a label is missing or
+    the server cannot do the job, 130 on Ctrl-C (after the stage's own line)."""
+    # here, as in `label`: the stage and the http teacher import httpx and asyncio (0.2 s; --help stays fast)
+    from labels.teachers.http import TeacherUnavailable
+    from pipeline.stages import label as label_stage
+
     try:
-        summary = run(LabelConfig(home=str(home), teacher=teacher, tasks=[t.strip() for t in tasks.split(",") if t.strip()],
-                                  for_methods=[m.strip() for m in (for_methods or "").split(",") if m.strip()],
-                                  k=k, preferences=[p for item in preference for p in item.replace(",", " ").split()],
-                                  gate=gate, batch_size=batch_size, commit_seconds=commit_seconds,
-                                  retry_failed=retry_failed, dry_run=dry_run,
-                                  export_batch=str(export_batch) if export_batch else None,
-                                  import_batch=str(import_batch) if import_batch else None, http=http), log=err)
+        summary = label_stage.run(label_stage.LabelConfig(**settings), log=err)
     except TeacherUnavailable as exc:
         if STATE["debug"]:
             raise
         err(f"error: {exc}")
         sys.exit(1)
+    except label_stage.LabelInterrupted:
+        sys.exit(130)  # the stage has said what it stored and how to go on
     if summary.get("complete") is False:
         sys.exit(1)  # the missing labels, by reason, are printed above
 
@@ -147,7 +189,7 @@ def label(
 def retrain(
     method: Annotated[list[str], typer.Option("--method", "-m", envvar="LLMPPO_METHOD",
                                               help=f"{' | '.join(METHOD_NAMES)} (pipeline/methods.py); repeat for several.")] = ["il"],
-    home: Home = Path("artifacts"),
+    home: Home = Path(defaults.HOME),
     env: EnvId = DEFAULT_ENV,
     timesteps: Timesteps = defaults.TIMESTEPS,
     seed: Seed = 0,
@@ -180,7 +222,7 @@ def retrain(
     n_envs: NEnvs = None,
 ) -> None:
     """Train PPO (or DQN, SAC: --algo) with guidance looked up in the label store; the teacher is never called."""
-    from pipeline.stages.retrain import RetrainConfig, run
+    from pipeline.stages.retrain import RetrainConfig, run  # here: it imports torch (--help stays fast)
 
     methods = [m for item in method for m in item.replace(",", " ").split()]
     if name and len(methods) > 1:
@@ -198,7 +240,7 @@ def retrain(
 def rounds(
     rounds: Annotated[int, typer.Option("--rounds", envvar="LLMPPO_ROUNDS", help="Rounds after round 0 (the rollout's states).")] = defaults.ROUNDS,
     method: Annotated[str, typer.Option("--method", "-m", envvar="LLMPPO_METHOD", help="The guided method retrained and rolled out each round; its label tasks are asked.")] = "il",
-    home: Home = Path("artifacts"),
+    home: Home = Path(defaults.HOME),
     env: EnvId = DEFAULT_ENV,
     timesteps: Timesteps = defaults.TIMESTEPS,
     seed: Seed = 0,
@@ -220,7 +262,7 @@ def rounds(
     teacher calls). The teacher is asked once per key over all rounds; re-running costs 0
     calls, and a killed round resumes. Needs `llmppo rollout` and `llmppo label` first.
     """
-    from pipeline.stages.rounds import RoundIncomplete, RoundsConfig, run
+    from pipeline.stages.rounds import RoundIncomplete, RoundsConfig, run  # here: it imports torch (--help stays fast)
 
     try:
         run(RoundsConfig(home=str(home), rounds=rounds, method=method, env_id=env, timesteps=timesteps, seed=seed,
@@ -236,7 +278,7 @@ def rounds(
 
 @app.command()
 def evaluate(
-    home: Home = Path("artifacts"),
+    home: Home = Path(defaults.HOME),
     env: EnvId = DEFAULT_ENV,
     episodes: Annotated[int, typer.Option("--episodes", envvar="LLMPPO_EVAL_EPISODES", help=f"Episodes per policy (seeds {EVALUATION.base}+i).")] = defaults.EVAL_EPISODES,
     seeds: EvalSeeds = "evaluation",
@@ -249,7 +291,7 @@ def evaluate(
     ray_address: RayAddress = None,
 ) -> None:
     """Evaluate every policy, the teachers and the reference drivers on the same seeds; rank by env return."""
-    from pipeline.stages.evaluate import EvaluateConfig, run
+    from pipeline.stages.evaluate import EvaluateConfig, run  # here: it imports torch (--help stays fast)
 
     result = run(EvaluateConfig(home=str(home), env_id=env, episodes=episodes, max_steps=max_steps,
                                 policies=list(policy or []), granularity=granularity, sim=sim, seed_range=seeds),
@@ -264,7 +306,7 @@ def _split(items: list[str] | None) -> list[str]:
 
 @app.command()
 def experiment(
-    home: Home = Path("artifacts"),
+    home: Home = Path(defaults.HOME),
     name: Annotated[str, typer.Option("--name", envvar="LLMPPO_EXPERIMENT", help="Experiment name (models/exp/<name>/, experiment_cells.experiment).")] = "main",
     methods: Annotated[Optional[list[str]], typer.Option("--methods", "-m", envvar="LLMPPO_METHODS", help=f"Methods of the registry ({', '.join(METHOD_NAMES)}), comma-separated or repeated; default: {','.join(defaults.EXPERIMENT_METHODS)}.")] = None,
     seeds: Annotated[str, typer.Option("--seeds", envvar="LLMPPO_SEEDS", help="Training seeds, e.g. 0,1,2,3,4.")] = ",".join(map(str, defaults.EXPERIMENT_SEEDS)),
@@ -292,9 +334,15 @@ def experiment(
     Needs `llmppo rollout` and `llmppo label` first (make experiment runs both). A finished
     cell is skipped, a killed one trained again. `llmppo report` turns the results into
     reports/report.md. --backend ray runs the cells as Ray tasks (docs/ray.md):
-    the same numbers, this process still the only writer of the store.
+    the same numbers, this process still the only writer of the store. Experiments started
+    together on one home take turns at the store: each open waits up to 120 s for it
+    (LLMPPO_STORE_WAIT=<seconds> sets how long).
     """
-    from pipeline.stages.experiment import ExperimentConfig, parse_sweep, run
+    from pipeline.stages.experiment import (  # here: it imports torch (--help stays fast)
+        ExperimentConfig,
+        parse_sweep,
+        run,
+    )
 
     try:
         seed_list = [int(s) for s in _split([seeds])]
@@ -311,7 +359,7 @@ def experiment(
 
 @app.command()
 def report(
-    home: Home = Path("artifacts"),
+    home: Home = Path(defaults.HOME),
     experiment: Annotated[Optional[list[str]], typer.Option("--experiment", envvar="LLMPPO_EXPERIMENT", help="Experiment to report on (default main); repeat for more: the first goes to OUT/report.md, the others to OUT/<name>/report.md.")] = None,
     out: Annotated[Path, typer.Option("--out", help="Folder for report.md and the PNG figures.")] = Path("reports"),
     readme: Annotated[Optional[Path], typer.Option("--readme", help="Also rewrite this README's results section (between its results markers).")] = None,
@@ -332,25 +380,21 @@ app.add_typer(results_app, name="results")
 
 @results_app.command("export")
 def results_export(
-    home: Home = Path("artifacts"),
+    home: Home = Path(defaults.HOME),
     experiment: Annotated[str, typer.Option("--experiment", envvar="LLMPPO_EXPERIMENT", help="Experiment to export.")] = "main",
     out: Annotated[Path, typer.Option("--out", help="Results file to write.")] = Path("results/main.json"),
 ) -> None:
     """Write an experiment's cells, learning curves and evaluations (no models) to a JSON file."""
-    from pipeline.infra.results_io import ResultsConfig, export
-
-    export(ResultsConfig(home=str(home), experiment=experiment, path=str(out)), log=err)
+    export_results(ResultsConfig(home=str(home), experiment=experiment, path=str(out)), log=err)
 
 
 @results_app.command("import")
 def results_import(
     path: Annotated[Path, typer.Argument(help="Results file written by `llmppo results export`.")],
-    home: Home = Path("artifacts"),
+    home: Home = Path(defaults.HOME),
 ) -> None:
     """Add an exported experiment to this home; `llmppo experiment` then skips its finished cells."""
-    from pipeline.infra.results_io import ResultsConfig, import_
-
-    import_(ResultsConfig(home=str(home), path=str(path)), log=err)
+    import_results(ResultsConfig(home=str(home), path=str(path)), log=err)
 
 
 llm_app = typer.Typer(help="A real LLM teacher on this machine: llama.cpp's server with Gemma 3 270M (make llm-server).",
@@ -367,9 +411,7 @@ def _llm_config(cache: Path | None, port: int, **kw) -> LlmServerConfig:
 @llm_app.command("build")
 def llm_build(cache: LlmCache = None) -> None:
     """Compile llama-cpp-python and its server from the sdist into its own venv (once; 12-25 min on 2 cores)."""
-    from pipeline.infra.llm_server import build
-
-    build(_llm_config(cache, LLM_PORT), log=err)
+    llm_server.build(_llm_config(cache, LLM_PORT), log=err)
 
 
 @llm_app.command("start")
@@ -379,30 +421,25 @@ def llm_start(
     threads: Annotated[int, typer.Option(envvar="LLMPPO_LLM_THREADS", help="CPU threads of the model (2 only on otherwise idle cores: llama.cpp's threads spin).")] = LlmServerConfig.threads,
 ) -> None:
     """Build if needed, assemble the GGUF, start the server in the background; prints the label line."""
-    from pipeline.infra.llm_server import start
-
-    start(_llm_config(cache, port, threads=threads), log=err)
+    llm_server.start(_llm_config(cache, port, threads=threads), log=err)
 
 
 @llm_app.command("label")
 def llm_label(
-    home: Home = Path("artifacts"),
+    home: Home = Path(defaults.HOME),
     cache: LlmCache = None,
     port: LlmPort = LLM_PORT,
     prompts: Annotated[str, typer.Option(envvar="LLMPPO_PROMPTS", help="Prompt set (see `llmppo label --help`).")] = LLM_PROMPTS,
     retry_failed: Annotated[bool, typer.Option(help="Ask again for states whose earlier call failed.")] = False,
 ) -> None:
     """Label the home's states with the served model: what il, rs and prll need (make label-llm)."""
-    import os
-
-    from labels.teachers.http import API_KEY_VARS
-    from pipeline.infra.llm_server import label_command, label_options
+    from labels.teachers.http import API_KEY_VARS  # here: it imports httpx (0.2 s; --help stays fast)
 
     cfg = _llm_config(cache, port)
-    err("llm: " + label_command(cfg, prompts) + (" --retry-failed" if retry_failed else ""))
+    err("llm: " + llm_server.label_command(cfg, prompts) + (" --retry-failed" if retry_failed else ""))
     keys = {k: os.environ.pop(k) for k in API_KEY_VARS if k in os.environ}  # the local server needs none: not sent
     try:
-        label(home=home, retry_failed=retry_failed, **label_options(cfg, prompts))
+        label(home=home, retry_failed=retry_failed, **llm_server.label_options(cfg, prompts))
     finally:
         os.environ.update(keys)
 
@@ -410,15 +447,13 @@ def llm_label(
 @llm_app.command("stop")
 def llm_stop(cache: LlmCache = None, port: LlmPort = LLM_PORT) -> None:
     """Stop the server that `llmppo llm start` started (by its pid file); nothing else is touched."""
-    from pipeline.infra.llm_server import stop
-
-    stop(_llm_config(cache, port), log=err)
+    llm_server.stop(_llm_config(cache, port), log=err)
 
 
 @app.command()
 def sql(
     query: Annotated[str, typer.Argument(help="One read-only SQL statement.")],
-    home: Home = Path("artifacts"),
+    home: Home = Path(defaults.HOME),
     format: Annotated[str, typer.Option("--format", "-f", help="table | csv | json.")] = "table",
 ) -> None:
     """Run one read-only SQL query on the label store (tables: states, expert_actions, ..., view trajectories).
@@ -427,14 +462,10 @@ def sql(
     database reachable, no extensions, settings locked; whatever the statement, it can neither
     write nor read anything outside the store and this home's trajectories.
     """
-    from labels.store import LabelStore
-
     if format not in ("table", "csv", "json"):
         raise BadInput(f"unknown format {format!r}; use table, csv or json")
-    from pipeline.infra.common import Artifacts
-
     art = Artifacts(home)
-    with LabelStore(art.store, sandbox=True) as store:
+    with Store(art.store, sandbox=True) as store:
         store.attach_trajectories(art.trajectories)
         names, rows = store.query(query)
     typer.echo(render(names, rows, format))
@@ -463,24 +494,16 @@ def _click_errors() -> tuple[tuple[type, ...], tuple[type, ...]]:
     Typer 0.29 vendors click as ``typer._click``; its parser raises that copy's classes, which
     are not the installed click's, so both are checked.
     """
-    import click
-
     usage, other = [click.exceptions.UsageError], [click.exceptions.ClickException]
-    try:
-        from typer import _click as vendored
-
-        usage.append(vendored.exceptions.UsageError)
-        other.append(vendored.exceptions.ClickException)
-    except ImportError:
-        pass
+    if vendored_click is not None:
+        usage.append(vendored_click.exceptions.UsageError)
+        other.append(vendored_click.exceptions.ClickException)
     return tuple(usage), tuple(other)
 
 
 def _fail(code: int, message: str) -> None:
     """One line on stderr (the traceback first with --debug), then exit with ``code``."""
     if STATE["debug"]:
-        import traceback
-
         traceback.print_exc()
     err(message)
     sys.exit(code)
@@ -491,14 +514,14 @@ def run() -> None:
 
     Every error is one line on stderr; ``--debug`` adds the traceback and keeps the code.
     """
-    from labels.store import BadQueryError, BadStoreError, ReadOnlyQueryError, StoreBusyError, StoreError
-
     usage_errors, click_errors = _click_errors()
     try:
         code = app(standalone_mode=False)  # without standalone mode click returns a typer.Exit's code
+        if code == 130:  # what Typer makes of a Ctrl-C in a command
+            err("interrupted")
         if isinstance(code, int) and code:
             sys.exit(code)
-    except (BadInput, BadQueryError, BadStoreError, StoreBusyError, ReadOnlyQueryError) as exc:
+    except (BadInput, BadQueryError, BadSettingError, BadStoreError, StoreBusyError, ReadOnlyQueryError) as exc:
         _fail(2, f"error: {exc}")
     except (typer.Exit, SystemExit) as exc:
         code = getattr(exc, "exit_code", getattr(exc, "code", 0))

@@ -6,6 +6,8 @@ a few of them in its own syntax; tests/pipeline/test_defaults.py fails when they
 
 from labels.teachers.preferences import DEFAULT_PREFERENCE
 
+HOME = "artifacts"
+"""The artifacts folder every command uses without ``--home`` or ``LLMPPO_HOME`` (the Makefile's ``LLMPPO_HOME``)."""
 TIMESTEPS = 10000
 """PPO training budget of retrain [env steps]: what 2 cores train for 5 seeds x 4 methods in a session,
 short of where the baseline stops improving (docs/experiments.md, "Choosing the budget")."""

@@ -19,6 +19,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Callable
 
+from labels.teachers.base import PRLL_TASKS, TASKS
+from pipeline.infra.common import BadInput
+from trainer.guidance.wrappers import CriticShaping, ImitationBonus, PreferenceReward, SimilarityReward
+
 
 @dataclass(frozen=True)
 class Term:
@@ -44,26 +48,22 @@ class Term:
 
 
 def _imitation(cfg, table):
-    from trainer.guidance.wrappers import ImitationBonus
 
     return lambda env: ImitationBonus(env, table, cfg.timesteps, cfg.beta, cfg.alpha, cfg.beta_schedule,
                                       cfg.beta_final)
 
 
 def _shaping(cfg, table):
-    from trainer.guidance.wrappers import CriticShaping
 
     return lambda env: CriticShaping(env, table, cfg.timesteps, cfg.shaping_gamma)
 
 
 def _ellm(cfg, table):
-    from trainer.guidance.wrappers import SimilarityReward
 
     return lambda env: SimilarityReward(env, table, cfg.timesteps, cfg.ellm_weight, cfg.ellm_threshold)
 
 
 def _preference(cfg, table):
-    from trainer.guidance.wrappers import PreferenceReward
 
     return lambda env: PreferenceReward(env, table, cfg.timesteps, cfg.sigma)
 
@@ -162,7 +162,6 @@ class Method:
 
     def check_algo(self, algo: str) -> None:
         """BadInput unless every term of the method is defined on this backbone."""
-        from pipeline.infra.common import BadInput
 
         if algo not in ALGOS:
             raise BadInput(f"unknown algo {algo!r}; use one of {', '.join(ALGOS)}")
@@ -216,7 +215,6 @@ def label_plan(names: list[str]) -> tuple[list[str], list[str]]:
     """What ``llmppo label --for NAMES`` asks: (the union of the methods' tasks in task order, the tasks of
     those that are needed at every state). A task some method needs everywhere is asked everywhere, once;
     a gated method still applies its gate when it trains."""
-    from labels.teachers.base import PRLL_TASKS, TASKS
 
     needs: dict[str, bool] = {}
     for name in names:
@@ -227,7 +225,6 @@ def label_plan(names: list[str]) -> tuple[list[str], list[str]]:
 
 
 def get(name: str) -> Method:
-    from pipeline.infra.common import BadInput
 
     if name not in METHODS:
         raise BadInput(f"unknown method {name!r}; use one of {', '.join(METHODS)}")

@@ -13,9 +13,9 @@ os.environ.setdefault("MPLCONFIGDIR", "/tmp/llmppo-mpl")
 
 @pytest.fixture
 def store(tmp_path):
-    from labels.store import LabelStore
+    from pipeline.records import Store
 
-    s = LabelStore(tmp_path / "labels.duckdb")
+    s = Store(tmp_path / "labels.duckdb")
     yield s
     s.close()
 

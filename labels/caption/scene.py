@@ -148,6 +148,11 @@ def _ttc_band(gap_m: float, closing_mps: float) -> str:
     return "long"
 
 
+def _reaches_within(gap_m: float, closing_mps: float, seconds: float) -> bool:
+    """Whether a car closing in at ``closing_mps`` covers the gap in under ``seconds`` (``_ttc_band``'s test)."""
+    return not closing_mps < CLOSING_MIN_MPS and max(gap_m, 0.0) / closing_mps < seconds
+
+
 def kinematics(obs: np.ndarray) -> np.ndarray:
     """The Kinematics part of a policy observation (5 x 5, flattened 25 floats, or a scene vector)."""
     return np.asarray(obs).reshape(-1)[: vocab.KINEMATICS_SIZE]
@@ -155,7 +160,7 @@ def kinematics(obs: np.ndarray) -> np.ndarray:
 
 def extract_features(obs: np.ndarray, lanes_count: int) -> SceneFeatures:
     """Discretise one Kinematics observation (5 x 5, flattened 25 floats, or a scene vector's head)."""
-    rows = np.asarray(kinematics(obs), dtype=np.float64).reshape(-1, 5)
+    rows = np.asarray(kinematics(obs), dtype=np.float64).reshape(-1, vocab.KINEMATICS_SHAPE[1])
     y_range_m = LANE_WIDTH_M * lanes_count
     ego = rows[0]
     ego_y_m = ego[2] * y_range_m
@@ -210,7 +215,7 @@ def extract_features(obs: np.ndarray, lanes_count: int) -> SceneFeatures:
         rear = "none"
         if rel != 0 and rel in behind:
             gap, closing = behind[rel]
-            rear = "approaching" if _ttc_band(gap, closing) == "imminent" else "clear"
+            rear = "approaching" if _reaches_within(gap, closing, REAR_TTC_S) else "clear"
         return LaneView(True, gap_band, ttc, short, rear, rel in beside, rel in cut_in, rel in merging)
 
     return SceneFeatures(

@@ -1,4 +1,4 @@
-"""The label store: one DuckDB file that owns every table; all of our SQL lives in this package.
+"""The label store: the label tables of one DuckDB file, its connection, transactions and sandboxed SQL.
 
 Schema changes are numbered migrations applied in a transaction each, recorded in
 ``schema_migrations``. Labels are keyed by ``(state_key, teacher, prompt_version)`` plus
@@ -6,23 +6,23 @@ their own columns; inserts never overwrite (``ON CONFLICT DO NOTHING``), so re-r
 stage is harmless. Batches go in as Arrow tables: row-by-row ``executemany`` costs ~2 ms a
 row on this machine, an Arrow insert of 100k rows ~31 ms.
 
-The package's parts: ``schema`` (tables and numbered migrations), ``connection`` (open,
-refuse foreign files, migrate, ``transaction()``, the trajectories view, sandboxed user SQL),
-``labels_io`` (labels and teacher calls), ``results`` (runs, evaluations, experiments) and
-``report_sql`` (the queries the report runs and prints).
+The package's parts: ``schema`` (the label tables and the migrations' merge), ``connection``
+(open, wait for or refuse a busy file, refuse foreign files, migrate, ``transaction()``, the
+trajectories view, sandboxed user SQL) and ``labels_io`` (labels and teacher calls). The
+pipeline's own tables (runs, evaluations, experiments, rounds) and their SQL live in
+pipeline/records and pipeline/report: this package knows nothing of them.
 """
 
 from __future__ import annotations
 
-from labels.store.connection import SANDBOX, StoreConnection
+from labels.store.connection import SANDBOX, StoreConnection, waiting
 from labels.store.errors import BadQueryError, BadStoreError, ReadOnlyQueryError, StoreBusyError, StoreError
 from labels.store.labels_io import LabelIO, ShuffledIO, labels_digest
-from labels.store.exchange import Results
-from labels.store.schema import ACTION_COUNT_COLUMNS, EVALUATION_COLUMNS, MIGRATIONS, SCHEMA_VERSION, TASK_TABLES
+from labels.store.schema import TASK_TABLES
 
 
-class LabelStore(LabelIO, ShuffledIO, Results, StoreConnection):
-    """Owns ``labels.duckdb``: schema, migrations, inserts, lookups and read-only SQL.
+class LabelStore(LabelIO, ShuffledIO, StoreConnection):
+    """Owns the label tables of ``labels.duckdb``: schema, migrations, inserts, lookups and read-only SQL.
 
     :param path: the DuckDB file (created on first writable open)
     :param read_only: open without a write lock; writes then fail
@@ -31,7 +31,6 @@ class LabelStore(LabelIO, ShuffledIO, Results, StoreConnection):
 
 
 __all__ = [
-    "ACTION_COUNT_COLUMNS", "EVALUATION_COLUMNS", "MIGRATIONS", "SANDBOX", "SCHEMA_VERSION", "TASK_TABLES",
-    "BadQueryError", "BadStoreError", "LabelStore", "ReadOnlyQueryError", "StoreBusyError", "StoreError",
-    "labels_digest",
+    "SANDBOX", "TASK_TABLES", "BadQueryError", "BadStoreError", "LabelStore", "ReadOnlyQueryError", "StoreBusyError",
+    "StoreError", "labels_digest", "waiting",
 ]

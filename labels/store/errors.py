@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+
 class StoreError(Exception):
     """A problem with the label store that the user can act on."""
 
 
 class StoreBusyError(StoreError):
-    """Another process holds the store file."""
+    """Another process holds the store file (and the wait for it, if any, is over)."""
 
 
 class ReadOnlyQueryError(StoreError):
@@ -16,6 +17,10 @@ class ReadOnlyQueryError(StoreError):
 
 class BadQueryError(StoreError):
     """User SQL that DuckDB rejects (a syntax or catalog error): bad input, exit 2."""
+
+
+class BadSettingError(StoreError):
+    """A store setting from the environment that makes no sense, e.g. ``LLMPPO_STORE_WAIT`` (bad input: exit 2)."""
 
 
 class BadStoreError(StoreError):

@@ -9,10 +9,11 @@ from typing import Sequence
 import numpy as np
 import pyarrow as pa
 
+from labels.caption.scene import SceneFeatures
 from labels.store.connection import _now, _sql_str
 from labels.store.schema import TASK_TABLES
 from labels.teachers.base import TeacherAnswer, validate
-from labels.vocab import ACTION_NAMES
+from labels.vocab import ACTION_NAMES, N_ACTIONS
 
 
 class LabelIO:
@@ -211,7 +212,7 @@ class LabelIO:
     def add_similarities(self, teacher: str, prompt_version: str, encoder: str, rows: dict[str, np.ndarray]) -> None:
         """Max cosine over the k suggestions per (state, action), one transaction."""
         now = _now()
-        flat = [(k, teacher, prompt_version, a, float(v[a]), encoder, now) for k, v in rows.items() for a in range(5)]
+        flat = [(k, teacher, prompt_version, a, float(v[a]), encoder, now) for k, v in rows.items() for a in range(N_ACTIONS)]
         with self.transaction():
             self._insert("action_similarity", flat)
 
@@ -225,7 +226,7 @@ class LabelIO:
             f"SELECT state_key, list({column} ORDER BY action), count(*) FROM {table} "
             f"WHERE {where} GROUP BY state_key ORDER BY state_key", params,
         ).fetchall()
-        return {k: np.asarray(v, dtype=dtype) for k, v, n in rows if n == 5}
+        return {k: np.asarray(v, dtype=dtype) for k, v, n in rows if n == N_ACTIONS}
 
     def load_similarity(self, teacher: str, prompt_version: str) -> dict[str, np.ndarray]:
         return self._per_action("action_similarity", "similarity", teacher, prompt_version, np.float32)
@@ -275,37 +276,12 @@ class LabelIO:
 
     def load_state_features(self, keys: Sequence[str]) -> dict:
         """State key -> ``SceneFeatures`` from the ``states`` table (the candidates of ``--on-miss nearest``)."""
-        from labels.caption.scene import SceneFeatures
 
         if not keys:
             return {}
         rows = self.con.execute("SELECT state_key, features FROM states WHERE list_contains(?, state_key)",
                                 [list(keys)]).fetchall()
         return {k: SceneFeatures.from_dict(json.loads(f)) for k, f in rows if f}
-
-    def label_gate(self, teacher: str) -> str | None:
-        """The critical-step gate of this teacher's latest label run that asked a PRLL task, if any."""
-        row = self.con.execute(
-            "SELECT json_extract_string(config, '$.gate') FROM runs WHERE stage = 'label' "
-            "AND json_extract_string(config, '$.teacher_name') = ? AND json_extract_string(config, '$.gate') IS NOT NULL "
-            "AND (list_contains(json_extract_string(config, '$.tasks[*]'), 'suggest') "
-            "OR list_contains(json_extract_string(config, '$.tasks[*]'), 'prefer')) "
-            "ORDER BY started_at DESC LIMIT 1", [teacher]).fetchall()  # all: a pending result blocks register()
-        return row[0][0] if row else None
-
-    def label_settings(self, teacher: str) -> dict | None:
-        """gate, k and preferences of this teacher's latest finished label run that asked a PRLL task:
-        the settings a labelling round extends its labels with (None when no such run is recorded)."""
-        row = self.con.execute(
-            "SELECT config FROM runs WHERE stage = 'label' AND status IN ('ok', 'incomplete') "
-            "AND json_extract_string(config, '$.teacher_name') = ? "
-            "AND (list_contains(json_extract_string(config, '$.tasks[*]'), 'suggest') "
-            "OR list_contains(json_extract_string(config, '$.tasks[*]'), 'prefer')) "
-            "ORDER BY started_at DESC LIMIT 1", [teacher]).fetchone()
-        if row is None:
-            return None
-        config = json.loads(row[0])
-        return {k: config[k] for k in ("gate", "k", "preferences") if k in config}
 
     def expert_teachers(self, captioner: str) -> list[str]:
         """Teachers with expert labels on states of this captioner version."""

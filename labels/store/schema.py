@@ -1,17 +1,26 @@
-"""The store's tables: numbered migrations, each applied in one transaction (``StoreConnection.migrate``).
+"""The label tables and the file's migrations: numbered, each applied in one transaction.
 
-A schema change is a new migration appended here, never an edit of an applied one; the
-applied versions are recorded in ``schema_migrations``.
+The store's file has one sequence of schema versions (``schema_migrations``) with two owners:
+this module, the label tables (states, labels, teacher calls, sentence embeddings), and
+pipeline/records/schema.py, the pipeline's own (runs, evaluations, experiments, curves, rounds).
+A version may have a part from each (version 1 does); ``merge_migrations`` joins them in
+version order. A schema change is a new version appended by its owner, never an edit of an
+applied one. A file is created by the pipeline's ``Store``, which knows both owners.
 """
 
 from __future__ import annotations
 
-from labels.vocab import ACTION_NAMES
+from labels.vocab import N_ACTIONS
 
-MIGRATIONS: list[tuple[int, str, str]] = [
+Migration = tuple[int, str, str]
+"""(version, description, SQL)."""
+
+assert N_ACTIONS == 5, "the label tables CHECK (action BETWEEN 0 AND 4): another action count needs a migration"
+
+LABEL_MIGRATIONS: list[Migration] = [
     (
         1,
-        "pipeline tables: states, expert and critic labels, teacher calls, runs, evaluations",
+        "label tables: states, expert and critic labels, teacher calls",
         """
         CREATE TABLE states (
             state_key VARCHAR PRIMARY KEY,
@@ -54,29 +63,6 @@ MIGRATIONS: list[tuple[int, str, str]] = [
             prompt_tokens INTEGER,
             completion_tokens INTEGER,
             created_at TIMESTAMPTZ NOT NULL
-        );
-        CREATE TABLE runs (
-            run_id VARCHAR NOT NULL,
-            stage VARCHAR NOT NULL,
-            config JSON,
-            started_at TIMESTAMPTZ NOT NULL,
-            finished_at TIMESTAMPTZ,
-            status VARCHAR NOT NULL,
-            teacher_calls INTEGER NOT NULL DEFAULT 0
-        );
-        CREATE TABLE evaluations (
-            run_id VARCHAR NOT NULL,
-            policy VARCHAR NOT NULL,
-            episode INTEGER NOT NULL,
-            seed BIGINT NOT NULL,
-            survival_steps INTEGER NOT NULL,
-            crashed BOOLEAN NOT NULL,
-            mean_speed DOUBLE NOT NULL,
-            total_reward DOUBLE NOT NULL,
-            env_id VARCHAR NOT NULL,
-            max_steps INTEGER NOT NULL,
-            created_at TIMESTAMPTZ NOT NULL,
-            PRIMARY KEY (run_id, policy, episode)
         );
         """,
     ),
@@ -123,124 +109,32 @@ MIGRATIONS: list[tuple[int, str, str]] = [
         """,
     ),
     (
-        3,
-        "Experiments: one row per grid cell, and its learning curve",
-        """
-        CREATE TABLE experiment_cells (
-            experiment VARCHAR NOT NULL,
-            cell VARCHAR NOT NULL,
-            method VARCHAR NOT NULL,
-            seed INTEGER NOT NULL,
-            setting VARCHAR,
-            value DOUBLE,
-            model VARCHAR NOT NULL,
-            model_sha256 VARCHAR NOT NULL,
-            eval_run_id VARCHAR NOT NULL,
-            env_id VARCHAR NOT NULL,
-            timesteps INTEGER NOT NULL,
-            teacher VARCHAR,
-            config JSON NOT NULL,
-            train_seconds DOUBLE,
-            finished_at TIMESTAMPTZ NOT NULL,
-            PRIMARY KEY (experiment, cell)
-        );
-        CREATE TABLE learning_curves (
-            experiment VARCHAR NOT NULL,
-            cell VARCHAR NOT NULL,
-            model_sha256 VARCHAR NOT NULL,
-            timesteps INTEGER NOT NULL,
-            episodes INTEGER NOT NULL,
-            sr DOUBLE NOT NULL,
-            ss_mean DOUBLE NOT NULL,
-            ss_min INTEGER NOT NULL,
-            mean_speed DOUBLE NOT NULL,
-            created_at TIMESTAMPTZ NOT NULL,
-            PRIMARY KEY (experiment, cell, timesteps)
-        );
-        """,
+        5,
+        "Teacher calls: the structured-output mode each was sent with, and a failed call's reason",
+        "ALTER TABLE teacher_calls ADD COLUMN structured VARCHAR;\n"
+        "ALTER TABLE teacher_calls ADD COLUMN reason VARCHAR;\n",
+    ),
+    (
+        11,
+        "The gate each teacher call was asked under: the PRLL gate's name, 'all' for a PRLL task asked at every "
+        "state (ELLM), NULL for a task no gate applies to",
+        "ALTER TABLE teacher_calls ADD COLUMN gate VARCHAR;\n",
     ),
 ]
 
-ACTION_COUNT_COLUMNS = tuple(f"n_{name.lower()}" for name in ACTION_NAMES)
-"""``evaluations``: how often each of the five actions was taken in the episode."""
-MIGRATIONS.append((
-    4,
-    "Ungameable evaluation: distance travelled and the action mix per episode; env return on curve points",
-    "ALTER TABLE evaluations ADD COLUMN distance DOUBLE;\n"
-    + "".join(f"ALTER TABLE evaluations ADD COLUMN {c} INTEGER;\n" for c in ACTION_COUNT_COLUMNS)
-    + "ALTER TABLE learning_curves ADD COLUMN mean_return DOUBLE;\n",
-))
-MIGRATIONS.append((
-    5,
-    "Teacher calls: the structured-output mode each was sent with, and a failed call's reason",
-    "ALTER TABLE teacher_calls ADD COLUMN structured VARCHAR;\n"
-    "ALTER TABLE teacher_calls ADD COLUMN reason VARCHAR;\n",
-))
-
-MIGRATIONS.append((
-    6,
-    "The trajectories view is registered per connection (a stored view kept the home's absolute path)",
-    "DROP VIEW IF EXISTS trajectories;\n",
-))
-
-MIGRATIONS.append((
-    7,
-    "Labelling rounds: per round the policy rolled out, new keys, teacher calls, training hit rate",
-    """
-    CREATE TABLE rounds (
-        series VARCHAR NOT NULL,
-        round INTEGER NOT NULL,
-        policy VARCHAR NOT NULL,
-        method VARCHAR NOT NULL,
-        granularity VARCHAR NOT NULL,
-        on_miss VARCHAR NOT NULL,
-        config JSON NOT NULL,
-        labelled_keys INTEGER NOT NULL,
-        train_hits INTEGER NOT NULL,
-        train_nearest INTEGER NOT NULL,
-        train_misses INTEGER NOT NULL,
-        train_keys_seen INTEGER NOT NULL,
-        rollout_run_id VARCHAR NOT NULL,
-        rollout_keys INTEGER NOT NULL,
-        new_keys INTEGER NOT NULL,
-        teacher_calls INTEGER NOT NULL,
-        created_at TIMESTAMPTZ NOT NULL,
-        PRIMARY KEY (series, round)
-    );
-    """,
-))
-MIGRATIONS.append((
-    8,
-    "Label coverage per experiment cell: exact hits, nearest hits and misses over all its guidance terms",
-    "ALTER TABLE experiment_cells ADD COLUMN label_hits BIGINT;\n"
-    "ALTER TABLE experiment_cells ADD COLUMN label_nearest BIGINT;\n"
-    "ALTER TABLE experiment_cells ADD COLUMN label_misses BIGINT;\n",
-))
-MIGRATIONS.append((
-    9,
-    "Lookups outside the critical gate per experiment cell (PRLL's labels exist only inside it): "
-    "neither hits nor misses, counted apart",
-    "ALTER TABLE experiment_cells ADD COLUMN label_gated BIGINT;\n",
-))
-
-MIGRATIONS.append((
-    10,
-    "Env steps per experiment cell in total: its training, plus for a cell trained from labels the rollout steps "
-    "behind them and the training of the baseline that rolled them out",
-    "ALTER TABLE experiment_cells ADD COLUMN env_steps BIGINT;\n",
-))
-
-MIGRATIONS.append((
-    11,
-    "The gate each teacher call was asked under: the PRLL gate's name, 'all' for a PRLL task asked at every "
-    "state (ELLM), NULL for a task no gate applies to",
-    "ALTER TABLE teacher_calls ADD COLUMN gate VARCHAR;\n",
-))
-
-SCHEMA_VERSION = MIGRATIONS[-1][0]
-ROUND_COLUMNS = ("series", "round", "policy", "method", "granularity", "on_miss", "config", "labelled_keys",
-                 "train_hits", "train_nearest", "train_misses", "train_keys_seen", "rollout_run_id", "rollout_keys",
-                 "new_keys", "teacher_calls")
-EVALUATION_COLUMNS = ("run_id", "policy", "episode", "seed", "survival_steps", "crashed", "mean_speed", "total_reward",
-                      "env_id", "max_steps", "distance") + ACTION_COUNT_COLUMNS
 TASK_TABLES = {"expert": "expert_actions", "critic": "critic_scores", "suggest": "suggestions", "prefer": "preferences"}
+
+
+def merge_migrations(*owners: list[Migration]) -> list[Migration]:
+    """One sequence from several owners' migrations: a version's parts joined, in the owners' order."""
+    merged: dict[int, tuple[list[str], list[str]]] = {}
+    for migrations in owners:
+        for version, description, sql in migrations:
+            descriptions, parts = merged.setdefault(version, ([], []))
+            descriptions.append(description)
+            parts.append(sql)
+    return [(v, "; ".join(d), "\n".join(s)) for v, (d, s) in sorted(merged.items())]
+
+
+MIGRATIONS = merge_migrations(LABEL_MIGRATIONS)
+"""What the label store alone applies (tests of this layer); the pipeline's ``Store`` adds its own."""

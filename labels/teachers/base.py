@@ -11,9 +11,10 @@ import uuid
 from dataclasses import dataclass, field
 from typing import Protocol, Sequence
 
+from labels.vocab import N_ACTIONS
+
 TASKS = ("expert", "critic", "suggest", "prefer")
 PRLL_TASKS = ("suggest", "prefer")
-N_ACTIONS = 5
 MAX_SUGGESTIONS = 10
 
 

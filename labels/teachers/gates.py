@@ -10,7 +10,6 @@ from __future__ import annotations
 from typing import Callable
 
 
-
 def _critical(s: dict) -> bool:
     """Something to decide: danger ahead, or following a slower car with a side lane that a
     careless change would hit (captioner revision 2: "closing" means following, not danger)."""

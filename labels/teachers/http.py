@@ -40,11 +40,29 @@ from typing import AsyncIterator, Sequence
 import httpx
 
 from labels import vocab
-from labels.teachers.http_errors import (CircuitBreaker, FinalError, RetryableError, StructuredRejected, TeacherUnavailable,
-                                error_message, mode_remedy, names_response_format, transport_cause)
-from labels.teachers.prompts import (DEFAULT_PROMPT_SET, PROMPT_VERSIONS, STRUCTURED_MODES, ParseError, check_prompt_set, messages, parse_answer,
-                            prompt_version, response_format)
 from labels.teachers.base import LabelRequest, TeacherAnswer
+from labels.teachers.http_errors import (
+    CircuitBreaker,
+    FinalError,
+    RetryableError,
+    StructuredRejected,
+    TeacherUnavailable,
+    error_message,
+    mode_remedy,
+    names_response_format,
+    transport_cause,
+)
+from labels.teachers.prompts import (
+    DEFAULT_PROMPT_SET,
+    PROMPT_VERSIONS,
+    STRUCTURED_MODES,
+    ParseError,
+    check_prompt_set,
+    messages,
+    parse_answer,
+    prompt_version,
+    response_format,
+)
 
 RETRY_STATUSES = {408, 409, 429} | set(range(500, 600))
 STRUCTURED = ("auto",) + STRUCTURED_MODES

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import json
 
-from labels.caption.scene import ACTION_NAMES, ACTION_SENTENCES
+from labels.caption.scene import ACTION_NAMES, ACTION_SENTENCES, parse_caption
+from labels.teachers import rules
+from labels.teachers.preferences import PREFERENCES
 
 PROMPT_VERSIONS = {"expert": "expert-1", "critic": "critic-1", "joint": "joint-1", "suggest": "suggest-1",
                    "prefer": "prefer-1"}
@@ -90,7 +92,6 @@ def check_prompt_set(prompts: str, task: str | None = None) -> None:
 
 def user_prompt(task: str, caption: str, k: int = 3, preference: str | None = None) -> str:
     """The user message; the task, scene, count and preference lines are machine-findable."""
-    from labels.teachers.preferences import PREFERENCES
 
     head = f"{TASK_PREFIX}{task}\n{CAPTION_PREFIX}{caption}\n"
     text = _TASK_TEXT[task]
@@ -142,7 +143,6 @@ they parse and cover every action)."""
 
 def base_prompt(task: str, caption: str, k: int = 3, preference: str | None = None, fewshot: bool = False) -> str:
     """A short document a base model continues: header, optional rules examples, the scene, the question."""
-    from labels.teachers.preferences import PREFERENCES
 
     question = BASE_QUESTIONS[task].format(k=k, preference_text=PREFERENCES[preference] if task == "prefer" else "")
     text = BASE_HEADER
@@ -154,8 +154,6 @@ def base_prompt(task: str, caption: str, k: int = 3, preference: str | None = No
 
 def rules_answer(task: str, caption: str, k: int = 3, preference: str | None = None) -> dict:
     """The rules teacher's answer to a caption, in the answer schema (the few-shot examples)."""
-    from labels.teachers import rules
-    from labels.caption.scene import parse_caption
 
     slots = parse_caption(caption)
     if task == "expert":

@@ -15,7 +15,7 @@ from typing import Sequence
 
 from labels.caption.scene import CaptionParseError, parse_caption
 from labels.teachers.base import LabelRequest, TeacherAnswer, validate
-from labels.vocab import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, SLOWER, call_task
+from labels.vocab import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, N_ACTIONS, SLOWER, call_task
 
 RULES_VERSION = "rules-2"
 """2: reads captioner revision 2 (time to collision, headway, cars behind and cutting in);
@@ -46,7 +46,7 @@ def expert_action(slots: dict) -> int:
 def critic_scores(slots: dict) -> list[float]:
     """A score in [-1, 1] for each of the five actions; the expert action scores 1."""
     ahead, danger = slots["ahead"], slots["ahead"] == "close"
-    scores = [0.0] * 5
+    scores = [0.0] * N_ACTIONS
     for action, side in ((LANE_LEFT, slots["left"]), (LANE_RIGHT, slots["right"])):
         scores[action] = {"blocked": -1.0, "none": -0.5, "free": 0.5 if danger else 0.2}[side]
     scores[FASTER] = {"close": -1.0, "closing": -0.6, "clear": 0.0 if slots["speed"] == "fast" else 0.6}[ahead]
@@ -80,14 +80,14 @@ def preference_verdicts(slots: dict, preference: str) -> list[bool]:
     safe = [sc > -0.5 for sc in scores]
     kind = preference.rsplit("-", 1)[0]
     if kind == "cautious":
-        yes = [safe[a] and a != FASTER for a in range(5)]
+        yes = [safe[a] and a != FASTER for a in range(N_ACTIONS)]
         yes[FASTER] = safe[FASTER] and slots["ahead"] == "clear" and slots["speed"] == "slow"
         yes[SLOWER] = True
         if slots["ahead"] == "clear":
             yes[LANE_LEFT] = False  # no needless lane changes
         return yes
     if kind == "urgent":
-        yes = [safe[a] and a != SLOWER for a in range(5)]
+        yes = [safe[a] and a != SLOWER for a in range(N_ACTIONS)]
         yes[SLOWER] = slots["ahead"] == "close" and "free" not in (slots["left"], slots["right"])
         yes[IDLE] = safe[IDLE] and slots["speed"] == "fast"
         return yes

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import threading
+import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from contextlib import contextmanager
 from pathlib import Path
@@ -40,7 +42,7 @@ def check(backend: str, ray_address: str | None = None) -> None:
 
 def _import_ray():
     try:
-        import ray
+        import ray  # here: Ray is an optional extra, imported only for --backend ray
     except ImportError:
         raise BadInput(f"--backend ray needs Ray, which is not installed: {RAY_EXTRA}") from None
     return ray
@@ -56,10 +58,6 @@ def die_with_parent(parent: int, poll_s: float = 1.0) -> None:
     after its driver died must not take its new parent for the driver) and exits the worker
     once it changes.
     """
-    import os
-    import threading
-    import time
-
     def watch() -> None:
         while os.getppid() == parent:
             time.sleep(poll_s)

@@ -10,6 +10,9 @@ import tempfile
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
 
+from labels.store.connection import PART_GLOB, RUN_DIR_PREFIX, TRAJECTORY_PARTS
+from labels.vocab import GRANULARITIES, SIMS, SUPPORTED_ENVS
+
 PACKAGES = ("llm-ppo-driver", "highway-env", "gymnasium", "stable-baselines3", "torch", "duckdb", "pyarrow", "numpy")
 
 
@@ -26,6 +29,22 @@ class Artifacts:
     @property
     def trajectories(self) -> Path:
         return self.home / "trajectories"
+
+    def run_dir(self, run_id: str) -> Path:
+        """The folder of one trajectory run's parts."""
+        return self.trajectories / f"{RUN_DIR_PREFIX}{run_id}"
+
+    def trajectory_runs(self) -> list[tuple[str, list[Path]]]:
+        """Every trajectory run with parts, as (run id, its part files), in name order."""
+        if not self.trajectories.exists():
+            return []
+        runs = [(d.name.removeprefix(RUN_DIR_PREFIX), sorted(d.glob(PART_GLOB)))
+                for d in sorted(self.trajectories.glob(RUN_DIR_PREFIX + "*"))]
+        return [(run_id, parts) for run_id, parts in runs if parts]
+
+    def trajectory_parts(self) -> list[Path]:
+        """Every trajectory part of the home."""
+        return sorted(self.trajectories.glob(TRAJECTORY_PARTS))
 
     @property
     def store(self) -> Path:
@@ -132,7 +151,6 @@ def temp_path_for(path: Path) -> Path:
 
 def check_env_and_sim(env_id: str, sim: str) -> None:
     """The env and simulator checks every stage config shares."""
-    from trainer.envs.factory import SIMS, SUPPORTED_ENVS
 
     if env_id not in SUPPORTED_ENVS:
         raise BadInput(f"unknown env {env_id!r}; use one of {', '.join(SUPPORTED_ENVS)}")
@@ -151,7 +169,6 @@ MAX_EPISODE_STEPS = 1000
 
 def check_protocol(max_steps: int, seed: int | None = None, granularity: str | None = None) -> None:
     """The checks every stage shares beyond the env: episode length, seed, captioner granularity."""
-    from labels.vocab import GRANULARITIES
 
     check_positive("max_steps", max_steps)
     if max_steps > MAX_EPISODE_STEPS:

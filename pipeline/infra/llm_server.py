@@ -23,6 +23,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+import httpx
+
 from pipeline.infra.common import BadInput, file_sha256
 
 LLAMA_CPP_VERSION = "0.3.36"
@@ -228,7 +230,6 @@ def _port_busy(port: int) -> bool:
 
 def models_answer(cfg: LlmServerConfig) -> bool:
     """GET /v1/models answers and lists the model alias (not some other server on the port)."""
-    import httpx
 
     try:
         reply = httpx.get(f"{cfg.base_url}/models", timeout=2.0)

@@ -14,15 +14,17 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from labels.store import LabelStore, StoreError
+from labels.store import StoreError
+from pipeline import defaults
 from pipeline.infra.common import Artifacts, BadInput, atomic_write_json
+from pipeline.records import Store
 
 
 @dataclass
 class ResultsConfig:
     """Settings of ``llmppo results export|import``."""
 
-    home: str = "artifacts"
+    home: str = defaults.HOME
     experiment: str = "main"
     path: str = "results/main.json"
     """The results file to write (export) or read (import)."""
@@ -32,12 +34,12 @@ def export(cfg: ResultsConfig, log=print) -> dict:
     art = Artifacts(cfg.home)
     if not art.store.exists():
         raise BadInput(f"no label store at {art.store}; nothing to export")
-    with LabelStore(art.store, read_only=True) as store:
+    with Store(art.store, read_only=True) as store:
         data = store.export_experiment(cfg.experiment)
     if not data["experiment_cells"]:
         raise BadInput(f"experiment {cfg.experiment!r} has no finished cells in {art.store}")
     atomic_write_json(Path(cfg.path), data)
-    counts = {t: len(data[t]) for t in LabelStore.RESULT_TABLES}
+    counts = {t: len(data[t]) for t in Store.RESULT_TABLES}
     log(f"results: wrote {cfg.path} ({', '.join(f'{n} {t}' for t, n in counts.items())})")
     return counts
 
@@ -54,7 +56,7 @@ def import_(cfg: ResultsConfig, log=print) -> dict:
         raise BadInput(f"{path} is not a results file")
     art = Artifacts(cfg.home)
     try:
-        with LabelStore(art.store) as store:
+        with Store(art.store) as store:
             added = store.import_experiment(data)
     except StoreError as exc:
         raise BadInput(f"{path}: {exc}") from None

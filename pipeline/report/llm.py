@@ -9,27 +9,23 @@ them, so ``llmppo sql`` gives the same numbers.
 from __future__ import annotations
 
 from labels.teachers.rules import RULES_VERSION, RulesTeacher
-from labels.store import LabelStore
-from labels.store.report_sql import teacher_agreement_sql, teacher_throughput_sql
-from labels.store.exchange import http_teachers
 from labels.vocab import ACTION_NAMES
+from pipeline.records import Store
+from pipeline.records.results import http_teachers
+from pipeline.report.queries import fetch_rows, teacher_agreement_sql, teacher_throughput_sql
 
 LLM_HEADING = "## A real LLM, on a CPU"
 
 
-def collect_llm(store: LabelStore, cells: list[dict]) -> list[dict]:
+def collect_llm(store: Store, cells: list[dict]) -> list[dict]:
     """Per LLM teacher and expert prompt version: agreement with the rules per caption slot; its calls per task."""
-    def rows(sql: str) -> list[dict]:
-        names, values = store.query(sql)
-        return [dict(zip(names, v)) for v in values]
-
     out = []
     for teacher in http_teachers(cells):
         out.append({"teacher": teacher, "throughput_sql": teacher_throughput_sql(teacher), "agreement": []})
-        out[-1]["throughput"] = rows(out[-1]["throughput_sql"])
+        out[-1]["throughput"] = fetch_rows(store, out[-1]["throughput_sql"])
         for pv in store.prompt_versions("expert", teacher):
             sql = teacher_agreement_sql(teacher, pv, RulesTeacher.name, RULES_VERSION)
-            out[-1]["agreement"].append({"prompt_version": pv, "sql": sql, "rows": rows(sql)})
+            out[-1]["agreement"].append({"prompt_version": pv, "sql": sql, "rows": fetch_rows(store, sql)})
     return out
 
 

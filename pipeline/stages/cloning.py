@@ -17,6 +17,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from pipeline.infra.common import Artifacts, BadInput
+from trainer.envs.factory import policy_observation
 
 
 @dataclass
@@ -42,11 +43,7 @@ def trajectory_runs(art: Artifacts, captioner_version: str, data_runs: frozenset
     """The runs to read: their id, part files and ``_config.json``; by default the rollout stage's own
     (no ``round`` in their metadata), else exactly ``data_runs``."""
     out = []
-    for run_dir in sorted(art.trajectories.glob("run=*")) if art.trajectories.exists() else []:
-        parts = sorted(run_dir.glob("part-*.parquet"))
-        if not parts:
-            continue
-        run_id = run_dir.name.removeprefix("run=")
+    for run_id, parts in art.trajectory_runs():
         meta = {k.decode(): json.loads(v) for k, v in (pq.read_schema(parts[0]).metadata or {}).items()
                 if k != b"ARROW:schema"}
         if meta.get("captioner_version") != captioner_version:
@@ -54,7 +51,7 @@ def trajectory_runs(art: Artifacts, captioner_version: str, data_runs: frozenset
         if (run_id not in data_runs) if data_runs is not None else ("round" in meta):
             continue
         try:
-            config = json.loads((run_dir / "_config.json").read_text())
+            config = json.loads((art.run_dir(run_id) / "_config.json").read_text())
         except (OSError, ValueError):
             config = {}
         out.append({"run_id": run_id, "parts": parts, "meta": meta, "config": config})
@@ -63,8 +60,6 @@ def trajectory_runs(art: Artifacts, captioner_version: str, data_runs: frozenset
 
 def load(art: Artifacts, table, policy_obs: str, data_runs: frozenset[str] | None = None) -> CloningData:
     """The labelled steps of the runs, as policy observations; BadInput when there are none."""
-    from trainer.envs.factory import policy_observation
-
     runs = trajectory_runs(art, table.captioner.version, data_runs)
     if not runs:
         raise BadInput(f"no trajectories of captioner {table.captioner.version} under {art.trajectories}; "

@@ -14,23 +14,43 @@ Each (policy, identity, protocol) gets a run id; its episodes are stored in
 
 from __future__ import annotations
 
+import json
 import tempfile
 import time
 from contextlib import closing
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import torch
+
 from labels.caption.scene import Captioner, CaptionerConfig
+from labels.store import StoreError, labels_digest
 from labels.teachers.rules import RULES_VERSION
-from labels.store import LabelStore, StoreError
-from labels.vocab import ACTION_NAMES, EVAL_RANGES
-from pipeline.infra import backends
+from labels.vocab import ACTION_NAMES, DEFAULT_GRANULARITY, EVAL_RANGES
 from pipeline import defaults, methods
-from pipeline.infra.common import check_env_and_sim, Artifacts, BadInput, check_positive, check_protocol, config_hash, model_identity
-from trainer.envs.factory import DEFAULT_ENV, DEFAULT_SIM, EPISODE_STEPS, lanes_count, make_env, policy_captioner, policy_obs_of
+from pipeline.infra import backends
+from pipeline.infra.common import (
+    Artifacts,
+    BadInput,
+    check_env_and_sim,
+    check_positive,
+    check_protocol,
+    config_hash,
+    model_identity,
+)
+from pipeline.records import Store
+from trainer.algos.registry import load_model
+from trainer.envs.factory import (
+    DEFAULT_ENV,
+    DEFAULT_SIM,
+    EPISODE_STEPS,
+    lanes_count,
+    make_env,
+    policy_captioner,
+    policy_obs_of,
+)
 from trainer.eval.metrics import batch_size, run_episodes
-from trainer.eval.policies import REFERENCE_POLICIES
-from labels.vocab import DEFAULT_GRANULARITY
+from trainer.eval.policies import REFERENCE_POLICIES, LabelPolicy, RulesPolicy
 
 RULES_POLICY = "teacher:rules"
 TEACHER_PREFIX = "teacher:"
@@ -66,7 +86,7 @@ def is_reference(policy: str) -> bool:
 class EvaluateConfig:
     """Settings of the evaluate stage."""
 
-    home: str = "artifacts"
+    home: str = defaults.HOME
     env_id: str = DEFAULT_ENV
     episodes: int = defaults.EVAL_EPISODES
     """Evaluation episodes per policy, on the evaluation seeds 10000 + i (labels/vocab.py), the same for all."""
@@ -106,7 +126,7 @@ def store_teachers(cfg: EvaluateConfig, art: Artifacts) -> list[str]:
     if not art.store.exists():
         return []
     try:
-        with LabelStore(art.store, read_only=True) as store:
+        with Store(art.store, read_only=True) as store:
             found = store.expert_teachers(cfg.captioner.version)
     except StoreError:
         return []
@@ -143,10 +163,9 @@ def eval_run_id(cfg: EvaluateConfig, art: Artifacts, policy: str) -> str:
 
 def _teacher_labels(cfg: EvaluateConfig, art: Artifacts, policy: str) -> tuple[dict[str, int], str]:
     """A stored teacher's expert labels (its only prompt version) and their digest."""
-    from labels.store import labels_digest
 
     teacher = policy[len(TEACHER_PREFIX):]
-    with LabelStore(art.store, read_only=True) as store:
+    with Store(art.store, read_only=True) as store:
         pvs = store.prompt_versions("expert", teacher)
         if len(pvs) != 1:
             raise BadInput(f"teacher {teacher!r} has expert labels under {len(pvs)} prompt versions; cannot pick one")
@@ -157,25 +176,21 @@ def _teacher_labels(cfg: EvaluateConfig, art: Artifacts, policy: str) -> tuple[d
 def make_agent(cfg: EvaluateConfig, policy: str, expert: dict[str, int] | None = None):
     """The object with ``predict`` that drives ``policy``; ``expert``: a stored teacher's labels, read already."""
     if policy == RULES_POLICY:
-        from trainer.eval.policies import RulesPolicy
 
         return RulesPolicy(cfg.captioner)
     if policy.startswith(TEACHER_PREFIX):
-        from trainer.eval.policies import LabelPolicy
 
         if expert is None:
             expert = _teacher_labels(cfg, Artifacts(cfg.home), policy)[0]
         return LabelPolicy(cfg.captioner, expert)
     if policy.startswith(REFERENCE_PREFIX):
         return REFERENCE_POLICIES[policy[len(REFERENCE_PREFIX):]]()
-    from trainer.algos.registry import load_model
 
     return load_model(model_algo(Artifacts(cfg.home), policy), str(Artifacts(cfg.home).model(policy)))
 
 
 def model_training(art: Artifacts, policy: str) -> dict:
     """A saved model's recorded training config ({} for references, teachers and a model without a readable card)."""
-    import json
 
     if policy.startswith((REFERENCE_PREFIX, TEACHER_PREFIX)):
         return {}
@@ -217,7 +232,6 @@ def policy_env(cfg: EvaluateConfig, policy: str, agent=None):
 
 def evaluate_policy(cfg: EvaluateConfig, policy: str, run_id: str, expert: dict[str, int] | None = None) -> list[dict]:
     """Run ``cfg.episodes`` deterministic episodes of one policy; return evaluation rows."""
-    import torch
 
     torch.set_num_threads(1)
     agent = make_agent(cfg, policy, expert)
@@ -308,7 +322,7 @@ def run_on(cfg: EvaluateConfig, backend, log=print) -> dict:
     art = Artifacts(cfg.home)
     policies = discover_policies(cfg, art)
     run_ids = {p: eval_run_id(cfg, art, p) for p in policies}
-    with LabelStore(art.store) as store:
+    with Store(art.store) as store:
         todo = [p for p in policies if not store.has_evaluation(run_ids[p], p, cfg.episodes)]
     started = time.time()
     if todo:
@@ -324,12 +338,12 @@ def run_on(cfg: EvaluateConfig, backend, log=print) -> dict:
             calls, fn = [(cfg, p, run_ids[p]) for p in todo], evaluate_policy
         with closing(backend.map_unordered(fn, calls)) as results:
             for rows in results:  # each policy as it finishes: a crash loses only the unfinished
-                with LabelStore(art.store) as store:
+                with Store(art.store) as store:
                     store.add_evaluations(rows)
                 log(f"evaluate: {rows[0]['policy']} done")
     else:
         log("evaluate: every policy already evaluated with this protocol; printing the stored results")
-    with LabelStore(art.store) as store:
+    with Store(art.store) as store:
         summary = {r["policy"]: r for r in store.evaluation_summary(list(run_ids.values()))}
     rows = [summary[p] for p in policies if p in summary]
     table = format_table(rows, cfg.env_id, cfg.max_steps)

@@ -10,6 +10,8 @@ labels and model file; it is then skipped. A killed cell left no model (models a
 renamed into place when complete), so it is trained again. Cells run ``jobs`` at a time
 in worker processes, or as Ray tasks on a cluster (pipeline/infra/backends.py); either way only
 this process writes to the store (one transaction per cell), and the numbers are the same.
+Experiments started together on one home take turns at the store: every open waits while another
+process holds it (labels/store/connection.py ``waiting``), for ``STAGE_WAIT_S`` at most.
 """
 
 from __future__ import annotations
@@ -25,20 +27,33 @@ from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
 
+import torch
 from tqdm import tqdm
 
-from labels.store import LabelStore, StoreBusyError
-from pipeline.infra.common import (check_env_and_sim, Artifacts, BadInput, check_n_envs, check_positive, check_protocol,
-                                   config_hash, file_sha256)
-from labels.vocab import EVAL_RANGES
-from pipeline.infra import backends
+from labels.store.connection import STAGE_WAIT_S, waiting
+from labels.vocab import DEFAULT_GRANULARITY, EVAL_RANGES
 from pipeline import defaults, methods
-from pipeline.stages import evaluate
+from pipeline.infra import backends
+from pipeline.infra.common import (
+    Artifacts,
+    BadInput,
+    atomic_write_bytes,
+    atomic_write_json,
+    check_env_and_sim,
+    check_n_envs,
+    check_positive,
+    check_protocol,
+    config_hash,
+    file_sha256,
+)
+from pipeline.records import Stage, Store
+from pipeline.stages import cloning, evaluate
 from pipeline.stages.evaluate import EvaluateConfig, eval_run_id, evaluate_policy
 from pipeline.stages.retrain import CurveSpec, RetrainConfig, load_labels, train
+from pipeline.stages.rounds import RoundsConfig, config_id_of, runs_before, trajectory_runs
+from pipeline.stages.rounds import run as run_rounds
 from trainer.algos.hyperparams import PPOConfig
 from trainer.envs.factory import DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS
-from labels.vocab import DEFAULT_GRANULARITY
 
 SWEEPABLE = methods.sweepable()
 
@@ -64,7 +79,7 @@ def parse_sweep(text: str) -> tuple[str, list[float]]:
 class ExperimentConfig:
     """Settings of the experiment stage."""
 
-    home: str = "artifacts"
+    home: str = defaults.HOME
     name: str = "main"
     """Experiment name: models go to models/exp/<name>/, rows to experiment_cells."""
     methods: list[str] = field(default_factory=lambda: list(defaults.EXPERIMENT_METHODS))
@@ -216,8 +231,6 @@ def _eval_config(cfg: ExperimentConfig, cell: Cell) -> EvaluateConfig:
 def cell_inputs(cells: list[Cell], labels: dict[str, tuple], art: Artifacts) -> dict[str, dict]:
     """Per cell, what its training reads from the home besides the labels, read here in the parent (a
     worker on a Ray cluster has no trajectories): a cloning method's data, a guided method's label cost."""
-    from pipeline.stages import cloning
-
     out, loaded = {}, {}
     for c in cells:
         spec, table = c.retrain.spec, labels[c.method][0]
@@ -239,8 +252,6 @@ def run_cell(cfg: ExperimentConfig, cell: Cell, labels, inputs: dict | None = No
     It never opens the store: ``labels`` were read by the parent, which also writes the
     results, so workers and parent never contend for the DuckDB file lock.
     """
-    import torch
-
     torch.set_num_threads(1)
     started = time.time()
     result = train(cell.retrain, log=lambda msg: None, curve=cfg.curve, progress=False, labels=labels,
@@ -264,7 +275,7 @@ def label_counts(card: dict) -> dict:
             "label_gated": sum(g["gated"].values()) if "gated" in g else None}
 
 
-def backfill_gated(store: LabelStore, experiment: str, recorded: dict[str, dict], art: Artifacts) -> int:
+def backfill_gated(store: Store, experiment: str, recorded: dict[str, dict], art: Artifacts) -> int:
     """Give finished cells recorded before ``label_gated`` existed their count, from their model's card.
 
     Only where the card describes the recorded model and counted gated lookups; cells whose
@@ -344,8 +355,6 @@ def adopt_trained(art: Artifacts, cell: Cell, labels_digest: str | None, log) ->
         if card is None:
             continue
         source = card_path.with_suffix(".zip")
-        from pipeline.infra.common import atomic_write_bytes, atomic_write_json
-
         atomic_write_bytes(target, source.read_bytes())
         atomic_write_json(art.model_card(cell.retrain.model_name),
                           card | {"name": cell.retrain.model_name, "adopted_from": card["name"]})
@@ -361,8 +370,6 @@ def prepare_dagger(cfg: ExperimentConfig, cells: list[Cell], log) -> None:
     Runs here, in the process that owns the store, before any worker starts: rounds call the teacher.
     Resumable as rounds are: a recorded round with the same config is skipped.
     """
-    from pipeline.stages.rounds import RoundsConfig, config_id_of, run as run_rounds, runs_before, trajectory_runs
-
     for cell in cells:
         if cell.method != "dagger":
             continue
@@ -384,23 +391,11 @@ def _labels(cells: list[Cell], art: Artifacts) -> dict[str, tuple]:
     return labels
 
 
-def open_store_waiting(path, log, wait_s: float = 120.0) -> LabelStore:
-    """Open the store for writing, waiting while another process (say `llmppo sql`) holds it.
-
-    An experiment runs for an hour; a reader that peeks at the store meanwhile must not
-    make it lose a finished cell.
-    """
-    deadline = time.time() + wait_s
-    delay = 0.2
-    while True:
-        try:
-            return LabelStore(path)
-        except StoreBusyError:
-            if time.time() > deadline:
-                raise
-            log(f"experiment: the store is busy; retrying in {delay:.1f} s")
-            time.sleep(delay)
-            delay = min(delay * 2, 5.0)
+def open_store_waiting(path, log, wait_s: float = STAGE_WAIT_S) -> Store:
+    """Open the store for writing, waiting up to ``wait_s`` while another process (another experiment,
+    `llmppo sql`) holds it: an experiment runs for an hour, and a reader that peeks at the store meanwhile
+    must not make it lose a finished cell."""
+    return Store(path, wait_s=wait_s, log=log)
 
 
 def evaluate_references(cfg: ExperimentConfig, backend, log) -> dict[str, str]:
@@ -451,17 +446,15 @@ def run_row(cfg: ExperimentConfig, cells: int, ran: int, references: dict) -> di
             "ran": ran, "references": references}
 
 
-def run(cfg: ExperimentConfig, log=print) -> dict:
-    """Run every cell that is not finished yet; return counts, and each cell's wall time in seconds."""
-    cfg.validate()
-    art = Artifacts(cfg.home)
-    cells = plan(cfg)
-    prepare_dagger(cfg, cells, log)
-    labels = _labels(cells, art)
-    inputs = cell_inputs(cells, labels, art)
-    wanted = {c.name: cell_config(cfg, c, labels[c.method][0].digest or None,
-                                  inputs[c.name]["data"].digest if inputs[c.name]["data"] else None) for c in cells}
-    with LabelStore(art.store) as store:
+def wanted_configs(cfg: ExperimentConfig, cells: list[Cell], labels: dict[str, tuple], inputs: dict[str, dict]) -> dict:
+    """Per cell, the config a recorded cell must have to count as finished (``cell_config``)."""
+    return {c.name: cell_config(cfg, c, labels[c.method][0].digest or None,
+                                inputs[c.name]["data"].digest if inputs[c.name]["data"] else None) for c in cells}
+
+
+def finished_cells(cfg: ExperimentConfig, cells: list[Cell], wanted: dict, art: Artifacts) -> list[str]:
+    """The cells recorded with the config they want and the model they recorded (or none here)."""
+    with Store(art.store) as store:
         recorded = store.experiment_cells(cfg.name)
         if backfill_gated(store, cfg.name, recorded, art):
             recorded = store.experiment_cells(cfg.name)
@@ -472,65 +465,107 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
         # killed cell leaves no row, so only a row without its model means "imported"
         if row and row["config"] == wanted[c.name] and (not model.exists() or file_sha256(model) == row["model_sha256"]):
             done.append(c.name)
-    todo = [c for c in cells if c.name not in done]
-    by_name = {c.name: c for c in cells}
-    started = time.time()
-    trained = 0
-    cell_seconds: dict[str, float] = {}
+    return done
 
-    with backends.open_backend(cfg.backend, cfg.jobs, cfg.ray_address, log=log) as backend:
-        where = (f"{min(cfg.jobs, max(len(todo), 1))} at a time" if cfg.backend == "local"
-                 else f"as {backend.describe()}")
-        backbones = f" x {len(cfg.algos)} backbones" if len(cfg.algos) > 1 else ""
-        log(f"experiment {cfg.name}: {len(cells)} cells ({len(cfg.methods)} methods{backbones} x {len(cfg.seeds)} seeds"
+
+def plan_line(cfg: ExperimentConfig, cells: list[Cell], done: list[str], todo: list[Cell], backend) -> str:
+    """The run's first line: the grid, what is finished and what runs where."""
+    where = (f"{min(cfg.jobs, max(len(todo), 1))} at a time" if cfg.backend == "local"
+             else f"as {backend.describe()}")
+    backbones = f" x {len(cfg.algos)} backbones" if len(cfg.algos) > 1 else ""
+    return (f"experiment {cfg.name}: {len(cells)} cells ({len(cfg.methods)} methods{backbones} x {len(cfg.seeds)} seeds"
             f"{', sweeps ' + ', '.join(cfg.sweeps) if cfg.sweeps else ''}), {len(done)} finished, "
             f"{len(todo)} to run, {where}; {cfg.timesteps} steps each on {cfg.env_id}")
-        bar = tqdm(total=len(cells), initial=len(done), desc=f"experiment {cfg.name}", unit="cell", file=sys.stderr,
-                   disable=None)
 
-        def record(result: dict) -> None:
-            nonlocal trained
-            cell = by_name[result["cell"]]
-            card = result["card"]
-            if "files" in result:  # a shipped cell: its model and logs land here before its row does
-                if result["trained"]:
-                    shutil.rmtree(art.logs / cell.retrain.model_name, ignore_errors=True)  # as train() does
-                backends.unpack(art.home, result.pop("files"))
-            with open_store_waiting(art.store, log) as store:
-                store.record_cell(cell_row(cfg, cell, card, result["eval_run_id"], wanted[cell.name]),
-                                  card["learning_curve"]["points"], result["evaluations"])
-            trained += result["trained"]
-            cell_seconds[cell.name] = result["seconds"]
-            bar.update(1)
-            bar.set_postfix_str(cell.name)
-            episodes = result["evaluations"]
-            sr = 100 * sum(not r["crashed"] for r in episodes) / max(len(episodes), 1)
-            log(f"experiment {cfg.name}: cell {cell.name} recorded ({'trained' if result['trained'] else 'model reused'}"
-                f", SR {sr:.0f}% over {len(episodes)} episodes, {result['seconds']:.1f} s)")
 
-        for c in todo:
-            adopt_trained(art, c, labels[c.method][0].digest or None, log)
-        # the labels go to the workers once per method (Ray: one copy in the object store)
-        shared = {m: backend.share(table) for m, table in labels.items()}
-        if backend.ships_files:
-            calls = [(cfg, c, shared[c.method], backends.pack(art.home, cell_files(c)[1:]), inputs[c.name]) for c in todo]
-            fn = run_cell_shipped
-        else:
-            calls = [(cfg, c, shared[c.method], inputs[c.name]) for c in todo]
-            fn = run_cell
-        try:
-            with closing(backend.map_unordered(fn, calls)) as results:  # closing: a failure starts nothing new
-                for result in results:
-                    record(result)
-        finally:
-            bar.close()
-        references = evaluate_references(cfg, backend, log)
+class CellRecorder:
+    """Writes each cell's row the moment its result comes back (one transaction), and counts what ran."""
+
+    def __init__(self, cfg: ExperimentConfig, art: Artifacts, cells: list[Cell], wanted: dict, done: int, log) -> None:
+        self.cfg, self.art, self.wanted, self.log = cfg, art, wanted, log
+        self.by_name = {c.name: c for c in cells}
+        self.trained = 0
+        self.cell_seconds: dict[str, float] = {}
+        self.bar = tqdm(total=len(cells), initial=done, desc=f"experiment {cfg.name}", unit="cell", file=sys.stderr,
+                        disable=None)
+
+    def __call__(self, result: dict) -> None:
+        cfg, art, cell, card = self.cfg, self.art, self.by_name[result["cell"]], result["card"]
+        if "files" in result:  # a shipped cell: its model and logs land here before its row does
+            if result["trained"]:
+                shutil.rmtree(art.logs / cell.retrain.model_name, ignore_errors=True)  # as train() does
+            backends.unpack(art.home, result.pop("files"))
+        with open_store_waiting(art.store, self.log) as store:
+            store.record_cell(cell_row(cfg, cell, card, result["eval_run_id"], self.wanted[cell.name]),
+                              card["learning_curve"]["points"], result["evaluations"])
+        self.trained += result["trained"]
+        self.cell_seconds[cell.name] = result["seconds"]
+        self.bar.update(1)
+        self.bar.set_postfix_str(cell.name)
+        episodes = result["evaluations"]
+        sr = 100 * sum(not r["crashed"] for r in episodes) / max(len(episodes), 1)
+        self.log(f"experiment {cfg.name}: cell {cell.name} recorded ({'trained' if result['trained'] else 'model reused'}"
+                 f", SR {sr:.0f}% over {len(episodes)} episodes, {result['seconds']:.1f} s)")
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def run_cells(cfg: ExperimentConfig, art: Artifacts, todo: list[Cell], labels: dict[str, tuple], inputs: dict,
+              backend, record: CellRecorder, log) -> None:
+    """Train and evaluate the cells still to run on ``backend``, recording each as it finishes."""
+    for c in todo:
+        adopt_trained(art, c, labels[c.method][0].digest or None, log)
+    # the labels go to the workers once per method (Ray: one copy in the object store)
+    shared = {m: backend.share(table) for m, table in labels.items()}
+    if backend.ships_files:
+        calls = [(cfg, c, shared[c.method], backends.pack(art.home, cell_files(c)[1:]), inputs[c.name]) for c in todo]
+        fn = run_cell_shipped
+    else:
+        calls = [(cfg, c, shared[c.method], inputs[c.name]) for c in todo]
+        fn = run_cell
+    try:
+        with closing(backend.map_unordered(fn, calls)) as results:  # closing: a failure starts nothing new
+            for result in results:
+                record(result)
+    finally:
+        record.close()
+
+
+def record_experiment(cfg: ExperimentConfig, art: Artifacts, cells: list[Cell], todo: list[Cell], wanted: dict,
+                      references: dict, started: float, log) -> None:
+    """The experiment's ``runs`` row."""
     with open_store_waiting(art.store, log) as store:
-        store.record_run("experiment-" + config_hash({"name": cfg.name, "cells": wanted}), "experiment",
+        store.record_run(f"{Stage.EXPERIMENT}-" + config_hash({"name": cfg.name, "cells": wanted}), Stage.EXPERIMENT,
                          run_row(cfg, len(cells), len(todo), references),
                          datetime.fromtimestamp(started, timezone.utc), "ok", 0)
+
+
+def run(cfg: ExperimentConfig, log=print) -> dict:
+    """Run every cell that is not finished yet; return counts, and each cell's wall time in seconds.
+
+    Every open of the store waits for it (``STAGE_WAIT_S``, or ``LLMPPO_STORE_WAIT``) while another
+    process holds it: experiments started together on one home take turns at it.
+    """
+    cfg.validate()
+    with waiting(STAGE_WAIT_S, log):
+        art = Artifacts(cfg.home)
+        cells = plan(cfg)
+        prepare_dagger(cfg, cells, log)
+        labels = _labels(cells, art)
+        inputs = cell_inputs(cells, labels, art)
+        wanted = wanted_configs(cfg, cells, labels, inputs)
+        done = finished_cells(cfg, cells, wanted, art)
+        todo = [c for c in cells if c.name not in done]
+        started = time.time()
+        with backends.open_backend(cfg.backend, cfg.jobs, cfg.ray_address, log=log) as backend:
+            log(plan_line(cfg, cells, done, todo, backend))
+            record = CellRecorder(cfg, art, cells, wanted, len(done), log)
+            run_cells(cfg, art, todo, labels, inputs, backend, record, log)
+            references = evaluate_references(cfg, backend, log)
+        record_experiment(cfg, art, cells, todo, wanted, references, started, log)
     seconds = round(time.time() - started, 1)
-    log(f"experiment {cfg.name}: {len(todo)} cells run ({trained} trained) in {seconds} s; "
+    log(f"experiment {cfg.name}: {len(todo)} cells run ({record.trained} trained) in {seconds} s; "
         f"`llmppo report --experiment {cfg.name}` writes the report")
-    return {"cells": len(cells), "skipped": len(done), "ran": len(todo), "trained": trained, "seconds": seconds,
-            "cell_seconds": cell_seconds}
+    return {"cells": len(cells), "skipped": len(done), "ran": len(todo), "trained": record.trained, "seconds": seconds,
+            "cell_seconds": record.cell_seconds}

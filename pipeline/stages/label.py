@@ -22,33 +22,43 @@ from __future__ import annotations
 
 import asyncio
 import json
+import signal
 import sys
 import time
 import uuid
-from datetime import datetime, timezone
 from dataclasses import dataclass, field
+from datetime import datetime, timezone
 from pathlib import Path
 
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
+from labels import vocab
 from labels.caption.scene import Captioner, CaptionerConfig, SceneFeatures, coarse_slots, state_key
-from labels.teachers.http_errors import error_message
-from labels.teachers.http import HttpTeacher, HttpTeacherConfig, TeacherUnavailable
-from labels.teachers.journal import AnswerJournal
-from labels.teachers.prompts import estimate_tokens
-from labels.teachers.rules import RulesTeacher
-from labels.store import LabelStore, StoreError
+from labels.similarity import fill_similarities
+from labels.store import StoreError
+from labels.teachers.base import MAX_SUGGESTIONS, PRLL_TASKS, TASKS, LabelRequest
 from labels.teachers.gates import DEFAULT_GATE, GATES
 from labels.teachers.gates import passes as gate_passes
+from labels.teachers.http import HttpTeacher, HttpTeacherConfig, TeacherUnavailable
+from labels.teachers.http_errors import error_message
+from labels.teachers.journal import AnswerJournal
 from labels.teachers.preferences import DEFAULT_PREFERENCE
 from labels.teachers.preferences import resolve as resolve_preference
-from labels.similarity import fill_similarities
-from labels import vocab
-from pipeline import defaults, trajectories
-from labels.teachers.base import MAX_SUGGESTIONS, PRLL_TASKS, TASKS, LabelRequest
+from labels.teachers.prompts import estimate_tokens
+from labels.teachers.rules import RulesTeacher
 from labels.vocab import split_call_task
-from pipeline.infra.common import Artifacts, BadInput, atomic_write_bytes, atomic_write_json, check_positive, to_jsonable
+from pipeline import defaults, trajectories
+from pipeline.infra.common import (
+    Artifacts,
+    BadInput,
+    atomic_write_bytes,
+    atomic_write_json,
+    check_positive,
+    to_jsonable,
+)
+from pipeline.methods import label_plan
+from pipeline.records import Stage, Store
 
 TEACHERS = ("rules", "http")
 
@@ -57,7 +67,7 @@ TEACHERS = ("rules", "http")
 class LabelConfig:
     """Settings of the label stage."""
 
-    home: str = "artifacts"
+    home: str = defaults.HOME
     """Artifacts folder (LLMPPO_HOME)."""
     teacher: str = "rules"
     """Teacher backend: rules (embedded, deterministic, not an LLM) or http (an OpenAI-compatible server)."""
@@ -94,8 +104,6 @@ class LabelConfig:
         if self.teacher not in TEACHERS:
             raise BadInput(f"unknown teacher {self.teacher!r}; use one of {', '.join(TEACHERS)}")
         if self.for_methods:
-            from pipeline.methods import label_plan
-
             self.tasks, self.ungated = label_plan(self.for_methods)  # BadInput on an unknown method
             if not self.tasks:
                 raise BadInput(f"{', '.join(self.for_methods)} read no labels: nothing to ask")
@@ -138,7 +146,7 @@ def make_teacher(cfg: LabelConfig):
 
 def read_trajectory_metadata(art: Artifacts) -> list[dict]:
     """Validate every Parquet part (readable, right columns) and return each run's metadata."""
-    files = sorted(art.trajectories.glob("run=*/part-*.parquet"))
+    files = art.trajectory_parts()
     if not files:
         raise BadInput(f"no trajectories under {art.trajectories}; run `llmppo rollout` first")
     runs: dict[str, dict] = {}
@@ -182,7 +190,7 @@ def captioner_for(art: Artifacts, runs: list[dict] | None = None) -> Captioner:
     return captioner
 
 
-def pending_groups(store: LabelStore, teacher, cfg: LabelConfig, retry_failed: bool) -> list[tuple]:
+def pending_groups(store: Store, teacher, cfg: LabelConfig, retry_failed: bool) -> list[tuple]:
     """``(wire_task, preference, [(state_key, obs), ...])`` for each kind of call the run makes:
     the states without a label for it (SQL only, nothing captioned yet)."""
     joint = isinstance(teacher, HttpTeacher) and teacher.config.joint
@@ -201,7 +209,7 @@ def pending_groups(store: LabelStore, teacher, cfg: LabelConfig, retry_failed: b
     return out
 
 
-def plan_requests(store: LabelStore, teacher, captioner, cfg: LabelConfig,
+def plan_requests(store: Store, teacher, captioner, cfg: LabelConfig,
                   gate_stats: dict | None = None, groups: list[tuple] | None = None) -> list[LabelRequest]:
     """The requests this run would send: one per (state, task), or one per state in joint mode.
 
@@ -250,7 +258,7 @@ def request_gate(cfg: LabelConfig, task: str) -> str | None:
     return "all" if task in cfg.ungated else cfg.gate
 
 
-def missing_requests(store: LabelStore, teacher, cfg: LabelConfig) -> list[LabelRequest]:
+def missing_requests(store: Store, teacher, cfg: LabelConfig) -> list[LabelRequest]:
     """The requested labels that do not exist (failed calls included), gated as the plan gates.
 
     Every pending state was captioned into ``states`` by the plan, so the stored captions do.
@@ -269,77 +277,124 @@ def missing_requests(store: LabelStore, teacher, cfg: LabelConfig) -> list[Label
     return out
 
 
+class LabelInterrupted(KeyboardInterrupt):
+    """Ctrl-C during the run, once the stage has said in one line what it stored and how to go on."""
+
+
 def run(cfg: LabelConfig, log=print) -> dict:
+    """Label every pending state (or, with ``dry_run``, ``export_batch`` or ``import_batch``, do that instead).
+
+    Ctrl-C stores what has arrived, says in one line what is stored and how to go on, and raises
+    ``LabelInterrupted`` (a KeyboardInterrupt); the next run asks only what is still missing.
+    """
     cfg.validate()
     art = Artifacts(cfg.home)
     if cfg.import_batch:
         return import_batch(cfg, art, log)
-    captioner = captioner_for(art)
-    teacher = make_teacher(cfg)
     started = time.time()
     totals = {"calls": 0, "failed": 0, "labelled": 0, "prompt_tokens": 0, "completion_tokens": 0}
-    with LabelStore(art.store) as store:
-        journal = recover(store, art, log)
-        if not store.attach_trajectories(art.trajectories):
-            raise BadInput(f"no trajectories under {art.trajectories}")
-        gated_out: dict[str, int] = {}
-        groups = pending_groups(store, teacher, cfg, cfg.retry_failed)
-        live = isinstance(teacher, HttpTeacher) and not (cfg.dry_run or cfg.export_batch)
-        if live and any(pending for _, _, pending in groups):
-            try:
-                asyncio.run(teacher.list_models())  # a server that is not there stops the run here, in seconds
-            except TeacherUnavailable:
-                store.record_run("label-" + uuid.uuid4().hex[:10], "label",
-                                 to_jsonable(cfg) | {"teacher_name": teacher.name}, datetime.now(timezone.utc), "failed")
-                raise
-        requests = plan_requests(store, teacher, captioner, cfg, gated_out, groups)
-        if gated_out:
-            log(f"label: the {cfg.gate!r} gate keeps the PRLL tasks to critical steps: "
-                + ", ".join(f"{n} {t} calls saved" for t, n in sorted(gated_out.items())))
-        if cfg.dry_run:
-            return dry_run_report(requests, teacher, log)
-        if cfg.export_batch:
-            return export_batch(requests, teacher, Path(cfg.export_batch), log)
-        run_id = "label-" + uuid.uuid4().hex[:10]
-        store.start_run(run_id, "label", to_jsonable(cfg) | {"teacher_name": teacher.name})
-        try:
-            if requests and isinstance(teacher, HttpTeacher):
-                _preflight(store, teacher, requests[0], totals, log)
-                asyncio.run(_ask_streaming(store, journal, teacher, requests[1:], cfg, totals))
-            elif requests:
-                _ask_in_batches(store, teacher, requests, cfg, totals)
-            if "suggest" in cfg.tasks:
-                sim = fill_similarities(store, teacher.name, teacher.prompt_version("suggest"), log=log)
-                if sim["states"]:
-                    log(f"label: similarity of the 5 actions to the suggestions for {sim['states']} states "
-                        f"({sim['embedded']} sentences embedded)")
-            missing = missing_by_reason(store, teacher, missing_requests(store, teacher, cfg))
-            store.finish_run(run_id, "label", "incomplete" if missing else "ok", totals["calls"])
-        except BaseException:
-            store.finish_run(run_id, "label", "failed", totals["calls"])
-            raise
-        finally:
-            journal.close()
-        counts = store.label_counts()
-        distinct = store.distinct_trajectory_keys()
-    seconds = time.time() - started
-    structured = teacher.structured if isinstance(teacher, HttpTeacher) else None
+    run_id = None
+    try:
+        captioner = captioner_for(art)
+        teacher = make_teacher(cfg)
+        with Store(art.store) as store:
+            journal = recover(store, art, log)
+            requests, gated_out = plan_run(store, teacher, captioner, cfg, art, log)
+            if cfg.dry_run:
+                return dry_run_report(requests, teacher, log)
+            if cfg.export_batch:
+                return export_batch(requests, teacher, Path(cfg.export_batch), log)
+            run_id, missing = label_requests(store, journal, teacher, requests, cfg, totals, log)
+            counts = store.label_counts()
+            distinct = store.distinct_trajectory_keys()
+    except LabelInterrupted:
+        raise
+    except KeyboardInterrupt:
+        log(f"label: interrupted after run {run_id} had stored all its calls; rerun the same command for its summary"
+            if run_id else "label: interrupted before any teacher call; rerun the same command")
+        raise LabelInterrupted from None
     summary = {"run_id": run_id, "teacher": teacher.name, **totals, "gated_out": gated_out,
-               "distinct_state_keys": distinct, "structured": structured,
+               "distinct_state_keys": distinct,
+               "structured": teacher.structured if isinstance(teacher, HttpTeacher) else None,
                "complete": not missing, "missing": missing,
-               "store": counts, "seconds": round(seconds, 2)}
+               "store": counts, "seconds": round(time.time() - started, 2)}
     atomic_write_json(art.runs / f"{run_id}.json", {"config": to_jsonable(cfg), "summary": summary})
     log_summary(summary, cfg, asked=bool(requests), log=log)
     return summary
 
 
-def recover(store: LabelStore, art: Artifacts, log) -> AnswerJournal:
+def plan_run(store: Store, teacher, captioner: Captioner, cfg: LabelConfig, art: Artifacts,
+             log) -> tuple[list[LabelRequest], dict[str, int]]:
+    """The requests of this run and the calls the gate saved; a live http teacher's server must answer first."""
+    if not store.attach_trajectories(art.trajectories):
+        raise BadInput(f"no trajectories under {art.trajectories}")
+    gated_out: dict[str, int] = {}
+    groups = pending_groups(store, teacher, cfg, cfg.retry_failed)
+    live = isinstance(teacher, HttpTeacher) and not (cfg.dry_run or cfg.export_batch)
+    if live and any(pending for _, _, pending in groups):
+        try:
+            asyncio.run(teacher.list_models())  # a server that is not there stops the run here, in seconds
+        except TeacherUnavailable:
+            store.record_run(f"{Stage.LABEL}-" + uuid.uuid4().hex[:10], Stage.LABEL,
+                             to_jsonable(cfg) | {"teacher_name": teacher.name}, datetime.now(timezone.utc), "failed")
+            raise
+    requests = plan_requests(store, teacher, captioner, cfg, gated_out, groups)
+    if gated_out:
+        log(f"label: the {cfg.gate!r} gate keeps the PRLL tasks to critical steps: "
+            + ", ".join(f"{n} {t} calls saved" for t, n in sorted(gated_out.items())))
+    return requests, gated_out
+
+
+def label_requests(store: Store, journal: AnswerJournal, teacher, requests: list[LabelRequest], cfg: LabelConfig,
+                   totals: dict, log) -> tuple[str, dict[str, dict]]:
+    """Ask, store, and fill the similarities, as one ``runs`` row; returns its id and the labels still missing.
+
+    The row ends ``ok``, ``incomplete`` (labels missing), ``interrupted`` (Ctrl-C: then LabelInterrupted,
+    after one line that says what is stored) or ``failed``.
+    """
+    run_id = f"{Stage.LABEL}-" + uuid.uuid4().hex[:10]
+    store.start_run(run_id, Stage.LABEL, to_jsonable(cfg) | {"teacher_name": teacher.name})
+    try:
+        if requests and isinstance(teacher, HttpTeacher):
+            _preflight(store, teacher, requests[0], totals, log)
+            if asyncio.run(_ask_streaming(store, journal, teacher, requests[1:], cfg, totals)):
+                raise KeyboardInterrupt
+        elif requests:
+            _ask_in_batches(store, teacher, requests, cfg, totals)
+        if "suggest" in cfg.tasks:
+            sim = fill_similarities(store, teacher.name, teacher.prompt_version("suggest"), log=log)
+            if sim["states"]:
+                log(f"label: similarity of the 5 actions to the suggestions for {sim['states']} states "
+                    f"({sim['embedded']} sentences embedded)")
+        missing = missing_by_reason(store, teacher, missing_requests(store, teacher, cfg))
+        store.finish_run(run_id, Stage.LABEL, "incomplete" if missing else "ok", totals["calls"])
+    except KeyboardInterrupt:
+        store.finish_run(run_id, Stage.LABEL, "interrupted", totals["calls"])
+        log(interrupted_line(totals, len(requests)))
+        raise LabelInterrupted from None
+    except BaseException:
+        store.finish_run(run_id, Stage.LABEL, "failed", totals["calls"])
+        raise
+    finally:
+        journal.close()
+    return run_id, missing
+
+
+def interrupted_line(totals: dict, planned: int) -> str:
+    """What an interrupted run stored, and how to go on: one line."""
+    left = max(planned - totals["calls"], 0)
+    failed = f", {totals['failed']} failed (--retry-failed asks them again)" if totals["failed"] else ""
+    return (f"label: interrupted: {totals['calls']} of {planned} teacher calls stored ({totals['labelled']} labels"
+            f"{failed}), every answer received is kept; rerun the same command to ask only the {left} left")
+
+
+def recover(store: Store, art: Artifacts, log) -> AnswerJournal:
     """Store what an interrupted run received but did not commit, and mark killed runs abandoned."""
     journal = AnswerJournal(art.home / "labels.journal.jsonl")
     replayed = journal.replay(store)
     if replayed:
         log(f"label: recovered {replayed} answers an interrupted run had received but not committed")
-    abandoned = store.abandon_stale_runs("label")  # we hold the write lock: no other label run is alive
+    abandoned = store.abandon_stale_runs(Stage.LABEL)  # we hold the write lock: no other label run is alive
     if abandoned:
         log(f"label: marked {abandoned} earlier label run(s) that never finished (killed) as abandoned in `runs`")
     return journal
@@ -380,7 +435,7 @@ NOT_ASKED = "not asked"
 """The reason of a missing label no call was made for (a run stopped before it)."""
 
 
-def missing_by_reason(store: LabelStore, teacher, missing: list[LabelRequest]) -> dict[str, dict]:
+def missing_by_reason(store: Store, teacher, missing: list[LabelRequest]) -> dict[str, dict]:
     """Missing labels by the reason of their last failed call: ``{reason: {"count", "first"}}``,
     most frequent first; ``first`` is the first such call's error (the server's words, truncated)."""
     items = [(vocab.call_task(r.task, r.preference), teacher.prompt_version(r.task), r.state_key) for r in missing]
@@ -433,12 +488,15 @@ def _ask_in_batches(store, teacher, requests, cfg, totals) -> None:
     bar.close()
 
 
-async def _ask_streaming(store, journal: AnswerJournal, teacher: HttpTeacher, requests, cfg, totals) -> None:
+async def _ask_streaming(store, journal: AnswerJournal, teacher: HttpTeacher, requests, cfg, totals) -> bool:
     """Journal each answer on arrival; commit every batch_size answers or every second.
 
     Commits run in a worker thread, one at a time and in order, so requests keep flowing
     while DuckDB writes (~20 ms per 64 answers here); each committed batch's journal
     segment is deleted only after its transaction commits.
+
+    Ctrl-C stops the calls in flight and sends no new one; the answers that had arrived
+    are journaled and committed all the same, and it returns True (``CtrlC``).
     """
     bar = tqdm(total=len(requests), desc=f"label ({teacher.name})", unit="call", file=sys.stderr, disable=None)
     buffer: list = []
@@ -453,26 +511,69 @@ async def _ask_streaming(store, journal: AnswerJournal, teacher: HttpTeacher, re
     async def commit(wait: bool = False) -> None:
         nonlocal buffer, last, inflight
         if inflight is not None and (wait or buffer):
-            await inflight  # one commit at a time, in order
+            await asyncio.shield(inflight)  # one commit at a time, in order; a cancelled wait does not drop it
             inflight = None
         if buffer:
             batch, buffer = buffer, []
             inflight = asyncio.ensure_future(asyncio.to_thread(store_batch, batch, journal.rotate()))
         if wait and inflight is not None:
-            await inflight
+            await asyncio.shield(inflight)
             inflight = None
         last = time.monotonic()
 
+    ctrl_c = CtrlC(lambda: inflight)
     try:
-        async for answers in teacher.stream(requests):
-            journal.append(teacher.name, teacher.model, answers)
-            buffer.extend(answers)
-            bar.update(1)
-            if len(buffer) >= cfg.batch_size or time.monotonic() - last >= cfg.commit_seconds:
-                await commit()
+        try:
+            async for answers in teacher.stream(requests):
+                journal.append(teacher.name, teacher.model, answers)
+                buffer.extend(answers)
+                bar.update(1)
+                if len(buffer) >= cfg.batch_size or time.monotonic() - last >= cfg.commit_seconds:
+                    await commit()
+        except asyncio.CancelledError:
+            if not ctrl_c.pressed:
+                raise
+        finally:
+            await commit(wait=True)  # on Ctrl-C too: what arrived is kept
+    except asyncio.CancelledError:  # a second Ctrl-C during that last commit: the journal keeps the rest
+        if not ctrl_c.pressed:
+            raise
     finally:
-        await commit(wait=True)  # on Ctrl-C too: what arrived is kept
+        ctrl_c.remove()
         bar.close()
+    return ctrl_c.pressed > 0
+
+
+class CtrlC:
+    """SIGINT while the answers stream in: the first cancels the calls in flight (the stream's other
+    tasks), so that the answers already queued still reach the journal and the store; a second cancels
+    the run itself (what arrived is in the journal, which the next run replays); a third is Python's own."""
+
+    def __init__(self, committing) -> None:
+        self.pressed = 0
+        self.committing = committing  # the commit in flight: never cancelled
+        self.loop = asyncio.get_running_loop()
+        self.main = asyncio.current_task()
+        try:
+            self.loop.add_signal_handler(signal.SIGINT, self._pressed)
+            self.installed = True
+        except (NotImplementedError, RuntimeError, ValueError):  # not the main thread, or no signals here
+            self.installed = False
+
+    def _pressed(self) -> None:
+        self.pressed += 1
+        if self.pressed == 1:
+            for task in asyncio.all_tasks(self.loop):
+                if task is not self.main and task is not self.committing():
+                    task.cancel()
+        else:
+            self.remove()
+            self.main.cancel()
+
+    def remove(self) -> None:
+        if self.installed:
+            self.loop.remove_signal_handler(signal.SIGINT)
+            self.installed = False
 
 
 def dry_run_report(requests, teacher, log) -> dict:
@@ -525,7 +626,7 @@ def import_batch(cfg: LabelConfig, art: Artifacts, log) -> dict:
         entries.append((task, pv, key, obj))
     started = time.time()
     totals = {"calls": 0, "failed": 0, "labelled": 0, "prompt_tokens": 0, "completion_tokens": 0}
-    with LabelStore(art.store) as store:
+    with Store(art.store) as store:
         captions = store.captions([key for _, _, key, _ in entries])
         unknown = sorted({key for _, _, key, _ in entries if key not in captions})
         if unknown:

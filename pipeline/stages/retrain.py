@@ -10,41 +10,69 @@ is not trained again.
 from __future__ import annotations
 
 import math
+import multiprocessing
 import os
+import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
-import multiprocessing
 
-from labels.caption.scene import Captioner, CaptionerConfig, coarse_slots
-from pipeline.infra.backends import die_with_parent
+import gymnasium as gym
+from stable_baselines3.common.logger import configure
+
+from labels.caption.scene import ACTION_SENTENCES, Captioner, CaptionerConfig, coarse_slots
+from labels.similarity import ENCODER
+from labels.store import StoreBusyError, labels_digest
+from labels.store.connection import STAGE_WAIT_S, waiting
+from labels.table import MISS_POLICIES, LabelTable
 from labels.teachers.gates import DEFAULT_GATE
 from labels.teachers.gates import passes as gate_passes
-from labels.vocab import CURVE
-from pipeline import cards, defaults, methods
-from labels.store import LabelStore, StoreBusyError, labels_digest
-from pipeline.infra.common import (check_env_and_sim, Artifacts, BadInput, atomic_write_json, check_model_name, check_n_envs,
-                                   check_positive, check_protocol, temp_path_for, to_jsonable)
-from trainer.envs.factory import (DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS, check_policy_obs, lanes_count,
-                         make_env, make_vec_env, policy_obs_identity)
 from labels.teachers.preferences import resolve as resolve_preference
-from trainer.guidance.wrappers import SCHEDULES
-from labels.table import MISS_POLICIES, LabelTable
+from labels.vocab import CURVE, DEFAULT_GRANULARITY
+from pipeline import cards, defaults, methods
+from pipeline.infra.backends import die_with_parent
+from pipeline.infra.common import (
+    Artifacts,
+    BadInput,
+    atomic_write_json,
+    check_env_and_sim,
+    check_model_name,
+    check_n_envs,
+    check_positive,
+    check_protocol,
+    temp_path_for,
+    to_jsonable,
+)
+from pipeline.records import Stage, Store
+from pipeline.stages import cloning
+from trainer.algos.bc import BCConfig, clone
+from trainer.algos.hyperparams import DQNConfig, PPOConfig, SACConfig, per_env
+from trainer.algos.kickstart import ExpertLookup, KickstartPPO
+from trainer.algos.ppo import make_ppo, weights_sha256
 from trainer.algos.prll_ppo import SimilarityLookup
-from trainer.algos.bc import BCConfig
-from trainer.algos.hyperparams import PPOConfig, per_env
-from trainer.algos.hyperparams import DQNConfig
-from trainer.algos.hyperparams import SACConfig
-from labels.vocab import DEFAULT_GRANULARITY
-
+from trainer.algos.registry import make_model
+from trainer.envs.factory import (
+    DEFAULT_ENV,
+    DEFAULT_POLICY_OBS,
+    DEFAULT_SIM,
+    EPISODE_STEPS,
+    check_policy_obs,
+    lanes_count,
+    make_env,
+    make_vec_env,
+    policy_obs_identity,
+)
+from trainer.eval.callbacks import GuidanceLogger, LearningCurve
+from trainer.eval.progress import TrainingProgress
+from trainer.guidance.wrappers import SCHEDULES, LabelGuidance, MissedStep
 
 
 @dataclass
 class RetrainConfig:
     """Settings of the retrain stage (one method)."""
 
-    home: str = "artifacts"
+    home: str = defaults.HOME
     """Artifacts folder (LLMPPO_HOME)."""
     method: str = "il"
     """A method of the registry (pipeline/methods.py): baseline, il, rs, il+rs, prll-pr, prll-rs, prll, ellm."""
@@ -233,54 +261,17 @@ def load_labels(cfg: RetrainConfig, art: Artifacts) -> tuple[LabelTable, dict[st
         return LabelTable(captioner), {}
     versions_used: dict[str, str] = {}
     loaded: dict[str, dict] = {"expert": {}, "critic": {}, "suggest": {}, "prefer": {}}
-    with LabelStore(art.store, read_only=True) as store:
+    with Store(art.store, read_only=True) as store:
         for task in cfg.label_tasks:
-            available = store.prompt_versions(task, cfg.teacher)
-            if cfg.prompt_version:
-                pv = cfg.prompt_version
-            elif len(available) == 1:
-                pv = available[0]
-            elif not available:
-                teachers = store.teachers(task)
-                raise BadInput(f"the store has no {task} labels of teacher {cfg.teacher!r} "
-                               f"(it has: {', '.join(teachers) or 'none'}); run `llmppo label` first")
-            else:
-                raise BadInput(f"teacher {cfg.teacher!r} has {task} labels under several prompt versions "
-                               f"({', '.join(available)}); pick one with --prompt-version")
-            versions_used[task] = pv
-            made_with = store.label_captioners(task, cfg.teacher, pv)
-            if captioner.version not in made_with:
-                raise BadInput(f"the {task} labels of teacher {cfg.teacher!r} were captioned with "
-                               f"{', '.join(made_with) or 'no known captioner'}, but retraining on {cfg.env_id} "
-                               f"at {cfg.granularity} granularity captions with {captioner.version}: "
-                               "roll out and label with the same --env and --granularity")
-            loaded[task] = {
-                "expert": lambda: store.load_expert(cfg.teacher, pv),
-                "critic": lambda: store.load_critic(cfg.teacher, pv),
-                "suggest": lambda: store.load_similarity(cfg.teacher, pv),
-                "prefer": lambda: store.load_preferences(cfg.teacher, pv, cfg.preference),
-            }[task]()
-            if not loaded[task]:
-                what = {"suggest": "similarity (run label with --tasks suggest)",
-                        "prefer": f"{cfg.preference} preference"}.get(task, task)
-                raise BadInput(f"no {what} labels of teacher {cfg.teacher!r} under prompt version {pv!r}")
+            versions_used[task], loaded[task] = _load_task(store, cfg, task, captioner.version)
         suggestions = {}
         if "ellm" in cfg.spec.terms:  # ELLM pays per suggestion, once per episode: it needs them one by one
-            from labels.caption.scene import ACTION_SENTENCES
-            from labels.similarity import ENCODER
-
             suggestions = store.load_suggestion_cosines(cfg.teacher, versions_used["suggest"], ENCODER, ACTION_SENTENCES)
         if cfg.only_keys is not None:
             loaded = {task: {k: v for k, v in rows.items() if k in cfg.only_keys} for task, rows in loaded.items()}
             suggestions = {k: v for k, v in suggestions.items() if k in cfg.only_keys}
-        state_features, gate = {}, None
-        if loaded["suggest"] or loaded["prefer"]:  # PRLL's labels exist inside this gate only: a lookup
-            gate = store.label_gate(cfg.teacher) or DEFAULT_GATE  # outside it is "gated", not a miss
-            for task, gated in cfg.spec.label_needs.items():
-                if gated and loaded[task]:  # rows asked outside the gate for ELLM are not PRLL's: drop them,
-                    features = store.load_state_features(list(loaded[task]))  # so its labels (and digest) stay its own
-                    loaded[task] = {k: v for k, v in loaded[task].items()
-                                    if k in features and gate_passes(gate, coarse_slots(features[k]))}
+        gate = _inside_the_gate(store, cfg, loaded)
+        state_features = {}
         if cfg.on_miss == "nearest":
             keys = set().union(*(rows.keys() for rows in loaded.values()))
             state_features = store.load_state_features(sorted(keys))
@@ -290,6 +281,57 @@ def load_labels(cfg: RetrainConfig, art: Artifacts) -> tuple[LabelTable, dict[st
     table = LabelTable(captioner, expert, critic, similarity, preferences, suggestions, digest, cfg.on_miss,
                        state_features, gate)
     return table, versions_used
+
+
+def _prompt_version(store: Store, cfg: RetrainConfig, task: str) -> str:
+    """The prompt version whose ``task`` labels to read: the config's, else the only one the store has."""
+    available = store.prompt_versions(task, cfg.teacher)
+    if cfg.prompt_version:
+        return cfg.prompt_version
+    if len(available) == 1:
+        return available[0]
+    if not available:
+        teachers = store.teachers(task)
+        raise BadInput(f"the store has no {task} labels of teacher {cfg.teacher!r} "
+                       f"(it has: {', '.join(teachers) or 'none'}); run `llmppo label` first")
+    raise BadInput(f"teacher {cfg.teacher!r} has {task} labels under several prompt versions "
+                   f"({', '.join(available)}); pick one with --prompt-version")
+
+
+def _load_task(store: Store, cfg: RetrainConfig, task: str, captioner_version: str) -> tuple[str, dict]:
+    """One task's labels and their prompt version; BadInput when another captioner made them, or there are none."""
+    pv = _prompt_version(store, cfg, task)
+    made_with = store.label_captioners(task, cfg.teacher, pv)
+    if captioner_version not in made_with:
+        raise BadInput(f"the {task} labels of teacher {cfg.teacher!r} were captioned with "
+                       f"{', '.join(made_with) or 'no known captioner'}, but retraining on {cfg.env_id} "
+                       f"at {cfg.granularity} granularity captions with {captioner_version}: "
+                       "roll out and label with the same --env and --granularity")
+    rows = {
+        "expert": lambda: store.load_expert(cfg.teacher, pv),
+        "critic": lambda: store.load_critic(cfg.teacher, pv),
+        "suggest": lambda: store.load_similarity(cfg.teacher, pv),
+        "prefer": lambda: store.load_preferences(cfg.teacher, pv, cfg.preference),
+    }[task]()
+    if not rows:
+        what = {"suggest": "similarity (run label with --tasks suggest)",
+                "prefer": f"{cfg.preference} preference"}.get(task, task)
+        raise BadInput(f"no {what} labels of teacher {cfg.teacher!r} under prompt version {pv!r}")
+    return pv, rows
+
+
+def _inside_the_gate(store: Store, cfg: RetrainConfig, loaded: dict[str, dict]) -> str | None:
+    """The gate PRLL's labels were asked under (None without them); drops, in ``loaded``, the rows of a
+    gated task that lie outside it."""
+    if not (loaded["suggest"] or loaded["prefer"]):
+        return None
+    gate = store.label_gate(cfg.teacher) or DEFAULT_GATE  # PRLL's labels exist inside this gate only: a lookup
+    for task, gated in cfg.spec.label_needs.items():  # outside it is "gated", not a miss
+        if gated and loaded[task]:  # rows asked outside the gate for ELLM are not PRLL's: drop them,
+            features = store.load_state_features(list(loaded[task]))  # so its labels (and digest) stay its own
+            loaded[task] = {k: v for k, v in loaded[task].items()
+                            if k in features and gate_passes(gate, coarse_slots(features[k]))}
+    return gate
 
 
 @dataclass(frozen=True)
@@ -314,34 +356,49 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
     ``labels`` is what ``load_labels`` returns, for callers that already read the store; ``data``
     (pipeline/stages/cloning.py) and ``label_cost`` likewise, for callers that read the trajectories already.
     """
-    from trainer.eval.callbacks import GuidanceLogger
-    from trainer.algos.ppo import weights_sha256
-    from trainer.eval.progress import TrainingProgress
-
     cfg.validate()
     art = Artifacts(cfg.home)
     table, prompt_versions = labels or load_labels(cfg, art)
-    path, card_path = art.model(cfg.model_name), art.model_card(cfg.model_name)
+    data = cloned_data(cfg, art, table, data)
     wanted = cfg.training_config() | ({"prompt_versions": prompt_versions} if cfg.uses_labels else {})
-    wanted_curve = curve.to_dict() if curve else None
-    if cfg.spec.learner != "rl":  # the steps it clones are part of what the model is
-        if data is None:
-            from pipeline.stages import cloning
-
-            data = cloning.load(art, table, cfg.policy_obs, cfg.data_runs)
+    if data is not None:  # the steps it clones are part of what the model is
         wanted["data"] = data.digest
-    else:
-        data = None
+    wanted_curve = curve.to_dict() if curve else None
     card = None if cfg.force else cards.up_to_date_card(art, cfg.model_name, wanted, table.digest or None,
                                                         wanted_curve, remedy="train it again with --force")
     if card is not None:
-        log(f"retrain: {path} is up to date (same config and labels); use --force to train again")
+        log(f"retrain: {art.model(cfg.model_name)} is up to date (same config and labels); use --force to train again")
         return {"name": cfg.model_name, "skipped": True, "card": card}
     started_at = datetime.now(timezone.utc)
     started = time.time()
     venv = make_vec_env(cfg.env_id, n_envs=cfg.n_envs_used, seed=cfg.seed, max_steps=cfg.max_steps, wrap=cfg.spec.wrapper(cfg, table),
                          sim=cfg.sim, actions=cfg.actions, policy_obs=cfg.policy_obs, granularity=cfg.granularity)
     model, lookup, kick = build_model(cfg, venv, table)
+    stats, callbacks, learning_curve = training_callbacks(cfg, art, model, curve, progress, position)
+    if label_cost is None and cfg.uses_labels and data is None:  # what the labels' states cost to visit
+        label_cost = cloning.label_data_cost(art, table.captioner.version)
+    cloned = fit(cfg, model, data, callbacks, log)
+    missed = missed_states(venv, lookup)
+    venv.close()
+    count_lookups(stats, lookup, kick)
+    seconds = time.time() - started
+    save_model(model, art.model(cfg.model_name))
+    card = model_card(cfg, art, table, prompt_versions, wanted, model, seconds, started_at, stats.summary(),
+                      curve_record(wanted_curve, learning_curve, curve), cloned, data, label_cost)
+    atomic_write_json(art.model_card(cfg.model_name), card)
+    return {"name": cfg.model_name, "skipped": False, "card": card, "missed_states": missed}
+
+
+def cloned_data(cfg: RetrainConfig, art: Artifacts, table: LabelTable, data=None):
+    """What a cloning method clones (``data`` when the caller read it already); None for RL methods."""
+    if cfg.spec.learner == "rl":
+        return None
+    return data if data is not None else cloning.load(art, table, cfg.policy_obs, cfg.data_runs)
+
+
+def training_callbacks(cfg: RetrainConfig, art: Artifacts, model, curve: CurveSpec | None, progress: bool,
+                       position: int) -> tuple[GuidanceLogger, list, LearningCurve | None]:
+    """The guidance counts, the progress bar and the learning curve: (stats, every callback, the curve or None)."""
     stats = GuidanceLogger()
     callbacks = [stats]
     if progress:
@@ -349,14 +406,14 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
     learning_curve = curve_callback(cfg, art, model, curve) if curve and not cfg.spec.clones else None
     if learning_curve is not None:
         callbacks.append(learning_curve)
-    if label_cost is None and cfg.uses_labels and data is None:  # what the labels' states cost to visit
-        from pipeline.stages.cloning import label_data_cost
+    return stats, callbacks, learning_curve
 
-        label_cost = label_data_cost(art, table.captioner.version)
+
+def fit(cfg: RetrainConfig, model, data, callbacks: list, log) -> dict | None:
+    """Clone the data into the policy (cloning methods and bc+ppo), then learn with RL (all but cloning);
+    returns the cloning's summary, or None."""
     cloned = None
     if data is not None:
-        from trainer.algos.bc import clone
-
         cloned = clone(model.policy, data.obs, data.actions, data.keys, cfg.bc, cfg.seed)
         if cfg.spec.learner == "kickstart":
             log(f"retrain: {cfg.model_name}: the actor starts from behaviour cloning ({cloned['labelled_steps']} "
@@ -365,8 +422,11 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
                 f"{cfg.kick_final * cfg.kick_lambda:g}")
     if not cfg.spec.clones:
         model.learn(cfg.timesteps, callback=callbacks)
-    missed = missed_states(venv, lookup)
-    venv.close()
+    return cloned
+
+
+def count_lookups(stats: GuidanceLogger, lookup: SimilarityLookup | None, kick: ExpertLookup | None) -> None:
+    """Add the regulariser's and the cross-entropy's lookups to the wrappers' counts."""
     if lookup is not None:  # the regulariser's lookups, beside the wrappers' ones
         stats.hits["prll_reg"] += lookup.hits
         stats.nearest["prll_reg"] += lookup.nearest
@@ -375,14 +435,30 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
     if kick is not None:  # the cross-entropy's lookups
         stats.hits["kickstart"] += kick.hits
         stats.misses["kickstart"] += kick.misses
-    seconds = time.time() - started
+
+
+def save_model(model, path) -> None:
+    """Save under a temporary name, then rename into place: a killed training leaves no model."""
     tmp = temp_path_for(path)
     model.save(str(tmp))
     os.replace(tmp, path)
-    guidance = stats.summary()
-    card = cards.model_card(
+
+
+def curve_record(wanted_curve: dict | None, learning_curve: LearningCurve | None, curve: CurveSpec | None) -> dict | None:
+    """The card's ``learning_curve``: the spec and its points (none for a cloning method), or None without a curve."""
+    if learning_curve:
+        return {"spec": wanted_curve, "points": learning_curve.points}
+    return {"spec": wanted_curve, "points": []} if curve else None
+
+
+def model_card(cfg: RetrainConfig, art: Artifacts, table: LabelTable, prompt_versions: dict, wanted: dict, model,
+               seconds: float, started_at: datetime, guidance: dict, learning_curve: dict | None, cloned: dict | None,
+               data, label_cost: dict | None) -> dict:
+    """The card saved beside the model: its config, labels, guidance counts, curve and cost."""
+    return cards.model_card(
         name=cfg.model_name, training=wanted, teacher=cfg.teacher if cfg.uses_labels else None,
-        labels_digest=table.digest or None, path=path, weights_sha256=weights_sha256(model), train_seconds=seconds,
+        labels_digest=table.digest or None, path=art.model(cfg.model_name), weights_sha256=weights_sha256(model),
+        train_seconds=seconds,
         labels_loaded={"expert": len(table.expert), "critic": len(table.critic),
                        "similarity": len(table.similarity), "preferences": len(table.preferences)},
         prompt_versions=prompt_versions,
@@ -390,26 +466,17 @@ def train(cfg: RetrainConfig, position: int = 0, log=print, curve: CurveSpec | N
         policy_obs=cfg.policy_obs,
         guidance=guidance,
         sim=cfg.sim,
-        learning_curve=({"spec": wanted_curve, "points": learning_curve.points} if learning_curve
-                        else {"spec": wanted_curve, "points": []} if curve else None),
+        learning_curve=learning_curve,
         **({"bc": cloned, "data_runs": data.runs} if cloned else {}),
         env_steps={"training": 0 if cfg.spec.clones else cfg.timesteps,
                    **(data.env_steps if data else label_cost or {})},
         steps_per_second=None if cfg.spec.clones else round(cfg.timesteps / seconds, 2),
         started_at=started_at.isoformat(),
     )
-    atomic_write_json(card_path, card)
-    return {"name": cfg.model_name, "skipped": False, "card": card, "missed_states": missed}
 
 
 def curve_callback(cfg: RetrainConfig, art: Artifacts, model, curve: CurveSpec):
     """The learning curve's callback; SB3's logger writes its points as CSV and TensorBoard events."""
-    import shutil
-
-    from stable_baselines3.common.logger import configure
-
-    from trainer.eval.callbacks import LearningCurve
-
     log_dir = art.logs / cfg.model_name
     shutil.rmtree(log_dir, ignore_errors=True)  # the logs describe the model being trained now
     model.set_logger(configure(str(log_dir), ["csv", "tensorboard"]))
@@ -421,14 +488,9 @@ def curve_callback(cfg: RetrainConfig, art: Artifacts, model, curve: CurveSpec):
 def build_model(cfg: RetrainConfig, venv, table: LabelTable):
     """The model a method trains, seeded: its backbone (PRLL's subclass when it has the regulariser), or
     KickstartPPO for bc+ppo. Returns (model, the regulariser's lookup or None, the kickstart lookup or None)."""
-    from trainer.algos.registry import make_model
-
     lookup = SimilarityLookup(table) if cfg.spec.uses_prll_loss else None
     if cfg.spec.learner != "kickstart":
         return make_model(cfg.algo, venv, cfg.seed, cfg.algo_config, cfg.prll_alpha, lookup), lookup, None
-    from trainer.algos.kickstart import ExpertLookup, KickstartPPO
-    from trainer.algos.ppo import make_ppo
-
     kick = ExpertLookup(table)
     model = make_ppo(venv, seed=cfg.seed, config=cfg.algo_config, algo=KickstartPPO, kick_lambda=cfg.kick_lambda,
                      kick_final=cfg.kick_final, warmup_steps=cfg.warmup_steps, total_steps=cfg.timesteps, expert_fn=kick)
@@ -441,10 +503,6 @@ def missed_states(venv, lookup: SimilarityLookup | None = None) -> dict:
     A state only the regulariser missed has no step record (it sees observations in batches):
     its row is (obs, action -1, reward 0, no flags, speed 0, episode -1, step -1).
     """
-    import gymnasium as gym
-
-    from trainer.guidance.wrappers import LabelGuidance, MissedStep
-
     missed: dict[str, tuple] = {}
     for env in venv.envs:
         while isinstance(env, gym.Wrapper):
@@ -491,11 +549,11 @@ def _record(art: Artifacts, results: list[dict], log) -> None:
     if not fresh:
         return
     try:
-        with LabelStore(art.store) as store:
+        with Store(art.store) as store:
             for r in fresh:
                 card = r["card"]
                 started = datetime.fromisoformat(card["started_at"])
-                store.record_run(f"retrain-{card.get('weights_sha256', card['model_sha256'])[:10]}", "retrain",
+                store.record_run(f"{Stage.RETRAIN}-{card.get('weights_sha256', card['model_sha256'])[:10]}", Stage.RETRAIN,
                                  card["training"] | {"name": card["name"], "guidance": card["guidance"]},
                                  started, "ok", 0)
     except StoreBusyError as exc:
@@ -511,22 +569,25 @@ def run(cfg: RetrainConfig, methods: list[str] | None = None, jobs: int = 1, log
     """Train each method (the config's own, or ``methods``), ``jobs`` at a time in processes.
 
     Two trainings side by side use both cores of this machine; one training is single-threaded.
+    The store is opened only to read the labels and to record the runs; each open waits for it
+    (``STAGE_WAIT_S``, or ``LLMPPO_STORE_WAIT``) while another process holds it.
     """
     check_positive("jobs", jobs)
     configs = [replace(cfg, method=m, name=None if len(methods or []) > 1 else cfg.name) for m in (methods or [cfg.method])]
     for c in configs:
         c.validate()
     art = Artifacts(cfg.home)
-    if any(c.uses_labels for c in configs):
-        load_labels(next(c for c in configs if c.uses_labels), art)  # fail fast, before any worker starts
-    if jobs <= 1 or len(configs) == 1:
-        results = [train(c, log=log) for c in configs]
-    else:
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=min(jobs, len(configs)), mp_context=ctx,
-                                 initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
-            results = list(pool.map(_train_in_worker, [(c, i) for i, c in enumerate(configs)]))
-    for r in results:
-        log(describe(r))
-    _record(art, results, log)
+    with waiting(STAGE_WAIT_S, log):
+        if any(c.uses_labels for c in configs):
+            load_labels(next(c for c in configs if c.uses_labels), art)  # fail fast, before any worker starts
+        if jobs <= 1 or len(configs) == 1:
+            results = [train(c, log=log) for c in configs]
+        else:
+            ctx = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=min(jobs, len(configs)), mp_context=ctx,
+                                     initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
+                results = list(pool.map(_train_in_worker, [(c, i) for i, c in enumerate(configs)]))
+        for r in results:
+            log(describe(r))
+        _record(art, results, log)
     return results

@@ -13,15 +13,19 @@ import os
 import sys
 import time
 from dataclasses import dataclass, field
+from datetime import datetime, timezone
 from pathlib import Path
 
 import gymnasium as gym
 import pyarrow.parquet as pq
+from stable_baselines3 import PPO
 from tqdm import tqdm
 
 from labels.caption import action as action_captioner
 from labels.caption.scene import Captioner, CaptionerConfig
-from labels.vocab import ROLLOUT, ROUND_EPISODES
+from labels.store import StoreBusyError
+from labels.store.connection import part_name
+from labels.vocab import DEFAULT_GRANULARITY, ROLLOUT, ROUND_EPISODES
 from pipeline import cards, defaults, trajectories
 from pipeline.infra.common import (
     Artifacts,
@@ -36,18 +40,30 @@ from pipeline.infra.common import (
     to_jsonable,
     versions,
 )
-from trainer.envs.factory import (DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS, check_policy_obs, env_config,
-                         lanes_count, make_env, make_vec_env, policy_obs_identity)
-from trainer.algos.ppo import make_ppo, weights_sha256
+from pipeline.records import Stage, Store
 from trainer.algos.hyperparams import PPOConfig, per_env
-from labels.vocab import DEFAULT_GRANULARITY
+from trainer.algos.ppo import make_ppo, weights_sha256
+from trainer.envs.factory import (
+    DEFAULT_ENV,
+    DEFAULT_POLICY_OBS,
+    DEFAULT_SIM,
+    EPISODE_STEPS,
+    check_policy_obs,
+    env_config,
+    lanes_count,
+    make_env,
+    make_vec_env,
+    policy_obs_identity,
+)
+from trainer.eval.callbacks import GuidanceLogger
+from trainer.eval.progress import TrainingProgress
 
 
 @dataclass
 class RolloutConfig:
     """Settings of the rollout stage."""
 
-    home: str = "artifacts"
+    home: str = defaults.HOME
     """Artifacts folder (LLMPPO_HOME)."""
     env_id: str = DEFAULT_ENV
     """highway-v0 (default, the paper's env) or highway-fast-v0."""
@@ -105,10 +121,7 @@ def baseline_training_config(cfg: RolloutConfig) -> dict:
 
 def ensure_baseline(cfg: RolloutConfig, art: Artifacts, log=print):
     """Load models/baseline.zip if it was trained with this config, else train and save it."""
-    from stable_baselines3 import PPO
 
-    from trainer.eval.callbacks import GuidanceLogger
-    from trainer.eval.progress import TrainingProgress
 
     wanted = baseline_training_config(cfg)
     path, card_path = art.model("baseline"), art.model_card("baseline")
@@ -190,8 +203,8 @@ def roll_out_policy(model, weights_sha256: str, policy: str, cfg: RolloutConfig,
         identity["first_episode"] = first_episode
     if extra:  # a labelling round's rollout belongs to its series and config, even at equal weights
         identity["extra"] = extra
-    run_id = "rollout-" + config_hash(identity)
-    out_dir = art.trajectories / f"run={run_id}"
+    run_id = f"{Stage.ROLLOUT}-" + config_hash(identity)
+    out_dir = art.run_dir(run_id)
     out_dir.mkdir(parents=True, exist_ok=True)
     metadata = {
         "env_id": cfg.env_id,
@@ -210,7 +223,7 @@ def roll_out_policy(model, weights_sha256: str, policy: str, cfg: RolloutConfig,
     started = time.time()
     bar = tqdm(total=cfg.episodes, desc=f"rollout {policy}", unit="ep", file=sys.stderr, disable=None)
     for n, episodes in enumerate(parts):
-        path = out_dir / f"part-{n:05d}.parquet"
+        path = out_dir / part_name(n)
         if path.exists():
             skipped += 1
             bar.update(len(episodes))
@@ -249,7 +262,7 @@ def write_states(states: dict[str, tuple], run_id: str, cfg: RolloutConfig, art:
     missed has no step record: action, episode and step -1 (nothing reads them).
     """
     captioner = Captioner(CaptionerConfig(lanes_count(cfg.env_id), cfg.granularity))
-    out_dir = art.trajectories / f"run={run_id}"
+    out_dir = art.run_dir(run_id)
     out_dir.mkdir(parents=True, exist_ok=True)
     metadata = {"env_id": cfg.env_id, "env_config": env_config(cfg.env_id, cfg.max_steps),
                 "captioner_version": captioner.version, "versions": versions(), **metadata}
@@ -264,7 +277,7 @@ def write_states(states: dict[str, tuple], run_id: str, cfg: RolloutConfig, art:
                              action=missed.action, reward=missed.reward, terminated=missed.terminated,
                              truncated=missed.truncated, crashed=missed.crashed, speed=missed.speed,
                              features=features, key=key, caption=text)
-    path = out_dir / "part-00000.parquet"
+    path = out_dir / part_name(0)
     tmp = temp_path_for(path)
     pq.write_table(trajectories.part_table(cols, metadata), tmp)
     os.replace(tmp, path)
@@ -272,12 +285,10 @@ def write_states(states: dict[str, tuple], run_id: str, cfg: RolloutConfig, art:
 
 
 def _record_run(art: Artifacts, run_id: str, cfg: RolloutConfig, summary: dict, log) -> None:
-    from labels.store import LabelStore, StoreBusyError
-    from datetime import datetime, timezone
 
     try:
-        with LabelStore(art.store) as store:
-            store.record_run(run_id, "rollout", to_jsonable(cfg) | {"summary": summary},
+        with Store(art.store) as store:
+            store.record_run(run_id, Stage.ROLLOUT, to_jsonable(cfg) | {"summary": summary},
                              datetime.now(timezone.utc), "ok")
     except StoreBusyError as exc:
         log(f"rollout: warning: run not recorded in the store ({exc})")

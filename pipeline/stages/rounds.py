@@ -28,14 +28,17 @@ from dataclasses import dataclass, replace
 
 import pyarrow.parquet as pq
 
-from labels.store import LabelStore
-from labels.vocab import ROUND_EPISODES, round_first_episode
+from labels.store.connection import part_name
+from labels.vocab import DEFAULT_GRANULARITY, ROUND_EPISODES, round_first_episode
 from pipeline import defaults, methods
 from pipeline.infra.common import Artifacts, BadInput, check_env_and_sim, check_positive, config_hash
-from pipeline.stages.retrain import RetrainConfig
+from pipeline.records import Store
+from pipeline.stages.label import LabelConfig
+from pipeline.stages.label import run as label_run
+from pipeline.stages.retrain import RetrainConfig, load_labels, train
+from pipeline.stages.rollout import RolloutConfig, roll_out_policy, write_states
+from trainer.algos.registry import load_model
 from trainer.envs.factory import DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS, policy_obs_identity
-from labels.vocab import DEFAULT_GRANULARITY
-
 
 
 class RoundIncomplete(RuntimeError):
@@ -46,7 +49,7 @@ class RoundIncomplete(RuntimeError):
 class RoundsConfig:
     """Settings of the labelling rounds."""
 
-    home: str = "artifacts"
+    home: str = defaults.HOME
     rounds: int = defaults.ROUNDS
     """Rounds after round 0 (the rollout stage's states)."""
     method: str = "il"
@@ -119,16 +122,13 @@ class RoundsConfig:
 def trajectory_runs(art: Artifacts) -> list[dict]:
     """Every trajectory run: its metadata (``policy``, ``round``, ``series`` where rounds wrote it) and keys."""
     out = []
-    for run_dir in sorted(art.trajectories.glob("run=*")):
-        parts = sorted(run_dir.glob("part-*.parquet"))
-        if not parts:
-            continue
+    for run_id, parts in art.trajectory_runs():
         schema = pq.read_schema(parts[0])
         meta = {k.decode(): json.loads(v) for k, v in (schema.metadata or {}).items() if k != b"ARROW:schema"}
         keys = set()
         for p in parts:
             keys.update(pq.read_table(p, columns=["state_key"]).column("state_key").to_pylist())
-        out.append({"run_id": run_dir.name.removeprefix("run="), "meta": meta, "keys": keys})
+        out.append({"run_id": run_id, "meta": meta, "keys": keys})
     return out
 
 
@@ -150,19 +150,18 @@ def new_key_calls(art: Artifacts, teacher: str, tasks: list[str], keys: set[str]
     round's new keys cost, whichever run asked them (a resumed round counts its earlier attempt too)."""
     if not keys:
         return 0
-    with LabelStore(art.store, read_only=True) as store:
+    with Store(art.store, read_only=True) as store:
         return store.con.execute(
             "SELECT count(*) FROM teacher_calls WHERE teacher = ? AND list_contains(?, state_key) "
             "AND list_contains(?, split_part(task, ':', 1))", [teacher, sorted(keys), list(tasks)]).fetchone()[0]
 
 
 def _label(cfg: RoundsConfig, log) -> dict:
-    from pipeline.stages.label import LabelConfig, run as label_run
 
     rc = cfg.retrain_config(1, frozenset())
     lc = LabelConfig(home=cfg.home, teacher="http" if cfg.teacher.startswith("http:") else cfg.teacher,
                      for_methods=[rc.method], preferences=[rc.preference])  # ELLM's suggestions everywhere
-    with LabelStore(Artifacts(cfg.home).store, read_only=True) as store:
+    with Store(Artifacts(cfg.home).store, read_only=True) as store:
         kept = store.label_settings(cfg.teacher)  # the gate, k and preferences of the labels this round extends
     if kept:
         lc.gate, lc.k = kept.get("gate", lc.gate), kept.get("k", lc.k)
@@ -183,9 +182,6 @@ def config_id_of(cfg: RoundsConfig) -> str:
 
 def run_round(cfg: RoundsConfig, round_no: int, log=print) -> dict:
     """One round: retrain on earlier rounds' labels, write its misses, roll out, label the new keys."""
-    from pipeline.stages.retrain import load_labels, train
-    from pipeline.stages.rollout import RolloutConfig, roll_out_policy, write_states
-    from trainer.algos.registry import load_model
 
     art = Artifacts(cfg.home)
     runs = trajectory_runs(art)
@@ -196,7 +192,7 @@ def run_round(cfg: RoundsConfig, round_no: int, log=print) -> dict:
     labels = load_labels(rc, art)
     misses_run = "rounds-" + config_hash({"series": cfg.series, "round": round_no, "config": cfg.identity(),
                                           "kind": "training-misses"})
-    misses_part = art.trajectories / f"run={misses_run}" / "part-00000.parquet"
+    misses_part = art.run_dir(misses_run) / part_name(0)
     extra = {"round": round_no, "series": cfg.series, "config_id": config_id}
     rollout_cfg = RolloutConfig(home=cfg.home, env_id=cfg.env_id, timesteps=cfg.timesteps, episodes=cfg.episodes,
                                 seed=cfg.seed, max_steps=cfg.max_steps, granularity=cfg.granularity, sim=cfg.sim,
@@ -252,7 +248,7 @@ def run(cfg: RoundsConfig, log=print) -> list[dict]:
     art = Artifacts(cfg.home)
     if not art.store.exists():
         raise BadInput(f"no label store at {art.store}; run `llmppo rollout` and `llmppo label` first")
-    with LabelStore(art.store, read_only=True) as store:  # read-only does not migrate: a store older than
+    with Store(art.store, read_only=True) as store:  # read-only does not migrate: a store older than
         recorded = store.rounds(cfg.series) if store.schema_version() >= 7 else {}  # rounds has none yet
     rows = []
     started = time.time()
@@ -263,7 +259,7 @@ def run(cfg: RoundsConfig, log=print) -> list[dict]:
         else:
             log(f"rounds {cfg.series}: round {r} of {cfg.rounds}")
             row = run_round(cfg, r, log)
-            with LabelStore(art.store) as store:
+            with Store(art.store) as store:
                 store.record_round(row)
         rows.append(row)
         log(f"rounds {cfg.series}: {describe(row)}")

@@ -15,8 +15,9 @@ from datetime import datetime, timezone
 
 import numpy as np
 
-from labels.store import TASK_TABLES, LabelStore
+from labels.store import TASK_TABLES
 from pipeline.infra.common import Artifacts, BadInput, config_hash
+from pipeline.records import Stage, Store
 
 PREFIX = "shuffled:"
 SEED = 20261217
@@ -50,7 +51,7 @@ def run(home: str, source: str, log=print) -> dict:
         raise BadInput(f"no label store at {art.store}; run `llmppo rollout` and `llmppo label` first")
     target, started = PREFIX + source, time.time()
     written: dict[str, int] = {}
-    with LabelStore(art.store) as store:
+    with Store(art.store) as store:
         found = False
         for task, column in TASKS.items():
             table = TASK_TABLES[task]
@@ -70,7 +71,7 @@ def run(home: str, source: str, log=print) -> dict:
             raise BadInput(f"teacher {source!r} has no expert or critic labels to shuffle "
                            f"(the store has: {', '.join(teachers) or 'none'})")
         config = {"teacher": "shuffled", "teacher_name": target, "source": source, "seed": SEED, "tasks": list(TASKS)}
-        store.record_run("label-" + config_hash(config | {"written": written, "at": started}), "label", config,
+        store.record_run(f"{Stage.LABEL}-" + config_hash(config | {"written": written, "at": started}), Stage.LABEL, config,
                          datetime.fromtimestamp(started, timezone.utc), "ok", 0)
     done = ", ".join(f"{n} {k} rows" for k, n in written.items() if n) or "nothing (already up to date)"
     log(f"label: teacher {target}: {source}'s labels permuted across state keys (seed {SEED}); wrote {done}; "

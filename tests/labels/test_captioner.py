@@ -5,7 +5,6 @@ import numpy as np
 import pytest
 
 from labels.caption.scene import (
-    ACTION_SENTENCES,
     Captioner,
     CaptionerConfig,
     CaptionParseError,
@@ -131,11 +130,6 @@ def test_car_beside_blocks_the_lane():
 def test_parse_rejects_other_text():
     with pytest.raises(CaptionParseError):
         parse_caption("Drive safely.")
-
-
-def test_action_sentences():
-    assert len(set(ACTION_SENTENCES)) == 5
-    assert ACTION_SENTENCES[0] == "change to the left lane"
 
 
 def test_bad_config():

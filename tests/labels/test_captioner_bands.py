@@ -84,7 +84,3 @@ def test_every_flag_survives_the_caption(granularity):
     for o in scenes:
         f = extract_features(o, 4)
         assert parse_caption(caption(f, granularity)) == coarse_slots(f)
-
-
-def test_revision_is_in_the_version():
-    assert CaptionerConfig(4, "coarse").version == "cap2-coarse-4lanes"

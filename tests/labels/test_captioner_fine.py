@@ -19,9 +19,11 @@ def fine_caption(o):
     return FINE.caption(o)
 
 
-def test_versions_fine_3_coarse_unchanged():
-    assert CaptionerConfig(3, "fine").version == "cap3-fine-3lanes"
-    assert CaptionerConfig(3, "coarse").version == "cap2-coarse-3lanes"
+def test_golden_fine_keys_are_stable():
+    """Fixed once: if a fine key changes, every stored fine label is orphaned; bump the fine revision instead."""
+    fine3 = Captioner(CaptionerConfig(3, "fine"))
+    scenes = [obs(1, 25, [(40.0, 1, 20.0), (5.0, 0, 25.0)]), obs(0, 20, [(60.0, 0, 20.0), (-30.0, 1, 35.0)])]
+    assert [fine3.key(o) for o in scenes] == ["a825dbe971c8e0f886266a18d7cc8383", "9880814e0b01482ad082c4758e8bacca"]
 
 
 def test_a_fine_caption_keeps_what_the_decisions_need_and_drops_what_they_do_not():

@@ -8,11 +8,11 @@ import time
 import pytest
 
 from labels.caption.scene import parse_caption
-from labels.teachers.http_errors import CircuitBreaker, error_message
-from labels.teachers.rules import critic_scores, expert_action
-from labels.teachers.http import HttpTeacher, HttpTeacherConfig, TeacherUnavailable, parse_retry_after
-from labels.teachers.prompts import answer_schema
 from labels.teachers.base import LabelRequest, TeacherAnswer
+from labels.teachers.http import HttpTeacher, HttpTeacherConfig, TeacherUnavailable, parse_retry_after
+from labels.teachers.http_errors import CircuitBreaker, error_message
+from labels.teachers.prompts import answer_schema
+from labels.teachers.rules import critic_scores, expert_action
 
 CAPTION = ("You are in the middle lane of 3 lanes, driving at a fast speed. In your lane a car is dangerously "
            "close ahead. To your left the lane is free. To your right the lane is occupied.")

@@ -8,10 +8,9 @@ import numpy as np
 import pytest
 
 from labels.caption.scene import Captioner, CaptionerConfig, LaneView, SceneFeatures, caption, state_key
-from labels.table import NearestLabels, distance
+from labels.table import LabelTable, NearestLabels, distance
 from trainer.envs.factory import make_env
 from trainer.guidance.wrappers import ImitationBonus
-from labels.table import LabelTable
 
 FREE = LaneView(True)
 NONE = LaneView(False)

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from labels.teachers import prompts, rules
 from labels.caption.scene import ACTION_NAMES, parse_caption
 from labels.store import LabelStore
+from labels.teachers import prompts, rules
 
 TASKS = ("expert", "critic", "suggest", "prefer")
 

@@ -1,7 +1,16 @@
 import pytest
 
-from labels.teachers.rules import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, SLOWER, RulesTeacher, critic_scores, expert_action
 from labels.teachers.base import AnswerError, LabelRequest, validate
+from labels.teachers.rules import (
+    FASTER,
+    IDLE,
+    LANE_LEFT,
+    LANE_RIGHT,
+    SLOWER,
+    RulesTeacher,
+    critic_scores,
+    expert_action,
+)
 
 
 def slots(ahead="clear", left="free", right="free", speed="moderate", lane=1, changing=False):

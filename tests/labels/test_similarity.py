@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from labels.caption.scene import ACTION_SENTENCES
-from labels.teachers.rules import expert_action, suggestions
 from labels.similarity import SentenceEncoder, max_cosine
+from labels.teachers.rules import expert_action, suggestions
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,8 @@ import time
 
 import pytest
 
-from labels.store import SCHEMA_VERSION, LabelStore, ReadOnlyQueryError, StoreBusyError, StoreError
+from labels.store import LabelStore, ReadOnlyQueryError, StoreBusyError, StoreError
+from labels.store.schema import MIGRATIONS
 from labels.teachers.base import AnswerError, LabelRequest, TeacherAnswer
 
 
@@ -16,11 +17,12 @@ def answers(keys, task="expert", value=1, ok=True):
             for k in keys]
 
 
-def test_fresh_store_is_migrated(store):
-    assert store.schema_version() == SCHEMA_VERSION
-    names = {r[0] for r in store.con.execute("SELECT table_name FROM information_schema.tables").fetchall()}
-    assert {"states", "expert_actions", "critic_scores", "teacher_calls", "runs", "evaluations",
-            "schema_migrations"} <= names
+def test_fresh_label_store_has_the_label_tables_only(tmp_path):
+    with LabelStore(tmp_path / "s.duckdb") as store:
+        assert store.schema_version() == MIGRATIONS[-1][0]
+        names = {r[0] for r in store.con.execute("SELECT table_name FROM information_schema.tables").fetchall()}
+    assert names == {"states", "expert_actions", "critic_scores", "teacher_calls", "suggestions", "action_similarity",
+                     "preferences", "sentence_embeddings", "schema_migrations"}
 
 
 def test_reopen_applies_nothing(tmp_path):
@@ -28,7 +30,7 @@ def test_reopen_applies_nothing(tmp_path):
         assert s.migrate() == []
     with LabelStore(tmp_path / "s.duckdb") as s:
         assert s.migrate() == []
-        assert s.con.execute("SELECT count(*) FROM schema_migrations").fetchall()[0][0] == SCHEMA_VERSION
+        assert s.con.execute("SELECT count(*) FROM schema_migrations").fetchall()[0][0] == len(MIGRATIONS)
 
 
 def test_newer_schema_is_refused(tmp_path):

@@ -24,7 +24,7 @@ def test_the_stored_rows_carry_the_seeds_of_their_range(labelled_copy):
     rows each stage stores say which seeds ran; the curve's are checked in tests/trainer/test_learning_curve.py."""
     import pyarrow.parquet as pq
 
-    from labels.store import LabelStore
+    from pipeline.records import Store
     from pipeline.stages import evaluate
 
     home = labelled_copy
@@ -34,7 +34,7 @@ def test_the_stored_rows_carry_the_seeds_of_their_range(labelled_copy):
         result = evaluate.run(evaluate.EvaluateConfig(home=str(home), env_id="highway-fast-v0", episodes=2,
                                                       policies=["ref:always-slower"], seed_range=seed_range),
                               log=lambda m: None)
-        with LabelStore(home / "labels.duckdb", read_only=True) as store:
+        with Store(home / "labels.duckdb", read_only=True) as store:
             rows = store.query(f"SELECT episode, seed FROM evaluations WHERE run_id = "
                                f"'{result['run_ids']['ref:always-slower']}' ORDER BY episode")[1]
         assert rows == [(0, base), (1, base + 1)]
@@ -45,8 +45,7 @@ def test_the_stored_rows_carry_the_seeds_of_their_range(labelled_copy):
 def test_action_vocabulary_is_shared():
     from labels.caption import scene as captioner
     from labels.teachers import prompts
-    from labels import store
 
     assert captioner.ACTION_NAMES is vocab.ACTION_NAMES and prompts.ACTION_NAMES is vocab.ACTION_NAMES
-    assert store.ACTION_COUNT_COLUMNS == tuple(f"n_{a.lower()}" for a in vocab.ACTION_NAMES)
-    assert vocab.N_ACTIONS == len(vocab.ACTION_SENTENCES) == 5
+    # one sentence per action, all distinct: PRLL's similarity and the prompts tell actions apart by them
+    assert len(set(vocab.ACTION_SENTENCES)) == len(vocab.ACTION_SENTENCES) == vocab.N_ACTIONS

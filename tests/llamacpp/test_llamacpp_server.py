@@ -21,8 +21,8 @@ from pathlib import Path
 import httpx
 import pytest
 
-from labels.store import LabelStore
 from pipeline.infra.llm_server import MODEL_ALIAS, LlmServerConfig, build_ready
+from pipeline.records import Store
 
 pytestmark = pytest.mark.llamacpp
 
@@ -104,7 +104,7 @@ def label(home, base, *args, key=KEY, timeout=600):
 
 
 def q(home, sql):
-    with LabelStore(Path(home) / "labels.duckdb", read_only=True) as s:
+    with Store(Path(home) / "labels.duckdb", read_only=True) as s:
         return s.query(sql)[1]
 
 

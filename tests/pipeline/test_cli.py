@@ -225,10 +225,23 @@ def test_a_second_writer_gets_store_is_busy(labelled_copy):
         assert holder.stdout.readline().strip() == b"ok"
         r = llmppo(labelled_copy, "label")
         assert r.exit_code == 2 and "store is busy" in r.stderr and "Traceback" not in r.stderr, r.stderr
+        assert "rerun when it has finished, or set LLMPPO_STORE_WAIT=<seconds> to wait for it" in r.stderr  # the remedy
     finally:
         holder.kill()
         holder.wait()
     assert counts(labelled_copy) == before
+
+
+def test_ctrl_c_exits_130_with_one_line(tmp_path, monkeypatch):
+    """A Ctrl-C in a command (Typer turns it into exit code 130): one line, no traceback."""
+    from pipeline import cli
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "export_results", interrupted)
+    r = llmppo(tmp_path, "results", "export", "--out", str(tmp_path / "r.json"))
+    assert r.exit_code == 130 and r.stderr == "interrupted\n", r.stderr
 
 
 @pytest.mark.parametrize("command", COMMANDS)

@@ -18,7 +18,8 @@ def make_default(name: str) -> str:
 def test_makefile_defaults_equal_the_python_ones():
     assert make_default("ENV") == vocab.DEFAULT_ENV
     assert make_default("TIMESTEPS") == str(defaults.TIMESTEPS)
-    assert make_default("ROLLOUT_TIMESTEPS") == "$(TIMESTEPS)" and defaults.ROLLOUT_TIMESTEPS == defaults.TIMESTEPS
+    assert make_default("ROLLOUT_TIMESTEPS") == "$(TIMESTEPS)"
+    assert make_default("LLMPPO_HOME") == defaults.HOME
     assert make_default("EPISODES") == str(defaults.ROLLOUT_EPISODES)
     assert make_default("EVAL_EPISODES") == str(defaults.EVAL_EPISODES)
     assert make_default("JOBS") == str(defaults.JOBS)
@@ -71,31 +72,18 @@ def test_cli_defaults_come_from_the_stage_defaults():
     assert default(cli.evaluate, "backend") == default(evaluate.run, "backend") == defaults.BACKEND
 
 
-def test_guidance_weights_are_defined_once():
-    """`llmppo retrain` and RetrainConfig read the guidance weights from pipeline/defaults.py."""
+def test_the_label_preference_and_the_prll_backbones_restate_no_default():
+    """What the sentinel test below cannot reach: `llmppo label`'s preference and the PRLL classes' own
+    ``prll_alpha`` defaults (SB3 gives every argument a default; these restate ours)."""
     import inspect
 
     from pipeline import cli
-    from pipeline.stages import retrain
-
-    weights = {"beta": defaults.BETA, "alpha": defaults.ALPHA, "beta_schedule": defaults.BETA_SCHEDULE,
-               "beta_final": defaults.BETA_FINAL, "shaping_gamma": defaults.SHAPING_GAMMA,
-               "prll_alpha": defaults.PRLL_ALPHA, "sigma": defaults.SIGMA, "preference": defaults.PREFERENCE,
-               "ellm_weight": defaults.ELLM_WEIGHT, "ellm_threshold": defaults.ELLM_THRESHOLD, "kick_lambda": defaults.KICK_LAMBDA, "kick_final": defaults.KICK_FINAL,
-               "kick_warmup": defaults.KICK_WARMUP}
-    def default(fn, name):
-        return inspect.signature(fn).parameters[name].default
-
-    params = inspect.signature(cli.retrain).parameters
-    for name, value in weights.items():
-        assert params[name].default == value, name
-        assert getattr(retrain.RetrainConfig, name) == value, name
-    from trainer.algos.prll_ppo import PRLLPPO
     from trainer.algos.prll_dqn import PRLLDQN
+    from trainer.algos.prll_ppo import PRLLPPO
     from trainer.algos.prll_sac import PRLLSAC
 
-    assert default(cli.label, "preference") == [defaults.PREFERENCE]
-    for algo in (PRLLPPO, PRLLDQN, PRLLSAC):  # SB3 gives every argument a default; these restate ours
+    assert inspect.signature(cli.label).parameters["preference"].default == [defaults.PREFERENCE]
+    for algo in (PRLLPPO, PRLLDQN, PRLLSAC):
         assert inspect.signature(algo.__init__).parameters["prll_alpha"].default == defaults.PRLL_ALPHA, algo
 
 

@@ -2,9 +2,9 @@
 
 import pytest
 
-from labels.store import LabelStore
-from pipeline.stages import evaluate
 from pipeline.infra.common import BadInput
+from pipeline.records import Store
+from pipeline.stages import evaluate
 
 ENV = "highway-fast-v0"  # the fast env: these tests check bookkeeping, not driving
 
@@ -20,7 +20,7 @@ def test_fresh_home_prints_new_columns_and_reference_rows(tmp_path):
     by_policy = {r["policy"]: r for r in out["rows"]}
     assert by_policy["ref:always-slower"]["action_mix"] == [0.0, 0.0, 0.0, 0.0, 1.0]
     # the table's numbers are SQL over evaluations, computed here independently
-    with LabelStore(tmp_path / "labels.duckdb", read_only=True) as store:
+    with Store(tmp_path / "labels.duckdb", read_only=True) as store:
         _, rows = store.query(
             "SELECT policy, avg(total_reward), 100 * avg(CASE WHEN crashed THEN 0 ELSE 1 END), avg(distance), "
             "sum(n_slower) / sum(survival_steps) FROM evaluations GROUP BY policy")

@@ -15,17 +15,28 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from labels.store import LabelStore
 from pipeline import defaults
-from pipeline.stages import experiment
-from pipeline.report import markdown as report
 from pipeline.infra.common import BadInput
+from pipeline.records import Store
+from pipeline.report import markdown as report
+from pipeline.report.collect import (
+    backbone_systems,
+    compare,
+    guidance_settings,
+    mean_curves,
+    plain_of,
+    sample_efficiency,
+)
+from pipeline.report.commands import experiment_commands
+from pipeline.report.figures import write_figures
+from pipeline.report.summary import headline, verdict
+from pipeline.stages import experiment
 
 TINY = dict(env_id="highway-fast-v0", timesteps=256, curve_every=128, curve_episodes=2, eval_episodes=4)
 
 
 def q(home: Path, sql: str):
-    with LabelStore(home / "labels.duckdb", read_only=True) as store:
+    with Store(home / "labels.duckdb", read_only=True) as store:
         return store.query(sql)[1]
 
 
@@ -95,7 +106,7 @@ def test_cells_recorded_before_the_gated_count_get_it_from_their_cards(experimen
     src, cfg, _ = experiment_home
     home = tmp_path / "home"
     shutil.copytree(src, home)
-    with LabelStore(home / "labels.duckdb") as store:  # as a cell recorded by an older version
+    with Store(home / "labels.duckdb") as store:  # as a cell recorded by an older version
         store.con.execute("UPDATE experiment_cells SET label_gated = NULL WHERE cell IN ('il-s0', 'il-s1')")
     card = json.loads((home / "models" / "exp" / "main" / "il-s0.json").read_text())
     card["guidance"]["gated"] = {"imitation": 7}  # what a PRLL card counts; il's card says 0
@@ -119,7 +130,7 @@ def test_guidance_settings_show_a_grid_mixed_over_defaults():
     cells = [cell("il", 0, **il, beta_final=0.0), cell("il", 1, **il, beta_final=0.0), cell("il", 2, **il, beta_final=0.5),
              cell("baseline", 0), cell("prll-sac", 0, prll_alpha=0.1, sigma=0.5, preference="cautious-1"),
              {**cell("il", 0, **il, beta_final=1.0), "setting": "beta_final"}]  # a sweep cell is not a default one
-    assert report.guidance_settings(cells) == {
+    assert guidance_settings(cells) == {
         "il": "beta 0.3, alpha 0.2, beta_schedule linear, beta_final 0 (2 cells) / 0.5 (1 cell)",
         "prll-sac": "prll_alpha 0.1, sigma 0.5, preference cautious-1"}
 
@@ -130,7 +141,7 @@ def test_report_reads_a_store_from_before_the_gated_count(experiment_home, tmp_p
 
     home = tmp_path / "home"
     shutil.copytree(experiment_home[0], home)
-    with LabelStore(home / "labels.duckdb") as store:
+    with Store(home / "labels.duckdb") as store:
         store.con.execute("ALTER TABLE experiment_cells DROP COLUMN label_gated")
         store.con.execute("ALTER TABLE experiment_cells DROP COLUMN env_steps")
         store.con.execute("DELETE FROM schema_migrations WHERE version >= 9")
@@ -229,7 +240,7 @@ def test_ablation_figure_from_prll_methods(tmp_path):
                (("baseline", 20.0, 40.0), ("prll-pr", 21.0, 60.0), ("prll-rs", 22.0, 70.0), ("prll", 23.0, 80.0))]
     data = {"experiment": "t", "cells": [], "methods": methods, "references": [], "curves": [], "mean_curves": {},
             "sweeps": {}, "teacher_calls": [], "retrain_calls": 0, "run": None, "pipeline": []}
-    figures = report.write_figures(data, tmp_path)
+    figures = write_figures(data, tmp_path)
     assert figures == {"sr_speed": "sr_vs_speed.png", "ablation": "prll_ablation.png"}
     md = report.render(data, figures, None)
     assert "| without PR (prll-rs) | 22.00 ± 5.00 | 70.0 ± 5.0 |" in md
@@ -243,22 +254,22 @@ def test_sample_efficiency_and_verdicts():
                              ("prll-dqn", [2, 3, 4])) for s in (0, 1)
               for t, r in zip((0, 100, 200), pts)]
     # each method is measured against its own backbone's baseline (prll-dqn reaches DQN's 3, not PPO's 20)
-    assert report.sample_efficiency(report.mean_curves(curves)) == {
+    assert sample_efficiency(mean_curves(curves)) == {
         "baseline": (20, 200), "il": (20, 100), "baseline-dqn": (3, 200), "prll-dqn": (3, 100)}
     base = _method_row("baseline", 20.0, 70.0, 1.0)
-    assert report.compare(_method_row("il", 23.0, 70.0, 1.0), base, "env_return") == {"gap": 3.0, "spread": 2.0,
+    assert compare(_method_row("il", 23.0, 70.0, 1.0), base, "env_return") == {"gap": 3.0, "spread": 2.0,
                                                                                        "beyond": True}
     # env return is judged by the interval of the IQM difference over seeds (rliable), SR by the spread
     from pipeline.report import stats
 
     seeds = [19.0, 20.0, 21.0]
     up, same, down = (stats.judge([x + d for x in seeds], seeds) for d in (3.0, 0.0, -5.0))
-    better = report.verdict(_method_row("il", 23.0, 70.0, 1.0), base, up)
+    better = verdict(_method_row("il", 23.0, 70.0, 1.0), base, up)
     assert better.startswith("**better** on env return (IQM difference 3.00 [") and "P(improvement) 1.00" in better
-    assert report.verdict(_method_row("il", 20.0, 70.0, 1.0), base, same).startswith("not distinguishable")
-    assert "SR lower beyond" in report.verdict(_method_row("il", 20.0, 60.0, 1.0), base, same)
-    assert report.verdict(_method_row("il", 15.0, 70.0, 1.0), base, down).startswith("**worse**")
-    assert report.verdict(_method_row("il", 23.0, 70.0, 1.0), base, None) == "fewer than two seeds: cannot tell"
+    assert verdict(_method_row("il", 20.0, 70.0, 1.0), base, same).startswith("not distinguishable")
+    assert "SR lower beyond" in verdict(_method_row("il", 20.0, 60.0, 1.0), base, same)
+    assert verdict(_method_row("il", 15.0, 70.0, 1.0), base, down).startswith("**worse**")
+    assert verdict(_method_row("il", 23.0, 70.0, 1.0), base, None) == "fewer than two seeds: cannot tell"
 
 
 def test_headline_judges_each_backbone_against_its_own_baseline():
@@ -269,20 +280,20 @@ def test_headline_judges_each_backbone_against_its_own_baseline():
     cells = [{"method": m["method"], "seed": i, "setting": None, "env_return": m["env_return"] + d, "config": {"training": {}}}
              for m in methods for i, d in enumerate((-1.0, 0.0, 1.0))]
     data = {"methods": methods, "references": [], "run": None, "cells": cells}
-    rows = {line.split(" | ")[0]: line for line in report.headline(data) if line.startswith("| ")}
+    rows = {line.split(" | ")[0]: line for line in headline(data) if line.startswith("| ")}
     assert "better** on env return (IQM difference 5.00 [" in rows["| PRLL (regulariser + reward) (DQN)"]
     assert "not distinguishable on env return (IQM difference 0.50 [" in rows["| PRLL (regulariser + reward)"]
     assert rows["| ELLM similarity reward (SAC)"].endswith("|  |")
-    text = "\n".join(report.headline(data))
+    text = "\n".join(headline(data))
     assert "excludes 0 on the better side, with SR at least the baseline's: prll-dqn." in text
     assert "Not judged (no baseline of their backbone in this grid): ellm-sac." in text
     assert "Not driving down the road" not in text  # 600 m at 22 m/s for 20 s: on its way
     data["methods"].append(_method_row("baseline-sac", 23.0, 100.0) | {"distance": -45.0, "mean_speed": 24.7,
                                                                           "ss_mean": 30.0})
-    text = "\n".join(report.headline(data))
+    text = "\n".join(headline(data))
     assert "the car turned round or circles" in text and "): baseline-sac (-6%: -45 m at 24.7 m/s)." in text
-    assert report.plain_of("prll-dqn") == "baseline-dqn" and report.plain_of("prll") == "baseline"
-    assert report.plain_of("not-a-method") is None
+    assert plain_of("prll-dqn") == "baseline-dqn" and plain_of("prll") == "baseline"
+    assert plain_of("not-a-method") is None
 
 
 def test_bad_experiment_inputs():
@@ -342,7 +353,7 @@ def test_kill_midway_then_rerun_finishes_only_the_rest(labelled_copy):
 
 def test_writer_waits_while_a_reader_holds_the_store(tmp_path):
     path = tmp_path / "labels.duckdb"
-    LabelStore(path).close()
+    Store(path).close()
     holder = subprocess.Popen([sys.executable, "-c", "import duckdb, sys, time; c = duckdb.connect(sys.argv[1], read_only=True);"
                                " print('ok', flush=True); time.sleep(1.5)", str(path)], stdout=subprocess.PIPE)
     try:
@@ -379,16 +390,16 @@ def test_backbone_table_from_prll_systems(tmp_path):
              ("baseline-sac", 10.0, 20.0), ("prll-sac", 10.5, 25.0))]
     data = {"experiment": "t", "cells": [], "methods": rows, "references": [], "curves": [], "mean_curves": {},
             "sweeps": {}, "teacher_calls": [], "retrain_calls": 0, "run": None, "pipeline": []}
-    systems = report.backbone_systems(data)
+    systems = backbone_systems(data)
     assert [(r["algo"], r["system"]) for r in systems] == [
         ("ppo", "plain"), ("ppo", "ELLM"), ("ppo", "PRLL"), ("dqn", "plain"), ("dqn", "ELLM"), ("dqn", "PRLL"),
         ("sac", "plain"), ("sac", "PRLL")]
-    md = report.render(data, report.write_figures(data, tmp_path), None)
+    md = report.render(data, write_figures(data, tmp_path), None)
     assert "## PRLL's systems per backbone" in md
     assert "| DQN | PRLL | 22.00 ± 1.00 | 60.0 ± 1.0 | 22.00 ± 1.00 | 3 | +4.00 (beyond the spread) |" in md
     assert "| SAC | PRLL | 10.50 ± 1.00 | 25.0 ± 1.0 | 22.00 ± 1.00 | 3 | +0.50 (within the spread) |" in md
     assert "| DQN baseline |" in md  # Table 1 names the backbone too
-    assert report.backbone_systems(data | {"methods": rows[:1] + rows[2:3]}) == []  # PPO-only grids: no table
+    assert backbone_systems(data | {"methods": rows[:1] + rows[2:3]}) == []  # PPO-only grids: no table
 
 
 @pytest.mark.slow
@@ -404,7 +415,7 @@ def test_prll_systems_grid_on_three_backbones_end_to_end(labelled_copy, tmp_path
     assert experiment.run(cfg, log=lambda m: None)["ran"] == 18
     out = report.run(report.ReportConfig(home=str(home), experiment="systems", out=str(tmp_path / "r")),
                      log=lambda m: None)
-    systems = report.backbone_systems(out["data"])
+    systems = backbone_systems(out["data"])
     assert {(r["algo"], r["system"]) for r in systems} == {(a, s) for a in ("ppo", "dqn", "sac")
                                                            for s in ("plain", "ELLM", "PRLL")}
     assert all(r["row"]["seeds"] == 2 and r["row"]["env_return_std"] is not None for r in systems)
@@ -422,12 +433,12 @@ def test_experiment_commands_list_every_run_that_added_cells():
             base | {"methods": ["ellm"], "seeds": [0, 1], "cells": 2, "ran": 2},
             base | {"methods": ["ellm"], "seeds": [0, 1, 2], "jobs": 1, "cells": 3, "ran": 1},
             base | {"methods": ["il"], "seeds": [0], "timesteps": 10000, "cells": 1, "ran": 1}]  # other settings
-    commands = report.experiment_commands(runs)
+    commands = experiment_commands(runs)
     # runs recorded before the policy observation existed drove on Kinematics, and before n_envs on 1 env:
     # neither is the default now
     assert [c.split("--methods ")[1].split(" --env")[0] for c in commands] == [
         f"{m} --policy-obs kinematics --n-envs 1 --seeds {s}" for m, s in
         (("baseline,prll", "0,1,2,3,4"), ("il,rs", "0,1,2,3,4"), ("ellm", "0,1,2"), ("il", "0"))]
-    scene = report.experiment_commands([r | {"policy_obs": "scene", "n_envs": 2} for r in runs])
+    scene = experiment_commands([r | {"policy_obs": "scene", "n_envs": 2} for r in runs])
     assert all("--policy-obs" not in c and "--n-envs" not in c for c in scene) and len(scene) == 4
-    assert report.experiment_commands([]) == []
+    assert experiment_commands([]) == []

@@ -13,14 +13,13 @@ from pathlib import Path
 
 import httpx
 import pytest
-
-from click.testing import CliRunner
 from cli_runner import EntryPoint
+from click.testing import CliRunner
+from teacher_server import TeacherServer
 
 from labels.teachers.http import HttpTeacherConfig
-from labels.store import LabelStore
+from pipeline.records import Store
 from pipeline.stages.label import LabelConfig, run
-from teacher_server import TeacherServer
 
 REPO = Path(__file__).resolve().parents[2]
 QUIET = lambda m: None  # noqa: E731
@@ -34,14 +33,14 @@ def http_cfg(home, server, **kw):
 
 
 def labels(home, teacher):
-    with LabelStore(Path(home) / "labels.duckdb", read_only=True) as s:
+    with Store(Path(home) / "labels.duckdb", read_only=True) as s:
         expert = s.query(f"select state_key, action from expert_actions where teacher = '{teacher}' order by 1")[1]
         critic = s.query(f"select state_key, action, score from critic_scores where teacher = '{teacher}' order by 1, 2")[1]
     return expert, critic
 
 
 def one(home, q):
-    with LabelStore(Path(home) / "labels.duckdb", read_only=True) as s:
+    with Store(Path(home) / "labels.duckdb", read_only=True) as s:
         return s.query(q)[1]
 
 

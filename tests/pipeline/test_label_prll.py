@@ -5,17 +5,17 @@ from pathlib import Path
 import numpy as np
 
 from labels.caption.scene import ACTION_SENTENCES, parse_caption
+from labels.similarity import SentenceEncoder, max_cosine
 from labels.teachers.gates import passes
 from labels.teachers.http import HttpTeacherConfig
-from labels.similarity import SentenceEncoder, max_cosine
-from labels.store import LabelStore
+from pipeline.records import Store
 from pipeline.stages.label import LabelConfig, run
 
 QUIET = lambda m: None  # noqa: E731
 
 
 def q(home, sql):
-    with LabelStore(Path(home) / "labels.duckdb", read_only=True) as s:
+    with Store(Path(home) / "labels.duckdb", read_only=True) as s:
         return s.query(sql)[1]
 
 
@@ -81,7 +81,7 @@ def test_label_for_ellm_and_prll_asks_suggestions_everywhere_and_preferences_in_
     """One suggest call per state (ELLM needs them all, PRLL's gated ones are among them), preferences only
     inside the gate; each call row says the gate it was asked under; ELLM trains with no gated lookup,
     PRLL with its gate; the report counts each method's calls."""
-    from pipeline.report import markdown as report
+    from pipeline.report import collect, queries, tables
     from pipeline.stages import retrain
 
     home = str(labelled_copy)
@@ -119,15 +119,15 @@ def test_label_for_ellm_and_prll_asks_suggestions_everywhere_and_preferences_in_
 
     data = {"methods": [{"method": "ellm", "teacher": "rules"}, {"method": "prll", "teacher": "rules"},
                         {"method": "il", "teacher": "rules"}]}
-    with LabelStore(Path(home) / "labels.duckdb", read_only=True) as store:
-        from labels.store.report_sql import TEACHER_SQL, TEACHER_STATES_SQL
+    with Store(Path(home) / "labels.duckdb", read_only=True) as store:
+        from pipeline.report.queries import TEACHER_SQL, TEACHER_STATES_SQL
 
-        data |= {"teacher_calls": report._rows(store, TEACHER_SQL),
-                 "prll_task_calls": report._rows(store, TEACHER_STATES_SQL), "label_gates": {"rules": "critical"}}
-    cost = {r["method"]: r for r in report.teacher_cost(data)}
+        data |= {"teacher_calls": queries.fetch_rows(store, TEACHER_SQL),
+                 "prll_task_calls": queries.fetch_rows(store, TEACHER_STATES_SQL), "label_gates": {"rules": "critical"}}
+    cost = {r["method"]: r for r in collect.teacher_cost(data)}
     n_expert = q(home, "select count(*) from teacher_calls where task = 'expert'")[0][0]
     assert cost["ellm"]["calls"] == len(captions) and cost["prll"]["calls"] == 2 * len(gated)
     assert cost["il"]["calls"] == n_expert and cost["prll"]["tasks"] == "suggest (critical), prefer (critical)"
-    assert report.prll_against_ellm(list(cost.values())) == [
+    assert tables.prll_against_ellm(list(cost.values())) == [
         "", f"PRLL asks {len(captions) / (2 * len(gated)):.1f}x fewer calls than ELLM on PPO "
             f"({2 * len(gated)} against {len(captions)})."]

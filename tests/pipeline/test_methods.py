@@ -25,8 +25,8 @@ def toy_method(monkeypatch):
 
 
 def test_a_registry_only_method_trains_evaluates_and_reports(toy_method, labelled_copy, tmp_path):
-    from pipeline.stages import experiment
     from pipeline.report import markdown as report
+    from pipeline.stages import experiment
 
     env = "highway-fast-v0"
     cfg = experiment.ExperimentConfig(home=str(labelled_copy), name="toy", methods=["baseline", "toy"], seeds=[0],

@@ -156,7 +156,7 @@ def test_the_rollout_baseline_on_a_batch_is_the_retrain_baseline_and_its_run_ide
 
 
 def test_the_generated_commands_name_n_envs_when_it_is_not_the_default():
-    from pipeline.report.markdown import experiment_command
+    from pipeline.report.commands import experiment_command
 
     run = {"name": "x", "methods": ["il"], "seeds": [0], "env_id": FAST, "timesteps": 256, "eval_episodes": 2,
            "curve": {"every": 128, "episodes": 1}, "policy_obs": "scene"}
@@ -191,11 +191,11 @@ def test_the_n_envs_choice_pairs_each_cell_with_its_1_env_twin_of_any_experiment
 def test_the_rollout_commands_behind_a_store_name_the_envs_its_baseline_trained_on(tmp_path):
     from datetime import datetime, timezone
 
-    from labels.store import LabelStore
-    from pipeline.report.markdown import pipeline_commands
+    from pipeline.records import Store
+    from pipeline.report.commands import pipeline_commands
 
     base = {"env_id": FAST, "timesteps": 256, "episodes": 2, "seed": 0, "granularity": "coarse", "policy_obs": "scene"}
-    with LabelStore(tmp_path / "labels.duckdb") as store:
+    with Store(tmp_path / "labels.duckdb") as store:
         for i, extra in enumerate(({}, {"n_envs": defaults.N_ENVS["ppo"]}, {"n_envs": 8})):  # {}: from before the setting
             store.record_run(f"rollout-{i}", "rollout", base | extra, datetime.now(timezone.utc), "ok")
         commands = pipeline_commands(store)

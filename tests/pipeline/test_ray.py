@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from labels.store import LabelStore
+from pipeline.records import Store
 from pipeline.stages import evaluate, experiment
 
 pytestmark = pytest.mark.ray
@@ -40,7 +40,7 @@ def ray_cluster():
 
 
 def rows(home: Path, table: str, order: str) -> list[dict]:
-    with LabelStore(home / "labels.duckdb", read_only=True) as store:
+    with Store(home / "labels.duckdb", read_only=True) as store:
         names, got = store.query(f"select * from {table} order by {order}")
     return [{k: v for k, v in zip(names, r) if k not in NOT_COMPARED} for r in got]
 
@@ -103,7 +103,7 @@ def test_a_killed_ray_driver_resumes_only_the_rest(ray_cluster, labelled_copy):
 
 
 def _cells(home: Path) -> list[tuple]:
-    with LabelStore(home / "labels.duckdb", read_only=True) as store:
+    with Store(home / "labels.duckdb", read_only=True) as store:
         return store.query("select cell, model_sha256 from experiment_cells")[1]
 
 

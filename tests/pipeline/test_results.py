@@ -2,9 +2,9 @@
 
 import json
 
-from pipeline.stages import experiment
-from pipeline.report import markdown as report
 from pipeline.infra import results_io as results
+from pipeline.report import collect as report
+from pipeline.stages import experiment
 
 
 def test_export_import_roundtrip_and_resume(labelled_copy, tmp_path):
@@ -37,9 +37,9 @@ def test_export_import_roundtrip_and_resume(labelled_copy, tmp_path):
 def test_an_llm_teachers_labels_travel_with_the_results_and_report_the_same(labelled_copy, teacher_server, tmp_path):
     """A fresh clone cannot ask the server again: the http teacher's labels and calls come with the file."""
     from labels.teachers.http import HttpTeacherConfig
-    from labels.store import LabelStore
-    from pipeline.stages import label
+    from pipeline.records import Store
     from pipeline.report.llm import LLM_HEADING, llm_lines
+    from pipeline.stages import label
 
     home = str(labelled_copy)
     http = HttpTeacherConfig(base_url=teacher_server.base_url, model="test", concurrency=4)
@@ -51,7 +51,7 @@ def test_an_llm_teachers_labels_travel_with_the_results_and_report_the_same(labe
     path = tmp_path / "llm.json"
     results.export(results.ResultsConfig(home=home, experiment="llm", path=str(path)), log=lambda m: None)
     moved = json.loads(path.read_text())["teacher_labels"]
-    with LabelStore(labelled_copy / "labels.duckdb", read_only=True) as s:
+    with Store(labelled_copy / "labels.duckdb", read_only=True) as s:
         n_states = s.query("select count(*) from states")[1][0][0]
     assert len(moved["expert_actions"]) == len(moved["teacher_calls"]) == len(moved["states"]) == n_states
     assert {r["teacher"] for r in moved["expert_actions"]} == {"http:test"}  # never the rules' (remade by label)

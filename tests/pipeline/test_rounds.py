@@ -6,18 +6,18 @@ import json
 
 import pytest
 
-from labels.store import LabelStore
-from labels.store.report_sql import ROUNDS_SQL
-from pipeline.report import markdown as report
+from pipeline.infra.common import Artifacts, BadInput
+from pipeline.records import Store
+from pipeline.report import tables as report
+from pipeline.report.queries import ROUNDS_SQL
 from pipeline.stages import rounds
 from pipeline.stages.retrain import RetrainConfig, describe, train
-from pipeline.infra.common import Artifacts, BadInput
 
 TINY = dict(env_id="highway-fast-v0", timesteps=256, episodes=2, policy_obs="kinematics")  # the series' names
 
 
 def q(home, sql):
-    with LabelStore(home / "labels.duckdb", read_only=True) as store:
+    with Store(home / "labels.duckdb", read_only=True) as store:
         return store.query(sql)[1]
 
 
@@ -80,7 +80,7 @@ def test_rounds_label_only_new_keys_resume_and_cost_nothing_again(labelled_copy,
     assert art.model_card("rounds/il-coarse-s0/r2").read_text() == r2_card
     assert any("round 1 is recorded; skipped" in m for m in logs)
     # the report's rounds table reads the same rows
-    with LabelStore(home / "labels.duckdb", read_only=True) as store:
+    with Store(home / "labels.duckdb", read_only=True) as store:
         names, table_rows = store.query(ROUNDS_SQL)
     md = "\n".join(report.rounds_table([dict(zip(names, r)) for r in table_rows]))
     assert (f"| il-coarse-s0 | 1 | coarse | none | {r1['labelled_keys']} | {100 * rounds.hit_rate(r1):.1f} | 0.0 | "

@@ -10,8 +10,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from labels.caption.scene import Captioner, SceneFeatures, caption, coarse_slots, parse_caption, state_key
-from labels.store import LabelStore
 from pipeline import trajectories
+from pipeline.records import Store
 from pipeline.stages import label
 
 
@@ -35,7 +35,7 @@ def test_every_stored_row_has_a_caption_its_features_and_its_key_agree_on(tiny_h
         assert state_key(version, row["caption"]) == row["state_key"]  # the key is the text's
         assert coarse_slots(features) == parse_caption(row["caption"])  # what gates and the rules read
         assert features.lane == row["lane"]
-    with LabelStore(tiny_home / "labels.duckdb", read_only=True) as store:
+    with Store(tiny_home / "labels.duckdb", read_only=True) as store:
         states = store.con.execute("SELECT state_key, caption, features FROM states").fetchall()
     by_key = {}  # a key's states row is its first step's (the text is the key's; features hold more detail)
     for r in sorted(rows, key=lambda r: (r["run_id"], r["episode"], r["step"])):
@@ -60,14 +60,14 @@ def test_the_label_stage_captions_nothing_the_rollout_wrote(labelled_copy, monke
 def test_parts_written_before_the_columns_are_captioned_and_labelled_alike(tiny_home, tmp_path):
     home = tmp_path / "home"
     shutil.copytree(tiny_home, home)
-    with LabelStore(home / "labels.duckdb", read_only=True) as store:
+    with Store(home / "labels.duckdb", read_only=True) as store:
         want = sorted(store.con.execute("SELECT state_key, action FROM expert_actions").fetchall())
     (home / "labels.duckdb").unlink()
     parts = sorted(home.glob("trajectories/run=*/part-*.parquet"))
     old = pq.read_table(parts[0])
     pq.write_table(old.drop_columns(["caption", "features"]).replace_schema_metadata(old.schema.metadata), parts[0])
     label.run(label.LabelConfig(home=str(home)), log=lambda m: None)
-    with LabelStore(home / "labels.duckdb", read_only=True) as store:
+    with Store(home / "labels.duckdb", read_only=True) as store:
         got = sorted(store.con.execute("SELECT state_key, action FROM expert_actions").fetchall())
     assert got == want
 
@@ -102,6 +102,6 @@ def test_parts_whose_integer_widths_differ_read_as_one_view(tiny_home, tmp_path)
     index = table.schema.get_field_index("episode")
     wider = table.set_column(index, "episode", table.column("episode").cast("int64"))
     pq.write_table(wider.replace_schema_metadata(table.schema.metadata), parts[-1])
-    with LabelStore(home / "labels.duckdb", read_only=True) as store:
+    with Store(home / "labels.duckdb", read_only=True) as store:
         assert store.attach_trajectories(home / "trajectories")
         assert store.query("SELECT count(*) FROM trajectories")[1][0][0] == len(_rows(tiny_home))

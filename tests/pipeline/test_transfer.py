@@ -10,15 +10,15 @@ import pytest
 
 from labels.caption.scene import Captioner, CaptionerConfig, coarse_slots, kinematics, scene_vector
 from labels.teachers.rules import RulesTeacher
-from labels.store import LabelStore
-from pipeline.stages import evaluate, retrain, shuffle
 from pipeline.infra.common import BadInput
+from pipeline.records import Store
+from pipeline.stages import evaluate, retrain, shuffle
 
 FAST = "highway-fast-v0"
 
 
 def q(home, sql: str):
-    with LabelStore(home / "labels.duckdb", read_only=True) as store:
+    with Store(home / "labels.duckdb", read_only=True) as store:
         store.attach_trajectories(home / "trajectories")
         return store.query(sql)[1]
 
@@ -156,7 +156,7 @@ def test_bc_without_expert_labels_exits_2(tiny_home, tmp_path):
 
     home = tmp_path / "h"
     shutil.copytree(tiny_home, home)
-    with LabelStore(home / "labels.duckdb") as store:
+    with Store(home / "labels.duckdb") as store:
         store.con.execute("DELETE FROM expert_actions")
     with pytest.raises(BadInput, match="no expert labels of teacher 'rules'"):
         retrain.train(retrain.RetrainConfig(home=str(home), method="bc", env_id=FAST), log=lambda m: None)
@@ -284,8 +284,8 @@ def test_a_sweep_point_that_becomes_the_default_is_adopted_by_its_training_confi
     of another name, reuses that model instead of training it again."""
     from dataclasses import replace
 
-    from pipeline.stages import experiment
     from pipeline.infra.common import Artifacts
+    from pipeline.stages import experiment
 
     home = labelled_copy
     grid = experiment.ExperimentConfig(home=str(home), name="val", methods=["baseline", "bc+ppo"], seeds=[0],

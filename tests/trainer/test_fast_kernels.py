@@ -1,4 +1,4 @@
-"""The whole-frame kernels (trainer/envs/fastsim/kernels.py, fast_frame.py) against highway-env's own code."""
+"""The whole-frame kernels (trainer/envs/fastsim/kernels.py, frame.py and idm.py) against highway-env's own code."""
 
 from __future__ import annotations
 
@@ -10,9 +10,10 @@ from highway_env import utils
 from highway_env.road.road import Road
 from highway_env.vehicle.behavior import IDMVehicle
 
-from trainer.envs.fastsim import frame as fast_frame, idm as fast_idm, kernels as fast_kernels
 from trainer.envs.factory import make_env
+from trainer.envs.fastsim import idm, kernels
 from trainer.envs.fastsim.equivalence import cautious_policy, first_difference, fixed_actions, record, record_policy
+from trainer.envs.fastsim.frame import BatchFrame, Frame
 
 
 def _fast_scene(seed: int, steps: int = 4):
@@ -24,23 +25,23 @@ def _fast_scene(seed: int, steps: int = 4):
 
 
 def test_batched_kernels_pass_their_start_up_check_here():
-    assert fast_kernels.batch_problem() is None
+    assert kernels.batch_problem() is None
     assert _fast_scene(0, 1).road._frame_batchable()
 
 
 def test_start_up_check_catches_a_kernel_that_rounds_differently(monkeypatch):
-    fast_kernels.batch_problem.cache_clear()
+    kernels.batch_problem.cache_clear()
     # NaN to +eps instead of -eps: a difference only the edge cases show
-    monkeypatch.setattr(fast_kernels, "not_zero", lambda x: np.where(np.abs(x) > 1e-2, x, np.where(x < 0, -1e-2, 1e-2)))
+    monkeypatch.setattr(kernels, "not_zero", lambda x: np.where(np.abs(x) > 1e-2, x, np.where(x < 0, -1e-2, 1e-2)))
     try:
-        assert fast_kernels.batch_problem() == "batched not_zero"
+        assert kernels.batch_problem() == "batched not_zero"
         assert not _fast_scene(0, 1).road._frame_batchable()
     finally:
-        fast_kernels.batch_problem.cache_clear()
+        kernels.batch_problem.cache_clear()
 
 
 def test_failed_check_falls_back_to_the_per_vehicle_path_and_stays_exact(monkeypatch):
-    monkeypatch.setattr(fast_kernels, "batch_problem", lambda: "pretend")
+    monkeypatch.setattr(kernels, "batch_problem", lambda: "pretend")
     actions = fixed_actions(3, 8)
     stock, fast = record("highway-v0", "stock", 3, actions), record("highway-v0", "fast", 3, actions)
     assert first_difference(stock, fast) is None
@@ -54,7 +55,7 @@ def test_batched_fronts_match_stock_neighbours_including_ties(seed):
     vehicles[5].position[0] = vehicles[7].position[0]  # ties: equal longitudinal positions
     vehicles[9].position[0] = vehicles[7].position[0]
     vehicles[11].position[:] = vehicles[12].position  # and a pair at the very same place
-    frame = fast_frame.Frame(road=road)
+    frame = Frame(road=road)
     rows = np.arange(len(vehicles))
     for column, (lane_index, *_) in enumerate(frame.lanes):
         fronts = frame.fronts(column, rows)
@@ -73,7 +74,7 @@ def test_one_lane_index_of_several_roads_gives_each_vehicle_its_stock_neighbours
         vehicles[11].position[:] = vehicles[12].position  # a pair at the very same place
         vehicles[3].position[0] = 0.0 if seed else -0.0  # and a signed zero
         roads.append(road)
-    batch = fast_frame.BatchFrame([road._batch_state() for road in roads])
+    batch = BatchFrame([road._batch_state() for road in roads])
     rows = np.arange(len(batch.road_of))
     for column, (lane_index, *_) in enumerate(batch.lanes):
         fronts, rears = batch.neighbours(np.full(len(rows), column), rows)
@@ -97,7 +98,7 @@ def test_batched_mobil_matches_stock_mobil():
         road = env.road
         for v in road.vehicles[1:]:
             v.timer = 2.0  # every vehicle due to decide this frame
-        decisions = fast_idm.mobil_decisions(fast_frame.BatchFrame([road._batch_state()]))
+        decisions = idm.mobil_decisions(BatchFrame([road._batch_state()]))
         assert len(decisions) > 20
         for v in road.vehicles[1:]:
             for lane_index in road.network.side_lanes(v.lane_index):
@@ -142,7 +143,7 @@ def test_rectangles_apart_only_where_the_stock_test_is_certain():
         return tuple(np.array(x, dtype=float) for x in zip(*[(*v.position, v.heading, v.speed, v.LENGTH / 2,
                                                                 v.WIDTH / 2) for v in vs]))
 
-    said = fast_kernels.rectangles_apart_arrays(columns([a for a, _ in pairs]), columns([b for _, b in pairs]), dt, 1e-3)
+    said = kernels.rectangles_apart_arrays(columns([a for a, _ in pairs]), columns([b for _, b in pairs]), dt, 1e-3)
     apart = 0
     for (a, b), is_apart in zip(pairs, said.tolist()):
         if is_apart:

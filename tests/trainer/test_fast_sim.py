@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from concurrent.futures import ProcessPoolExecutor
 import multiprocessing as mp
+from concurrent.futures import ProcessPoolExecutor
 
 import gymnasium as gym
 import highway_env
@@ -12,10 +12,12 @@ import pytest
 from highway_env.road.road import Road
 from highway_env.vehicle.behavior import IDMVehicle
 
-from trainer.envs.fastsim import road as fast_sim
 from trainer.envs.factory import make_env
-from trainer.envs.fastsim.road import FastRoad, FastRoadNetwork, HighwayVersionError, check_highway_version, scalar_clip
+from trainer.envs.fastsim import road
 from trainer.envs.fastsim.equivalence import first_difference, fixed_actions, record
+from trainer.envs.fastsim.observation import FastKinematicObservation
+from trainer.envs.fastsim.road import FastRoad, FastRoadNetwork, HighwayVersionError, check_highway_version, scalar_clip
+from trainer.envs.fastsim.vehicle import FastIDMVehicle
 
 SEEDS = [0, 1, 2, 3, 4]
 
@@ -63,8 +65,8 @@ def test_fast_env_is_in_use_and_stock_on_request():
     fast = make_env("highway-v0").unwrapped
     fast.reset(seed=0)
     assert isinstance(fast.road, FastRoad) and isinstance(fast.road.network, FastRoadNetwork)
-    assert all(type(v) is fast_sim.FastIDMVehicle for v in fast.road.vehicles[1:])
-    assert type(fast.observation_type) is fast_sim.FastKinematicObservation
+    assert all(type(v) is FastIDMVehicle for v in fast.road.vehicles[1:])
+    assert type(fast.observation_type) is FastKinematicObservation
     stock = make_env("highway-v0", sim="stock").unwrapped
     stock.reset(seed=0)
     assert type(stock.road) is Road and type(stock.road.vehicles[1]) is IDMVehicle
@@ -100,15 +102,15 @@ def _scene(seed: int, env_id: str = "highway-v0"):
 
 def test_neighbours_match_stock_on_every_lane_including_ties():
     for seed in range(3):
-        road = _scene(seed)
+        stock = _scene(seed)
         # ties: put two vehicles at the same longitudinal position as a third one
-        road.vehicles[5].position[0] = road.vehicles[7].position[0]
-        road.vehicles[9].position[0] = road.vehicles[7].position[0]
-        fast = FastRoad(network=road.network, vehicles=road.vehicles, np_random=road.np_random)
-        lanes = road.network.lanes_dict().keys()
-        for v in road.vehicles:
+        stock.vehicles[5].position[0] = stock.vehicles[7].position[0]
+        stock.vehicles[9].position[0] = stock.vehicles[7].position[0]
+        fast = FastRoad(network=stock.network, vehicles=stock.vehicles, np_random=stock.np_random)
+        lanes = stock.network.lanes_dict().keys()
+        for v in stock.vehicles:
             for lane_index in [None, *lanes]:
-                assert fast.neighbour_vehicles(v, lane_index) == Road.neighbour_vehicles(road, v, lane_index)
+                assert fast.neighbour_vehicles(v, lane_index) == Road.neighbour_vehicles(stock, v, lane_index)
 
 
 def test_closest_lane_matches_stock_on_boundaries():
@@ -181,9 +183,9 @@ def test_ppo_trains_the_same_model_on_either_simulator():
     """Why --sim is not part of a run's identity: same trajectories, so the same weights."""
     import torch
 
-    from trainer.envs.factory import make_vec_env
-    from trainer.algos.ppo import make_ppo
     from trainer.algos.hyperparams import PPOConfig
+    from trainer.algos.ppo import make_ppo
+    from trainer.envs.factory import make_vec_env
 
     weights = []
     for sim in ("stock", "fast"):
@@ -196,13 +198,13 @@ def test_ppo_trains_the_same_model_on_either_simulator():
 
 
 def test_fast_core_refuses_a_numpy_that_rounds_differently(monkeypatch):
-    fast_sim._primitives_problem.cache_clear()
-    monkeypatch.setattr(fast_sim, "scalar_clip", lambda x, low, high: float(np.clip(x, low, high)) + 0.0)  # -0.0 -> 0.0
+    road._primitives_problem.cache_clear()
+    monkeypatch.setattr(road, "scalar_clip", lambda x, low, high: float(np.clip(x, low, high)) + 0.0)  # -0.0 -> 0.0
     try:
         with pytest.raises(HighwayVersionError, match="differs from numpy.*--sim stock"):
             check_highway_version()
     finally:
-        fast_sim._primitives_problem.cache_clear()
+        road._primitives_problem.cache_clear()
 
 
 def _policy_pair(args):
@@ -216,9 +218,9 @@ def _policy_pair(args):
 def test_fast_equals_stock_on_full_policy_driven_highway_v0_episodes():
     """Full-length closed-loop episodes (issue #17): 6 seeds under an observation-driven rule,
     then 3 under a PPO trained 1024 steps on the fast core (about 2 minutes on 2 cores)."""
-    from trainer.envs.factory import make_vec_env
-    from trainer.algos.ppo import make_ppo
     from trainer.algos.hyperparams import PPOConfig
+    from trainer.algos.ppo import make_ppo
+    from trainer.envs.factory import make_vec_env
     from trainer.envs.fastsim.equivalence import cautious_policy, record_policy, sb3_policy
 
     seeds = [10_000 + k for k in range(6)]

@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 
 from labels.caption.scene import Captioner
+from labels.table import LabelTable
 from trainer.envs.factory import make_env
 from trainer.guidance.wrappers import CriticShaping, ImitationBonus, PreferenceReward, SimilarityReward, decay
-from labels.table import LabelTable
 
 ACTIONS = [3, 1, 0, 4, 2, 1, 1, 3, 2, 0]
 IMITATION = {"beta": 0.3, "alpha": 0.2, "schedule": "linear", "final": 0.5}

@@ -3,14 +3,13 @@
 import numpy as np
 import torch as th
 from stable_baselines3 import PPO
+from upstream import FAVOURED, assert_upstream_plus_marked_lines
 
 from labels.vocab import N_ACTIONS
-from trainer.envs.factory import make_vec_env
+from trainer.algos.hyperparams import PPOConfig
 from trainer.algos.kickstart import KickstartPPO
 from trainer.algos.ppo import make_ppo, weights_sha256
-from trainer.algos.hyperparams import PPOConfig
-
-from upstream import FAVOURED, assert_upstream_plus_marked_lines
+from trainer.envs.factory import make_vec_env
 
 CFG = PPOConfig(n_steps=64, batch_size=32, n_epochs=2)
 

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import torch
 
-from trainer.eval.callbacks import LearningCurve
-from trainer.envs.factory import make_env, make_vec_env
-from trainer.algos.ppo import make_ppo
 from trainer.algos.hyperparams import PPOConfig
+from trainer.algos.ppo import make_ppo
+from trainer.envs.factory import make_env, make_vec_env
+from trainer.eval.callbacks import LearningCurve
 
 
 def _train(with_curve: bool):

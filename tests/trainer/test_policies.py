@@ -4,8 +4,8 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from labels.caption.scene import Captioner, CaptionerConfig
-from labels.store import LabelStore
 from labels.vocab import IDLE, SLOWER
+from pipeline.records import Store
 from trainer.envs.factory import make_env
 from trainer.eval.metrics import run_episode
 from trainer.eval.policies import REFERENCE_POLICIES, LabelPolicy, RandomPolicy, RulesPolicy
@@ -16,7 +16,7 @@ def test_rules_policy_is_the_stored_labels(tiny_home):
     meta = pq.read_schema(next((tiny_home / "trajectories").glob("run=*/part-*.parquet"))).metadata
     lanes = int(meta[b"captioner_version"].decode().strip('"').split("-")[-1].removesuffix("lanes"))
     cap = Captioner(CaptionerConfig(lanes))
-    with LabelStore(tiny_home / "labels.duckdb", read_only=True) as store:
+    with Store(tiny_home / "labels.duckdb", read_only=True) as store:
         expert = store.load_expert("rules", store.prompt_versions("expert", "rules")[0])
     table = pq.read_table(tiny_home / "trajectories")
     rules, stored = RulesPolicy(cap), LabelPolicy(cap, expert)

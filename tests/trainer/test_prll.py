@@ -2,16 +2,15 @@ import numpy as np
 import pytest
 import torch as th
 from stable_baselines3 import PPO
+from upstream import FAVOURED, FavourOne, assert_upstream_plus_marked_lines
 
 from labels.caption.scene import Captioner
-from labels.vocab import N_ACTIONS
-from trainer.envs.factory import make_env, make_vec_env
 from labels.table import LabelTable
-from trainer.algos.ppo import make_ppo
+from labels.vocab import N_ACTIONS
 from trainer.algos.hyperparams import PPOConfig
+from trainer.algos.ppo import make_ppo
 from trainer.algos.prll_ppo import PRLLPPO, PRLLRolloutBuffer, SimilarityLookup
-
-from upstream import FAVOURED, FavourOne, assert_upstream_plus_marked_lines
+from trainer.envs.factory import make_env, make_vec_env
 
 
 def collect(model, n):

@@ -7,12 +7,12 @@ import pytest
 import torch as th
 from stable_baselines3 import DQN
 from stable_baselines3.common.buffers import ReplayBuffer
-
-from trainer.envs.factory import make_vec_env
-from trainer.algos.prll_dqn import PRLLDQN, expected_similarity, make_dqn
-from trainer.algos.hyperparams import DQNConfig
-from trainer.algos.buffers import PRLLReplayBuffer
 from upstream import FAVOURED, FavourOne, assert_upstream_plus_marked_lines, marked_diff
+
+from trainer.algos.buffers import PRLLReplayBuffer
+from trainer.algos.hyperparams import DQNConfig
+from trainer.algos.prll_dqn import PRLLDQN, expected_similarity, make_dqn
+from trainer.envs.factory import make_vec_env
 
 SMALL = DQNConfig(learning_starts=32, batch_size=32, target_update_interval=32)
 

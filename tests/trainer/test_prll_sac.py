@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 import torch as th
 from stable_baselines3 import SAC
+from upstream import FAVOURED, FavourOne, assert_upstream_plus_marked_lines
 
 from labels.caption.action import meta_action
 from labels.vocab import N_ACTIONS
-from trainer.envs.factory import make_vec_env
-from trainer.algos.prll_sac import PRLLSAC, make_sac, region_probabilities
 from trainer.algos.hyperparams import SACConfig
-from upstream import FAVOURED, FavourOne, assert_upstream_plus_marked_lines
+from trainer.algos.prll_sac import PRLLSAC, make_sac, region_probabilities
+from trainer.envs.factory import make_vec_env
 
 SMALL = SACConfig(learning_starts=32, batch_size=32)
 

@@ -22,10 +22,10 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.utils import explained_variance
 from torch.nn import functional as F
 
-from labels.vocab import N_ACTIONS
-from trainer.guidance.wrappers import decay
 from labels.table import LabelTable
+from labels.vocab import N_ACTIONS
 from trainer.algos.prll_ppo import PRLLRolloutBuffer
+from trainer.guidance.wrappers import decay
 
 
 class ExpertLookup:

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import hashlib
 
 import torch
-from trainer.algos.hyperparams import PPOConfig
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecEnv
+
+from trainer.algos.hyperparams import PPOConfig
 
 
 def make_ppo(env: VecEnv, seed: int, config: PPOConfig | None = None, verbose: int = 0,
@@ -40,7 +42,6 @@ def weights_sha256(model: PPO) -> str:
     An SB3 zip also holds the wall-clock start time of training, so two identical trainings
     give different file hashes; their weights are bit for bit the same.
     """
-    import hashlib
 
     h = hashlib.sha256()
     for name, tensor in sorted(model.policy.state_dict().items()):

@@ -23,15 +23,14 @@ in ``trainer.algos.buffers.PRLLReplayBuffer``.
 
 from __future__ import annotations
 
-
 import numpy as np
 import torch as th
-from trainer.algos.hyperparams import DQNConfig
 from stable_baselines3 import DQN
 from stable_baselines3.common.vec_env import VecEnv
 from torch.nn import functional as F
 
 from trainer.algos.buffers import PRLLReplayBuffer
+from trainer.algos.hyperparams import DQNConfig
 
 
 def make_dqn(env: VecEnv, seed: int, config: DQNConfig | None = None, algo: type[DQN] = DQN, verbose: int = 0,

@@ -25,8 +25,8 @@ from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.utils import explained_variance
 from torch.nn import functional as F
 
-from labels.vocab import N_ACTIONS
 from labels.table import LabelTable
+from labels.vocab import N_ACTIONS
 
 
 class SimilarityLookup:

@@ -31,11 +31,9 @@ added lines marked ``# PRLL`` (tests/trainer/test_prll_sac.py diffs the two); T 
 
 from __future__ import annotations
 
-
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from trainer.algos.hyperparams import SACConfig
 from stable_baselines3 import SAC
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.common.vec_env import VecEnv
@@ -44,6 +42,7 @@ from torch.nn import functional as F
 from labels.caption import action as ac
 from labels.vocab import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, N_ACTIONS, SLOWER
 from trainer.algos.buffers import PRLLReplayBuffer
+from trainer.algos.hyperparams import SACConfig
 
 
 def make_sac(env: VecEnv, seed: int, config: SACConfig | None = None, algo: type[SAC] = SAC, verbose: int = 0,

@@ -14,8 +14,8 @@ from stable_baselines3 import DQN, PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from trainer.algos.ppo import make_ppo
-from trainer.algos.prll_ppo import PRLLPPO
 from trainer.algos.prll_dqn import PRLLDQN, make_dqn
+from trainer.algos.prll_ppo import PRLLPPO
 from trainer.algos.prll_sac import PRLLSAC, make_sac
 
 

@@ -15,9 +15,19 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
 from labels.caption.scene import Captioner, CaptionerConfig
-from labels.vocab import (LANES, DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS, KINEMATICS_SIZE,  # noqa: F401
-                          POLICY_OBSERVATIONS, SIMS, SUPPORTED_ENVS)
-from labels.vocab import DEFAULT_GRANULARITY
+from labels.vocab import (  # noqa: F401
+    DEFAULT_ENV,
+    DEFAULT_GRANULARITY,
+    DEFAULT_POLICY_OBS,
+    DEFAULT_SIM,
+    EPISODE_STEPS,
+    KINEMATICS_SHAPE,
+    KINEMATICS_SIZE,
+    LANES,
+    POLICY_OBSERVATIONS,
+    SIMS,
+    SUPPORTED_ENVS,
+)
 
 # Our registrations of the fast core (trainer/envs/fastsim/road.py): same env, same trajectories.
 FAST_SIM_IDS = {"highway-v0": "llmppo/highway-v0-fastsim", "highway-fast-v0": "llmppo/highway-fast-v0-fastsim"}
@@ -66,16 +76,19 @@ def check_sim(sim: str) -> None:
         check_highway_version()
 
 
-class SceneObservation(gym.ObservationWrapper):
+class SceneObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
     """The ``scene`` policy observation: Kinematics flattened, then the captioner's slots of it.
 
     The captioner computes both the caption and these slots from the same features
     (labels/caption/scene.py ``Captioner.scene``), so the policy sees exactly what the teacher saw.
     It is the outermost wrapper: guidance wrappers inside it read the plain Kinematics observation.
+    Its constructor arguments are recorded (``RecordConstructorArgs``), so ``env.spec`` can build
+    the env again, as gymnasium's ``check_env`` does (tests/trainer/test_env.py).
     """
 
     def __init__(self, env: gym.Env, captioner: Captioner) -> None:
-        super().__init__(env)
+        gym.utils.RecordConstructorArgs.__init__(self, captioner=captioner)
+        gym.ObservationWrapper.__init__(self, env)
         self.captioner = captioner
         size = int(np.prod(env.observation_space.shape)) + scene_size(captioner)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (size,), np.float32)
@@ -89,7 +102,7 @@ def policy_observation(kinematics: np.ndarray, policy_obs: str, captioner: Capti
     the env's own 5 x 5 array, or the scene vector. Behaviour cloning builds its inputs with it too."""
     if policy_obs == "scene":
         return captioner.scene(kinematics)
-    return np.asarray(kinematics, dtype=np.float32).reshape(5, 5)
+    return np.asarray(kinematics, dtype=np.float32).reshape(KINEMATICS_SHAPE)
 
 
 def scene_size(captioner: Captioner) -> int:

@@ -7,6 +7,7 @@ from collections import defaultdict
 from stable_baselines3.common.callbacks import BaseCallback
 
 from labels.vocab import CURVE
+from trainer.eval.metrics import batch_size, run_episodes
 
 
 class GuidanceLogger(BaseCallback):
@@ -106,7 +107,6 @@ class LearningCurve(BaseCallback):
         self._next = 0
 
     def _evaluate(self) -> None:
-        from trainer.eval.metrics import batch_size, run_episodes
 
         if self._envs is None:
             self._envs = [self.make_eval_env() for _ in range(batch_size(self.episodes))]

@@ -1,6 +1,6 @@
 """One evaluation episode with what the paper measures (survival steps, crash) and what a
 braking policy cannot game (env return, speed, distance, action mix); the aggregation is
-SQL over ``evaluations`` (LabelStore.evaluation_summary)."""
+SQL over ``evaluations`` (pipeline/records ``Results.evaluation_summary``)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from labels.caption.action import meta_action
-from labels.vocab import N_ACTIONS
+from labels.vocab import ACTION_NAMES, N_ACTIONS
+from trainer.envs.batched import step_envs
+
+ACTION_COUNT_COLUMNS = tuple(f"n_{name.lower()}" for name in ACTION_NAMES)
+"""The ``evaluations`` columns of an episode's action counts, one per action (labels/vocab.py order)."""
 
 
 @dataclass(frozen=True)
@@ -30,7 +34,6 @@ class EpisodeResult:
 
     def row(self) -> dict:
         """The ``evaluations`` columns this episode fills."""
-        from labels.store import ACTION_COUNT_COLUMNS
 
         return {"episode": self.episode, "seed": self.seed, "survival_steps": self.survival_steps,
                 "crashed": self.crashed, "mean_speed": self.mean_speed, "total_reward": self.total_reward,
@@ -99,7 +102,6 @@ def run_episodes(envs: list, policy, seeds: list[int], deterministic: bool = Tru
     the policy still sees one observation at a time, so every episode is the one it is alone."""
     if len(envs) == 1:
         return [run_episode(envs[0], policy, seed, i, deterministic) for i, seed in enumerate(seeds)]
-    from trainer.envs.batched import step_envs
 
     queue = list(enumerate(seeds))
     running = [_Episode(env, policy, seed, i) for env, (i, seed) in zip(envs, queue)]

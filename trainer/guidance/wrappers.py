@@ -32,6 +32,7 @@ import numpy as np
 from labels.caption import action as action_captioner
 from labels.table import LabelTable
 
+
 class MissedStep(NamedTuple):
     """The first step of a state key that had no label: what the label stage needs to ask about it later."""
 
@@ -68,7 +69,13 @@ def decay(schedule: str, progress: float, final: float) -> float:
     raise ValueError(f"unknown schedule {schedule!r}; use one of {SCHEDULES}")
 
 
-class LabelGuidance(gym.Wrapper):
+def _record_args(wrapper: gym.Wrapper, **kwargs) -> None:
+    """``RecordConstructorArgs.__init__`` without its deep copy: a table can be large, and every
+    training env would copy it. Only the first call per wrapper records (gymnasium's rule)."""
+    gym.utils.RecordConstructorArgs.__init__(wrapper, _disable_deepcopy=True, **kwargs)
+
+
+class LabelGuidance(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Base wrapper: remembers the key of the current observation, adds ``term(key, action)``.
 
     Subclasses set ``name`` and ``task`` (the LabelTable field they read) and implement
@@ -76,6 +83,10 @@ class LabelGuidance(gym.Wrapper):
     meta-action; under ``ContinuousAction`` (SAC) the action is first read as the meta-action
     its caption paraphrases (labels/caption/action.py), so every reward term works on
     either action space.
+
+    Each wrapper records its constructor arguments (``RecordConstructorArgs``, first thing in
+    ``__init__``), so ``env.spec`` can build a guided env again (gymnasium's ``check_env``,
+    tests/trainer/test_env.py). The table is recorded by reference: no training env copies it.
     """
 
     name = "guidance"
@@ -84,7 +95,8 @@ class LabelGuidance(gym.Wrapper):
     """True for PRLL's terms: they apply only inside the critical-step gate (pipeline/methods.py Term.gated)."""
 
     def __init__(self, env: gym.Env, table: LabelTable, total_steps: int) -> None:
-        super().__init__(env)
+        _record_args(self, table=table, total_steps=total_steps)  # a no-op after a subclass's
+        gym.Wrapper.__init__(self, env)
         self.table = table
         self.total_steps = max(int(total_steps), 1)
         self.steps = 0
@@ -149,6 +161,7 @@ class ImitationBonus(LabelGuidance):
     task = "expert"
 
     def __init__(self, env, table, total_steps, beta: float, alpha: float, schedule: str, final: float):
+        _record_args(self, table=table, total_steps=total_steps, beta=beta, alpha=alpha, schedule=schedule, final=final)
         super().__init__(env, table, total_steps)
         decay(schedule, 0.0, final)  # fail now on a bad schedule, not at the first step
         self.beta, self.alpha, self.schedule, self.final = beta, alpha, schedule, final
@@ -168,6 +181,7 @@ class CriticShaping(LabelGuidance):
     task = "critic"
 
     def __init__(self, env, table, total_steps, gamma: float):
+        _record_args(self, table=table, total_steps=total_steps, gamma=gamma)
         super().__init__(env, table, total_steps)
         self.gamma = gamma
 
@@ -183,6 +197,7 @@ class PreferenceReward(LabelGuidance):
     gated_term = True
 
     def __init__(self, env, table: LabelTable, total_steps: int, sigma: float) -> None:
+        _record_args(self, table=table, total_steps=total_steps, sigma=sigma)
         super().__init__(env, table, total_steps)
         if not 0.0 <= sigma <= 1.0:
             raise ValueError("sigma must be in [0, 1]")
@@ -207,6 +222,7 @@ class SimilarityReward(LabelGuidance):
     task = "suggestions"
 
     def __init__(self, env, table: LabelTable, total_steps: int, weight: float, threshold: float) -> None:
+        _record_args(self, table=table, total_steps=total_steps, weight=weight, threshold=threshold)
         super().__init__(env, table, total_steps)
         self.weight, self.threshold = weight, threshold
         self.achieved: set[str] = set()

@@ -1,10 +1,11 @@
 """Frames of several fast roads as one batch: each element-wise kernel runs once per frame over
-the vehicles of all of them (trainer/envs/fastsim/frame.py ``act_kernels``, ``step_kernels``).
+the vehicles of all of them (trainer/envs/fastsim/idm.py ``mobil_decisions`` and ``act``,
+trainer/envs/fastsim/frame.py ``step_kernels``).
 
 What must stay sequential stays per road and in road order: each road's MOBIL answers,
 ``follow_road`` / ``change_lane_policy`` decisions, front-vehicle lookups and collision
 pairs. The kernels are element-wise and checked to give an element the same bits at any
-position of an array (``fast_kernels.batch_problem``), so a road's numbers do not depend on
+position of an array (``kernels.batch_problem``), so a road's numbers do not depend on
 which roads share its batch: every env's trajectory is the one it has alone.
 """
 
@@ -14,11 +15,12 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from trainer.envs.fastsim import collisions as fast_collisions, frame as frame_batch, idm
+from trainer.envs.fastsim import collisions, idm
 from trainer.envs.fastsim.collisions import COLLISION_MARGIN
+from trainer.envs.fastsim.frame import FRAME_ERRORS, STEP_ARRAYS, BatchFrame, decide, step_begin, step_end, step_kernels
 
 
-@frame_batch.FRAME_ERRORS
+@FRAME_ERRORS
 def act_roads(roads: list) -> None:
     """``FastRoad.act`` for every road: the batchable ones as one ``BatchFrame`` per lane
     geometry (MOBIL answers and IDM for all their vehicles at once), each road's sequential
@@ -35,14 +37,14 @@ def act_roads(roads: list) -> None:
         states = [road._state for road in group]
         for state in states:
             state.pull_plain()
-        batch = frame_batch.BatchFrame(states)
+        batch = BatchFrame(states)
         try:
             for road, frame in zip(group, batch.frames):
                 road._begin_frame(frame)
             answers = idm.mobil_decisions(batch)
             for road, frame in zip(group, batch.frames):
                 road._mobil = answers
-                frame_batch.decide(road, frame)
+                decide(road, frame)
                 road._mobil = None
             idm.act(batch)
         finally:
@@ -50,7 +52,7 @@ def act_roads(roads: list) -> None:
                 road._mobil = road._frame = None
 
 
-@frame_batch.FRAME_ERRORS
+@FRAME_ERRORS
 def step_roads(roads: list, dt: float) -> None:
     """``FastRoad.step`` for every road, the batchable ones' kernels as one call."""
     states = []
@@ -60,29 +62,29 @@ def step_roads(roads: list, dt: float) -> None:
             road.step(dt)
             continue
         road._cache_token = None
-        frame_batch.step_begin(state, dt)
+        step_begin(state, dt)
         states.append((road, state))
     if not states:
         return
     first = states[0][1]
     if all(_geometry(state.lanes) == _geometry(first.lanes) for _, state in states):
         merged = SimpleNamespace(**{name: np.concatenate([getattr(s, name) for _, s in states])
-                                    for name in frame_batch.STEP_ARRAYS})
-        frame_batch.step_kernels(merged, dt, first.geometry)
+                                    for name in STEP_ARRAYS})
+        step_kernels(merged, dt, first.geometry)
         start = 0
         for _, state in states:
             end = start + len(state.vehicles)
-            for name in frame_batch.STEP_ARRAYS:
+            for name in STEP_ARRAYS:
                 getattr(state, name)[...] = getattr(merged, name)[start:end]
             start = end
     else:
         for _, state in states:
-            frame_batch.step_kernels(state, dt, state.geometry)
+            step_kernels(state, dt, state.geometry)
     for _, state in states:
-        frame_batch.step_end(state, dt)
+        step_end(state, dt)
     together = [(road, state) for road, state in states if road._collides_in_batch(state)]
     pairs = dict(zip((id(road) for road, _ in together),
-                     fast_collisions.close_pairs_of([state for _, state in together], dt, COLLISION_MARGIN)
+                     collisions.close_pairs_of([state for _, state in together], dt, COLLISION_MARGIN)
                      if together else []))
     for road, state in states:
         road._handle_batched_collisions(dt, state, pairs.get(id(road)))

@@ -3,7 +3,7 @@ need highway-env's own ``handle_collisions``, in the stock (i, j > i) order.
 
 A pair left out is one for which the stock check provably does nothing: its spherical
 pre-check fails (by more than ``margin``, far above rounding), or one vehicle's axes
-separate the two rectangles (``fast_kernels.rectangles_apart_arrays``).
+separate the two rectangles (``kernels.rectangles_apart_arrays``).
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from trainer.envs.fastsim import kernels as fast_kernels
+from trainer.envs.fastsim import kernels
 
 COLLISION_MARGIN = 1e-3
 """Broad-phase slack [m]: pairs closer than the pre-check radius plus this go to the exact
@@ -57,7 +57,7 @@ def close_pairs_of(states: list, dt: float, margin: float) -> list[np.ndarray]:
 
     A pair further apart in x than the largest pre-check radius is further apart than that
     in distance, so an x-sorted sweep stops there; the rest get the pre-check with
-    ``margin``, then ``fast_kernels.rectangles_apart_arrays``'s separating-axis bound. Each
+    ``margin``, then ``kernels.rectangles_apart_arrays``'s separating-axis bound. Each
     test only drops a pair whose stock check is certain to do nothing (by more than
     ``margin``), so numpy's rounding cannot matter. The roads are laid end to end along x,
     far enough apart that no pair spans two of them."""
@@ -92,7 +92,7 @@ def close_pairs_of(states: list, dt: float, margin: float) -> list[np.ndarray]:
     keep &= ~(np.hypot(x[j] - x[i], y[j] - y[i]) > reach)
     i, j = i[keep], j[keep]
     heading, half_length, half_width = a["heading"], a["half_length"], a["half_width"]
-    apart = fast_kernels.rectangles_apart_arrays(
+    apart = kernels.rectangles_apart_arrays(
         (x[i], y[i], heading[i], speed[i], half_length[i], half_width[i]),
         (x[j], y[j], heading[j], speed[j], half_length[j], half_width[j]), dt, margin)
     i, j = i[~apart], j[~apart]

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from labels.vocab import N_ACTIONS
 from trainer.envs.factory import EPISODE_STEPS, make_env
 
 
@@ -31,7 +32,7 @@ class Trajectory:
 def fixed_actions(seed: int, steps: int) -> list[int]:
     """A reproducible action sequence: random meta-actions, biased to FASTER to provoke crashes."""
     rng = np.random.default_rng(seed)
-    return rng.choice(5, size=steps, p=[0.15, 0.2, 0.15, 0.35, 0.15]).tolist()
+    return rng.choice(N_ACTIONS, size=steps, p=[0.15, 0.2, 0.15, 0.35, 0.15]).tolist()
 
 
 def cautious_policy(obs: np.ndarray) -> int:

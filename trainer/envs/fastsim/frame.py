@@ -1,13 +1,15 @@
-"""One simulation frame for all vehicles at once: IDM/MOBIL's steering and acceleration,
-the bicycle kinematics and the closest-lane update, on arrays (trainer/envs/fastsim/kernels.py).
+"""One simulation frame for all vehicles at once: what IDM/MOBIL read (``BatchFrame``, ``LaneIndex``;
+their steering and acceleration are trainer/envs/fastsim/idm.py's), the sequential decisions, the
+bicycle kinematics and the closest-lane update, on arrays (trainer/envs/fastsim/kernels.py).
 
-``FastRoad`` (trainer/envs/fastsim/road.py) calls ``act`` and ``step`` instead of looping over its
-vehicles when ``FastRoad._frame_batchable`` allows it. Each function gathers the
+``FastRoad.act`` (through trainer/envs/fastsim/batch.py ``act_roads``: ``decide`` here, then
+trainer/envs/fastsim/idm.py ``act``) and ``FastRoad.step`` (``step`` here) run these instead of
+looping over the vehicles when ``FastRoad._frame_batchable`` allows it. Each function gathers the
 per-vehicle inputs in road order, calls each kernel once, and writes every result back
 with the type the stock code leaves (speed a Python float, heading a numpy float64,
 position updated in place), so anything reading a vehicle sees what stock would show.
 Per-vehicle code that stays in Python (decisions, neighbour lookups, ``clip_actions``) is
-highway-env's own or fast_sim.py's exact versions.
+highway-env's own or the exact versions of trainer/envs/fastsim/road.py and trainer/envs/fastsim/vehicle.py.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from highway_env import utils
 from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
-from trainer.envs.fastsim import kernels as fast_kernels
+from trainer.envs.fastsim import kernels
 from trainer.envs.fastsim.vehicle import FastIDMVehicle, scalar_clip
 
 FRAME_ERRORS = np.errstate(all="ignore")
@@ -67,7 +69,7 @@ class BatchFrame:
     Positions, speeds, headings, lanes and target speeds do not change while vehicles act
     (an act() changes its own target lane, timer and action only), so the frame's
     directions and velocities (``RoadObject.direction``, ``Vehicle.velocity``), every
-    vehicle's coordinates on every lane (``fast_kernels.axis_lane_coordinates``, the
+    vehicle's coordinates on every lane (``kernels.axis_lane_coordinates``, the
     expression of ``AxisAlignedLane.local_coordinates``) and IDM's free-road ratios are
     the numbers the stock per-vehicle calls would compute. Rows are the roads' rows one road
     after the other; ``frames[k]`` is road k's own view (``Frame``).
@@ -92,7 +94,7 @@ class BatchFrame:
         self.velocity = self.speed[:, None] * self.direction
         self.lanes = states[0].lanes
         start_x, start_y, _, self.lane_heading = states[0].geometry
-        self.s, self.lateral = fast_kernels.axis_lane_coordinates(  # (vehicle, lane) tables
+        self.s, self.lateral = kernels.axis_lane_coordinates(  # (vehicle, lane) tables
             self.position[:, :1], self.position[:, 1:], start_x[None, :], start_y[None, :])
         self.ratio = self._free_ratios()
         self.frames = [Frame(self, k) for k in range(len(states))]
@@ -108,7 +110,7 @@ class BatchFrame:
             return np.array([_free_ratio(v, scalar_clip) for state in self.states for v in state.vehicles], dtype=float)
         speed = self.speed
         clipped = self.target_speed.clip(0, limit)
-        return np.where(0 > speed, 0.0, speed) / np.abs(fast_kernels.not_zero(clipped))
+        return np.where(0 > speed, 0.0, speed) / np.abs(kernels.not_zero(clipped))
 
     def targets(self) -> np.ndarray:
         """Every row's target lane column now (``frame.decide`` changes them during act())."""
@@ -357,7 +359,7 @@ def step_kernels(x, dt: float, geometry: tuple) -> None:
     acc = x.acc
     acc[:] = np.where(idm & fast & (above < acc), above, acc)
     acc[:] = np.where(idm & ~fast & slow & (below > acc), below, acc)
-    dx, dy, heading = fast_kernels.bicycle_steps(x.steer, x.heading, speed, x.half_length, dt)
+    dx, dy, heading = kernels.bicycle_steps(x.steer, x.heading, speed, x.half_length, dt)
     position = x.position
     position[:, 0] += dx
     position[:, 1] += dy
@@ -368,7 +370,7 @@ def step_kernels(x, dt: float, geometry: tuple) -> None:
         x.has_impact[hit] = False
     x.heading[:] = heading
     speed += acc * dt
-    x.lane[:] = fast_kernels.closest_axis_lanes(position[:, 0], position[:, 1], heading, geometry)
+    x.lane[:] = kernels.closest_axis_lanes(position[:, 0], position[:, 1], heading, geometry)
 
 
 def step_end(state, dt: float) -> tuple[np.ndarray, np.ndarray]:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from trainer.envs.fastsim import kernels as fast_kernels
+from trainer.envs.fastsim import kernels
 from trainer.envs.fastsim.frame import BatchFrame
 from trainer.envs.fastsim.vehicle import FastIDMVehicle
 
@@ -22,8 +22,8 @@ def accelerations(batch: BatchFrame, ego: np.ndarray, front: np.ndarray, delta: 
     value = np.zeros(len(ego))
     live = ego >= 0
     pair = live & (front >= 0)
-    value[live] = fast_kernels.free_road_accelerations(batch.ratio[ego[live]], delta[live],
-                                                       FastIDMVehicle.COMFORT_ACC_MAX)
+    value[live] = kernels.free_road_accelerations(batch.ratio[ego[live]], delta[live],
+                                                  FastIDMVehicle.COMFORT_ACC_MAX)
     if pair.any():
         e, f = ego[pair], front[pair]
         along = batch.lane[e]  # lane_distance_to: along the ego's own lane
@@ -33,7 +33,7 @@ def accelerations(batch: BatchFrame, ego: np.ndarray, front: np.ndarray, delta: 
 
 def _interaction(batch: BatchFrame, e: np.ndarray, f: np.ndarray, distance: np.ndarray) -> np.ndarray:
     idm = FastIDMVehicle
-    return fast_kernels.interaction_terms(
+    return kernels.interaction_terms(
         batch.speed[e], distance, batch.velocity[e], batch.velocity[f], batch.direction[e],
         idm.COMFORT_ACC_MAX, idm.DISTANCE_WANTED, idm.TIME_WANTED, idm.COMFORT_ACC_MIN,
     )
@@ -125,14 +125,14 @@ def act(batch: BatchFrame) -> None:
         front_target[changing] = batch.neighbours(target[changing], rows[changing])[0]
     steered = np.concatenate([rows, egos])
     steered_target = target_all[steered]
-    steering = fast_kernels.steering_angles(
+    steering = kernels.steering_angles(
         batch.lateral[steered, steered_target], batch.lane_heading[steered_target], batch.speed[steered],
         batch.heading[steered], idm.KP_LATERAL, idm.KP_HEADING, idm.LENGTH / 2, idm.MAX_STEERING_ANGLE,
     )
     steering = steering.clip(-idm.MAX_STEERING_ANGLE, idm.MAX_STEERING_ANGLE)  # act()'s own clip
     ego_steering, steering = steering[len(rows):], steering[:len(rows)]
     ego_acceleration = idm.KP_A * (batch.target_speed[egos] - batch.speed[egos])  # speed_control
-    free = fast_kernels.free_road_accelerations(batch.ratio[rows], batch.delta[rows], idm.COMFORT_ACC_MAX)
+    free = kernels.free_road_accelerations(batch.ratio[rows], batch.delta[rows], idm.COMFORT_ACC_MAX)
     own_s = batch.s[rows, own]
     on_lane, on_target = free.copy(), free.copy()
     for acceleration, ahead in ((on_lane, front), (on_target, front_target)):

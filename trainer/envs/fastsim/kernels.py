@@ -2,9 +2,9 @@
 
 Stock highway-env updates one vehicle at a time, and most of that time is numpy called on
 single numbers (``np.arctan``, ``np.tan``, ``np.arcsin``, ``np.power``, ``np.dot`` on
-2-vectors): ~1 us of dispatch each for a few ns of arithmetic. ``FastRoad`` (fast_sim.py)
-collects the inputs of every vehicle of a frame and calls each function here once, on
-arrays, with the stock expressions in the stock operation order.
+2-vectors): ~1 us of dispatch each for a few ns of arithmetic. ``FastRoad``
+(trainer/envs/fastsim/road.py) collects the inputs of every vehicle of a frame and calls each
+function here once, on arrays, with the stock expressions in the stock operation order.
 
 Why this is exact:
 
@@ -25,7 +25,7 @@ Why this is exact:
 None of this is a theorem about every CPU and numpy build, so ``batch_problem`` checks
 each kernel against numpy's scalar calls, bit for bit, on random and edge inputs at
 every position of arrays of several lengths, once per process. Where any check fails
-``FastRoad`` keeps its per-vehicle path (itself exact by fast_sim.py's own checks).
+``FastRoad`` keeps its per-vehicle path (itself exact by trainer/envs/fastsim/road.py's own checks).
 Only a NaN's sign bit is not compared: nothing in highway-env can observe it.
 """
 
@@ -88,7 +88,7 @@ def bicycle_steps(steering, heading, speed, half_length, dt):
 
 
 def axis_lane_coordinates(px, py, sx, sy):
-    """``AxisAlignedLane.local_coordinates`` (fast_sim.py) for many positions."""
+    """``AxisAlignedLane.local_coordinates`` (trainer/envs/fastsim/road.py) for many positions."""
     dx = px - sx
     dy = py - sy
     return 0.0 + dx * 1.0 + dy * 0.0, 0.0 + dx * -0.0 + dy * 1.0

@@ -22,9 +22,10 @@ from highway_env.road.lane import StraightLane
 from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.objects import Landmark, RoadObject
 
-from trainer.envs.fastsim import batch as fast_batch, collisions as fast_collisions, frame as frame_batch, kernels as fast_kernels
+from trainer.envs.fastsim import batch, collisions, kernels
 from trainer.envs.fastsim.collisions import COLLISION_MARGIN
-from trainer.envs.fastsim.frame import on_lane_sorted
+from trainer.envs.fastsim.frame import IDM_CONSTANTS, PLAIN_KINDS, on_lane_sorted
+from trainer.envs.fastsim.frame import step as step_frame
 from trainer.envs.fastsim.observation import FastKinematicObservation
 from trainer.envs.fastsim.state import RoadState, lane_bounds
 from trainer.envs.fastsim.vehicle import FAST_IDM_PATH, STOCK_IDM_PATH, FastIDMVehicle, scalar_clip
@@ -192,8 +193,8 @@ class FastRoad(Road):
         self._lane_cache: dict[tuple, tuple[list[float], list]] = {}
         self._cache_token: tuple[int, int] | None = None
         self._positions: np.ndarray | None = None
-        self._mobil: dict | None = None  # MOBIL answers of the frame being acted (fast_frame.py)
-        self._frame = None  # that frame's shared arrays (fast_frame.Frame), while it acts
+        self._mobil: dict | None = None  # MOBIL answers of the frame being acted (trainer/envs/fastsim/idm.py ``mobil_decisions``)
+        self._frame = None  # that frame's shared arrays (trainer/envs/fastsim/frame.py ``Frame``), while it acts
 
     # -- neighbours ------------------------------------------------------------------
 
@@ -239,7 +240,7 @@ class FastRoad(Road):
 
     def _axis_lane_table(self, lane_index, lane: "AxisAlignedLane", vehicles: list) -> tuple[list[float], list]:
         """``_lane_table`` for an axis-aligned lane and vehicles only, in numpy: the same
-        coordinates (``fast_kernels.axis_lane_coordinates``), ``on_lane``'s comparisons
+        coordinates (``kernels.axis_lane_coordinates``), ``on_lane``'s comparisons
         (margin 1) and the (s, road order) sort (``lexsort`` is stable; -0.0 ties 0.0 as in
         Python)."""
         frame = self._frame
@@ -249,7 +250,7 @@ class FastRoad(Road):
             return s_sorted.tolist(), [vehicles[k] for k in rows.tolist()]
         if self._positions is None:
             self._positions = np.array([v.position for v in vehicles], dtype=float)
-        s, lateral = fast_kernels.axis_lane_coordinates(self._positions[:, 0], self._positions[:, 1], lane._sx, lane._sy)
+        s, lateral = kernels.axis_lane_coordinates(self._positions[:, 0], self._positions[:, 1], lane._sx, lane._sy)
         rows = on_lane_sorted(lane_bounds([lane]), s, lateral)
         return s[rows].tolist(), [vehicles[k] for k in rows.tolist()]
 
@@ -292,7 +293,7 @@ class FastRoad(Road):
         if self._batch_state() is None:
             super().act()
             return
-        fast_batch.act_roads([self])
+        batch.act_roads([self])
 
     def _batch_state(self) -> RoadState | None:
         """The attached ``RoadState`` if this frame runs as batches, else None (every vehicle
@@ -338,7 +339,7 @@ class FastRoad(Road):
             return
         state = self._batch_state()
         if state is not None:
-            frame_batch.step(self, dt)
+            step_frame(self, dt)
             self._handle_batched_collisions(dt, state)
             return
         for vehicle in self.vehicles:
@@ -348,12 +349,12 @@ class FastRoad(Road):
     def _frame_batchable(self) -> bool:
         """Whether this frame can run as whole-frame batches (trainer/envs/fastsim/frame.py): only
         vehicle kinds whose act/step it reproduces, axis-aligned lanes, no history, and
-        kernels that pass ``fast_kernels.batch_problem`` on this machine."""
+        kernels that pass ``kernels.batch_problem`` on this machine."""
         if self.objects or self.record_history or self.neighbour_vehicles_connected_lanes:
             return False
         if not isinstance(self.network, FastRoadNetwork) or self.network.axis_lanes() is None:
             return False
-        if fast_kernels.batch_problem() is not None:
+        if kernels.batch_problem() is not None:
             return False
         columns = self.network.axis_column()
         for v in self.vehicles:
@@ -361,9 +362,9 @@ class FastRoad(Road):
             if v.road is not self:
                 return False
             if kind is FastIDMVehicle:
-                if not frame_batch.IDM_CONSTANTS.isdisjoint(v.__dict__):
+                if not IDM_CONSTANTS.isdisjoint(v.__dict__):
                     return False
-            elif kind not in frame_batch.PLAIN_KINDS:
+            elif kind not in PLAIN_KINDS:
                 return False
             if v.lane_index not in columns or getattr(v, "target_lane_index", v.lane_index) not in columns:
                 return False
@@ -378,7 +379,7 @@ class FastRoad(Road):
             if not self._collides_in_batch(state):
                 self._handle_vehicle_collisions(dt, state.position, state.speed)
                 return
-            pairs = fast_collisions.close_pairs_of([state], dt, COLLISION_MARGIN)[0]
+            pairs = collisions.close_pairs_of([state], dt, COLLISION_MARGIN)[0]
         vehicles = state.vehicles
         for i, j in pairs.tolist():
             vehicles[i].handle_collisions(vehicles[j], dt)
@@ -397,10 +398,10 @@ class FastRoad(Road):
             speed = np.array([v.speed for v in vehicles], dtype=float)
         if np.isfinite(position).all() and all(type(v)._is_colliding is RoadObject._is_colliding
                                                and type(v).polygon is RoadObject.polygon for v in vehicles):
-            arrays = fast_collisions.vehicle_arrays(vehicles, position, speed)
-            pairs = fast_collisions.close_pairs_of([arrays], dt, COLLISION_MARGIN)[0].tolist()
+            arrays = collisions.vehicle_arrays(vehicles, position, speed)
+            pairs = collisions.close_pairs_of([arrays], dt, COLLISION_MARGIN)[0].tolist()
         else:
-            pairs = fast_collisions.all_candidate_pairs(vehicles, dt, position, speed, COLLISION_MARGIN)
+            pairs = collisions.all_candidate_pairs(vehicles, dt, position, speed, COLLISION_MARGIN)
         for i, j in pairs:  # (i, j > i) row-major: the stock order
             vehicles[i].handle_collisions(vehicles[j], dt)
 

@@ -1,10 +1,19 @@
-"""The queries ``llmppo report`` runs, and prints at the end of the report so that
-``llmppo sql`` gives the same numbers: the one SQL surface of the report stage."""
+"""The SQL ``llmppo report`` runs, and prints at the end of the report so that ``llmppo sql`` gives the
+same numbers: the one SQL surface of the report stage (the label store in labels/ knows none of it)."""
 
 from __future__ import annotations
 
 from labels.store.connection import _sql_str as _q
-from labels.store.schema import ACTION_COUNT_COLUMNS
+from pipeline.records import Stage, Store
+from pipeline.records.results import PIPELINE_RUNS
+from trainer.eval.metrics import ACTION_COUNT_COLUMNS
+
+
+def fetch_rows(store: Store, sql: str) -> list[dict]:
+    """The rows of ``sql`` as dicts, by column name."""
+    names, rows = store.query(sql)
+    return [dict(zip(names, r)) for r in rows]
+
 
 _EPISODE_METRICS = """count(*) AS episodes, min(e.survival_steps) AS ss_min, avg(e.survival_steps) AS ss_mean,
        100 * avg(CASE WHEN e.crashed THEN 0 ELSE 1 END) AS sr, avg(e.mean_speed) AS mean_speed,
@@ -80,25 +89,24 @@ TEACHER_STATES_SQL = """SELECT c.teacher, c.task, s.caption, s.features::VARCHAR
 FROM teacher_calls c JOIN states s USING (state_key)
 WHERE c.task = 'suggest' OR c.task LIKE 'prefer:%' GROUP BY ALL ORDER BY ALL"""
 """PRLL's tasks per state caption: the report counts a gated method's calls inside its gate only."""
-RETRAIN_CALLS_SQL = "SELECT coalesce(sum(teacher_calls), 0) FROM runs WHERE stage IN ('retrain', 'experiment')"
+RETRAIN_CALLS_SQL = f"SELECT coalesce(sum(teacher_calls), 0) FROM runs WHERE stage IN ('{Stage.RETRAIN}', '{Stage.EXPERIMENT}')"
 
 
 def experiment_run_sql(experiment: str) -> str:
     """The config of an experiment's latest run (its command line, its reference run ids)."""
-    return (f"SELECT config FROM runs WHERE stage = 'experiment' AND config->>'name' = {_q(experiment)} "
+    return (f"SELECT config FROM runs WHERE stage = '{Stage.EXPERIMENT}' AND config->>'name' = {_q(experiment)} "
             "ORDER BY finished_at DESC LIMIT 1")
 
 
 def experiment_runs_sql(experiment: str) -> str:
     """The configs of every run of an experiment, oldest first (a grid built up over several commands)."""
-    return (f"SELECT config FROM runs WHERE stage = 'experiment' AND config->>'name' = {_q(experiment)} "
+    return (f"SELECT config FROM runs WHERE stage = '{Stage.EXPERIMENT}' AND config->>'name' = {_q(experiment)} "
             "ORDER BY finished_at")
 
 
-PIPELINE_RUNS = "stage IN ('rollout', 'label') AND status IN ('ok', 'incomplete')"
-"""The runs behind a store's trajectories and labels (incomplete: labels stored, some calls failed);
-results files carry them, and the report names their commands."""
 PIPELINE_RUNS_SQL = f"SELECT stage, config FROM runs WHERE {PIPELINE_RUNS} ORDER BY started_at"
+"""The rollout and label runs behind the store's trajectories and labels (``PIPELINE_RUNS``: which runs a results
+file carries), oldest first: the report names their commands."""
 
 
 _SLOTS = {

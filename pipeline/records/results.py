@@ -10,8 +10,12 @@ import pyarrow as pa
 
 from labels.store.connection import _now, _sql_str
 from labels.store.errors import StoreError
-from labels.store.report_sql import PIPELINE_RUNS
-from labels.store.schema import ACTION_COUNT_COLUMNS, EVALUATION_COLUMNS, ROUND_COLUMNS
+from pipeline.records.schema import EVALUATION_COLUMNS, ROUND_COLUMNS, Stage
+from trainer.eval.metrics import ACTION_COUNT_COLUMNS
+
+PIPELINE_RUNS = f"stage IN ('{Stage.ROLLOUT}', '{Stage.LABEL}') AND status IN ('ok', 'incomplete')"
+"""The runs behind a store's trajectories and labels (incomplete: labels stored, some calls failed);
+results files carry them, and the report names their commands."""
 
 
 def http_teachers(cells: list[dict]) -> list[str]:
@@ -148,7 +152,7 @@ class Results:
             return [{k: (v.isoformat() if isinstance(v, datetime) else v) for k, v in zip(names, r)}
                     for r in cur.fetchall()]
 
-        runs = rows("SELECT * FROM runs WHERE stage = 'experiment' AND config->>'name' = ? ORDER BY finished_at",
+        runs = rows(f"SELECT * FROM runs WHERE stage = '{Stage.EXPERIMENT}' AND config->>'name' = ? ORDER BY finished_at",
                     [experiment])
         refs = sorted({rid for r in runs for rid in (json.loads(r["config"]).get("references") or {}).values()})
         # the rollout and label runs behind the labels: the report names their commands
@@ -266,3 +270,27 @@ class Results:
             row["action_mix"] = [x / total if total and x is not None else float("nan") for x in n]
             out.append(row)
         return out
+
+    def label_gate(self, teacher: str) -> str | None:
+        """The critical-step gate of this teacher's latest label run that asked a PRLL task, if any."""
+        row = self.con.execute(
+            f"SELECT json_extract_string(config, '$.gate') FROM runs WHERE stage = '{Stage.LABEL}' "
+            "AND json_extract_string(config, '$.teacher_name') = ? AND json_extract_string(config, '$.gate') IS NOT NULL "
+            "AND (list_contains(json_extract_string(config, '$.tasks[*]'), 'suggest') "
+            "OR list_contains(json_extract_string(config, '$.tasks[*]'), 'prefer')) "
+            "ORDER BY started_at DESC LIMIT 1", [teacher]).fetchall()  # all: a pending result blocks register()
+        return row[0][0] if row else None
+
+    def label_settings(self, teacher: str) -> dict | None:
+        """gate, k and preferences of this teacher's latest finished label run that asked a PRLL task:
+        the settings a labelling round extends its labels with (None when no such run is recorded)."""
+        row = self.con.execute(
+            f"SELECT config FROM runs WHERE stage = '{Stage.LABEL}' AND status IN ('ok', 'incomplete') "
+            "AND json_extract_string(config, '$.teacher_name') = ? "
+            "AND (list_contains(json_extract_string(config, '$.tasks[*]'), 'suggest') "
+            "OR list_contains(json_extract_string(config, '$.tasks[*]'), 'prefer')) "
+            "ORDER BY started_at DESC LIMIT 1", [teacher]).fetchone()
+        if row is None:
+            return None
+        config = json.loads(row[0])
+        return {k: config[k] for k in ("gate", "k", "preferences") if k in config}

@@ -1,0 +1,173 @@
+"""The headline: does the guidance make a better driver? Methods ranked by env return, each judged against its
+backbone's baseline; in full for report.md and docs/results.md, compact for the README."""
+
+from __future__ import annotations
+
+from labels.vocab import EVAL_RANGES
+from pipeline import methods as registry
+from pipeline.report import stats
+from pipeline.report.collect import baselines, compare, derive, guidance_settings, road_progress
+from pipeline.report.tables import SHORT_ACTIONS, mix_text, plus_minus
+from pipeline.stages.evaluate import normalised_score, policy_label
+
+HEADLINE = "## Does the guidance make a better driver?"
+_INTRO = (
+    "Ranked by **env return** (highway-env's own reward: speed, right lane, no crash; no guidance term), "
+    "mean ± sample std over training seeds, its IQM with a 95% stratified bootstrap interval (rliable), "
+    "the normalised score (0 = always SLOWER, 1 = the rules teacher via its labels, on the same seeds), "
+    "with SR, speed and distance beside it. *Env steps*: what a row cost in total, its training plus, for a "
+    "row trained from labels, the rollout steps behind them and the baseline that rolled them out. Reference "
+    "drivers ran on the same seeds; always SLOWER is the yardstick the paper's SR alone cannot see.")
+_JUDGED_BY = (
+    "A method is **better** (or **worse**) than its baseline only when the 95% interval of the IQM difference over "
+    "training seeds excludes 0, *a near call* when that interval ends within "
+    f"{stats.NEAR_CALL} of 0 (about what the bootstrap alone moves it); P(improvement) is the probability "
+    "that a seed of the method beats a seed of the baseline. "
+    "SR *beyond the spread*: the gap of the means exceeds the sum of the two standard deviations.")
+
+
+def headline(data: dict) -> list[str]:
+    """The table users come for: methods ranked by env return, SR beside it, references below."""
+    data = derive(data)
+    base_of = baselines(data)
+    lines = [HEADLINE, "", _INTRO, "",
+             f"| method | seeds | env return | IQM [95% CI] | norm | SR % | speed m/s | distance m | SS_min | SS_mean | "
+             f"action mix % ({' / '.join(SHORT_ACTIONS)}) | env steps | vs its backbone's baseline |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines += [_method_row(m, base_of[m["method"]], data) for m in data["methods"]]
+    lines += [_reference_row(r, data) for r in data["references"]]
+    lines += ["", f"{setup_text(data)} {_JUDGED_BY}", ""]
+    lines += _judged_lines(data, base_of)
+    lines += _yardstick_lines(data)
+    lines.append("")
+    return lines
+
+
+def _method_row(m: dict, base: dict | None, data: dict) -> str:
+    vs = verdict(m, base, data["judgements"].get(m["method"])) if base is not None and m is not base else ""
+    iqm = data["iqms"][m["method"]].text() if m["method"] in data["iqms"] else "—"
+    steps = "—" if m.get("env_steps") is None else f"{m['env_steps']:,.0f}"
+    return (f"| {registry.display(m['method'])} | {m['seeds']} | {plus_minus(m['env_return'], m['env_return_std'], 2)} | "
+            f"{iqm} | {norm_text(m['env_return'], data)} | "
+            f"{plus_minus(m['sr'], m['sr_std'])} | {plus_minus(m['mean_speed'], m['mean_speed_std'], 2)} | "
+            f"{plus_minus(m['distance'], m['distance_std'], 0)} | {plus_minus(m['ss_min'], m['ss_min_std'])} | "
+            f"{plus_minus(m['ss_mean'], m['ss_mean_std'], 2)} | {mix_text(m)} | {steps} | {vs} |")
+
+
+def _reference_row(r: dict, data: dict) -> str:
+    return (f"| *{policy_label(r['policy'])}* | — | {r['env_return']:.2f} | | {norm_text(r['env_return'], data)} | "
+            f"{r['sr']:.1f} | {r['mean_speed']:.2f} | "
+            f"{r['distance']:.0f} | {r['ss_min']} | {r['ss_mean']:.2f} | {mix_text(r)} | | |")
+
+
+def setup_text(data: dict) -> str:
+    """What every row ran on: the env, the budget, the evaluation episodes and their seeds, the teacher."""
+    any_m = data["methods"][0]
+    seeds = EVAL_RANGES[(data["run"] or {}).get("eval_seeds", "evaluation")]
+    return (f"{any_m['env_id']}, budget {any_m['timesteps']} env steps per training, {any_m['episodes']} "
+            f"{seeds.name} episodes per policy (seeds {seeds.base}+i, greedy actions), teacher "
+            f"`{next((m['teacher'] for m in data['methods'] if m['teacher']), 'none')}`.")
+
+
+def _judged_lines(data: dict, base_of: dict[str, dict | None]) -> list[str]:
+    """Which methods beat their backbone's baseline, and which have no baseline to be judged against."""
+    lines = []
+    judged = [(m, base_of[m["method"]]) for m in data["methods"]
+              if base_of[m["method"]] is not None and m is not base_of[m["method"]]]
+    unjudged = [m["method"] for m in data["methods"] if base_of[m["method"]] is None]
+    if judged:
+        better = [m for m, base in judged
+                  if (j := data["judgements"].get(m["method"])) is not None and j.verdict == "better"
+                  and m["sr"] >= base["sr"]]
+        if better:
+            named = [m["method"] + (" (a near call)" if data["judgements"][m["method"]].near_call else "") for m in better]
+            lines.append("Methods whose 95% interval of the IQM difference to their backbone's baseline excludes 0 "
+                         f"on the better side, with SR at least the baseline's: {', '.join(named)}.")
+        else:
+            lines.append("**No method beats its backbone's baseline on env return with the 95% interval of the IQM "
+                         "difference above 0 and SR at least the baseline's.** The action mix and the curves below "
+                         "show what each method learnt instead.")
+    if unjudged:
+        lines.append(f"Not judged (no baseline of their backbone in this grid): {', '.join(unjudged)}.")
+    return lines
+
+
+def _yardstick_lines(data: dict) -> list[str]:
+    """The methods above always SLOWER, those not driving down the road, and the guidance settings."""
+    lines = []
+    slower = next((r for r in data["references"] if r["policy"] == "ref:always-slower"), None)
+    if slower is not None:
+        above = [m["method"] for m in data["methods"] if m["env_return"] > slower["env_return"]]
+        lines.append(f"Env return above always SLOWER ({slower['env_return']:.2f}): "
+                     f"{', '.join(above) if above else 'none'}.")
+    astray = [(m, progress) for m in data["methods"] if (progress := road_progress(m)) is not None and progress < 0.5]
+    if astray:
+        lines.append("**Not driving down the road** (distance travelled under half of what the mean speed covers "
+                     "in the time survived: the car turned round or circles, which env return, counting speed "
+                     "along the car's heading, does not see): " + ", ".join(
+                         f"{m['method']} ({100 * p:.0f}%: {m['distance']:.0f} m at {m['mean_speed']:.1f} m/s)"
+                         for m, p in astray) + ".")
+    settings = guidance_settings(data["cells"])
+    if settings:
+        lines.append("Guidance settings, as the cells' configs record them: "
+                     + "; ".join(f"{method}: {text}" for method, text in settings.items()) + ".")
+    return lines
+
+
+def compact_headline(data: dict) -> list[str]:
+    """The README's headline: method, seeds, env return, norm, SR and the verdict in a word; references below."""
+    data = derive(data)
+    base_of = baselines(data)
+    lines = ["| method | seeds | env return | norm | SR % | vs its backbone's baseline |", "|---|---|---|---|---|---|"]
+    for m in data["methods"]:
+        lines.append(f"| {registry.display(m['method'])} | {m['seeds']} | "
+                     f"{plus_minus(m['env_return'], m['env_return_std'], 2)} | {norm_text(m['env_return'], data)} | "
+                     f"{plus_minus(m['sr'], m['sr_std'])} | {short_verdict(m, base_of[m['method']], data)} |")
+    lines += [f"| *{policy_label(r['policy'])}* | — | {r['env_return']:.2f} | {norm_text(r['env_return'], data)} | "
+              f"{r['sr']:.1f} | |" for r in data["references"]]
+    return lines + ["", f"{setup_text(data)} Env return: highway-env's own reward, mean ± std over training seeds; "
+                    "*norm*: 0 = always SLOWER, 1 = the rules teacher via its labels. **Better** or **worse** only "
+                    "where the 95% interval of the IQM difference to the backbone's baseline over training seeds "
+                    "excludes 0."]
+
+
+def short_verdict(m: dict, base: dict | None, data: dict) -> str:
+    """``verdict`` in a few words: blank for a baseline itself, *not judged* without one."""
+    if base is None:
+        return "not judged"
+    if m is base:
+        return ""
+    judgement = data["judgements"].get(m["method"])
+    if judgement is None:
+        return "fewer than two seeds"
+    return _verdict_word(judgement) + (", a near call" if judgement.near_call else "")
+
+
+def norm_text(value: float | None, data: dict) -> str:
+    score = None if value is None else normalised_score(value, *data["anchors"])
+    return "—" if score is None else f"{score:.2f}"
+
+
+def _verdict_word(judgement: stats.Judgement) -> str:
+    word = judgement.verdict
+    return f"**{word}**" if word != "not distinguishable" else word
+
+
+def verdict(m: dict, base: dict, judgement: stats.Judgement | None = None) -> str:
+    """In plain words: does this method make a better driver than the baseline?
+
+    Better or worse only when the 95% interval of the IQM difference over training seeds excludes 0
+    (rliable, pipeline/report/stats.py); SR beside it against the spread of the two standard deviations.
+    """
+    sr = compare(m, base, "sr")
+    if judgement is None:
+        return "fewer than two seeds: cannot tell"
+    d, p = judgement.difference, judgement.improvement
+    head = f"{_verdict_word(judgement)} on env return (IQM difference {d.text()}, P(improvement) {p.text()})"
+    if judgement.near_call:
+        head += f", a near call (the interval ends within {stats.NEAR_CALL} of 0)"
+    if sr["beyond"]:
+        tail = f"SR {'higher' if sr['gap'] > 0 else 'lower'} beyond the spread ({sr['gap']:+.1f} points)"
+    else:
+        tail = f"SR within the spread ({sr['gap']:+.1f} points)"
+    return f"{head}; {tail}"

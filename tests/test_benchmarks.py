@@ -1,0 +1,82 @@
+"""The benchmark scripts of ``make bench`` at tiny budgets (``--smoke``), in-process: they run and
+print their ratio lines, so a change elsewhere cannot break them unnoticed.
+
+Their numbers mean nothing at these budgets and no time is asserted; sim_speed's exit code still
+says whether the fast core gave stock highway-env's trajectories and weights.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import random
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+RATIO = r"\d+\.\d+"
+
+
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(f"benchmarks_{name}", BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(autouse=True)
+def _global_state_kept():
+    """The scripts set the global RNGs SB3 draws from and torch's threads: put them back for the next test."""
+    import torch
+
+    saved = torch.get_rng_state(), np.random.get_state(), random.getstate(), torch.get_num_threads()
+    yield
+    torch.set_rng_state(saved[0])
+    np.random.set_state(saved[1])
+    random.setstate(saved[2])
+    torch.set_num_threads(saved[3])
+
+
+def _fake_encode(self, texts):
+    """Unit vectors from a hash of each text: the label stage's similarity path without loading MiniLM (~12 s)."""
+    rows = [np.random.default_rng(int.from_bytes(hashlib.blake2b(t.encode(), digest_size=8).digest(), "little"))
+            .normal(size=384) for t in texts]
+    vecs = np.asarray(rows, dtype=np.float32).reshape(len(texts), 384)
+    return vecs / np.linalg.norm(vecs, axis=1, keepdims=True).clip(1e-12)
+
+
+def test_sim_speed_smoke(capsys):
+    assert _script("sim_speed").main(["--smoke"]) == 0  # trajectories and weights identical
+    out = capsys.readouterr().out
+    assert re.search(rf"^PPO training, highway-fast-v0: .* {RATIO}x .*weights identical", out, re.M)
+    assert re.search(rf"^highway-fast-v0: simulator fast / stock {RATIO}x over 1 episodes of a PPO policy .*"
+                     "trajectories identical", out, re.M)
+    assert "profile of 1 fast highway-fast-v0 episodes" in out and "ncalls" in out
+    assert re.search(rf"^highway-fast-v0: simulator fast / stock {RATIO}x over 1 fixed-action episodes .*"
+                     "trajectories identical", out, re.M)
+
+
+def test_bench_smoke(capsys, monkeypatch):
+    from labels.similarity import SentenceEncoder
+
+    monkeypatch.setattr(SentenceEncoder, "encode", _fake_encode)
+    _script("bench").main(["--smoke"])
+    out = capsys.readouterr().out
+    assert "policy observation scene" in out  # the stages' default: the policies predict on what they trained on
+    for line in (rf"\(a\) rollout stage / bare env\+predict loop, steps/s:  {RATIO}  \(median of 1 rounds",
+                 rf"\(b\) retrain with il\+rs guidance / plain SB3 PPO, steps/s:  {RATIO}  \(median of 1 rounds",
+                 rf"    accounting: guidance code \d+ us per step, env step {RATIO} ms; implied ratio {RATIO}",
+                 rf"\(d\) retrain prll-pr / plain SB3 PPO, steps/s:  {RATIO}  \(median of 1 rounds",
+                 rf"\(c\) label hit rate during an il retrain:  {RATIO}%  over \d+ distinct keys seen, \d+ keys labelled"):
+        assert re.search("^" + line, out, re.M), line
+
+
+def test_label_throughput_smoke(capsys):
+    _script("label_throughput").main(["--smoke"])
+    out = capsys.readouterr().out
+    assert re.search(rf"^label throughput: .* achieved / ideal = {RATIO} .*; 0 failed, 32 of 32 stored$", out, re.M)
+    assert re.search(rf"^joint mode for 4 states: \d+ calls instead of \d+ \({RATIO}x\), \d+ prompt tokens instead of "
+                     rf"\d+ \({RATIO}x\)$", out, re.M)
