@@ -104,7 +104,7 @@ readme: setup
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(LLMPPO) report $(foreach e,$(README_EXPERIMENTS),--experiment $(e)) \
 		--out reports --readme docs/results.md
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(LLMPPO) report --experiment $(HEADLINE_EXPERIMENT) \
-		--out reports/$(HEADLINE_EXPERIMENT) --readme README.md
+		--out reports/$(HEADLINE_EXPERIMENT) --readme README.md --full-results docs/results.md
 
 # the default suite on both cores (pytest-xdist); TEST_JOBS=0 runs it in one process
 TEST_JOBS ?= 2

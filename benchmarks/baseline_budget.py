@@ -35,7 +35,7 @@ def main() -> None:
         venv = make_vec_env(args.env, n_envs=1, seed=seed, max_steps=EPISODE_STEPS, sim=args.sim)
         model = make_ppo(venv, seed=seed)
         curve = LearningCurve(lambda: make_env(args.env, EPISODE_STEPS, sim=args.sim), args.every, args.episodes,
-                              seed_base=VALIDATION.base)
+                              seeds=VALIDATION)
         model.learn(args.timesteps, callback=[curve])
         curves[seed] = curve.points
         print(f"seed {seed}: {args.timesteps} steps in {time.time() - started:.0f} s", flush=True)

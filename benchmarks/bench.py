@@ -84,7 +84,7 @@ def bench_rollout(env_id: str, rounds: int, episodes: int, policy_obs: str) -> l
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(rounds):
             eps = range(r * episodes, (r + 1) * episodes)
-            model.set_random_seed(cfg.seed * 1_000_003 + eps.start)  # the same actions as the stage
+            model.set_random_seed(rollout.part_seed(cfg.seed, eps.start))  # the same actions as the stage
             t = time.perf_counter()
             n_bare = bare_loop(model, env_id, eps, policy_obs)
             t_bare = time.perf_counter() - t

@@ -21,7 +21,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from pipeline import defaults  # noqa: E402
+from pipeline import cards, defaults  # noqa: E402
 from pipeline.infra.common import Artifacts  # noqa: E402
 from pipeline.records import Store  # noqa: E402
 from pipeline.report import stats  # noqa: E402
@@ -44,7 +44,7 @@ def pairs(rows: list[dict], experiment: str) -> tuple[dict[str, list[tuple[dict,
     several experiments hold the same 1-env training (an adopted model), the first by name is its twin."""
     ones = {}
     for r in rows:
-        if json.loads(r["config"])["training"].get("n_envs", 1) == 1:
+        if cards.recorded(json.loads(r["config"])["training"], "n_envs") == 1:
             ones.setdefault(twin_key(r["config"]), r)
     found: dict[str, list[tuple[dict, dict]]] = {}
     alone = []
@@ -86,7 +86,7 @@ def main() -> int:
         columns, values = store.query(CELLS)
     rows = [dict(zip(columns, v)) for v in values]
     found, alone = pairs(rows, args.experiment)
-    ns = {json.loads(b["config"])["training"].get("n_envs", 1) for cells in found.values() for _, b in cells}
+    ns = {cards.recorded(json.loads(b["config"])["training"], "n_envs") for cells in found.values() for _, b in cells}
     if len(ns) != 1:
         print(f"error: {args.experiment} has cells at n_envs {sorted(ns) or 'none'} with 1-env twins; want one N",
               file=sys.stderr)

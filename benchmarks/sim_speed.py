@@ -146,7 +146,7 @@ def _verdict(ratio: float, floor: float, checked: bool = True) -> str:
     return f"(floor {floor}x{'' if ratio >= floor else ', UNDER IT'})"
 
 
-def main(argv: list[str] | None = None) -> int:
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--env", default=PAPER_ENV, choices=SUPPORTED_ENVS,
                     help=f"env of the PPO, policy and profile parts (default {PAPER_ENV})")
@@ -163,6 +163,11 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.smoke:
         vars(args).update(SMOKE)
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
     floors = not args.smoke
     env = args.env
     failed = False

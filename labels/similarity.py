@@ -33,7 +33,7 @@ class SentenceEncoder:
             os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
             os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
             os.environ.setdefault("TRANSFORMERS_VERBOSITY", "error")
-            import torch
+            import torch  # here: torch and MiniLM load only when a PRLL task embeds sentences (7-16 s)
 
             torch.set_num_threads(1)  # faster than 2 for MiniLM on this machine
             try:

@@ -95,11 +95,25 @@ def _check_disjoint() -> None:
 _check_disjoint()
 
 
+# ---------------------------------------------------------------- the training backbones
+PPO, DQN, SAC = "ppo", "dqn", "sac"
+BACKBONE_ACTIONS = {PPO: "discrete", DQN: "discrete", SAC: "continuous"}
+"""The backbones a policy trains on (``--algo``) and the action space of each: discrete is highway-env's
+DiscreteMetaAction (the five meta-actions), continuous its ContinuousAction."""
+BACKBONES = tuple(BACKBONE_ACTIONS)
+DEFAULT_BACKBONE = PPO
+ON_POLICY_BACKBONES = (PPO,)
+"""Backbones that collect ``n_steps`` per env before an update, so ``n_steps`` must split over the envs."""
+
+
 # ---------------------------------------------------------------- the protocol's envs
-SUPPORTED_ENVS = ("highway-v0", "highway-fast-v0")
-LANES = {"highway-v0": 4, "highway-fast-v0": 3}
+HIGHWAY, HIGHWAY_FAST = "highway-v0", "highway-fast-v0"
+SUPPORTED_ENVS = (HIGHWAY, HIGHWAY_FAST)
+LANES = {HIGHWAY: 4, HIGHWAY_FAST: 3}
 """Lanes of each env's road (stock highway-env configs): the captioner needs them to read an observation."""
-DEFAULT_ENV = "highway-v0"
+PAPER_ENV = HIGHWAY
+"""The env of the LLM-PPO Driver paper's Table 1."""
+DEFAULT_ENV = PAPER_ENV
 """The paper's env, for every stage and for the results; highway-fast-v0 stays available."""
 EPISODE_STEPS = 30
 """Policy steps per episode at most: the paper's protocol."""
@@ -108,12 +122,15 @@ DEFAULT_SIM = "fast"
 GRANULARITIES = ("coarse", "fine")
 DEFAULT_GRANULARITY = "coarse"
 """The caption granularity every stage uses unless told otherwise (``--granularity``)."""
-POLICY_OBSERVATIONS = ("kinematics", "scene")
+KINEMATICS, SCENE = "kinematics", "scene"
+POLICY_OBSERVATIONS = (KINEMATICS, SCENE)
 """What a policy sees (``--policy-obs``): highway-env's Kinematics observation, or ``scene``: the same
 observation plus the captioner's slots of it (labels/caption/scene.py ``scene_vector``), what the teacher saw."""
-DEFAULT_POLICY_OBS = "scene"
+DEFAULT_POLICY_OBS = SCENE
 """Chosen on the validation seeds (docs/experiments.md). A model's card names its observation only when it
 is not Kinematics, so Kinematics models keep their identities."""
+UNRECORDED_POLICY_OBS = KINEMATICS
+"""What a model, a run or a rollout that records no policy observation saw (all of them before the setting)."""
 KINEMATICS_SHAPE = (5, 5)
 """highway-env's Kinematics observation: the ego and its 4 nearest vehicles, 5 features each."""
 KINEMATICS_SIZE = KINEMATICS_SHAPE[0] * KINEMATICS_SHAPE[1]

@@ -11,8 +11,23 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from labels.table import MISS_POLICIES
 from pipeline import methods
 from pipeline.infra.common import Artifacts, BadInput, file_sha256, versions
+
+UNRECORDED = {"on_miss": MISS_POLICIES[0], "kick_final": 0.0, "n_envs": 1}
+"""Settings an identity (or a run's config) leaves out at these values: the behaviour before each setting
+existed, so the models and runs from before it stay valid."""
+
+
+def omit_unrecorded(d: dict) -> dict:
+    """``d`` without the settings that are at their ``UNRECORDED`` value."""
+    return {k: v for k, v in d.items() if not (k in UNRECORDED and v == UNRECORDED[k])}
+
+
+def recorded(d: dict, name: str):
+    """A setting of a recorded identity or config, its ``UNRECORDED`` value where it is left out."""
+    return d.get(name, UNRECORDED.get(name))
 
 
 def baseline_identity(*, env_id: str, timesteps: int, seed: int, max_steps: int, algo: str, algo_config,
@@ -21,7 +36,7 @@ def baseline_identity(*, env_id: str, timesteps: int, seed: int, max_steps: int,
     trained before the setting existed stay valid)."""
     return ({"method": "baseline", "env_id": env_id, "timesteps": timesteps, "seed": seed, "max_steps": max_steps,
              algo: algo_config.to_dict()} | methods.algo_identity(algo) | policy_obs_identity
-            | ({"n_envs": n_envs} if n_envs != 1 else {}))
+            | omit_unrecorded({"n_envs": n_envs}))
 
 
 def model_card(*, name: str, training: dict, teacher: str | None, labels_digest: str | None, path: Path,

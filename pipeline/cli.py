@@ -21,8 +21,8 @@ from typing import Annotated, Optional
 import click
 import typer
 
-from labels.store import BadQueryError, BadStoreError, ReadOnlyQueryError, StoreBusyError, StoreError
-from labels.store.errors import BadSettingError
+from labels.store.errors import BadQueryError, BadSettingError, BadStoreError, ReadOnlyQueryError, StoreBusyError, StoreError
+from labels.table import MISS_POLICIES
 from labels.teachers.prompts import DEFAULT_PROMPT_SET
 from labels.vocab import (
     CURVE,
@@ -33,6 +33,7 @@ from labels.vocab import (
     EPISODE_STEPS,
     EVALUATION,
     POLICY_OBSERVATIONS,
+    PPO,
     SUPPORTED_ENVS,
     VALIDATION,
 )
@@ -42,11 +43,7 @@ from pipeline.infra.common import Artifacts, BadInput
 from pipeline.infra.llm_server import DEFAULT_PORT as LLM_PORT
 from pipeline.infra.llm_server import DEFAULT_PROMPTS as LLM_PROMPTS
 from pipeline.infra.llm_server import LlmServerConfig, LlmServerError
-from pipeline.infra.results_io import ResultsConfig
-from pipeline.infra.results_io import export as export_results
-from pipeline.infra.results_io import import_ as import_results
 from pipeline.methods import ALGOS, DEFAULT_ALGO, METHOD_NAMES
-from pipeline.records import Store
 from pipeline.stages import shuffle
 
 try:  # Typer 0.29 vendors click as typer._click; earlier ones use the installed click
@@ -107,7 +104,7 @@ def rollout(
 
     run(RolloutConfig(home=str(home), env_id=env, timesteps=timesteps, episodes=episodes, seed=seed,
                       max_steps=max_steps, deterministic=deterministic, granularity=granularity, sim=sim,
-                      policy_obs=policy_obs, n_envs=defaults.n_envs_of("ppo", n_envs)), log=err)
+                      policy_obs=policy_obs, n_envs=defaults.n_envs_of(PPO, n_envs)), log=err)
 
 
 @app.command()
@@ -217,7 +214,7 @@ def retrain(
     jobs: Annotated[int, typer.Option(envvar="LLMPPO_JOBS", help="Methods trained side by side (processes).")] = 1,
     force: Annotated[bool, typer.Option(help="Train even if an up-to-date model exists.")] = False,
     sim: Sim = DEFAULT_SIM,
-    on_miss: OnMiss = "none",
+    on_miss: OnMiss = MISS_POLICIES[0],
     policy_obs: PolicyObs = DEFAULT_POLICY_OBS,
     n_envs: NEnvs = None,
 ) -> None:
@@ -249,7 +246,7 @@ def rounds(
     teacher: Annotated[str, typer.Option("--teacher", help="rules, or http:<model> (the server at --base-url).")] = "rules",
     base_url: Annotated[Optional[str], typer.Option(envvar="LLMPPO_BASE_URL", help="The http teacher's server, including /v1.")] = None,
     granularity: Granularity = DEFAULT_GRANULARITY,
-    on_miss: OnMiss = "none",
+    on_miss: OnMiss = MISS_POLICIES[0],
     training_misses: Annotated[bool, typer.Option(help="Also label the states each round's training found no label for.")] = True,
     name: Annotated[Optional[str], typer.Option("--name", help="Series name (rounds.series); default <method>-<granularity>-s<seed> (<method>-<algo>-... off PPO).")] = None,
     sim: Sim = DEFAULT_SIM,
@@ -323,7 +320,7 @@ def experiment(
     granularity: Granularity = DEFAULT_GRANULARITY,
     sim: Sim = DEFAULT_SIM,
     jobs: Annotated[int, typer.Option(envvar="LLMPPO_JOBS", help="Cells trained side by side (processes; with --backend ray and no address, the local Ray's CPUs).")] = defaults.JOBS,
-    on_miss: OnMiss = "none",
+    on_miss: OnMiss = MISS_POLICIES[0],
     backend: Backend = defaults.BACKEND,
     ray_address: RayAddress = None,
     policy_obs: PolicyObs = DEFAULT_POLICY_OBS,
@@ -363,14 +360,16 @@ def report(
     experiment: Annotated[Optional[list[str]], typer.Option("--experiment", envvar="LLMPPO_EXPERIMENT", help="Experiment to report on (default main); repeat for more: the first goes to OUT/report.md, the others to OUT/<name>/report.md.")] = None,
     out: Annotated[Path, typer.Option("--out", help="Folder for report.md and the PNG figures.")] = Path("reports"),
     readme: Annotated[Optional[Path], typer.Option("--readme", help="Also rewrite this README's results section (between its results markers).")] = None,
+    full_results: Annotated[Optional[Path], typer.Option("--full-results", help="With --readme: write the section compact (the headline per experiment) and link to this file for the full tables (make readme: docs/results.md).")] = None,
 ) -> None:
     """Write reports/report.md and figures from the store: Table 1 beside the paper, learning
     curves, sample efficiency, sweeps, the PRLL ablation and the teacher cost. Trains nothing."""
-    from pipeline.report.markdown import ReportConfig, run
+    from pipeline.report.markdown import ReportConfig, run  # here: rliable, scipy and matplotlib (--help stays fast)
 
     names = _split(experiment) or ["main"]
     run(ReportConfig(home=str(home), experiment=names[0], also=names[1:], out=str(out),
-                     readme=str(readme) if readme else None), log=err)
+                     readme=str(readme) if readme else None,
+                     full_results=str(full_results) if full_results else None), log=err)
 
 
 results_app = typer.Typer(help="Move an experiment's finished results between homes (a small JSON file).",
@@ -385,7 +384,9 @@ def results_export(
     out: Annotated[Path, typer.Option("--out", help="Results file to write.")] = Path("results/main.json"),
 ) -> None:
     """Write an experiment's cells, learning curves and evaluations (no models) to a JSON file."""
-    export_results(ResultsConfig(home=str(home), experiment=experiment, path=str(out)), log=err)
+    from pipeline.infra.results_io import ResultsConfig, export  # here: it opens the store (duckdb, 0.3 s)
+
+    export(ResultsConfig(home=str(home), experiment=experiment, path=str(out)), log=err)
 
 
 @results_app.command("import")
@@ -394,7 +395,9 @@ def results_import(
     home: Home = Path(defaults.HOME),
 ) -> None:
     """Add an exported experiment to this home; `llmppo experiment` then skips its finished cells."""
-    import_results(ResultsConfig(home=str(home), path=str(path)), log=err)
+    from pipeline.infra.results_io import ResultsConfig, import_  # here: it opens the store (duckdb, 0.3 s)
+
+    import_(ResultsConfig(home=str(home), path=str(path)), log=err)
 
 
 llm_app = typer.Typer(help="A real LLM teacher on this machine: llama.cpp's server with Gemma 3 270M (make llm-server).",
@@ -464,6 +467,8 @@ def sql(
     """
     if format not in ("table", "csv", "json"):
         raise BadInput(f"unknown format {format!r}; use table, csv or json")
+    from pipeline.records import Store  # here: duckdb and pyarrow (0.3 s; --help stays fast)
+
     art = Artifacts(home)
     with Store(art.store, sandbox=True) as store:
         store.attach_trajectories(art.trajectories)

@@ -5,6 +5,7 @@ a few of them in its own syntax; tests/pipeline/test_defaults.py fails when they
 """
 
 from labels.teachers.preferences import DEFAULT_PREFERENCE
+from labels.vocab import DQN, PPO, SAC
 
 HOME = "artifacts"
 """The artifacts folder every command uses without ``--home`` or ``LLMPPO_HOME`` (the Makefile's ``LLMPPO_HOME``)."""
@@ -69,7 +70,7 @@ KICK_WARMUP = 0.08
 """bc+ppo: the share of the training budget spent on value-only updates first (2000 of 25000 steps), counted
 in the budget."""
 
-N_ENVS = {"ppo": 2, "dqn": 1, "sac": 1}
+N_ENVS = {PPO: 2, DQN: 1, SAC: 1}
 """Envs a training of each backbone steps at once unless ``--n-envs`` says otherwise, as RL Zoo
 keeps ``n_envs`` among each algorithm's hyperparameters. Above 1, PPO's rollout per env shrinks
 so that an update still sees ``PPOConfig.n_steps`` steps (DQN and SAC take that many more

@@ -20,8 +20,8 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 from labels.teachers.base import PRLL_TASKS, TASKS
+from labels.vocab import BACKBONE_ACTIONS, BACKBONES, DEFAULT_BACKBONE, PPO
 from pipeline.infra.common import BadInput
-from trainer.guidance.wrappers import CriticShaping, ImitationBonus, PreferenceReward, SimilarityReward
 
 
 @dataclass(frozen=True)
@@ -40,30 +40,36 @@ class Term:
     """``wrap(cfg, table)`` -> a function env -> wrapped env (reward-side terms)."""
     loss: bool = False
     """True when the term lives in the loss (PRLLPPO's regulariser), not in the reward."""
-    algos: tuple[str, ...] = ("ppo", "dqn", "sac")
+    algos: tuple[str, ...] = BACKBONES
     """Backbones it is defined on (see ``ALGOS``)."""
     gated: bool = False
     """PRLL's terms: asked (``llmppo label``) and applied (retrain) only at states inside the critical-step
     gate. The others need their labels at every state."""
 
 
+# The wrappers are imported where a method is built: they import gymnasium (0.1 s), and the CLI reads this
+# registry for its --help.
 def _imitation(cfg, table):
+    from trainer.guidance.wrappers import ImitationBonus
 
     return lambda env: ImitationBonus(env, table, cfg.timesteps, cfg.beta, cfg.alpha, cfg.beta_schedule,
                                       cfg.beta_final)
 
 
 def _shaping(cfg, table):
+    from trainer.guidance.wrappers import CriticShaping
 
     return lambda env: CriticShaping(env, table, cfg.timesteps, cfg.shaping_gamma)
 
 
 def _ellm(cfg, table):
+    from trainer.guidance.wrappers import SimilarityReward
 
     return lambda env: SimilarityReward(env, table, cfg.timesteps, cfg.ellm_weight, cfg.ellm_threshold)
 
 
 def _preference(cfg, table):
+    from trainer.guidance.wrappers import PreferenceReward
 
     return lambda env: PreferenceReward(env, table, cfg.timesteps, cfg.sigma)
 
@@ -71,7 +77,7 @@ def _preference(cfg, table):
 # LLM-PPO Driver's terms are defined on the five meta-actions (an expert action, a score per
 # action); PRLL's and ELLM's reach SAC's continuous actions through the action captioner
 # (labels/caption/action.py), as PRLL ran its own method on SAC.
-DISCRETE = ("ppo", "dqn")
+DISCRETE = tuple(b for b, actions in BACKBONE_ACTIONS.items() if actions == "discrete")
 TERMS = {
     t.name: t
     for t in (
@@ -82,9 +88,9 @@ TERMS = {
         Term("preference", ("prefer",), ("sigma", "preference"), {"sigma": "sigma"}, wrap=_preference, gated=True),
         Term("ellm", ("suggest",), ("ellm_weight", "ellm_threshold"),
              {"ellm_weight": "ellm_weight", "ellm_threshold": "ellm_threshold"}, wrap=_ellm),
-        Term("clone", ("expert",), (), algos=("ppo",)),
+        Term("clone", ("expert",), (), algos=(PPO,)),
         Term("kickstart", ("expert",), ("kick_lambda", "kick_final", "kick_warmup"),
-             {"kick_lambda": "kick_lambda", "kick_final": "kick_final", "kick_warmup": "kick_warmup"}, algos=("ppo",)),
+             {"kick_lambda": "kick_lambda", "kick_final": "kick_final", "kick_warmup": "kick_warmup"}, algos=(PPO,)),
     )
 }
 
@@ -102,12 +108,10 @@ class Algo:
 ALGOS: dict[str, Algo] = {
     a.name: a
     for a in (
-        Algo("ppo", "PPO", "discrete"),
-        Algo("dqn", "DQN", "discrete"),
-        Algo("sac", "SAC", "continuous"),
+        Algo(name, name.upper(), actions) for name, actions in BACKBONE_ACTIONS.items()
     )
 }
-DEFAULT_ALGO = "ppo"
+DEFAULT_ALGO = DEFAULT_BACKBONE
 
 
 @dataclass(frozen=True)

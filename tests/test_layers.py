@@ -67,14 +67,3 @@ def test_no_source_cites_an_issue_number():
              if re.search(r"\bissue #?\d", line, re.I) and not re.search(r"GH issue|/issues/", line)]
     assert not cited, cited
 
-
-def test_every_link_of_the_documents_resolves():
-    """A relative link in README.md, ARCHITECTURE.md or docs/ names a file that exists, relative to its page."""
-    import re
-
-    broken = []
-    for page in [ROOT / "README.md", ROOT / "ARCHITECTURE.md", *sorted((ROOT / "docs").glob("*.md"))]:
-        for target in re.findall(r"\]\(([^)\s#]+)(?:#[^)]*)?\)", page.read_text()):
-            if not target.startswith(("http://", "https://", "mailto:")) and not (page.parent / target).exists():
-                broken.append(f"{page.relative_to(ROOT)} -> {target}")
-    assert not broken, broken

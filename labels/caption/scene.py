@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import re
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
@@ -158,22 +158,23 @@ def kinematics(obs: np.ndarray) -> np.ndarray:
     return np.asarray(obs).reshape(-1)[: vocab.KINEMATICS_SIZE]
 
 
-def extract_features(obs: np.ndarray, lanes_count: int) -> SceneFeatures:
-    """Discretise one Kinematics observation (5 x 5, flattened 25 floats, or a scene vector's head)."""
-    rows = np.asarray(kinematics(obs), dtype=np.float64).reshape(-1, vocab.KINEMATICS_SHAPE[1])
-    y_range_m = LANE_WIDTH_M * lanes_count
-    ego = rows[0]
-    ego_y_m = ego[2] * y_range_m
-    lane = int(min(max(round(ego_y_m / LANE_WIDTH_M), 0), lanes_count - 1))
-    speed = float(ego[3] * VX_RANGE_MPS)
-    speed_band = "slow" if speed < SPEED_SLOW_MPS else ("moderate" if speed < SPEED_FAST_MPS else "fast")
+@dataclass
+class _Neighbours:
+    """What the observation's other rows say per relative lane (-1 left, 0 own, 1 right)."""
 
-    # per relative lane: nearest car ahead (gap, closing), nearest behind (gap, closing), flags
-    ahead: dict[int, tuple[float, float]] = {}
-    behind: dict[int, tuple[float, float]] = {}
-    beside: set[int] = set()
-    cut_in: set[int] = set()
-    merging: set[int] = set()
+    ahead: dict[int, tuple[float, float]] = field(default_factory=dict)
+    """Nearest car ahead: (gap [m], closing speed [m/s], positive when we are catching up)."""
+    behind: dict[int, tuple[float, float]] = field(default_factory=dict)
+    """Nearest car behind: (gap [m], closing speed [m/s], positive when it is catching up with us)."""
+    beside: set[int] = field(default_factory=set)
+    cut_in: set[int] = field(default_factory=set)
+    merging: set[int] = field(default_factory=set)
+
+
+def _neighbours(rows: np.ndarray, ego_y_m: float, y_range_m: float, lane: int) -> _Neighbours:
+    """Per relative lane: nearest car ahead (gap, closing), nearest behind (gap, closing), flags."""
+    ego = rows[0]
+    n = _Neighbours()
     for row in rows[1:]:
         if row[0] < 0.5:
             continue
@@ -184,49 +185,63 @@ def extract_features(obs: np.ndarray, lanes_count: int) -> SceneFeatures:
         lateral = float((row[4] + ego[4]) * VX_RANGE_MPS)  # its own lateral speed, + towards the right
         if rel in (-2, 2):
             if BESIDE_BEHIND_M < dx < CUT_IN_AHEAD_M and -np.sign(rel) * lateral > CUT_IN_LATERAL_MPS:
-                merging.add(rel // 2)
+                n.merging.add(rel // 2)
             continue
         if rel not in (-1, 0, 1):
             continue
         if rel == 0 and 0 < dx < CUT_IN_AHEAD_M and abs(lateral) > CUT_IN_LATERAL_MPS:
-            merging.add(int(np.sign(lateral)))  # the car ahead is leaving into that side lane
+            n.merging.add(int(np.sign(lateral)))  # the car ahead is leaving into that side lane
         if rel != 0 and BESIDE_BEHIND_M < dx < BESIDE_AHEAD_M:
-            beside.add(rel)
+            n.beside.add(rel)
         elif dx > 0:
             gap = dx - VEHICLE_LENGTH_M
-            if rel not in ahead or gap < ahead[rel][0]:
-                ahead[rel] = (gap, closing)
+            if rel not in n.ahead or gap < n.ahead[rel][0]:
+                n.ahead[rel] = (gap, closing)
             if rel != 0 and dx < CUT_IN_AHEAD_M and -rel * lateral > CUT_IN_LATERAL_MPS:
-                cut_in.add(rel)
+                n.cut_in.add(rel)
         elif rel != 0:
             gap = -dx - VEHICLE_LENGTH_M
-            if rel not in behind or gap < behind[rel][0]:
-                behind[rel] = (gap, -closing)  # positive when it is catching up with us
+            if rel not in n.behind or gap < n.behind[rel][0]:
+                n.behind[rel] = (gap, -closing)  # positive when it is catching up with us
+    return n
 
-    def view(rel: int) -> LaneView:
-        if not 0 <= lane + rel < lanes_count:
-            return LaneView(exists=False)
-        gap_band = ttc = "none"
-        short = False
-        if rel in ahead:
-            gap, closing = ahead[rel]
-            gap_band, ttc = _gap_band(gap), _ttc_band(gap, closing)
-            short = rel == 0 and gap < HEADWAY_MIN_S * max(speed, 0.0)
-        rear = "none"
-        if rel != 0 and rel in behind:
-            gap, closing = behind[rel]
-            rear = "approaching" if _reaches_within(gap, closing, REAR_TTC_S) else "clear"
-        return LaneView(True, gap_band, ttc, short, rear, rel in beside, rel in cut_in, rel in merging)
 
+def _lane_view(n: _Neighbours, rel: int, lane: int, lanes_count: int, speed: float) -> LaneView:
+    """The lane at ``rel`` from ours, banded."""
+    if not 0 <= lane + rel < lanes_count:
+        return LaneView(exists=False)
+    gap_band = ttc = "none"
+    short = False
+    if rel in n.ahead:
+        gap, closing = n.ahead[rel]
+        gap_band, ttc = _gap_band(gap), _ttc_band(gap, closing)
+        short = rel == 0 and gap < HEADWAY_MIN_S * max(speed, 0.0)
+    rear = "none"
+    if rel != 0 and rel in n.behind:
+        gap, closing = n.behind[rel]
+        rear = "approaching" if _reaches_within(gap, closing, REAR_TTC_S) else "clear"
+    return LaneView(True, gap_band, ttc, short, rear, rel in n.beside, rel in n.cut_in, rel in n.merging)
+
+
+def extract_features(obs: np.ndarray, lanes_count: int) -> SceneFeatures:
+    """Discretise one Kinematics observation (5 x 5, flattened 25 floats, or a scene vector's head)."""
+    rows = np.asarray(kinematics(obs), dtype=np.float64).reshape(-1, vocab.KINEMATICS_SHAPE[1])
+    y_range_m = LANE_WIDTH_M * lanes_count
+    ego = rows[0]
+    ego_y_m = ego[2] * y_range_m
+    lane = int(min(max(round(ego_y_m / LANE_WIDTH_M), 0), lanes_count - 1))
+    speed = float(ego[3] * VX_RANGE_MPS)
+    speed_band = "slow" if speed < SPEED_SLOW_MPS else ("moderate" if speed < SPEED_FAST_MPS else "fast")
+    n = _neighbours(rows, ego_y_m, y_range_m, lane)
     return SceneFeatures(
         lanes_count=lanes_count,
         lane=lane,
         speed_band=speed_band,
         speed_mps=int(5 * round(speed / 5)),
         changing_lanes=abs(float(ego[4] * VX_RANGE_MPS)) > CHANGING_LATERAL_MPS,
-        own=view(0),
-        left=view(-1),
-        right=view(1),
+        own=_lane_view(n, 0, lane, lanes_count, speed),
+        left=_lane_view(n, -1, lane, lanes_count, speed),
+        right=_lane_view(n, 1, lane, lanes_count, speed),
     )
 
 

@@ -11,7 +11,7 @@ from dataclasses import asdict, is_dataclass
 from pathlib import Path
 
 from labels.store.connection import PART_GLOB, RUN_DIR_PREFIX, TRAJECTORY_PARTS
-from labels.vocab import GRANULARITIES, SIMS, SUPPORTED_ENVS
+from labels.vocab import GRANULARITIES, ON_POLICY_BACKBONES, SIMS, SUPPORTED_ENVS
 
 PACKAGES = ("llm-ppo-driver", "highway-env", "gymnasium", "stable-baselines3", "torch", "duckdb", "pyarrow", "numpy")
 
@@ -197,5 +197,5 @@ def check_n_envs(n_envs: int, algos: list[str], n_steps: int) -> None:
     rollout is n_steps / n_envs, so an update sees as many steps as with 1)."""
     if n_envs < 1:
         raise BadInput(f"--n-envs must be at least 1, got {n_envs}")
-    if "ppo" in algos and n_steps % n_envs:
+    if set(algos) & set(ON_POLICY_BACKBONES) and n_steps % n_envs:
         raise BadInput(f"--n-envs must divide PPO's n_steps ({n_steps}), got {n_envs}")

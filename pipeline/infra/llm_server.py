@@ -23,7 +23,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-import httpx
 
 from pipeline.infra.common import BadInput, file_sha256
 
@@ -230,6 +229,7 @@ def _port_busy(port: int) -> bool:
 
 def models_answer(cfg: LlmServerConfig) -> bool:
     """GET /v1/models answers and lists the model alias (not some other server on the port)."""
+    import httpx  # here: 0.13 s to import, and the CLI imports this module for its --help
 
     try:
         reply = httpx.get(f"{cfg.base_url}/models", timeout=2.0)

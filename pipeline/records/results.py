@@ -10,8 +10,7 @@ import pyarrow as pa
 
 from labels.store.connection import _now, _sql_str
 from labels.store.errors import StoreError
-from pipeline.records.schema import EVALUATION_COLUMNS, ROUND_COLUMNS, Stage
-from trainer.eval.metrics import ACTION_COUNT_COLUMNS
+from pipeline.records.schema import ACTION_COUNT_COLUMNS, EVALUATION_COLUMNS, ROUND_COLUMNS, Stage
 
 PIPELINE_RUNS = f"stage IN ('{Stage.ROLLOUT}', '{Stage.LABEL}') AND status IN ('ok', 'incomplete')"
 """The runs behind a store's trajectories and labels (incomplete: labels stored, some calls failed);

@@ -9,7 +9,10 @@ from __future__ import annotations
 from enum import StrEnum
 
 from labels.store.schema import LABEL_MIGRATIONS, Migration, merge_migrations
-from trainer.eval.metrics import ACTION_COUNT_COLUMNS
+from labels.vocab import ACTION_NAMES
+
+ACTION_COUNT_COLUMNS = tuple(f"n_{name.lower()}" for name in ACTION_NAMES)
+"""The ``evaluations`` columns of an episode's action counts, one per action (labels/vocab.py order)."""
 
 PIPELINE_MIGRATIONS: list[Migration] = [
     (

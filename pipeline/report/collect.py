@@ -9,17 +9,17 @@ from collections import Counter
 
 from labels.caption.scene import SceneFeatures, coarse_slots
 from labels.teachers.gates import DEFAULT_GATE, passes
+from pipeline import cards
 from pipeline import methods as registry
 from pipeline.infra.common import Artifacts, BadInput
 from pipeline.records import Store
+from pipeline.records.schema import ACTION_COUNT_COLUMNS
 from pipeline.report import queries, stats
 from pipeline.report.commands import pipeline_commands
 from pipeline.report.llm import collect_llm
 from pipeline.stages.evaluate import anchors
 from pipeline.stages.experiment import SWEEPABLE
-from pipeline.stages.retrain import IDENTITY_OMITS
 from trainer.envs.factory import POLICY_FREQUENCY
-from trainer.eval.metrics import ACTION_COUNT_COLUMNS
 
 ABLATION = [("prll", "PRLL (PR + RS)"), ("prll-rs", "without PR (prll-rs)"), ("prll-pr", "without RS (prll-pr)"),
             ("baseline", "neither (baseline)")]
@@ -157,7 +157,7 @@ def sweep_points(cells: list[dict]) -> dict[str, dict[str, list[dict]]]:
                 if c["method"] != method or c["setting"] not in (None, setting):
                     continue
                 training = c["config"]["training"]
-                value = c["value"] if c["setting"] == setting else training.get(field_name, IDENTITY_OMITS.get(field_name))
+                value = c["value"] if c["setting"] == setting else cards.recorded(training, field_name)
                 by_value.setdefault(float(value), []).append(c)
             out.setdefault(setting, {})[method] = [
                 {"value": v, "seeds": len(cs), **{k: _mean([c[k] for c in cs]) for k in SWEEP_METRICS},

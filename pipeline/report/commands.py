@@ -5,8 +5,8 @@ from __future__ import annotations
 import json
 
 from labels.teachers.prompts import DEFAULT_PROMPT_SET
-from labels.vocab import DEFAULT_POLICY_OBS
-from pipeline import defaults
+from labels.vocab import DEFAULT_POLICY_OBS, PPO, UNRECORDED_POLICY_OBS
+from pipeline import cards, defaults
 from pipeline import methods as registry
 from pipeline.records import Stage, Store
 from pipeline.report.queries import PIPELINE_RUNS_SQL
@@ -38,11 +38,11 @@ def pipeline_commands(store: Store) -> list[str]:
 
 
 def _rollout_command(c: dict) -> str:
-    seen = c.get("policy_obs", "kinematics")
+    seen = c.get("policy_obs", UNRECORDED_POLICY_OBS)
     return (f"llmppo rollout --env {c['env_id']} --timesteps {c['timesteps']} --episodes {c['episodes']} "
             f"--seed {c['seed']} --granularity {c['granularity']}"
             + (f" --policy-obs {seen}" if seen != DEFAULT_POLICY_OBS else "")
-            + n_envs_option(c.get("n_envs", 1), ["ppo"]))  # the rollout's baseline is PPO
+            + n_envs_option(cards.recorded(c, "n_envs"), [PPO]))  # the rollout's baseline is PPO
 
 
 def _label_command(c: dict) -> str | None:
@@ -76,10 +76,10 @@ def experiment_command(run: dict | None) -> str | None:
     sweeps = " ".join(f"--sweep {k}={','.join(f'{v:g}' for v in vs)}" for k, vs in run.get("sweeps", {}).items())
     seeds = f" --eval-seeds {run['eval_seeds']}" if run.get("eval_seeds", "evaluation") != "evaluation" else ""
     algos = f" --algos {','.join(run['algos'])}" if run.get("algos") else ""
-    seen = run.get("policy_obs", "kinematics")  # runs from before the setting drove on Kinematics
+    seen = run.get("policy_obs", UNRECORDED_POLICY_OBS)
     algos += f" --policy-obs {seen}" if seen != DEFAULT_POLICY_OBS else ""
     algos += f" --teacher {run['teacher']}" if run.get("teacher", "rules") != "rules" else ""
-    algos += n_envs_option(run.get("n_envs", 1), run.get("algos") or [registry.DEFAULT_ALGO])
+    algos += n_envs_option(cards.recorded(run, "n_envs"), run.get("algos") or [registry.DEFAULT_ALGO])
     return (f"llmppo experiment --name {run['name']} --methods {','.join(run['methods'])}{algos}{seeds} "
             f"--seeds {','.join(map(str, run['seeds']))} --env {run['env_id']} --timesteps {run['timesteps']} "
             f"--eval-episodes {run['eval_episodes']} --curve-every {run['curve']['every']} "

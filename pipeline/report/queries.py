@@ -6,7 +6,7 @@ from __future__ import annotations
 from labels.store.connection import _sql_str as _q
 from pipeline.records import Stage, Store
 from pipeline.records.results import PIPELINE_RUNS
-from trainer.eval.metrics import ACTION_COUNT_COLUMNS
+from pipeline.records.schema import ACTION_COUNT_COLUMNS
 
 
 def fetch_rows(store: Store, sql: str) -> list[dict]:

@@ -14,6 +14,8 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
+from rliable import library as rly
+from rliable import metrics
 
 REPS = 2000
 """Bootstrap resamples. Measured on five-seed samples of env return: the end points of a difference's
@@ -43,7 +45,6 @@ def _matrix(scores) -> np.ndarray:
 
 
 def _estimate(scores: tuple, func) -> Interval:
-    from rliable import library as rly
 
     # rliable 1.2's stratified bootstraps draw their indices from numpy's global generator
     # (``np.random.choice`` in ``update_indices``), whatever ``random_state`` says: seed it for the
@@ -62,14 +63,12 @@ def _estimate(scores: tuple, func) -> Interval:
 
 def iqm(scores) -> Interval:
     """IQM of the seeds' scores with its 95% stratified bootstrap interval."""
-    from rliable import metrics
 
     return _estimate((_matrix(scores),), lambda x: np.array([metrics.aggregate_iqm(x)]))
 
 
 def iqm_difference(scores, base) -> Interval:
     """IQM(scores) - IQM(base), each seed sample resampled on its own."""
-    from rliable import metrics
 
     return _estimate((_matrix(scores), _matrix(base)),
                      lambda x, y: np.array([metrics.aggregate_iqm(x) - metrics.aggregate_iqm(y)]))
@@ -77,7 +76,6 @@ def iqm_difference(scores, base) -> Interval:
 
 def probability_of_improvement(scores, base) -> Interval:
     """P(a seed of ``scores`` beats a seed of ``base``) (Mann-Whitney U / (n m)), with its interval."""
-    from rliable import metrics
 
     return _estimate((_matrix(scores), _matrix(base)),
                      lambda x, y: np.array([metrics.probability_of_improvement(x, y)]))

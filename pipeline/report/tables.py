@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from labels.vocab import ACTION_NAMES, CURVE
+from labels.vocab import ACTION_NAMES, CURVE, PAPER_ENV
 from pipeline import methods as registry
 from pipeline.report.collect import ABLATION, backbone_systems, plain_of, sample_efficiency, teacher_cost
 from pipeline.stages.evaluate import PAPER_TABLE1, policy_label
@@ -61,7 +61,7 @@ def table1_lines(data: dict) -> list[str]:
                      f"{r['ss_mean']:.2f} | {r['sr']:.1f} |")
     names = {"baseline": "paper: PPO baseline", "rs": "paper: reward shaping", "il": "paper: imitation"}
     for method, (sr, ss_mean, ss_min) in PAPER_TABLE1.items():
-        lines.append(f"| {names[method]} | highway-v0 | paper's | paper's LLM | 1 | {ss_min} | {ss_mean:.2f} | {sr:.0f} |")
+        lines.append(f"| {names[method]} | {PAPER_ENV} | paper's | paper's LLM | 1 | {ss_min} | {ss_mean:.2f} | {sr:.0f} |")
     lines.append("")
     return lines
 

@@ -26,7 +26,7 @@ import torch
 from labels.caption.scene import Captioner, CaptionerConfig
 from labels.store import StoreError, labels_digest
 from labels.teachers.rules import RULES_VERSION
-from labels.vocab import ACTION_NAMES, DEFAULT_GRANULARITY, EVAL_RANGES
+from labels.vocab import ACTION_NAMES, DEFAULT_GRANULARITY, EVAL_RANGES, PAPER_ENV
 from pipeline import defaults, methods
 from pipeline.infra import backends
 from pipeline.infra.common import (
@@ -39,6 +39,7 @@ from pipeline.infra.common import (
     model_identity,
 )
 from pipeline.records import Store
+from pipeline.records.schema import ACTION_COUNT_COLUMNS
 from trainer.algos.registry import load_model
 from trainer.envs.factory import (
     DEFAULT_ENV,
@@ -241,6 +242,7 @@ def evaluate_policy(cfg: EvaluateConfig, policy: str, run_id: str, expert: dict[
     for env in envs:
         env.close()
     return [{"run_id": run_id, "policy": policy, "env_id": cfg.env_id, "max_steps": cfg.max_steps} | r.row()
+            | dict(zip(ACTION_COUNT_COLUMNS, r.action_counts))
             for r in results]
 
 
@@ -300,7 +302,7 @@ def format_table(rows: list[dict], env_id: str, max_steps: int) -> str:
     paper = "; ".join(f"{m} SR {sr:.0f}% SS_mean {ss:.2f} SS_min {mn}" for m, (sr, ss, mn) in PAPER_TABLE1.items())
     lines.append("(norm = (return - always SLOWER's) / (the rules teacher's via its labels - always SLOWER's): "
                  "0 is braking, 1 the teacher)")
-    lines.append(f"(paper, LLM-PPO Driver Table 1, highway-v0: {paper}. SR% = episodes without a crash; "
+    lines.append(f"(paper, LLM-PPO Driver Table 1, {PAPER_ENV}: {paper}. SR% = episodes without a crash; "
                  "always SLOWER reaches SR 100% there, so read SR beside return and speed)")
     return "\n".join(lines)
 

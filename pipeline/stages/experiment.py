@@ -31,8 +31,9 @@ import torch
 from tqdm import tqdm
 
 from labels.store.connection import STAGE_WAIT_S, waiting
+from labels.table import MISS_POLICIES
 from labels.vocab import DEFAULT_GRANULARITY, EVAL_RANGES
-from pipeline import defaults, methods
+from pipeline import cards, defaults, methods
 from pipeline.infra import backends
 from pipeline.infra.common import (
     Artifacts,
@@ -116,7 +117,7 @@ class ExperimentConfig:
     """dagger cells: labelling rounds with bc as the learner; the cell clones the aggregate of all of them."""
     dagger_episodes: int = defaults.ROLLOUT_EPISODES
     """dagger cells: episodes rolled out (and labelled) per round."""
-    on_miss: str = "none"
+    on_miss: str = MISS_POLICIES[0]
     """Every cell's miss policy (RetrainConfig.on_miss): part of each guided cell's config when not none."""
     backend: str = defaults.BACKEND
     """local (a process pool on this machine) or ray (Ray tasks); not part of any cell's identity:
@@ -429,7 +430,7 @@ def run_n_envs(cfg: ExperimentConfig) -> dict:
     """The run row's ``n_envs``: the envs its cells trained on, one number, or one per backbone where
     the backbones' defaults differ; left out when 1 (the runs from before the setting)."""
     used = {algo: defaults.n_envs_of(algo, cfg.n_envs) for algo in cfg.algos}
-    if set(used.values()) == {1}:
+    if set(used.values()) == {cards.UNRECORDED["n_envs"]}:
         return {}
     return {"n_envs": used.popitem()[1] if len(set(used.values())) == 1 else used}
 

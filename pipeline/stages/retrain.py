@@ -122,7 +122,7 @@ class RetrainConfig:
     sim: str = DEFAULT_SIM
     """Simulator: fast (exact fast core, the default) or stock (highway-env's own code).
     Both give the same trajectories, so the choice is not part of any run's identity."""
-    on_miss: str = "none"
+    on_miss: str = MISS_POLICIES[0]
     """What a state without a label gets: none (no guidance term, counted as a miss) or nearest
     (the label of the closest labelled state by the caption's features, labels/table.py;
     counted as a nearest hit, apart from exact hits)."""
@@ -241,14 +241,7 @@ class RetrainConfig:
         # every saved model look stale
         for f in set(methods.ALL_SETTINGS) - set(self.spec.settings):
             d.pop(f)
-        for name, value in IDENTITY_OMITS.items():  # models trained before the setting existed stay valid
-            if name in d and d[name] == value:
-                d.pop(name)
-        return d
-
-
-IDENTITY_OMITS = {"on_miss": "none", "kick_final": 0.0, "n_envs": 1}
-"""Settings a training identity leaves out at these values: the behaviour before the setting existed."""
+        return cards.omit_unrecorded(d)  # models trained before a setting existed stay valid
 
 
 def load_labels(cfg: RetrainConfig, art: Artifacts) -> tuple[LabelTable, dict[str, str]]:

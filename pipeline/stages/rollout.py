@@ -21,6 +21,7 @@ import pyarrow.parquet as pq
 from stable_baselines3 import PPO
 from tqdm import tqdm
 
+from labels import vocab
 from labels.caption import action as action_captioner
 from labels.caption.scene import Captioner, CaptionerConfig
 from labels.store import StoreBusyError
@@ -87,13 +88,13 @@ class RolloutConfig:
     policy_obs: str = DEFAULT_POLICY_OBS
     """What the baseline policy sees: kinematics or scene (plus the caption's slots). The Parquet ``obs``
     column is the Kinematics observation either way; a scene run's identity names it."""
-    n_envs: int = defaults.N_ENVS["ppo"]
+    n_envs: int = defaults.N_ENVS[vocab.PPO]
     """Envs the baseline PPO trains on at once (one batch on the fast simulator; RetrainConfig.n_envs)."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def validate(self) -> None:
         check_env_and_sim(self.env_id, self.sim)
-        check_n_envs(self.n_envs, ["ppo"], self.ppo.n_steps)
+        check_n_envs(self.n_envs, [vocab.PPO], self.ppo.n_steps)
         try:
             check_policy_obs(self.policy_obs)
         except ValueError as exc:
@@ -109,12 +110,12 @@ class RolloutConfig:
 def identity_config(cfg: RolloutConfig) -> dict:
     """The settings that make a rollout what it is: not where it is stored, not which simulator."""
     d = {k: v for k, v in to_jsonable(cfg).items() if k not in ("sim", "policy_obs", "n_envs")} | {"home": None}
-    return d | policy_obs_identity(cfg.policy_obs, cfg.granularity) | ({"n_envs": cfg.n_envs} if cfg.n_envs != 1 else {})
+    return d | policy_obs_identity(cfg.policy_obs, cfg.granularity) | cards.omit_unrecorded({"n_envs": cfg.n_envs})
 
 
 def baseline_training_config(cfg: RolloutConfig) -> dict:
     return cards.baseline_identity(env_id=cfg.env_id, timesteps=cfg.timesteps, seed=cfg.seed, max_steps=cfg.max_steps,
-                                   algo="ppo", algo_config=cfg.ppo,
+                                   algo=vocab.PPO, algo_config=cfg.ppo,
                                    policy_obs_identity=policy_obs_identity(cfg.policy_obs, cfg.granularity),
                                    n_envs=cfg.n_envs)
 
@@ -151,6 +152,11 @@ def ensure_baseline(cfg: RolloutConfig, art: Artifacts, log=print):
     return model, card
 
 
+def part_seed(seed: int, first_episode: int) -> int:
+    """The policy's random seed for the part starting at ``first_episode``: its sampled actions repeat per part."""
+    return seed * 1_000_003 + first_episode
+
+
 def roll_out_part(model, cfg: RolloutConfig, run_id: str, episodes: range, captioner: Captioner) -> dict:
     """Roll out the given episodes; return Parquet columns. Seeds make it repeatable."""
     # A SAC policy drives with ContinuousAction; its ``action`` column holds the meta-action its
@@ -158,7 +164,7 @@ def roll_out_part(model, cfg: RolloutConfig, run_id: str, episodes: range, capti
     continuous = isinstance(model.action_space, gym.spaces.Box)
     env = make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim, actions="continuous" if continuous else "discrete",
                    policy_obs=cfg.policy_obs, granularity=cfg.granularity)
-    model.set_random_seed(cfg.seed * 1_000_003 + episodes.start)  # sampled actions repeat per part
+    model.set_random_seed(part_seed(cfg.seed, episodes.start))
     cols = trajectories.empty_columns()
     for episode in episodes:
         seed = ROLLOUT.seed(episode)
@@ -188,24 +194,15 @@ def run(cfg: RolloutConfig, log=print) -> dict:
     return summary
 
 
-def roll_out_policy(model, weights_sha256: str, policy: str, cfg: RolloutConfig, art: Artifacts,
-                    first_episode: int = 0, extra: dict | None = None, log=print) -> dict:
-    """Write every missing part of a rollout of ``model``: episodes ``first_episode + i`` of the rollout seeds.
-
-    The run id hashes the config, the policy's weights, the captioner version and the first
-    episode, so a second call finds its parts and writes nothing. Labelling rounds
-    (pipeline/stages/rounds.py) roll out their retrained policies through here, on episodes of
-    their own (``labels.vocab.round_first_episode``); ``extra`` goes into the metadata.
-    """
-    captioner = Captioner(CaptionerConfig(lanes_count(cfg.env_id), cfg.granularity))
+def _rollout_run(weights_sha256: str, policy: str, cfg: RolloutConfig, captioner: Captioner, first_episode: int,
+                 extra: dict | None) -> tuple[str, dict]:
+    """A rollout's run id (from its config, the policy's weights, the captioner and the first episode) and the
+    metadata every part carries."""
     identity = {"config": identity_config(cfg), "weights": weights_sha256, "captioner": captioner.version}
     if first_episode:
         identity["first_episode"] = first_episode
     if extra:  # a labelling round's rollout belongs to its series and config, even at equal weights
         identity["extra"] = extra
-    run_id = f"{Stage.ROLLOUT}-" + config_hash(identity)
-    out_dir = art.run_dir(run_id)
-    out_dir.mkdir(parents=True, exist_ok=True)
     metadata = {
         "env_id": cfg.env_id,
         "env_config": env_config(cfg.env_id, cfg.max_steps),
@@ -216,6 +213,22 @@ def roll_out_policy(model, weights_sha256: str, policy: str, cfg: RolloutConfig,
         **({"first_episode": first_episode} if first_episode else {}),
         **(extra or {}),
     }
+    return f"{Stage.ROLLOUT}-" + config_hash(identity), metadata
+
+
+def roll_out_policy(model, weights_sha256: str, policy: str, cfg: RolloutConfig, art: Artifacts,
+                    first_episode: int = 0, extra: dict | None = None, log=print) -> dict:
+    """Write every missing part of a rollout of ``model``: episodes ``first_episode + i`` of the rollout seeds.
+
+    The run id hashes the config, the policy's weights, the captioner version and the first
+    episode, so a second call finds its parts and writes nothing. Labelling rounds
+    (pipeline/stages/rounds.py) roll out their retrained policies through here, on episodes of
+    their own (``labels.vocab.round_first_episode``); ``extra`` goes into the metadata.
+    """
+    captioner = Captioner(CaptionerConfig(lanes_count(cfg.env_id), cfg.granularity))
+    run_id, metadata = _rollout_run(weights_sha256, policy, cfg, captioner, first_episode, extra)
+    out_dir = art.run_dir(run_id)
+    out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out_dir / "_config.json", {"run_id": run_id, "config": to_jsonable(cfg), **metadata})
     last = first_episode + cfg.episodes
     parts = [range(s, min(s + cfg.episodes_per_part, last)) for s in range(first_episode, last, cfg.episodes_per_part)]

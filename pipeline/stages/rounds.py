@@ -29,7 +29,8 @@ from dataclasses import dataclass, replace
 import pyarrow.parquet as pq
 
 from labels.store.connection import part_name
-from labels.vocab import DEFAULT_GRANULARITY, ROUND_EPISODES, round_first_episode
+from labels.table import MISS_POLICIES
+from labels.vocab import DEFAULT_GRANULARITY, ROUND_EPISODES, UNRECORDED_POLICY_OBS, round_first_episode
 from pipeline import defaults, methods
 from pipeline.infra.common import Artifacts, BadInput, check_env_and_sim, check_positive, config_hash
 from pipeline.records import Store
@@ -65,7 +66,7 @@ class RoundsConfig:
     base_url: str | None = None
     """The http teacher's server (default: labels.teachers.http's)."""
     granularity: str = DEFAULT_GRANULARITY
-    on_miss: str = "none"
+    on_miss: str = MISS_POLICIES[0]
     """The retrainings' miss policy (RetrainConfig.on_miss)."""
     training_misses: bool = True
     """Also label the states each round's training found no label for (not only its rollout's)."""
@@ -81,7 +82,7 @@ class RoundsConfig:
 
     @property
     def series(self) -> str:
-        seen = "" if self.policy_obs == "kinematics" else f"-{self.policy_obs}"  # the names series had before
+        seen = "" if self.policy_obs == UNRECORDED_POLICY_OBS else f"-{self.policy_obs}"  # the names series had before
         return self.name or f"{methods.model_name(self.method, self.algo)}-{self.granularity}{seen}-s{self.seed}"
 
     def validate(self) -> None:

@@ -234,28 +234,42 @@ def test_a_second_writer_gets_store_is_busy(labelled_copy):
 
 def test_ctrl_c_exits_130_with_one_line(tmp_path, monkeypatch):
     """A Ctrl-C in a command (Typer turns it into exit code 130): one line, no traceback."""
-    from pipeline import cli
+    from pipeline.infra import results_io
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(cli, "export_results", interrupted)
+    monkeypatch.setattr(results_io, "export", interrupted)
     r = llmppo(tmp_path, "results", "export", "--out", str(tmp_path / "r.json"))
     assert r.exit_code == 130 and r.stderr == "interrupted\n", r.stderr
 
 
-@pytest.mark.parametrize("command", COMMANDS)
-def test_help_explains_every_command(command):
-    r = llmppo(None, command, "--help")
-    assert r.exit_code == 0 and "Usage" in r.stdout
+def _commands(group, prefix=()):
+    """Every leaf command of the CLI, with its path (``("results", "export")``)."""
+    import click
+
+    for name, command in group.commands.items():
+        if isinstance(command, click.Group):
+            yield from _commands(command, (*prefix, name))
+        else:
+            yield (*prefix, name), command
 
 
-@pytest.mark.parametrize("command,option", [
-    pytest.param("retrain", "--sim", id="retrain-sim"),
-    pytest.param("experiment", "--sweep", id="experiment-sweep"),
-])
-def test_help_names_the_options(command, option):
-    assert option in llmppo(None, command, "--help").stdout
+def test_every_option_of_every_command_is_explained_in_its_help():
+    """--help is the manual: each command says what it does, and each of its options appears with its own help."""
+    import typer
+
+    from pipeline import cli
+
+    unexplained = []
+    for path, command in _commands(typer.main.get_command(cli.app)):
+        shown = llmppo(None, *path, "--help")
+        assert shown.exit_code == 0 and (command.help or "").split("\n")[0].strip()[:40] in shown.stdout, path
+        for param in command.params:
+            if getattr(param, "opts", None) and param.opts[0].startswith("--") and param.name != "help":
+                if not param.help or param.opts[0] not in shown.stdout:
+                    unexplained.append(f"{' '.join(path)} {param.opts[0]}")
+    assert not unexplained, f"options without help: {unexplained}"
 
 
 def test_top_level_help_lists_the_commands():

@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from cli_runner import llmppo as llmppo_here
 
 REPO = Path(__file__).resolve().parents[2]
@@ -84,6 +85,7 @@ def test_end_to_end(tmp_path):
     assert str(keys) in out
 
 
+@pytest.mark.slow  # ~15 s: make test-slow (CI runs it); tests/pipeline/test_label_prll.py covers PRLL in-process
 def test_prll_through_the_cli(labelled_copy):
     """PRLL's tasks, training and evaluation through the CLI, in-process, on a private labelled home."""
     home = labelled_copy

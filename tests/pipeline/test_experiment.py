@@ -318,12 +318,13 @@ def _group_members(pgid: int) -> list[int]:
     return out
 
 
+@pytest.mark.slow  # ~45 s: make test-slow (CI runs it); resuming is also tested by test_results.py and test_rounds.py
 def test_kill_midway_then_rerun_finishes_only_the_rest(labelled_copy):
     """SIGKILL the driver after its first recorded cell: its workers end too; then resume."""
     home = labelled_copy
     cmd = [sys.executable, "-m", "pipeline.cli", "experiment", "--home", str(home), "-m", "baseline,il,rs",
            "--seeds", "0", "--timesteps", "256", "--curve-every", "128", "--curve-episodes", "1",
-           "--eval-episodes", "2", "--jobs", "2", "--env", "highway-fast-v0"]  # 3 cells, 2 at a time
+           "--eval-episodes", "2", "--jobs", "2", "--n-envs", "1", "--env", "highway-fast-v0"]  # 3 cells, 2 at a time
     env = dict(os.environ, MPLCONFIGDIR=str(home / "mpl"))
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=env, start_new_session=True,
                             cwd=Path(__file__).resolve().parents[2])

@@ -31,7 +31,8 @@ def _report(tmp_path: Path) -> dict:
 
 
 def test_the_compact_section_is_a_short_table_and_links_the_full_one(tmp_path):
-    section = markdown.readme_section([_report(tmp_path)], "llmppo report --readme README.md", tmp_path, compact=True)
+    section = markdown.readme_section([_report(tmp_path)], "llmppo report --readme README.md", tmp_path,
+                                      full_results="docs/results.md")
     lines = section.splitlines()
     assert lines[0] == markdown.README_BEGIN and lines[-1] == markdown.README_END and len(lines) <= 40
     assert "| method | seeds | env return | norm | SR % | vs its backbone's baseline |" in lines
@@ -39,7 +40,7 @@ def test_the_compact_section_is_a_short_table_and_links_the_full_one(tmp_path):
     assert "| PPO baseline | 3 | 20.00 ± 1.00 | 0.50 | 70.0 ± 1.0 |  |" in lines
     assert "| *reference: always SLOWER* | — | 15.00 | 0.00 | 100.0 | |" in lines
     assert "![SR against speed](reports/sr_vs_speed.png)" in lines and "iqm_env_return" not in section
-    assert f"[{markdown.FULL_RESULTS}]({markdown.FULL_RESULTS})" in section
+    assert "[docs/results.md](docs/results.md)" in section
     assert "[reports/report.md](reports/report.md)" in section
     assert "llmppo rollout" not in section and "IQM [95% CI]" not in section
 
@@ -51,4 +52,4 @@ def test_the_full_section_keeps_the_commands_and_the_whole_headline(tmp_path):
     assert "| method | seeds | env return | IQM [95% CI] | norm |" in section
     assert "![IQM env return with 95% intervals](reports/iqm_env_return.png)" in section
     assert "![SR against speed](reports/sr_vs_speed.png)" in section
-    assert f"]({markdown.FULL_RESULTS})" not in section
+    assert "](docs/results.md)" not in section

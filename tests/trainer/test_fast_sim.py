@@ -5,14 +5,14 @@ from __future__ import annotations
 import multiprocessing as mp
 from concurrent.futures import ProcessPoolExecutor
 
-import gymnasium as gym
 import highway_env
 import numpy as np
 import pytest
 from highway_env.road.road import Road
 from highway_env.vehicle.behavior import IDMVehicle
 
-from trainer.envs.factory import make_env
+from labels.vocab import LANES, SUPPORTED_ENVS
+from trainer.envs.factory import FAST_SIM_IDS, make_env
 from trainer.envs.fastsim import road
 from trainer.envs.fastsim.equivalence import first_difference, fixed_actions, record
 from trainer.envs.fastsim.observation import FastKinematicObservation
@@ -39,6 +39,7 @@ def _check_equivalence(env_id: str, steps: int, seeds: list[int] = SEEDS, crashe
     assert sum(p[0].episodes for p in pairs) >= len(seeds)
 
 
+@pytest.mark.slow  # make test: tests/test_benchmarks.py's sim_speed smoke and test_batched.py compare highway-fast-v0 too
 def test_fast_equals_stock_highway_fast_v0_short():
     """The default suite's highway-fast-v0 check: 3 seeds x 100 steps, each with crashes and resets."""
     _check_equivalence("highway-fast-v0", 100, seeds=SEEDS[:3], crashes=3)
@@ -49,6 +50,7 @@ def test_fast_equals_stock_highway_fast_v0():
     _check_equivalence("highway-fast-v0", 300)
 
 
+@pytest.mark.slow  # make test: test_fast_kernels.py's full policy-driven episode and test_batched.py's scene batch
 def test_fast_equals_stock_highway_v0_short():
     """The default suite's highway-v0 check: 2 seeds x 30 steps, both with a crash (stock runs ~3-5 steps/s;
     the full-length policy-driven episode of test_fast_kernels.py and the slow test's 5 seeds cover the rest)."""
@@ -153,9 +155,14 @@ def test_collision_broad_phase_matches_stock():
         assert 2 <= crashed_per_step[0] < 26 <= crashed_per_step[-1]  # the gaps close one by one
 
 
-def test_registered_ids_are_not_confused_with_stock():
-    assert gym.spec("llmppo/highway-v0-fastsim").entry_point == "trainer.envs.fastsim.road:FastHighwayEnv"
-    assert make_env("highway-fast-v0").unwrapped.config["lanes_count"] == 3
+@pytest.mark.parametrize("env_id", SUPPORTED_ENVS)
+def test_each_simulator_builds_its_own_core_with_the_lanes_the_captioner_reads(env_id):
+    """``--sim stock`` is highway-env's own class, ``fast`` ours, never the other way round; and both roads have
+    the lanes labels/vocab.py gives the captioner (a drift would shift every lane in every caption)."""
+    stock, fast = make_env(env_id, sim="stock").unwrapped, make_env(env_id, sim="fast").unwrapped
+    assert type(stock).__module__.startswith("highway_env.") and type(fast).__module__ == "trainer.envs.fastsim.road"
+    assert not set(FAST_SIM_IDS.values()) & set(SUPPORTED_ENVS)
+    assert stock.config["lanes_count"] == fast.config["lanes_count"] == LANES[env_id]
 
 
 def test_axis_aligned_lane_projects_like_stock_bit_for_bit():

@@ -1,4 +1,4 @@
-"""The training backbones' classes, keyed by the names of ``pipeline.methods.ALGOS``.
+"""The training backbones' classes, keyed by their names (labels/vocab.py ``BACKBONES``).
 
 One table says, per backbone, which SB3 class trains it plain, which subclass carries
 PRLL's regulariser, and how a seeded model is built; retrain builds from it and evaluate
@@ -13,6 +13,7 @@ from typing import Callable
 from stable_baselines3 import DQN, PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 
+from labels import vocab
 from trainer.algos.ppo import make_ppo
 from trainer.algos.prll_dqn import PRLLDQN, make_dqn
 from trainer.algos.prll_ppo import PRLLPPO
@@ -28,9 +29,9 @@ class Backbone:
 
 
 BACKBONES = {
-    "ppo": Backbone(PPO, PRLLPPO, make_ppo),
-    "dqn": Backbone(DQN, PRLLDQN, make_dqn),
-    "sac": Backbone(SAC, PRLLSAC, make_sac),
+    vocab.PPO: Backbone(PPO, PRLLPPO, make_ppo),
+    vocab.DQN: Backbone(DQN, PRLLDQN, make_dqn),
+    vocab.SAC: Backbone(SAC, PRLLSAC, make_sac),
 }
 
 

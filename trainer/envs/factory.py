@@ -21,18 +21,21 @@ from labels.vocab import (  # noqa: F401
     DEFAULT_POLICY_OBS,
     DEFAULT_SIM,
     EPISODE_STEPS,
+    HIGHWAY,
+    HIGHWAY_FAST,
     KINEMATICS_SHAPE,
     KINEMATICS_SIZE,
     LANES,
     POLICY_OBSERVATIONS,
     SIMS,
     SUPPORTED_ENVS,
+    UNRECORDED_POLICY_OBS,
 )
 
 # Our registrations of the fast core (trainer/envs/fastsim/road.py): same env, same trajectories.
-FAST_SIM_IDS = {"highway-v0": "llmppo/highway-v0-fastsim", "highway-fast-v0": "llmppo/highway-fast-v0-fastsim"}
-gym.register(FAST_SIM_IDS["highway-v0"], entry_point="trainer.envs.fastsim.road:FastHighwayEnv")
-gym.register(FAST_SIM_IDS["highway-fast-v0"], entry_point="trainer.envs.fastsim.road:FastHighwayEnvFast")
+FAST_SIM_IDS = {env: f"llmppo/{env}-fastsim" for env in SUPPORTED_ENVS}
+gym.register(FAST_SIM_IDS[HIGHWAY], entry_point="trainer.envs.fastsim.road:FastHighwayEnv")
+gym.register(FAST_SIM_IDS[HIGHWAY_FAST], entry_point="trainer.envs.fastsim.road:FastHighwayEnvFast")
 
 
 ACTION_TYPES = {"discrete": "DiscreteMetaAction", "continuous": "ContinuousAction"}
@@ -71,6 +74,7 @@ def check_sim(sim: str) -> None:
     if sim not in SIMS:
         raise ValueError(f"unknown simulator {sim!r}; use one of {', '.join(SIMS)}")
     if sim == "fast":
+        # here: the fast core is imported only where it is asked for, so `--sim stock` runs on any highway-env
         from trainer.envs.fastsim.road import check_highway_version
 
         check_highway_version()
@@ -123,12 +127,12 @@ def policy_obs_identity(policy_obs: str, granularity: str) -> dict:
     """A policy observation's entry in a model's recorded identity: none for Kinematics (every model
     trained before the setting existed stays valid), else the observation and its caption granularity."""
     check_policy_obs(policy_obs)
-    return {} if policy_obs == "kinematics" else {"policy_obs": policy_obs, "policy_granularity": granularity}
+    return {} if policy_obs == UNRECORDED_POLICY_OBS else {"policy_obs": policy_obs, "policy_granularity": granularity}
 
 
 def policy_obs_of(training: dict) -> tuple[str, str]:
     """``policy_obs_identity``'s inverse: (policy observation, granularity) of a recorded training config."""
-    return training.get("policy_obs", "kinematics"), training.get("policy_granularity", DEFAULT_GRANULARITY)
+    return training.get("policy_obs", UNRECORDED_POLICY_OBS), training.get("policy_granularity", DEFAULT_GRANULARITY)
 
 
 def make_env(
@@ -194,7 +198,7 @@ def make_vec_env(
     if subproc and n_envs > 1:
         venv = SubprocVecEnv(fns, start_method="spawn")
     elif sim == "fast" and n_envs > 1:
-        from trainer.envs.batched import BatchedVecEnv
+        from trainer.envs.batched import BatchedVecEnv  # here, as the fast core above
 
         venv = BatchedVecEnv(fns)
     else:

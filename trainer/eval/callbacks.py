@@ -6,7 +6,7 @@ from collections import defaultdict
 
 from stable_baselines3.common.callbacks import BaseCallback
 
-from labels.vocab import CURVE
+from labels.vocab import CURVE, SeedRange
 from trainer.eval.metrics import batch_size, run_episodes
 
 
@@ -97,11 +97,11 @@ class LearningCurve(BaseCallback):
     actions, which draw no random numbers, so training is the same with or without it.
     """
 
-    def __init__(self, make_eval_env, every: int, episodes: int, seed_base: int = CURVE.base) -> None:
+    def __init__(self, make_eval_env, every: int, episodes: int, seeds: SeedRange = CURVE) -> None:
         super().__init__()
         if every <= 0 or episodes <= 0:
             raise ValueError("learning curve: every and episodes must be > 0")
-        self.make_eval_env, self.every, self.episodes, self.seed_base = make_eval_env, every, episodes, seed_base
+        self.make_eval_env, self.every, self.episodes, self.seeds = make_eval_env, every, episodes, seeds
         self.points: list[dict] = []
         self._envs = None
         self._next = 0
@@ -110,7 +110,7 @@ class LearningCurve(BaseCallback):
 
         if self._envs is None:
             self._envs = [self.make_eval_env() for _ in range(batch_size(self.episodes))]
-        results = run_episodes(self._envs, self.model, [self.seed_base + i for i in range(self.episodes)])
+        results = run_episodes(self._envs, self.model, self.seeds.seeds(self.episodes))
         steps = [r.survival_steps for r in results]
         point = {
             "timesteps": int(self.num_timesteps),

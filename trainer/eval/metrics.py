@@ -1,6 +1,6 @@
 """One evaluation episode with what the paper measures (survival steps, crash) and what a
 braking policy cannot game (env return, speed, distance, action mix); the aggregation is
-SQL over ``evaluations`` (pipeline/records ``Results.evaluation_summary``)."""
+SQL over the pipeline's ``evaluations`` table."""
 
 from __future__ import annotations
 
@@ -10,11 +10,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from labels.caption.action import meta_action
-from labels.vocab import ACTION_NAMES, N_ACTIONS
+from labels.vocab import N_ACTIONS
 from trainer.envs.batched import step_envs
-
-ACTION_COUNT_COLUMNS = tuple(f"n_{name.lower()}" for name in ACTION_NAMES)
-"""The ``evaluations`` columns of an episode's action counts, one per action (labels/vocab.py order)."""
 
 
 @dataclass(frozen=True)
@@ -33,11 +30,11 @@ class EpisodeResult:
     action counts as the meta-action its caption reads as (labels/caption/action.py)."""
 
     def row(self) -> dict:
-        """The ``evaluations`` columns this episode fills."""
+        """The ``evaluations`` columns this episode fills, but for its action counts (``action_counts``)."""
 
         return {"episode": self.episode, "seed": self.seed, "survival_steps": self.survival_steps,
                 "crashed": self.crashed, "mean_speed": self.mean_speed, "total_reward": self.total_reward,
-                "distance": self.distance, **dict(zip(ACTION_COUNT_COLUMNS, self.action_counts))}
+                "distance": self.distance}
 
 
 class _Episode:
