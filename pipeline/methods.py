@@ -47,31 +47,37 @@ class Term:
     gate. The others need their labels at every state."""
 
 
+def env_budget(cfg) -> int:
+    """Steps each env of a training takes: a wrapper counts its own env's steps, so a schedule over the
+    training's ``timesteps`` spans ``timesteps / n_envs`` of them."""
+    return -(-cfg.timesteps // cfg.n_envs_used)
+
+
 # The wrappers are imported where a method is built: they import gymnasium (0.1 s), and the CLI reads this
 # registry for its --help.
 def _imitation(cfg, table):
     from trainer.guidance.wrappers import ImitationBonus
 
-    return lambda env: ImitationBonus(env, table, cfg.timesteps, cfg.beta, cfg.alpha, cfg.beta_schedule,
+    return lambda env: ImitationBonus(env, table, env_budget(cfg), cfg.beta, cfg.alpha, cfg.beta_schedule,
                                       cfg.beta_final)
 
 
 def _shaping(cfg, table):
     from trainer.guidance.wrappers import CriticShaping
 
-    return lambda env: CriticShaping(env, table, cfg.timesteps, cfg.shaping_gamma)
+    return lambda env: CriticShaping(env, table, env_budget(cfg), cfg.shaping_gamma)
 
 
 def _ellm(cfg, table):
     from trainer.guidance.wrappers import SimilarityReward
 
-    return lambda env: SimilarityReward(env, table, cfg.timesteps, cfg.ellm_weight, cfg.ellm_threshold)
+    return lambda env: SimilarityReward(env, table, env_budget(cfg), cfg.ellm_weight, cfg.ellm_threshold)
 
 
 def _preference(cfg, table):
     from trainer.guidance.wrappers import PreferenceReward
 
-    return lambda env: PreferenceReward(env, table, cfg.timesteps, cfg.sigma)
+    return lambda env: PreferenceReward(env, table, env_budget(cfg), cfg.sigma)
 
 
 # LLM-PPO Driver's terms are defined on the five meta-actions (an expert action, a score per

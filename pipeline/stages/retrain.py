@@ -241,6 +241,8 @@ class RetrainConfig:
         # every saved model look stale
         for f in set(methods.ALL_SETTINGS) - set(self.spec.settings):
             d.pop(f)
+        if "beta_schedule" in d and d.get("n_envs", 1) > 1:  # the schedule spans each env's own steps
+            d["schedule_env_steps"] = methods.env_budget(self)  # (models that decayed over all steps differ)
         return cards.omit_unrecorded(d)  # models trained before a setting existed stay valid
 
 

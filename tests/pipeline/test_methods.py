@@ -64,3 +64,24 @@ def test_backbones_and_their_names():
         methods.get("il").check_algo("sac")
     with pytest.raises(BadInput, match="unknown algo"):
         methods.get("prll").check_algo("a2c")
+
+
+@pytest.mark.parametrize("n_envs", [1, 2, 4], ids=lambda n: f"{n}envs")
+def test_the_imitation_weight_reaches_its_final_value_at_the_end_of_the_budget_on_any_number_of_envs(n_envs):
+    """Each env's wrapper counts its own steps, so on N envs it must decay over timesteps / N of them
+    (it once decayed over all timesteps and reached only 1/N of its schedule)."""
+    from labels.caption.scene import Captioner
+    from labels.table import LabelTable
+    from pipeline.stages.retrain import RetrainConfig
+    from trainer.envs.batched import BatchedVecEnv
+    from trainer.envs.factory import make_env
+
+    cfg = RetrainConfig(method="il", env_id="highway-fast-v0", timesteps=64, n_envs=n_envs, beta_final=0.25)
+    wrap = cfg.spec.wrapper(cfg, LabelTable(Captioner()))
+    venv = BatchedVecEnv([lambda: wrap(make_env("highway-fast-v0")) for _ in range(n_envs)])
+    venv.seed(0)
+    venv.reset()
+    for _ in range(cfg.timesteps // n_envs):
+        venv.step([1] * n_envs)
+    betas = [env.beta_t() for env in venv.envs]
+    assert betas == pytest.approx([cfg.beta * cfg.beta_final] * n_envs)

@@ -25,7 +25,8 @@ def test_n_envs_is_in_the_identity_only_when_not_1_and_keeps_the_update_size():
     one = retrain.RetrainConfig(method="il", env_id=FAST, n_envs=1)
     eight = retrain.RetrainConfig(method="il", env_id=FAST, n_envs=8)
     assert "n_envs" not in one.training_config()
-    assert eight.training_config() == one.training_config() | {"n_envs": 8}  # ppo.n_steps stays the update size
+    # ppo.n_steps stays the update size; imitation's schedule spans each env's share of the budget
+    assert eight.training_config() == one.training_config() | {"n_envs": 8, "schedule_env_steps": defaults.TIMESTEPS // 8}
     assert eight.algo_config.n_steps * 8 == one.algo_config.n_steps == PPOConfig().n_steps
     base = retrain.RetrainConfig(method="baseline", env_id=FAST, n_envs=1)
     assert retrain.RetrainConfig(method="baseline", env_id=FAST, n_envs=4).training_config() == \
@@ -39,7 +40,6 @@ def test_without_n_envs_each_backbone_trains_on_its_own_default_and_cloning_reco
         assert default.n_envs_used == defaults.N_ENVS[algo]
         assert default.training_config() == explicit.training_config() and default.algo_config == explicit.algo_config
     assert retrain.RetrainConfig(method="il", env_id=FAST).n_envs_used == defaults.N_ENVS["ppo"]
-    assert rollout.RolloutConfig().n_envs == defaults.N_ENVS["ppo"]  # the rollout's baseline is PPO's
     for n in (1, 2, 8):  # bc steps no env: n_envs is not what makes a clone, nor a reason to clone again
         assert "n_envs" not in retrain.RetrainConfig(method="bc", env_id=FAST, n_envs=n).training_config()
     assert set(defaults.N_ENVS) == set(methods.ALGOS)

@@ -54,8 +54,8 @@ def decay(schedule: str, progress: float, final: float) -> float:
     """Weight multiplier at training progress p in [0, 1], going from 1 to ``final``.
 
     constant: 1 throughout; linear: 1 - (1 - final) * p; exponential: final ** p (geometric).
-    The default ``final`` is pipeline/defaults.py BETA_FINAL (0: the bonus is gone by the
-    end of training), chosen on the validation seeds.
+    ``final`` is the caller's (imitation's default: pipeline/defaults.py ``BETA_FINAL``, chosen on the
+    validation seeds). ``progress`` is a wrapper's own env steps over its share of the budget.
     """
     p = min(max(progress, 0.0), 1.0)
     if not 0.0 <= final <= 1.0:
