@@ -119,7 +119,7 @@ test-ray: setup-ray
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(BIN)/python -m pytest -q -m ray --durations=5
 
 test-slow: setup
-	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(BIN)/python -m pytest -q -m slow
+	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(BIN)/python -m pytest -q -m slow -n $(TEST_JOBS) --dist worksteal --durations=10
 
 # opt-in: label against a real llama.cpp server: a tiny random-weight GGUF (no download), and
 # Gemma 3 270M where `make llm-server` assembled it; shares llm-server's build (12-25 min, once)
