@@ -22,6 +22,7 @@ LABEL_FOR ?= $(subst $(SPACE),$(COMMA),$(sort $(filter-out baseline,$(METHODS) $
 TASKS ?=
 SEED ?= 0
 JOBS ?= 2
+# the simulator trainings run on (fast, stock, or envpool: training only); evaluation always runs on the exact core
 SIM ?= fast
 EXPERIMENT ?= main
 SEEDS ?= 0 1 2 3 4
@@ -76,10 +77,10 @@ rounds: rollout label
 retrain: setup
 	$(LLMPPO) retrain $(foreach m,$(METHODS),--method $(m)) --env $(ENV) --timesteps $(TIMESTEPS) --seed $(SEED) --jobs $(JOBS) --sim $(SIM) --on-miss $(ON_MISS) \
 		--granularity $(GRANULARITY) --policy-obs $(POLICY_OBS) $(if $(N_ENVS),--n-envs $(N_ENVS))
-	$(LLMPPO) evaluate --env $(ENV) --episodes $(EVAL_EPISODES) --jobs $(JOBS) --sim $(SIM) --granularity $(GRANULARITY)
+	$(LLMPPO) evaluate --env $(ENV) --episodes $(EVAL_EPISODES) --jobs $(JOBS) --granularity $(GRANULARITY)
 
 evaluate: setup
-	$(LLMPPO) evaluate --env $(ENV) --episodes $(EVAL_EPISODES) --jobs $(JOBS) --sim $(SIM) --granularity $(GRANULARITY)
+	$(LLMPPO) evaluate --env $(ENV) --episodes $(EVAL_EPISODES) --jobs $(JOBS) --granularity $(GRANULARITY)
 
 # the grid: methods x seeds x sweeps on the rollout's labels (rollout and label are no-ops when done);
 # BACKEND=ray runs the cells as Ray tasks (installing the ray extra first)

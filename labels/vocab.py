@@ -117,8 +117,21 @@ DEFAULT_ENV = PAPER_ENV
 """The paper's env, for every stage and for the results; highway-fast-v0 stays available."""
 EPISODE_STEPS = 30
 """Policy steps per episode at most: the paper's protocol."""
-SIMS = ("fast", "stock")
-DEFAULT_SIM = "fast"
+FAST_SIM, STOCK_SIM, ENVPOOL_SIM = "fast", "stock", "envpool"
+EXACT_SIMS = (FAST_SIM, STOCK_SIM)
+"""Simulators that give stock highway-env's own trajectories (the fast core bit for bit): the only ones a
+stage that records what it saw (rollout, rounds) or how a policy drives (evaluate) may run on."""
+TRAINING_ONLY_SIMS = (ENVPOOL_SIM,)
+"""Simulators a policy may be trained on but never evaluated on: EnvPool's C++ port of highway-env is close
+in distribution, not identical (docs/simulator.md), so a model trained on it has its own identity."""
+SIMS = EXACT_SIMS + TRAINING_ONLY_SIMS
+DEFAULT_SIM = FAST_SIM
+
+
+def exact_sim(sim: str) -> str:
+    """The simulator evaluation runs on for a stage configured with ``sim``: ``sim`` itself when it is exact,
+    else the default exact core (training on EnvPool is evaluated on the fast core)."""
+    return sim if sim in EXACT_SIMS else DEFAULT_SIM
 GRANULARITIES = ("coarse", "fine")
 DEFAULT_GRANULARITY = "coarse"
 """The caption granularity every stage uses unless told otherwise (``--granularity``)."""

@@ -31,12 +31,13 @@ def recorded(d: dict, name: str):
 
 
 def baseline_identity(*, env_id: str, timesteps: int, seed: int, max_steps: int, algo: str, algo_config,
-                      policy_obs_identity: dict, n_envs: int = 1) -> dict:
+                      policy_obs_identity: dict, n_envs: int = 1, sim_identity: dict | None = None) -> dict:
     """The training identity of a plain (unguided) model; ``n_envs`` only when not 1 (models
-    trained before the setting existed stay valid)."""
+    trained before the setting existed stay valid), the simulator only when it is not exact
+    (trainer/envs/factory.py ``sim_identity``: EnvPool and its version)."""
     return ({"method": "baseline", "env_id": env_id, "timesteps": timesteps, "seed": seed, "max_steps": max_steps,
              algo: algo_config.to_dict()} | methods.algo_identity(algo) | policy_obs_identity
-            | omit_unrecorded({"n_envs": n_envs}))
+            | omit_unrecorded({"n_envs": n_envs}) | (sim_identity or {}))
 
 
 def model_card(*, name: str, training: dict, teacher: str | None, labels_digest: str | None, path: Path,

@@ -66,7 +66,7 @@ EnvId = Annotated[str, typer.Option("--env", envvar="LLMPPO_ENV", help=f"{' or '
 Seed = Annotated[int, typer.Option("--seed", envvar="LLMPPO_SEED", help="Training seed.")]
 Timesteps = Annotated[int, typer.Option("--timesteps", envvar="LLMPPO_TIMESTEPS", help="PPO training budget in env steps.")]
 Granularity = Annotated[str, typer.Option("--granularity", envvar="LLMPPO_GRANULARITY", help="Captioner granularity: coarse or fine.")]
-Sim = Annotated[str, typer.Option("--sim", envvar="LLMPPO_SIM", help="Simulator: fast (exact fast core, same trajectories) or stock (highway-env's own code).")]
+Sim = Annotated[str, typer.Option("--sim", envvar="LLMPPO_SIM", help="Simulator: fast (exact fast core, same trajectories) or stock (highway-env's own code); envpool (EnvPool's C++ port: close, not identical; needs envpool==1.2.5) trains only, in retrain and experiment, whose evaluations still run on the fast core.")]
 EvalSeeds = Annotated[str, typer.Option("--eval-seeds", envvar="LLMPPO_EVAL_SEEDS", help=f"Seed range of the final evaluation: evaluation ({EVALUATION.base}+i, the numbers to report) or validation ({VALIDATION.base}+i, where settings are chosen: never tune on the evaluation seeds).")]
 OnMiss = Annotated[str, typer.Option("--on-miss", envvar="LLMPPO_ON_MISS", help="A state without a label gets: none (no guidance term, a miss) or nearest (the closest labelled state's label by the caption's features, counted apart as a nearest hit).")]
 Backend = Annotated[str, typer.Option("--backend", envvar="LLMPPO_BACKEND", help="Where the work runs: local (processes on this machine) or ray (Ray tasks; needs the ray extra).")]

@@ -11,7 +11,7 @@ from dataclasses import asdict, is_dataclass
 from pathlib import Path
 
 from labels.store.connection import PART_GLOB, RUN_DIR_PREFIX, TRAJECTORY_PARTS
-from labels.vocab import GRANULARITIES, ON_POLICY_BACKBONES, SIMS, SUPPORTED_ENVS
+from labels.vocab import EPISODE_STEPS, EXACT_SIMS, GRANULARITIES, ON_POLICY_BACKBONES, SIMS, SUPPORTED_ENVS, TRAINING_ONLY_SIMS
 
 PACKAGES = ("llm-ppo-driver", "highway-env", "gymnasium", "stable-baselines3", "torch", "duckdb", "pyarrow", "numpy")
 
@@ -149,13 +149,28 @@ def temp_path_for(path: Path) -> Path:
     return path.parent / f".{path.name}.{os.getpid()}.tmp"
 
 
-def check_env_and_sim(env_id: str, sim: str) -> None:
-    """The env and simulator checks every stage config shares."""
+def check_env_and_sim(env_id: str, sim: str, *, trains: str | None = None, max_steps: int | None = None) -> None:
+    """The env and simulator checks every stage config shares.
 
+    A stage that records what its envs show (rollout, rounds) or how a policy drives (evaluate) runs on an
+    exact simulator only (``EXACT_SIMS``). A stage that only trains passes ``trains``, its action type
+    (retrain, an experiment's cells): it may also train on EnvPool, if EnvPool serves this env, action type
+    and step limit (trainer/envs/factory.py ``check_envpool``); never a silent fallback to another simulator.
+    """
     if env_id not in SUPPORTED_ENVS:
         raise BadInput(f"unknown env {env_id!r}; use one of {', '.join(SUPPORTED_ENVS)}")
     if sim not in SIMS:
         raise BadInput(f"unknown simulator {sim!r}; use one of {', '.join(SIMS)}")
+    if sim in TRAINING_ONLY_SIMS and trains is None:
+        raise BadInput(f"--sim {sim} is for training only (retrain, experiment); this stage runs on the exact "
+                       f"core: use --sim {' or '.join(EXACT_SIMS)}")
+    if sim in TRAINING_ONLY_SIMS:
+        from trainer.envs.factory import check_envpool  # here: only a training on EnvPool pays for the import
+
+        try:
+            check_envpool(env_id, max_steps or EPISODE_STEPS, trains)
+        except ValueError as exc:
+            raise BadInput(str(exc)) from None
 
 
 def check_positive(name: str, value: int) -> None:

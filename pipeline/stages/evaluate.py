@@ -97,7 +97,8 @@ class EvaluateConfig:
     granularity: str = DEFAULT_GRANULARITY
     """Captioner granularity the teacher policies read."""
     sim: str = DEFAULT_SIM
-    """Simulator: fast (exact fast core, the default) or stock (highway-env's own code).
+    """Simulator: fast (exact fast core, the default) or stock (highway-env's own code); never a training-only
+    one (envpool): evaluation always runs on the exact core, whatever a model was trained on.
     Both give the same trajectories, so the choice is not part of any run's identity."""
     references: bool = True
     """Evaluate the reference drivers and teachers too (the experiment stage turns this off per cell)."""

@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from labels.store.connection import STAGE_WAIT_S, waiting
 from labels.table import MISS_POLICIES
-from labels.vocab import DEFAULT_GRANULARITY, EVAL_RANGES
+from labels.vocab import DEFAULT_GRANULARITY, EVAL_RANGES, EXACT_SIMS, exact_sim
 from pipeline import cards, defaults, methods
 from pipeline.infra import backends
 from pipeline.infra.common import (
@@ -138,7 +138,11 @@ class ExperimentConfig:
                 methods.get(m).check_algo(self.algos[0])  # raises: the method runs on none of them
         if not self.seeds or len(set(self.seeds)) != len(self.seeds) or any(s < 0 for s in self.seeds):
             raise BadInput(f"seeds must be distinct non-negative integers, got {self.seeds}")
-        check_env_and_sim(self.env_id, self.sim)
+        for algo in self.algos:  # the cells train on ``sim``; they (and the references) evaluate on ``exact_sim``
+            check_env_and_sim(self.env_id, self.sim, trains=methods.ALGOS[algo].actions, max_steps=self.max_steps)
+        if "dagger" in self.methods and self.sim not in EXACT_SIMS:
+            raise BadInput(f"dagger rolls out its own labelling rounds, which run on the exact core: --sim {self.sim} "
+                           f"cannot serve it; use --sim {' or '.join(EXACT_SIMS)}")
         for n in ("timesteps", "eval_episodes", "curve_episodes", "jobs", "dagger_rounds", "dagger_episodes"):
             check_positive(n, getattr(self, n))
         backends.check(self.backend, self.ray_address)
@@ -225,7 +229,7 @@ def cell_config(cfg: ExperimentConfig, cell: Cell, labels_digest: str | None, da
 
 def _eval_config(cfg: ExperimentConfig, cell: Cell) -> EvaluateConfig:
     return EvaluateConfig(home=cfg.home, env_id=cfg.env_id, episodes=cfg.eval_episodes, max_steps=cfg.max_steps,
-                          policies=[cell.retrain.model_name], granularity=cfg.granularity, sim=cfg.sim,
+                          policies=[cell.retrain.model_name], granularity=cfg.granularity, sim=exact_sim(cfg.sim),
                           seed_range=cfg.eval_seeds)
 
 
@@ -406,7 +410,7 @@ def evaluate_references(cfg: ExperimentConfig, backend, log) -> dict[str, str]:
     the run ids from the experiment's ``runs`` row, so every table shows them beside the cells.
     """
     ev = EvaluateConfig(home=cfg.home, env_id=cfg.env_id, episodes=cfg.eval_episodes, max_steps=cfg.max_steps,
-                        granularity=cfg.granularity, sim=cfg.sim, seed_range=cfg.eval_seeds)
+                        granularity=cfg.granularity, sim=exact_sim(cfg.sim), seed_range=cfg.eval_seeds)
     art = Artifacts(cfg.home)
     ev.policies = [evaluate.RULES_POLICY, *evaluate.store_teachers(ev, art), *evaluate.REFERENCES]
     return evaluate.run_on(ev, backend, log=log)["run_ids"]

@@ -29,7 +29,7 @@ from labels.table import MISS_POLICIES, LabelTable
 from labels.teachers.gates import DEFAULT_GATE
 from labels.teachers.gates import passes as gate_passes
 from labels.teachers.preferences import resolve as resolve_preference
-from labels.vocab import CURVE, DEFAULT_GRANULARITY
+from labels.vocab import CURVE, DEFAULT_GRANULARITY, exact_sim
 from pipeline import cards, defaults, methods
 from pipeline.infra.backends import die_with_parent
 from pipeline.infra.common import (
@@ -62,6 +62,7 @@ from trainer.envs.factory import (
     make_env,
     make_vec_env,
     policy_obs_identity,
+    sim_identity,
 )
 from trainer.eval.callbacks import GuidanceLogger, LearningCurve
 from trainer.eval.progress import TrainingProgress
@@ -120,8 +121,10 @@ class RetrainConfig:
     force: bool = False
     """Train even if an up-to-date model exists."""
     sim: str = DEFAULT_SIM
-    """Simulator: fast (exact fast core, the default) or stock (highway-env's own code).
-    Both give the same trajectories, so the choice is not part of any run's identity."""
+    """Simulator: fast (exact fast core, the default) or stock (highway-env's own code): both give the same
+    trajectories, so the choice is not part of any run's identity. Or envpool (EnvPool's port, close but not
+    identical): part of the identity with EnvPool's version (``sim_identity``); the learning curve still
+    runs on the fast core (``exact_sim``)."""
     on_miss: str = MISS_POLICIES[0]
     """What a state without a label gets: none (no guidance term, counted as a miss) or nearest
     (the label of the closest labelled state by the caption's features, labels/table.py;
@@ -144,7 +147,7 @@ class RetrainConfig:
 
     def validate(self) -> None:
         methods.get(self.method).check_algo(self.algo)
-        check_env_and_sim(self.env_id, self.sim)
+        check_env_and_sim(self.env_id, self.sim, trains=self.actions, max_steps=self.max_steps)
         check_positive("timesteps", self.timesteps)
         check_n_envs(self.n_envs_used, [self.algo], self.ppo.n_steps)
         check_protocol(self.max_steps, self.seed, self.granularity)
@@ -225,7 +228,8 @@ class RetrainConfig:
         if self.method == "baseline":  # the rollout's baseline's identity, so either reuses the other's model
             return cards.baseline_identity(env_id=self.env_id, timesteps=self.timesteps, seed=self.seed,
                                            max_steps=self.max_steps, algo=self.algo, algo_config=getattr(self, self.algo),
-                                           policy_obs_identity=seen, n_envs=self.n_envs_used)
+                                           policy_obs_identity=seen, n_envs=self.n_envs_used,
+                                           sim_identity=sim_identity(self.sim))
         d = to_jsonable(self) | {self.algo: getattr(self, self.algo).to_dict(), "n_envs": self.n_envs_used}
         for k in ("home", "name", "force", "sim", "only_keys", "data_runs", "algo", "policy_obs", "bc",
                   *(set(methods.ALGOS) - {self.algo})):
@@ -237,6 +241,8 @@ class RetrainConfig:
             d["bc"] = self.bc.to_dict()
         d.update(algo)
         d.update(seen)
+        if not self.spec.clones:  # the simulator only matters where envs are stepped
+            d.update(sim_identity(self.sim))
         # keep only the weights this method uses, so a new setting elsewhere does not make
         # every saved model look stale
         for f in set(methods.ALL_SETTINGS) - set(self.spec.settings):
@@ -475,7 +481,7 @@ def curve_callback(cfg: RetrainConfig, art: Artifacts, model, curve: CurveSpec):
     log_dir = art.logs / cfg.model_name
     shutil.rmtree(log_dir, ignore_errors=True)  # the logs describe the model being trained now
     model.set_logger(configure(str(log_dir), ["csv", "tensorboard"]))
-    return LearningCurve(lambda: make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim, actions=cfg.actions,
+    return LearningCurve(lambda: make_env(cfg.env_id, cfg.max_steps, sim=exact_sim(cfg.sim), actions=cfg.actions,
                                           policy_obs=cfg.policy_obs, granularity=cfg.granularity),
                          curve.every, curve.episodes)
 

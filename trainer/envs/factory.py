@@ -20,6 +20,7 @@ from labels.vocab import (  # noqa: F401
     DEFAULT_GRANULARITY,
     DEFAULT_POLICY_OBS,
     DEFAULT_SIM,
+    ENVPOOL_SIM,
     EPISODE_STEPS,
     HIGHWAY,
     HIGHWAY_FAST,
@@ -36,6 +37,10 @@ from labels.vocab import (  # noqa: F401
 FAST_SIM_IDS = {env: f"llmppo/{env}-fastsim" for env in SUPPORTED_ENVS}
 gym.register(FAST_SIM_IDS[HIGHWAY], entry_point="trainer.envs.fastsim.road:FastHighwayEnv")
 gym.register(FAST_SIM_IDS[HIGHWAY_FAST], entry_point="trainer.envs.fastsim.road:FastHighwayEnvFast")
+# EnvPool's port, one env on a pool of one (trainer/envs/envpool_vec.py EnvPoolEnv): training only, not identical.
+ENVPOOL_SIM_IDS = {env: f"llmppo/{env}-envpool" for env in SUPPORTED_ENVS}
+for _env in SUPPORTED_ENVS:
+    gym.register(ENVPOOL_SIM_IDS[_env], entry_point="trainer.envs.envpool_vec:EnvPoolEnv", kwargs={"env_id": _env})
 
 
 ACTION_TYPES = {"discrete": "DiscreteMetaAction", "continuous": "ContinuousAction"}
@@ -78,6 +83,31 @@ def check_sim(sim: str) -> None:
         from trainer.envs.fastsim.road import check_highway_version
 
         check_highway_version()
+    if sim == ENVPOOL_SIM:  # here too: EnvPool is optional
+        from trainer.envs.envpool_vec import load_envpool
+
+        load_envpool()
+
+
+def check_envpool(env_id: str, max_steps: int = EPISODE_STEPS, actions: str = "discrete") -> None:
+    """``EnvPoolUnsupported`` (a ValueError naming what) unless EnvPool serves this env, step limit and
+    action type: installed, a port of the env, every key of our config. Builds a pool of one and drops it."""
+    from trainer.envs.envpool_vec import check_pool, make_pool
+
+    pool = make_pool(env_id, env_config(env_id, max_steps, actions), max_steps, 1, 0)
+    check_pool(pool)
+    pool.close()
+
+
+def sim_identity(sim: str) -> dict:
+    """A simulator's entry in a model's recorded identity: none for fast and stock (they train the same
+    weights, so either reuses the other's model), else EnvPool and its version."""
+    check_sim(sim)
+    if sim != ENVPOOL_SIM:
+        return {}
+    from trainer.envs.envpool_vec import envpool_identity
+
+    return envpool_identity()
 
 
 class SceneObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
@@ -158,8 +188,15 @@ def make_env(
     config = env_config(env_id, max_steps, actions)  # also validates env_id
     check_sim(sim)
     check_policy_obs(policy_obs)
-    registered = FAST_SIM_IDS[env_id] if sim == "fast" else env_id
+    registered = {"fast": FAST_SIM_IDS, ENVPOOL_SIM: ENVPOOL_SIM_IDS}.get(sim, {}).get(env_id, env_id)
     env = gym.make(registered, config=config, max_episode_steps=max_steps)
+    return wrapped(env, env_id, wrap, policy_obs, granularity)
+
+
+def wrapped(env: gym.Env, env_id: str, wrap: Callable[[gym.Env], gym.Env] | None, policy_obs: str,
+            granularity: str) -> gym.Env:
+    """``env`` inside the guidance wrappers (``wrap``), then ``SceneObservation`` under ``scene``: the stack
+    every simulator's env gets (``make_env``; each env of an EnvPool batch in ``make_vec_env``)."""
     if wrap is not None:
         env = wrap(env)
     if policy_obs == "scene":
@@ -181,6 +218,8 @@ def make_vec_env(
 ) -> VecEnv:
     """A seeded VecEnv of ``n_envs`` monitored envs; SubprocVecEnv only when asked. Several envs
     on the fast simulator step as one batch (``BatchedVecEnv``: the same trajectories per env).
+    ``sim="envpool"`` steps them as one EnvPool batch (trainer/envs/envpool_vec.py ``EnvPoolVecEnv``, any
+    ``n_envs``, never in subprocesses), each env behind the same stack as here (``wrapped``, ``Monitor``).
 
     On this 2-core machine two envs in subprocesses gained almost nothing (CPU steal):
     running two trainings side by side is the better use of the cores.
@@ -194,6 +233,14 @@ def make_vec_env(
     check_policy_obs(policy_obs)
     if n_envs < 1:
         raise ValueError(f"n_envs must be at least 1, got {n_envs}")
+    if sim == ENVPOOL_SIM:
+        from trainer.envs.envpool_vec import EnvPoolVecEnv  # here, as the fast core above
+
+        venv = EnvPoolVecEnv(env_id, env_config(env_id, max_steps, actions), max_steps, n_envs, seed,
+                             lambda slot: Monitor(wrapped(slot, env_id, wrap, policy_obs, granularity),
+                                                  info_keywords=("crashed",)))
+        venv.seed(seed)
+        return venv
     fns = [_init] * n_envs
     if subproc and n_envs > 1:
         venv = SubprocVecEnv(fns, start_method="spawn")
