@@ -151,6 +151,7 @@ bench: setup
 	$(BIN)/python benchmarks/sim_speed.py --episodes 20 $(BENCH_ARGS)
 	$(BIN)/python benchmarks/bench.py --env $(ENV) $(BENCH_ARGS)
 	$(BIN)/python benchmarks/label_throughput.py $(BENCH_ARGS)
+	$(BIN)/python benchmarks/envpool_speed.py $(BENCH_ARGS)
 
 # label coverage before and after labelling rounds, coarse and fine (about an hour at the defaults)
 bench-coverage: setup

@@ -80,3 +80,10 @@ def test_label_throughput_smoke(capsys):
     assert re.search(rf"^label throughput: .* achieved / ideal = {RATIO} .*; 0 failed, 32 of 32 stored$", out, re.M)
     assert re.search(rf"^joint mode for 4 states: \d+ calls instead of \d+ \({RATIO}x\), \d+ prompt tokens instead of "
                      rf"\d+ \({RATIO}x\)$", out, re.M)
+
+
+def test_envpool_speed_smoke(capsys):
+    _script("envpool_speed").main(["--smoke"])
+    out = capsys.readouterr().out
+    assert re.search(rf"^PPO training, highway-v0, 256 steps each, n_envs \d+ on EnvPool: ours on EnvPool / plain SB3 "
+                     rf"on EnvPool {RATIO}x; ours on EnvPool / ours on the fast core \(n_envs \d+\) {RATIO}x$", out, re.M)
