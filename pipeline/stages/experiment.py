@@ -396,13 +396,6 @@ def _labels(cells: list[Cell], art: Artifacts) -> dict[str, tuple]:
     return labels
 
 
-def open_store_waiting(path, log, wait_s: float = STAGE_WAIT_S) -> Store:
-    """Open the store for writing, waiting up to ``wait_s`` while another process (another experiment,
-    `llmppo sql`) holds it: an experiment runs for an hour, and a reader that peeks at the store meanwhile
-    must not make it lose a finished cell."""
-    return Store(path, wait_s=wait_s, log=log)
-
-
 def evaluate_references(cfg: ExperimentConfig, backend, log) -> dict[str, str]:
     """The teachers and reference drivers on the cells' evaluation seeds; policy -> eval run id.
 
@@ -500,7 +493,9 @@ class CellRecorder:
             if result["trained"]:
                 shutil.rmtree(art.logs / cell.retrain.model_name, ignore_errors=True)  # as train() does
             backends.unpack(art.home, result.pop("files"))
-        with open_store_waiting(art.store, self.log) as store:
+        # waits while another process (another experiment, `llmppo sql`) holds the store: a reader that
+        # peeks at it meanwhile must not make an hour-long experiment lose a finished cell
+        with Store(art.store, wait_s=STAGE_WAIT_S, log=self.log) as store:
             store.record_cell(cell_row(cfg, cell, card, result["eval_run_id"], self.wanted[cell.name]),
                               card["learning_curve"]["points"], result["evaluations"])
         self.trained += result["trained"]
@@ -540,7 +535,7 @@ def run_cells(cfg: ExperimentConfig, art: Artifacts, todo: list[Cell], labels: d
 def record_experiment(cfg: ExperimentConfig, art: Artifacts, cells: list[Cell], todo: list[Cell], wanted: dict,
                       references: dict, started: float, log) -> None:
     """The experiment's ``runs`` row."""
-    with open_store_waiting(art.store, log) as store:
+    with Store(art.store, wait_s=STAGE_WAIT_S, log=log) as store:
         store.record_run(f"{Stage.EXPERIMENT}-" + config_hash({"name": cfg.name, "cells": wanted}), Stage.EXPERIMENT,
                          run_row(cfg, len(cells), len(todo), references),
                          datetime.fromtimestamp(started, timezone.utc), "ok", 0)

@@ -364,7 +364,7 @@ def label_requests(store: Store, journal: AnswerJournal, teacher, requests: list
         if "suggest" in cfg.tasks:
             sim = fill_similarities(store, teacher.name, teacher.prompt_version("suggest"), log=log)
             if sim["states"]:
-                log(f"label: similarity of the 5 actions to the suggestions for {sim['states']} states "
+                log(f"label: similarity of the {vocab.N_ACTIONS} actions to the suggestions for {sim['states']} states "
                     f"({sim['embedded']} sentences embedded)")
         missing = missing_by_reason(store, teacher, missing_requests(store, teacher, cfg))
         store.finish_run(run_id, Stage.LABEL, "incomplete" if missing else "ok", totals["calls"])

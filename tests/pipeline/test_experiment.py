@@ -361,7 +361,7 @@ def test_writer_waits_while_a_reader_holds_the_store(tmp_path):
         assert holder.stdout.readline().strip() == b"ok"
         said = []
         started = time.time()
-        with experiment.open_store_waiting(path, said.append, wait_s=30) as store:
+        with Store(path, wait_s=30, log=said.append) as store:
             assert store.schema_version() > 0
         assert time.time() - started > 0.5 and any("busy" in m for m in said)
     finally:

@@ -68,7 +68,7 @@ def batch_problem(envs: list) -> str | None:
     if any(_frames(base.config) != _frames(bases[0].config) for base in bases):
         return "a batch's envs must share simulation and policy frequencies"
     for env in envs:
-        if _transforms_actions(env):
+        if transforms_actions(env):
             return f"{env} changes actions on their way to the simulator; it cannot be batched"
     return None
 
@@ -77,7 +77,7 @@ def _frames(config: dict) -> tuple:
     return config["simulation_frequency"], config["policy_frequency"]
 
 
-def _transforms_actions(env: gym.Env) -> bool:
+def transforms_actions(env: gym.Env) -> bool:
     """Whether a wrapper between the VecEnv and the simulator may change the action."""
     while isinstance(env, gym.Wrapper):
         if isinstance(env, gym.ActionWrapper):

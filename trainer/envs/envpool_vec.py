@@ -31,7 +31,7 @@ import numpy as np
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from labels.vocab import ENVPOOL_SIM, HIGHWAY, HIGHWAY_FAST, KINEMATICS_SHAPE, N_ACTIONS
-from trainer.envs.batched import _transforms_actions
+from trainer.envs.batched import transforms_actions
 
 ENVPOOL_VERSION = "1.2.5"
 """The EnvPool release the port was checked against (pyproject.toml pins it); recorded in the identity."""
@@ -148,6 +148,12 @@ def terminated_as_stock(terminated: bool, info: dict, k: int) -> bool:
     return bool(terminated) or bool(info["crashed"][k])
 
 
+def slot_result(obs: np.ndarray, rewards, terminated, truncated, info: dict, k: int) -> tuple:
+    """Row ``k`` of a batched EnvPool step as one env's ``step`` result, with stock highway-env's ``terminated``."""
+    return (obs[k].copy(), float(rewards[k]), terminated_as_stock(terminated[k], info, k), bool(truncated[k]),
+            slot_info(info, k))
+
+
 class EnvPoolSlot(gym.Env):
     """Env i of an ``EnvPoolVecEnv``: its ``reset`` and ``step`` return what the pool's batched reset and step
     gave this env (fed by the VecEnv just before), so a wrapper stack over it steps as over one env."""
@@ -200,7 +206,7 @@ class EnvPoolVecEnv(DummyVecEnv):
         self.slots = [EnvPoolSlot(i, obs_space, act_space) for i in range(n_envs)]
         super().__init__([lambda slot=slot: wrap_slot(slot) for slot in self.slots])
         for env in self.envs:
-            if _transforms_actions(env):
+            if transforms_actions(env):
                 raise EnvPoolUnsupported(f"--sim envpool: {env} changes actions on their way to EnvPool")
         self._ids = np.arange(n_envs, dtype=np.int32)
 
@@ -221,10 +227,9 @@ class EnvPoolVecEnv(DummyVecEnv):
         obs, rewards, terminated, truncated, info = self.pool.step(actions, self._ids)
         done = []
         for k, i in enumerate(info["env_id"]):
-            ended = terminated_as_stock(terminated[k], info, k)
-            self.slots[i].feed_step(int(actions[i]), (obs[k].copy(), float(rewards[k]), ended, bool(truncated[k]),
-                                                      slot_info(info, k)))
-            if ended or truncated[k]:
+            result = slot_result(obs, rewards, terminated, truncated, info, k)
+            self.slots[i].feed_step(int(actions[i]), result)
+            if result[2] or result[3]:  # terminated or truncated
                 done.append(i)
         if done:  # reset now, not on EnvPool's next step: SB3 expects the next episode's first observation
             self._feed_resets(*self.pool.reset(np.asarray(done, dtype=np.int32)))
@@ -266,9 +271,7 @@ class EnvPoolEnv(gym.Env):
         return obs[0].copy(), slot_info(info, 0)
 
     def step(self, action):
-        obs, reward, terminated, truncated, info = self.pool.step(np.asarray([action], dtype=np.int32), self._ids)
-        return (obs[0].copy(), float(reward[0]), terminated_as_stock(terminated[0], info, 0), bool(truncated[0]),
-                slot_info(info, 0))
+        return slot_result(*self.pool.step(np.asarray([action], dtype=np.int32), self._ids), 0)
 
     def close(self) -> None:
         self.pool.close()
