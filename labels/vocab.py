@@ -68,6 +68,15 @@ VALIDATION = SeedRange("validation", 30_000)
 """Where settings (budgets, weights) are chosen by comparing runs."""
 CURVE = SeedRange("curve", 40_000)
 """Learning-curve points during training."""
+TEST = SeedRange("test", 50_000)
+"""Held-out test episodes: a declared protocol's final evaluations (``llmppo experiment --protocol``) and
+nothing else: no selection, no curves, no ad-hoc ``evaluate`` (it refuses this range without a protocol)."""
+PROTOCOL_SEEDS = range(100, 190)
+"""Training seeds a declared protocol may use, and nothing else: disjoint from every selection grid's and
+ad-hoc experiment's seeds (below 100), so no protocol result reuses a selection run."""
+DATA_BASE = 100_000
+"""Protocol training seed s rolls out (and labels) its own data on ``data_range(s)``: episodes
+DATA_BASE + (s - 100) * 10000 + i; its labelling rounds use r * ROUND_EPISODES + i of that range."""
 ROUND_EPISODES = 1_000
 """Labelling round r (pipeline/stages/rounds.py) rolls out episodes r * ROUND_EPISODES + i of ``ROLLOUT``;
 round 0 is the rollout stage's own (episodes 0..), so no two rounds share a seed."""
@@ -80,9 +89,20 @@ def round_first_episode(round_no: int) -> int:
     return first
 
 
-SEED_RANGES = (EVALUATION, ROLLOUT, VALIDATION, CURVE)
-EVAL_RANGES = {r.name: r for r in (EVALUATION, VALIDATION)}
-"""Where a final evaluation may run: the reported numbers, or the range for choosing settings."""
+def data_range(seed: int) -> SeedRange:
+    """The rollout seeds of protocol training seed ``seed``: its own, disjoint from every other range."""
+    if seed not in PROTOCOL_SEEDS:
+        raise ValueError(f"training seed {seed} is not a protocol seed ({PROTOCOL_SEEDS.start}..{PROTOCOL_SEEDS.stop - 1}, "
+                         "labels/vocab.py PROTOCOL_SEEDS)")
+    return SeedRange(f"data-{seed}", DATA_BASE + (seed - PROTOCOL_SEEDS.start) * 10_000)
+
+
+SEED_RANGES = (EVALUATION, ROLLOUT, VALIDATION, CURVE, TEST, *(data_range(s) for s in PROTOCOL_SEEDS))
+EVAL_RANGES = {r.name: r for r in (EVALUATION, VALIDATION, TEST)}
+"""Where a final evaluation may run: the reported numbers, the range for choosing settings, or (under a
+declared protocol only) the held-out test episodes."""
+PROTOCOL_ONLY_RANGES = (TEST.name,)
+"""Evaluation ranges only a protocol's run may use (labels/vocab.py TEST)."""
 
 
 def _check_disjoint() -> None:

@@ -23,8 +23,10 @@ import typer
 
 from labels.store.errors import BadQueryError, BadSettingError, BadStoreError, ReadOnlyQueryError, StoreBusyError, StoreError
 from labels.table import MISS_POLICIES
+from labels.teachers.degraded import KINDS as DERIVED_TEACHERS
 from labels.teachers.prompts import DEFAULT_PROMPT_SET
 from labels.vocab import (
+    ACTION_NAMES,
     CURVE,
     DEFAULT_ENV,
     DEFAULT_GRANULARITY,
@@ -44,7 +46,7 @@ from pipeline.infra.llm_server import DEFAULT_PORT as LLM_PORT
 from pipeline.infra.llm_server import DEFAULT_PROMPTS as LLM_PROMPTS
 from pipeline.infra.llm_server import LlmServerConfig, LlmServerError
 from pipeline.methods import ALGOS, DEFAULT_ALGO, METHOD_NAMES
-from pipeline.stages import shuffle
+from pipeline.stages import degrade, shuffle
 
 try:  # Typer 0.29 vendors click as typer._click; earlier ones use the installed click
     from typer import _click as vendored_click
@@ -110,8 +112,11 @@ def rollout(
 @app.command()
 def label(
     home: Home = Path(defaults.HOME),
-    teacher: Annotated[str, typer.Option(envvar="LLMPPO_TEACHER", help="rules (embedded, not an LLM), http (an OpenAI-compatible server) or shuffled (a control: --from's labels permuted across states, no call).")] = "rules",
-    source: Annotated[Optional[str], typer.Option("--from", help="shuffled: the teacher whose expert and critic labels are permuted into teacher shuffled:<name>.")] = None,
+    teacher: Annotated[str, typer.Option(envvar="LLMPPO_TEACHER", help="rules (embedded, not an LLM), http (an OpenAI-compatible server), shuffled (a control: --from's labels permuted across states, no call), or a teacher of declared quality made from --from's labels, no call: noisy (keeps its choice with probability --agreement, else another action) or biased (else --bias).")] = "rules",
+    source: Annotated[Optional[str], typer.Option("--from", help="shuffled, noisy, biased: the stored teacher whose labels make teacher shuffled:<name>, noisy:<name>@<A> or biased:<name>:<ACTION>@<A>.")] = None,
+    agreement: Annotated[Optional[float], typer.Option("--agreement", help="noisy, biased: the probability A in [0, 1] that a state keeps --from's choice (drawn from a hash of the state key, --seed and A: two runs give the same labels).")] = None,
+    bias: Annotated[Optional[str], typer.Option("--bias", help=f"biased: the action a dropped label becomes ({', '.join(ACTION_NAMES)}).")] = None,
+    seed: Annotated[int, typer.Option("--seed", help="noisy, biased: the draws' seed; another seed than 0 is part of the teacher's name (+s<seed>).")] = 0,
     tasks: Annotated[str, typer.Option(envvar="LLMPPO_TASKS", help="Comma-separated tasks: expert,critic,suggest,prefer (the last two are PRLL's).")] = ",".join(defaults.LABEL_TASKS),
     for_methods: Annotated[Optional[str], typer.Option("--for", envvar="LLMPPO_LABEL_FOR", help="Ask what these methods need, e.g. il,rs,ellm,prll (replaces --tasks): each task once per state, ELLM's suggestions at every state, PRLL's only inside --gate.")] = None,
     k: Annotated[int, typer.Option("--k", envvar="LLMPPO_K", help="PRLL: suggestions per state.")] = 3,
@@ -143,9 +148,14 @@ def label(
     then asks only the rest. A second run on the same home stops at once with "store is busy"
     (LLMPPO_STORE_WAIT=<seconds> makes it wait for the first).
     """
+    if teacher in DERIVED_TEACHERS:
+        degrade.run(str(home), teacher, source or "", agreement, bias, seed, log=err)
+        return
+    if agreement is not None or bias is not None or seed != 0:
+        raise BadInput(f"--agreement, --bias and --seed go with --teacher {' or '.join(DERIVED_TEACHERS)}")
     if teacher == "shuffled" or source is not None:
         if teacher != "shuffled":
-            raise BadInput("--from goes with --teacher shuffled")
+            raise BadInput("--from goes with --teacher shuffled, noisy or biased")
         shuffle.run(str(home), source or "", log=err)
         return
     from labels.teachers.http import HttpTeacherConfig  # here: it imports httpx and asyncio (0.2 s; --help stays fast)
@@ -301,8 +311,15 @@ def _split(items: list[str] | None) -> list[str]:
     return [x for item in items or [] for x in item.replace(",", " ").split()]
 
 
+GRID_OPTIONS = ("name", "methods", "seeds", "algos", "sweep", "env", "timesteps", "max_steps", "eval_episodes",
+                "eval_seeds", "curve_every", "curve_episodes", "teacher", "granularity", "sim", "on_miss", "policy_obs",
+                "n_envs")
+"""``llmppo experiment``'s options that a protocol file declares instead (``--protocol`` refuses them)."""
+
+
 @app.command()
 def experiment(
+    ctx: typer.Context,
     home: Home = Path(defaults.HOME),
     name: Annotated[str, typer.Option("--name", envvar="LLMPPO_EXPERIMENT", help="Experiment name (models/exp/<name>/, experiment_cells.experiment).")] = "main",
     methods: Annotated[Optional[list[str]], typer.Option("--methods", "-m", envvar="LLMPPO_METHODS", help=f"Methods of the registry ({', '.join(METHOD_NAMES)}), comma-separated or repeated; default: {','.join(defaults.EXPERIMENT_METHODS)}.")] = None,
@@ -325,6 +342,8 @@ def experiment(
     ray_address: RayAddress = None,
     policy_obs: PolicyObs = DEFAULT_POLICY_OBS,
     n_envs: NEnvs = None,
+    protocol: Annotated[Optional[Path], typer.Option("--protocol", help="Run a declared protocol (protocols/<name>.toml, docs/protocols.md): each training seed with its own baseline, rollout and labels, evaluated on the held-out test seeds; writes RESULTS/<name>.json. The file declares the grid, so the grid options above are refused with it.")] = None,
+    results: Annotated[Path, typer.Option("--results", help="With --protocol: the folder of its results file.")] = Path("results"),
 ) -> None:
     """Train and evaluate a grid of methods x seeds x sweeps on the stored labels; resumable.
 
@@ -335,6 +354,17 @@ def experiment(
     together on one home take turns at the store: each open waits up to 120 s for it
     (LLMPPO_STORE_WAIT=<seconds> sets how long).
     """
+    if protocol is not None:
+        given = [n for n in GRID_OPTIONS if getattr(ctx.get_parameter_source(n), "name", None) == "COMMANDLINE"]
+        if given:
+            raise BadInput(f"--protocol declares the grid; drop {', '.join('--' + n.replace('_', '-') for n in given)} "
+                           "(a changed grid is a new protocol file)")
+        from pipeline.stages.protocol import ProtocolRunConfig  # here: it imports torch (--help stays fast)
+        from pipeline.stages.protocol import run as run_protocol
+
+        run_protocol(ProtocolRunConfig(file=str(protocol), home=str(home), results=str(results), jobs=jobs,
+                                       backend=backend, ray_address=ray_address), log=err)
+        return
     from pipeline.stages.experiment import (  # here: it imports torch (--help stays fast)
         ExperimentConfig,
         parse_sweep,

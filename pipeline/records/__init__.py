@@ -23,14 +23,19 @@ class Store(Results, LabelStore):
     MIGRATIONS = MIGRATIONS
 
     def migrate(self) -> list[int]:
+        if self.schema_version():  # checked first too: a later pipeline-only migration would fail on the absent tables
+            self._check_pipeline_tables()
         applied = super().migrate()
+        self._check_pipeline_tables()
+        return applied
+
+    def _check_pipeline_tables(self) -> None:
         tables = {r[0] for r in self.con.execute(
             "SELECT table_name FROM information_schema.tables WHERE table_schema = 'main'").fetchall()}
         missing = [t for t in PIPELINE_TABLES if t not in tables]
         if missing:  # a file migrated by the label store alone: its versions are recorded without our parts
             raise StoreError(f"{self.path} lacks the pipeline's tables ({', '.join(missing)}): it was created "
                              "without them; start a new home")
-        return applied
 
 
 __all__ = ["SCHEMA_VERSION", "Stage", "Store"]

@@ -153,7 +153,8 @@ class Results:
 
         runs = rows(f"SELECT * FROM runs WHERE stage = '{Stage.EXPERIMENT}' AND config->>'name' = ? ORDER BY finished_at",
                     [experiment])
-        refs = sorted({rid for r in runs for rid in (json.loads(r["config"]).get("references") or {}).values()})
+        refs = sorted({rid for r in runs for ids in (json.loads(r["config"]).get("references") or {}).values()
+                       for rid in ([ids] if isinstance(ids, str) else ids)})  # a list: one run id per seed
         # the rollout and label runs behind the labels: the report names their commands
         runs += rows(f"SELECT * FROM runs WHERE {PIPELINE_RUNS} ORDER BY started_at", [])
         data = {
@@ -241,10 +242,13 @@ class Results:
         return n >= episodes
 
     def evaluation_summary(self, run_ids: Sequence[str]) -> list[dict]:
-        """Per policy: episodes, SS_min, SS_mean, SR%, mean speed, env return, distance, action mix.
+        """Per policy: episodes, SS_min, SS_mean, SR%, mean speed, env return, distance, action mix, miss share.
 
         ``action_mix`` is each action's share of all steps (labels/vocab.py order); episodes
-        stored before the action counts existed give NULL shares.
+        stored before the action counts existed give NULL shares. ``miss_share`` is the share of
+        all steps at which a policy that follows labels found none (sum of ``label_misses`` over
+        sum of ``survival_steps``); None for a policy that follows no labels, or when any of
+        its episodes was stored before the column existed.
         """
         if not run_ids:
             return []
@@ -255,7 +259,9 @@ class Results:
             SELECT policy, count(*) AS episodes, min(survival_steps) AS ss_min,
                    avg(survival_steps) AS ss_mean, 100 * avg(CASE WHEN crashed THEN 0 ELSE 1 END) AS sr,
                    avg(mean_speed) AS mean_speed, avg(total_reward) AS mean_return, avg(distance) AS distance,
-                   {counts}, any_value(env_id) AS env_id, any_value(max_steps) AS max_steps
+                   {counts}, any_value(env_id) AS env_id, any_value(max_steps) AS max_steps,
+                   CASE WHEN count(label_misses) = count(*)
+                        THEN sum(label_misses) / sum(survival_steps) END AS miss_share
             FROM evaluations WHERE run_id IN ({ids})
             GROUP BY policy
             """
@@ -267,6 +273,7 @@ class Results:
             n = [row.pop(c) for c in ACTION_COUNT_COLUMNS]
             total = sum(x or 0 for x in n)
             row["action_mix"] = [x / total if total and x is not None else float("nan") for x in n]
+            row["miss_share"] = None if row["miss_share"] is None else float(row["miss_share"])
             out.append(row)
         return out
 

@@ -138,6 +138,12 @@ PIPELINE_MIGRATIONS: list[Migration] = [
         "steps behind them and the training of the baseline that rolled them out",
         "ALTER TABLE experiment_cells ADD COLUMN env_steps BIGINT;\n",
     ),
+    (
+        12,
+        "Label misses per evaluation episode: the steps at which a policy that follows labels found none and took "
+        "its miss action (NULL for a policy that follows no labels, and for episodes stored before)",
+        "ALTER TABLE evaluations ADD COLUMN label_misses INTEGER;\n",
+    ),
 ]
 
 MIGRATIONS = merge_migrations(LABEL_MIGRATIONS, PIPELINE_MIGRATIONS)
@@ -159,4 +165,4 @@ ROUND_COLUMNS = ("series", "round", "policy", "method", "granularity", "on_miss"
                  "train_hits", "train_nearest", "train_misses", "train_keys_seen", "rollout_run_id", "rollout_keys",
                  "new_keys", "teacher_calls")
 EVALUATION_COLUMNS = ("run_id", "policy", "episode", "seed", "survival_steps", "crashed", "mean_speed", "total_reward",
-                      "env_id", "max_steps", "distance") + ACTION_COUNT_COLUMNS
+                      "env_id", "max_steps", "distance") + ACTION_COUNT_COLUMNS + ("label_misses",)

@@ -7,6 +7,8 @@ import json
 import math
 from collections import Counter
 
+from scipy.stats import t as t_dist
+
 from labels.caption.scene import SceneFeatures, coarse_slots
 from labels.teachers.gates import DEFAULT_GATE, passes
 from pipeline import cards
@@ -17,7 +19,7 @@ from pipeline.records.schema import ACTION_COUNT_COLUMNS
 from pipeline.report import queries, stats
 from pipeline.report.commands import pipeline_commands
 from pipeline.report.llm import collect_llm
-from pipeline.stages.evaluate import anchors
+from pipeline.stages.evaluate import anchors, norm_top
 from pipeline.stages.experiment import SWEEPABLE
 from trainer.envs.factory import POLICY_FREQUENCY
 
@@ -28,6 +30,8 @@ BACKBONE_SYSTEMS = (("baseline", "plain"), ("ellm", "ELLM"), ("prll-pr", "PRLL r
                     ("prll-rs", "PRLL preference reward"), ("prll", "PRLL"))
 """PRLL's comparison (PRLL vs ELLM vs the plain algorithm), in row order per backbone."""
 CURVE_METRICS = ("mean_return", "sr", "ss_mean", "mean_speed")
+CURVE_BAND = 0.95
+"""The learning curves' band: a t interval of this level over training seeds at each curve point."""
 SWEEP_METRICS = ("env_return", "sr", "mean_speed", "distance")
 
 
@@ -51,7 +55,7 @@ def collect(store: Store, experiment: str) -> dict:
         c["config"] = recorded[c["cell"]]["config"]
     by_method = {r["method"]: _with_mix(r) for r in rows(store, queries.methods_sql(experiment, has_env_steps))}
     run = _experiment_run(store, experiment)
-    references = [_with_mix(r) for r in rows(store, queries.references_sql((run or {}).get("references") or {}))]
+    references = reference_rows(store, (run or {}).get("references") or {})
     curves = rows(store, queries.curves_sql(experiment))
     teacher_calls = rows(store, queries.TEACHER_SQL)
     return derive({
@@ -84,10 +88,14 @@ def derive(data: dict) -> dict:
     if "iqms" in data:
         return data
     scores = seed_scores(data["cells"])
+    names = [m["method"] for m in data["methods"]]
     return data | {"seed_scores": scores,
-                   "judgements": judgements(scores, [m["method"] for m in data["methods"]]),
+                   "judgements": judgements(scores, names),
+                   "holm": holm_verdicts(scores, names),
+                   "teacher_comparison": teacher_comparison(scores, data["references"]),
                    "iqms": {m: stats.iqm(v) for m, v in scores.items() if len(v) >= 2},
-                   "anchors": normalisation_anchors(data["references"])}
+                   "anchors": normalisation_anchors(data["references"]),
+                   "norm_top": norm_top(data["references"])}
 
 
 def collect_for(home: str, experiment: str) -> dict:
@@ -102,8 +110,69 @@ def _experiment_run(store: Store, experiment: str) -> dict | None:
     return json.loads(rows[0][0]) if rows else None
 
 
+def reference_rows(store: Store, references: dict[str, str | list[str]]) -> list[dict]:
+    """The experiment's reference rows (``aggregate_references`` of its runs), each with its miss share where
+    the store's evaluation summaries carry one (``Store.evaluation_summary``'s ``miss_share``)."""
+    per_run = queries.fetch_rows(store, queries.references_sql(references))
+    columns = {r[0] for r in store.query(queries.EVALUATION_COLUMNS_SQL)[1]}
+    if per_run and "label_misses" in columns:  # a store from before the column has no miss shares
+        for run_id in {r["run_id"] for r in per_run}:
+            shares = {s["policy"]: s.get("miss_share") for s in store.evaluation_summary([run_id])}
+            for r in per_run:
+                if r["run_id"] == run_id:
+                    r["miss_share"] = shares.get(r["policy"])
+    return [_with_mix(r) for r in aggregate_references(references, per_run)]
+
+
+def aggregate_references(references: dict[str, str | list[str]], per_run: list[dict]) -> list[dict]:
+    """Reference rows from ``references_sql``'s rows (one per evaluation run and policy), best first.
+
+    A reference with one run id gives its run's rows as they are. One with a list of run ids (one per
+    training seed, e.g. ``teacher:rules@labels`` on each seed's own labels) gives one row under its own
+    name: the mean over its runs of each metric (SS_min their minimum, the episodes and action counts their
+    sums), ``runs`` (how many), ``seed_returns`` (each run's env return, in the list's order) and the mean
+    ``miss_share`` of the runs that have one (None where none has). Every row has ``runs`` and ``seed_returns``."""
+    by_run: dict[str, list[dict]] = {}
+    for r in per_run:
+        by_run.setdefault(r["run_id"], []).append(r)
+    out, seen = [], set()
+    for policy, ids in references.items():
+        if isinstance(ids, str):
+            if ids not in seen:
+                out += [_one_run(r) for r in by_run.get(ids, [])]
+                seen.add(ids)
+            continue
+        runs = []
+        for run_id in ids:
+            rows = by_run.get(run_id, [])
+            own = [r for r in rows if r["policy"] == policy] or rows
+            runs += own[:1]
+        if runs:
+            out.append(_mean_of_runs(policy, runs))
+    return sorted(out, key=lambda r: -r["env_return"])
+
+
+_MEAN_FIELDS = ("env_return", "sr", "mean_speed", "distance", "ss_mean")
+
+
+def _one_run(r: dict) -> dict:
+    row = {k: v for k, v in r.items() if k != "run_id"}
+    return row | {"runs": 1, "seed_returns": [r["env_return"]], "miss_share": r.get("miss_share")}
+
+
+def _mean_of_runs(policy: str, runs: list[dict]) -> dict:
+    shares = [r["miss_share"] for r in runs if r.get("miss_share") is not None]
+    return ({"policy": policy, "episodes": sum(r["episodes"] for r in runs), "ss_min": min(r["ss_min"] for r in runs)}
+            | {k: _mean([r[k] for r in runs]) for k in _MEAN_FIELDS}
+            | {c: sum(r[c] or 0 for r in runs) if any(r[c] is not None for r in runs) else None
+               for c in ACTION_COUNT_COLUMNS}
+            | {"runs": len(runs), "seed_returns": [r["env_return"] for r in runs],
+               "miss_share": _mean(shares) if shares else None})
+
+
 def mean_curves(curves: list[dict]) -> dict[str, dict]:
-    """Per method: timesteps and the mean / min / max over seeds of each curve metric."""
+    """Per method: timesteps and, per curve metric, the mean / min / max over seeds and ``<metric>_band``, the
+    half-width of the mean's 95% t interval over seeds (``CURVE_BAND``; NaN at a point with one seed)."""
     by: dict[str, dict[int, dict[int, dict]]] = {}
     for r in curves:
         by.setdefault(r["method"], {}).setdefault(r["timesteps"], {})[r["seed"]] = r
@@ -119,7 +188,16 @@ def mean_curves(curves: list[dict]) -> dict[str, dict]:
             out[method][metric] = [sum(v) / len(v) for v in vals]
             out[method][metric + "_lo"] = [min(v) for v in vals]
             out[method][metric + "_hi"] = [max(v) for v in vals]
+            out[method][metric + "_band"] = [band_half_width(v) for v in vals]
     return out
+
+
+def band_half_width(values: list[float], level: float = CURVE_BAND) -> float:
+    """Half-width of the ``level`` t interval of the mean of ``values`` (one per seed): t * s / sqrt(n)."""
+    n = len(values)
+    if n < 2:
+        return float("nan")
+    return float(t_dist.ppf(0.5 + level / 2, n - 1)) * _std(values) / math.sqrt(n)
 
 
 def plain_of(method: str) -> str | None:
@@ -264,8 +342,32 @@ def judgements(scores: dict[str, list[float]], names: list[str]) -> dict[str, st
     return out
 
 
+def holm_verdicts(scores: dict[str, list[float]], names: list[str]) -> dict[str, stats.Comparison]:
+    """Each method against its backbone's baseline, one family (pipeline/report/stats.py
+    ``holm_comparisons``): Welch's p on per-seed mean env return, Holm-corrected across every comparison."""
+    pairs = {}
+    for method in names:
+        base = plain_of(method)
+        if base is not None and base != method and method in scores and base in scores and len(scores[base]) >= 2:
+            pairs[method] = (base, scores[method], scores[base])
+    return stats.holm_comparisons(pairs)
+
+
+def teacher_comparison(scores: dict[str, list[float]], references: list[dict]) -> stats.Comparison | None:
+    """The second family: the method with the highest mean env return against the normaliser's top anchor (the
+    rules teacher via its labels where evaluated, else on every state), its per-seed returns when it has a
+    run per seed, its one value otherwise; None without that reference."""
+    top = norm_top(references)
+    row = next((r for r in references if r["policy"] == top), None)
+    if row is None:
+        return None
+    values = row.get("seed_returns") or [row["env_return"]]
+    return stats.best_against(scores, top, values if len(values) > 1 else values[0])
+
+
 def normalisation_anchors(references: list[dict]) -> tuple[float | None, float | None]:
-    """always-SLOWER's and the rules teacher's env return on the experiment's seeds (None if not evaluated)."""
+    """always-SLOWER's and the top anchor's env return on the experiment's seeds (None if not evaluated): the
+    rules teacher via its labels where evaluated, else the rules teacher on every state (``norm_top``)."""
     return anchors([{"policy": r["policy"], "mean_return": r["env_return"]} for r in references])
 
 

@@ -49,6 +49,8 @@ def _label_command(c: dict) -> str | None:
     """None for a run that stored no labels of its own (a dry run, a batch export)."""
     if c.get("dry_run") or c.get("export_batch"):
         return None
+    if c.get("command"):  # a run that records its own command line (a degraded teacher)
+        return c["command"]
     asked = f"--for {','.join(c['for_methods'])}" if c.get("for_methods") else f"--tasks {','.join(c['tasks'])}"
     http = c.get("http") or {}
     server = (f" --model {http['model']} --prompts {http.get('prompts', DEFAULT_PROMPT_SET)}"
@@ -73,6 +75,8 @@ def experiment_command(run: dict | None) -> str | None:
     """The ``llmppo experiment`` command line of one recorded run (None for no run)."""
     if not run:
         return None
+    if run.get("protocol"):  # a declared protocol: its file is the whole grid
+        return f"llmppo experiment --protocol {run['protocol']['file']}"
     sweeps = " ".join(f"--sweep {k}={','.join(f'{v:g}' for v in vs)}" for k, vs in run.get("sweeps", {}).items())
     seeds = f" --eval-seeds {run['eval_seeds']}" if run.get("eval_seeds", "evaluation") != "evaluation" else ""
     algos = f" --algos {','.join(run['algos'])}" if run.get("algos") else ""

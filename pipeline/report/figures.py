@@ -9,7 +9,7 @@ from pathlib import Path
 from labels.vocab import CURVE
 from pipeline import methods as registry
 from pipeline.report.collect import ABLATION, derive, plain_of
-from pipeline.stages.evaluate import policy_label
+from pipeline.stages.evaluate import NORM_TOP_NOTES, policy_label
 
 CURVE_FIGURES = (
     ("curves_return", "mean_return", "env return", "learning_curves_return.png"),
@@ -116,7 +116,8 @@ def _iqm_intervals(plt, data: dict):
         seeds = data["seed_scores"][method]
         ax.scatter(seeds, [y] * len(seeds), color="tab:blue", alpha=0.35, s=14)
     floor, top = data["anchors"]
-    for value, label, style in ((floor, "always SLOWER", ":"), (top, "rules teacher via its labels", "--")):
+    top_label = NORM_TOP_NOTES.get(data.get("norm_top"), "the rules teacher").removeprefix("the ")
+    for value, label, style in ((floor, "always SLOWER", ":"), (top, top_label, "--")):
         if value is not None:
             ax.axvline(value, color="black", linestyle=style, linewidth=1, label=f"{label} ({value:.2f})")
     ax.set_yticks(range(len(methods)), [registry.display(m) for m in methods], fontsize=8)
@@ -129,14 +130,18 @@ def _iqm_intervals(plt, data: dict):
 
 
 def _small_multiples(plt, curves: dict[str, dict], metric: str, label: str, experiment: str):
-    """One panel per method: mean over seeds with the range as a band; its backbone's baseline dashed in each."""
+    """One panel per method: mean over seeds, its 95% t band over seeds (collect.py ``mean_curves``) and, lighter,
+    the seeds' range; its backbone's baseline dashed in each."""
     methods = sorted(curves, key=registry.rank)
     cols = min(4, len(methods))
     rows = math.ceil(len(methods) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.9 * rows), squeeze=False, sharex=True, sharey=True)
     for ax, method in zip(axes.flat, methods):
         c = curves[method]
-        ax.fill_between(c["timesteps"], c[metric + "_lo"], c[metric + "_hi"], color="tab:blue", alpha=0.2)
+        ax.fill_between(c["timesteps"], c[metric + "_lo"], c[metric + "_hi"], color="tab:blue", alpha=0.08)
+        if metric + "_band" in c:
+            ax.fill_between(c["timesteps"], [m - h for m, h in zip(c[metric], c[metric + "_band"])],
+                            [m + h for m, h in zip(c[metric], c[metric + "_band"])], color="tab:blue", alpha=0.25)
         ax.plot(c["timesteps"], c[metric], color="tab:blue", marker="o", ms=3)
         base = curves.get(plain_of(method))
         if base is not None and method != plain_of(method):
@@ -151,8 +156,8 @@ def _small_multiples(plt, curves: dict[str, dict], metric: str, label: str, expe
         ax.set_xlabel("environment steps")
     for ax in axes[:, 0]:
         ax.set_ylabel(label)
-    fig.suptitle(f"Learning curves ({experiment}): {label} on the curve seeds ({CURVE.base}+i), mean and range "
-                 "over training seeds",
+    fig.suptitle(f"Learning curves ({experiment}): {label} on the curve seeds ({CURVE.base}+i), mean, 95% band "
+                 "(t interval) and range over training seeds",
                  fontsize=10)
     return fig
 

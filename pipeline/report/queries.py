@@ -44,11 +44,24 @@ SELECT method, any_value(env_id) AS env_id, any_value(timesteps) AS timesteps, a
 FROM cell WHERE setting IS NULL GROUP BY method"""
 
 
-def references_sql(run_ids: dict[str, str]) -> str:
-    """The teachers and reference drivers the experiment evaluated on the same seeds."""
-    ids = ", ".join(_q(r) for r in run_ids.values()) or "NULL"
-    return f"""SELECT e.policy, {_EPISODE_METRICS}
+def reference_run_ids(references: dict[str, str | list[str]]) -> list[str]:
+    """Every evaluation run id of an experiment's ``references`` (policy -> a run id, or a list of them: one
+    per training seed, such as the rules teacher via each seed's own labels), in order, each once."""
+    ids = [i for v in references.values() for i in ([v] if isinstance(v, str) else v)]
+    return list(dict.fromkeys(ids))
+
+
+def references_sql(run_ids: dict[str, str | list[str]]) -> str:
+    """The teachers and reference drivers the experiment evaluated on the same seeds, per evaluation run: a
+    reference with a list of run ids is the mean over its runs in the report (collect.py ``aggregate_references``)."""
+    ids = ", ".join(_q(r) for r in reference_run_ids(run_ids)) or "NULL"
+    return f"""SELECT e.run_id, e.policy, {_EPISODE_METRICS}
 FROM evaluations e WHERE e.run_id IN ({ids}) GROUP BY ALL ORDER BY env_return DESC"""
+
+
+EVALUATION_COLUMNS_SQL = ("SELECT column_name FROM information_schema.columns "
+                          "WHERE table_schema = 'main' AND table_name = 'evaluations'")
+"""The columns of ``evaluations`` in this store (a read-only open does not migrate an older one)."""
 
 
 def curves_sql(experiment: str) -> str:

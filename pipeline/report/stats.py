@@ -6,16 +6,24 @@ method against its baseline gets the interval of the difference of IQMs (the two
 samples bootstrapped independently) and the probability of improvement, P(X > Y) over
 seeds, with its interval. A method is *better* only when the interval of the difference
 excludes 0 on the positive side, *worse* when it excludes it on the negative side.
+
+Those intervals are uncorrected: with several methods against one baseline, some "better" is expected by
+chance. The verdicts the report draws (``holm_comparisons``) are therefore made by a test per comparison on
+the per-seed mean env returns, Welch's t-test (``welch_p``), with Holm's step-down correction (``holm``)
+across the comparisons of one family at family-wise ``ALPHA``; the IQM intervals stay beside them as numbers.
 """
 
 from __future__ import annotations
 
+import math
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from rliable import library as rly
 from rliable import metrics
+from scipy import stats as scipy_stats
 
 REPS = 2000
 """Bootstrap resamples. Measured on five-seed samples of env return: the end points of a difference's
@@ -27,6 +35,10 @@ NEAR_CALL = 0.2
 bootstrap alone moves end points by about that much (REPS)."""
 BOOTSTRAP_SEED = 0
 """The bootstrap's own random seed, so a report repeats."""
+ALPHA = 0.05
+"""Family-wise error rate of the corrected verdicts (Holm across the comparisons of one family)."""
+BETTER, WORSE, NO_DIFFERENCE = "better", "worse", "no difference at the corrected level"
+"""The corrected verdicts of a ``Comparison``."""
 
 
 @dataclass(frozen=True)
@@ -109,3 +121,110 @@ def judge(scores, base) -> Judgement | None:
     if len(scores) < 2 or len(base) < 2:
         return None
     return Judgement(iqm(scores), iqm(base), iqm_difference(scores, base), probability_of_improvement(scores, base))
+
+
+def welch_p(scores: Sequence[float], reference: Sequence[float] | float) -> float:
+    """Two-sided p-value of "the mean of ``scores`` equals the mean of ``reference``" over training seeds.
+
+    Welch's t-test (``scipy.stats.ttest_ind(equal_var=False)``): Colas, Sigaud & Oudeyer (2018, "How many
+    random seeds?") recommend it for comparing RL algorithms over seeds, because two methods' seed samples
+    need not share a variance (a guided method can be far steadier, or wilder, than its baseline), which
+    Student's test assumes. A reference given as one value (one run, no seeds of its own) is tested with the
+    one-sample t-test against that value. Samples without any spread (every seed alike) have no t
+    statistic: p is 1 where the means are equal, and scipy's 0 (the limit) where they differ.
+    """
+    x = np.asarray(scores, dtype=np.float64)
+    ref = np.asarray(reference, dtype=np.float64).reshape(-1)
+    with warnings.catch_warnings():  # scipy warns on (nearly) constant samples; handled below
+        warnings.simplefilter("ignore", RuntimeWarning)
+        if ref.size == 1:
+            p = scipy_stats.ttest_1samp(x, ref[0]).pvalue
+        else:
+            p = scipy_stats.ttest_ind(x, ref, equal_var=False).pvalue
+    p = float(p)
+    if math.isnan(p):
+        return 1.0 if x.mean() == ref.mean() else 0.0
+    return p
+
+
+def holm(pvalues: Sequence[float]) -> list[float]:
+    """Holm's step-down adjusted p-values, in the order given.
+
+    Sorted ascending, the i-th smallest of m p-values (i from 0) is multiplied by m - i, capped at 1, and
+    made non-decreasing along the order; a hypothesis is rejected at family-wise level alpha when its
+    adjusted p is at most alpha, the same as Holm's sequential rule ``p_(i) <= alpha / (m - i)``.
+    """
+    p = [float(x) for x in pvalues]
+    m = len(p)
+    adjusted = [0.0] * m
+    running = 0.0
+    for rank, i in enumerate(sorted(range(m), key=lambda j: p[j])):
+        running = max(running, min(1.0, (m - rank) * p[i]))
+        adjusted[i] = running
+    return adjusted
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """One method against one reference on per-seed mean env return, within a family of ``family`` comparisons."""
+
+    method: str
+    reference: str
+    difference: float
+    """mean(method's seeds) - mean(reference's seeds or value)."""
+    p: float
+    """Welch's two-sided p (``welch_p``), uncorrected."""
+    adjusted_p: float
+    """Holm-adjusted across the family (``holm``)."""
+    family: int
+    alpha: float = ALPHA
+
+    def _word(self, p: float, none: str) -> str:
+        if p <= self.alpha and self.difference > 0:
+            return BETTER
+        if p <= self.alpha and self.difference < 0:
+            return WORSE
+        return none
+
+    @property
+    def uncorrected(self) -> str:
+        """better | worse | no difference, by the raw p alone."""
+        return self._word(self.p, "no difference")
+
+    @property
+    def verdict(self) -> str:
+        """better | worse | no difference at the corrected level, by the Holm-adjusted p."""
+        return self._word(self.adjusted_p, NO_DIFFERENCE)
+
+    @property
+    def lost(self) -> bool:
+        """An uncorrected better or worse that does not survive the correction."""
+        return self.uncorrected != "no difference" and self.verdict == NO_DIFFERENCE
+
+
+def holm_comparisons(pairs: dict[str, tuple[str, Sequence[float], Sequence[float] | float]],
+                     alpha: float = ALPHA) -> dict[str, Comparison]:
+    """One family: method -> (reference name, its seeds' scores, the reference's seeds or one value).
+
+    Each pair gets Welch's p; Holm corrects them across the family. A pair with fewer than two seeds on
+    the method's side, or an empty reference, cannot be tested and is left out of the family."""
+    testable = {m: (ref, list(x), y) for m, (ref, x, y) in pairs.items()
+                if len(x) >= 2 and np.asarray(y, dtype=np.float64).size >= 1}
+    raw = {m: welch_p(x, y) for m, (_, x, y) in testable.items()}
+    adjusted = dict(zip(raw, holm(list(raw.values()))))
+    return {m: Comparison(m, ref, float(np.mean(x) - np.mean(np.asarray(y, dtype=np.float64))), raw[m],
+                          adjusted[m], len(raw), alpha)
+            for m, (ref, x, y) in testable.items()}
+
+
+def best_against(scores: dict[str, Sequence[float]], reference: str, values: Sequence[float] | float,
+                 alpha: float = ALPHA) -> Comparison | None:
+    """The family "the best method vs ``reference``": the method with the highest mean score against the
+    reference's per-seed values (or its one value), reported like ``holm_comparisons`` (a family of one)."""
+    candidates = {m: v for m, v in scores.items() if len(v) >= 2}
+    ref = np.asarray(values, dtype=np.float64).reshape(-1)
+    if not candidates or ref.size == 0:
+        return None
+    best = max(candidates, key=lambda m: (float(np.mean(candidates[m])), m))
+    return holm_comparisons({best: (reference, candidates[best], ref.tolist() if ref.size > 1 else float(ref[0]))},
+                            alpha)[best]

@@ -3,18 +3,18 @@ backbone's baseline; in full for report.md and docs/results.md, compact for the 
 
 from __future__ import annotations
 
-from labels.vocab import EVAL_RANGES
+from labels.vocab import EVAL_RANGES, TEST
 from pipeline import methods as registry
 from pipeline.report import stats
 from pipeline.report.collect import baselines, compare, derive, guidance_settings, road_progress
-from pipeline.report.tables import SHORT_ACTIONS, mix_text, plus_minus
-from pipeline.stages.evaluate import normalised_score, policy_label
+from pipeline.report.tables import SHORT_ACTIONS, mix_text, p_text, plus_minus, reference_name
+from pipeline.stages.evaluate import NORM_TOP_NOTES, normalised_score
 
 HEADLINE = "## Does the guidance make a better driver?"
 _INTRO = (
     "Ranked by **env return** (highway-env's own reward: speed, right lane, no crash; no guidance term), "
     "mean ± sample std over training seeds, its IQM with a 95% stratified bootstrap interval (rliable), "
-    "the normalised score (0 = always SLOWER, 1 = the rules teacher via its labels, on the same seeds), "
+    "the normalised score (0 = always SLOWER, 1 = {top}, on the same seeds), "
     "with SR, speed and distance beside it. *Env steps*: what a row cost in total, its training plus, for a "
     "row trained from labels, the rollout steps behind them and the baseline that rolled them out. Reference "
     "drivers ran on the same seeds; always SLOWER is the yardstick the paper's SR alone cannot see.")
@@ -24,19 +24,57 @@ _JUDGED_BY = (
     f"{stats.NEAR_CALL} of 0 (about what the bootstrap alone moves it); P(improvement) is the probability "
     "that a seed of the method beats a seed of the baseline. "
     "SR *beyond the spread*: the gap of the means exceeds the sum of the two standard deviations.")
+_JUDGED_BY_HOLM = (
+    "A method is **better (survives Holm)** (or **worse**) than its backbone's baseline only when Welch's t-test "
+    "on the per-seed mean env returns, Holm-corrected across the {n} comparisons (family-wise α {alpha}), gives "
+    "an adjusted p of at most {alpha}; else *no difference at the corrected level*. The IQM difference and "
+    "P(improvement) (the probability that a seed of the method beats a seed of the baseline) beside it are "
+    "uncorrected. SR *beyond the spread*: the gap of the means exceeds the sum of the two standard deviations.")
+
+
+def norm_top_text(data: dict) -> str:
+    """What the normalised score's 1 is: the top anchor it used (pipeline/stages/evaluate.py ``norm_top``)."""
+    return NORM_TOP_NOTES.get(data.get("norm_top"), "the rules teacher")
+
+
+def corrected(data: dict) -> bool:
+    """Whether the verdicts are Holm's: at least two methods compared with a baseline."""
+    return len(data.get("holm") or {}) >= 2
+
+
+def protocol_lines(data: dict) -> list[str]:
+    """The declared protocol the experiment ran, and where it was evaluated; nothing without one."""
+    run = data.get("run") or {}
+    protocol = run.get("protocol")
+    if not protocol:
+        return []
+    name = protocol.get("name") or data.get("experiment")
+    file = protocol.get("file") or f"protocols/{name}.toml"
+    digest = f" (sha256 `{protocol['sha256'][:12]}`)" if protocol.get("sha256") else ""
+    seeds = EVAL_RANGES.get(run.get("eval_seeds", "evaluation"))
+    if seeds is not None and seeds.name == TEST.name:
+        where = (f"the held-out test episodes (seeds {TEST.base}+i, labels/vocab.py `TEST`, which only declared "
+                 "protocols evaluate on)")
+    elif seeds is not None:
+        where = f"the {seeds.name} episodes (seeds {seeds.base}+i)"
+    else:
+        where = f"the {run.get('eval_seeds')} episodes"
+    return [f"Protocol `{name}`: `{file}`{digest}, declared before the run; every row below is evaluated on {where}.",
+            ""]
 
 
 def headline(data: dict) -> list[str]:
     """The table users come for: methods ranked by env return, SR beside it, references below."""
     data = derive(data)
     base_of = baselines(data)
-    lines = [HEADLINE, "", _INTRO, "",
+    lines = [HEADLINE, "", _INTRO.format(top=norm_top_text(data)), "",
              f"| method | seeds | env return | IQM [95% CI] | norm | SR % | speed m/s | distance m | SS_min | SS_mean | "
              f"action mix % ({' / '.join(SHORT_ACTIONS)}) | env steps | vs its backbone's baseline |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     lines += [_method_row(m, base_of[m["method"]], data) for m in data["methods"]]
     lines += [_reference_row(r, data) for r in data["references"]]
-    lines += ["", f"{setup_text(data)} {_JUDGED_BY}", ""]
+    judged_by = (_JUDGED_BY_HOLM.format(n=len(data["holm"]), alpha=stats.ALPHA) if corrected(data) else _JUDGED_BY)
+    lines += ["", f"{setup_text(data)} {judged_by}", ""]
     lines += _judged_lines(data, base_of)
     lines += _yardstick_lines(data)
     lines.append("")
@@ -44,7 +82,9 @@ def headline(data: dict) -> list[str]:
 
 
 def _method_row(m: dict, base: dict | None, data: dict) -> str:
-    vs = verdict(m, base, data["judgements"].get(m["method"])) if base is not None and m is not base else ""
+    comparison = data["holm"].get(m["method"]) if corrected(data) else None
+    vs = (verdict(m, base, data["judgements"].get(m["method"]), comparison)
+          if base is not None and m is not base else "")
     iqm = data["iqms"][m["method"]].text() if m["method"] in data["iqms"] else "—"
     steps = "—" if m.get("env_steps") is None else f"{m['env_steps']:,.0f}"
     return (f"| {registry.display(m['method'])} | {m['seeds']} | {plus_minus(m['env_return'], m['env_return_std'], 2)} | "
@@ -55,7 +95,7 @@ def _method_row(m: dict, base: dict | None, data: dict) -> str:
 
 
 def _reference_row(r: dict, data: dict) -> str:
-    return (f"| *{policy_label(r['policy'])}* | — | {r['env_return']:.2f} | | {norm_text(r['env_return'], data)} | "
+    return (f"| {reference_name(r)} | — | {r['env_return']:.2f} | | {norm_text(r['env_return'], data)} | "
             f"{r['sr']:.1f} | {r['mean_speed']:.2f} | "
             f"{r['distance']:.0f} | {r['ss_min']} | {r['ss_mean']:.2f} | {mix_text(r)} | | |")
 
@@ -75,7 +115,17 @@ def _judged_lines(data: dict, base_of: dict[str, dict | None]) -> list[str]:
     judged = [(m, base_of[m["method"]]) for m in data["methods"]
               if base_of[m["method"]] is not None and m is not base_of[m["method"]]]
     unjudged = [m["method"] for m in data["methods"] if base_of[m["method"]] is None]
-    if judged:
+    if judged and corrected(data):
+        better = [m["method"] for m, base in judged if (c := data["holm"].get(m["method"])) is not None
+                  and c.verdict == stats.BETTER and m["sr"] >= base["sr"]]
+        family = f"Holm's correction across {len(data['holm'])} comparisons (family-wise α {stats.ALPHA})"
+        if better:
+            lines.append(f"Methods better than their backbone's baseline on env return after {family}, with SR at "
+                         f"least the baseline's: {', '.join(better)}.")
+        else:
+            lines.append(f"**No method beats its backbone's baseline on env return after {family} with SR at least "
+                         "the baseline's.** The action mix and the curves below show what each method learnt instead.")
+    elif judged:
         better = [m for m, base in judged
                   if (j := data["judgements"].get(m["method"])) is not None and j.verdict == "better"
                   and m["sr"] >= base["sr"]]
@@ -123,12 +173,15 @@ def compact_headline(data: dict) -> list[str]:
         lines.append(f"| {registry.display(m['method'])} | {m['seeds']} | "
                      f"{plus_minus(m['env_return'], m['env_return_std'], 2)} | {norm_text(m['env_return'], data)} | "
                      f"{plus_minus(m['sr'], m['sr_std'])} | {short_verdict(m, base_of[m['method']], data)} |")
-    lines += [f"| *{policy_label(r['policy'])}* | — | {r['env_return']:.2f} | {norm_text(r['env_return'], data)} | "
+    lines += [f"| {reference_name(r)} | — | {r['env_return']:.2f} | {norm_text(r['env_return'], data)} | "
               f"{r['sr']:.1f} | |" for r in data["references"]]
+    judged = (f"**Better** or **worse** only where Welch's t-test on per-seed env returns against the backbone's "
+              f"baseline, Holm-corrected across {len(data['holm'])} comparisons, gives an adjusted p of at most "
+              f"{stats.ALPHA}." if corrected(data) else
+              "**Better** or **worse** only where the 95% interval of the IQM difference to the backbone's baseline "
+              "over training seeds excludes 0.")
     return lines + ["", f"{setup_text(data)} Env return: highway-env's own reward, mean ± std over training seeds; "
-                    "*norm*: 0 = always SLOWER, 1 = the rules teacher via its labels. **Better** or **worse** only "
-                    "where the 95% interval of the IQM difference to the backbone's baseline over training seeds "
-                    "excludes 0."]
+                    f"*norm*: 0 = always SLOWER, 1 = {norm_top_text(data)}. {judged}"]
 
 
 def short_verdict(m: dict, base: dict | None, data: dict) -> str:
@@ -140,6 +193,8 @@ def short_verdict(m: dict, base: dict | None, data: dict) -> str:
     judgement = data["judgements"].get(m["method"])
     if judgement is None:
         return "fewer than two seeds"
+    if corrected(data) and m["method"] in data["holm"]:
+        return holm_word(data["holm"][m["method"]])
     return _verdict_word(judgement) + (", a near call" if judgement.near_call else "")
 
 
@@ -153,18 +208,34 @@ def _verdict_word(judgement: stats.Judgement) -> str:
     return f"**{word}**" if word != "not distinguishable" else word
 
 
-def verdict(m: dict, base: dict, judgement: stats.Judgement | None = None) -> str:
+def holm_word(comparison: stats.Comparison) -> str:
+    """A corrected verdict in the headline's words."""
+    if comparison.verdict == stats.NO_DIFFERENCE:
+        return stats.NO_DIFFERENCE
+    return f"**{comparison.verdict} (survives Holm)**"
+
+
+def verdict(m: dict, base: dict, judgement: stats.Judgement | None = None,
+            comparison: stats.Comparison | None = None) -> str:
     """In plain words: does this method make a better driver than the baseline?
 
-    Better or worse only when the 95% interval of the IQM difference over training seeds excludes 0
-    (rliable, pipeline/report/stats.py); SR beside it against the spread of the two standard deviations.
+    With ``comparison`` (a family of at least two): the Holm-corrected verdict of Welch's test, the IQM
+    difference and P(improvement) beside it. Without: better or worse only when the 95% interval of the IQM
+    difference over training seeds excludes 0 (rliable, pipeline/report/stats.py). SR beside it against the
+    spread of the two standard deviations.
     """
     sr = compare(m, base, "sr")
     if judgement is None:
         return "fewer than two seeds: cannot tell"
     d, p = judgement.difference, judgement.improvement
-    head = f"{_verdict_word(judgement)} on env return (IQM difference {d.text()}, P(improvement) {p.text()})"
-    if judgement.near_call:
+    if comparison is not None:
+        head = (f"{holm_word(comparison)} on env return (Welch p {p_text(comparison.p)}, Holm-adjusted "
+                f"{p_text(comparison.adjusted_p)}; IQM difference {d.text()}, P(improvement) {p.text()})")
+        if comparison.lost:
+            head += f", {comparison.uncorrected} before the correction"
+    else:
+        head = f"{_verdict_word(judgement)} on env return (IQM difference {d.text()}, P(improvement) {p.text()})"
+    if comparison is None and judgement.near_call:
         head += f", a near call (the interval ends within {stats.NEAR_CALL} of 0)"
     if sr["beyond"]:
         tail = f"SR {'higher' if sr['gap'] > 0 else 'lower'} beyond the spread ({sr['gap']:+.1f} points)"

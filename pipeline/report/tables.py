@@ -6,10 +6,13 @@ import math
 
 from labels.vocab import ACTION_NAMES, CURVE, PAPER_ENV
 from pipeline import methods as registry
-from pipeline.report.collect import ABLATION, backbone_systems, plain_of, sample_efficiency, teacher_cost
-from pipeline.stages.evaluate import PAPER_TABLE1, policy_label
+from pipeline.report import stats
+from pipeline.report.collect import ABLATION, backbone_systems, derive, plain_of, sample_efficiency, teacher_cost
+from pipeline.stages.evaluate import PAPER_TABLE1, TEACHER_PREFIX, policy_label
 
 SHORT_ACTIONS = [a.replace("LANE_", "") for a in ACTION_NAMES]
+CEILING = "ref:planner"
+"""The reference row that is the ceiling (the 4-step look-ahead planner), when the experiment evaluated it."""
 
 
 def plus_minus(mean: float | None, std: float | None, digits: int = 1) -> str:
@@ -28,6 +31,59 @@ def mix_text(r: dict) -> str:
 
 def num_text(x, digits: int = 1) -> str:
     return "n/a" if x is None else f"{x:.{digits}f}"
+
+
+def p_text(p: float) -> str:
+    """A p-value: three decimals, ``<0.001`` below."""
+    return "<0.001" if p < 0.001 else f"{p:.3f}"
+
+
+def reference_name(r: dict) -> str:
+    """A reference row's name: its label, and for a row over several runs (one per training seed's labels) how
+    many, and its miss share where its evaluations counted one (``miss_share``)."""
+    notes = ["the ceiling"] if r["policy"] == CEILING else []
+    runs = r.get("runs") or 1
+    if runs > 1:
+        notes.append(f"over {runs} seeds' labels" if r["policy"].startswith(TEACHER_PREFIX) else f"over {runs} runs")
+    if r.get("miss_share") is not None:
+        notes.append(f"miss share {100 * r['miss_share']:.1f}%")
+    return f"*{policy_label(r['policy'])}*" + (f" ({'; '.join(notes)})" if notes else "")
+
+
+def verdict_lines(data: dict) -> list[str]:
+    """The Holm-corrected verdicts (pipeline/report/stats.py): each method against its backbone's baseline, which
+    uncorrected verdicts do not survive, and the best method against the teacher."""
+    data = derive(data)
+    holm, lines = data.get("holm") or {}, []
+    if holm:
+        n = len(holm)
+        lines += [f"## Verdicts, Holm-corrected across {n} comparison{'s' if n != 1 else ''}", "",
+                  "Each method against its backbone's baseline on per-seed mean env return: Welch's t-test, then "
+                  f"Holm's step-down correction across the family (family-wise α {stats.ALPHA}).", "",
+                  "| method | against | difference of means | p | Holm-adjusted p | verdict |", "|---|---|---|---|---|---|"]
+        order = [m["method"] for m in data["methods"] if m["method"] in holm]
+        for method in order:
+            c = holm[method]
+            lines.append(f"| {method} | {c.reference} | {c.difference:+.2f} | "
+                         f"{p_text(c.p)} | {p_text(c.adjusted_p)} | {c.verdict} |")
+        lost = [f"{m} ({holm[m].uncorrected} at p {p_text(holm[m].p)}, adjusted {p_text(holm[m].adjusted_p)})"
+                for m in order if holm[m].lost]
+        lost += [f"{m} ({j.verdict} by its IQM interval alone)" for m in order
+                 if holm[m].verdict == stats.NO_DIFFERENCE and not holm[m].lost
+                 and (j := (data.get("judgements") or {}).get(m)) is not None and j.verdict != "not distinguishable"]
+        any_uncorrected = any(c.uncorrected != "no difference" for c in holm.values())
+        lines += ["", ("Uncorrected verdicts that do not survive the correction: " + ", ".join(lost) + "." if lost else
+                       "Every uncorrected verdict survives the correction." if any_uncorrected else
+                       "No comparison is better or worse even before the correction.")]
+    teacher = data.get("teacher_comparison")
+    if teacher is not None:
+        ref = next((r for r in data["references"] if r["policy"] == teacher.reference), {"policy": teacher.reference})
+        lines += ["", f"The best method against the teacher (a family of its own): {registry.display(teacher.method)} "
+                  f"against {reference_name(ref)}" + (" (its one value: a one-sample t-test)"
+                                                       if len(ref.get("seed_returns") or [0]) < 2 else "")
+                  + f": difference {teacher.difference:+.2f}, p {p_text(teacher.p)}, Holm-adjusted "
+                  f"{p_text(teacher.adjusted_p)}: {teacher.verdict}."]
+    return lines + [""] if lines else []
 
 
 def prll_against_ellm(cost: list[dict]) -> list[str]:
@@ -57,7 +113,7 @@ def table1_lines(data: dict) -> list[str]:
             f"{m['seeds']} | {plus_minus(m['ss_min'], m['ss_min_std'])} | {plus_minus(m['ss_mean'], m['ss_mean_std'], 2)} | "
             f"{plus_minus(m['sr'], m['sr_std'])} |")
     for r in data["references"]:
-        lines.append(f"| *{policy_label(r['policy'])}* | {data['methods'][0]['env_id']} | — | — | — | {r['ss_min']} | "
+        lines.append(f"| {reference_name(r)} | {data['methods'][0]['env_id']} | — | — | — | {r['ss_min']} | "
                      f"{r['ss_mean']:.2f} | {r['sr']:.1f} |")
     names = {"baseline": "paper: PPO baseline", "rs": "paper: reward shaping", "il": "paper: imitation"}
     for method, (sr, ss_mean, ss_min) in PAPER_TABLE1.items():
@@ -72,7 +128,9 @@ def curve_lines(figures: dict[str, str]) -> list[str]:
     if "curves_return" in figures:
         lines += ["## Learning curves", "",
                   f"Greedy episodes on the curve seeds ({CURVE.base}+i, apart from the rollout's and the "
-                  "evaluation's) during training; a point at step t is the policy trained on t steps.", ""]
+                  "evaluation's) during training; a point at step t is the policy trained on t steps. The line is the "
+                  "mean over training seeds, the dark band its 95% t interval over seeds, the light one their "
+                  "range.", ""]
         lines += [f"![learning curves, {role}]({figures[role]})" + "\n"
                   for role in ("curves_return", "curves", "curves_speed", "curves_ss") if role in figures]
     return lines

@@ -90,14 +90,15 @@ def data_cost(runs: list[dict]) -> dict:
         if run["meta"].get("kind") == "training-misses":  # states a learner met in training, not rolled out
             continue
         rollouts += sum(pq.ParquetFile(p).metadata.num_rows for p in run["parts"])
-        if run["meta"].get("policy") == "baseline":
+        if run["meta"].get("policy") == "baseline" or "data_seed" in run["meta"]:  # a protocol seed's own baseline
             config = run["config"].get("config") or {}
             baselines[run["meta"].get("weights_sha256")] = int(config.get("timesteps") or 0)
     return {"rollouts": rollouts, "policy_training": sum(baselines.values())}
 
 
-def label_data_cost(art: Artifacts, captioner_version: str) -> dict:
-    """``data_cost`` of the rollout stage's runs, whose states a guided training's labels describe: a
-    function of the training's own inputs. Labels that labelling rounds added cost their rounds more
-    (the ``rounds`` table has their rollouts and their learners' training), not counted here."""
-    return data_cost(trajectory_runs(art, captioner_version, None))
+def label_data_cost(art: Artifacts, captioner_version: str, data_runs: frozenset[str] | None = None) -> dict:
+    """``data_cost`` of the rollout stage's runs (or of ``data_runs``: a protocol seed's own rollout), whose
+    states a guided training's labels describe: a function of the training's own inputs. Labels that
+    labelling rounds added cost their rounds more (the ``rounds`` table has their rollouts and their
+    learners' training), not counted here."""
+    return data_cost(trajectory_runs(art, captioner_version, data_runs))

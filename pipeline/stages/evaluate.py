@@ -1,8 +1,9 @@
 """Stage 4, evaluate: every policy on the same fixed seeds, with what a braking policy cannot game.
 
-Policies: the PPO models under ``models/`` (baseline, il, rs, ...), each teacher followed
-through its labels (``teacher:rules``, ``teacher:http:...``) and the reference drivers
-(``ref:always-slower``, ``ref:always-idle``, ``ref:random``). The references run every
+Policies: the PPO models under ``models/`` (baseline, il, rs, ...), the rules teacher on every
+state (``teacher:rules``), each stored teacher followed through its labels (``teacher:rules@labels``,
+``teacher:http:...``) and the reference drivers (``ref:always-slower``, ``ref:always-idle``,
+``ref:random``; ``ref:planner``, the look-ahead ceiling, on request only). The references run every
 time: on highway-v0 always-SLOWER scores SR 100% and SS_mean 30, so the paper's columns
 alone would rank a brake pedal first. Every row also shows the env's own return (the
 objective highway-env defines: speed, right lane, no crash), mean speed, distance and the
@@ -26,7 +27,7 @@ import torch
 from labels.caption.scene import Captioner, CaptionerConfig
 from labels.store import StoreError, labels_digest
 from labels.teachers.rules import RULES_VERSION
-from labels.vocab import ACTION_NAMES, DEFAULT_GRANULARITY, EVAL_RANGES, PAPER_ENV
+from labels.vocab import ACTION_NAMES, DEFAULT_GRANULARITY, EVAL_RANGES, PAPER_ENV, PROTOCOL_ONLY_RANGES, TEST
 from pipeline import defaults, methods
 from pipeline.infra import backends
 from pipeline.infra.common import (
@@ -51,12 +52,23 @@ from trainer.envs.factory import (
     policy_obs_of,
 )
 from trainer.eval.metrics import batch_size, run_episodes
+from trainer.eval.planner import PLANNER_IDENTITY, LookAheadPlanner
 from trainer.eval.policies import REFERENCE_POLICIES, LabelPolicy, RulesPolicy
 
-RULES_POLICY = "teacher:rules"
 TEACHER_PREFIX = "teacher:"
 REFERENCE_PREFIX = "ref:"
+RULES_TEACHER = "rules"
+RULES_POLICY = TEACHER_PREFIX + RULES_TEACHER
+"""The rules teacher on every state (``RulesPolicy``): it never misses."""
+RULES_VIA_LABELS = RULES_POLICY + "@labels"
+"""The rules teacher via its stored expert labels (``LabelPolicy``, IDLE on a miss): what a learner
+that copies its labels could reach. Evaluated by default only where the store has rules expert labels."""
 REFERENCES = [REFERENCE_PREFIX + name for name in REFERENCE_POLICIES]
+"""The reference drivers every evaluate and experiment runs."""
+PLANNER_POLICY = REFERENCE_PREFIX + "planner"
+"""The 4-step look-ahead planner (trainer/eval/planner.py): a ceiling, minutes per 50 episodes."""
+ON_REQUEST_REFERENCES = [PLANNER_POLICY]
+"""References evaluated only when named (``llmppo evaluate --policy ref:planner``), never by default."""
 PAPER_TABLE1 = {  # LLM-PPO Driver, Table 1 (highway-v0): SR %, SS_mean, SS_min
     "baseline": (70.0, 25.16, 2),
     "rs": (76.0, 27.22, 6),
@@ -66,6 +78,9 @@ REFERENCE_LABELS = {
     "ref:always-slower": "reference: always SLOWER",
     "ref:always-idle": "reference: always IDLE",
     "ref:random": "reference: uniform random",
+    PLANNER_POLICY: "reference: 4-step look-ahead planner",
+    RULES_POLICY: "rules teacher on every state",
+    RULES_VIA_LABELS: "rules teacher via its labels",
 }
 
 
@@ -103,7 +118,11 @@ class EvaluateConfig:
     references: bool = True
     """Evaluate the reference drivers and teachers too (the experiment stage turns this off per cell)."""
     seed_range: str = "evaluation"
-    """evaluation (seeds 10000+i: the numbers to report) or validation (30000+i: where settings are chosen)."""
+    """evaluation (seeds 10000+i: the numbers to report), validation (30000+i: where settings are chosen)
+    or test (50000+i: held out for a declared protocol's evaluations; refused without ``protocol``)."""
+    protocol: str | None = None
+    """The declared protocol this evaluation belongs to (its name), if any: only then may it use the test
+    range. Not part of a run id: the seeds are, so a reference row on the test seeds serves every protocol."""
 
     @property
     def seeds(self):
@@ -115,6 +134,9 @@ class EvaluateConfig:
         check_protocol(self.max_steps, granularity=self.granularity)
         if self.seed_range not in EVAL_RANGES:
             raise BadInput(f"unknown seed range {self.seed_range!r}; use {' or '.join(EVAL_RANGES)}")
+        if self.seed_range in PROTOCOL_ONLY_RANGES and not self.protocol:
+            raise BadInput(f"the {self.seed_range} seeds {TEST.base}+i are held out for declared protocols; use "
+                           "validation or evaluation, or `llmppo experiment --protocol FILE`")
         if self.episodes > self.seeds.size:
             raise BadInput(f"episodes must be at most {self.seeds.size} (the {self.seed_range} seed range)")
 
@@ -123,21 +145,33 @@ class EvaluateConfig:
         return Captioner(CaptionerConfig(lanes_count(self.env_id), self.granularity))
 
 
-def store_teachers(cfg: EvaluateConfig, art: Artifacts) -> list[str]:
-    """Teachers with expert labels under this env's captioner, besides the rules (always there)."""
+def _expert_teachers(cfg: EvaluateConfig, art: Artifacts) -> list[str]:
+    """Teachers with expert labels under this env's captioner (none without a readable store)."""
     if not art.store.exists():
         return []
     try:
         with Store(art.store, read_only=True) as store:
-            found = store.expert_teachers(cfg.captioner.version)
+            return store.expert_teachers(cfg.captioner.version)
     except StoreError:
         return []
-    return [TEACHER_PREFIX + t for t in found if t != "rules"]
+
+
+def store_teachers(cfg: EvaluateConfig, art: Artifacts) -> list[str]:
+    """Teachers with expert labels under this env's captioner, besides the rules (always there)."""
+    return [TEACHER_PREFIX + t for t in _expert_teachers(cfg, art) if t != RULES_TEACHER]
+
+
+def teacher_policies(cfg: EvaluateConfig, art: Artifacts) -> list[str]:
+    """The teachers evaluated by default: the rules on every state, the rules via their labels where the store
+    has rules expert labels under this env's captioner, and every other stored teacher via its labels."""
+    found = _expert_teachers(cfg, art)
+    return ([RULES_POLICY] + ([RULES_VIA_LABELS] if RULES_TEACHER in found else [])
+            + [TEACHER_PREFIX + t for t in found if t != RULES_TEACHER])
 
 
 def discover_policies(cfg: EvaluateConfig, art: Artifacts) -> list[str]:
     if cfg.policies:
-        known = set(REFERENCES) | {RULES_POLICY} | set(store_teachers(cfg, art))
+        known = set(REFERENCES) | set(ON_REQUEST_REFERENCES) | set(teacher_policies(cfg, art))
         for p in cfg.policies:
             if p.startswith((REFERENCE_PREFIX, TEACHER_PREFIX)):
                 if p not in known:
@@ -146,15 +180,31 @@ def discover_policies(cfg: EvaluateConfig, art: Artifacts) -> list[str]:
                 raise BadInput(f"no model {art.model(p)}; train it with `llmppo retrain` or drop it from --policy")
         return list(cfg.policies)
     found = sorted(p.stem for p in art.models.glob("*.zip")) if art.models.exists() else []
-    extra = [RULES_POLICY, *store_teachers(cfg, art), *REFERENCES] if cfg.references else []
+    extra = [*teacher_policies(cfg, art), *REFERENCES] if cfg.references else []
     return sorted(found, key=methods.rank) + extra
 
 
-def eval_run_id(cfg: EvaluateConfig, art: Artifacts, policy: str) -> str:
+def follows_labels(policy: str) -> bool:
+    """A teacher followed through its stored expert labels (every teacher policy but the rules on every state)."""
+    return policy.startswith(TEACHER_PREFIX) and policy != RULES_POLICY
+
+
+def eval_run_id(cfg: EvaluateConfig, art: Artifacts, policy: str, expert: dict[str, int] | None = None) -> str:
+    """The run id of ``policy``'s evaluation under ``cfg``'s protocol.
+
+    ``expert``: the labels a teacher policy follows, given explicitly (a subset, such as one training
+    seed's own labels); the id then hashes their digest, so two subsets are two runs of one policy name.
+    Without it, a teacher policy follows all its stored labels (``_teacher_labels``).
+    """
+    if expert is not None and not follows_labels(policy):
+        raise ValueError(f"{policy} follows no labels; only a teacher via its labels takes an expert dict")
     if policy == RULES_POLICY:
         identity = f"rules:{RULES_VERSION}:{cfg.captioner.version}"
     elif policy.startswith(TEACHER_PREFIX):
-        identity = f"labels:{policy}:{cfg.captioner.version}:{_teacher_labels(cfg, art, policy)[1]}"
+        digest = labels_digest(expert, {}) if expert is not None else _teacher_labels(cfg, art, policy)[1]
+        identity = f"labels:{policy}:{cfg.captioner.version}:{digest}"
+    elif policy == PLANNER_POLICY:
+        identity = PLANNER_IDENTITY
     elif policy.startswith(REFERENCE_PREFIX):
         identity = policy
     else:
@@ -164,11 +214,14 @@ def eval_run_id(cfg: EvaluateConfig, art: Artifacts, policy: str) -> str:
 
 
 def _teacher_labels(cfg: EvaluateConfig, art: Artifacts, policy: str) -> tuple[dict[str, int], str]:
-    """A stored teacher's expert labels (its only prompt version) and their digest."""
+    """A stored teacher's expert labels (its only prompt version; for the rules, today's rules if stored)
+    and their digest."""
 
-    teacher = policy[len(TEACHER_PREFIX):]
+    teacher = RULES_TEACHER if policy == RULES_VIA_LABELS else policy[len(TEACHER_PREFIX):]
     with Store(art.store, read_only=True) as store:
         pvs = store.prompt_versions("expert", teacher)
+        if teacher == RULES_TEACHER and RULES_VERSION in pvs:
+            pvs = [RULES_VERSION]
         if len(pvs) != 1:
             raise BadInput(f"teacher {teacher!r} has expert labels under {len(pvs)} prompt versions; cannot pick one")
         expert = store.load_expert(teacher, pvs[0])
@@ -176,7 +229,10 @@ def _teacher_labels(cfg: EvaluateConfig, art: Artifacts, policy: str) -> tuple[d
 
 
 def make_agent(cfg: EvaluateConfig, policy: str, expert: dict[str, int] | None = None):
-    """The object with ``predict`` that drives ``policy``; ``expert``: a stored teacher's labels, read already."""
+    """The object with ``predict`` (the planner: ``act_in``) that drives ``policy``; ``expert``: the labels a
+    teacher policy follows, read already (a stored teacher's, or a subset of them)."""
+    if expert is not None and not follows_labels(policy):
+        raise ValueError(f"{policy} follows no labels; only a teacher via its labels takes an expert dict")
     if policy == RULES_POLICY:
 
         return RulesPolicy(cfg.captioner)
@@ -185,6 +241,8 @@ def make_agent(cfg: EvaluateConfig, policy: str, expert: dict[str, int] | None =
         if expert is None:
             expert = _teacher_labels(cfg, Artifacts(cfg.home), policy)[0]
         return LabelPolicy(cfg.captioner, expert)
+    if policy == PLANNER_POLICY:
+        return LookAheadPlanner()
     if policy.startswith(REFERENCE_PREFIX):
         return REFERENCE_POLICIES[policy[len(REFERENCE_PREFIX):]]()
 
@@ -233,7 +291,11 @@ def policy_env(cfg: EvaluateConfig, policy: str, agent=None):
 
 
 def evaluate_policy(cfg: EvaluateConfig, policy: str, run_id: str, expert: dict[str, int] | None = None) -> list[dict]:
-    """Run ``cfg.episodes`` deterministic episodes of one policy; return evaluation rows."""
+    """Run ``cfg.episodes`` deterministic episodes of one policy; return evaluation rows.
+
+    ``expert``: the labels a teacher policy follows (default: all its stored ones); pass the same dict to
+    ``eval_run_id`` for ``run_id``. Label-following policies fill ``label_misses`` per episode.
+    """
 
     torch.set_num_threads(1)
     agent = make_agent(cfg, policy, expert)
@@ -257,8 +319,11 @@ def evaluate_shipped(cfg: EvaluateConfig, policy: str, run_id: str, files: dict[
 
 
 NORM_FLOOR = REFERENCE_PREFIX + "always-slower"
-NORM_TOP = RULES_POLICY
-"""The normalised score's anchors, on the same seeds: 0 is braking, 1 the teacher followed through its labels."""
+NORM_TOP = (RULES_VIA_LABELS, RULES_POLICY)
+"""The normalised score's anchors, on the same seeds: 0 is braking; 1 is the rules teacher via its labels
+where it was evaluated, else (a store without rules labels) the rules teacher on every state."""
+NORM_TOP_NOTES = {RULES_VIA_LABELS: "the rules teacher via its labels",
+                  RULES_POLICY: "the rules teacher on every state"}
 
 
 def normalised_score(env_return: float, floor: float | None, top: float | None) -> float | None:
@@ -268,21 +333,37 @@ def normalised_score(env_return: float, floor: float | None, top: float | None) 
     return (env_return - floor) / (top - floor)
 
 
+def norm_top(rows: list[dict]) -> str | None:
+    """Which policy of ``NORM_TOP`` is the normalised score's 1 among summary rows (None if neither is there)."""
+    present = {r["policy"] for r in rows}
+    return next((p for p in NORM_TOP if p in present), None)
+
+
 def anchors(rows: list[dict]) -> tuple[float | None, float | None]:
-    """The mean env returns of always-SLOWER and of the rules teacher among summary rows (None if absent)."""
+    """The mean env returns of always-SLOWER and of the rules teacher (``norm_top``) among summary rows
+    (None if absent)."""
     by = {r["policy"]: r["mean_return"] for r in rows}
-    return by.get(NORM_FLOOR), by.get(NORM_TOP)
+    top = norm_top(rows)
+    return by.get(NORM_FLOOR), None if top is None else by[top]
 
 
-TABLE_HEADER = (f"{'policy':<38} {'return':>7} {'norm':>5} {'SR%':>6} {'speed':>6} {'dist m':>7} {'SS_min':>6} {'SS_mean':>7}  "
-                f"action mix % ({'/'.join(a.replace('LANE_', '') for a in ACTION_NAMES)})")
+def norm_note(rows: list[dict]) -> str:
+    """The table's note on the normalised score: which rules teacher is its 1."""
+    top = NORM_TOP_NOTES.get(norm_top(rows) or RULES_POLICY)
+    return f"(norm = (return - always SLOWER's) / (the return of {top} - always SLOWER's): 0 is braking, 1 = {top})"
+
+
+TABLE_HEADER = (f"{'policy':<38} {'return':>7} {'norm':>5} {'SR%':>6} {'speed':>6} {'dist m':>7} {'SS_min':>6} {'SS_mean':>7} "
+                f"{'miss%':>5}  action mix % ({'/'.join(a.replace('LANE_', '') for a in ACTION_NAMES)})")
 
 
 def format_row(label: str, r: dict, norm: float | None = None) -> str:
     mix = "/".join(f"{100 * x:.0f}" for x in r["action_mix"])
     norm_text = "-" if norm is None else f"{norm:.2f}"
+    miss = r.get("miss_share")
+    miss_text = "-" if miss is None else f"{100 * miss:.1f}"
     return (f"{label:<38} {r['mean_return']:>7.2f} {norm_text:>5} {r['sr']:>6.1f} {r['mean_speed']:>6.2f} {r['distance']:>7.1f} "
-            f"{r['ss_min']:>6} {r['ss_mean']:>7.2f}  {mix}")
+            f"{r['ss_min']:>6} {r['ss_mean']:>7.2f} {miss_text:>5}  {mix}")
 
 
 def format_table(rows: list[dict], env_id: str, max_steps: int) -> str:
@@ -301,8 +382,9 @@ def format_table(rows: list[dict], env_id: str, max_steps: int) -> str:
         lines.append("-- on the same seeds:")
         lines += [format_row(policy_label(r["policy"]), r, normalised_score(r["mean_return"], floor, top)) for r in refs]
     paper = "; ".join(f"{m} SR {sr:.0f}% SS_mean {ss:.2f} SS_min {mn}" for m, (sr, ss, mn) in PAPER_TABLE1.items())
-    lines.append("(norm = (return - always SLOWER's) / (the rules teacher's via its labels - always SLOWER's): "
-                 "0 is braking, 1 the teacher)")
+    lines.append(norm_note(rows))
+    if any(r.get("miss_share") is not None for r in rows):
+        lines.append("(miss% = steps at which a teacher followed through its labels found none and took IDLE)")
     lines.append(f"(paper, LLM-PPO Driver Table 1, {PAPER_ENV}: {paper}. SR% = episodes without a crash; "
                  "always SLOWER reaches SR 100% there, so read SR beside return and speed)")
     return "\n".join(lines)
@@ -334,7 +416,7 @@ def run_on(cfg: EvaluateConfig, backend, log=print) -> dict:
             rel = Artifacts("")
             calls = [(cfg, p, run_ids[p],
                       {} if is_reference(p) else backends.pack(art.home, [str(rel.model(p)), str(rel.model_card(p))]),
-                      _teacher_labels(cfg, art, p)[0] if p.startswith(TEACHER_PREFIX) and p != RULES_POLICY else None)
+                      _teacher_labels(cfg, art, p)[0] if follows_labels(p) else None)
                      for p in todo]
             fn = evaluate_shipped
         else:

@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from labels.store.connection import STAGE_WAIT_S, waiting
 from labels.table import MISS_POLICIES
-from labels.vocab import DEFAULT_GRANULARITY, EVAL_RANGES, EXACT_SIMS, exact_sim
+from labels.vocab import DEFAULT_GRANULARITY, EVAL_RANGES, EXACT_SIMS, PROTOCOL_ONLY_RANGES, PROTOCOL_SEEDS, exact_sim
 from pipeline import cards, defaults, methods
 from pipeline.infra import backends
 from pipeline.infra.common import (
@@ -124,6 +124,13 @@ class ExperimentConfig:
     both give the same numbers."""
     ray_address: str | None = None
     """Ray cluster to join (``auto``, ``host:6379``, ``ray://host:10001``); none: start a local Ray."""
+    own_data: bool = False
+    """Each training seed trains on data of its own (a declared protocol, pipeline/stages/protocol.py): the
+    rollout whose metadata names this experiment and the seed, that rollout's labels only, and for dagger
+    its own rounds; so seeds differ in their data, not only in their optimiser."""
+    protocol: dict | None = None
+    """The declared protocol this grid runs (name, file, digest); only a protocol may evaluate on the
+    held-out test seeds or train on the protocol seeds (labels/vocab.py TEST, PROTOCOL_SEEDS)."""
 
     def validate(self) -> None:
         if not self.name or not self.name.replace("-", "").replace("_", "").isalnum():
@@ -140,9 +147,12 @@ class ExperimentConfig:
             raise BadInput(f"seeds must be distinct non-negative integers, got {self.seeds}")
         for algo in self.algos:  # the cells train on ``sim``; they (and the references) evaluate on ``exact_sim``
             check_env_and_sim(self.env_id, self.sim, trains=methods.ALGOS[algo].actions, max_steps=self.max_steps)
-        if "dagger" in self.methods and self.sim not in EXACT_SIMS:
-            raise BadInput(f"dagger rolls out its own labelling rounds, which run on the exact core: --sim {self.sim} "
-                           f"cannot serve it; use --sim {' or '.join(EXACT_SIMS)}")
+        if self.protocol is None and self.eval_seeds in PROTOCOL_ONLY_RANGES:
+            raise BadInput(f"the {self.eval_seeds} seeds are held out for declared protocols: use --eval-seeds "
+                           "evaluation or validation, or `llmppo experiment --protocol FILE`")
+        if self.protocol is None and set(self.seeds) & set(PROTOCOL_SEEDS):
+            raise BadInput(f"seeds {PROTOCOL_SEEDS.start}..{PROTOCOL_SEEDS.stop - 1} are a declared protocol's training "
+                           "seeds (labels/vocab.py PROTOCOL_SEEDS): use seeds below them, or --protocol FILE")
         for n in ("timesteps", "eval_episodes", "curve_episodes", "jobs", "dagger_rounds", "dagger_episodes"):
             check_positive(n, getattr(self, n))
         backends.check(self.backend, self.ray_address)
@@ -154,7 +164,7 @@ class ExperimentConfig:
         if self.curve_every < 0:
             raise BadInput("curve_every must be >= 0")
         others = [m for m in self.methods if m != "dagger" and methods.get(m).uses_labels]
-        if "dagger" in self.methods and others:
+        if "dagger" in self.methods and others and not self.own_data:
             raise BadInput(f"dagger labels the states of its own rounds, and those labels would reach {', '.join(others)}: "
                            "run dagger as an experiment of its own, in a copy of the home (docs/experiments.md)")
         for setting in self.sweeps:
@@ -238,7 +248,7 @@ def cell_inputs(cells: list[Cell], labels: dict[str, tuple], art: Artifacts) -> 
     worker on a Ray cluster has no trajectories): a cloning method's data, a guided method's label cost."""
     out, loaded = {}, {}
     for c in cells:
-        spec, table = c.retrain.spec, labels[c.method][0]
+        spec, table = c.retrain.spec, labels[c.name][0]
         data = cost = None
         if spec.learner != "rl":
             key = (c.method, c.retrain.data_runs)
@@ -246,7 +256,7 @@ def cell_inputs(cells: list[Cell], labels: dict[str, tuple], art: Artifacts) -> 
                 loaded[key] = cloning.load(art, table, c.retrain.policy_obs, c.retrain.data_runs)
             data = loaded[key]
         elif spec.uses_labels:
-            cost = cloning.label_data_cost(art, table.captioner.version)
+            cost = cloning.label_data_cost(art, table.captioner.version, c.retrain.data_runs)
         out[c.name] = {"data": data, "label_cost": cost}
     return out
 
@@ -378,21 +388,52 @@ def prepare_dagger(cfg: ExperimentConfig, cells: list[Cell], log) -> None:
     for cell in cells:
         if cell.method != "dagger":
             continue
+        # the rounds roll out on the exact core whatever the cells train on: bc itself steps no env
         rc = RoundsConfig(home=cfg.home, rounds=cfg.dagger_rounds, method="bc", env_id=cfg.env_id, timesteps=cfg.timesteps,
                           seed=cell.seed, max_steps=cfg.max_steps, episodes=cfg.dagger_episodes, teacher=cfg.teacher,
-                          granularity=cfg.granularity, sim=cfg.sim, policy_obs=cfg.policy_obs,
-                          name=f"{cfg.name}-dagger-s{cell.seed}")
+                          granularity=cfg.granularity, sim=exact_sim(cfg.sim), policy_obs=cfg.policy_obs,
+                          name=f"{cfg.name}-dagger-s{cell.seed}", data_seed=cell.seed if cfg.own_data else None)
         run_rounds(rc, log=log)
-        runs = runs_before(trajectory_runs(Artifacts(cfg.home)), rc.series, cfg.dagger_rounds + 1, config_id_of(rc))
-        cell.retrain = replace(cell.retrain, data_runs=frozenset(r["run_id"] for r in runs))
+        runs = runs_before(trajectory_runs(Artifacts(cfg.home)), rc.series, cfg.dagger_rounds + 1, config_id_of(rc),
+                           rc.data_seed)
+        cell.retrain = replace(cell.retrain, data_runs=frozenset(r["run_id"] for r in runs),
+                               only_keys=frozenset().union(*(r["keys"] for r in runs)) if cfg.own_data else None)
+
+
+def own_rollout(runs: list[dict], experiment: str, seed: int) -> dict | None:
+    """Seed ``seed``'s own rollout under experiment ``experiment`` (pipeline/stages/protocol.py writes it), or None."""
+    found = [r for r in runs if "round" not in r["meta"] and r["meta"].get("data_seed") == seed
+             and r["meta"].get("experiment") == experiment]
+    if len(found) > 1:
+        raise BadInput(f"seed {seed} of {experiment} has {len(found)} rollouts of its own; expected one")
+    return found[0] if found else None
+
+
+def assign_own_data(cfg: ExperimentConfig, cells: list[Cell], art: Artifacts) -> None:
+    """Point every guided cell at its seed's own rollout and the labels of that rollout's keys only (dagger:
+    ``prepare_dagger`` did, with its rounds), so each seed's label table and digest are its own."""
+    if not cfg.own_data:
+        return
+    runs = trajectory_runs(art)
+    for cell in cells:
+        if not cell.retrain.uses_labels or cell.retrain.only_keys is not None:
+            continue
+        own = own_rollout(runs, cfg.name, cell.seed)
+        if own is None:
+            raise BadInput(f"cell {cell.name} has no rollout of its own (seed {cell.seed}): run the protocol "
+                           "(`llmppo experiment --protocol FILE`), which rolls out each seed's baseline first")
+        cell.retrain = replace(cell.retrain, only_keys=frozenset(own["keys"]), data_runs=frozenset([own["run_id"]]))
 
 
 def _labels(cells: list[Cell], art: Artifacts) -> dict[str, tuple]:
-    """The labels each method trains on, read once per method (read-only); fails fast if missing."""
-    labels = {}
+    """The labels each cell trains on, by cell name: read once per method and key set (read-only, so cells
+    of one method share one table unless each seed has its own data); fails fast if missing."""
+    loaded, labels = {}, {}
     for cell in cells:
-        if cell.method not in labels:
-            labels[cell.method] = load_labels(cell.retrain, art)
+        key = (cell.method, cell.retrain.only_keys)
+        if key not in loaded:
+            loaded[key] = load_labels(cell.retrain, art)
+        labels[cell.name] = loaded[key]
     return labels
 
 
@@ -440,13 +481,16 @@ def run_row(cfg: ExperimentConfig, cells: int, ran: int, references: dict) -> di
             "curve": cfg.curve.to_dict(), "teacher": cfg.teacher, "cells": cells,
             "eval_seeds": cfg.eval_seeds,
             "policy_obs": cfg.policy_obs,
+            **({"sim": cfg.sim} if cfg.sim not in EXACT_SIMS else {}),
+            **({"own_data": True} if cfg.own_data else {}),
+            **({"protocol": cfg.protocol} if cfg.protocol else {}),
             **run_n_envs(cfg),
             "ran": ran, "references": references}
 
 
 def wanted_configs(cfg: ExperimentConfig, cells: list[Cell], labels: dict[str, tuple], inputs: dict[str, dict]) -> dict:
     """Per cell, the config a recorded cell must have to count as finished (``cell_config``)."""
-    return {c.name: cell_config(cfg, c, labels[c.method][0].digest or None,
+    return {c.name: cell_config(cfg, c, labels[c.name][0].digest or None,
                                 inputs[c.name]["data"].digest if inputs[c.name]["data"] else None) for c in cells}
 
 
@@ -515,14 +559,15 @@ def run_cells(cfg: ExperimentConfig, art: Artifacts, todo: list[Cell], labels: d
               backend, record: CellRecorder, log) -> None:
     """Train and evaluate the cells still to run on ``backend``, recording each as it finishes."""
     for c in todo:
-        adopt_trained(art, c, labels[c.method][0].digest or None, log)
-    # the labels go to the workers once per method (Ray: one copy in the object store)
-    shared = {m: backend.share(table) for m, table in labels.items()}
+        adopt_trained(art, c, labels[c.name][0].digest or None, log)
+    # the labels go to the workers once per table (Ray: one copy in the object store)
+    by_id = {id(table): backend.share(table) for table in labels.values()}
+    shared = {name: by_id[id(table)] for name, table in labels.items()}
     if backend.ships_files:
-        calls = [(cfg, c, shared[c.method], backends.pack(art.home, cell_files(c)[1:]), inputs[c.name]) for c in todo]
+        calls = [(cfg, c, shared[c.name], backends.pack(art.home, cell_files(c)[1:]), inputs[c.name]) for c in todo]
         fn = run_cell_shipped
     else:
-        calls = [(cfg, c, shared[c.method], inputs[c.name]) for c in todo]
+        calls = [(cfg, c, shared[c.name], inputs[c.name]) for c in todo]
         fn = run_cell
     try:
         with closing(backend.map_unordered(fn, calls)) as results:  # closing: a failure starts nothing new
@@ -541,8 +586,11 @@ def record_experiment(cfg: ExperimentConfig, art: Artifacts, cells: list[Cell], 
                          datetime.fromtimestamp(started, timezone.utc), "ok", 0)
 
 
-def run(cfg: ExperimentConfig, log=print) -> dict:
+def run(cfg: ExperimentConfig, log=print, references=None) -> dict:
     """Run every cell that is not finished yet; return counts, and each cell's wall time in seconds.
+
+    ``references(cfg, backend, log)`` evaluates the reference rows and returns policy -> eval run id (or
+    a list of run ids, one per seed); default ``evaluate_references``. A protocol passes its own.
 
     Every open of the store waits for it (``STAGE_WAIT_S``, or ``LLMPPO_STORE_WAIT``) while another
     process holds it: experiments started together on one home take turns at it.
@@ -552,6 +600,7 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
         art = Artifacts(cfg.home)
         cells = plan(cfg)
         prepare_dagger(cfg, cells, log)
+        assign_own_data(cfg, cells, art)
         labels = _labels(cells, art)
         inputs = cell_inputs(cells, labels, art)
         wanted = wanted_configs(cfg, cells, labels, inputs)
@@ -562,7 +611,7 @@ def run(cfg: ExperimentConfig, log=print) -> dict:
             log(plan_line(cfg, cells, done, todo, backend))
             record = CellRecorder(cfg, art, cells, wanted, len(done), log)
             run_cells(cfg, art, todo, labels, inputs, backend, record, log)
-            references = evaluate_references(cfg, backend, log)
+            references = (references or evaluate_references)(cfg, backend, log)
         record_experiment(cfg, art, cells, todo, wanted, references, started, log)
     seconds = round(time.time() - started, 1)
     log(f"experiment {cfg.name}: {len(todo)} cells run ({record.trained} trained) in {seconds} s; "

@@ -26,7 +26,7 @@ from labels.caption import action as action_captioner
 from labels.caption.scene import Captioner, CaptionerConfig
 from labels.store import StoreBusyError
 from labels.store.connection import part_name
-from labels.vocab import DEFAULT_GRANULARITY, ROLLOUT, ROUND_EPISODES
+from labels.vocab import DEFAULT_GRANULARITY, ROLLOUT, ROUND_EPISODES, SeedRange, data_range
 from pipeline import cards, defaults, trajectories
 from pipeline.infra.common import (
     Artifacts,
@@ -90,10 +90,23 @@ class RolloutConfig:
     column is the Kinematics observation either way; a scene run's identity names it."""
     n_envs: int = defaults.N_ENVS[vocab.PPO]
     """Envs the baseline PPO trains on at once (one batch on the fast simulator; RetrainConfig.n_envs)."""
+    data_seed: int | None = None
+    """A protocol's training seed whose own data this is: episodes roll out on ``data_range(data_seed)``
+    (labels/vocab.py) instead of the shared rollout seeds; None: the rollout seeds 20000+i."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
+
+    @property
+    def seeds(self) -> SeedRange:
+        """The seed range the episodes roll out on."""
+        return ROLLOUT if self.data_seed is None else data_range(self.data_seed)
 
     def validate(self) -> None:
         check_env_and_sim(self.env_id, self.sim)
+        if self.data_seed is not None:
+            try:
+                data_range(self.data_seed)
+            except ValueError as exc:
+                raise BadInput(str(exc)) from None
         check_n_envs(self.n_envs, [vocab.PPO], self.ppo.n_steps)
         try:
             check_policy_obs(self.policy_obs)
@@ -109,7 +122,9 @@ class RolloutConfig:
 
 def identity_config(cfg: RolloutConfig) -> dict:
     """The settings that make a rollout what it is: not where it is stored, not which simulator."""
-    d = {k: v for k, v in to_jsonable(cfg).items() if k not in ("sim", "policy_obs", "n_envs")} | {"home": None}
+    d = {k: v for k, v in to_jsonable(cfg).items() if k not in ("sim", "policy_obs", "n_envs", "data_seed")} | {"home": None}
+    if cfg.data_seed is not None:  # runs from before the setting keep their ids
+        d["data_seed"] = cfg.data_seed
     return d | policy_obs_identity(cfg.policy_obs, cfg.granularity) | cards.omit_unrecorded({"n_envs": cfg.n_envs})
 
 
@@ -167,7 +182,7 @@ def roll_out_part(model, cfg: RolloutConfig, run_id: str, episodes: range, capti
     model.set_random_seed(part_seed(cfg.seed, episodes.start))
     cols = trajectories.empty_columns()
     for episode in episodes:
-        seed = ROLLOUT.seed(episode)
+        seed = cfg.seeds.seed(episode)
         obs, _ = env.reset(seed=seed)
         done, step = False, 0
         while not done:
@@ -190,7 +205,7 @@ def run(cfg: RolloutConfig, log=print) -> dict:
     art = Artifacts(cfg.home)
     model, card = ensure_baseline(cfg, art, log)
     summary = roll_out_policy(model, card["weights_sha256"], "baseline", cfg, art, log=log)
-    _record_run(art, summary["run_id"], cfg, summary, log)
+    record_rollout(art, summary["run_id"], cfg, summary, log)
     return summary
 
 
@@ -297,7 +312,7 @@ def write_states(states: dict[str, tuple], run_id: str, cfg: RolloutConfig, art:
     return path
 
 
-def _record_run(art: Artifacts, run_id: str, cfg: RolloutConfig, summary: dict, log) -> None:
+def record_rollout(art: Artifacts, run_id: str, cfg: RolloutConfig, summary: dict, log) -> None:
 
     try:
         with Store(art.store) as store:

@@ -79,6 +79,9 @@ class RoundsConfig:
     algo: str = methods.DEFAULT_ALGO
     """The backbone retrained and rolled out (ppo, dqn, sac): a SAC learner visits other states than
     PPO's, so its labels come from its own rounds (results/coverage_sac.json)."""
+    data_seed: int | None = None
+    """A protocol's training seed with data of its own: round 0 is only the rollout of that seed (the run
+    whose metadata has this ``data_seed``), and every round rolls out on ``data_range(data_seed)``."""
 
     @property
     def series(self) -> str:
@@ -109,7 +112,8 @@ class RoundsConfig:
         """What makes a recorded round reusable (not where it is stored, not the simulator)."""
         out = {k: getattr(self, k) for k in ("method", "env_id", "timesteps", "seed", "max_steps",
                                               "episodes", "teacher", "granularity", "on_miss", "training_misses")}
-        return out | methods.algo_identity(self.algo) | policy_obs_identity(self.policy_obs, self.granularity)
+        out = out | methods.algo_identity(self.algo) | policy_obs_identity(self.policy_obs, self.granularity)
+        return out | ({"data_seed": self.data_seed} if self.data_seed is not None else {})
 
     def retrain_config(self, round_no: int, keys: frozenset[str], data_runs: frozenset[str] | None = None) -> RetrainConfig:
         """Round ``round_no``'s training: on the labels of ``keys`` (and, for bc, the steps of ``data_runs``:
@@ -133,10 +137,12 @@ def trajectory_runs(art: Artifacts) -> list[dict]:
     return out
 
 
-def runs_before(runs: list[dict], series: str, round_no: int, config_id: str | None = None) -> list[dict]:
-    """Round 0 (every run the rollout stage wrote) and this series' rounds before ``round_no`` that ran
-    with this config (``config_id``; a series re-run with other settings ignores its old runs)."""
-    return [r for r in runs if "round" not in r["meta"] or (
+def runs_before(runs: list[dict], series: str, round_no: int, config_id: str | None = None,
+                data_seed: int | None = None) -> list[dict]:
+    """Round 0 (every run the rollout stage wrote; with ``data_seed``, only that seed's own rollout) and this
+    series' rounds before ``round_no`` that ran with this config (``config_id``; a series re-run with other
+    settings ignores its old runs)."""
+    return [r for r in runs if ("round" not in r["meta"] and (data_seed is None or r["meta"].get("data_seed") == data_seed)) or (
         r["meta"].get("series") == series and r["meta"]["round"] < round_no
         and (config_id is None or r["meta"].get("config_id") == config_id))]
 
@@ -187,7 +193,7 @@ def run_round(cfg: RoundsConfig, round_no: int, log=print) -> dict:
     art = Artifacts(cfg.home)
     runs = trajectory_runs(art)
     config_id = config_id_of(cfg)
-    before = runs_before(runs, cfg.series, round_no, config_id)
+    before = runs_before(runs, cfg.series, round_no, config_id, cfg.data_seed)
     allowed = set().union(*(r["keys"] for r in before))
     rc = cfg.retrain_config(round_no, frozenset(allowed), frozenset(r["run_id"] for r in before))
     labels = load_labels(rc, art)
@@ -197,7 +203,7 @@ def run_round(cfg: RoundsConfig, round_no: int, log=print) -> dict:
     extra = {"round": round_no, "series": cfg.series, "config_id": config_id}
     rollout_cfg = RolloutConfig(home=cfg.home, env_id=cfg.env_id, timesteps=cfg.timesteps, episodes=cfg.episodes,
                                 seed=cfg.seed, max_steps=cfg.max_steps, granularity=cfg.granularity, sim=cfg.sim,
-                                policy_obs=cfg.policy_obs)
+                                policy_obs=cfg.policy_obs, data_seed=cfg.data_seed)
     # the misses are the training's by-product: when a killed round left the model but not them, train again
     force = cfg.training_misses and not misses_part.exists()
     result = train(replace(rc, force=force), log=log, labels=labels)

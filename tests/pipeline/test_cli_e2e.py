@@ -70,7 +70,8 @@ def test_end_to_end(tmp_path):
 
     r = llmppo(home, "evaluate", "--episodes", "2")
     table = r.stdout
-    for row in ("PPO baseline", "PPO + imitation (il)", "PPO + reward shaping (rs)", "teacher rules via its labels",
+    for row in ("PPO baseline", "PPO + imitation (il)", "PPO + reward shaping (rs)", "rules teacher on every state",
+                "rules teacher via its labels",
                 "reference: always SLOWER"):
         assert row in table
     per_policy = sql(home, "select policy, count(*) as n from evaluations group by policy")

@@ -72,7 +72,6 @@ BAD = [
     pytest.param(("rollout", "--sim", "envpool"), "for training only", id="rollout"),
     pytest.param(("rounds", "--sim", "envpool"), "for training only", id="rounds"),
     pytest.param(("retrain", "-m", "baseline", "--algo", "sac", "--sim", "envpool"), "not --algo sac", id="sac"),
-    pytest.param(("experiment", "--methods", "dagger", "--sim", "envpool"), "dagger", id="experiment-dagger"),
 ]
 
 

@@ -14,7 +14,7 @@ def test_fresh_home_prints_new_columns_and_reference_rows(tmp_path):
     table = out["table"]
     for column in ("return", "SR%", "speed", "dist m", "SS_min", "SS_mean", "action mix"):
         assert column in table.splitlines()[1]
-    for row in ("teacher rules via its labels", "reference: always SLOWER", "reference: always IDLE",
+    for row in ("rules teacher on every state", "reference: always SLOWER", "reference: always IDLE",
                 "reference: uniform random"):
         assert row in table
     by_policy = {r["policy"]: r for r in out["rows"]}

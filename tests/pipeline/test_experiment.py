@@ -179,7 +179,8 @@ def test_report_numbers_equal_sql_and_figures_exist(experiment_home, tmp_path):
         assert f" | {(ret - slower) / (teacher - slower):.2f} | {sr:.1f} ± {sr_std:.1f} |" in headline
         assert f"| {sr:.1f} ± {sr_std:.1f} |" in table1 and "| highway-fast-v0 | 256 |" in table1
     # the reference drivers ran on the same seeds and are in the headline
-    for policy, label in (("ref:always-slower", "reference: always SLOWER"), ("teacher:rules", "teacher rules via")):
+    for policy, label in (("ref:always-slower", "reference: always SLOWER"),
+                          ("teacher:rules", "rules teacher on every state")):
         ret, sr = q(home, f"""select avg(total_reward), 100 * avg(case when crashed then 0 else 1 end)
             from evaluations where policy = '{policy}' and episode < 4""")[0]
         row = next(line for line in lines if line.startswith(f"| *{label}"))
@@ -281,11 +282,15 @@ def test_headline_judges_each_backbone_against_its_own_baseline():
              for m in methods for i, d in enumerate((-1.0, 0.0, 1.0))]
     data = {"methods": methods, "references": [], "run": None, "cells": cells}
     rows = {line.split(" | ")[0]: line for line in headline(data) if line.startswith("| ")}
-    assert "better** on env return (IQM difference 5.00 [" in rows["| PRLL (regulariser + reward) (DQN)"]
-    assert "not distinguishable on env return (IQM difference 0.50 [" in rows["| PRLL (regulariser + reward)"]
+    # two methods compared: the verdicts are Holm's (Welch's p on per-seed returns, corrected across the two)
+    assert ("**better (survives Holm)** on env return (Welch p 0.004, Holm-adjusted 0.007; IQM difference 5.00 ["
+            in rows["| PRLL (regulariser + reward) (DQN)"])
+    assert ("no difference at the corrected level on env return (Welch p 0.573, Holm-adjusted 0.573; IQM difference "
+            "0.50 [" in rows["| PRLL (regulariser + reward)"])
     assert rows["| ELLM similarity reward (SAC)"].endswith("|  |")
     text = "\n".join(headline(data))
-    assert "excludes 0 on the better side, with SR at least the baseline's: prll-dqn." in text
+    assert "after Holm's correction across 2 comparisons (family-wise α 0.05), with SR at least the baseline's: " \
+           "prll-dqn." in text
     assert "Not judged (no baseline of their backbone in this grid): ellm-sac." in text
     assert "Not driving down the road" not in text  # 600 m at 22 m/s for 20 s: on its way
     data["methods"].append(_method_row("baseline-sac", 23.0, 100.0) | {"distance": -45.0, "mean_speed": 24.7,

@@ -11,10 +11,10 @@ from labels.store.schema import LABEL_MIGRATIONS, merge_migrations
 from pipeline.records import SCHEMA_VERSION, Store
 from pipeline.records.schema import PIPELINE_MIGRATIONS, PIPELINE_TABLES
 
-SCHEMA_DIGEST = "8be3288d9a8e5e96b14b8311a6f45895f1bff76b3edf674fbf7bcda3744cdbb0"
+SCHEMA_DIGEST = "1685db07046ff599ce1fc8953197b9e9fc5be5be13db08e532e0fb3424664a8c"
 """sha256 of a fresh store's columns and constraints (JSON of information_schema.columns and duckdb_constraints()),
 taken from the single-owner schema before the pipeline's tables left labels/store: the split changed no column.
-A new migration changes it on purpose: then take the new digest from the failure."""
+A new migration changes it on purpose: then take the new digest from the failure (last: version 12, evaluations.label_misses)."""
 
 
 def schema_digest(path) -> str:

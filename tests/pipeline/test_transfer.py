@@ -203,8 +203,9 @@ def test_the_rules_teacher_reads_only_the_slots_so_the_scene_holds_its_whole_inp
 def test_normalised_score_matches_independent_sql(labelled_copy):
     home = labelled_copy
     result = evaluate.run(evaluate.EvaluateConfig(home=str(home), env_id=FAST, episodes=3), log=lambda m: None)
+    # 1 is the rules teacher via its labels (the store has them), not the rules on every state
     (floor,), (top,), (base,) = (q(home, f"SELECT avg(total_reward) FROM evaluations WHERE policy = '{p}'")[0]
-                                 for p in ("ref:always-slower", "teacher:rules", "baseline"))
+                                 for p in ("ref:always-slower", "teacher:rules@labels", "baseline"))
     want = (base - floor) / (top - floor)
     line = next(line for line in result["table"].splitlines() if line.startswith("PPO baseline"))
     assert line.split()[3] == f"{want:.2f}"
@@ -270,10 +271,10 @@ def test_a_cloning_cell_trains_where_the_trajectories_are_out_of_reach(labelled_
     labels = experiment._labels(cells, retrain.Artifacts(str(home)))
     inputs = experiment.cell_inputs(cells, labels, retrain.Artifacts(str(home)))
     bc = next(c for c in cells if c.method == "bc")
-    result = experiment.run_cell_shipped(cfg, bc, labels["bc"], {}, inputs[bc.name])
+    result = experiment.run_cell_shipped(cfg, bc, labels[bc.name], {}, inputs[bc.name])
     assert result["card"]["bc"]["labelled_steps"] == len(inputs[bc.name]["data"].keys) > 0
     il = next(c for c in cells if c.method == "il")
-    card = experiment.run_cell_shipped(cfg, il, labels["il"], {}, inputs[il.name])["card"]
+    card = experiment.run_cell_shipped(cfg, il, labels[il.name], {}, inputs[il.name])["card"]
     assert card["env_steps"]["rollouts"] == q(home, "SELECT count(*) FROM trajectories")[0][0]
     # the cloned steps are part of a cloning cell's identity: new trajectory steps make it stale
     assert "data" in experiment.cell_config(cfg, bc, None, inputs[bc.name]["data"].digest)["training"]

@@ -42,11 +42,13 @@ class RandomPolicy:
 
 
 class RulesPolicy:
-    """The rules teacher followed through its own labels: caption the state, take its expert action.
+    """The rules teacher on every state: caption the state, take the rules' action for it.
 
-    The rules are a pure function of the caption, so this is exactly what following the
-    stored ``expert_actions`` row of each state key gives (tests/trainer/test_policies.py
-    checks it against the store): the most imitation of the teacher can copy.
+    The rules are a pure function of the caption, so on a state whose key has a stored
+    ``expert_actions`` row this is that label (tests/trainer/test_policies.py checks it against
+    the store); unlike ``LabelPolicy`` over those labels it never misses, so it is the rules
+    teacher with labels on every state (``teacher:rules``), not what following its stored labels
+    gives (``teacher:rules@labels``, pipeline/stages/evaluate.py).
     """
 
     def __init__(self, captioner: Captioner) -> None:
@@ -60,8 +62,12 @@ class RulesPolicy:
 class LabelPolicy:
     """Any teacher followed through its stored expert labels; a key without one gets IDLE.
 
-    For teachers that cannot run at evaluation time (an LLM server); misses are counted.
+    For teachers that cannot run at evaluation time (an LLM server), and for the rules teacher
+    via its labels. Misses are counted (``misses``, running); ``follows_labels`` tells
+    trainer/eval/metrics.py to record each episode's count of them (``label_misses``).
     """
+
+    follows_labels = True
 
     def __init__(self, captioner: Captioner, expert: dict[str, int], miss_action: int = IDLE) -> None:
         self.captioner, self.expert, self.miss_action = captioner, expert, miss_action

@@ -1,0 +1,218 @@
+"""The protocol stage: run a declared protocol (``llmppo experiment --protocol FILE``), seeds with data of their own.
+
+For every training seed s of protocols/<name>.toml (pipeline/protocols.py):
+
+1. its baseline PPO (the experiment's ``baseline-s<s>`` cell, trained on the protocol's simulator);
+2. that baseline rolled out on the exact core on seed s's own rollout seeds (labels/vocab.py
+   ``data_range``), a trajectory run whose metadata names the experiment and ``data_seed`` s;
+3. the teacher's labels for it (the store asks each state once, whoever's rollout saw it);
+4. the methods, each cell of seed s on the labels of its own rollout's keys only (its own
+   ``labels_digest``) and, for bc, its steps; dagger on rounds of its own (experiment.py ``own_data``);
+   seed by seed, so that a run stopped early leaves whole seeds with every method;
+5. the reference rows on the same held-out test episodes (50000+i): always-SLOWER, always-IDLE,
+   random, the rules teacher on every state, the rules teacher via each seed's own labels (with its
+   miss share) and the look-ahead planner as a ceiling on the first ``planner_episodes``.
+
+Then results/<name>.json is written (``llmppo results export``). Every step is the resumable,
+idempotent stage it calls, so a second run trains, rolls out and asks nothing again; a protocol whose
+results exist under another digest is refused (a changed protocol needs a new name).
+"""
+
+from __future__ import annotations
+
+import json
+from contextlib import closing
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from labels.store.connection import STAGE_WAIT_S, waiting
+from labels.vocab import PPO, TEST, exact_sim
+from pipeline import defaults, methods
+from pipeline.infra.common import Artifacts, BadInput
+from pipeline.infra.results_io import ResultsConfig, export
+from pipeline.protocols import Protocol, load
+from pipeline.records import Stage, Store
+from pipeline.stages import evaluate
+from pipeline.stages.experiment import ExperimentConfig, own_rollout, plan
+from pipeline.stages.experiment import run as run_experiment
+from pipeline.stages.label import LabelConfig
+from pipeline.stages.label import run as run_label
+from pipeline.stages.retrain import train
+from pipeline.stages.rollout import RolloutConfig, record_rollout, roll_out_policy
+from pipeline.stages.rounds import trajectory_runs
+from trainer.algos.registry import load_model
+
+FIXED_REFERENCES = ["ref:always-slower", "ref:always-idle", "ref:random", evaluate.RULES_POLICY]
+"""Reference rows every protocol evaluates on its test episodes, besides the per-seed teacher and the planner."""
+
+
+@dataclass
+class ProtocolRunConfig:
+    """Settings of a protocol run that are not part of the protocol: where and how, never what."""
+
+    file: str
+    home: str = defaults.HOME
+    results: str = "results"
+    """Folder of results/<name>.json."""
+    jobs: int = defaults.JOBS
+    backend: str = defaults.BACKEND
+    ray_address: str | None = None
+
+
+def experiment_config(p: Protocol, cfg: ProtocolRunConfig) -> ExperimentConfig:
+    """The experiment grid a protocol declares."""
+    return ExperimentConfig(home=cfg.home, name=p.name, methods=list(p.methods), seeds=list(p.seeds), env_id=p.env,
+                            timesteps=p.timesteps, eval_episodes=p.eval_episodes, eval_seeds=TEST.name,
+                            curve_episodes=p.curve_episodes, curve_every=max(p.timesteps // p.curve_points, 1),
+                            teacher=p.teacher, granularity=p.granularity, sim=p.sim, jobs=cfg.jobs,
+                            policy_obs=p.policy_obs, dagger_rounds=p.dagger_rounds, dagger_episodes=p.dagger_episodes,
+                            backend=cfg.backend, ray_address=cfg.ray_address, own_data=True, protocol=p.identity())
+
+
+def recorded_digests(runs: list[dict], name: str) -> set[str]:
+    """The protocol digests that experiment ``name``'s run rows record."""
+    out = set()
+    for r in runs:
+        config = json.loads(r["config"]) if isinstance(r["config"], str) else r["config"]
+        if r.get("stage") == Stage.EXPERIMENT and config.get("name") == name and config.get("protocol"):
+            out.add(config["protocol"]["sha256"])
+    return out
+
+
+def check_unchanged(p: Protocol, cfg: ProtocolRunConfig) -> None:
+    """Refuse a protocol whose results (the results file or this home's store) were made under another digest."""
+    path = Path(cfg.results) / f"{p.name}.json"
+    found: set[str] = set()
+    if path.exists():
+        try:
+            found |= recorded_digests(json.loads(path.read_text()).get("runs") or [], p.name) or {"(no protocol)"}
+        except (ValueError, AttributeError):
+            raise BadInput(f"{path} is not a results file; move it away or name the protocol otherwise") from None
+    art = Artifacts(cfg.home)
+    if art.store.exists():
+        with Store(art.store, read_only=True) as store:
+            _, rows = store.query(f"SELECT stage, config FROM runs WHERE stage = '{Stage.EXPERIMENT}'")
+        found |= recorded_digests([{"stage": s, "config": c} for s, c in rows], p.name)
+    if "(no protocol)" in found:
+        raise BadInput(f"{path} holds experiment {p.name} run without a protocol; name the protocol otherwise")
+    if found - {p.digest()}:
+        raise BadInput(f"protocol {p.name} has results under another version of {p.file} (digest "
+                       f"{sorted(found - {p.digest()})[0][:12]}, now {p.digest()[:12]}): a changed protocol needs a new "
+                       "name (copy the file to protocols/<new-name>.toml and set name)")
+
+
+def ensure_baselines(ecfg: ExperimentConfig, log) -> None:
+    """Step 1: every seed's baseline cell, trained and evaluated like any cell (references come at the end)."""
+    run_experiment(replace(ecfg, methods=["baseline"]), log=log, references=lambda *args: {})
+
+
+def baseline_model(ecfg: ExperimentConfig, seed: int, log):
+    """Seed ``seed``'s baseline model and its card; trained again (the same config, so the same weights on
+    this machine) when its cell came from a results file without the model."""
+    art = Artifacts(ecfg.home)
+    cell = next(c for c in plan(replace(ecfg, methods=["baseline"], seeds=[seed])))
+    name = cell.retrain.model_name
+    if not art.model(name).exists():
+        log(f"protocol: {name} is recorded but its model is not here; training it again to roll it out")
+        train(cell.retrain, log=log, progress=False)
+    card = json.loads(art.model_card(name).read_text())
+    return load_model(PPO, str(art.model(name))), card, name
+
+
+def roll_out_seeds(p: Protocol, ecfg: ExperimentConfig, log) -> None:
+    """Step 2: each seed's baseline rolled out on the exact core on that seed's own rollout seeds."""
+    art = Artifacts(ecfg.home)
+    runs = trajectory_runs(art) if art.trajectories.exists() else []
+    for seed in p.seeds:
+        if own_rollout(runs, p.name, seed) is not None:
+            continue
+        model, card, name = baseline_model(ecfg, seed, log)
+        rc = RolloutConfig(home=ecfg.home, env_id=p.env, timesteps=p.timesteps, episodes=p.rollout_episodes, seed=seed,
+                           granularity=p.granularity, sim=exact_sim(p.sim), policy_obs=p.policy_obs, data_seed=seed)
+        rc.validate()
+        summary = roll_out_policy(model, card["weights_sha256"], name, rc, art,
+                                  extra={"experiment": p.name, "data_seed": seed}, log=log)
+        record_rollout(art, summary["run_id"], rc, summary, log)
+
+
+def label_seeds(p: Protocol, home: str, log) -> None:
+    """Step 3: the teacher's answers for every state the seeds' rollouts saw (asked once per state)."""
+    guided = [m for m in p.methods if methods.get(m).uses_labels]
+    if not guided:
+        return
+    summary = run_label(LabelConfig(home=home, for_methods=guided), log=log)
+    if summary.get("complete") is False:
+        raise BadInput("protocol: some labels are missing (teacher calls failed); run the protocol again to ask the rest")
+
+
+def seed_labels(p: Protocol, home: str) -> dict[int, dict[str, int]]:
+    """Each seed's own rules labels: the teacher's expert actions for the keys its rollout saw."""
+    art = Artifacts(home)
+    runs = trajectory_runs(art)
+    with Store(art.store, read_only=True) as store:
+        pvs = store.prompt_versions("expert", p.teacher)
+        if len(pvs) != 1:
+            raise BadInput(f"teacher {p.teacher!r} has expert labels under {len(pvs)} prompt versions; cannot pick one")
+        expert = store.load_expert(p.teacher, pvs[0])
+    out = {}
+    for seed in p.seeds:
+        own = own_rollout(runs, p.name, seed)
+        if own is None:
+            raise BadInput(f"seed {seed} of {p.name} has no rollout of its own")
+        out[seed] = {k: v for k, v in expert.items() if k in own["keys"]}
+    return out
+
+
+def reference_rows(p: Protocol, home: str):
+    """Step 5 as the experiment's ``references`` hook: policy -> eval run id, or a run id per seed."""
+
+    def run_references(ecfg: ExperimentConfig, backend, log) -> dict:
+        base = evaluate.EvaluateConfig(home=home, env_id=p.env, episodes=p.eval_episodes, granularity=p.granularity,
+                                       sim=exact_sim(p.sim), seed_range=TEST.name, protocol=p.name)
+        ids = evaluate.run_on(replace(base, policies=list(FIXED_REFERENCES)), backend, log)["run_ids"]
+        if p.planner_episodes:
+            planner = replace(base, episodes=p.planner_episodes, policies=[evaluate.PLANNER_POLICY])
+            ids |= evaluate.run_on(planner, backend, log)["run_ids"]
+        ids[evaluate.RULES_VIA_LABELS] = per_seed_teacher(p, base, backend, log)
+        return ids
+
+    return run_references
+
+
+def per_seed_teacher(p: Protocol, base, backend, log) -> list[str]:
+    """The rules teacher via each seed's own labels (IDLE on a miss) on the test episodes; one run id per seed."""
+    art = Artifacts(base.home)
+    policy, subsets = evaluate.RULES_VIA_LABELS, seed_labels(p, base.home)
+    ids = {seed: evaluate.eval_run_id(base, art, policy, expert=subset) for seed, subset in subsets.items()}
+    with Store(art.store) as store:
+        todo = [s for s in p.seeds if not store.has_evaluation(ids[s], policy, base.episodes)]
+    if todo:
+        log(f"protocol: the rules teacher via the own labels of {len(todo)} seeds x {base.episodes} test episodes")
+    calls = [(base, policy, ids[s], subsets[s]) for s in todo]
+    with closing(backend.map_unordered(evaluate.evaluate_policy, calls)) as results:
+        for rows in results:
+            with Store(art.store, wait_s=STAGE_WAIT_S, log=log) as store:
+                store.add_evaluations(rows)
+    return [ids[s] for s in p.seeds]
+
+
+def run(cfg: ProtocolRunConfig, log=print) -> dict:
+    """Run the protocol's every missing step, then write results/<name>.json; return the experiment's counts."""
+    p = load(cfg.file)
+    ecfg = experiment_config(p, cfg)
+    ecfg.validate()
+    check_unchanged(p, cfg)
+    log(f"protocol {p.name} ({p.file}, digest {p.digest()[:12]}): {len(p.methods)} methods x {len(p.seeds)} seeds, "
+        f"{p.timesteps} steps on {p.sim}, {p.eval_episodes} test episodes ({TEST.base}+i) on the exact core")
+    with waiting(STAGE_WAIT_S, log):
+        ensure_baselines(ecfg, log)
+        roll_out_seeds(p, ecfg, log)
+        label_seeds(p, cfg.home, log)
+        references = reference_rows(p, cfg.home)
+        for seed in p.seeds:  # seed by seed: a run stopped early leaves whole seeds, every method compared
+            run_experiment(replace(ecfg, seeds=[seed]), log=log, references=references)
+        result = run_experiment(ecfg, log=log, references=references)  # all recorded: the run row of the whole
+    out = Path(cfg.results) / f"{p.name}.json"
+    export(ResultsConfig(home=cfg.home, experiment=p.name, path=str(out)), log=log)
+    log(f"protocol {p.name}: `llmppo report --experiment {p.name}` writes its report")
+    return result | {"results": str(out)}

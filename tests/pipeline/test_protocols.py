@@ -1,0 +1,215 @@
+"""Protocol files: every field checked and named, the held-out test range and protocol seeds guarded."""
+
+from __future__ import annotations
+
+import json
+import re
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from labels import vocab
+from pipeline.infra.common import BadInput
+from pipeline.protocols import load
+from pipeline.stages import experiment
+from pipeline.stages.protocol import ProtocolRunConfig, check_unchanged
+from pipeline.stages.rollout import RolloutConfig, identity_config
+from tests.cli_runner import llmppo
+
+REPO = Path(__file__).resolve().parents[2]
+COMMITTED = sorted((REPO / "protocols").glob("*.toml"))
+
+VALID = """
+name = "{name}"
+methods = ["baseline", "il"]
+seeds = [100, 101]
+env = "highway-fast-v0"
+sim = "fast"
+policy_obs = "scene"
+
+[budgets]
+timesteps = 256
+rollout_episodes = 2
+dagger_rounds = 1
+dagger_episodes = 1
+
+[evaluation]
+seeds = "test"
+episodes = 2
+curve_episodes = 1
+curve_points = 1
+planner_episodes = 0
+
+[statistics]
+metric = "env_return"
+correction = "holm"
+alpha = 0.05
+compare = ["each-vs-baseline"]
+"""
+
+
+def write(tmp_path: Path, text: str, name: str = "tiny") -> Path:
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text.replace("{name}", name))
+    return path
+
+
+def test_a_valid_protocol_loads_with_its_digest(tmp_path):
+    p = load(write(tmp_path, VALID))
+    assert (p.methods, p.seeds, p.eval_episodes, p.correction) == (("baseline", "il"), (100, 101), 2, "holm")
+    assert p.identity() == {"name": "tiny", "file": p.file, "sha256": p.digest()}
+    # the digest is of the content: a comment does not change it, a budget does
+    assert load(write(tmp_path, "# note\n" + VALID)).digest() == p.digest()
+    assert load(write(tmp_path, VALID.replace("timesteps = 256", "timesteps = 512"))).digest() != p.digest()
+
+
+@pytest.mark.parametrize("path", COMMITTED, ids=lambda p: p.stem)
+def test_committed_protocols_load(path):
+    p = load(path)
+    assert len(p.seeds) >= 10 and p.eval_episodes >= 50  # what issue 39 asks of a headline protocol
+
+
+@pytest.mark.parametrize("edit, field", [
+    (('"baseline", "il"', '"baseline", "telepathy"'), "methods"),
+    (('["baseline", "il"]', '["il"]'), "methods"),
+    (("[100, 101]", "[100, 100]"), "seeds"),
+    (("[100, 101]", "[0, 1]"), "seeds"),  # a selection grid's seeds
+    (("[100, 101]", "[100]"), "seeds"),
+    (('seeds = "test"', 'seeds = "evaluation"'), "evaluation.seeds"),
+    (("timesteps = 256\n", ""), "budgets.timesteps"),
+    (("curve_points = 1\n", "curve_points = 1\ncolour = 1\n"), "evaluation.colour"),
+    (('correction = "holm"', 'correction = "none"'), "statistics.correction"),
+    (("alpha = 0.05", "alpha = 1.5"), "statistics.alpha"),
+    (("planner_episodes = 0", "planner_episodes = 5"), "evaluation.planner_episodes"),
+    (('sim = "fast"', 'sim = "warp"'), "sim"),
+    (("rollout_episodes = 2", 'rollout_episodes = "2"'), "budgets.rollout_episodes"),
+    (('name = "{name}"', 'name = "other"'), "name"),
+])
+def test_bad_fields_are_named(tmp_path, edit, field):
+    path = write(tmp_path, VALID.replace(*edit))
+    with pytest.raises(BadInput, match=rf"^protocol field {re.escape(field)}:"):
+        load(path)
+
+
+def test_bad_files_exit_2_with_one_line_and_write_nothing(tmp_path):
+    home = tmp_path / "home"
+    path = write(tmp_path, VALID.replace('"il"', '"telepathy"'))
+    result = llmppo(home, "experiment", "--protocol", str(path), "--results", str(tmp_path / "results"))
+    assert result.exit_code == 2
+    assert len(result.stderr.strip().splitlines()) == 1 and "protocol field methods" in result.stderr
+    assert not home.exists() and not (tmp_path / "results").exists()
+    # the grid belongs to the file: an option that would change it is refused
+    result = llmppo(home, "experiment", "--protocol", str(write(tmp_path, VALID)), "--seeds", "0,1")
+    assert result.exit_code == 2 and "drop --seeds" in result.stderr and not home.exists()
+    result = llmppo(home, "experiment", "--protocol", str(tmp_path / "none.toml"))
+    assert result.exit_code == 2 and "no protocol file" in result.stderr
+
+
+def test_only_a_protocol_uses_the_test_range_and_the_protocol_seeds(tmp_path):
+    base = experiment.ExperimentConfig(home=str(tmp_path), methods=["baseline"], seeds=[0])
+    with pytest.raises(BadInput, match="held out for declared protocols"):
+        experiment.ExperimentConfig(**{**base.__dict__, "eval_seeds": "test"}).validate()
+    with pytest.raises(BadInput, match="protocol's training seeds"):
+        experiment.ExperimentConfig(**{**base.__dict__, "seeds": [0, 105]}).validate()
+    result = llmppo(tmp_path / "h", "experiment", "--eval-seeds", "test", "-m", "baseline")
+    assert result.exit_code == 2 and "held out" in result.stderr and not (tmp_path / "h").exists()
+
+
+def test_a_protocol_with_results_under_another_digest_is_refused(tmp_path):
+    p = load(write(tmp_path, VALID))
+    results = tmp_path / "results"
+    results.mkdir()
+    run = {"stage": "experiment", "config": json.dumps({"name": "tiny", "protocol": p.identity() | {"sha256": "0" * 64}})}
+    (results / "tiny.json").write_text(json.dumps({"runs": [run]}))
+    cfg = ProtocolRunConfig(file=p.file, home=str(tmp_path / "home"), results=str(results))
+    with pytest.raises(BadInput, match="a changed protocol needs a new name"):
+        check_unchanged(p, cfg)
+    (results / "tiny.json").write_text(json.dumps({"runs": [run | {"config": json.dumps({"name": "tiny"})}]}))
+    with pytest.raises(BadInput, match="run without a protocol"):
+        check_unchanged(p, cfg)
+    (results / "tiny.json").write_text(json.dumps({"runs": [run | {"config": json.dumps({"name": "tiny", "protocol": p.identity()})}]}))
+    check_unchanged(p, cfg)  # the same protocol: resumes
+
+
+def test_each_protocol_seed_rolls_out_on_its_own_seed_range():
+    ranges = [vocab.data_range(s) for s in vocab.PROTOCOL_SEEDS]
+    spans = sorted((r.base, r.base + r.size) for r in [*ranges, vocab.EVALUATION, vocab.ROLLOUT, vocab.VALIDATION,
+                                                      vocab.CURVE, vocab.TEST])
+    assert all(a_end <= b_start for (_, a_end), (b_start, _) in zip(spans, spans[1:]))
+    assert RolloutConfig(data_seed=103).seeds.seed(0) == vocab.DATA_BASE + 3 * 10_000
+    assert RolloutConfig().seeds == vocab.ROLLOUT
+    # a rollout without a data seed keeps the identity (and so the run id) it always had
+    assert "data_seed" not in identity_config(RolloutConfig())
+    assert identity_config(RolloutConfig(data_seed=100))["data_seed"] == 100
+    with pytest.raises(BadInput, match="not a protocol seed"):
+        RolloutConfig(data_seed=7).validate()
+
+
+def test_the_toml_and_the_fields_table_agree():
+    raw = tomllib.loads(VALID.replace("{name}", "tiny"))
+    from pipeline.protocols import FIELDS, OPTIONAL
+
+    assert set(raw) | set(OPTIONAL) == set(FIELDS[""])
+    for table in ("budgets", "evaluation", "statistics"):
+        assert set(raw[table]) == set(FIELDS[table])
+
+
+def _rows(home: Path, sql: str):
+    from pipeline.records import Store
+
+    with Store(home / "labels.duckdb", read_only=True) as store:
+        return store.query(sql)[1]
+
+
+@pytest.fixture(scope="module")
+def protocol_run(tmp_path_factory):
+    """A tiny protocol run to the end: 2 seeds x baseline and il, each seed with its own data."""
+    from pipeline.stages import protocol
+
+    root = tmp_path_factory.mktemp("protocol")
+    path = write(root, VALID)
+    cfg = protocol.ProtocolRunConfig(file=str(path), home=str(root / "home"), results=str(root / "results"), jobs=2)
+    first = protocol.run(cfg, log=lambda m: None)
+    return root, cfg, first
+
+
+@pytest.mark.slow  # ~1 min: a whole protocol, tiny
+def test_each_seed_trains_on_its_own_rollout_and_labels(protocol_run):
+    root, cfg, first = protocol_run
+    home = Path(cfg.home)
+    cells = {c: json.loads(conf) for c, conf in _rows(home, "SELECT cell, config FROM experiment_cells")}
+    assert sorted(cells) == ["baseline-s100", "baseline-s101", "il-s100", "il-s101"]
+    digests = {c: cells[c]["labels_digest"] for c in ("il-s100", "il-s101")}
+    assert None not in digests.values() and len(set(digests.values())) == 2
+    # each seed rolled out its own baseline on its own seeds
+    seeds = dict(_rows(home, "SELECT DISTINCT data_seed, min(seed) FROM (SELECT CAST(json_extract_string("
+                             "config, '$.data_seed') AS INT) AS data_seed, "
+                             "CAST(json_extract_string(config, '$.seed') AS INT) AS seed FROM runs "
+                             "WHERE stage = 'rollout') GROUP BY data_seed"))
+    assert seeds == {100: 100, 101: 101}
+
+
+@pytest.mark.slow  # ~1 min: a whole protocol, tiny
+def test_every_evaluation_is_on_the_test_range_with_the_reference_rows(protocol_run):
+    root, cfg, first = protocol_run
+    home = Path(cfg.home)
+    low, high = _rows(home, "SELECT min(seed), max(seed) FROM evaluations")[0]
+    assert vocab.TEST.base <= low <= high < vocab.TEST.base + vocab.TEST.size
+    config = json.loads(_rows(home, "SELECT config FROM runs WHERE stage = 'experiment' ORDER BY finished_at DESC LIMIT 1")[0][0])
+    refs = config["references"]
+    assert config["protocol"]["name"] == "tiny" and config["own_data"] is True
+    assert {"ref:always-slower", "ref:always-idle", "teacher:rules"} <= set(refs)
+    per_seed = [v for v in refs.values() if isinstance(v, list)]
+    assert len(per_seed) == 1 and len(set(per_seed[0])) == 2  # the teacher via each seed's own labels
+    results = json.loads((root / "results" / "tiny.json").read_text())
+    assert len(results["experiment_cells"]) == 4
+
+
+@pytest.mark.slow  # ~1 min: a whole protocol, tiny
+def test_a_second_run_trains_nothing(protocol_run):
+    from pipeline.stages import protocol
+
+    root, cfg, first = protocol_run
+    again = protocol.run(cfg, log=lambda m: None)
+    assert (again["ran"], again["trained"]) == (0, 0)
