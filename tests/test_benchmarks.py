@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib.util
+import json
 import random
 import re
 from pathlib import Path
@@ -87,3 +88,16 @@ def test_envpool_speed_smoke(capsys):
     out = capsys.readouterr().out
     assert re.search(rf"^PPO training, highway-v0, 256 steps each, n_envs \d+ on EnvPool: ours on EnvPool / plain SB3 "
                      rf"on EnvPool {RATIO}x; ours on EnvPool / ours on the fast core \(n_envs \d+\) {RATIO}x$", out, re.M)
+
+
+def test_envpool_fidelity_smoke(capsys, tmp_path):
+    out_file = tmp_path / "fidelity.json"
+    assert _script("envpool_fidelity").main(["--smoke", "--home", str(tmp_path / "home"), "--out", str(out_file)]) == 0
+    out = capsys.readouterr().out
+    for driver in ("rules", "rules-via-labels", "always-slower", "always-idle", "baseline-ppo"):
+        for sim in ("fast", "envpool"):
+            assert re.search(rf"^{driver} +{sim} +return {RATIO} \[", out, re.M), (driver, sim)
+    assert re.search(r"^rules-via-labels +fast .*miss \d+\.\d%", out, re.M)
+    result = json.loads(out_file.read_text())
+    assert result["margin"] and result["decision"]["default_training_sim"] == "fast"  # no training check: no change
+    assert result["incomplete"] and result["fidelity"]["drivers"]["always-idle"]["envpool"]["episodes"] == 2

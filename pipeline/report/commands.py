@@ -37,7 +37,10 @@ def pipeline_commands(store: Store) -> list[str]:
     return commands
 
 
-def _rollout_command(c: dict) -> str:
+def _rollout_command(c: dict) -> str | None:
+    """None for a protocol seed's own rollout: ``llmppo experiment --protocol`` makes it."""
+    if c.get("data_seed") is not None:
+        return None
     seen = c.get("policy_obs", UNRECORDED_POLICY_OBS)
     return (f"llmppo rollout --env {c['env_id']} --timesteps {c['timesteps']} --episodes {c['episodes']} "
             f"--seed {c['seed']} --granularity {c['granularity']}"

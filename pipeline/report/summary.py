@@ -3,7 +3,7 @@ backbone's baseline; in full for report.md and docs/results.md, compact for the 
 
 from __future__ import annotations
 
-from labels.vocab import EVAL_RANGES, TEST
+from labels.vocab import ENVPOOL_SIM, EVAL_RANGES, TEST
 from pipeline import methods as registry
 from pipeline.report import stats
 from pipeline.report.collect import baselines, compare, derive, guidance_settings, road_progress
@@ -104,9 +104,17 @@ def setup_text(data: dict) -> str:
     """What every row ran on: the env, the budget, the evaluation episodes and their seeds, the teacher."""
     any_m = data["methods"][0]
     seeds = EVAL_RANGES[(data["run"] or {}).get("eval_seeds", "evaluation")]
-    return (f"{any_m['env_id']}, budget {any_m['timesteps']} env steps per training, {any_m['episodes']} "
-            f"{seeds.name} episodes per policy (seeds {seeds.base}+i, greedy actions), teacher "
-            f"`{next((m['teacher'] for m in data['methods'] if m['teacher']), 'none')}`.")
+    return (f"{any_m['env_id']}, budget {any_m['timesteps']} env steps per training, {trained_on(data)}, "
+            f"{any_m['episodes']} {seeds.name} episodes per policy (seeds {seeds.base}+i, greedy actions, on the exact "
+            f"core), teacher `{next((m['teacher'] for m in data['methods'] if m['teacher']), 'none')}`.")
+
+
+def trained_on(data: dict) -> str:
+    """The simulator the cells trained on: the exact core unless the run names a training-only one (EnvPool)."""
+    sim = (data["run"] or {}).get("sim")
+    if not sim:
+        return "trained on the exact core"
+    return f"trained on {'EnvPool (a training-only port of highway-env)' if sim == ENVPOOL_SIM else sim}"
 
 
 def _judged_lines(data: dict, base_of: dict[str, dict | None]) -> list[str]:
