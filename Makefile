@@ -98,8 +98,8 @@ report: setup
 # README.md the headline one. Their finished cells are committed as results/<name>.json and imported
 # first (a no-op for cells the store has), so a fresh clone regenerates the numbers; the first
 # experiment's report goes to reports/, the others' to reports/<name>/
-HEADLINE_EXPERIMENT ?= transfer
-README_EXPERIMENTS ?= main main25k backbones25k transfer transfer-kinematics transfer-shuffled transfer-kinematics-shuffled obs-scene obs-kinematics select-scene select-ellm select-nenvs select-nenvs2 select-nenvs1 llm
+HEADLINE_EXPERIMENT ?= heldout-transfer
+README_EXPERIMENTS ?= main main25k backbones25k transfer transfer-kinematics transfer-shuffled transfer-kinematics-shuffled obs-scene obs-kinematics select-scene select-ellm select-nenvs select-nenvs2 select-nenvs1 llm heldout-transfer
 readme: setup
 	for e in $(README_EXPERIMENTS); do $(LLMPPO) results import results/$$e.json || exit 1; done
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(LLMPPO) report $(foreach e,$(README_EXPERIMENTS),--experiment $(e)) \

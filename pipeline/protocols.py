@@ -81,7 +81,7 @@ class Protocol:
 
     def identity(self) -> dict:
         """What the experiment's run row records of its protocol."""
-        return {"name": self.name, "file": self.file, "sha256": self.digest()}
+        return {"name": self.name, "file": self.file, "sha256": self.digest(), "seeds": list(self.seeds)}
 
 
 def _bad(field: str, why: str) -> BadInput:

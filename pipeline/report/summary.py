@@ -4,6 +4,8 @@ backbone's baseline; in full for report.md and docs/results.md, compact for the 
 from __future__ import annotations
 
 from labels.vocab import ENVPOOL_SIM, EVAL_RANGES, TEST
+from pipeline import protocols
+from pipeline.infra.common import BadInput
 from pipeline import methods as registry
 from pipeline.report import stats
 from pipeline.report.collect import baselines, compare, derive, guidance_settings, road_progress
@@ -59,8 +61,24 @@ def protocol_lines(data: dict) -> list[str]:
         where = f"the {seeds.name} episodes (seeds {seeds.base}+i)"
     else:
         where = f"the {run.get('eval_seeds')} episodes"
-    return [f"Protocol `{name}`: `{file}`{digest}, declared before the run; every row below is evaluated on {where}.",
-            ""]
+    lines = [f"Protocol `{name}`: `{file}`{digest}, declared before the run; every row below is evaluated on {where}."]
+    declared = declared_seeds(protocol)
+    done = min((m["seeds"] for m in data.get("methods") or []), default=0)
+    if declared and done < len(declared):
+        lines.append(f"**Partial: {done} of the {len(declared)} declared training seeds have every method finished**; "
+                     "the verdicts below are on the seeds so far, and `llmppo experiment --protocol` adds the rest.")
+    return lines + [""]
+
+
+def declared_seeds(protocol: dict) -> list[int] | None:
+    """The training seeds a protocol declares: its run row's, else its file's when the file has the recorded digest."""
+    if protocol.get("seeds"):
+        return list(protocol["seeds"])
+    try:
+        p = protocols.load(protocol.get("file", ""))
+    except BadInput:
+        return None
+    return list(p.seeds) if p.digest() == protocol.get("sha256") else None
 
 
 def headline(data: dict) -> list[str]:

@@ -58,7 +58,7 @@ def write(tmp_path: Path, text: str, name: str = "tiny") -> Path:
 def test_a_valid_protocol_loads_with_its_digest(tmp_path):
     p = load(write(tmp_path, VALID))
     assert (p.methods, p.seeds, p.eval_episodes, p.correction) == (("baseline", "il"), (100, 101), 2, "holm")
-    assert p.identity() == {"name": "tiny", "file": p.file, "sha256": p.digest()}
+    assert p.identity() == {"name": "tiny", "file": p.file, "sha256": p.digest(), "seeds": [100, 101]}
     # the digest is of the content: a comment does not change it, a budget does
     assert load(write(tmp_path, "# note\n" + VALID)).digest() == p.digest()
     assert load(write(tmp_path, VALID.replace("timesteps = 256", "timesteps = 512"))).digest() != p.digest()
@@ -213,3 +213,17 @@ def test_a_second_run_trains_nothing(protocol_run):
     root, cfg, first = protocol_run
     again = protocol.run(cfg, log=lambda m: None)
     assert (again["ran"], again["trained"]) == (0, 0)
+
+
+def test_a_partial_protocol_says_how_many_declared_seeds_are_done(tmp_path):
+    from pipeline.report.summary import protocol_lines
+
+    p = load(write(tmp_path, VALID))
+    data = {"experiment": "tiny", "run": {"eval_seeds": "test", "protocol": p.identity()},
+            "methods": [{"seeds": 2}, {"seeds": 1}]}
+    assert "Partial: 1 of the 2 declared training seeds" in " ".join(protocol_lines(data))
+    # a run row from before the identity listed its seeds: the file (with the recorded digest) says
+    data["run"]["protocol"] = {k: v for k, v in p.identity().items() if k != "seeds"}
+    assert "Partial: 1 of the 2" in " ".join(protocol_lines(data))
+    data["methods"] = [{"seeds": 2}, {"seeds": 2}]
+    assert "Partial" not in " ".join(protocol_lines(data))
