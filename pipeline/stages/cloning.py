@@ -40,15 +40,15 @@ class CloningData:
 
 
 def trajectory_runs(art: Artifacts, captioner_version: str, data_runs: frozenset[str] | None) -> list[dict]:
-    """The runs to read: their id, part files and ``_config.json``; by default the rollout stage's own
-    (no ``round`` in their metadata), else exactly ``data_runs``."""
+    """The runs to read: their id, part files and ``_config.json``; by default the rollout stage's own (no
+    ``round`` in their metadata, and no protocol seed's own rollout: ``data_seed``), else exactly ``data_runs``."""
     out = []
     for run_id, parts in art.trajectory_runs():
         meta = {k.decode(): json.loads(v) for k, v in (pq.read_schema(parts[0]).metadata or {}).items()
                 if k != b"ARROW:schema"}
         if meta.get("captioner_version") != captioner_version:
             continue
-        if (run_id not in data_runs) if data_runs is not None else ("round" in meta):
+        if (run_id not in data_runs) if data_runs is not None else ("round" in meta or "data_seed" in meta):
             continue
         try:
             config = json.loads((art.run_dir(run_id) / "_config.json").read_text())

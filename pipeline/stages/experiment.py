@@ -388,25 +388,39 @@ def prepare_dagger(cfg: ExperimentConfig, cells: list[Cell], log) -> None:
     for cell in cells:
         if cell.method != "dagger":
             continue
+        base_run = own_data_run(cfg, cell, Artifacts(cfg.home))["run_id"] if cfg.own_data else None
         # the rounds roll out on the exact core whatever the cells train on: bc itself steps no env
         rc = RoundsConfig(home=cfg.home, rounds=cfg.dagger_rounds, method="bc", env_id=cfg.env_id, timesteps=cfg.timesteps,
                           seed=cell.seed, max_steps=cfg.max_steps, episodes=cfg.dagger_episodes, teacher=cfg.teacher,
                           granularity=cfg.granularity, sim=exact_sim(cfg.sim), policy_obs=cfg.policy_obs,
-                          name=f"{cfg.name}-dagger-s{cell.seed}", data_seed=cell.seed if cfg.own_data else None)
+                          name=f"{cfg.name}-dagger-s{cell.seed}", data_seed=cell.seed if cfg.own_data else None,
+                          base_run=base_run)
         run_rounds(rc, log=log)
         runs = runs_before(trajectory_runs(Artifacts(cfg.home)), rc.series, cfg.dagger_rounds + 1, config_id_of(rc),
-                           rc.data_seed)
+                           base_run)
         cell.retrain = replace(cell.retrain, data_runs=frozenset(r["run_id"] for r in runs),
                                only_keys=frozenset().union(*(r["keys"] for r in runs)) if cfg.own_data else None)
 
 
-def own_rollout(runs: list[dict], experiment: str, seed: int) -> dict | None:
-    """Seed ``seed``'s own rollout under experiment ``experiment`` (pipeline/stages/protocol.py writes it), or None."""
+def own_rollout(runs: list[dict], experiment: str, seed: int, art: Artifacts) -> dict | None:
+    """Seed ``seed``'s own rollout under experiment ``experiment`` (pipeline/stages/protocol.py writes it), or None
+    while there is none or it is incomplete (a killed rollout has no ``_summary.json`` until a run finishes it)."""
     found = [r for r in runs if "round" not in r["meta"] and r["meta"].get("data_seed") == seed
              and r["meta"].get("experiment") == experiment]
     if len(found) > 1:
         raise BadInput(f"seed {seed} of {experiment} has {len(found)} rollouts of its own; expected one")
-    return found[0] if found else None
+    if not found or not (art.run_dir(found[0]["run_id"]) / "_summary.json").exists():
+        return None
+    return found[0]
+
+
+def own_data_run(cfg: ExperimentConfig, cell: Cell, art: Artifacts, runs: list[dict] | None = None) -> dict:
+    """The complete own rollout of ``cell``'s seed; BadInput when there is none yet."""
+    own = own_rollout(trajectory_runs(art) if runs is None else runs, cfg.name, cell.seed, art)
+    if own is None:
+        raise BadInput(f"cell {cell.name} has no complete rollout of its own (seed {cell.seed}): run the protocol "
+                       "(`llmppo experiment --protocol FILE`), which rolls out each seed's baseline first")
+    return own
 
 
 def assign_own_data(cfg: ExperimentConfig, cells: list[Cell], art: Artifacts) -> None:
@@ -418,10 +432,7 @@ def assign_own_data(cfg: ExperimentConfig, cells: list[Cell], art: Artifacts) ->
     for cell in cells:
         if not cell.retrain.uses_labels or cell.retrain.only_keys is not None:
             continue
-        own = own_rollout(runs, cfg.name, cell.seed)
-        if own is None:
-            raise BadInput(f"cell {cell.name} has no rollout of its own (seed {cell.seed}): run the protocol "
-                           "(`llmppo experiment --protocol FILE`), which rolls out each seed's baseline first")
+        own = own_data_run(cfg, cell, art, runs)
         cell.retrain = replace(cell.retrain, only_keys=frozenset(own["keys"]), data_runs=frozenset([own["run_id"]]))
 
 
@@ -586,11 +597,24 @@ def record_experiment(cfg: ExperimentConfig, art: Artifacts, cells: list[Cell], 
                          datetime.fromtimestamp(started, timezone.utc), "ok", 0)
 
 
-def run(cfg: ExperimentConfig, log=print, references=None) -> dict:
+def check_not_a_protocol(cfg: ExperimentConfig, art: Artifacts) -> None:
+    """An experiment without ``--protocol`` may not add cells to a protocol's experiment (its verdicts would mix them)."""
+    if cfg.protocol is not None or not art.store.exists():
+        return
+    with Store(art.store, read_only=True) as store:
+        found = store.con.execute(f"SELECT count(*) FROM runs WHERE stage = '{Stage.EXPERIMENT}' AND config->>'name' = ? "
+                                  "AND (config->'protocol') IS NOT NULL", [cfg.name]).fetchone()[0]
+    if found:
+        raise BadInput(f"experiment {cfg.name} is a declared protocol's: run it with --protocol protocols/{cfg.name}.toml, "
+                       "or name this experiment otherwise")
+
+
+def run(cfg: ExperimentConfig, log=print, references=None, record: bool = True) -> dict:
     """Run every cell that is not finished yet; return counts, and each cell's wall time in seconds.
 
     ``references(cfg, backend, log)`` evaluates the reference rows and returns policy -> eval run id (or
-    a list of run ids, one per seed); default ``evaluate_references``. A protocol passes its own.
+    a list of run ids, one per seed); default ``evaluate_references``. A protocol passes its own, and
+    ``record=False`` for a step that is not the experiment's run (its baselines alone, no references).
 
     Every open of the store waits for it (``STAGE_WAIT_S``, or ``LLMPPO_STORE_WAIT``) while another
     process holds it: experiments started together on one home take turns at it.
@@ -598,6 +622,7 @@ def run(cfg: ExperimentConfig, log=print, references=None) -> dict:
     cfg.validate()
     with waiting(STAGE_WAIT_S, log):
         art = Artifacts(cfg.home)
+        check_not_a_protocol(cfg, art)
         cells = plan(cfg)
         prepare_dagger(cfg, cells, log)
         assign_own_data(cfg, cells, art)
@@ -612,7 +637,8 @@ def run(cfg: ExperimentConfig, log=print, references=None) -> dict:
             record = CellRecorder(cfg, art, cells, wanted, len(done), log)
             run_cells(cfg, art, todo, labels, inputs, backend, record, log)
             references = (references or evaluate_references)(cfg, backend, log)
-        record_experiment(cfg, art, cells, todo, wanted, references, started, log)
+        if record:
+            record_experiment(cfg, art, cells, todo, wanted, references, started, log)
     seconds = round(time.time() - started, 1)
     log(f"experiment {cfg.name}: {len(todo)} cells run ({record.trained} trained) in {seconds} s; "
         f"`llmppo report --experiment {cfg.name}` writes the report")

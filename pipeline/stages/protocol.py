@@ -69,13 +69,16 @@ def experiment_config(p: Protocol, cfg: ProtocolRunConfig) -> ExperimentConfig:
                             backend=cfg.backend, ray_address=cfg.ray_address, own_data=True, protocol=p.identity())
 
 
+NO_PROTOCOL = "(no protocol)"
+
+
 def recorded_digests(runs: list[dict], name: str) -> set[str]:
-    """The protocol digests that experiment ``name``'s run rows record."""
+    """The protocol digests that experiment ``name``'s run rows record (``NO_PROTOCOL`` for a row without one)."""
     out = set()
     for r in runs:
         config = json.loads(r["config"]) if isinstance(r["config"], str) else r["config"]
-        if r.get("stage") == Stage.EXPERIMENT and config.get("name") == name and config.get("protocol"):
-            out.add(config["protocol"]["sha256"])
+        if r.get("stage") == Stage.EXPERIMENT and config.get("name") == name:
+            out.add(config["protocol"]["sha256"] if config.get("protocol") else NO_PROTOCOL)
     return out
 
 
@@ -85,7 +88,7 @@ def check_unchanged(p: Protocol, cfg: ProtocolRunConfig) -> None:
     found: set[str] = set()
     if path.exists():
         try:
-            found |= recorded_digests(json.loads(path.read_text()).get("runs") or [], p.name) or {"(no protocol)"}
+            found |= recorded_digests(json.loads(path.read_text()).get("runs") or [], p.name) or {NO_PROTOCOL}
         except (ValueError, AttributeError):
             raise BadInput(f"{path} is not a results file; move it away or name the protocol otherwise") from None
     art = Artifacts(cfg.home)
@@ -93,8 +96,8 @@ def check_unchanged(p: Protocol, cfg: ProtocolRunConfig) -> None:
         with Store(art.store, read_only=True) as store:
             _, rows = store.query(f"SELECT stage, config FROM runs WHERE stage = '{Stage.EXPERIMENT}'")
         found |= recorded_digests([{"stage": s, "config": c} for s, c in rows], p.name)
-    if "(no protocol)" in found:
-        raise BadInput(f"{path} holds experiment {p.name} run without a protocol; name the protocol otherwise")
+    if NO_PROTOCOL in found:
+        raise BadInput(f"experiment {p.name} was run without a protocol ({path} or {art.store}); name the protocol otherwise")
     if found - {p.digest()}:
         raise BadInput(f"protocol {p.name} has results under another version of {p.file} (digest "
                        f"{sorted(found - {p.digest()})[0][:12]}, now {p.digest()[:12]}): a changed protocol needs a new "
@@ -102,8 +105,9 @@ def check_unchanged(p: Protocol, cfg: ProtocolRunConfig) -> None:
 
 
 def ensure_baselines(ecfg: ExperimentConfig, log) -> None:
-    """Step 1: every seed's baseline cell, trained and evaluated like any cell (references come at the end)."""
-    run_experiment(replace(ecfg, methods=["baseline"]), log=log, references=lambda *args: {})
+    """Step 1: every seed's baseline cell, trained and evaluated like any cell (references come at the end; no run
+    row, so the experiment's latest run row is always one with its reference rows)."""
+    run_experiment(replace(ecfg, methods=["baseline"]), log=log, references=lambda *args: {}, record=False)
 
 
 def baseline_model(ecfg: ExperimentConfig, seed: int, log):
@@ -114,7 +118,13 @@ def baseline_model(ecfg: ExperimentConfig, seed: int, log):
     name = cell.retrain.model_name
     if not art.model(name).exists():
         log(f"protocol: {name} is recorded but its model is not here; training it again to roll it out")
-        train(cell.retrain, log=log, progress=False)
+        train(cell.retrain, log=log, progress=False, curve=ecfg.curve)
+        with Store(art.store, read_only=True) as store:
+            recorded = store.experiment_cells(ecfg.name).get(cell.name) or {}
+        card = json.loads(art.model_card(name).read_text())
+        if recorded.get("model_sha256") not in (None, card["model_sha256"]):
+            log(f"protocol: warning: {name} trained again to other weights than its recorded cell's; its seed's "
+                "rollout, labels and cells will differ from the results file's, and train again")
     card = json.loads(art.model_card(name).read_text())
     return load_model(PPO, str(art.model(name))), card, name
 
@@ -124,8 +134,8 @@ def roll_out_seeds(p: Protocol, ecfg: ExperimentConfig, log) -> None:
     art = Artifacts(ecfg.home)
     runs = trajectory_runs(art) if art.trajectories.exists() else []
     for seed in p.seeds:
-        if own_rollout(runs, p.name, seed) is not None:
-            continue
+        if own_rollout(runs, p.name, seed, art) is not None:
+            continue  # complete: a killed rollout is finished below (its written parts are kept)
         model, card, name = baseline_model(ecfg, seed, log)
         rc = RolloutConfig(home=ecfg.home, env_id=p.env, timesteps=p.timesteps, episodes=p.rollout_episodes, seed=seed,
                            granularity=p.granularity, sim=exact_sim(p.sim), policy_obs=p.policy_obs, data_seed=seed)
@@ -156,9 +166,9 @@ def seed_labels(p: Protocol, home: str) -> dict[int, dict[str, int]]:
         expert = store.load_expert(p.teacher, pvs[0])
     out = {}
     for seed in p.seeds:
-        own = own_rollout(runs, p.name, seed)
+        own = own_rollout(runs, p.name, seed, art)
         if own is None:
-            raise BadInput(f"seed {seed} of {p.name} has no rollout of its own")
+            raise BadInput(f"seed {seed} of {p.name} has no complete rollout of its own")
         out[seed] = {k: v for k, v in expert.items() if k in own["keys"]}
     return out
 

@@ -80,8 +80,10 @@ class RoundsConfig:
     """The backbone retrained and rolled out (ppo, dqn, sac): a SAC learner visits other states than
     PPO's, so its labels come from its own rounds (results/coverage_sac.json)."""
     data_seed: int | None = None
-    """A protocol's training seed with data of its own: round 0 is only the rollout of that seed (the run
-    whose metadata has this ``data_seed``), and every round rolls out on ``data_range(data_seed)``."""
+    """A protocol's training seed with data of its own: every round rolls out on ``data_range(data_seed)``."""
+    base_run: str | None = None
+    """Round 0: exactly this trajectory run (a protocol seed's own rollout, complete); None: every run the
+    rollout stage wrote, a protocol seed's own rollouts excepted."""
 
     @property
     def series(self) -> str:
@@ -113,7 +115,7 @@ class RoundsConfig:
         out = {k: getattr(self, k) for k in ("method", "env_id", "timesteps", "seed", "max_steps",
                                               "episodes", "teacher", "granularity", "on_miss", "training_misses")}
         out = out | methods.algo_identity(self.algo) | policy_obs_identity(self.policy_obs, self.granularity)
-        return out | ({"data_seed": self.data_seed} if self.data_seed is not None else {})
+        return out | {k: getattr(self, k) for k in ("data_seed", "base_run") if getattr(self, k) is not None}
 
     def retrain_config(self, round_no: int, keys: frozenset[str], data_runs: frozenset[str] | None = None) -> RetrainConfig:
         """Round ``round_no``'s training: on the labels of ``keys`` (and, for bc, the steps of ``data_runs``:
@@ -137,12 +139,19 @@ def trajectory_runs(art: Artifacts) -> list[dict]:
     return out
 
 
+def is_round_zero(run: dict, base_run: str | None = None) -> bool:
+    """Whether a trajectory run is round 0: ``base_run`` itself where given, else any run the rollout stage
+    wrote that is no labelling round's and no protocol seed's own (those belong to their protocol's cells)."""
+    if base_run is not None:
+        return run["run_id"] == base_run
+    return "round" not in run["meta"] and "data_seed" not in run["meta"]
+
+
 def runs_before(runs: list[dict], series: str, round_no: int, config_id: str | None = None,
-                data_seed: int | None = None) -> list[dict]:
-    """Round 0 (every run the rollout stage wrote; with ``data_seed``, only that seed's own rollout) and this
-    series' rounds before ``round_no`` that ran with this config (``config_id``; a series re-run with other
-    settings ignores its old runs)."""
-    return [r for r in runs if ("round" not in r["meta"] and (data_seed is None or r["meta"].get("data_seed") == data_seed)) or (
+                base_run: str | None = None) -> list[dict]:
+    """Round 0 (``is_round_zero``) and this series' rounds before ``round_no`` that ran with this config
+    (``config_id``; a series re-run with other settings ignores its old runs)."""
+    return [r for r in runs if is_round_zero(r, base_run) or (
         r["meta"].get("series") == series and r["meta"]["round"] < round_no
         and (config_id is None or r["meta"].get("config_id") == config_id))]
 
@@ -193,7 +202,7 @@ def run_round(cfg: RoundsConfig, round_no: int, log=print) -> dict:
     art = Artifacts(cfg.home)
     runs = trajectory_runs(art)
     config_id = config_id_of(cfg)
-    before = runs_before(runs, cfg.series, round_no, config_id, cfg.data_seed)
+    before = runs_before(runs, cfg.series, round_no, config_id, cfg.base_run)
     allowed = set().union(*(r["keys"] for r in before))
     rc = cfg.retrain_config(round_no, frozenset(allowed), frozenset(r["run_id"] for r in before))
     labels = load_labels(rc, art)
