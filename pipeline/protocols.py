@@ -30,6 +30,8 @@ from pipeline.infra.common import BadInput
 
 METRICS = ("env_return",)
 """Primary metrics a protocol may declare: highway-env's own return (what tables rank by)."""
+ALPHA = 0.05
+"""The family-wise error rate of the report's Holm-corrected verdicts (pipeline/report/stats.py reads it)."""
 CORRECTIONS = ("holm",)
 """Multiple-comparison corrections a protocol may declare (pipeline/report/stats.py)."""
 COMPARISONS = ("each-vs-baseline", "best-vs-teacher")
@@ -142,11 +144,11 @@ def _check(p: Protocol, stem: str) -> None:
                                                   "first of the test episodes)")
     if p.eval_episodes > TEST.size:
         raise _bad("evaluation.episodes", f"at most {TEST.size} (the test seed range)")
-    if not 0 < p.alpha < 1:
-        raise _bad("statistics.alpha", "must be in (0, 1)")
-    wrong = [c for c in p.compare if c not in COMPARISONS]
-    if wrong or not p.compare:
-        raise _bad("statistics.compare", f"unknown {', '.join(wrong) or '(none)'}; use {', '.join(COMPARISONS)}")
+    if p.alpha != ALPHA:
+        raise _bad("statistics.alpha", f"{p.alpha}: the report tests at family-wise alpha {ALPHA} only "
+                                       "(pipeline/report/stats.py ALPHA)")
+    if sorted(p.compare) != sorted(COMPARISONS):
+        raise _bad("statistics.compare", f"the report makes both comparisons, so declare both: {', '.join(COMPARISONS)}")
 
 
 def load(path: str | Path) -> Protocol:

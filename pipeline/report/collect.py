@@ -11,7 +11,7 @@ from scipy.stats import t as t_dist
 
 from labels.caption.scene import SceneFeatures, coarse_slots
 from labels.teachers.gates import DEFAULT_GATE, passes
-from pipeline import cards
+from pipeline import cards, protocols
 from pipeline import methods as registry
 from pipeline.infra.common import Artifacts, BadInput
 from pipeline.records import Store
@@ -362,7 +362,8 @@ def teacher_comparison(scores: dict[str, list[float]], references: list[dict]) -
     if row is None:
         return None
     values = row.get("seed_returns") or [row["env_return"]]
-    return stats.best_against(scores, top, values if len(values) > 1 else values[0])
+    guided = {m: v for m, v in scores.items() if plain_of(m) not in (None, m)}  # the baselines are not candidates
+    return stats.best_against(guided, top, values if len(values) > 1 else values[0])
 
 
 def normalisation_anchors(references: list[dict]) -> tuple[float | None, float | None]:
@@ -408,3 +409,30 @@ def road_progress(m: dict) -> float | None:
     """
     covered = abs(m["mean_speed"]) * m["ss_mean"] / POLICY_FREQUENCY  # reversing gives a negative ratio
     return m["distance"] / covered if covered > 0 else None
+
+
+def declared_seeds(protocol: dict) -> list[int] | None:
+    """The training seeds a protocol declares: its run row's, else its file's when the file has the recorded digest."""
+    if protocol.get("seeds"):
+        return list(protocol["seeds"])
+    try:
+        p = protocols.load(protocol.get("file", ""))
+    except BadInput:
+        return None
+    return list(p.seeds) if p.digest() == protocol.get("sha256") else None
+
+
+def protocol_progress(data: dict) -> tuple[int, int] | None:
+    """(training seeds with every method finished, seeds the protocol declares); None without a protocol."""
+    protocol = (data.get("run") or {}).get("protocol")
+    declared = declared_seeds(protocol) if protocol else None
+    if not declared:
+        return None
+    return min((m["seeds"] for m in data.get("methods") or []), default=0), len(declared)
+
+
+def pending_text(data: dict) -> str | None:
+    """A protocol whose declared seeds are not all finished gets no verdict yet (reading verdicts as seeds
+    arrive is optional stopping); None when the verdicts stand."""
+    progress = protocol_progress(data)
+    return f"pending ({progress[0]} of {progress[1]} declared seeds)" if progress and progress[0] < progress[1] else None

@@ -25,6 +25,8 @@ from rliable import library as rly
 from rliable import metrics
 from scipy import stats as scipy_stats
 
+from pipeline.protocols import ALPHA  # the family-wise error rate of the corrected verdicts, declared once
+
 REPS = 2000
 """Bootstrap resamples. Measured on five-seed samples of env return: the end points of a difference's
 interval move by up to ~0.15 between bootstrap seeds, and one judgement (three intervals) takes
@@ -35,8 +37,6 @@ NEAR_CALL = 0.2
 bootstrap alone moves end points by about that much (REPS)."""
 BOOTSTRAP_SEED = 0
 """The bootstrap's own random seed, so a report repeats."""
-ALPHA = 0.05
-"""Family-wise error rate of the corrected verdicts (Holm across the comparisons of one family)."""
 BETTER, WORSE, NO_DIFFERENCE = "better", "worse", "no difference at the corrected level"
 """The corrected verdicts of a ``Comparison``."""
 
@@ -219,12 +219,15 @@ def holm_comparisons(pairs: dict[str, tuple[str, Sequence[float], Sequence[float
 
 def best_against(scores: dict[str, Sequence[float]], reference: str, values: Sequence[float] | float,
                  alpha: float = ALPHA) -> Comparison | None:
-    """The family "the best method vs ``reference``": the method with the highest mean score against the
-    reference's per-seed values (or its one value), reported like ``holm_comparisons`` (a family of one)."""
+    """The family "the best method vs ``reference``": every method of ``scores`` (with at least 2 seeds)
+    against the reference's per-seed values (or its one value), Holm-corrected across all of them, since
+    picking the highest mean first and testing it alone would inflate the error rate; returns the best
+    method's comparison (its adjusted p is the family's)."""
     candidates = {m: v for m, v in scores.items() if len(v) >= 2}
     ref = np.asarray(values, dtype=np.float64).reshape(-1)
     if not candidates or ref.size == 0:
         return None
+    ref_value = ref.tolist() if ref.size > 1 else float(ref[0])
+    family = holm_comparisons({m: (reference, v, ref_value) for m, v in candidates.items()}, alpha)
     best = max(candidates, key=lambda m: (float(np.mean(candidates[m])), m))
-    return holm_comparisons({best: (reference, candidates[best], ref.tolist() if ref.size > 1 else float(ref[0]))},
-                            alpha)[best]
+    return family[best]

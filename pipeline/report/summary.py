@@ -4,11 +4,9 @@ backbone's baseline; in full for report.md and docs/results.md, compact for the 
 from __future__ import annotations
 
 from labels.vocab import ENVPOOL_SIM, EVAL_RANGES, TEST
-from pipeline import protocols
-from pipeline.infra.common import BadInput
 from pipeline import methods as registry
 from pipeline.report import stats
-from pipeline.report.collect import baselines, compare, derive, guidance_settings, road_progress
+from pipeline.report.collect import baselines, compare, derive, guidance_settings, pending_text, protocol_progress, road_progress
 from pipeline.report.tables import SHORT_ACTIONS, mix_text, p_text, plus_minus, reference_name
 from pipeline.stages.evaluate import NORM_TOP_NOTES, normalised_score
 
@@ -62,23 +60,11 @@ def protocol_lines(data: dict) -> list[str]:
     else:
         where = f"the {run.get('eval_seeds')} episodes"
     lines = [f"Protocol `{name}`: `{file}`{digest}, declared before the run; every row below is evaluated on {where}."]
-    declared = declared_seeds(protocol)
-    done = min((m["seeds"] for m in data.get("methods") or []), default=0)
-    if declared and done < len(declared):
-        lines.append(f"**Partial: {done} of the {len(declared)} declared training seeds have every method finished**; "
-                     "the verdicts below are on the seeds so far, and `llmppo experiment --protocol` adds the rest.")
+    if pending_text(data):
+        done, declared = protocol_progress(data)
+        lines.append(f"**Partial: {done} of the {declared} declared training seeds have every method finished**; the "
+                     "verdicts are pending until all have, and `llmppo experiment --protocol` adds the rest.")
     return lines + [""]
-
-
-def declared_seeds(protocol: dict) -> list[int] | None:
-    """The training seeds a protocol declares: its run row's, else its file's when the file has the recorded digest."""
-    if protocol.get("seeds"):
-        return list(protocol["seeds"])
-    try:
-        p = protocols.load(protocol.get("file", ""))
-    except BadInput:
-        return None
-    return list(p.seeds) if p.digest() == protocol.get("sha256") else None
 
 
 def headline(data: dict) -> list[str]:
@@ -103,6 +89,7 @@ def _method_row(m: dict, base: dict | None, data: dict) -> str:
     comparison = data["holm"].get(m["method"]) if corrected(data) else None
     vs = (verdict(m, base, data["judgements"].get(m["method"]), comparison)
           if base is not None and m is not base else "")
+    vs = pending_text(data) if vs and pending_text(data) else vs
     iqm = data["iqms"][m["method"]].text() if m["method"] in data["iqms"] else "—"
     steps = "—" if m.get("env_steps") is None else f"{m['env_steps']:,.0f}"
     return (f"| {registry.display(m['method'])} | {m['seeds']} | {plus_minus(m['env_return'], m['env_return_std'], 2)} | "
@@ -137,6 +124,9 @@ def trained_on(data: dict) -> str:
 
 def _judged_lines(data: dict, base_of: dict[str, dict | None]) -> list[str]:
     """Which methods beat their backbone's baseline, and which have no baseline to be judged against."""
+    if pending_text(data):
+        return [f"**Verdicts {pending_text(data)}**: the protocol declares its seeds, and its verdicts are read once "
+                "all of them have every method."]
     lines = []
     judged = [(m, base_of[m["method"]]) for m in data["methods"]
               if base_of[m["method"]] is not None and m is not base_of[m["method"]]]
@@ -216,6 +206,8 @@ def short_verdict(m: dict, base: dict | None, data: dict) -> str:
         return "not judged"
     if m is base:
         return ""
+    if pending_text(data):
+        return pending_text(data)
     judgement = data["judgements"].get(m["method"])
     if judgement is None:
         return "fewer than two seeds"

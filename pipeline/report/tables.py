@@ -7,7 +7,7 @@ import math
 from labels.vocab import ACTION_NAMES, CURVE, PAPER_ENV
 from pipeline import methods as registry
 from pipeline.report import stats
-from pipeline.report.collect import ABLATION, backbone_systems, derive, plain_of, sample_efficiency, teacher_cost
+from pipeline.report.collect import ABLATION, backbone_systems, derive, pending_text, plain_of, sample_efficiency, teacher_cost
 from pipeline.stages.evaluate import PAPER_TABLE1, TEACHER_PREFIX, policy_label
 
 SHORT_ACTIONS = [a.replace("LANE_", "") for a in ACTION_NAMES]
@@ -55,6 +55,8 @@ def verdict_lines(data: dict) -> list[str]:
     uncorrected verdicts do not survive, and the best method against the teacher."""
     data = derive(data)
     holm, lines = data.get("holm") or {}, []
+    if holm and pending_text(data):
+        return [f"## Verdicts, Holm-corrected: {pending_text(data)}", ""]
     if holm:
         n = len(holm)
         lines += [f"## Verdicts, Holm-corrected across {n} comparison{'s' if n != 1 else ''}", "",

@@ -45,7 +45,7 @@ planner_episodes = 0
 metric = "env_return"
 correction = "holm"
 alpha = 0.05
-compare = ["each-vs-baseline"]
+compare = ["each-vs-baseline", "best-vs-teacher"]
 """
 
 
@@ -80,7 +80,8 @@ def test_committed_protocols_load(path):
     (("timesteps = 256\n", ""), "budgets.timesteps"),
     (("curve_points = 1\n", "curve_points = 1\ncolour = 1\n"), "evaluation.colour"),
     (('correction = "holm"', 'correction = "none"'), "statistics.correction"),
-    (("alpha = 0.05", "alpha = 1.5"), "statistics.alpha"),
+    (("alpha = 0.05", "alpha = 0.01"), "statistics.alpha"),
+    (("compare = [\"each-vs-baseline\", \"best-vs-teacher\"]", "compare = [\"each-vs-baseline\"]"), "statistics.compare"),
     (("planner_episodes = 0", "planner_episodes = 5"), "evaluation.planner_episodes"),
     (('sim = "fast"', 'sim = "warp"'), "sim"),
     (("rollout_episodes = 2", 'rollout_episodes = "2"'), "budgets.rollout_episodes"),
@@ -222,6 +223,10 @@ def test_a_partial_protocol_says_how_many_declared_seeds_are_done(tmp_path):
     data = {"experiment": "tiny", "run": {"eval_seeds": "test", "protocol": p.identity()},
             "methods": [{"seeds": 2}, {"seeds": 1}]}
     assert "Partial: 1 of the 2 declared training seeds" in " ".join(protocol_lines(data))
+    # no verdict while seeds are missing: reading verdicts as seeds arrive is optional stopping
+    from pipeline.report.collect import pending_text
+
+    assert pending_text(data) == "pending (1 of 2 declared seeds)"
     # a run row from before the identity listed its seeds: the file (with the recorded digest) says
     data["run"]["protocol"] = {k: v for k, v in p.identity().items() if k != "seeds"}
     assert "Partial: 1 of the 2" in " ".join(protocol_lines(data))

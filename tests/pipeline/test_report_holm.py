@@ -57,14 +57,17 @@ def test_a_family_of_three_corrects_each_verdict():
     assert set(stats.holm_comparisons({"il": ("baseline", [1.0], BASE), "rs": ("baseline", SEEDS["rs"], BASE)})) == {"rs"}
 
 
-def test_the_best_method_against_the_teacher_is_a_family_of_its_own():
+def test_the_best_method_against_the_teacher_is_corrected_across_every_candidate():
+    """Picking the best mean and then testing it alone would inflate the error rate: the family is every method."""
     teacher = [26.0, 27.0, 26.5]
     c = stats.best_against(SEEDS, "teacher:rules@labels", teacher)
-    assert (c.method, c.reference, c.family) == ("il", "teacher:rules@labels", 1)
-    assert c.p == c.adjusted_p == pytest.approx(scipy_stats.ttest_ind(SEEDS["il"], teacher, equal_var=False).pvalue)
+    assert (c.method, c.reference, c.family) == ("il", "teacher:rules@labels", len(SEEDS))
+    raw = {m: scipy_stats.ttest_ind(v, teacher, equal_var=False).pvalue for m, v in SEEDS.items()}
+    assert c.p == pytest.approx(raw["il"])
+    assert c.adjusted_p == pytest.approx(stats.holm(list(raw.values()))[list(raw).index("il")])
     assert c.difference == pytest.approx(np.mean(SEEDS["il"]) - 26.5) and c.verdict == "worse"
-    one = stats.best_against(SEEDS, "teacher:rules", 26.0)
-    assert one.p == pytest.approx(scipy_stats.ttest_1samp(SEEDS["il"], 26.0).pvalue)
+    one = stats.best_against({"il": SEEDS["il"]}, "teacher:rules", 26.0)
+    assert one.p == pytest.approx(scipy_stats.ttest_1samp(SEEDS["il"], 26.0).pvalue) and one.family == 1
 
 
 def _run(run_id: str, policy: str, ret: float, miss: float | None = None, sr: float = 100.0) -> dict:
