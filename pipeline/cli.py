@@ -311,10 +311,9 @@ def _split(items: list[str] | None) -> list[str]:
     return [x for item in items or [] for x in item.replace(",", " ").split()]
 
 
-GRID_OPTIONS = ("name", "methods", "seeds", "algos", "sweep", "env", "timesteps", "max_steps", "eval_episodes",
-                "eval_seeds", "curve_every", "curve_episodes", "teacher", "granularity", "sim", "on_miss", "policy_obs",
-                "n_envs")
-"""``llmppo experiment``'s options that a protocol file declares instead (``--protocol`` refuses them)."""
+RUN_OPTIONS = ("home", "jobs", "backend", "ray_address", "protocol", "results")
+"""``llmppo experiment``'s options that say where and how a grid runs; every other one is the grid itself,
+which a protocol file declares instead (``--protocol`` refuses them)."""
 
 
 @app.command()
@@ -355,7 +354,8 @@ def experiment(
     (LLMPPO_STORE_WAIT=<seconds> sets how long).
     """
     if protocol is not None:
-        given = [n for n in GRID_OPTIONS if getattr(ctx.get_parameter_source(n), "name", None) == "COMMANDLINE"]
+        given = [p.name for p in ctx.command.params if p.name not in RUN_OPTIONS
+                 and getattr(ctx.get_parameter_source(p.name), "name", None) == "COMMANDLINE"]
         if given:
             raise BadInput(f"--protocol declares the grid; drop {', '.join('--' + n.replace('_', '-') for n in given)} "
                            "(a changed grid is a new protocol file)")

@@ -145,8 +145,7 @@ def aggregate_references(references: dict[str, str | list[str]], per_run: list[d
         runs = []
         for run_id in ids:
             rows = by_run.get(run_id, [])
-            own = [r for r in rows if r["policy"] == policy] or rows
-            runs += own[:1]
+            runs += [r for r in rows if r["policy"] == policy][:1]
         if runs:
             out.append(_mean_of_runs(policy, runs))
     return sorted(out, key=lambda r: -r["env_return"])

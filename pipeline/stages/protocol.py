@@ -148,9 +148,8 @@ def roll_out_seeds(p: Protocol, ecfg: ExperimentConfig, log) -> None:
 def label_seeds(p: Protocol, home: str, log) -> None:
     """Step 3: the teacher's answers for every state the seeds' rollouts saw (asked once per state)."""
     guided = [m for m in p.methods if methods.get(m).uses_labels]
-    if not guided:
-        return
-    summary = run_label(LabelConfig(home=home, for_methods=guided), log=log)
+    # the expert labels at least: the teacher via each seed's labels is a reference row of every protocol
+    summary = run_label(LabelConfig(home=home, **({"for_methods": guided} if guided else {"tasks": ["expert"]})), log=log)
     if summary.get("complete") is False:
         raise BadInput("protocol: some labels are missing (teacher calls failed); run the protocol again to ask the rest")
 
@@ -194,7 +193,7 @@ def per_seed_teacher(p: Protocol, base, backend, log) -> list[str]:
     art = Artifacts(base.home)
     policy, subsets = evaluate.RULES_VIA_LABELS, seed_labels(p, base.home)
     ids = {seed: evaluate.eval_run_id(base, art, policy, expert=subset) for seed, subset in subsets.items()}
-    with Store(art.store) as store:
+    with Store(art.store, read_only=True) as store:
         todo = [s for s in p.seeds if not store.has_evaluation(ids[s], policy, base.episodes)]
     if todo:
         log(f"protocol: the rules teacher via the own labels of {len(todo)} seeds x {base.episodes} test episodes")
