@@ -80,7 +80,7 @@ def verdict_lines(data: dict) -> list[str]:
     teacher = data.get("teacher_comparison")
     if teacher is not None:
         ref = next((r for r in data["references"] if r["policy"] == teacher.reference), {"policy": teacher.reference})
-        lines += ["", f"The best method against the teacher (a family of its own): {registry.display(teacher.method)} "
+        lines += ["", f"The best method against the teacher (Holm across every guided method against it, {teacher.family} comparisons): {registry.display(teacher.method)} "
                   f"against {reference_name(ref)}" + (" (its one value: a one-sample t-test)"
                                                        if len(ref.get("seed_returns") or [0]) < 2 else "")
                   + f": difference {teacher.difference:+.2f}, p {p_text(teacher.p)}, Holm-adjusted "
