@@ -16,7 +16,7 @@ from pathlib import Path
 
 from labels.store import StoreError
 from pipeline import defaults
-from pipeline.infra.common import Artifacts, BadInput, atomic_write_json
+from pipeline.infra.common import Artifacts, BadInput, atomic_write_bytes
 from pipeline.records import Store
 
 
@@ -30,6 +30,16 @@ class ResultsConfig:
     """The results file to write (export) or read (import)."""
 
 
+def results_bytes(data: dict) -> bytes:
+    """A results file's text: one compact JSON row per line (a grid's evaluations are thousands of rows, so the
+    indented form would pass the 2 MiB a tracked file may have), still diffable row by row and plain JSON."""
+    def value(v) -> str:
+        if isinstance(v, list):
+            return "[\n" + ",\n".join(json.dumps(r, sort_keys=True, default=str, separators=(",", ":")) for r in v) + "\n]"
+        return json.dumps(v, sort_keys=True, default=str, separators=(",", ":"))
+    return ("{\n" + ",\n".join(f"{json.dumps(k)}: {value(data[k])}" for k in sorted(data)) + "\n}\n").encode()
+
+
 def export(cfg: ResultsConfig, log=print) -> dict:
     art = Artifacts(cfg.home)
     if not art.store.exists():
@@ -38,7 +48,7 @@ def export(cfg: ResultsConfig, log=print) -> dict:
         data = store.export_experiment(cfg.experiment)
     if not data["experiment_cells"]:
         raise BadInput(f"experiment {cfg.experiment!r} has no finished cells in {art.store}")
-    atomic_write_json(Path(cfg.path), data)
+    atomic_write_bytes(Path(cfg.path), results_bytes(data))
     counts = {t: len(data[t]) for t in Store.RESULT_TABLES}
     log(f"results: wrote {cfg.path} ({', '.join(f'{n} {t}' for t, n in counts.items())})")
     return counts

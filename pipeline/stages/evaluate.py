@@ -194,14 +194,14 @@ def eval_run_id(cfg: EvaluateConfig, art: Artifacts, policy: str, expert: dict[s
 
     ``expert``: the labels a teacher policy follows, given explicitly (a subset, such as one training
     seed's own labels); the id then hashes their digest, so two subsets are two runs of one policy name.
-    Without it, a teacher policy follows all its stored labels (``_teacher_labels``).
+    Without it, a teacher policy follows all its stored labels (``teacher_labels``).
     """
     if expert is not None and not follows_labels(policy):
         raise ValueError(f"{policy} follows no labels; only a teacher via its labels takes an expert dict")
     if policy == RULES_POLICY:
         identity = f"rules:{RULES_VERSION}:{cfg.captioner.version}"
     elif policy.startswith(TEACHER_PREFIX):
-        digest = labels_digest(expert, {}) if expert is not None else _teacher_labels(cfg, art, policy)[1]
+        digest = labels_digest(expert, {}) if expert is not None else teacher_labels(cfg, art, policy)[1]
         identity = f"labels:{policy}:{cfg.captioner.version}:{digest}"
     elif policy == PLANNER_POLICY:
         identity = PLANNER_IDENTITY
@@ -213,7 +213,7 @@ def eval_run_id(cfg: EvaluateConfig, art: Artifacts, policy: str, expert: dict[s
                                   "max_steps": cfg.max_steps, "seed_base": cfg.seeds.base})
 
 
-def _teacher_labels(cfg: EvaluateConfig, art: Artifacts, policy: str) -> tuple[dict[str, int], str]:
+def teacher_labels(cfg: EvaluateConfig, art: Artifacts, policy: str) -> tuple[dict[str, int], str]:
     """A stored teacher's expert labels (its only prompt version; for the rules, today's rules if stored)
     and their digest."""
 
@@ -239,7 +239,7 @@ def make_agent(cfg: EvaluateConfig, policy: str, expert: dict[str, int] | None =
     if policy.startswith(TEACHER_PREFIX):
 
         if expert is None:
-            expert = _teacher_labels(cfg, Artifacts(cfg.home), policy)[0]
+            expert = teacher_labels(cfg, Artifacts(cfg.home), policy)[0]
         return LabelPolicy(cfg.captioner, expert)
     if policy == PLANNER_POLICY:
         return LookAheadPlanner()
@@ -416,7 +416,7 @@ def run_on(cfg: EvaluateConfig, backend, log=print) -> dict:
             rel = Artifacts("")
             calls = [(cfg, p, run_ids[p],
                       {} if is_reference(p) else backends.pack(art.home, [str(rel.model(p)), str(rel.model_card(p))]),
-                      _teacher_labels(cfg, art, p)[0] if follows_labels(p) else None)
+                      teacher_labels(cfg, art, p)[0] if follows_labels(p) else None)
                      for p in todo]
             fn = evaluate_shipped
         else:

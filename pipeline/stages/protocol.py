@@ -154,15 +154,12 @@ def label_seeds(p: Protocol, home: str, log) -> None:
         raise BadInput("protocol: some labels are missing (teacher calls failed); run the protocol again to ask the rest")
 
 
-def seed_labels(p: Protocol, home: str) -> dict[int, dict[str, int]]:
-    """Each seed's own rules labels: the teacher's expert actions for the keys its rollout saw."""
-    art = Artifacts(home)
+def seed_labels(p: Protocol, base: evaluate.EvaluateConfig) -> dict[int, dict[str, int]]:
+    """Each seed's own rules labels: the teacher's expert actions (the prompt version the evaluate stage
+    picks) for the keys its rollout saw."""
+    art = Artifacts(base.home)
     runs = trajectory_runs(art)
-    with Store(art.store, read_only=True) as store:
-        pvs = store.prompt_versions("expert", p.teacher)
-        if len(pvs) != 1:
-            raise BadInput(f"teacher {p.teacher!r} has expert labels under {len(pvs)} prompt versions; cannot pick one")
-        expert = store.load_expert(p.teacher, pvs[0])
+    expert = evaluate.teacher_labels(base, art, evaluate.RULES_VIA_LABELS)[0]
     out = {}
     for seed in p.seeds:
         own = own_rollout(runs, p.name, seed, art)
@@ -191,7 +188,7 @@ def reference_rows(p: Protocol, home: str):
 def per_seed_teacher(p: Protocol, base, backend, log) -> list[str]:
     """The rules teacher via each seed's own labels (IDLE on a miss) on the test episodes; one run id per seed."""
     art = Artifacts(base.home)
-    policy, subsets = evaluate.RULES_VIA_LABELS, seed_labels(p, base.home)
+    policy, subsets = evaluate.RULES_VIA_LABELS, seed_labels(p, base)
     ids = {seed: evaluate.eval_run_id(base, art, policy, expert=subset) for seed, subset in subsets.items()}
     with Store(art.store, read_only=True) as store:
         todo = [s for s in p.seeds if not store.has_evaluation(ids[s], policy, base.episodes)]

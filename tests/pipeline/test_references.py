@@ -72,7 +72,7 @@ def test_a_subset_of_the_labels_is_its_own_run(labelled_copy):
     art = Artifacts(str(labelled_copy))
     cfg = evaluate.EvaluateConfig(home=str(labelled_copy), env_id=ENV, episodes=1, max_steps=4)
     p = evaluate.RULES_VIA_LABELS
-    full, digest = evaluate._teacher_labels(cfg, art, p)
+    full, digest = evaluate.teacher_labels(cfg, art, p)
     assert digest == labels_digest(full, {}) and len(full) > 2
     keys = sorted(full)
     half_a = {k: full[k] for k in keys[::2]}

@@ -1,6 +1,7 @@
 """Results files: an experiment moves to a fresh home, reports the same and is not re-run."""
 
 import json
+from pathlib import Path
 
 from pipeline.infra import results_io as results
 from pipeline.report import collect as report
@@ -85,3 +86,15 @@ def test_an_llm_teachers_labels_travel_with_the_results_and_report_the_same(labe
     text = "\n".join(llm_lines(a["llm"]))
     assert text.startswith(LLM_HEADING) and "| all states | all | %d | 100.0 |" % n_states in text
     assert all(r.get("prompt") is None for r in moved["teacher_calls"])  # rebuilt from the version, not shipped
+
+
+def test_results_files_are_one_row_per_line_plain_json_and_small_enough_to_track():
+    """A grid's thousands of evaluation rows, indented, would pass the 2 MiB a tracked file may have."""
+    from pipeline.infra.results_io import results_bytes
+
+    data = {"format": "llmppo-results-1", "evaluations": [{"b": 1, "a": [1, 2]}, {"a": None}], "runs": [], "x": {"k": 1}}
+    text = results_bytes(data)
+    assert json.loads(text) == data
+    assert text.decode().splitlines()[2:4] == ['{"a":[1,2],"b":1},', '{"a":null}']
+    for path in sorted((Path(__file__).resolve().parents[2] / "results").glob("*.json")):
+        assert path.stat().st_size <= 2 * 1024 * 1024, path.name
