@@ -51,7 +51,7 @@ from pipeline.stages import rollout as rollout_stage
 from pipeline.stages.evaluate import (
     RULES_POLICY,
     EvaluateConfig,
-    _teacher_labels,
+    teacher_labels,
     make_agent,
     model_training,
     policy_env,
@@ -271,7 +271,7 @@ def verdict(fast: Episodes, pool: Episodes) -> dict:
 def fidelity(home: str, episodes: int, pool_envs: int, drivers: list[str], smoke: bool, log) -> dict:
     labels = build_labels(home, smoke, log)
     cfg = EvaluateConfig(home=home, episodes=episodes, seed_range="validation")
-    expert, digest = _teacher_labels(cfg, Artifacts(home), "teacher:rules")
+    expert, digest = teacher_labels(cfg, Artifacts(home), "teacher:rules")
     out = {"labels": labels | {"expert_labels": len(expert), "digest": digest}, "drivers": {}}
     for driver in drivers:
         row = {}
