@@ -253,7 +253,7 @@ def rounds(
     seed: Seed = 0,
     max_steps: MaxSteps = EPISODE_STEPS,
     episodes: Annotated[int, typer.Option("--episodes", envvar="LLMPPO_EPISODES", help="Episodes of the retrained policy rolled out per round (seeds of its own).")] = defaults.ROLLOUT_EPISODES,
-    teacher: Annotated[str, typer.Option("--teacher", help="rules, or http:<model> (the server at --base-url).")] = "rules",
+    teacher: Annotated[str, typer.Option("--teacher", help="rules, http:<model> (the server at --base-url), or a teacher of declared quality made from one of them (noisy:rules@0.80, biased:rules:SLOWER@0.50): each round asks its source for the new keys and derives it again.")] = "rules",
     base_url: Annotated[Optional[str], typer.Option(envvar="LLMPPO_BASE_URL", help="The http teacher's server, including /v1.")] = None,
     granularity: Granularity = DEFAULT_GRANULARITY,
     on_miss: OnMiss = MISS_POLICIES[0],

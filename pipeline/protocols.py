@@ -40,13 +40,19 @@ the rules teacher via its labels."""
 
 FIELDS = {
     "": {"name": str, "description": str, "methods": list, "seeds": list, "env": str, "sim": str,
-         "policy_obs": str, "granularity": str, "teacher": str, "budgets": dict, "evaluation": dict, "statistics": dict},
+         "policy_obs": str, "granularity": str, "teacher": str, "agreements": list, "placed": list, "budgets": dict,
+         "evaluation": dict, "statistics": dict},
     "budgets": {"timesteps": int, "rollout_episodes": int, "dagger_rounds": int, "dagger_episodes": int},
     "evaluation": {"seeds": str, "episodes": int, "curve_episodes": int, "curve_points": int, "planner_episodes": int},
     "statistics": {"metric": str, "correction": str, "alpha": float, "compare": list},
 }
 """Every field of a protocol file by table ("" is the top level) and its TOML type."""
-OPTIONAL = {"description": "", "granularity": DEFAULT_GRANULARITY, "teacher": "rules"}
+OPTIONAL = {"description": "", "granularity": DEFAULT_GRANULARITY, "teacher": "rules", "agreements": [], "placed": []}
+"""Fields a protocol may leave out, and their values then. ``agreements``: the teacher-quality sweep (each A
+trains every guided method on ``noisy:<teacher>@<A>`` too, pipeline/stages/experiment.py ``AGREEMENT``);
+``placed``: stored teachers (an LLM's committed labels) placed on that curve by their measured agreement only."""
+UNDIGESTED = ("file", "agreements", "placed")
+"""Fields left out of the digest while at their default: a protocol from before they existed keeps its digest."""
 
 
 @dataclass(frozen=True)
@@ -62,6 +68,8 @@ class Protocol:
     policy_obs: str
     granularity: str
     teacher: str
+    agreements: tuple[float, ...]
+    placed: tuple[str, ...]
     timesteps: int
     rollout_episodes: int
     dagger_rounds: int
@@ -78,7 +86,8 @@ class Protocol:
 
     def digest(self) -> str:
         """sha256 of the content (not the path): a protocol edited after its results means a new name."""
-        content = {k: v for k, v in asdict(self).items() if k != "file"}
+        content = {k: v for k, v in asdict(self).items()
+                   if k not in UNDIGESTED or (k != "file" and list(v) != OPTIONAL[k])}
         return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
 
     def identity(self) -> dict:
@@ -135,6 +144,17 @@ def _check(p: Protocol, stem: str) -> None:
     if p.teacher != "rules":
         raise _bad("teacher", f"{p.teacher!r}: a protocol labels each seed's own data, which only the embedded rules "
                               "teacher does for free here; use rules")
+    if not all(isinstance(a, (int, float)) and not isinstance(a, bool) and 0.0 <= a < 1.0 for a in p.agreements) \
+            or len(set(p.agreements)) != len(p.agreements):
+        raise _bad("agreements", f"{list(p.agreements)}: distinct numbers in [0, 1) (1 is the teacher itself, "
+                                 "every protocol's default cells)")
+    if p.agreements and not any(methods.get(m).uses_labels for m in p.methods):
+        raise _bad("agreements", "no guided method to train on the noisy teachers")
+    if not all(isinstance(t, str) and t for t in p.placed) or len(set(p.placed)) != len(p.placed) \
+            or p.teacher in p.placed:
+        raise _bad("placed", f"{list(p.placed)}: distinct names of stored teachers other than {p.teacher}")
+    if p.placed and not p.agreements:
+        raise _bad("placed", "a teacher is placed on the agreement curve: declare agreements too")
     for field in ("timesteps", "rollout_episodes", "dagger_rounds", "dagger_episodes", "eval_episodes",
                   "curve_episodes", "curve_points"):
         if getattr(p, field) <= 0:
@@ -172,6 +192,9 @@ def load(path: str | Path) -> Protocol:
     p = Protocol(name=raw["name"], description=raw.get("description", ""), methods=tuple(raw["methods"]),
                  seeds=tuple(raw["seeds"]), env=raw["env"], sim=raw["sim"], policy_obs=raw["policy_obs"],
                  granularity=raw.get("granularity", OPTIONAL["granularity"]), teacher=raw.get("teacher", "rules"),
+                 agreements=tuple(float(a) if isinstance(a, int) and not isinstance(a, bool) else a
+                                  for a in raw.get("agreements", [])),
+                 placed=tuple(raw.get("placed", [])),
                  timesteps=b["timesteps"], rollout_episodes=b["rollout_episodes"], dagger_rounds=b["dagger_rounds"],
                  dagger_episodes=b["dagger_episodes"], eval_episodes=e["episodes"], curve_episodes=e["curve_episodes"],
                  curve_points=e["curve_points"], planner_episodes=e["planner_episodes"], metric=st["metric"],

@@ -121,3 +121,27 @@ def verdict_row(verdicts: list[bool], source_choice: int, choice: int) -> list[b
     out = list(verdicts)
     out[choice], out[source_choice] = out[source_choice], out[choice]
     return out
+
+
+def parse_name(name: str) -> tuple[str, str, float, int | None, int] | None:
+    """(kind, source, A, bias action, seed) of a derived teacher's name (``teacher_name``'s inverse); None for a
+    name that is no derived teacher's (rules, http:<model>, shuffled:<source>)."""
+    kind, sep, rest = name.partition(":")
+    if kind not in KINDS or not sep or "@" not in rest:
+        return None
+    middle, _, tail = rest.rpartition("@")
+    text, _, seed_text = tail.partition("+s")
+    try:
+        agreement = check_agreement(float(text))
+        seed = int(seed_text) if seed_text else DEFAULT_SEED
+    except ValueError:
+        return None
+    bias = None
+    if kind == BIASED:
+        middle, _, action = middle.rpartition(":")
+        if action not in ACTION_NAMES:
+            return None
+        bias = ACTION_NAMES.index(action)
+    if not middle or teacher_name(kind, middle, agreement, bias, seed) != name:
+        return None  # not in the canonical spelling: a second name for one teacher would split its labels
+    return kind, middle, agreement, bias, seed

@@ -20,7 +20,7 @@ from pipeline.report import queries, stats
 from pipeline.report.commands import pipeline_commands
 from pipeline.report.llm import collect_llm
 from pipeline.stages.evaluate import anchors, norm_top
-from pipeline.stages.experiment import SWEEPABLE
+from pipeline.stages.experiment import swept_value
 from trainer.envs.factory import POLICY_FREQUENCY
 
 ABLATION = [("prll", "PRLL (PR + RS)"), ("prll-rs", "without PR (prll-rs)"), ("prll-pr", "without RS (prll-pr)"),
@@ -227,14 +227,13 @@ def sweep_points(cells: list[dict]) -> dict[str, dict[str, list[dict]]]:
     included: a setting that buys return by braking shows it in speed and distance beside the return."""
     out: dict[str, dict[str, list]] = {}
     for setting in sorted({c["setting"] for c in cells if c["setting"]}):
-        field_name, users = SWEEPABLE[setting]
         for method in sorted({c["method"] for c in cells if c["setting"] == setting}, key=registry.rank):
             by_value: dict[float, list[dict]] = {}
             for c in cells:
                 if c["method"] != method or c["setting"] not in (None, setting):
                     continue
                 training = c["config"]["training"]
-                value = c["value"] if c["setting"] == setting else cards.recorded(training, field_name)
+                value = c["value"] if c["setting"] == setting else swept_value(setting, training)
                 by_value.setdefault(float(value), []).append(c)
             out.setdefault(setting, {})[method] = [
                 {"value": v, "seeds": len(cs), **{k: _mean([c[k] for c in cs]) for k in SWEEP_METRICS},

@@ -219,3 +219,13 @@ def run(home: str, kind: str, source: str, agreement, bias: str | None = None, s
     log(f"label: teacher {target}: {what} (seed {seed}){agree}{gap}; wrote {done}; 0 teacher calls")
     return {"teacher": target, "written": written, "teacher_calls": 0, "agreement": measured,
             "expert_keys": stats["keys"], "no_donor": stats["no_donor"]}
+
+
+def derive_named(home: str, teacher: str, log=print) -> dict:
+    """Write (or bring up to date: new keys of the source) the derived teacher named ``teacher``
+    (``noisy:rules@0.80``); what ``run`` returns. BadInput for a name that is no derived teacher's."""
+    parsed = degraded.parse_name(teacher)
+    if parsed is None:
+        raise BadInput(f"{teacher!r} is no derived teacher's name (noisy:<source>@<A>, biased:<source>:<ACTION>@<A>)")
+    kind, source, agreement, bias, seed = parsed
+    return run(home, kind, source, agreement, ACTION_NAMES[bias] if bias is not None else None, seed, log=log)

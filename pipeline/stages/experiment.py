@@ -32,6 +32,7 @@ from tqdm import tqdm
 
 from labels.store.connection import STAGE_WAIT_S, waiting
 from labels.table import MISS_POLICIES
+from labels.teachers import degraded
 from labels.vocab import DEFAULT_GRANULARITY, EVAL_RANGES, EXACT_SIMS, PROTOCOL_ONLY_RANGES, PROTOCOL_SEEDS, exact_sim
 from pipeline import cards, defaults, methods
 from pipeline.infra import backends
@@ -48,7 +49,7 @@ from pipeline.infra.common import (
     file_sha256,
 )
 from pipeline.records import Stage, Store
-from pipeline.stages import cloning, evaluate
+from pipeline.stages import cloning, degrade, evaluate
 from pipeline.stages.evaluate import EvaluateConfig, eval_run_id, evaluate_policy
 from pipeline.stages.retrain import CurveSpec, RetrainConfig, load_labels, train
 from pipeline.stages.rounds import RoundsConfig, config_id_of, runs_before, trajectory_runs
@@ -56,7 +57,23 @@ from pipeline.stages.rounds import run as run_rounds
 from trainer.algos.hyperparams import PPOConfig
 from trainer.envs.factory import DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS
 
-SWEEPABLE = methods.sweepable()
+AGREEMENT = "agreement"
+"""The teacher-quality sweep: value A trains on ``noisy:<teacher>@<A>`` (labels/teachers/degraded.py), the
+experiment's teacher with each state's choice kept with probability A; the default cells are A = 1."""
+SWEEPABLE = methods.sweepable() | {AGREEMENT: ("teacher", {m for m in methods.METHODS if methods.get(m).uses_labels})}
+
+
+def swept_value(setting: str, training: dict) -> float:
+    """The value of ``setting`` a cell trained with, from its recorded training config (a default cell's too)."""
+    if setting == AGREEMENT:
+        parsed = degraded.parse_name(training["teacher"])
+        return parsed[2] if parsed and parsed[0] == degraded.NOISY else 1.0
+    return float(cards.recorded(training, SWEEPABLE[setting][0]))
+
+
+def swept_teacher(cfg_teacher: str, agreement: float) -> str:
+    """The teacher an agreement sweep's point trains on."""
+    return degraded.teacher_name(degraded.NOISY, cfg_teacher, agreement)
 
 
 def parse_sweep(text: str) -> tuple[str, list[float]]:
@@ -131,6 +148,9 @@ class ExperimentConfig:
     protocol: dict | None = None
     """The declared protocol this grid runs (name, file, digest); only a protocol may evaluate on the
     held-out test seeds or train on the protocol seeds (labels/vocab.py TEST, PROTOCOL_SEEDS)."""
+    teacher_quality: dict | None = None
+    """An agreement sweep's teachers: declared and measured agreement with the teacher (the protocol measures
+    it on its seeds' keys); recorded in the run row for the report's quality curve, part of no cell's identity."""
 
     def validate(self) -> None:
         if not self.name or not self.name.replace("-", "").replace("_", "").isalnum():
@@ -167,6 +187,11 @@ class ExperimentConfig:
         if "dagger" in self.methods and others and not self.own_data:
             raise BadInput(f"dagger labels the states of its own rounds, and those labels would reach {', '.join(others)}: "
                            "run dagger as an experiment of its own, in a copy of the home (docs/experiments.md)")
+        for value in self.sweeps.get(AGREEMENT, []):
+            if not 0.0 <= value <= 1.0:
+                raise BadInput(f"bad sweep agreement={value:g}: an agreement is in [0, 1]")
+        if AGREEMENT in self.sweeps and degraded.parse_name(self.teacher):
+            raise BadInput(f"--sweep agreement derives noisy teachers from --teacher; {self.teacher!r} is derived already")
         for setting in self.sweeps:
             if setting not in SWEEPABLE:
                 raise BadInput(f"cannot sweep {setting!r}; use one of {', '.join(SWEEPABLE)}")
@@ -213,12 +238,13 @@ def plan(cfg: ExperimentConfig) -> list[Cell]:
         for method, algo in [(m, a) for a in cfg.algos for m in cfg.methods if m in users and a in cfg.algos_of(m)]:
             on = methods.model_name(method, algo)
             for value in values:
-                if value == getattr(base, field_name):
+                if value == (1.0 if setting == AGREEMENT else getattr(base, field_name)):
                     continue  # the default cell already is this point
+                swept = {field_name: swept_teacher(cfg.teacher, value) if setting == AGREEMENT else value}
                 for seed in cfg.seeds:
                     name = f"{on}-s{seed}-{setting}={value:g}"
                     rc = replace(base, method=method, algo=algo, seed=seed, name=f"exp/{cfg.name}/{name}",
-                                 **{field_name: value})
+                                 data_runs=frozenset() if method == "dagger" else None, **swept)
                     cells.append(Cell(name, on, seed, setting, value, rc))
     for c in cells:
         c.retrain.validate()
@@ -251,7 +277,7 @@ def cell_inputs(cells: list[Cell], labels: dict[str, tuple], art: Artifacts) -> 
         spec, table = c.retrain.spec, labels[c.name][0]
         data = cost = None
         if spec.learner != "rl":
-            key = (c.method, c.retrain.data_runs)
+            key = (c.method, c.retrain.teacher, c.retrain.data_runs)
             if key not in loaded:
                 loaded[key] = cloning.load(art, table, c.retrain.policy_obs, c.retrain.data_runs)
             data = loaded[key]
@@ -378,6 +404,13 @@ def adopt_trained(art: Artifacts, cell: Cell, labels_digest: str | None, log) ->
     return None
 
 
+def derive_teachers(cfg: ExperimentConfig, cells: list[Cell], log) -> None:
+    """Write (or bring up to date with the source's new keys) every derived teacher a cell trains on: an
+    agreement sweep's noisy teachers. No teacher call; a teacher already up to date writes nothing."""
+    for teacher in sorted({c.retrain.teacher for c in cells if degraded.parse_name(c.retrain.teacher)}):
+        degrade.derive_named(cfg.home, teacher, log=log)
+
+
 def prepare_dagger(cfg: ExperimentConfig, cells: list[Cell], log) -> None:
     """Run the labelling rounds of every dagger cell (bc as the learner: roll out, label the new states,
     clone again) and point the cell at the aggregate of the rollout's and its rounds' steps.
@@ -390,10 +423,12 @@ def prepare_dagger(cfg: ExperimentConfig, cells: list[Cell], log) -> None:
             continue
         base_run = own_data_run(cfg, cell, Artifacts(cfg.home))["run_id"] if cfg.own_data else None
         # the rounds roll out on the exact core whatever the cells train on: bc itself steps no env
+        point = "" if cell.setting is None else f"-{cell.setting}{cell.value:g}".replace(".", "p")
         rc = RoundsConfig(home=cfg.home, rounds=cfg.dagger_rounds, method="bc", env_id=cfg.env_id, timesteps=cfg.timesteps,
-                          seed=cell.seed, max_steps=cfg.max_steps, episodes=cfg.dagger_episodes, teacher=cfg.teacher,
-                          granularity=cfg.granularity, sim=exact_sim(cfg.sim), policy_obs=cfg.policy_obs,
-                          name=f"{cfg.name}-dagger-s{cell.seed}", data_seed=cell.seed if cfg.own_data else None,
+                          seed=cell.seed, max_steps=cfg.max_steps, episodes=cfg.dagger_episodes,
+                          teacher=cell.retrain.teacher, granularity=cfg.granularity, sim=exact_sim(cfg.sim),
+                          policy_obs=cfg.policy_obs, name=f"{cfg.name}-dagger-s{cell.seed}{point}",
+                          data_seed=cell.seed if cfg.own_data else None,
                           base_run=base_run)
         run_rounds(rc, log=log)
         runs = runs_before(trajectory_runs(Artifacts(cfg.home)), rc.series, cfg.dagger_rounds + 1, config_id_of(rc),
@@ -437,11 +472,11 @@ def assign_own_data(cfg: ExperimentConfig, cells: list[Cell], art: Artifacts) ->
 
 
 def _labels(cells: list[Cell], art: Artifacts) -> dict[str, tuple]:
-    """The labels each cell trains on, by cell name: read once per method and key set (read-only, so cells
-    of one method share one table unless each seed has its own data); fails fast if missing."""
+    """The labels each cell trains on, by cell name: read once per method, teacher and key set (read-only, so
+    cells of one method and teacher share one table unless each seed has its own data); fails fast if missing."""
     loaded, labels = {}, {}
     for cell in cells:
-        key = (cell.method, cell.retrain.only_keys)
+        key = (cell.method, cell.retrain.teacher, cell.retrain.only_keys)
         if key not in loaded:
             loaded[key] = load_labels(cell.retrain, art)
         labels[cell.name] = loaded[key]
@@ -495,6 +530,7 @@ def run_row(cfg: ExperimentConfig, cells: int, ran: int, references: dict) -> di
             **({"sim": cfg.sim} if cfg.sim not in EXACT_SIMS else {}),
             **({"own_data": True} if cfg.own_data else {}),
             **({"protocol": cfg.protocol} if cfg.protocol else {}),
+            **({"teacher_quality": cfg.teacher_quality} if cfg.teacher_quality else {}),
             **run_n_envs(cfg),
             "ran": ran, "references": references}
 
@@ -624,6 +660,7 @@ def run(cfg: ExperimentConfig, log=print, references=None, record: bool = True) 
         art = Artifacts(cfg.home)
         check_not_a_protocol(cfg, art)
         cells = plan(cfg)
+        derive_teachers(cfg, cells, log)
         prepare_dagger(cfg, cells, log)
         assign_own_data(cfg, cells, art)
         labels = _labels(cells, art)

@@ -32,8 +32,8 @@ from pipeline.infra.common import Artifacts, BadInput
 from pipeline.infra.results_io import ResultsConfig, export
 from pipeline.protocols import Protocol, load
 from pipeline.records import Stage, Store
-from pipeline.stages import evaluate
-from pipeline.stages.experiment import ExperimentConfig, own_rollout, plan
+from pipeline.stages import degrade, evaluate
+from pipeline.stages.experiment import AGREEMENT, ExperimentConfig, own_rollout, plan, swept_teacher
 from pipeline.stages.experiment import run as run_experiment
 from pipeline.stages.label import LabelConfig
 from pipeline.stages.label import run as run_label
@@ -66,7 +66,8 @@ def experiment_config(p: Protocol, cfg: ProtocolRunConfig) -> ExperimentConfig:
                             curve_episodes=p.curve_episodes, curve_every=max(p.timesteps // p.curve_points, 1),
                             teacher=p.teacher, granularity=p.granularity, sim=p.sim, jobs=cfg.jobs,
                             policy_obs=p.policy_obs, dagger_rounds=p.dagger_rounds, dagger_episodes=p.dagger_episodes,
-                            backend=cfg.backend, ray_address=cfg.ray_address, own_data=True, protocol=p.identity())
+                            backend=cfg.backend, ray_address=cfg.ray_address, own_data=True, protocol=p.identity(),
+                            sweeps={AGREEMENT: list(p.agreements)} if p.agreements else {})
 
 
 NO_PROTOCOL = "(no protocol)"
@@ -107,14 +108,14 @@ def check_unchanged(p: Protocol, cfg: ProtocolRunConfig) -> None:
 def ensure_baselines(ecfg: ExperimentConfig, log) -> None:
     """Step 1: every seed's baseline cell, trained and evaluated like any cell (references come at the end; no run
     row, so the experiment's latest run row is always one with its reference rows)."""
-    run_experiment(replace(ecfg, methods=["baseline"]), log=log, references=lambda *args: {}, record=False)
+    run_experiment(replace(ecfg, methods=["baseline"], sweeps={}), log=log, references=lambda *args: {}, record=False)
 
 
 def baseline_model(ecfg: ExperimentConfig, seed: int, log):
     """Seed ``seed``'s baseline model and its card; trained again (the same config, so the same weights on
     this machine) when its cell came from a results file without the model."""
     art = Artifacts(ecfg.home)
-    cell = next(c for c in plan(replace(ecfg, methods=["baseline"], seeds=[seed])))
+    cell = next(c for c in plan(replace(ecfg, methods=["baseline"], seeds=[seed], sweeps={})))
     name = cell.retrain.model_name
     if not art.model(name).exists():
         log(f"protocol: {name} is recorded but its model is not here; training it again to roll it out")
@@ -154,12 +155,57 @@ def label_seeds(p: Protocol, home: str, log) -> None:
         raise BadInput("protocol: some labels are missing (teacher calls failed); run the protocol again to ask the rest")
 
 
-def seed_labels(p: Protocol, base: evaluate.EvaluateConfig) -> dict[int, dict[str, int]]:
-    """Each seed's own rules labels: the teacher's expert actions (the prompt version the evaluate stage
-    picks) for the keys its rollout saw."""
+def derived_teachers(p: Protocol) -> list[str]:
+    """The noisy teachers of the protocol's agreement sweep (``noisy:rules@0.80``, ...)."""
+    return [swept_teacher(p.teacher, a) for a in p.agreements]
+
+
+def derive_seed_teachers(p: Protocol, home: str, log) -> None:
+    """Step 3b: the agreement sweep's noisy teachers, derived from the teacher's labels (no call)."""
+    for teacher in derived_teachers(p):
+        degrade.derive_named(home, teacher, log=log)
+
+
+def check_placed(p: Protocol, home: str) -> None:
+    """Every placed teacher has expert labels in the home's store (BadInput before anything is written)."""
+    if not p.placed:
+        return
+    art = Artifacts(home)
+    have = set()
+    if art.store.exists():
+        with Store(art.store, read_only=True) as store:
+            have = set(store.teachers("expert"))
+    missing = [t for t in p.placed if t not in have]
+    if missing:
+        raise BadInput(f"protocol field placed: teacher {missing[0]!r} has no expert labels in {art.store} (import "
+                       "the results file that carries them first: `llmppo results import results/<name>.json`)")
+
+
+def teacher_quality(p: Protocol, base: evaluate.EvaluateConfig) -> dict:
+    """Per teacher of the curve: its declared agreement, the measured one with the protocol's teacher and on how
+    many keys: the seeds' own keys for the protocol's teacher and its noisy copies, every shared key for a
+    placed teacher (its committed labels)."""
     art = Artifacts(base.home)
     runs = trajectory_runs(art)
-    expert = evaluate.teacher_labels(base, art, evaluate.RULES_VIA_LABELS)[0]
+    own = set().union(*(own_rollout(runs, p.name, s, art)["keys"] for s in p.seeds))
+    source = evaluate.teacher_labels(base, art, evaluate.TEACHER_PREFIX + p.teacher)[0]
+    out = {}
+    for teacher, declared in [(p.teacher, 1.0), *zip(derived_teachers(p), p.agreements), *((t, None) for t in p.placed)]:
+        labels = evaluate.teacher_labels(base, art, evaluate.TEACHER_PREFIX + teacher)[0]
+        keys = [k for k in labels if k in source and (teacher in p.placed or k in own)]
+        if not keys:
+            raise BadInput(f"protocol field placed: teacher {teacher!r} shares no labelled state with {p.teacher}")
+        out[teacher] = {"declared": declared, "measured": sum(labels[k] == source[k] for k in keys) / len(keys),
+                        "keys": len(keys), **({"placed": True} if teacher in p.placed else {})}
+    return out
+
+
+def seed_labels(p: Protocol, base: evaluate.EvaluateConfig, policy: str = evaluate.RULES_VIA_LABELS) -> dict[int, dict[str, int]]:
+    """Each seed's own labels of a teacher (``policy``: the rules via labels, or ``teacher:<name>``): its expert
+    actions (the prompt version the evaluate stage picks) for the keys the seed's rollout saw."""
+    art = Artifacts(base.home)
+    runs = trajectory_runs(art)
+    expert = evaluate.teacher_labels(base, art, policy)[0]
     out = {}
     for seed in p.seeds:
         own = own_rollout(runs, p.name, seed, art)
@@ -180,20 +226,24 @@ def reference_rows(p: Protocol, home: str):
             planner = replace(base, episodes=p.planner_episodes, policies=[evaluate.PLANNER_POLICY])
             ids |= evaluate.run_on(planner, backend, log)["run_ids"]
         ids[evaluate.RULES_VIA_LABELS] = per_seed_teacher(p, base, backend, log)
+        for teacher in derived_teachers(p):  # each noisy teacher via each seed's own labels: the curve's teacher line
+            policy = evaluate.TEACHER_PREFIX + teacher
+            ids[policy] = per_seed_teacher(p, base, backend, log, policy)
         return ids
 
     return run_references
 
 
-def per_seed_teacher(p: Protocol, base, backend, log) -> list[str]:
-    """The rules teacher via each seed's own labels (IDLE on a miss) on the test episodes; one run id per seed."""
+def per_seed_teacher(p: Protocol, base, backend, log, policy: str = evaluate.RULES_VIA_LABELS) -> list[str]:
+    """A teacher (the rules, or ``teacher:<name>``) via each seed's own labels (IDLE on a miss) on the test
+    episodes; one run id per seed."""
     art = Artifacts(base.home)
-    policy, subsets = evaluate.RULES_VIA_LABELS, seed_labels(p, base)
+    subsets = seed_labels(p, base, policy)
     ids = {seed: evaluate.eval_run_id(base, art, policy, expert=subset) for seed, subset in subsets.items()}
     with Store(art.store, read_only=True) as store:
         todo = [s for s in p.seeds if not store.has_evaluation(ids[s], policy, base.episodes)]
     if todo:
-        log(f"protocol: the rules teacher via the own labels of {len(todo)} seeds x {base.episodes} test episodes")
+        log(f"protocol: {policy} via the own labels of {len(todo)} seeds x {base.episodes} test episodes")
     calls = [(base, policy, ids[s], subsets[s]) for s in todo]
     with closing(backend.map_unordered(evaluate.evaluate_policy, calls)) as results:
         for rows in results:
@@ -208,12 +258,17 @@ def run(cfg: ProtocolRunConfig, log=print) -> dict:
     ecfg = experiment_config(p, cfg)
     ecfg.validate()
     check_unchanged(p, cfg)
+    check_placed(p, cfg.home)
     log(f"protocol {p.name} ({p.file}, digest {p.digest()[:12]}): {len(p.methods)} methods x {len(p.seeds)} seeds, "
         f"{p.timesteps} steps on {p.sim}, {p.eval_episodes} test episodes ({TEST.base}+i) on the exact core")
     with waiting(STAGE_WAIT_S, log):
         ensure_baselines(ecfg, log)
         roll_out_seeds(p, ecfg, log)
         label_seeds(p, cfg.home, log)
+        derive_seed_teachers(p, cfg.home, log)
+        if p.agreements:
+            base = evaluate.EvaluateConfig(home=cfg.home, env_id=p.env, granularity=p.granularity)
+            ecfg = replace(ecfg, teacher_quality=teacher_quality(p, base))
         references = reference_rows(p, cfg.home)
         for seed in p.seeds:  # seed by seed: a run stopped early leaves whole seeds, every method compared
             run_experiment(replace(ecfg, seeds=[seed]), log=log, references=references)

@@ -34,6 +34,8 @@ from labels.vocab import DEFAULT_GRANULARITY, ROUND_EPISODES, UNRECORDED_POLICY_
 from pipeline import defaults, methods
 from pipeline.infra.common import Artifacts, BadInput, check_env_and_sim, check_positive, config_hash
 from pipeline.records import Store
+from labels.teachers import degraded
+from pipeline.stages import degrade
 from pipeline.stages.label import LabelConfig
 from pipeline.stages.label import run as label_run
 from pipeline.stages.retrain import RetrainConfig, load_labels, train
@@ -62,7 +64,9 @@ class RoundsConfig:
     episodes: int = defaults.ROLLOUT_EPISODES
     """Episodes of the retrained policy rolled out per round."""
     teacher: str = "rules"
-    """The embedded rules teacher, or http:<model> (the server at ``base_url``, key from LLMPPO_API_KEY)."""
+    """The embedded rules teacher, http:<model> (the server at ``base_url``, key from LLMPPO_API_KEY), or a
+    teacher of declared quality made from one of them (``noisy:rules@0.80``): each round asks its source for
+    the new keys, then derives it again (pipeline/stages/degrade.py)."""
     base_url: str | None = None
     """The http teacher's server (default: labels.teachers.http's)."""
     granularity: str = DEFAULT_GRANULARITY
@@ -86,6 +90,12 @@ class RoundsConfig:
     rollout stage wrote, a protocol seed's own rollouts excepted."""
 
     @property
+    def asked(self) -> str:
+        """The teacher a round asks: ``teacher``, or a derived teacher's source."""
+        parsed = degraded.parse_name(self.teacher)
+        return parsed[1] if parsed else self.teacher
+
+    @property
     def series(self) -> str:
         seen = "" if self.policy_obs == UNRECORDED_POLICY_OBS else f"-{self.policy_obs}"  # the names series had before
         return self.name or f"{methods.model_name(self.method, self.algo)}-{self.granularity}{seen}-s{self.seed}"
@@ -104,8 +114,9 @@ class RoundsConfig:
             round_first_episode(self.rounds)
         except ValueError as exc:
             raise BadInput(str(exc)) from None
-        if self.teacher != "rules" and not (self.teacher.startswith("http:") and len(self.teacher) > 5):
-            raise BadInput(f"unknown teacher {self.teacher!r}; use rules or http:<model>")
+        if not asked_teacher(self.asked):
+            raise BadInput(f"unknown teacher {self.teacher!r}; use rules, http:<model>, or a derived teacher of one "
+                           "of them (noisy:rules@0.80, biased:rules:SLOWER@0.50)")
         if not self.series.replace("-", "").replace("_", "").isalnum():
             raise BadInput(f"bad series name {self.series!r}: use letters, digits, - and _")
         self.retrain_config(1, frozenset()).validate()
@@ -124,6 +135,11 @@ class RoundsConfig:
                              seed=self.seed, max_steps=self.max_steps, teacher=self.teacher,
                              granularity=self.granularity, sim=self.sim, on_miss=self.on_miss, algo=self.algo,
                              name=f"rounds/{self.series}/r{round_no}", only_keys=keys, policy_obs=self.policy_obs)
+
+
+def asked_teacher(name: str) -> bool:
+    """Whether rounds can ask ``name`` for new keys: the rules or an http teacher."""
+    return name == "rules" or (name.startswith("http:") and len(name) > 5)
 
 
 def trajectory_runs(art: Artifacts) -> list[dict]:
@@ -173,21 +189,24 @@ def new_key_calls(art: Artifacts, teacher: str, tasks: list[str], keys: set[str]
 
 
 def _label(cfg: RoundsConfig, log) -> dict:
-
+    """Ask the teacher (a derived teacher's source) for the keys no round has labels of; derive a derived one again."""
     rc = cfg.retrain_config(1, frozenset())
-    lc = LabelConfig(home=cfg.home, teacher="http" if cfg.teacher.startswith("http:") else cfg.teacher,
+    asked = cfg.asked
+    lc = LabelConfig(home=cfg.home, teacher="http" if asked.startswith("http:") else asked,
                      for_methods=[rc.method], preferences=[rc.preference])  # ELLM's suggestions everywhere
     with Store(Artifacts(cfg.home).store, read_only=True) as store:
-        kept = store.label_settings(cfg.teacher)  # the gate, k and preferences of the labels this round extends
+        kept = store.label_settings(asked)  # the gate, k and preferences of the labels this round extends
     if kept:
         lc.gate, lc.k = kept.get("gate", lc.gate), kept.get("k", lc.k)
         lc.preferences = list(dict.fromkeys([*kept.get("preferences", []), rc.preference]))
-    if cfg.teacher.startswith("http:"):
-        lc.http = replace(lc.http, model=cfg.teacher.removeprefix("http:"), **({"base_url": cfg.base_url} if cfg.base_url else {}))
+    if asked.startswith("http:"):
+        lc.http = replace(lc.http, model=asked.removeprefix("http:"), **({"base_url": cfg.base_url} if cfg.base_url else {}))
     summary = label_run(lc, log=log)
     if summary.get("complete") is False:
         raise RoundIncomplete("rounds: some labels are missing (teacher calls failed); fix the teacher and run "
                               "`llmppo rounds` again: the round resumes where it stopped")
+    if asked != cfg.teacher:
+        degrade.derive_named(cfg.home, cfg.teacher, log=log)
     return summary
 
 
@@ -239,7 +258,7 @@ def run_round(cfg: RoundsConfig, round_no: int, log=print) -> dict:
         "train_misses": sum(g["misses"].values()), "train_keys_seen": g.get("distinct_keys_seen") or 0,
         "rollout_run_id": rollout["run_id"], "rollout_keys": len(rollout_keys),
         "new_keys": len(round_keys - allowed),
-        "teacher_calls": new_key_calls(art, card.get("teacher") or cfg.teacher, list(rc.label_tasks), round_keys - allowed),
+        "teacher_calls": new_key_calls(art, cfg.asked, list(rc.label_tasks), round_keys - allowed),
     }
 
 
@@ -264,6 +283,8 @@ def run(cfg: RoundsConfig, log=print) -> list[dict]:
     art = Artifacts(cfg.home)
     if not art.store.exists():
         raise BadInput(f"no label store at {art.store}; run `llmppo rollout` and `llmppo label` first")
+    if cfg.asked != cfg.teacher:  # round 1 trains on the derived teacher's labels of round 0's keys
+        degrade.derive_named(cfg.home, cfg.teacher, log=log)
     with Store(art.store, read_only=True) as store:  # read-only does not migrate: a store older than
         recorded = store.rounds(cfg.series) if store.schema_version() >= 7 else {}  # rounds has none yet
     rows = []
