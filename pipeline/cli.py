@@ -324,7 +324,7 @@ def experiment(
     methods: Annotated[Optional[list[str]], typer.Option("--methods", "-m", envvar="LLMPPO_METHODS", help=f"Methods of the registry ({', '.join(METHOD_NAMES)}), comma-separated or repeated; default: {','.join(defaults.EXPERIMENT_METHODS)}.")] = None,
     seeds: Annotated[str, typer.Option("--seeds", envvar="LLMPPO_SEEDS", help="Training seeds, e.g. 0,1,2,3,4.")] = ",".join(map(str, defaults.EXPERIMENT_SEEDS)),
     algos: Annotated[str, typer.Option("--algos", envvar="LLMPPO_ALGOS", help=f"Backbones ({', '.join(ALGO_NAMES)}), comma-separated; each method runs on those it is defined on.")] = DEFAULT_ALGO,
-    sweep: Annotated[Optional[list[str]], typer.Option("--sweep", help="A setting to sweep, e.g. alpha=0.1,0.2,0.5 or gamma=0.1,0.3,1.0; repeat for several.")] = None,
+    sweep: Annotated[Optional[list[str]], typer.Option("--sweep", help="A setting to sweep, e.g. alpha=0.1,0.2,0.5 or gamma=0.1,0.3,1.0, or agreement=0.8,0.5 (every guided method also on noisy copies of --teacher: the teacher-quality curve); repeat for several.")] = None,
     env: EnvId = DEFAULT_ENV,
     timesteps: Timesteps = defaults.TIMESTEPS,
     max_steps: MaxSteps = EPISODE_STEPS,

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from labels.vocab import CURVE
 from pipeline import methods as registry
+from pipeline.report import quality
 from pipeline.report.collect import ABLATION, derive, plain_of
 from pipeline.stages.evaluate import NORM_TOP_NOTES, policy_label
 
@@ -40,6 +41,8 @@ def write_figures(data: dict, out: Path) -> dict[str, str]:
                 figures[role] = _save(plt, _small_multiples(plt, curves, metric, label, data["experiment"]), out / name)
     if data["sweeps"]:
         figures["sweeps"] = _save(plt, _sweeps(plt, data["sweeps"]), out / "sweeps.png")
+    if quality.points(data):
+        figures["quality"] = _save(plt, quality.figure(plt, data), out / "quality.png")
     by_method = {m["method"]: m for m in data["methods"]}
     if sum(1 for m, _ in ABLATION[:3] if m in by_method) >= 2:
         figures["ablation"] = _save(plt, _ablation(plt, by_method), out / "prll_ablation.png")

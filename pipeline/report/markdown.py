@@ -17,7 +17,7 @@ from pathlib import Path
 from pipeline import defaults
 from pipeline.infra.common import Artifacts, BadInput, atomic_write_text
 from pipeline.records import Store
-from pipeline.report import tables
+from pipeline.report import quality, tables
 from pipeline.report.collect import collect
 from pipeline.report.commands import experiment_commands
 from pipeline.report.figures import write_figures
@@ -71,6 +71,7 @@ def render(data: dict, figures: dict[str, str], command: str | None) -> str:
     lines += tables.table1_lines(data)
     lines += tables.curve_lines(figures)
     lines += tables.efficiency_lines(data)
+    lines += quality.lines(data, figures)
     lines += tables.sweep_lines(data, figures)
     lines += tables.ablation_lines(data, figures)
     lines += tables.systems_lines(data)
@@ -102,7 +103,10 @@ def readme_section(reports: list[dict], readme_command: str, base: Path = Path("
         rel, folder = _links(r, base)
         parts += [f"### Experiment `{r['data']['experiment']}`", "", *protocol_lines(r["data"])]
         if compact:
-            parts += [*compact_headline(r["data"]), "", *figure_lines({"sr_speed": r["figures"]["sr_speed"]}, folder),
+            answer = quality.answer(r["data"])
+            parts += [*compact_headline(r["data"]), "",
+                      *([f"**How good must the teacher be?** {answer}", ""] if answer else []),
+                      *figure_lines({"sr_speed": r["figures"]["sr_speed"]}, folder),
                       "The commands behind it, the full table (IQM intervals, speed, distance, action mix, env steps) "
                       f"and every experiment: [{full_results}]({full_results}); its curves, sweeps and teacher cost: "
                       f"[{rel}]({rel}).", ""]

@@ -671,13 +671,13 @@ def run(cfg: ExperimentConfig, log=print, references=None, record: bool = True) 
         started = time.time()
         with backends.open_backend(cfg.backend, cfg.jobs, cfg.ray_address, log=log) as backend:
             log(plan_line(cfg, cells, done, todo, backend))
-            record = CellRecorder(cfg, art, cells, wanted, len(done), log)
-            run_cells(cfg, art, todo, labels, inputs, backend, record, log)
+            recorder = CellRecorder(cfg, art, cells, wanted, len(done), log)
+            run_cells(cfg, art, todo, labels, inputs, backend, recorder, log)
             references = (references or evaluate_references)(cfg, backend, log)
         if record:
             record_experiment(cfg, art, cells, todo, wanted, references, started, log)
     seconds = round(time.time() - started, 1)
-    log(f"experiment {cfg.name}: {len(todo)} cells run ({record.trained} trained) in {seconds} s; "
+    log(f"experiment {cfg.name}: {len(todo)} cells run ({recorder.trained} trained) in {seconds} s; "
         f"`llmppo report --experiment {cfg.name}` writes the report")
-    return {"cells": len(cells), "skipped": len(done), "ran": len(todo), "trained": record.trained, "seconds": seconds,
-            "cell_seconds": record.cell_seconds}
+    return {"cells": len(cells), "skipped": len(done), "ran": len(todo), "trained": recorder.trained, "seconds": seconds,
+            "cell_seconds": recorder.cell_seconds}

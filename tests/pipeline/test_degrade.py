@@ -192,6 +192,27 @@ def test_names_and_draws():
     assert degraded.critic_row([0.1, 0.9, 0.5, -1.0, 0.0], 2, 4) == [0.1, 0.0, 0.5, -1.0, 0.9]  # else the first top
 
 
+@pytest.mark.parametrize("name", ["noisy:rules@0.50", "biased:rules:SLOWER@0.20+s3", "noisy:http:gemma@0.333"])
+def test_a_derived_teachers_name_parses_back(name):
+    kind, source, agreement, bias, seed = degraded.parse_name(name)
+    assert degraded.teacher_name(kind, source, agreement, bias, seed) == name
+
+
+@pytest.mark.parametrize("name", ["rules", "http:gemma", "shuffled:rules", "noisy:rules@0.5", "noisy:rules@1.50",
+                                  "biased:rules:FOO@0.50", "noisy:@0.50", "noisy:rules"])
+def test_other_names_are_no_derived_teachers(name):
+    assert degraded.parse_name(name) is None  # a second spelling of one teacher would split its labels
+
+
+def test_derive_named_brings_a_teacher_up_to_date_with_its_sources_new_keys(labelled_copy):
+    home = labelled_copy
+    first = degrade.derive_named(str(home), "noisy:rules@0.50", log=QUIET)
+    assert first["teacher"] == "noisy:rules@0.50" and first["written"]["expert_actions"] > 0
+    assert degrade.derive_named(str(home), "noisy:rules@0.50", log=QUIET)["written"]["expert_actions"] == 0
+    with pytest.raises(degrade.BadInput, match="no derived teacher"):
+        degrade.derive_named(str(home), "rules", log=QUIET)
+
+
 def test_a_model_clones_the_noisy_teacher(labelled_copy):
     """One tiny training on the derived teacher (bc: no env step), its card naming the teacher and digest."""
     home = labelled_copy

@@ -448,3 +448,29 @@ def test_experiment_commands_list_every_run_that_added_cells():
     scene = experiment_commands([r | {"policy_obs": "scene", "n_envs": 2} for r in runs])
     assert all("--policy-obs" not in c and "--n-envs" not in c for c in scene) and len(scene) == 4
     assert experiment_commands([]) == []
+
+
+def test_an_agreement_sweep_trains_each_point_on_its_noisy_teacher_and_reports_the_curve(labelled_copy, tmp_path):
+    """``--sweep agreement=0.5``: the experiment derives noisy:rules@0.50 itself, the swept cell trains on it (its
+    own labels digest, not the rules' table of the same method and keys), and the report draws the quality curve."""
+    home = labelled_copy
+    cfg = experiment.ExperimentConfig(home=str(home), methods=["baseline", "bc"], seeds=[0], jobs=1,
+                                      sweeps={"agreement": [0.5]}, **TINY)
+    experiment.run(cfg, log=lambda m: None)
+    rows = dict(q(home, "SELECT cell, teacher || ' ' || (config->>'labels_digest') FROM experiment_cells"))
+    assert rows["bc-s0"].startswith("rules ") and rows["bc-s0-agreement=0.5"].startswith("noisy:rules@0.50 ")
+    assert rows["bc-s0"].split()[1] != rows["bc-s0-agreement=0.5"].split()[1]
+    from pipeline.report import quality
+    from pipeline.report.collect import collect_for
+
+    data = collect_for(str(home), cfg.name)
+    curve = quality.points(data)
+    assert [(r["teacher"], r["declared"], r["seeds"]) for r in curve["bc"]] == [("rules", 1.0, 1),
+                                                                                ("noisy:rules@0.50", 0.5, 1)]
+    assert quality.answer(data).endswith("%).")
+    out = tmp_path / "report"
+    out.mkdir()
+    figures = write_figures(data, out)
+    assert (out / figures["quality"]).stat().st_size > 0
+    with pytest.raises(BadInput, match="an agreement is in"):
+        replace(cfg, sweeps={"agreement": [1.5]}).validate()

@@ -50,6 +50,7 @@ compare = ["each-vs-baseline", "best-vs-teacher"]
 
 
 def write(tmp_path: Path, text: str, name: str = "tiny") -> Path:
+    tmp_path.mkdir(parents=True, exist_ok=True)
     path = tmp_path / f"{name}.toml"
     path.write_text(text.replace("{name}", name))
     return path
@@ -67,7 +68,53 @@ def test_a_valid_protocol_loads_with_its_digest(tmp_path):
 @pytest.mark.parametrize("path", COMMITTED, ids=lambda p: p.stem)
 def test_committed_protocols_load(path):
     p = load(path)
-    assert len(p.seeds) >= 10 and p.eval_episodes >= 50  # what issue 39 asks of a headline protocol
+    # what issue 39 asks of a headline protocol; issue 40's quality curve asks 5 seeds per cell
+    assert len(p.seeds) >= (5 if p.agreements else 10) and p.eval_episodes >= 50
+
+
+def test_fields_added_later_leave_a_protocols_digest_as_it_was():
+    """heldout-transfer was declared before ``agreements`` and ``placed`` existed: its digest is the recorded one."""
+    p = load(REPO / "protocols" / "heldout-transfer.toml")
+    runs = json.loads((REPO / "results" / "heldout-transfer.json").read_text())["runs"]
+    recorded = {json.loads(r["config"])["protocol"]["sha256"] for r in runs
+                if r["stage"] == "experiment" and "protocol" in json.loads(r["config"])}
+    assert recorded == {p.digest()}
+
+
+def test_an_agreement_sweep_is_declared_and_checked(tmp_path):
+    p = load(write(tmp_path, VALID.replace('policy_obs = "scene"', 'policy_obs = "scene"\nagreements = [0.8, 0.2]')))
+    assert p.agreements == (0.8, 0.2) and p.digest() != load(write(tmp_path / "plain", VALID)).digest()
+    from pipeline.stages.protocol import ProtocolRunConfig, derived_teachers, experiment_config
+
+    assert derived_teachers(p) == ["noisy:rules@0.80", "noisy:rules@0.20"]
+    cells = experiment.plan(experiment_config(p, ProtocolRunConfig(file=p.file, home=str(tmp_path / "h"))))
+    swept = {c.name: c.retrain.teacher for c in cells if c.setting}
+    assert swept == {"il-s100-agreement=0.8": "noisy:rules@0.80", "il-s101-agreement=0.8": "noisy:rules@0.80",
+                     "il-s100-agreement=0.2": "noisy:rules@0.20", "il-s101-agreement=0.2": "noisy:rules@0.20"}
+
+
+@pytest.mark.parametrize("line, field", [
+    ("agreements = [1.5]", "agreements"),
+    ("agreements = [1.0]", "agreements"),  # the teacher itself: every protocol's default cells
+    ("agreements = [0.5, 0.5]", "agreements"),
+    ('agreements = ["half"]', "agreements"),
+    ('placed = ["http:gemma"]', "placed"),  # placed on a curve that is not declared
+    ('agreements = [0.5]\nplaced = ["rules"]', "placed"),
+])
+def test_bad_sweep_fields_are_named(tmp_path, line, field):
+    path = write(tmp_path, VALID.replace('policy_obs = "scene"', f'policy_obs = "scene"\n{line}'))
+    with pytest.raises(BadInput, match=rf"^protocol field {re.escape(field)}:"):
+        load(path)
+
+
+def test_a_placed_teacher_without_labels_exits_2_and_writes_nothing(tmp_path):
+    home = tmp_path / "home"
+    path = write(tmp_path, VALID.replace('policy_obs = "scene"', 'policy_obs = "scene"\nagreements = [0.5]\n'
+                                                                   'placed = ["http:gemma-3-270m"]'))
+    result = llmppo(home, "experiment", "--protocol", str(path), "--results", str(tmp_path / "results"))
+    assert result.exit_code == 2, result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and "'http:gemma-3-270m' has no expert labels" in result.stderr
+    assert not home.exists() and not (tmp_path / "results").exists()
 
 
 @pytest.mark.parametrize("edit, field", [

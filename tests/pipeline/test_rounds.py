@@ -180,3 +180,26 @@ def test_a_rollout_longer_than_a_round_would_share_round_1s_seeds(labelled_copy)
     with pytest.raises(BadInput, match="would share its seeds"):
         RolloutConfig(home=str(labelled_copy), episodes=1001).validate()
     RolloutConfig(home=str(labelled_copy), episodes=1000).validate()
+
+
+def test_rounds_on_a_noisy_teacher_ask_its_source_and_derive_it_again(labelled_copy):
+    """DAgger with a teacher of declared quality: the new keys are asked of the rules (the source), and the noisy
+    teacher then covers them too, with its deterministic choice; a second run asks and writes nothing."""
+    from labels.teachers import degraded
+
+    home = labelled_copy
+    cfg = rounds.RoundsConfig(home=str(home), rounds=1, method="bc", teacher="noisy:rules@0.50", **TINY)
+    rows = rounds.run(cfg, log=lambda m: None)
+    assert rows[0]["new_keys"] > 0 and rows[0]["teacher_calls"] == rows[0]["new_keys"]  # the rules' calls
+    rules = dict(q(home, "SELECT state_key, action FROM expert_actions WHERE teacher = 'rules'"))
+    noisy = dict(q(home, "SELECT state_key, action FROM expert_actions WHERE teacher = 'noisy:rules@0.50'"))
+    assert set(noisy) == set(rules)  # the round's new keys included
+    assert all(noisy[k] == degraded.choose("noisy", k, rules[k], 0.5) for k in rules)
+    assert 0.2 < sum(noisy[k] == rules[k] for k in rules) / len(rules) < 0.8
+    assert q(home, "SELECT count(*) FROM teacher_calls WHERE teacher LIKE 'noisy:%'") == [(0,)]
+    calls = q(home, "SELECT count(*) FROM teacher_calls")[0][0]
+    again = rounds.run(cfg, log=lambda m: None)[0]
+    assert {k: v for k, v in again.items() if k != "created_at"} == rows[0]
+    assert q(home, "SELECT count(*) FROM teacher_calls")[0][0] == calls
+    with pytest.raises(BadInput, match="unknown teacher"):
+        rounds.RoundsConfig(home=str(home), teacher="noisy:shuffled:rules@0.50", **TINY).validate()
