@@ -474,3 +474,15 @@ def test_an_agreement_sweep_trains_each_point_on_its_noisy_teacher_and_reports_t
     assert (out / figures["quality"]).stat().st_size > 0
     with pytest.raises(BadInput, match="an agreement is in"):
         replace(cfg, sweeps={"agreement": [1.5]}).validate()
+
+
+def test_a_step_run_with_record_false_leaves_no_run_row(labelled_copy):
+    """A protocol's baselines-first step (``record=False``) records its cells but no experiment run row, so a
+    protocol's only run rows are whole runs with their reference rows (a shadowed name once recorded it anyway)."""
+    home = labelled_copy
+    cfg = experiment.ExperimentConfig(home=str(home), name="steps", methods=["baseline"], seeds=[0], jobs=1, **TINY)
+    experiment.run(cfg, log=lambda m: None, references=lambda *args: {}, record=False)
+    assert q(home, "SELECT count(*) FROM experiment_cells WHERE experiment = 'steps'") == [(1,)]
+    assert q(home, "SELECT count(*) FROM runs WHERE stage = 'experiment' AND config->>'name' = 'steps'") == [(0,)]
+    experiment.run(cfg, log=lambda m: None, references=lambda *args: {})
+    assert q(home, "SELECT count(*) FROM runs WHERE stage = 'experiment' AND config->>'name' = 'steps'") == [(1,)]
