@@ -8,7 +8,7 @@ from pipeline import methods as registry
 from pipeline.report import stats
 from pipeline.report.collect import baselines, compare, derive, guidance_settings, pending_text, protocol_progress, road_progress
 from pipeline.report.tables import SHORT_ACTIONS, mix_text, p_text, plus_minus, reference_name
-from pipeline.stages.evaluate import NORM_TOP_NOTES, normalised_score
+from pipeline.stages.evaluate import NORM_TOP_NOTES, normalised_score, policy_label
 
 HEADLINE = "## Does the guidance make a better driver?"
 _INTRO = (
@@ -196,8 +196,38 @@ def compact_headline(data: dict) -> list[str]:
               f"{stats.ALPHA}." if corrected(data) else
               "**Better** or **worse** only where the 95% interval of the IQM difference to the backbone's baseline "
               "over training seeds excludes 0.")
+    above = above_teacher_text(data)
     return lines + ["", f"{setup_text(data)} Env return: highway-env's own reward, mean ± std over training seeds; "
-                    f"*norm*: 0 = always SLOWER, 1 = {norm_top_text(data)}. {judged}"]
+                    f"*norm*: 0 = always SLOWER, 1 = {norm_top_text(data)}. {judged}", *(["", above] if above else [])]
+
+
+def above_teacher_text(data: dict) -> str | None:
+    """Whether a student from the cache drives better than its teacher: the best method's mean minus its 95%
+    half-width over training seeds against the teacher rows (via its labels; on every state), with the Holm
+    verdict of the best-vs-teacher comparison. None without that comparison."""
+    from pipeline.report.collect import band_half_width
+    from pipeline.stages.evaluate import RULES_POLICY
+
+    data = derive(data)
+    c = data.get("teacher_comparison")
+    scores = (data.get("seed_scores") or {}).get(c.method) if c else None
+    if not scores or len(scores) < 2 or pending_text(data):
+        return None
+    mean, hw = sum(scores) / len(scores), band_half_width(scores)
+    refs = {r["policy"]: r for r in data["references"]}
+    via = refs[c.reference]
+    every = refs.get(RULES_POLICY)
+    def named(r: dict) -> str:
+        miss = f"; miss share {100 * r['miss_share']:.1f}%" if r.get("miss_share") is not None else ""
+        return f"the {policy_label(r['policy'])} ({r['env_return']:.2f}{miss})"
+
+    rows = [r for r in (via, every) if r is not None]
+    above, below = [named(r) for r in rows if mean - hw > r["env_return"]], [named(r) for r in rows if mean - hw <= r["env_return"]]
+    word = "**Above the teacher**" if mean - hw > via["env_return"] else "Not above the teacher"
+    return (f"{word}: {registry.display(c.method)} from the cache scores {mean:.2f} (its 95% interval over {len(scores)} "
+            f"seeds from {mean - hw:.2f})" + (f", above {' and '.join(above)} beyond that interval" if above else "")
+            + (f"; not beyond it above {' and '.join(below)}" if below else "")
+            + f". Against the teacher via its labels, Holm-adjusted p {p_text(c.adjusted_p)}: {c.verdict}.")
 
 
 def short_verdict(m: dict, base: dict | None, data: dict) -> str:

@@ -5,6 +5,7 @@ Fast: hand-made data in the shapes ``collect`` returns, and one small store; no 
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -199,7 +200,20 @@ def test_the_headline_uses_the_corrected_verdicts_and_the_table_lists_them():
     compact = compact_headline(data)
     assert any(line.startswith("| PPO + imitation (il) |") and line.endswith("| **better (survives Holm)** |")
                for line in compact)
-    assert "Holm-corrected across 3 comparisons" in compact[-1] and "1 = the rules teacher via its labels" in compact[-1]
+    assert "Holm-corrected across 3 comparisons" in compact[-3] and "1 = the rules teacher via its labels" in compact[-3]
+    # a student above its teacher only beyond its 95% interval over seeds: il's low end 24.72 is below both rows
+    low = np.mean(SEEDS["il"]) - band_half_width(SEEDS["il"])
+    assert compact[-1] == (f"Not above the teacher: PPO + imitation (il) from the cache scores 25.43 (its 95% interval over 4 "
+                           f"seeds from {low:.2f}); not beyond it above the rules teacher via its labels (26.50; miss share "
+                           f"3.2%) and the rules teacher on every state (28.00). Against the teacher via its labels, "
+                           f"Holm-adjusted p {tables.p_text(data['teacher_comparison'].adjusted_p)}: "
+                           f"{data['teacher_comparison'].verdict}.")
+    data["references"][1]["env_return"] = 24.0
+    data["teacher_comparison"] = replace(data["teacher_comparison"], adjusted_p=0.01)
+    above = compact_headline(data)[-1]
+    assert above.startswith("**Above the teacher**: PPO + imitation (il)") and \
+        "above the rules teacher via its labels (24.00; miss share 3.2%) beyond that interval; not beyond it above " \
+        "the rules teacher on every state (28.00)" in above
 
 
 def test_one_comparison_keeps_the_interval_verdict_and_the_rules_anchor_note():

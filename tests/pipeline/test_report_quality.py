@@ -1,0 +1,63 @@
+"""The teacher-quality curve of the report (pipeline/report/quality.py), from hand-made data in ``collect``'s shapes."""
+
+from __future__ import annotations
+
+import pytest
+
+from pipeline.report import quality
+from pipeline.report.collect import band_half_width
+
+BASE = [24.0, 24.5, 23.5]
+BC = {1.0: [25.0, 25.2, 24.9], 0.6: [24.8, 25.0, 24.9], 0.2: [21.0, 22.0, 21.5]}
+"""bc: above the baseline's mean beyond its interval at 1.0 and 0.6, not at 0.2."""
+IL = {1.0: [24.0, 26.0, 22.0], 0.6: [24.1, 24.3, 23.9], 0.2: [23.9, 24.2, 24.0]}
+"""il: never beyond its interval; at 0.2 it holds up best."""
+
+
+def _cell(method: str, seed: int, ret: float, agreement: float | None) -> dict:
+    teacher = None if method == "baseline" else "rules" if agreement == 1.0 else f"noisy:rules@{agreement:.2f}"
+    return {"cell": f"{method}-s{seed}", "method": method, "seed": seed, "env_return": ret, "sr": 90.0,
+            "setting": "agreement" if agreement not in (None, 1.0) else None, "value": agreement,
+            "config": {"training": {"teacher": teacher} if teacher else {}}}
+
+
+def _data() -> dict:
+    cells = [_cell("baseline", i, r, None) for i, r in enumerate(BASE)]
+    cells += [_cell(m, i, r, a) for m, by in (("bc", BC), ("il", IL)) for a, rs in by.items() for i, r in enumerate(rs)]
+    run = {"teacher": "rules", "sweeps": {"agreement": [0.6, 0.2]},
+           "teacher_quality": {"rules": {"declared": 1.0, "measured": 1.0, "keys": 200},
+                               "noisy:rules@0.60": {"declared": 0.6, "measured": 0.63, "keys": 200},
+                               "noisy:rules@0.20": {"declared": 0.2, "measured": 0.19, "keys": 200},
+                               "http:gemma-3-270m": {"declared": None, "measured": 0.25, "keys": 104, "placed": True}}}
+    refs = [{"policy": "teacher:rules@labels", "env_return": 23.6, "sr": 91.0},
+            {"policy": "teacher:noisy:rules@0.20", "env_return": 15.0, "sr": 30.0},
+            {"policy": "ref:always-slower", "env_return": 20.6, "sr": 96.0}]
+    return {"cells": cells, "run": run, "references": refs, "anchors": (20.6, 23.6)}
+
+
+def test_points_are_per_method_and_teacher_at_the_measured_agreement():
+    curve = quality.points(_data())
+    bc = {r["teacher"]: r for r in curve["bc"]}
+    assert [r["measured"] for r in curve["bc"]] == [1.0, 0.63, 0.19]
+    assert bc["noisy:rules@0.20"]["env_return"] == pytest.approx(21.5)
+    assert bc["noisy:rules@0.20"]["half_width"] == pytest.approx(band_half_width(BC[0.2]))
+    assert bc["rules"]["norm"] == pytest.approx((sum(BC[1.0]) / 3 - 20.6) / 3.0)
+    placed = [t for t in quality.teachers(_data()) if t["placed"]]
+    assert [(t["teacher"], t["measured"], t["keys"]) for t in placed] == [("http:gemma-3-270m", 0.25, 104)]
+
+
+def test_the_answer_names_where_each_method_stops_helping():
+    text = quality.answer(_data())
+    assert text.startswith("A method's 95% interval over seeds lies above the baseline's mean (24.00) at every "
+                           "agreement down to: bc from agreement 0.63 (il: at none)")
+    assert "at the lowest agreement (0.19) il holds up best (24.03" in text
+
+
+def test_the_section_lists_the_teachers_rows_and_the_placed_teacher():
+    lines = quality.lines(_data(), {"quality": "quality.png"})
+    assert "| bc | noisy:rules@0.60 | 0.63 (0.6) | 3 | 24.90 ± " in "\n".join(lines)
+    assert "| rules | 1.00 | 200 | 23.60 | 91.0 |" in lines
+    assert "| noisy:rules@0.20 | 0.19 | 200 | 15.00 | 30.0 |" in lines
+    assert "| http:gemma-3-270m | 0.25 | 104 | not trained on (placed by its agreement only) | — |" in lines
+    assert quality.lines({"cells": [_cell("baseline", 0, 20.0, None)], "run": {}, "references": [],
+                          "anchors": (None, None)}, {}) == []
