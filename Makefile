@@ -22,7 +22,8 @@ LABEL_FOR ?= $(subst $(SPACE),$(COMMA),$(sort $(filter-out baseline,$(METHODS) $
 TASKS ?=
 SEED ?= 0
 JOBS ?= 2
-# the simulator trainings run on (fast, stock, or envpool: training only); evaluation always runs on the exact core
+# the simulator trainings run on (fast, stock, or envpool: training only, the rollout's and rounds' trainings included);
+# evaluation and every recorded episode always run on the exact core
 SIM ?= fast
 EXPERIMENT ?= main
 SEEDS ?= 0 1 2 3 4
@@ -95,16 +96,18 @@ report: setup
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(LLMPPO) report --experiment $(EXPERIMENT) --out reports
 
 # rewrite the results sections from the store: docs/results.md every experiment of README_EXPERIMENTS,
-# README.md the headline one. Their finished cells are committed as results/<name>.json and imported
-# first (a no-op for cells the store has), so a fresh clone regenerates the numbers; the first
-# experiment's report goes to reports/, the others' to reports/<name>/
-HEADLINE_EXPERIMENT ?= heldout-transfer
-README_EXPERIMENTS ?= main main25k backbones25k transfer transfer-kinematics transfer-shuffled transfer-kinematics-shuffled obs-scene obs-kinematics select-scene select-ellm select-nenvs select-nenvs2 select-nenvs1 llm heldout-transfer
+# README.md the headline ones (the first: the headline table; quality: the teacher-quality answer). Their
+# finished cells are committed as results/<name>.json and imported first (a no-op for cells the store
+# has), so a fresh clone regenerates the numbers; the first experiment's report goes to reports/, the
+# others' to reports/<name>/
+HEADLINE_EXPERIMENTS ?= heldout-transfer quality
+HEADLINE_EXPERIMENT = $(firstword $(HEADLINE_EXPERIMENTS))
+README_EXPERIMENTS ?= main main25k backbones25k transfer transfer-kinematics transfer-shuffled transfer-kinematics-shuffled obs-scene obs-kinematics select-scene select-ellm select-nenvs select-nenvs2 select-nenvs1 llm heldout-transfer quality
 readme: setup
 	for e in $(README_EXPERIMENTS); do $(LLMPPO) results import results/$$e.json || exit 1; done
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(LLMPPO) report $(foreach e,$(README_EXPERIMENTS),--experiment $(e)) \
 		--out reports --readme docs/results.md
-	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(LLMPPO) report --experiment $(HEADLINE_EXPERIMENT) \
+	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(LLMPPO) report $(foreach e,$(HEADLINE_EXPERIMENTS),--experiment $(e)) \
 		--out reports/$(HEADLINE_EXPERIMENT) --readme README.md --full-results docs/results.md
 
 # the default suite on both cores (pytest-xdist); TEST_JOBS=0 runs it in one process
