@@ -139,8 +139,8 @@ EPISODE_STEPS = 30
 """Policy steps per episode at most: the paper's protocol."""
 FAST_SIM, STOCK_SIM, ENVPOOL_SIM = "fast", "stock", "envpool"
 EXACT_SIMS = (FAST_SIM, STOCK_SIM)
-"""Simulators that give stock highway-env's own trajectories (the fast core bit for bit): the only ones a
-stage that records what it saw (rollout, rounds) or how a policy drives (evaluate) may run on."""
+"""Simulators that give stock highway-env's own trajectories (the fast core bit for bit): the only ones the
+episodes a stage records (rollout, rounds) or evaluates (evaluate) run on, whatever the policy trained on."""
 TRAINING_ONLY_SIMS = (ENVPOOL_SIM,)
 """Simulators a policy may be trained on but never evaluated on: EnvPool's C++ port of highway-env is close
 in distribution, not identical (docs/simulator.md), so a model trained on it has its own identity."""

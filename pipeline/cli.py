@@ -68,7 +68,9 @@ EnvId = Annotated[str, typer.Option("--env", envvar="LLMPPO_ENV", help=f"{' or '
 Seed = Annotated[int, typer.Option("--seed", envvar="LLMPPO_SEED", help="Training seed.")]
 Timesteps = Annotated[int, typer.Option("--timesteps", envvar="LLMPPO_TIMESTEPS", help="PPO training budget in env steps.")]
 Granularity = Annotated[str, typer.Option("--granularity", envvar="LLMPPO_GRANULARITY", help="Captioner granularity: coarse or fine.")]
-Sim = Annotated[str, typer.Option("--sim", envvar="LLMPPO_SIM", help="Simulator: fast (exact fast core, same trajectories) or stock (highway-env's own code); envpool (EnvPool's C++ port: close, not identical; needs envpool==1.2.5) trains only, in retrain and experiment, whose evaluations still run on the fast core.")]
+Sim = Annotated[str, typer.Option("--sim", envvar="LLMPPO_SIM", help="Simulator: fast (exact fast core, same trajectories) or stock (highway-env's own code); envpool (EnvPool's C++ port: close, not identical; needs envpool==1.2.5) trains only (retrain, experiment, and the trainings of rollout and rounds): every evaluation and recorded episode runs on the fast core.")]
+RolloutSim = Annotated[str, typer.Option("--sim", envvar="LLMPPO_SIM", help="Simulator: fast (exact fast core, same trajectories) or stock (highway-env's own code); envpool (EnvPool's C++ port: close, not identical; needs envpool==1.2.5) trains the baseline PPO on EnvPool (its own identity) and still records every episode on the exact fast core.")]
+RoundsSim = Annotated[str, typer.Option("--sim", envvar="LLMPPO_SIM", help="Simulator: fast (exact fast core, same trajectories) or stock (highway-env's own code); envpool (EnvPool's C++ port: close, not identical; needs envpool==1.2.5) retrains each round on EnvPool (part of the round's identity) and still records its rollout on the exact fast core.")]
 EvalSeeds = Annotated[str, typer.Option("--eval-seeds", envvar="LLMPPO_EVAL_SEEDS", help=f"Seed range of the final evaluation: evaluation ({EVALUATION.base}+i, the numbers to report) or validation ({VALIDATION.base}+i, where settings are chosen: never tune on the evaluation seeds).")]
 OnMiss = Annotated[str, typer.Option("--on-miss", envvar="LLMPPO_ON_MISS", help="A state without a label gets: none (no guidance term, a miss) or nearest (the closest labelled state's label by the caption's features, counted apart as a nearest hit).")]
 Backend = Annotated[str, typer.Option("--backend", envvar="LLMPPO_BACKEND", help="Where the work runs: local (processes on this machine) or ray (Ray tasks; needs the ray extra).")]
@@ -97,7 +99,7 @@ def rollout(
     max_steps: MaxSteps = EPISODE_STEPS,
     deterministic: Annotated[bool, typer.Option(help="Greedy actions instead of sampled ones.")] = False,
     granularity: Granularity = DEFAULT_GRANULARITY,
-    sim: Sim = DEFAULT_SIM,
+    sim: RolloutSim = DEFAULT_SIM,
     policy_obs: PolicyObs = DEFAULT_POLICY_OBS,
     n_envs: NEnvs = None,
 ) -> None:
@@ -259,7 +261,7 @@ def rounds(
     on_miss: OnMiss = MISS_POLICIES[0],
     training_misses: Annotated[bool, typer.Option(help="Also label the states each round's training found no label for.")] = True,
     name: Annotated[Optional[str], typer.Option("--name", help="Series name (rounds.series); default <method>-<granularity>-s<seed> (<method>-<algo>-... off PPO).")] = None,
-    sim: Sim = DEFAULT_SIM,
+    sim: RoundsSim = DEFAULT_SIM,
     algo: Annotated[str, typer.Option("--algo", envvar="LLMPPO_ALGO", help=f"Backbone retrained and rolled out each round ({', '.join(ALGO_NAMES)}): label a SAC learner's own states.")] = DEFAULT_ALGO,
     policy_obs: PolicyObs = DEFAULT_POLICY_OBS,
 ) -> None:

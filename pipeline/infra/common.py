@@ -152,18 +152,19 @@ def temp_path_for(path: Path) -> Path:
 def check_env_and_sim(env_id: str, sim: str, *, trains: str | None = None, max_steps: int | None = None) -> None:
     """The env and simulator checks every stage config shares.
 
-    A stage that records what its envs show (rollout, rounds) or how a policy drives (evaluate) runs on an
-    exact simulator only (``EXACT_SIMS``). A stage that only trains passes ``trains``, its action type
-    (retrain, an experiment's cells): it may also train on EnvPool, if EnvPool serves this env, action type
-    and step limit (trainer/envs/factory.py ``check_envpool``); never a silent fallback to another simulator.
+    A stage that trains passes ``trains``, its action type (retrain, an experiment's cells, the rollout's
+    baseline, each round's retraining): it may train on EnvPool, if EnvPool serves this env, action type and
+    step limit (trainer/envs/factory.py ``check_envpool``); never a silent fallback to another simulator. What
+    a stage records (rollout and rounds episodes) or evaluates still runs on an exact simulator
+    (``EXACT_SIMS``, ``exact_sim``); a stage that does not train (evaluate) takes an exact one only.
     """
     if env_id not in SUPPORTED_ENVS:
         raise BadInput(f"unknown env {env_id!r}; use one of {', '.join(SUPPORTED_ENVS)}")
     if sim not in SIMS:
         raise BadInput(f"unknown simulator {sim!r}; use one of {', '.join(SIMS)}")
     if sim in TRAINING_ONLY_SIMS and trains is None:
-        raise BadInput(f"--sim {sim} is for training only (retrain, experiment); this stage runs on the exact "
-                       f"core: use --sim {' or '.join(EXACT_SIMS)}")
+        raise BadInput(f"--sim {sim} is for training only (retrain, experiment, rollout, rounds); this stage "
+                       f"runs on the exact core: use --sim {' or '.join(EXACT_SIMS)}")
     if sim in TRAINING_ONLY_SIMS:
         from trainer.envs.factory import check_envpool  # here: only a training on EnvPool pays for the import
 

@@ -11,7 +11,7 @@ from scipy.stats import t as t_dist
 
 from labels.caption.scene import SceneFeatures, coarse_slots
 from labels.teachers.gates import DEFAULT_GATE, passes
-from pipeline import cards, protocols
+from pipeline import protocols
 from pipeline import methods as registry
 from pipeline.infra.common import Artifacts, BadInput
 from pipeline.records import Store

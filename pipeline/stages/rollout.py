@@ -2,9 +2,12 @@
 
 Output: ``trajectories/run=<run_id>/part-<n>.parquet``, one row per env step with the
 columns of ``pipeline/trajectories.py`` and the ``state_key`` of the observation the action was taken in.
-The run id is a hash of the config and the baseline model's bytes, so a second run with
+The run id is a hash of the config and the baseline model's weights, so a second run with
 the same inputs finds its parts and writes nothing; a killed run resumes at the first
 missing part (each part is written to a hidden temp file and renamed).
+
+Under ``--sim envpool`` the baseline trains on EnvPool and the episodes roll out on the exact core
+(``labels.vocab.exact_sim``): every row is the exact core's, whatever the policy was trained on.
 """
 
 from __future__ import annotations
@@ -26,8 +29,8 @@ from labels.caption import action as action_captioner
 from labels.caption.scene import Captioner, CaptionerConfig
 from labels.store import StoreBusyError
 from labels.store.connection import part_name
-from labels.vocab import DEFAULT_GRANULARITY, ROLLOUT, ROUND_EPISODES, SeedRange, data_range
-from pipeline import cards, defaults, trajectories
+from labels.vocab import DEFAULT_GRANULARITY, ROLLOUT, ROUND_EPISODES, SeedRange, data_range, exact_sim
+from pipeline import cards, defaults, methods, trajectories
 from pipeline.infra.common import (
     Artifacts,
     BadInput,
@@ -55,6 +58,7 @@ from trainer.envs.factory import (
     make_env,
     make_vec_env,
     policy_obs_identity,
+    sim_identity,
 )
 from trainer.eval.callbacks import GuidanceLogger
 from trainer.eval.progress import TrainingProgress
@@ -83,8 +87,9 @@ class RolloutConfig:
     granularity: str = DEFAULT_GRANULARITY
     """Captioner granularity for the state keys: coarse | fine."""
     sim: str = DEFAULT_SIM
-    """Simulator: fast (exact fast core, the default) or stock (highway-env's own code).
-    Both give the same trajectories, so the choice is not part of any run's identity."""
+    """Simulator: fast (exact fast core, the default) or stock (highway-env's own code): both give the same
+    trajectories, so the choice is not part of any identity. Or envpool: the baseline trains on EnvPool (part of
+    its identity, ``sim_identity``) and the episodes still roll out on the exact core (``exact_sim``)."""
     policy_obs: str = DEFAULT_POLICY_OBS
     """What the baseline policy sees: kinematics or scene (plus the caption's slots). The Parquet ``obs``
     column is the Kinematics observation either way; a scene run's identity names it."""
@@ -101,7 +106,7 @@ class RolloutConfig:
         return ROLLOUT if self.data_seed is None else data_range(self.data_seed)
 
     def validate(self) -> None:
-        check_env_and_sim(self.env_id, self.sim)
+        check_env_and_sim(self.env_id, self.sim, trains=methods.ALGOS[vocab.PPO].actions, max_steps=self.max_steps)
         if self.data_seed is not None:
             try:
                 data_range(self.data_seed)
@@ -121,7 +126,8 @@ class RolloutConfig:
 
 
 def identity_config(cfg: RolloutConfig) -> dict:
-    """The settings that make a rollout what it is: not where it is stored, not which simulator."""
+    """The settings that make a rollout what it is: not where it is stored, not which simulator (the rows are
+    the exact core's; a baseline trained on EnvPool has other weights, which the run id hashes)."""
     d = {k: v for k, v in to_jsonable(cfg).items() if k not in ("sim", "policy_obs", "n_envs", "data_seed")} | {"home": None}
     if cfg.data_seed is not None:  # runs from before the setting keep their ids
         d["data_seed"] = cfg.data_seed
@@ -132,13 +138,12 @@ def baseline_training_config(cfg: RolloutConfig) -> dict:
     return cards.baseline_identity(env_id=cfg.env_id, timesteps=cfg.timesteps, seed=cfg.seed, max_steps=cfg.max_steps,
                                    algo=vocab.PPO, algo_config=cfg.ppo,
                                    policy_obs_identity=policy_obs_identity(cfg.policy_obs, cfg.granularity),
-                                   n_envs=cfg.n_envs)
+                                   n_envs=cfg.n_envs, sim_identity=sim_identity(cfg.sim))
 
 
 def ensure_baseline(cfg: RolloutConfig, art: Artifacts, log=print):
-    """Load models/baseline.zip if it was trained with this config, else train and save it."""
-
-
+    """Load models/baseline.zip if it was trained with this config (simulator included), else train it on
+    ``cfg.sim`` and save it."""
     wanted = baseline_training_config(cfg)
     path, card_path = art.model("baseline"), art.model_card("baseline")
     card = cards.up_to_date_card(art, "baseline", wanted, None, None, remedy="delete both files to train the baseline again")
@@ -161,9 +166,9 @@ def ensure_baseline(cfg: RolloutConfig, art: Artifacts, log=print):
     os.replace(tmp, path)  # the temp name ends in .tmp, so SB3 does not append .zip
     card = cards.model_card(name="baseline", training=wanted, teacher=None, labels_digest=None, path=path,
                             weights_sha256=weights_sha256(model), train_seconds=time.time() - started,
-                            policy_obs=cfg.policy_obs)
+                            policy_obs=cfg.policy_obs, sim=cfg.sim)
     atomic_write_json(card_path, card)
-    log(f"rollout: trained baseline PPO for {cfg.timesteps} steps in {card['train_seconds']} s -> {path}")
+    log(f"rollout: trained baseline PPO for {cfg.timesteps} steps on {cfg.sim} in {card['train_seconds']} s -> {path}")
     return model, card
 
 
@@ -173,12 +178,13 @@ def part_seed(seed: int, first_episode: int) -> int:
 
 
 def roll_out_part(model, cfg: RolloutConfig, run_id: str, episodes: range, captioner: Captioner) -> dict:
-    """Roll out the given episodes; return Parquet columns. Seeds make it repeatable."""
+    """Roll out the given episodes on the exact core; return Parquet columns. Seeds make it repeatable."""
     # A SAC policy drives with ContinuousAction; its ``action`` column holds the meta-action its
     # action caption reads as (labels/caption/action.py), so the column means one thing for all.
     continuous = isinstance(model.action_space, gym.spaces.Box)
-    env = make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim, actions="continuous" if continuous else "discrete",
-                   policy_obs=cfg.policy_obs, granularity=cfg.granularity)
+    env = make_env(cfg.env_id, cfg.max_steps, sim=exact_sim(cfg.sim),
+                   actions="continuous" if continuous else "discrete", policy_obs=cfg.policy_obs,
+                   granularity=cfg.granularity)
     model.set_random_seed(part_seed(cfg.seed, episodes.start))
     cols = trajectories.empty_columns()
     for episode in episodes:

@@ -18,6 +18,9 @@ costs no teacher call and no training; a killed round resumes (the model is reus
 is up to date, parts already written are kept, labelled keys are not asked again). Round
 r's training never sees labels of round r or later, so a resumed round trains exactly as
 an uninterrupted one.
+
+Under ``--sim envpool`` each round trains on EnvPool and rolls out on the exact core
+(pipeline/stages/rollout.py ``roll_out_part``), so its trajectory rows are the exact core's.
 """
 
 from __future__ import annotations
@@ -41,7 +44,14 @@ from pipeline.stages.label import run as label_run
 from pipeline.stages.retrain import RetrainConfig, load_labels, train
 from pipeline.stages.rollout import RolloutConfig, roll_out_policy, write_states
 from trainer.algos.registry import load_model
-from trainer.envs.factory import DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS, policy_obs_identity
+from trainer.envs.factory import (
+    DEFAULT_ENV,
+    DEFAULT_POLICY_OBS,
+    DEFAULT_SIM,
+    EPISODE_STEPS,
+    policy_obs_identity,
+    sim_identity,
+)
 
 
 class RoundIncomplete(RuntimeError):
@@ -78,6 +88,8 @@ class RoundsConfig:
     """Series name (the ``rounds.series`` column); default ``<method>-<granularity>-s<seed>``
     (``<method>-<algo>-<granularity>-s<seed>`` off PPO)."""
     sim: str = DEFAULT_SIM
+    """What the rounds train on: fast, stock, or envpool (part of the identity); every rollout runs on the exact
+    core (``exact_sim``)."""
     policy_obs: str = DEFAULT_POLICY_OBS
     """What the learner sees (RetrainConfig.policy_obs); part of the identity when not kinematics."""
     algo: str = methods.DEFAULT_ALGO
@@ -107,7 +119,8 @@ class RoundsConfig:
                            f"({', '.join(m for m in methods.METHODS if methods.METHODS[m].uses_labels)})")
         for n in ("rounds", "timesteps", "episodes"):
             check_positive(n, getattr(self, n))
-        check_env_and_sim(self.env_id, self.sim)
+        spec.check_algo(self.algo)  # before the action type is looked up
+        check_env_and_sim(self.env_id, self.sim, trains=methods.ALGOS[self.algo].actions, max_steps=self.max_steps)
         if self.episodes > ROUND_EPISODES:
             raise BadInput(f"episodes must be at most {ROUND_EPISODES} per round (each round has its own seeds)")
         try:
@@ -122,11 +135,13 @@ class RoundsConfig:
         self.retrain_config(1, frozenset()).validate()
 
     def identity(self) -> dict:
-        """What makes a recorded round reusable (not where it is stored, not the simulator)."""
+        """What makes a recorded round reusable: not where it is stored, nor an exact simulator (fast and stock
+        train the same weights); EnvPool is part of it (``sim_identity``)."""
         out = {k: getattr(self, k) for k in ("method", "env_id", "timesteps", "seed", "max_steps",
                                               "episodes", "teacher", "granularity", "on_miss", "training_misses")}
         out = out | methods.algo_identity(self.algo) | policy_obs_identity(self.policy_obs, self.granularity)
-        return out | {k: getattr(self, k) for k in ("data_seed", "base_run") if getattr(self, k) is not None}
+        out = out | {k: getattr(self, k) for k in ("data_seed", "base_run") if getattr(self, k) is not None}
+        return out | sim_identity(self.sim)
 
     def retrain_config(self, round_no: int, keys: frozenset[str], data_runs: frozenset[str] | None = None) -> RetrainConfig:
         """Round ``round_no``'s training: on the labels of ``keys`` (and, for bc, the steps of ``data_runs``:

@@ -1,5 +1,6 @@
 """``--sim envpool`` through the CLI: a guided retrain on EnvPool hits the rollout's labels and records what it
-trained on, evaluation stays on the exact core, and every combination EnvPool cannot serve exits 2."""
+trained on, evaluation stays on the exact core, and every combination EnvPool cannot serve exits 2 (rollout and
+rounds on EnvPool: tests/pipeline/test_envpool_rollout.py)."""
 
 from __future__ import annotations
 
@@ -69,9 +70,8 @@ def test_an_experiment_on_envpool_trains_there_and_evaluates_on_the_fast_core(tm
 
 BAD = [
     pytest.param(("evaluate", "--sim", "envpool"), "for training only", id="evaluate"),
-    pytest.param(("rollout", "--sim", "envpool"), "for training only", id="rollout"),
-    pytest.param(("rounds", "--sim", "envpool"), "for training only", id="rounds"),
     pytest.param(("retrain", "-m", "baseline", "--algo", "sac", "--sim", "envpool"), "not --algo sac", id="sac"),
+    pytest.param(("rounds", "-m", "ellm", "--algo", "sac", "--sim", "envpool"), "not --algo sac", id="rounds-sac"),
 ]
 
 
@@ -85,14 +85,17 @@ def test_what_envpool_cannot_serve_exits_2_and_changes_nothing(labelled_copy, ar
     assert _counts(labelled_copy) == before and sorted((labelled_copy / "models").iterdir()) == models
 
 
-def test_envpool_missing_or_without_the_port_exits_2_saying_what(tmp_path, monkeypatch):
+@pytest.mark.parametrize("command", [("retrain", "-m", "baseline"), ("rollout",), ("rounds",)],
+                         ids=lambda c: c[0])
+def test_envpool_missing_or_without_the_port_exits_2_saying_what(tmp_path, monkeypatch, command):
     import envpool
 
     monkeypatch.setattr(envpool, "list_all_envs", lambda: ["Merge-v0"])
-    r = llmppo(tmp_path, "retrain", "-m", "baseline", "--sim", "envpool", "--env", ENV)
+    r = llmppo(tmp_path, *command, "--sim", "envpool", "--env", ENV)
     assert r.exit_code == 2 and "has no HighwayFast-v0 (the port of highway-fast-v0)" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
     monkeypatch.setitem(sys.modules, "envpool", None)  # what `import envpool` meets where it is not installed
-    r = llmppo(tmp_path, "retrain", "-m", "baseline", "--sim", "envpool", "--env", ENV)
+    r = llmppo(tmp_path, *command, "--sim", "envpool", "--env", ENV)
     assert r.exit_code == 2, r.stderr
     assert r.stderr.strip() == ("error: --sim envpool needs EnvPool, which is not importable here: "
                                 ".venv/bin/pip install envpool==1.2.5")
