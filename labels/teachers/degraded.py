@@ -42,7 +42,7 @@ def check_agreement(agreement: float) -> float:
     if not isinstance(agreement, (int, float)) or isinstance(agreement, bool) or not math.isfinite(agreement) \
             or not 0.0 <= float(agreement) <= 1.0:
         raise ValueError(f"--agreement must be a number in [0, 1], got {agreement!r}")
-    return float(agreement)
+    return float(agreement) + 0.0  # -0.0 is 0.0: one name per teacher
 
 
 def bias_action(name: str) -> int:
@@ -135,6 +135,8 @@ def parse_name(name: str) -> tuple[str, str, float, int | None, int] | None:
         agreement = check_agreement(float(text))
         seed = int(seed_text) if seed_text else DEFAULT_SEED
     except ValueError:
+        return None
+    if seed < 0:
         return None
     bias = None
     if kind == BIASED:

@@ -13,13 +13,24 @@ from __future__ import annotations
 import math
 
 from pipeline import methods as registry
-from pipeline.report.collect import band_half_width
+from pipeline.report import stats
+from pipeline.report.collect import band_half_width, pending_text
+from pipeline.report.tables import p_text
 from pipeline.stages.evaluate import RULES_VIA_LABELS, TEACHER_PREFIX, normalised_score
 from pipeline.stages.experiment import AGREEMENT, swept_teacher, swept_value
 
 
+def swept(data: dict) -> bool:
+    """Whether the experiment has an agreement sweep (its run row declares one, or a cell is one's point)."""
+    run = data.get("run") or {}
+    return AGREEMENT in (run.get("sweeps") or {}) or any(c["setting"] == AGREEMENT for c in data["cells"])
+
+
 def teachers(data: dict) -> list[dict]:
-    """The curve's teachers, best first: name, declared and measured agreement, keys measured on, placed or not."""
+    """The curve's teachers, best first: name, declared and measured agreement (None where the run recorded none:
+    a sweep outside a protocol), keys measured on, placed or not. Empty without an agreement sweep."""
+    if not swept(data):
+        return []
     run = data.get("run") or {}
     teacher = run.get("teacher", "rules")
     recorded = run.get("teacher_quality") or {}
@@ -28,8 +39,8 @@ def teachers(data: dict) -> list[dict]:
     for a in values:
         name = teacher if a == 1.0 else swept_teacher(teacher, a)
         q = recorded.get(name) or {}
-        out.append({"teacher": name, "declared": a, "measured": q.get("measured", a), "keys": q.get("keys"),
-                    "placed": False})
+        out.append({"teacher": name, "declared": a, "measured": q.get("measured", 1.0 if a == 1.0 else None),
+                    "keys": q.get("keys"), "placed": False})
     for name, q in recorded.items():
         if q.get("placed"):
             out.append({"teacher": name, "declared": None, "measured": q["measured"], "keys": q["keys"], "placed": True})
@@ -49,7 +60,8 @@ def points(data: dict) -> dict[str, list[dict]]:
                 continue
             returns = [c["env_return"] for c in mine]
             mean = sum(returns) / len(returns)
-            rows.append({"teacher": t["teacher"], "declared": a, "measured": t["measured"], "seeds": len(mine),
+            rows.append({"teacher": t["teacher"], "declared": a, "measured": t["measured"],
+                         "x": a if t["measured"] is None else t["measured"], "seeds": len(mine), "returns": returns,
                          "env_return": mean, "half_width": band_half_width(returns),
                          "norm": normalised_score(mean, *data["anchors"]),
                          "sr": sum(c["sr"] for c in mine) / len(mine)})
@@ -69,44 +81,80 @@ def teacher_rows(data: dict) -> dict[str, dict]:
     return out
 
 
+def baseline_scores(data: dict) -> list[float]:
+    """The baseline's per-seed env returns (its default cells)."""
+    return [c["env_return"] for c in data["cells"]
+            if c["method"] == registry.model_name("baseline", registry.DEFAULT_ALGO) and c["setting"] is None]
+
+
 def baseline_return(data: dict) -> tuple[float, float] | None:
     """The baseline's mean env return over seeds and its 95% half-width."""
-    scores = [c["env_return"] for c in data["cells"] if c["method"] == registry.model_name("baseline", registry.DEFAULT_ALGO)
-              and c["setting"] is None]
+    scores = baseline_scores(data)
     return (sum(scores) / len(scores), band_half_width(scores)) if scores else None
 
 
-def helps_from(rows: list[dict], baseline: float) -> float | None:
-    """The lowest measured agreement from which down to none the method's interval lies above the baseline's mean
-    at every agreement at or above it (a method that helps only at scattered points has no threshold)."""
+def verdicts(data: dict) -> dict[tuple[str, float], stats.Comparison]:
+    """(method, declared agreement) -> Welch against the baseline's seeds, Holm-corrected across every point of the
+    curve (the protocol's test, over the curve's whole family)."""
+    base = baseline_scores(data)
+    pairs = {(m, r["declared"]): (r["returns"], base) for m, rows in points(data).items() for r in rows}
+    if len(base) < 2 or not pairs:
+        return {}
+    keys = list(pairs)
+    ps = [stats.welch_p(*pairs[k]) for k in keys]
+    adjusted = stats.holm(ps)
+    return {k: stats.Comparison(k[0], "baseline", sum(pairs[k][0]) / len(pairs[k][0]) - sum(base) / len(base), p, q,
+                                len(keys)) for k, p, q in zip(keys, ps, adjusted)}
+
+
+def helps_down_to(rows: list[dict], judged: dict[float, stats.Comparison]) -> float | None:
+    """The lowest agreement down to which the method is better than the baseline (Holm-corrected) at every
+    agreement from the teacher's own down; None where it is not better even with the teacher itself."""
     lowest = None
-    for r in sorted(rows, key=lambda r: -r["measured"]):
-        if math.isnan(r["half_width"]) or r["env_return"] - r["half_width"] <= baseline:
+    for r in sorted(rows, key=lambda r: -r["x"]):
+        c = judged.get(r["declared"])
+        if c is None or c.verdict != stats.BETTER:
             break
-        lowest = r["measured"]
+        lowest = r["x"]
     return lowest
 
 
+def pending(data: dict) -> str | None:
+    """Why the curve has no answer yet: the protocol's seeds are not all done, or a point has fewer than 2 seeds."""
+    waiting = pending_text(data)
+    if waiting:
+        return waiting
+    curve = points(data)
+    few = min((r["seeds"] for rows in curve.values() for r in rows), default=0)
+    return None if few >= 2 and len(baseline_scores(data)) >= 2 else f"pending (a point has {few} seed{'s' * (few != 1)})"
+
+
 def answer(data: dict) -> str | None:
-    """The curve's answer in one sentence, from the numbers (None without an agreement sweep)."""
-    curve, base = points(data), baseline_return(data)
-    if not curve or base is None:
+    """The curve's answer in one sentence, from the numbers; None without an agreement sweep."""
+    curve = points(data)
+    if not curve:
         return None
-    low = min(min(r["measured"] for r in rows) for rows in curve.values())
-    helped = {m: helps_from(rows, base[0]) for m, rows in curve.items()}
-    at_low = {m: next(r for r in rows if r["measured"] == min(x["measured"] for x in rows)) for m, rows in curve.items()}
-    tolerant = max(at_low, key=lambda m: at_low[m]["env_return"])
-    seeds = min(r["seeds"] for rows in curve.values() for r in rows)
+    if pending(data):
+        return f"The teacher-quality curve is {pending(data)}: no answer before every declared seed is in."
+    judged = verdicts(data)
+    family = len(judged)
+    helped = {m: helps_down_to(rows, {a: c for (mm, a), c in judged.items() if mm == m}) for m, rows in curve.items()}
     if any(v is not None for v in helped.values()):
-        needs = "; ".join(f"{m} from agreement {v:.2f}" for m, v in helped.items() if v is not None)
-        first = f"A method's 95% interval over seeds lies above the baseline's mean ({base[0]:.2f}) at every agreement down to: {needs}"
+        needs = "; ".join(f"{m} down to agreement {v:.2f}" for m, v in helped.items() if v is not None)
+        first = (f"Better than the baseline (Welch, Holm-corrected across the curve's {family} points) at every agreement "
+                 f"from the teacher's own down to: {needs}")
         none = [m for m, v in helped.items() if v is None]
-        first += f" ({', '.join(none)}: at none)" if none else ""
+        first += f" ({', '.join(none)}: not even with the teacher itself)" if none else ""
     else:
-        first = (f"No method's 95% interval over {seeds} seeds lies above the baseline's mean ({base[0]:.2f}) even with the "
-                 "rules teacher itself")
-    r = at_low[tolerant]
-    return (f"{first}; at the lowest agreement ({low:.2f}) {tolerant} holds up best "
+        first = (f"No method is better than the baseline (Welch, Holm-corrected across the curve's {family} points), "
+                 "not even with the teacher itself")
+    common = set.intersection(*({r["declared"] for r in rows} for rows in curve.values()))
+    low = min(common)
+    at_low = {m: next(r for r in rows if r["declared"] == low) for m, rows in curve.items()}
+    top = max(at_low, key=lambda m: at_low[m]["env_return"])
+    r = at_low[top]
+    agreement = f"{r['x']:.2f}" + ("" if r["measured"] is not None else " declared")
+    return (f"{first}; at the lowest agreement every method has ({agreement}) {top} has the highest mean "
             f"({r['env_return']:.2f} ± {r['half_width']:.2f}, SR {r['sr']:.0f}%).")
 
 
@@ -116,25 +164,38 @@ def lines(data: dict, figures: dict[str, str]) -> list[str]:
     if not curve:
         return []
     base = baseline_return(data)
+    judged = verdicts(data)
+    protocol = (data.get("run") or {}).get("protocol")
     out = ["## How good must the teacher be?", "", answer(data) or "", ""]
     if "quality" in figures:
         out += [f"![env return against teacher agreement]({figures['quality']})", ""]
-    out += ["Agreement: the share of the seeds' own states where the teacher's action is the rules teacher's "
-            "(measured; declared in brackets). Return: mean over training seeds ± the 95% t half-width, on the "
-            "protocol's test episodes." + (f" Baseline PPO: {base[0]:.2f} ± {base[1]:.2f}." if base else ""), "",
-            "| method | teacher | agreement | seeds | env return | norm | SR % |", "|---|---|---|---|---|---|---|"]
+    out += ["Agreement: the share of the training seeds' own states where the teacher's action is the teacher's "
+            f"own ({(data.get('run') or {}).get('teacher', 'rules')}), measured (declared in brackets; a dash where "
+            "the run measured none). Each noisy teacher is one draw (the hash seed 0), shared by every training "
+            "seed: the band is over training seeds, each with its own rollout and labels, not over draws of the "
+            "teacher. Return: mean over training seeds ± the 95% t half-width, on "
+            + ("the protocol's held-out test episodes" if protocol else "the experiment's evaluation episodes")
+            + ". Verdict: Welch against the baseline's seeds, Holm-corrected across the curve's points."
+            + (f" Baseline PPO: {base[0]:.2f} ± {base[1]:.2f}." if base else ""), "",
+            "| method | teacher | agreement | seeds | env return | norm | SR % | vs baseline (Holm-adjusted p) |",
+            "|---|---|---|---|---|---|---|---|"]
     for method, rows in curve.items():
         for r in rows:
             norm = "—" if r["norm"] is None else f"{r['norm']:.2f}"
-            out.append(f"| {method} | {r['teacher']} | {r['measured']:.2f} ({r['declared']:g}) | {r['seeds']} | "
-                       f"{r['env_return']:.2f} ± {r['half_width']:.2f} | {norm} | {r['sr']:.1f} |")
+            measured = "—" if r["measured"] is None else f"{r['measured']:.2f}"
+            c = judged.get((method, r["declared"]))
+            verdict = "—" if c is None else f"{c.verdict} ({p_text(c.adjusted_p)})"
+            spread = "" if math.isnan(r["half_width"]) else f" ± {r['half_width']:.2f}"
+            out.append(f"| {method} | {r['teacher']} | {measured} ({r['declared']:g}) | {r['seeds']} | "
+                       f"{r['env_return']:.2f}{spread} | {norm} | {r['sr']:.1f} | {verdict} |")
     out += ["", "| teacher | agreement | keys measured | via each seed's labels: env return | SR % |", "|---|---|---|---|---|"]
     via = teacher_rows(data)
     for t in teachers(data):
         r = via.get(t["teacher"])
         drove = f"{r['env_return']:.2f} | {r['sr']:.1f}" if r else ("not trained on (placed by its agreement only) | —"
                                                                     if t["placed"] else "— | —")
-        out.append(f"| {t['teacher']} | {t['measured']:.2f} | {t['keys'] or '—'} | {drove} |")
+        measured = "—" if t["measured"] is None else f"{t['measured']:.2f}"
+        out.append(f"| {t['teacher']} | {measured} | {t['keys'] or '—'} | {drove} |")
     return out + [""]
 
 
@@ -145,15 +206,16 @@ def figure(plt, data: dict):
     fig, ax = plt.subplots(figsize=(8, 5.5))
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for i, (method, rows) in enumerate(curve.items()):
-        rows = sorted(rows, key=lambda r: r["measured"])
-        x = [r["measured"] for r in rows]
+        rows = sorted(rows, key=lambda r: r["x"])
+        x = [r["x"] for r in rows]
         y = [r["env_return"] for r in rows]
         hw = [0.0 if math.isnan(r["half_width"]) else r["half_width"] for r in rows]
         ax.plot(x, y, marker="o", color=colors[i % len(colors)], label=f"{method} ({rows[0]['seeds']} seeds)")
         ax.fill_between(x, [a - b for a, b in zip(y, hw)], [a + b for a, b in zip(y, hw)],
                         color=colors[i % len(colors)], alpha=0.15)
     via = teacher_rows(data)
-    ts = sorted((t for t in teachers(data) if t["teacher"] in via), key=lambda t: t["measured"])
+    ts = sorted((t for t in teachers(data) if t["teacher"] in via and t["measured"] is not None),
+                key=lambda t: t["measured"])
     if ts:
         ax.plot([t["measured"] for t in ts], [via[t["teacher"]]["env_return"] for t in ts], "k--", marker="x",
                 label="the teacher via each seed's labels")
@@ -169,8 +231,8 @@ def figure(plt, data: dict):
             ax.annotate(f"{t['teacher']}\n(agreement {t['measured']:.2f}, {t['keys']} keys)", (t["measured"], 0.02),
                         xycoords=("data", "axes fraction"), fontsize=8, color="tab:red", rotation=90,
                         ha="right", va="bottom")
-    ax.set_xlabel("teacher's measured agreement with the rules teacher")
-    ax.set_ylabel("env return (test episodes)")
+    ax.set_xlabel("teacher's agreement with the teacher it is a noisy copy of (measured; declared where unmeasured)")
+    ax.set_ylabel("env return")
     ax.set_xlim(0, 1.02)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")

@@ -221,13 +221,13 @@ def above_teacher_text(data: dict) -> str | None:
         miss = f"; miss share {100 * r['miss_share']:.1f}%" if r.get("miss_share") is not None else ""
         return f"the {policy_label(r['policy'])} ({r['env_return']:.2f}{miss})"
 
-    rows = [r for r in (via, every) if r is not None]
+    rows = [via] + ([every] if every is not None and every["policy"] != via["policy"] else [])
     above, below = [named(r) for r in rows if mean - hw > r["env_return"]], [named(r) for r in rows if mean - hw <= r["env_return"]]
     word = "**Above the teacher**" if mean - hw > via["env_return"] else "Not above the teacher"
     return (f"{word}: {registry.display(c.method)} from the cache scores {mean:.2f} (its 95% interval over {len(scores)} "
             f"seeds from {mean - hw:.2f})" + (f", above {' and '.join(above)} beyond that interval" if above else "")
             + (f"; not beyond it above {' and '.join(below)}" if below else "")
-            + f". Against the teacher via its labels, Holm-adjusted p {p_text(c.adjusted_p)}: {c.verdict}.")
+            + f". Against the {policy_label(c.reference)}, Holm-adjusted p {p_text(c.adjusted_p)}: {c.verdict}.")
 
 
 def short_verdict(m: dict, base: dict | None, data: dict) -> str:

@@ -179,6 +179,15 @@ def check_placed(p: Protocol, home: str) -> None:
     if missing:
         raise BadInput(f"protocol field placed: teacher {missing[0]!r} has no expert labels in {art.store} (import "
                        "the results file that carries them first: `llmppo results import results/<name>.json`)")
+    base = evaluate.EvaluateConfig(home=home, env_id=p.env, granularity=p.granularity)
+    try:
+        source = evaluate.teacher_labels(base, art, evaluate.TEACHER_PREFIX + p.teacher)[0] if p.teacher in have else {}
+        for teacher in p.placed:
+            labels = evaluate.teacher_labels(base, art, evaluate.TEACHER_PREFIX + teacher)[0]
+            if source and not set(labels) & set(source):
+                raise BadInput(f"teacher {teacher!r} shares no labelled state with {p.teacher}")
+    except BadInput as exc:
+        raise BadInput(f"protocol field placed: {exc}") from None
 
 
 def teacher_quality(p: Protocol, base: evaluate.EvaluateConfig) -> dict:
@@ -194,7 +203,7 @@ def teacher_quality(p: Protocol, base: evaluate.EvaluateConfig) -> dict:
         labels = evaluate.teacher_labels(base, art, evaluate.TEACHER_PREFIX + teacher)[0]
         keys = [k for k in labels if k in source and (teacher in p.placed or k in own)]
         if not keys:
-            raise BadInput(f"protocol field placed: teacher {teacher!r} shares no labelled state with {p.teacher}")
+            raise BadInput(f"teacher {teacher!r} shares no labelled state with {p.teacher} on this protocol's keys")
         out[teacher] = {"declared": declared, "measured": sum(labels[k] == source[k] for k in keys) / len(keys),
                         "keys": len(keys), **({"placed": True} if teacher in p.placed else {})}
     return out

@@ -467,7 +467,7 @@ def test_an_agreement_sweep_trains_each_point_on_its_noisy_teacher_and_reports_t
     curve = quality.points(data)
     assert [(r["teacher"], r["declared"], r["seeds"]) for r in curve["bc"]] == [("rules", 1.0, 1),
                                                                                 ("noisy:rules@0.50", 0.5, 1)]
-    assert quality.answer(data).endswith("%).")
+    assert quality.answer(data).startswith("The teacher-quality curve is pending (a point has 1 seed)")
     out = tmp_path / "report"
     out.mkdir()
     figures = write_figures(data, out)

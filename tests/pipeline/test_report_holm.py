@@ -205,9 +205,14 @@ def test_the_headline_uses_the_corrected_verdicts_and_the_table_lists_them():
     low = np.mean(SEEDS["il"]) - band_half_width(SEEDS["il"])
     assert compact[-1] == (f"Not above the teacher: PPO + imitation (il) from the cache scores 25.43 (its 95% interval over 4 "
                            f"seeds from {low:.2f}); not beyond it above the rules teacher via its labels (26.50; miss share "
-                           f"3.2%) and the rules teacher on every state (28.00). Against the teacher via its labels, "
+                           f"3.2%) and the rules teacher on every state (28.00). Against the rules teacher via its labels, "
                            f"Holm-adjusted p {tables.p_text(data['teacher_comparison'].adjusted_p)}: "
                            f"{data['teacher_comparison'].verdict}.")
+    # without a via-labels row the comparison is against the rules on every state, named once
+    alone = _data(derived=False)
+    alone["references"] = [r for r in alone["references"] if r["policy"] != "teacher:rules@labels"]
+    text = compact_headline(derive(alone))[-1]
+    assert text.count("the rules teacher on every state") == 2 and "via its labels" not in text
     data["references"][1]["env_return"] = 24.0
     data["teacher_comparison"] = replace(data["teacher_comparison"], adjusted_p=0.01)
     above = compact_headline(data)[-1]

@@ -7,11 +7,11 @@ import pytest
 from pipeline.report import quality
 from pipeline.report.collect import band_half_width
 
-BASE = [24.0, 24.5, 23.5]
-BC = {1.0: [25.0, 25.2, 24.9], 0.6: [24.8, 25.0, 24.9], 0.2: [21.0, 22.0, 21.5]}
-"""bc: above the baseline's mean beyond its interval at 1.0 and 0.6, not at 0.2."""
-IL = {1.0: [24.0, 26.0, 22.0], 0.6: [24.1, 24.3, 23.9], 0.2: [23.9, 24.2, 24.0]}
-"""il: never beyond its interval; at 0.2 it holds up best."""
+BASE = [24.0, 24.1, 23.9, 24.05]
+BC = {1.0: [25.0, 25.1, 24.9, 25.05], 0.6: [24.9, 25.0, 24.8, 24.95], 0.2: [21.0, 22.0, 21.5, 21.2]}
+"""bc: better than the baseline after Holm at 1.0 and 0.6, worse at 0.2."""
+IL = {1.0: [24.0, 26.0, 22.0, 24.5], 0.6: [24.1, 24.3, 23.9, 24.0], 0.2: [23.9, 24.2, 24.0, 24.1]}
+"""il: never better; at 0.2 it has the highest mean."""
 
 
 def _cell(method: str, seed: int, ret: float, agreement: float | None) -> dict:
@@ -39,23 +39,41 @@ def test_points_are_per_method_and_teacher_at_the_measured_agreement():
     curve = quality.points(_data())
     bc = {r["teacher"]: r for r in curve["bc"]}
     assert [r["measured"] for r in curve["bc"]] == [1.0, 0.63, 0.19]
-    assert bc["noisy:rules@0.20"]["env_return"] == pytest.approx(21.5)
+    assert bc["noisy:rules@0.20"]["env_return"] == pytest.approx(sum(BC[0.2]) / 4)
     assert bc["noisy:rules@0.20"]["half_width"] == pytest.approx(band_half_width(BC[0.2]))
-    assert bc["rules"]["norm"] == pytest.approx((sum(BC[1.0]) / 3 - 20.6) / 3.0)
+    assert bc["rules"]["norm"] == pytest.approx((sum(BC[1.0]) / 4 - 20.6) / 3.0)
     placed = [t for t in quality.teachers(_data()) if t["placed"]]
     assert [(t["teacher"], t["measured"], t["keys"]) for t in placed] == [("http:gemma-3-270m", 0.25, 104)]
 
 
 def test_the_answer_names_where_each_method_stops_helping():
     text = quality.answer(_data())
-    assert text.startswith("A method's 95% interval over seeds lies above the baseline's mean (24.00) at every "
-                           "agreement down to: bc from agreement 0.63 (il: at none)")
-    assert "at the lowest agreement (0.19) il holds up best (24.03" in text
+    assert text.startswith("Better than the baseline (Welch, Holm-corrected across the curve's 6 points) at every "
+                           "agreement from the teacher's own down to: bc down to agreement 0.63 (il: not even with "
+                           "the teacher itself)")
+    assert "at the lowest agreement every method has (0.19) il has the highest mean (24.05" in text
+    judged = quality.verdicts(_data())
+    assert judged[("bc", 0.2)].verdict == "worse" and judged[("bc", 0.6)].verdict == "better"
+    assert judged[("bc", 0.6)].family == 6
+
+
+def test_no_answer_while_seeds_are_missing_or_without_a_sweep():
+    data = _data()
+    data["cells"] = [c for c in data["cells"] if c["seed"] == 0]
+    assert quality.answer(data).startswith("The teacher-quality curve is pending (a point has 1 seed)")
+    data = _data()
+    data["run"]["protocol"] = {"name": "q", "seeds": [100, 101, 102, 103, 104]}
+    data["methods"] = [{"seeds": 4}]
+    assert "pending (4 of 5 declared seeds)" in quality.answer(data)
+    plain = _data()
+    plain["run"].pop("sweeps")
+    plain["cells"] = [c for c in plain["cells"] if c["setting"] is None]
+    assert quality.points(plain) == {} and quality.answer(plain) is None and quality.lines(plain, {}) == []
 
 
 def test_the_section_lists_the_teachers_rows_and_the_placed_teacher():
     lines = quality.lines(_data(), {"quality": "quality.png"})
-    assert "| bc | noisy:rules@0.60 | 0.63 (0.6) | 3 | 24.90 ± " in "\n".join(lines)
+    assert "| bc | noisy:rules@0.60 | 0.63 (0.6) | 4 | 24.91 ± " in "\n".join(lines)
     assert "| rules | 1.00 | 200 | 23.60 | 91.0 |" in lines
     assert "| noisy:rules@0.20 | 0.19 | 200 | 15.00 | 30.0 |" in lines
     assert "| http:gemma-3-270m | 0.25 | 104 | not trained on (placed by its agreement only) | — |" in lines
