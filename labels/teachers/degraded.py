@@ -16,9 +16,10 @@ Once a key's new choice ``c`` is drawn, every task of the source that the key ha
   source's top score, the action that had it gets ``c``'s old score, and the row keeps its values.
 - prefer: per preference, the source's verdicts with ``c``'s and the source choice's swapped.
 - suggest: the suggestions (texts) and their similarity row of a *donor*: a key of the same
-  captioner, with suggestions under the same prompt version, whose source choice is ``c`` (one of
-  them, by hash). The similarity is a function of the texts alone, so the pair stays consistent
-  and every text is one the store has embedded. A key with no donor for ``c`` gets no suggestions.
+  captioner, with suggestions under the same prompt version, whose source choice is ``c`` (the one
+  with the highest hash of (key, donor): rendezvous hashing, so more donors leave a key's donor be).
+  The similarity is a function of the texts alone, so the pair stays consistent and every text is
+  one the store has embedded. A key with no donor for ``c`` gets no suggestions.
 
 A kept key (``c`` = the source choice) keeps every row as it was.
 """
@@ -32,7 +33,7 @@ from labels.vocab import ACTION_NAMES, N_ACTIONS
 
 NOISY, BIASED = "noisy", "biased"
 KINDS = (NOISY, BIASED)
-DERIVATION = "degraded-1"
+DERIVATION = "degraded-2"
 """The version of these rules; recorded with every run that writes such a teacher."""
 DEFAULT_SEED = 0
 
@@ -91,11 +92,12 @@ def choose(kind: str, key: str, source_choice: int, agreement: float, seed: int 
 
 
 def pick_donor(key: str, donors: list[str], agreement: float, seed: int = DEFAULT_SEED) -> str | None:
-    """One of ``donors`` (sorted first) by hash of the key; None when there are none."""
+    """The donor with the highest hash of (key, donor) (rendezvous hashing: a new donor elsewhere leaves a key's
+    donor as it was, so a teacher brought up to date keeps its old keys' rows); None when there are none."""
     if not donors:
         return None
-    ordered = sorted(donors)
-    return ordered[_draw("donor", key, seed, agreement_text(agreement)) % len(ordered)]
+    a = agreement_text(agreement)
+    return max(sorted(donors), key=lambda d: _draw("donor", f"{key}\x1f{d}", seed, a))
 
 
 def top_action(values, prefer: int | None = None) -> int:

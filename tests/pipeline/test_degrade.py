@@ -224,3 +224,14 @@ def test_a_model_clones_the_noisy_teacher(labelled_copy):
     rules = retrain.load_labels(retrain.RetrainConfig(home=str(home), method="bc", env_id=FAST, policy_obs="scene"),
                                 retrain.Artifacts(str(home)))[0]
     assert table.digest != rules.digest
+
+
+def test_a_new_donor_leaves_every_other_keys_donor_as_it_was():
+    """Rendezvous hashing: bringing a teacher up to date (more donors) keeps its old keys' suggestions."""
+    donors = [f"d{i}" for i in range(20)]
+    keys = [f"k{i}" for i in range(200)]
+    before = {k: degraded.pick_donor(k, donors, 0.5) for k in keys}
+    after = {k: degraded.pick_donor(k, donors + ["d20"], 0.5) for k in keys}
+    moved = [k for k in keys if before[k] != after[k]]
+    assert all(after[k] == "d20" for k in moved) and len(moved) < 30  # ~1/21 of the keys take the new donor
+    assert len(set(before.values())) > 10 and degraded.pick_donor("k0", [], 0.5) is None
