@@ -83,11 +83,37 @@ def test_label_throughput_smoke(capsys):
                      rf"\d+ \({RATIO}x\)$", out, re.M)
 
 
-def test_envpool_speed_smoke(capsys):
-    _script("envpool_speed").main(["--smoke"])
+def test_envpool_speed_smoke(capsys, tmp_path):
+    from labels.vocab import PPO
+    from pipeline import defaults
+
+    out_file = tmp_path / "speed.json"
+    assert _script("envpool_speed").main(["--smoke", "--n-envs-grid", "1,4", "--out", str(out_file)]) == 0
     out = capsys.readouterr().out
     assert re.search(rf"^PPO training, highway-v0, 256 steps each, n_envs \d+ on EnvPool: ours on EnvPool / plain SB3 "
                      rf"on EnvPool {RATIO}x; ours on EnvPool / ours on the fast core \(n_envs \d+\) {RATIO}x$", out, re.M)
+    spread = rf"median of 1 rounds, range {RATIO}-{RATIO}"
+    for line in (rf"ours il on EnvPool / plain SB3 on EnvPool {RATIO}x \(target >= 0.9: (not )?met; {spread}\)",
+                 rf"ours il on EnvPool / ours on the fast core \(n_envs \d+\) {RATIO}x \(target >= 4.0: (not )?met; {spread}\)",
+                 rf"plain SB3 on EnvPool / plain SB3 on stock highway-v0 {RATIO}x \(16 steps on stock; "
+                 rf"target >= 100.0: (not )?met; {spread}\)",
+                 rf"ours on EnvPool, n_envs 1 / n_envs \d+ {RATIO}x \({spread}\)",
+                 rf"ours on EnvPool, n_envs 4 / n_envs \d+ {RATIO}x \({spread}\)",
+                 r"il: \d+ rules expert labels from .*, label hit rate \d+\.\d% \(median\)"):
+        assert re.search(f"^{line}$", out, re.M), line
+    result = json.loads(out_file.read_text())
+    assert result["config"]["smoke"] and result["config"]["rounds"] == 1 and result["config"]["cpu_count"] >= 1
+    assert {"envpool", "stable-baselines3", "torch"} <= set(result["config"]["versions"])
+    assert set(result["targets"]) == {"ours-il-envpool/sb3-envpool", "ours-il-envpool/ours-fast", "sb3-envpool/sb3-stock"}
+    assert all(set(t) == {"floor", "median", "met"} for t in result["targets"].values())
+    (only,) = result["rounds"]
+    grid = {1, 4, defaults.N_ENVS[PPO]}  # the default n_envs is always measured: the grid's reference
+    assert set(only["steps_per_s"]) == set(only["order"]) == {"sb3-envpool", "ours-il-envpool", "ours-fast", "sb3-stock",
+                                                              *(f"ours-envpool-n{n}" for n in grid)}
+    assert set(only["ratios"]) == set(result["medians"]["ratios"]) >= set(result["targets"])
+    assert set(result["medians"]["n_envs_vs_default"]) == {str(n) for n in grid}
+    assert only["n_envs_vs_default"][str(defaults.N_ENVS[PPO])] == 1.0
+    assert result["labels"]["expert_labels"] > 0 and only["il_label_hit_rate"] > 0  # il looked real labels up
 
 
 def test_envpool_fidelity_smoke(capsys, tmp_path):
