@@ -83,6 +83,7 @@ def test_label_throughput_smoke(capsys):
                      rf"\d+ \({RATIO}x\)$", out, re.M)
 
 
+@pytest.mark.slow  # ~45 s: nine tiny trainings and a labelled home (make test-slow; CI runs it)
 def test_envpool_speed_smoke(capsys, tmp_path):
     from labels.vocab import PPO
     from pipeline import defaults
