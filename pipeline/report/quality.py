@@ -97,7 +97,8 @@ def verdicts(data: dict) -> dict[tuple[str, float], stats.Comparison]:
     """(method, declared agreement) -> Welch against the baseline's seeds, Holm-corrected across every point of the
     curve (the protocol's test, over the curve's whole family)."""
     base = baseline_scores(data)
-    pairs = {(m, r["declared"]): (r["returns"], base) for m, rows in points(data).items() for r in rows}
+    pairs = {(m, r["declared"]): (r["returns"], base) for m, rows in points(data).items() for r in rows
+             if r["seeds"] >= 2}  # one seed has no spread to test
     if len(base) < 2 or not pairs:
         return {}
     keys = list(pairs)
@@ -164,7 +165,8 @@ def lines(data: dict, figures: dict[str, str]) -> list[str]:
     if not curve:
         return []
     base = baseline_return(data)
-    judged = verdicts(data)
+    waiting = pending(data)
+    judged = {} if waiting else verdicts(data)  # no verdict read before every seed is in
     protocol = (data.get("run") or {}).get("protocol")
     out = ["## How good must the teacher be?", "", answer(data) or "", ""]
     if "quality" in figures:
@@ -184,7 +186,7 @@ def lines(data: dict, figures: dict[str, str]) -> list[str]:
             norm = "—" if r["norm"] is None else f"{r['norm']:.2f}"
             measured = "—" if r["measured"] is None else f"{r['measured']:.2f}"
             c = judged.get((method, r["declared"]))
-            verdict = "—" if c is None else f"{c.verdict} ({p_text(c.adjusted_p)})"
+            verdict = waiting or ("—" if c is None else f"{c.verdict} ({p_text(c.adjusted_p)})")
             spread = "" if math.isnan(r["half_width"]) else f" ± {r['half_width']:.2f}"
             out.append(f"| {method} | {r['teacher']} | {measured} ({r['declared']:g}) | {r['seeds']} | "
                        f"{r['env_return']:.2f}{spread} | {norm} | {r['sr']:.1f} | {verdict} |")

@@ -79,3 +79,11 @@ def test_the_section_lists_the_teachers_rows_and_the_placed_teacher():
     assert "| http:gemma-3-270m | 0.25 | 104 | not trained on (placed by its agreement only) | — |" in lines
     assert quality.lines({"cells": [_cell("baseline", 0, 20.0, None)], "run": {}, "references": [],
                           "anchors": (None, None)}, {}) == []
+
+
+def test_a_pending_curve_shows_no_verdict_and_a_single_seed_point_is_not_tested():
+    data = _data()
+    data["cells"] = [c for c in data["cells"] if not (c["method"] == "bc" and c["value"] == 0.2 and c["seed"] > 0)]
+    assert ("bc", 0.2) not in quality.verdicts(data) and ("bc", 0.6) in quality.verdicts(data)
+    rows = [line for line in quality.lines(data, {}) if line.startswith("| bc | ")]
+    assert rows and all(line.endswith("| pending (a point has 1 seed) |") for line in rows)
