@@ -212,7 +212,7 @@ def figure(plt, data: dict):
         x = [r["x"] for r in rows]
         y = [r["env_return"] for r in rows]
         hw = [0.0 if math.isnan(r["half_width"]) else r["half_width"] for r in rows]
-        ax.plot(x, y, marker="o", color=colors[i % len(colors)], label=f"{method} ({rows[0]['seeds']} seeds)")
+        ax.plot(x, y, marker="o", color=colors[i % len(colors)], label=f"{method} ({min(r['seeds'] for r in rows)}+ seeds)")
         ax.fill_between(x, [a - b for a, b in zip(y, hw)], [a + b for a, b in zip(y, hw)],
                         color=colors[i % len(colors)], alpha=0.15)
     via = teacher_rows(data)
