@@ -25,6 +25,7 @@ from labels.vocab import (
     SUPPORTED_ENVS,
     TEST,
 )
+from labels.teachers import degraded
 from pipeline import methods
 from pipeline.infra.common import BadInput
 
@@ -40,18 +41,20 @@ the rules teacher via its labels."""
 
 FIELDS = {
     "": {"name": str, "description": str, "methods": list, "seeds": list, "env": str, "sim": str,
-         "policy_obs": str, "granularity": str, "teacher": str, "agreements": list, "placed": list, "budgets": dict,
+         "policy_obs": str, "granularity": str, "teacher": str, "agreements": list, "teacher_draws": str, "placed": list, "budgets": dict,
          "evaluation": dict, "statistics": dict},
     "budgets": {"timesteps": int, "rollout_episodes": int, "dagger_rounds": int, "dagger_episodes": int},
     "evaluation": {"seeds": str, "episodes": int, "curve_episodes": int, "curve_points": int, "planner_episodes": int},
     "statistics": {"metric": str, "correction": str, "alpha": float, "compare": list},
 }
 """Every field of a protocol file by table ("" is the top level) and its TOML type."""
-OPTIONAL = {"description": "", "granularity": DEFAULT_GRANULARITY, "teacher": "rules", "agreements": [], "placed": []}
+OPTIONAL = {"description": "", "granularity": DEFAULT_GRANULARITY, "teacher": "rules", "agreements": [],
+            "teacher_draws": degraded.ONE, "placed": []}
 """Fields a protocol may leave out, and their values then. ``agreements``: the teacher-quality sweep (each A
 trains every guided method on ``noisy:<teacher>@<A>`` too, pipeline/stages/experiment.py ``AGREEMENT``);
+``teacher_draws``: one noisy draw per A, or each training seed's own (labels/teachers/degraded.py ``DRAWS``);
 ``placed``: stored teachers (an LLM's committed labels) placed on that curve by their measured agreement only."""
-UNDIGESTED = ("file", "agreements", "placed")
+UNDIGESTED = ("file", "agreements", "teacher_draws", "placed")
 """Fields left out of the digest while at their default: a protocol from before they existed keeps its digest."""
 
 
@@ -69,6 +72,7 @@ class Protocol:
     granularity: str
     teacher: str
     agreements: tuple[float, ...]
+    teacher_draws: str
     placed: tuple[str, ...]
     timesteps: int
     rollout_episodes: int
@@ -87,7 +91,7 @@ class Protocol:
     def digest(self) -> str:
         """sha256 of the content (not the path): a protocol edited after its results means a new name."""
         content = {k: v for k, v in asdict(self).items()
-                   if k not in UNDIGESTED or (k != "file" and list(v) != OPTIONAL[k])}
+                   if k not in UNDIGESTED or (k != "file" and (list(v) if isinstance(v, tuple) else v) != OPTIONAL[k])}
         return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
 
     def identity(self) -> dict:
@@ -153,6 +157,10 @@ def _check(p: Protocol, stem: str) -> None:
     if not all(isinstance(t, str) and t for t in p.placed) or len(set(p.placed)) != len(p.placed) \
             or p.teacher in p.placed:
         raise _bad("placed", f"{list(p.placed)}: distinct names of stored teachers other than {p.teacher}")
+    if p.teacher_draws not in degraded.DRAWS:
+        raise _bad("teacher_draws", f"unknown {p.teacher_draws!r}; use one of {', '.join(degraded.DRAWS)}")
+    if p.teacher_draws != degraded.ONE and not p.agreements:
+        raise _bad("teacher_draws", "draws of what: declare agreements too")
     if p.placed and not p.agreements:
         raise _bad("placed", "a teacher is placed on the agreement curve: declare agreements too")
     for field in ("timesteps", "rollout_episodes", "dagger_rounds", "dagger_episodes", "eval_episodes",
@@ -194,6 +202,7 @@ def load(path: str | Path) -> Protocol:
                  granularity=raw.get("granularity", OPTIONAL["granularity"]), teacher=raw.get("teacher", "rules"),
                  agreements=tuple(float(a) if isinstance(a, int) and not isinstance(a, bool) else a
                                   for a in raw.get("agreements", [])),
+                 teacher_draws=raw.get("teacher_draws", OPTIONAL["teacher_draws"]),
                  placed=tuple(raw.get("placed", [])),
                  timesteps=b["timesteps"], rollout_episodes=b["rollout_episodes"], dagger_rounds=b["dagger_rounds"],
                  dagger_episodes=b["dagger_episodes"], eval_episodes=e["episodes"], curve_episodes=e["curve_episodes"],

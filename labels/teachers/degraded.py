@@ -36,6 +36,11 @@ KINDS = (NOISY, BIASED)
 DERIVATION = "degraded-2"
 """The version of these rules; recorded with every run that writes such a teacher."""
 DEFAULT_SEED = 0
+ONE, PER_SEED = "one", "per-seed"
+DRAWS = (ONE, PER_SEED)
+"""How a teacher-quality sweep draws its noisy teachers: one draw per agreement (hash seed 0) that every
+training seed trains on, or each training seed's own draw (hash seed = the training seed: ``+s<seed>``),
+so that a band over training seeds covers the teacher's draw too."""
 
 
 def check_agreement(agreement: float) -> float:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 
+from labels.teachers import degraded
 from pipeline import methods as registry
 from pipeline.report import stats
 from pipeline.report.collect import band_half_width, pending_text
@@ -173,9 +174,13 @@ def lines(data: dict, figures: dict[str, str]) -> list[str]:
         out += [f"![env return against teacher agreement]({figures['quality']})", ""]
     out += ["Agreement: the share of the training seeds' own states where the teacher's action is the teacher's "
             f"own ({(data.get('run') or {}).get('teacher', 'rules')}), measured (declared in brackets; a dash where "
-            "the run measured none). Each noisy teacher is one draw (the hash seed 0), shared by every training "
-            "seed: the band is over training seeds, each with its own rollout and labels, not over draws of the "
-            "teacher. Return: mean over training seeds ± the 95% t half-width, on "
+            "the run measured none). "
+            + ("Each training seed trains on a noisy teacher of its own draw (hash seed = the training seed), so "
+               "the band over training seeds covers the teacher's draw too. "
+               if (data.get("run") or {}).get("teacher_draws") == degraded.PER_SEED else
+               "Each noisy teacher is one draw (the hash seed 0), shared by every training seed: the band is over "
+               "training seeds, each with its own rollout and labels, not over draws of the teacher. ")
+            + "Return: mean over training seeds ± the 95% t half-width, on "
             + ("the protocol's held-out test episodes" if protocol else "the experiment's evaluation episodes")
             + ". Verdict: Welch against the baseline's seeds, Holm-corrected across the curve's points."
             + (f" Baseline PPO: {base[0]:.2f} ± {base[1]:.2f}." if base else ""), "",

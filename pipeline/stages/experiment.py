@@ -71,9 +71,15 @@ def swept_value(setting: str, training: dict) -> float:
     return float(cards.recorded(training, SWEEPABLE[setting][0]))
 
 
-def swept_teacher(cfg_teacher: str, agreement: float) -> str:
-    """The teacher an agreement sweep's point trains on."""
-    return degraded.teacher_name(degraded.NOISY, cfg_teacher, agreement)
+def swept_teacher(cfg_teacher: str, agreement: float, seed: int = degraded.DEFAULT_SEED) -> str:
+    """The teacher an agreement sweep's point trains on (``seed``: the draw's hash seed); with the default seed
+    also the name the report lists a point under."""
+    return degraded.teacher_name(degraded.NOISY, cfg_teacher, agreement, seed=seed)
+
+
+def draw_seed(draws: str, training_seed: int) -> int:
+    """The hash seed of a training seed's noisy teachers."""
+    return training_seed if draws == degraded.PER_SEED else degraded.DEFAULT_SEED
 
 
 def parse_sweep(text: str) -> tuple[str, list[float]]:
@@ -148,6 +154,9 @@ class ExperimentConfig:
     protocol: dict | None = None
     """The declared protocol this grid runs (name, file, digest); only a protocol may evaluate on the
     held-out test seeds or train on the protocol seeds (labels/vocab.py TEST, PROTOCOL_SEEDS)."""
+    teacher_draws: str = degraded.DRAWS[0]
+    """An agreement sweep's draws (labels/teachers/degraded.py ``DRAWS``): one per agreement, or one per
+    agreement and training seed."""
     teacher_quality: dict | None = None
     """An agreement sweep's teachers: declared and measured agreement with the teacher (the protocol measures
     it on its seeds' keys); recorded in the run row for the report's quality curve, part of no cell's identity."""
@@ -187,6 +196,8 @@ class ExperimentConfig:
         if "dagger" in self.methods and others and not self.own_data:
             raise BadInput(f"dagger labels the states of its own rounds, and those labels would reach {', '.join(others)}: "
                            "run dagger as an experiment of its own, in a copy of the home (docs/experiments.md)")
+        if self.teacher_draws not in degraded.DRAWS:
+            raise BadInput(f"unknown teacher draws {self.teacher_draws!r}; use {' or '.join(degraded.DRAWS)}")
         for value in self.sweeps.get(AGREEMENT, []):
             if not 0.0 <= value <= 1.0:
                 raise BadInput(f"bad sweep agreement={value:g}: an agreement is in [0, 1]")
@@ -240,9 +251,10 @@ def plan(cfg: ExperimentConfig) -> list[Cell]:
             for value in values:
                 if value == (1.0 if setting == AGREEMENT else getattr(base, field_name)):
                     continue  # the default cell already is this point
-                swept = {field_name: swept_teacher(cfg.teacher, value) if setting == AGREEMENT else value}
                 for seed in cfg.seeds:
                     name = f"{on}-s{seed}-{setting}={value:g}"
+                    swept = {field_name: swept_teacher(cfg.teacher, value, draw_seed(cfg.teacher_draws, seed))
+                             if setting == AGREEMENT else value}
                     rc = replace(base, method=method, algo=algo, seed=seed, name=f"exp/{cfg.name}/{name}",
                                  data_runs=frozenset() if method == "dagger" else None, **swept)
                     cells.append(Cell(name, on, seed, setting, value, rc))
@@ -531,6 +543,7 @@ def run_row(cfg: ExperimentConfig, cells: int, ran: int, references: dict) -> di
             **({"own_data": True} if cfg.own_data else {}),
             **({"protocol": cfg.protocol} if cfg.protocol else {}),
             **({"teacher_quality": cfg.teacher_quality} if cfg.teacher_quality else {}),
+            **({"teacher_draws": cfg.teacher_draws} if cfg.teacher_draws != degraded.DRAWS[0] else {}),
             **run_n_envs(cfg),
             "ran": ran, "references": references}
 

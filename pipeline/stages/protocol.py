@@ -33,7 +33,7 @@ from pipeline.infra.results_io import ResultsConfig, export
 from pipeline.protocols import Protocol, load
 from pipeline.records import Stage, Store
 from pipeline.stages import degrade, evaluate
-from pipeline.stages.experiment import AGREEMENT, ExperimentConfig, own_rollout, plan, swept_teacher
+from pipeline.stages.experiment import AGREEMENT, ExperimentConfig, draw_seed, own_rollout, plan, swept_teacher
 from pipeline.stages.experiment import run as run_experiment
 from pipeline.stages.label import LabelConfig
 from pipeline.stages.label import run as run_label
@@ -67,7 +67,8 @@ def experiment_config(p: Protocol, cfg: ProtocolRunConfig) -> ExperimentConfig:
                             teacher=p.teacher, granularity=p.granularity, sim=p.sim, jobs=cfg.jobs,
                             policy_obs=p.policy_obs, dagger_rounds=p.dagger_rounds, dagger_episodes=p.dagger_episodes,
                             backend=cfg.backend, ray_address=cfg.ray_address, own_data=True, protocol=p.identity(),
-                            sweeps={AGREEMENT: list(p.agreements)} if p.agreements else {})
+                            sweeps={AGREEMENT: list(p.agreements)} if p.agreements else {},
+                            teacher_draws=p.teacher_draws)
 
 
 NO_PROTOCOL = "(no protocol)"
@@ -155,9 +156,15 @@ def label_seeds(p: Protocol, home: str, log) -> None:
         raise BadInput("protocol: some labels are missing (teacher calls failed); run the protocol again to ask the rest")
 
 
+def draws(p: Protocol) -> dict[float, dict[int, str]]:
+    """The agreement sweep's noisy teachers: A -> training seed -> the teacher that seed trains on (one draw per A,
+    ``noisy:rules@0.80``, or each seed's own, ``noisy:rules@0.80+s100``: the protocol's ``teacher_draws``)."""
+    return {a: {s: swept_teacher(p.teacher, a, draw_seed(p.teacher_draws, s)) for s in p.seeds} for a in p.agreements}
+
+
 def derived_teachers(p: Protocol) -> list[str]:
-    """The noisy teachers of the protocol's agreement sweep (``noisy:rules@0.80``, ...)."""
-    return [swept_teacher(p.teacher, a) for a in p.agreements]
+    """Every noisy teacher of the protocol's agreement sweep, each once."""
+    return list(dict.fromkeys(t for by_seed in draws(p).values() for t in by_seed.values()))
 
 
 def derive_seed_teachers(p: Protocol, home: str, log) -> None:
@@ -191,36 +198,57 @@ def check_placed(p: Protocol, home: str) -> None:
 
 
 def teacher_quality(p: Protocol, base: evaluate.EvaluateConfig) -> dict:
-    """Per teacher of the curve: its declared agreement, the measured one with the protocol's teacher and on how
-    many keys: the seeds' own keys for the protocol's teacher and its noisy copies, every shared key for a
-    placed teacher (its committed labels)."""
+    """Per teacher of the curve (a noisy teacher under its one-draw name, ``swept_teacher(teacher, A)``): its
+    declared agreement, the measured one with the protocol's teacher and on how many keys. The teacher and its
+    noisy copies on each seed's own keys, each seed against the draw it trains on (``per_seed``; ``measured``:
+    their mean); a placed teacher on every key both labelled (its committed labels)."""
     art = Artifacts(base.home)
-    runs = trajectory_runs(art)
-    own = set().union(*(own_rollout(runs, p.name, s, art)["keys"] for s in p.seeds))
-    source = evaluate.teacher_labels(base, art, evaluate.TEACHER_PREFIX + p.teacher)[0]
-    out = {}
-    for teacher, declared in [(p.teacher, 1.0), *zip(derived_teachers(p), p.agreements), *((t, None) for t in p.placed)]:
+    source = seed_labels(p, base, evaluate.TEACHER_PREFIX + p.teacher)
+    out = {p.teacher: {"declared": 1.0, "measured": 1.0, "keys": len(set().union(*source.values())),
+                       "per_seed": {str(s): 1.0 for s in p.seeds}}}
+    for a, by_seed in draws(p).items():
+        per_seed = {}
+        for seed, teacher in by_seed.items():
+            labels = evaluate.teacher_labels(base, art, evaluate.TEACHER_PREFIX + teacher)[0]
+            keys = [k for k in source[seed] if k in labels]
+            if not keys:
+                raise BadInput(f"teacher {teacher!r} has no label on seed {seed}'s own keys")
+            per_seed[str(seed)] = sum(labels[k] == source[seed][k] for k in keys) / len(keys)
+        out[swept_teacher(p.teacher, a)] = {"declared": a, "measured": sum(per_seed.values()) / len(per_seed),
+                                            "keys": len(set().union(*source.values())), "per_seed": per_seed,
+                                            "draws": p.teacher_draws}
+    every = evaluate.teacher_labels(base, art, evaluate.TEACHER_PREFIX + p.teacher)[0]
+    for teacher in p.placed:
         labels = evaluate.teacher_labels(base, art, evaluate.TEACHER_PREFIX + teacher)[0]
-        keys = [k for k in labels if k in source and (teacher in p.placed or k in own)]
+        keys = [k for k in labels if k in every]
         if not keys:
-            raise BadInput(f"teacher {teacher!r} shares no labelled state with {p.teacher} on this protocol's keys")
-        out[teacher] = {"declared": declared, "measured": sum(labels[k] == source[k] for k in keys) / len(keys),
-                        "keys": len(keys), **({"placed": True} if teacher in p.placed else {})}
+            raise BadInput(f"teacher {teacher!r} shares no labelled state with {p.teacher}")
+        out[teacher] = {"declared": None, "measured": sum(labels[k] == every[k] for k in keys) / len(keys),
+                        "keys": len(keys), "placed": True}
     return out
 
 
-def seed_labels(p: Protocol, base: evaluate.EvaluateConfig, policy: str = evaluate.RULES_VIA_LABELS) -> dict[int, dict[str, int]]:
-    """Each seed's own labels of a teacher (``policy``: the rules via labels, or ``teacher:<name>``): its expert
-    actions (the prompt version the evaluate stage picks) for the keys the seed's rollout saw."""
+def seed_labels(p: Protocol, base: evaluate.EvaluateConfig, policy: str = evaluate.RULES_VIA_LABELS,
+                teacher_of: dict[int, str] | None = None) -> dict[int, dict[str, int]]:
+    """Each seed's own labels of a teacher (``policy``: the rules via labels, or ``teacher:<name>``; ``teacher_of``:
+    seed -> the teacher whose labels that seed reads instead): its expert actions (the prompt version the
+    evaluate stage picks) for the keys the seed's rollout saw."""
     art = Artifacts(base.home)
     runs = trajectory_runs(art)
-    expert = evaluate.teacher_labels(base, art, policy)[0]
+    loaded = {}
+
+    def expert_of(seed: int) -> dict[str, int]:
+        name = evaluate.TEACHER_PREFIX + teacher_of[seed] if teacher_of else policy
+        if name not in loaded:
+            loaded[name] = evaluate.teacher_labels(base, art, name)[0]
+        return loaded[name]
+
     out = {}
     for seed in p.seeds:
         own = own_rollout(runs, p.name, seed, art)
         if own is None:
             raise BadInput(f"seed {seed} of {p.name} has no complete rollout of its own")
-        out[seed] = {k: v for k, v in expert.items() if k in own["keys"]}
+        out[seed] = {k: v for k, v in expert_of(seed).items() if k in own["keys"]}
     return out
 
 
@@ -235,19 +263,20 @@ def reference_rows(p: Protocol, home: str):
             planner = replace(base, episodes=p.planner_episodes, policies=[evaluate.PLANNER_POLICY])
             ids |= evaluate.run_on(planner, backend, log)["run_ids"]
         ids[evaluate.RULES_VIA_LABELS] = per_seed_teacher(p, base, backend, log)
-        for teacher in derived_teachers(p):  # each noisy teacher via each seed's own labels: the curve's teacher line
-            policy = evaluate.TEACHER_PREFIX + teacher
-            ids[policy] = per_seed_teacher(p, base, backend, log, policy)
+        for a, by_seed in draws(p).items():  # each noisy teacher via each seed's own labels: the curve's teacher line
+            policy = evaluate.TEACHER_PREFIX + swept_teacher(p.teacher, a)
+            ids[policy] = per_seed_teacher(p, base, backend, log, policy, by_seed)
         return ids
 
     return run_references
 
 
-def per_seed_teacher(p: Protocol, base, backend, log, policy: str = evaluate.RULES_VIA_LABELS) -> list[str]:
-    """A teacher (the rules, or ``teacher:<name>``) via each seed's own labels (IDLE on a miss) on the test
-    episodes; one run id per seed."""
+def per_seed_teacher(p: Protocol, base, backend, log, policy: str = evaluate.RULES_VIA_LABELS,
+                     teacher_of: dict[int, str] | None = None) -> list[str]:
+    """A teacher (the rules, or ``teacher:<name>``; each seed's own draw of it where ``teacher_of`` names them) via
+    each seed's own labels (IDLE on a miss) on the test episodes, listed under ``policy``; one run id per seed."""
     art = Artifacts(base.home)
-    subsets = seed_labels(p, base, policy)
+    subsets = seed_labels(p, base, policy, teacher_of)
     ids = {seed: evaluate.eval_run_id(base, art, policy, expert=subset) for seed, subset in subsets.items()}
     with Store(art.store, read_only=True) as store:
         todo = [s for s in p.seeds if not store.has_evaluation(ids[s], policy, base.episodes)]

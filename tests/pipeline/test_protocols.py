@@ -93,7 +93,23 @@ def test_an_agreement_sweep_is_declared_and_checked(tmp_path):
                      "il-s100-agreement=0.2": "noisy:rules@0.20", "il-s101-agreement=0.2": "noisy:rules@0.20"}
 
 
+def test_per_seed_draws_give_each_training_seed_its_own_noisy_teacher(tmp_path):
+    from pipeline.stages.protocol import ProtocolRunConfig, derived_teachers, draws, experiment_config
+
+    one = load(write(tmp_path, VALID.replace('policy_obs = "scene"', 'policy_obs = "scene"\nagreements = [0.5]')))
+    p = load(write(tmp_path / "per", VALID.replace('policy_obs = "scene"', 'policy_obs = "scene"\nagreements = [0.5]\n'
+                                                                          'teacher_draws = "per-seed"')))
+    assert one.digest() != p.digest()  # the draws are part of what was declared
+    assert draws(p) == {0.5: {100: "noisy:rules@0.50+s100", 101: "noisy:rules@0.50+s101"}}
+    assert derived_teachers(one) == ["noisy:rules@0.50"]
+    cells = experiment.plan(experiment_config(p, ProtocolRunConfig(file=p.file, home=str(tmp_path / "h"))))
+    assert {c.name: c.retrain.teacher for c in cells if c.setting} == {"il-s100-agreement=0.5": "noisy:rules@0.50+s100",
+                                                                       "il-s101-agreement=0.5": "noisy:rules@0.50+s101"}
+
+
 @pytest.mark.parametrize("line, field", [
+    ('teacher_draws = "many"', "teacher_draws"),
+    ('teacher_draws = "per-seed"', "teacher_draws"),  # draws of no sweep
     ("agreements = [1.5]", "agreements"),
     ("agreements = [1.0]", "agreements"),  # the teacher itself: every protocol's default cells
     ("agreements = [0.5, 0.5]", "agreements"),
@@ -279,3 +295,33 @@ def test_a_partial_protocol_says_how_many_declared_seeds_are_done(tmp_path):
     assert "Partial: 1 of the 2" in " ".join(protocol_lines(data))
     data["methods"] = [{"seeds": 2}, {"seeds": 2}]
     assert "Partial" not in " ".join(protocol_lines(data))
+
+
+@pytest.mark.slow  # ~1 min: a whole tiny quality protocol
+def test_a_quality_protocol_with_per_seed_draws_runs_to_its_curve(tmp_path):
+    """Noisy teachers of each seed's own draw: each seed's cells (dagger's rounds included) train on its draw, the
+    run row measures each seed against its draw, the noisy teacher's reference row is over both seeds' draws, and
+    a second run trains and derives nothing new."""
+    from pipeline.report import quality
+    from pipeline.report.collect import collect_for
+    from pipeline.stages import protocol
+
+    text = VALID.replace('methods = ["baseline", "il"]', 'methods = ["baseline", "bc", "dagger"]').replace(
+        'policy_obs = "scene"', 'policy_obs = "scene"\nagreements = [0.5]\nteacher_draws = "per-seed"')
+    path = write(tmp_path, text)
+    cfg = protocol.ProtocolRunConfig(file=str(path), home=str(tmp_path / "home"), results=str(tmp_path / "results"), jobs=2)
+    protocol.run(cfg, log=lambda m: None)
+    home = Path(cfg.home)
+    teachers = dict(_rows(home, "SELECT cell, teacher FROM experiment_cells WHERE setting = 'agreement'"))
+    assert teachers == {"bc-s100-agreement=0.5": "noisy:rules@0.50+s100", "bc-s101-agreement=0.5": "noisy:rules@0.50+s101",
+                        "dagger-s100-agreement=0.5": "noisy:rules@0.50+s100",
+                        "dagger-s101-agreement=0.5": "noisy:rules@0.50+s101"}
+    config = json.loads(_rows(home, "SELECT config FROM runs WHERE stage = 'experiment' ORDER BY finished_at DESC LIMIT 1")[0][0])
+    q = config["teacher_quality"]["noisy:rules@0.50"]
+    assert set(q["per_seed"]) == {"100", "101"} and q["draws"] == "per-seed" and 0.0 < q["measured"] < 1.0
+    assert len(set(config["references"]["teacher:noisy:rules@0.50"])) == 2 and config["teacher_draws"] == "per-seed"
+    data = collect_for(str(home), "tiny")
+    assert [r["declared"] for r in quality.points(data)["bc"]] == [1.0, 0.5]
+    assert any("a noisy teacher of its own draw" in line for line in quality.lines(data, {}))
+    again = protocol.run(cfg, log=lambda m: None)
+    assert (again["ran"], again["trained"]) == (0, 0)
