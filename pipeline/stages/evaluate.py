@@ -419,8 +419,9 @@ def run_on(cfg: EvaluateConfig, backend, log=print) -> dict:
                       teacher_labels(cfg, art, p)[0] if follows_labels(p) else None)
                      for p in todo]
             fn = evaluate_shipped
-        else:
-            calls, fn = [(cfg, p, run_ids[p]) for p in todo], evaluate_policy
+        else:  # a teacher's labels are read here: a worker opening the store would race this process's writes
+            calls = [(cfg, p, run_ids[p], teacher_labels(cfg, art, p)[0] if follows_labels(p) else None) for p in todo]
+            fn = evaluate_policy
         with closing(backend.map_unordered(fn, calls)) as results:
             for rows in results:  # each policy as it finishes: a crash loses only the unfinished
                 with Store(art.store) as store:

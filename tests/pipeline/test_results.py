@@ -88,13 +88,21 @@ def test_an_llm_teachers_labels_travel_with_the_results_and_report_the_same(labe
     assert all(r.get("prompt") is None for r in moved["teacher_calls"])  # rebuilt from the version, not shipped
 
 
-def test_results_files_are_one_row_per_line_plain_json_and_small_enough_to_track():
+def test_results_files_are_one_row_per_line_plain_json_and_small_enough_to_track(tmp_path):
     """A grid's thousands of evaluation rows, indented, would pass the 2 MiB a tracked file may have."""
-    from pipeline.infra.results_io import results_bytes
+    from pipeline.infra.results_io import read_results, results_bytes
 
-    data = {"format": "llmppo-results-1", "evaluations": [{"b": 1, "a": [1, 2]}, {"a": None}], "runs": [], "x": {"k": 1}}
+    data = {"format": "llmppo-results-1", "evaluations": [{"b": 1, "a": [1, 2]}, {"a": None}],
+            "runs": [{"b": 1, "a": 2}], "x": {"k": 1}}
     text = results_bytes(data)
-    assert json.loads(text) == data
-    assert text.decode().splitlines()[2:4] == ['{"a":[1,2],"b":1},', '{"a":null}']
+    # the evaluations (thousands of rows) as columns and one value list per line; other tables a row dict per line
+    assert text.decode().splitlines()[1:7] == ['"evaluations": {"columns": ["a","b"], "rows": [', '[[1,2],1],',
+                                               '[null,null]', ']},', '"format": "llmppo-results-1",', '"runs": [']
+    path = tmp_path / "r.json"
+    path.write_bytes(text)
+    assert read_results(path) == data | {"evaluations": [{"a": [1, 2], "b": 1}, {"a": None, "b": None}]}
+    old = tmp_path / "old.json"  # a file from before the columnar form reads as it was written
+    old.write_text(json.dumps(data))
+    assert read_results(old) == data
     for path in sorted((Path(__file__).resolve().parents[2] / "results").glob("*.json")):
         assert path.stat().st_size <= 2 * 1024 * 1024, path.name
