@@ -112,6 +112,8 @@ def readme_section(reports: list[dict], readme_command: str, base: Path = Path("
                       f"[{rel}]({rel}).", ""]
             continue
         verdicts = ["#" + line if line.startswith("##") else line for line in tables.verdict_lines(r["data"])]
+        answer = quality.answer(r["data"])
+        verdicts += [f"**How good must the teacher be?** {answer}", ""] if answer else []
         table = "\n".join(headline(r["data"])[2:] + figure_lines(r["figures"], folder) + verdicts).strip()
         parts += [table, "",
                   f"The paper's Table 1 columns, SR against speed, learning curves, sample efficiency, sweeps, the "

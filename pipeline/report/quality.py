@@ -121,6 +121,18 @@ def helps_down_to(rows: list[dict], judged: dict[float, stats.Comparison]) -> fl
     return lowest
 
 
+def worse_up_to(rows: list[dict], judged: dict[float, stats.Comparison]) -> float | None:
+    """The highest agreement up to which the method is worse than the baseline (Holm-corrected) at every agreement
+    from the lowest up; None where it is not worse even at the lowest."""
+    highest = None
+    for r in sorted(rows, key=lambda r: r["x"]):
+        c = judged.get(r["declared"])
+        if c is None or c.verdict != stats.WORSE:
+            break
+        highest = r["x"]
+    return highest
+
+
 def pending(data: dict) -> str | None:
     """Why the curve has no answer yet: the protocol's seeds are not all done, or a point has fewer than 2 seeds."""
     waiting = pending_text(data)
@@ -150,6 +162,17 @@ def answer(data: dict) -> str | None:
     else:
         first = (f"No method is better than the baseline (Welch, Holm-corrected across the curve's {family} points), "
                  "not even with the teacher itself")
+    per_method = {m: {a: c for (mm, a), c in judged.items() if mm == m} for m in curve}
+    worse = {m: worse_up_to(rows, per_method[m]) for m, rows in curve.items()}
+    if any(v is not None for v in worse.values()):
+        first += "; worse than the baseline at every agreement up to: " + "; ".join(
+            f"{m} {v:.2f}" for m, v in worse.items() if v is not None)
+        spared = [m for m, v in worse.items() if v is None]
+        first += f" ({', '.join(spared)}: worse at none)" if spared else ""
+        for t in teachers(data):
+            hurt = [m for m, v in worse.items() if v is not None and t["placed"] and t["measured"] <= v]
+            if hurt:
+                first += f"; {t['teacher']}'s labels (measured agreement {t['measured']:.2f}) lie in that range for {', '.join(hurt)}"
     common = set.intersection(*({r["declared"] for r in rows} for rows in curve.values()))
     low = min(common)
     at_low = {m: next(r for r in rows if r["declared"] == low) for m, rows in curve.items()}

@@ -51,7 +51,12 @@ def test_the_answer_names_where_each_method_stops_helping():
     assert text.startswith("Better than the baseline (Welch, Holm-corrected across the curve's 6 points) at every "
                            "agreement from the teacher's own down to: bc down to agreement 0.63 (il: not even with "
                            "the teacher itself)")
+    assert "; worse than the baseline at every agreement up to: bc 0.19 (il: worse at none);" in text
+    assert "gemma" not in text  # its measured 0.25 lies above where bc is worse
     assert "at the lowest agreement every method has (0.19) il has the highest mean (24.05" in text
+    low = _data()
+    low["run"]["teacher_quality"]["http:gemma-3-270m"]["measured"] = 0.1
+    assert "http:gemma-3-270m's labels (measured agreement 0.10) lie in that range for bc;" in quality.answer(low)
     judged = quality.verdicts(_data())
     assert judged[("bc", 0.2)].verdict == "worse" and judged[("bc", 0.6)].verdict == "better"
     assert judged[("bc", 0.6)].family == 6
