@@ -99,11 +99,15 @@ def readme_section(reports: list[dict], readme_command: str, base: Path = Path("
     headline, SR against speed, and links to ``full_results`` and its report."""
     compact = full_results is not None
     parts = [README_BEGIN, ""] + ([] if compact else _commands_block(reports, readme_command))
-    for r in reports:
+    for i, r in enumerate(reports):
         rel, folder = _links(r, base)
+        answer = quality.answer(r["data"])
+        if compact and i > 0 and answer:  # a teacher-quality curve: its answer, the table is in its report
+            parts += [f"### How good must the teacher be? Experiment `{r['data']['experiment']}`", "",
+                      f"{answer} The curve, its table and the declared protocol: [{rel}]({rel}).", ""]
+            continue
         parts += [f"### Experiment `{r['data']['experiment']}`", "", *protocol_lines(r["data"])]
         if compact:
-            answer = quality.answer(r["data"])
             parts += [*compact_headline(r["data"]), "",
                       *([f"**How good must the teacher be?** {answer}", ""] if answer else []),
                       *figure_lines({"sr_speed": r["figures"]["sr_speed"]}, folder),
