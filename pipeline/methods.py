@@ -134,6 +134,9 @@ class Method:
     the expert labels on the stored trajectory steps: no env step, trainer/algos/bc.py), dagger (bc on the
     aggregate of labelling rounds with bc as the learner, run by the experiment stage) or kickstart (bc
     first, then PPO with a value warm-up and a decaying cross-entropy to the teacher, trainer/algos/kickstart.py)."""
+    rounds: bool = False
+    """Trained on the aggregate of its own labelling rounds (bc as the rounds' learner), which the experiment
+    stage runs before the cell (dagger; dagger+ppo kickstarts PPO from that DAgger policy)."""
 
     @property
     def parts(self) -> list[Term]:
@@ -211,9 +214,13 @@ METHODS: dict[str, Method] = {
         Method("ellm", "ELLM similarity reward", ("ellm",), "ELLM (Du et al. 2023), PRLL's baseline"),
         Method("bc", "behaviour cloning (bc)", ("clone",), "cross-entropy on the cached expert labels", learner="bc"),
         Method("dagger", "DAgger (bc on its own rounds)", ("clone",),
-               "bc on the rollout's and its own rounds' states, each round labelled (Ross et al. 2011)", learner="dagger"),
+               "bc on the rollout's and its own rounds' states, each round labelled (Ross et al. 2011)", learner="dagger",
+               rounds=True),
         Method("bc+ppo", "kickstarted PPO (bc+ppo)", ("clone", "kickstart"),
                "bc, then PPO with a decaying cross-entropy to the teacher (Schmitt et al. 2018)", learner="kickstart"),
+        Method("dagger+ppo", "DAgger then PPO (dagger+ppo)", ("clone", "kickstart"),
+               "bc+ppo started from DAgger: the clone of its own rounds' aggregate, then kickstarted PPO on those "
+               "labels", learner="kickstart", rounds=True),
     )
 }
 METHOD_NAMES = tuple(METHODS)

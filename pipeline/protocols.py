@@ -28,6 +28,7 @@ from labels.vocab import (
 from labels.teachers import degraded
 from pipeline import methods
 from pipeline.infra.common import BadInput
+from trainer.algos.hyperparams import EXTRACTORS
 
 METRICS = ("env_return",)
 """Primary metrics a protocol may declare: highway-env's own return (what tables rank by)."""
@@ -42,19 +43,25 @@ the rules teacher via its labels."""
 FIELDS = {
     "": {"name": str, "description": str, "methods": list, "seeds": list, "env": str, "sim": str,
          "policy_obs": str, "granularity": str, "teacher": str, "agreements": list, "teacher_draws": str, "placed": list, "budgets": dict,
-         "evaluation": dict, "statistics": dict},
+         "evaluation": dict, "statistics": dict, "settings": dict},
     "budgets": {"timesteps": int, "rollout_episodes": int, "dagger_rounds": int, "dagger_episodes": int},
     "evaluation": {"seeds": str, "episodes": int, "curve_episodes": int, "curve_points": int, "planner_episodes": int},
     "statistics": {"metric": str, "correction": str, "alpha": float, "compare": list},
 }
 """Every field of a protocol file by table ("" is the top level) and its TOML type."""
 OPTIONAL = {"description": "", "granularity": DEFAULT_GRANULARITY, "teacher": "rules", "agreements": [],
-            "teacher_draws": degraded.ONE, "placed": []}
+            "teacher_draws": degraded.ONE, "placed": [], "settings": {}}
 """Fields a protocol may leave out, and their values then. ``agreements``: the teacher-quality sweep (each A
 trains every guided method on ``noisy:<teacher>@<A>`` too, pipeline/stages/experiment.py ``AGREEMENT``);
 ``teacher_draws``: one noisy draw per A, or each training seed's own (labels/teachers/degraded.py ``DRAWS``);
-``placed``: stored teachers (an LLM's committed labels) placed on that curve by their measured agreement only."""
-UNDIGESTED = ("file", "agreements", "teacher_draws", "placed")
+``placed``: stored teachers (an LLM's committed labels) placed on that curve by their measured agreement only;
+``settings``: every cell's guidance weights (``methods.ALL_SETTINGS``) and PPO's ``extractor`` where not the
+defaults (pipeline/defaults.py), each part of the identity of the cells whose method uses it."""
+SETTINGS = (*methods.ALL_SETTINGS, "extractor")
+"""What a protocol's ``[settings]`` may set."""
+TEXT_SETTINGS = ("beta_schedule", "preference", "extractor")
+"""Those of them that are words; the others are numbers."""
+UNDIGESTED = ("file", "agreements", "teacher_draws", "placed", "settings")
 """Fields left out of the digest while at their default: a protocol from before they existed keeps its digest."""
 
 
@@ -86,12 +93,17 @@ class Protocol:
     correction: str
     alpha: float
     compare: tuple[str, ...]
+    settings: tuple[tuple[str, object], ...] = ()
+    """``[settings]`` as sorted (name, value) pairs (hashable, so the protocol stays frozen)."""
     file: str = ""
 
     def digest(self) -> str:
         """sha256 of the content (not the path): a protocol edited after its results means a new name."""
         content = {k: v for k, v in asdict(self).items()
                    if k not in UNDIGESTED or (k != "file" and (list(v) if isinstance(v, tuple) else v) != OPTIONAL[k])}
+        content.pop("settings", None)
+        if self.settings:
+            content["settings"] = dict(self.settings)
         return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
 
     def identity(self) -> dict:
@@ -179,6 +191,19 @@ def _check(p: Protocol, stem: str) -> None:
         raise _bad("statistics.compare", f"the report makes both comparisons, so declare both: {', '.join(COMPARISONS)}")
 
 
+def _settings(raw: dict) -> tuple[tuple[str, object], ...]:
+    for key, value in raw.items():
+        if key not in SETTINGS:
+            raise _bad(f"settings.{key}", f"unknown setting; use {', '.join(SETTINGS)}")
+        text = key in TEXT_SETTINGS
+        if (text and not isinstance(value, str)) or (not text and (isinstance(value, bool)
+                                                                   or not isinstance(value, (int, float)))):
+            raise _bad(f"settings.{key}", f"must be a {'string' if text else 'number'}, got {value!r}")
+    if raw.get("extractor", EXTRACTORS[0]) not in EXTRACTORS:
+        raise _bad("settings.extractor", f"unknown {raw['extractor']!r}; use one of {', '.join(EXTRACTORS)}")
+    return tuple(sorted((k, float(v) if isinstance(v, int) else v) for k, v in raw.items()))
+
+
 def load(path: str | Path) -> Protocol:
     """Parse and check a protocol file; BadInput names the first field that is wrong."""
     path = Path(path)
@@ -208,7 +233,7 @@ def load(path: str | Path) -> Protocol:
                  dagger_episodes=b["dagger_episodes"], eval_episodes=e["episodes"], curve_episodes=e["curve_episodes"],
                  curve_points=e["curve_points"], planner_episodes=e["planner_episodes"], metric=st["metric"],
                  correction=st["correction"], alpha=float(st["alpha"]), compare=tuple(st["compare"]),
-                 file=path.as_posix())
+                 settings=_settings(raw.get("settings", {})), file=path.as_posix())
     _check(p, path.stem)
     return p
 

@@ -157,6 +157,9 @@ class ExperimentConfig:
     teacher_draws: str = degraded.DRAWS[0]
     """An agreement sweep's draws (labels/teachers/degraded.py ``DRAWS``): one per agreement, or one per
     agreement and training seed."""
+    settings: dict = field(default_factory=dict)
+    """Every cell's guidance weights (``methods.ALL_SETTINGS``) and PPO's ``extractor`` where not the defaults (a
+    protocol's ``[settings]``); each is part of the identity of the cells whose method uses it."""
     teacher_quality: dict | None = None
     """An agreement sweep's teachers: declared and measured agreement with the teacher (the protocol measures
     it on its seeds' keys); recorded in the run row for the report's quality curve, part of no cell's identity."""
@@ -192,9 +195,10 @@ class ExperimentConfig:
             raise BadInput(f"unknown seed range {self.eval_seeds!r}; use {' or '.join(EVAL_RANGES)}")
         if self.curve_every < 0:
             raise BadInput("curve_every must be >= 0")
-        others = [m for m in self.methods if m != "dagger" and methods.get(m).uses_labels]
-        if "dagger" in self.methods and others and not self.own_data:
-            raise BadInput(f"dagger labels the states of its own rounds, and those labels would reach {', '.join(others)}: "
+        others = [m for m in self.methods if not methods.get(m).rounds and methods.get(m).uses_labels]
+        rounders = [m for m in self.methods if methods.get(m).rounds]
+        if rounders and others and not self.own_data:
+            raise BadInput(f"{rounders[0]} labels the states of its own rounds, and those labels would reach {', '.join(others)}: "
                            "run dagger as an experiment of its own, in a copy of the home (docs/experiments.md)")
         if self.teacher_draws not in degraded.DRAWS:
             raise BadInput(f"unknown teacher draws {self.teacher_draws!r}; use {' or '.join(degraded.DRAWS)}")
@@ -230,17 +234,27 @@ class Cell:
     retrain: RetrainConfig
 
 
+def with_settings(rc: RetrainConfig, settings: dict) -> RetrainConfig:
+    """``rc`` with these weights, and PPO's ``extractor`` among them, set."""
+    weights = {k: v for k, v in settings.items() if k != "extractor"}
+    rc = replace(rc, **weights)
+    if "extractor" in settings:
+        rc = replace(rc, ppo=replace(rc.ppo, extractor=settings["extractor"]))
+    return rc
+
+
 def plan(cfg: ExperimentConfig) -> list[Cell]:
     """Every cell of the grid, defaults first; a swept value equal to the default is that cell."""
     cells: list[Cell] = []
     base = RetrainConfig(home=cfg.home, env_id=cfg.env_id, timesteps=cfg.timesteps, max_steps=cfg.max_steps,
                          teacher=cfg.teacher, granularity=cfg.granularity, sim=cfg.sim, on_miss=cfg.on_miss,
                          policy_obs=cfg.policy_obs, n_envs=cfg.n_envs)
+    base = with_settings(base, cfg.settings)
     for method, algo in [(m, a) for a in cfg.algos for m in cfg.methods if a in cfg.algos_of(m)]:
         on = methods.model_name(method, algo)  # the cell's method column: the method on its backbone
         for seed in cfg.seeds:
             name = f"{on}-s{seed}"
-            data_runs = frozenset() if method == "dagger" else None  # prepare_dagger fills in its rounds' runs
+            data_runs = frozenset() if methods.get(method).rounds else None  # prepare_dagger fills in its rounds' runs
             cells.append(Cell(name, on, seed, None, None,
                               replace(base, method=method, algo=algo, seed=seed, name=f"exp/{cfg.name}/{name}",
                                       data_runs=data_runs)))
@@ -256,7 +270,7 @@ def plan(cfg: ExperimentConfig) -> list[Cell]:
                     swept = {field_name: swept_teacher(cfg.teacher, value, draw_seed(cfg.teacher_draws, seed))
                              if setting == AGREEMENT else value}
                     rc = replace(base, method=method, algo=algo, seed=seed, name=f"exp/{cfg.name}/{name}",
-                                 data_runs=frozenset() if method == "dagger" else None, **swept)
+                                 data_runs=frozenset() if methods.get(method).rounds else None, **swept)
                     cells.append(Cell(name, on, seed, setting, value, rc))
     for c in cells:
         c.retrain.validate()
@@ -272,7 +286,7 @@ def cell_config(cfg: ExperimentConfig, cell: Cell, labels_digest: str | None, da
         "curve": cfg.curve.to_dict(),
         "eval": {"episodes": cfg.eval_episodes, "max_steps": cfg.max_steps, "env_id": cfg.env_id}
         | ({"seeds": cfg.eval_seeds} if cfg.eval_seeds != "evaluation" else {}),
-    } | ({"dagger": {"rounds": cfg.dagger_rounds, "episodes": cfg.dagger_episodes}} if cell.method == "dagger" else {})
+    } | ({"dagger": {"rounds": cfg.dagger_rounds, "episodes": cfg.dagger_episodes}} if cell.retrain.spec.rounds else {})
 
 
 def _eval_config(cfg: ExperimentConfig, cell: Cell) -> EvaluateConfig:
@@ -431,7 +445,7 @@ def prepare_dagger(cfg: ExperimentConfig, cells: list[Cell], log) -> None:
     Resumable as rounds are: a recorded round with the same config is skipped.
     """
     for cell in cells:
-        if cell.method != "dagger":
+        if not cell.retrain.spec.rounds:
             continue
         base_run = own_data_run(cfg, cell, Artifacts(cfg.home))["run_id"] if cfg.own_data else None
         # the rounds roll out on the exact core whatever the cells train on: bc itself steps no env
@@ -544,6 +558,7 @@ def run_row(cfg: ExperimentConfig, cells: int, ran: int, references: dict) -> di
             **({"protocol": cfg.protocol} if cfg.protocol else {}),
             **({"teacher_quality": cfg.teacher_quality} if cfg.teacher_quality else {}),
             **({"teacher_draws": cfg.teacher_draws} if cfg.teacher_draws != degraded.DRAWS[0] else {}),
+            **({"settings": cfg.settings} if cfg.settings else {}),
             **run_n_envs(cfg),
             "ran": ran, "references": references}
 

@@ -68,7 +68,7 @@ def experiment_config(p: Protocol, cfg: ProtocolRunConfig) -> ExperimentConfig:
                             policy_obs=p.policy_obs, dagger_rounds=p.dagger_rounds, dagger_episodes=p.dagger_episodes,
                             backend=cfg.backend, ray_address=cfg.ray_address, own_data=True, protocol=p.identity(),
                             sweeps={AGREEMENT: list(p.agreements)} if p.agreements else {},
-                            teacher_draws=p.teacher_draws)
+                            teacher_draws=p.teacher_draws, settings=dict(p.settings))
 
 
 NO_PROTOCOL = "(no protocol)"

@@ -29,7 +29,7 @@ from labels.table import MISS_POLICIES, LabelTable
 from labels.teachers.gates import DEFAULT_GATE
 from labels.teachers.gates import passes as gate_passes
 from labels.teachers.preferences import resolve as resolve_preference
-from labels.vocab import CURVE, DEFAULT_GRANULARITY, exact_sim
+from labels.vocab import CURVE, DEFAULT_GRANULARITY, PPO as PPO_ALGO, exact_sim
 from pipeline import cards, defaults, methods
 from pipeline.infra.backends import die_with_parent
 from pipeline.infra.common import (
@@ -47,7 +47,7 @@ from pipeline.infra.common import (
 from pipeline.records import Stage, Store
 from pipeline.stages import cloning
 from trainer.algos.bc import BCConfig, clone
-from trainer.algos.hyperparams import DQNConfig, PPOConfig, SACConfig, per_env
+from trainer.algos.hyperparams import EXTRACTORS, MLP, DQNConfig, PPOConfig, SACConfig, per_env
 from trainer.algos.kickstart import ExpertLookup, KickstartPPO
 from trainer.algos.ppo import make_ppo, weights_sha256
 from trainer.algos.prll_ppo import SimilarityLookup
@@ -162,9 +162,10 @@ class RetrainConfig:
         for name in ("beta", "alpha", "shaping_gamma", "prll_alpha", "ellm_weight", "kick_lambda"):
             if getattr(self, name) < 0:
                 raise BadInput(f"{name} must be >= 0")
-        if self.spec.learner == "dagger" and self.data_runs is None:
-            raise BadInput("dagger is bc on its own labelling rounds: run it in `llmppo experiment -m dagger`, or as "
-                           "`llmppo rounds -m bc` (the series' last round is the DAgger policy)")
+        if self.spec.rounds and self.data_runs is None:
+            raise BadInput(f"{self.method} trains on its own labelling rounds: run it in `llmppo experiment -m "
+                           f"{self.method}`" + (", or as `llmppo rounds -m bc` (the series' last round is the DAgger "
+                                                "policy)" if self.spec.clones else ""))
         if not 0 <= self.kick_warmup < 1:
             raise BadInput(f"kick_warmup is a share of the budget in [0, 1), got {self.kick_warmup}")
         if not 0 <= self.sigma <= 1:
@@ -179,6 +180,10 @@ class RetrainConfig:
             raise BadInput(f"ellm_threshold is a cosine in [-1, 1), got {self.ellm_threshold}")
         if not 0 <= self.kick_final <= 1:
             raise BadInput("kick_final must be in [0, 1]")
+        if self.ppo.extractor not in EXTRACTORS:
+            raise BadInput(f"unknown extractor {self.ppo.extractor!r}; use one of {', '.join(EXTRACTORS)}")
+        if self.ppo.extractor != MLP and self.algo != PPO_ALGO:
+            raise BadInput(f"the {self.ppo.extractor} extractor is PPO's; {self.algo} trains the MLP only")
         if self.on_miss not in MISS_POLICIES:
             raise BadInput(f"unknown miss policy {self.on_miss!r}; use one of {', '.join(MISS_POLICIES)}")
         try:

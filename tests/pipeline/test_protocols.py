@@ -68,8 +68,8 @@ def test_a_valid_protocol_loads_with_its_digest(tmp_path):
 @pytest.mark.parametrize("path", COMMITTED, ids=lambda p: p.stem)
 def test_committed_protocols_load(path):
     p = load(path)
-    # what issue 39 asks of a headline protocol; issue 40's quality curve asks 5 seeds per cell
-    assert len(p.seeds) >= (5 if p.agreements else 10) and p.eval_episodes >= 50
+    # what issue 39 asks of the headline protocol; issue 40's curve and attempts above the teacher ask 5 per cell
+    assert len(p.seeds) >= (10 if p.name == "heldout-transfer" else 5) and p.eval_episodes >= 50
 
 
 def test_fields_added_later_leave_a_protocols_digest_as_it_was():

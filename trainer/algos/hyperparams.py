@@ -11,12 +11,20 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 
 
+MLP, ATTENTION = "mlp", "attention"
+EXTRACTORS = (MLP, ATTENTION)
+"""PPO's features extractors (``PPOConfig.extractor``): SB3's flatten-then-MLP, or ego attention over the vehicles."""
+
+
 class _Recorded:
-    """What a card records of a config: its fields, the network as a list (JSON has no tuples)."""
+    """What a card records of a config: its fields, the network as a list (JSON has no tuples); PPO's
+    extractor only when not the MLP, so the models from before it existed stay valid."""
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["net_arch"] = list(self.net_arch)
+        if d.get("extractor") == MLP:
+            del d["extractor"]
         return d
 
 
@@ -34,6 +42,9 @@ class PPOConfig(_Recorded):
     gae_lambda: float = 0.95
     ent_coef: float = 0.0
     net_arch: tuple[int, ...] = (256, 256)
+    extractor: str = MLP
+    """Features extractor under the ``net_arch`` heads: mlp (SB3's flatten) or attention (ego attention over the
+    vehicles, highway-env's transformer example: trainer/algos/attention.py)."""
 
 
 @dataclass(frozen=True)

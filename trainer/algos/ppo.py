@@ -8,6 +8,7 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecEnv
 
+from trainer.algos.attention import policy_kwargs
 from trainer.algos.hyperparams import PPOConfig
 
 
@@ -27,7 +28,7 @@ def make_ppo(env: VecEnv, seed: int, config: PPOConfig | None = None, verbose: i
         gamma=config.gamma,
         gae_lambda=config.gae_lambda,
         ent_coef=config.ent_coef,
-        policy_kwargs={"net_arch": list(config.net_arch)},
+        policy_kwargs=policy_kwargs(config.extractor, config.net_arch),
         seed=seed,
         device="cpu",
         verbose=verbose,
