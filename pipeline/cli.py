@@ -15,6 +15,7 @@ import json
 import os
 import sys
 import traceback
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -46,6 +47,7 @@ from pipeline.infra.llm_server import DEFAULT_PORT as LLM_PORT
 from pipeline.infra.llm_server import DEFAULT_PROMPTS as LLM_PROMPTS
 from pipeline.infra.llm_server import LlmServerConfig, LlmServerError
 from pipeline.methods import ALGOS, DEFAULT_ALGO, METHOD_NAMES
+from trainer.algos.hyperparams import EXTRACTORS
 from pipeline.stages import degrade, shuffle
 
 try:  # Typer 0.29 vendors click as typer._click; earlier ones use the installed click
@@ -229,6 +231,7 @@ def retrain(
     on_miss: OnMiss = MISS_POLICIES[0],
     policy_obs: PolicyObs = DEFAULT_POLICY_OBS,
     n_envs: NEnvs = None,
+    extractor: Annotated[str, typer.Option("--extractor", help=f"PPO's features extractor under its heads: {' | '.join(EXTRACTORS)} (ego attention over the vehicles, highway-env's transformer example). Recorded in the model's identity when not mlp.")] = EXTRACTORS[0],
 ) -> None:
     """Train PPO (or DQN, SAC: --algo) with guidance looked up in the label store; the teacher is never called."""
     from pipeline.stages.retrain import RetrainConfig, run  # here: it imports torch (--help stays fast)
@@ -242,6 +245,7 @@ def retrain(
                         ellm_weight=ellm_weight, ellm_threshold=ellm_threshold, algo=algo, granularity=granularity, name=name, force=force, sim=sim,
                         on_miss=on_miss, policy_obs=policy_obs, kick_lambda=kick_lambda, kick_final=kick_final,
                         kick_warmup=kick_warmup, n_envs=n_envs)
+    cfg.ppo = replace(cfg.ppo, extractor=extractor)
     run(cfg, methods=methods, jobs=jobs, log=err)
 
 

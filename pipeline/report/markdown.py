@@ -17,7 +17,7 @@ from pathlib import Path
 from pipeline import defaults
 from pipeline.infra.common import Artifacts, BadInput, atomic_write_text
 from pipeline.records import Store
-from pipeline.report import quality, tables
+from pipeline.report import attempts, quality, tables
 from pipeline.report.collect import collect
 from pipeline.report.commands import experiment_commands
 from pipeline.report.figures import write_figures
@@ -124,6 +124,8 @@ def readme_section(reports: list[dict], readme_command: str, base: Path = Path("
                   f"PRLL ablation and the teacher cost: [{rel}]({rel}).", ""]
         parts += ["#" + line if line.startswith("##") else line  # one level below the report's
                   for line in llm_lines(r["data"].get("llm") or [], sql=False)]
+    if not compact:
+        parts += attempts.lines([r["data"] for r in reports], heading="###")
     return "\n".join(parts + [README_END])
 
 

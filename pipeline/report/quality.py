@@ -109,28 +109,28 @@ def verdicts(data: dict) -> dict[tuple[str, float], stats.Comparison]:
                                 len(keys)) for k, p, q in zip(keys, ps, adjusted)}
 
 
+def _run_of(rows: list[dict], judged: dict[float, stats.Comparison], verdict: str, downward: bool) -> float | None:
+    """The last agreement of the unbroken run of ``verdict`` points, walking down from the highest agreement
+    (``downward``) or up from the lowest; None where the first point already has another verdict."""
+    last = None
+    for r in sorted(rows, key=lambda r: -r["x"] if downward else r["x"]):
+        c = judged.get(r["declared"])
+        if c is None or c.verdict != verdict:
+            break
+        last = r["x"]
+    return last
+
+
 def helps_down_to(rows: list[dict], judged: dict[float, stats.Comparison]) -> float | None:
     """The lowest agreement down to which the method is better than the baseline (Holm-corrected) at every
     agreement from the teacher's own down; None where it is not better even with the teacher itself."""
-    lowest = None
-    for r in sorted(rows, key=lambda r: -r["x"]):
-        c = judged.get(r["declared"])
-        if c is None or c.verdict != stats.BETTER:
-            break
-        lowest = r["x"]
-    return lowest
+    return _run_of(rows, judged, stats.BETTER, downward=True)
 
 
 def worse_up_to(rows: list[dict], judged: dict[float, stats.Comparison]) -> float | None:
     """The highest agreement up to which the method is worse than the baseline (Holm-corrected) at every agreement
     from the lowest up; None where it is not worse even at the lowest."""
-    highest = None
-    for r in sorted(rows, key=lambda r: r["x"]):
-        c = judged.get(r["declared"])
-        if c is None or c.verdict != stats.WORSE:
-            break
-        highest = r["x"]
-    return highest
+    return _run_of(rows, judged, stats.WORSE, downward=False)
 
 
 def pending(data: dict) -> str | None:

@@ -199,7 +199,7 @@ class ExperimentConfig:
         rounders = [m for m in self.methods if methods.get(m).rounds]
         if rounders and others and not self.own_data:
             raise BadInput(f"{rounders[0]} labels the states of its own rounds, and those labels would reach {', '.join(others)}: "
-                           "run dagger as an experiment of its own, in a copy of the home (docs/experiments.md)")
+                           f"run {' and '.join(rounders)} as an experiment of its own, in a copy of the home (docs/experiments.md)")
         if self.teacher_draws not in degraded.DRAWS:
             raise BadInput(f"unknown teacher draws {self.teacher_draws!r}; use {' or '.join(degraded.DRAWS)}")
         for value in self.sweeps.get(AGREEMENT, []):

@@ -295,6 +295,7 @@ def run(cfg: ProtocolRunConfig, log=print) -> dict:
     p = load(cfg.file)
     ecfg = experiment_config(p, cfg)
     ecfg.validate()
+    plan(ecfg)  # every cell's settings checked before anything runs
     check_unchanged(p, cfg)
     check_placed(p, cfg.home)
     log(f"protocol {p.name} ({p.file}, digest {p.digest()[:12]}): {len(p.methods)} methods x {len(p.seeds)} seeds, "

@@ -450,6 +450,7 @@ def test_experiment_commands_list_every_run_that_added_cells():
     assert experiment_commands([]) == []
 
 
+@pytest.mark.slow  # a grid of 3 cells with curves and its report (~12 s): make test-slow; quality.py and degrade have unit tests
 def test_an_agreement_sweep_trains_each_point_on_its_noisy_teacher_and_reports_the_curve(labelled_copy, tmp_path):
     """``--sweep agreement=0.5``: the experiment derives noisy:rules@0.50 itself, the swept cell trains on it (its
     own labels digest, not the rules' table of the same method and keys), and the report draws the quality curve."""

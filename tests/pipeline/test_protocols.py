@@ -325,3 +325,43 @@ def test_a_quality_protocol_with_per_seed_draws_runs_to_its_curve(tmp_path):
     assert any("a noisy teacher of its own draw" in line for line in quality.lines(data, {}))
     again = protocol.run(cfg, log=lambda m: None)
     assert (again["ran"], again["trained"]) == (0, 0)
+
+
+def with_settings(text: str) -> str:
+    return VALID.replace('policy_obs = "scene"', f'policy_obs = "scene"\n\n[settings]\n{text}\n')
+
+
+def test_settings_are_every_cells_and_part_of_the_digest(tmp_path):
+    from pipeline.stages.protocol import experiment_config
+
+    plain = load(write(tmp_path, VALID))
+    p = load(write(tmp_path, with_settings('beta = 0.5\nextractor = "attention"')))
+    assert p.settings == (("beta", 0.5), ("extractor", "attention")) and p.digest() != plain.digest()
+    cells = experiment.plan(experiment_config(p, ProtocolRunConfig(file=p.file, home=str(tmp_path / "h"))))
+    assert {(c.method, c.retrain.beta, c.retrain.ppo.extractor) for c in cells} == {("baseline", 0.5, "attention"),
+                                                                                  ("il", 0.5, "attention")}
+    # a setting is part of the identity of the cells whose method uses it only; the extractor of every PPO cell
+    ids = {c.method: c.retrain.training_config() for c in cells}
+    assert "beta" not in ids["baseline"] and ids["il"]["beta"] == 0.5
+    assert ids["baseline"]["ppo"]["extractor"] == ids["il"]["ppo"]["extractor"] == "attention"
+
+
+@pytest.mark.parametrize("line, field", [
+    ("colour = 1", "settings.colour"),
+    ('beta = "high"', "settings.beta"),
+    ("extractor = 1", "settings.extractor"),
+    ('extractor = "cnn"', "settings.extractor"),
+    ("kick_final = true", "settings.kick_final"),
+])
+def test_bad_settings_are_named(tmp_path, line, field):
+    with pytest.raises(BadInput, match=rf"^protocol field {re.escape(field)}:"):
+        load(write(tmp_path, with_settings(line)))
+
+
+def test_a_setting_out_of_range_exits_2_and_writes_nothing(tmp_path):
+    home = tmp_path / "home"
+    path = write(tmp_path, with_settings("beta_final = 2.0"))
+    result = llmppo(home, "experiment", "--protocol", str(path), "--results", str(tmp_path / "results"))
+    assert result.exit_code == 2, result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and "beta_final must be in [0, 1]" in result.stderr
+    assert not home.exists() and not (tmp_path / "results").exists()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from collections import Counter
 
 import numpy as np
@@ -218,13 +219,18 @@ TINY = dict(env_id=FAST, timesteps=256, curve_every=128, curve_episodes=2, eval_
 
 
 def test_dagger_cells_run_their_rounds_and_clone_the_aggregate(labelled_copy):
+    """dagger clones its rounds' aggregate; dagger+ppo, in the same grid, shares those rounds and starts PPO from the
+    same clone."""
     from pipeline.stages import experiment
 
     home = labelled_copy
-    cfg = experiment.ExperimentConfig(home=str(home), name="tr", methods=["dagger"], seeds=[0], jobs=1,
+    cfg = experiment.ExperimentConfig(home=str(home), name="tr", methods=["dagger", "dagger+ppo"], seeds=[0], jobs=1,
                                       dagger_rounds=1, dagger_episodes=3, **TINY)
     experiment.run(cfg, log=lambda m: None)
     card = json.loads((home / "models" / "exp" / "tr" / "dagger-s0.json").read_text())
+    kicked = json.loads((home / "models" / "exp" / "tr" / "dagger+ppo-s0.json").read_text())
+    assert kicked["data_runs"] == card["data_runs"] and kicked["bc"] == card["bc"]
+    assert kicked["env_steps"]["training"] == TINY["timesteps"] and kicked["training"]["kick_lambda"] > 0
     rounds = q(home, "SELECT round, new_keys, teacher_calls FROM rounds WHERE series = 'tr-dagger-s0'")
     assert [r[0] for r in rounds] == [1] and rounds[0][2] == rounds[0][1] > 0  # rules: one expert call per new key
     # the cell cloned the rollout's steps and its round's: every step of both runs with a label
@@ -235,10 +241,13 @@ def test_dagger_cells_run_their_rounds_and_clone_the_aggregate(labelled_copy):
     assert card["env_steps"]["training"] == 0 and card["env_steps"]["rollouts"] > 0
     (cells,) = q(home, "SELECT count(*) FROM experiment_cells WHERE experiment = 'tr' AND method = 'dagger'")
     assert cells == (1,)
-    with pytest.raises(BadInput, match="dagger labels the states of its own rounds"):
-        experiment.ExperimentConfig(home=str(home), methods=["dagger", "il"], **TINY).validate()
-    with pytest.raises(BadInput, match="dagger is bc on its own labelling rounds"):
-        retrain.RetrainConfig(method="dagger").validate()
+    (series,) = q(home, "SELECT count(DISTINCT series) FROM rounds WHERE series LIKE 'tr-%'")
+    assert series == (1,)
+    for rounder in ("dagger", "dagger+ppo"):
+        with pytest.raises(BadInput, match=re.escape(f"{rounder} labels the states of its own rounds")):
+            experiment.ExperimentConfig(home=str(home), methods=[rounder, "il"], **TINY).validate()
+        with pytest.raises(BadInput, match=re.escape(f"{rounder} trains on its own labelling rounds")):
+            retrain.RetrainConfig(method=rounder).validate()
 
 
 @pytest.mark.slow  # two grids of two PPO cells with curves (~11 s): make test-slow
