@@ -265,11 +265,18 @@ def model_algo(art: Artifacts, policy: str) -> str:
     return model_training(art, policy).get("algo", methods.DEFAULT_ALGO)
 
 
-def policy_env(cfg: EvaluateConfig, policy: str, agent=None):
-    """The evaluation env of ``policy``: its backbone's actions and the observation it was trained on.
+_ENVS: dict[tuple, list] = {}
+"""Evaluation envs of this process by their ``make_env`` arguments. Every episode starts from ``reset(seed)``, so a
+policy evaluated after another (in ``llmppo evaluate``, or the next cell's in a pool worker) reuses its envs instead
+of building, and so resetting, 50 new ones."""
+
+
+def policy_env_args(cfg: EvaluateConfig, policy: str) -> tuple:
+    """The ``make_env`` arguments of ``policy``'s evaluation env: its backbone's actions and the observation it was
+    trained on.
 
     A scene model sees the caption's slots of its own granularity; on a road that captions
-    otherwise (another lane count), or when the model's input does not fit the env's, BadInput names both.
+    otherwise (another lane count), BadInput names both.
     """
     art = Artifacts(cfg.home)
     training = model_training(art, policy)
@@ -280,14 +287,39 @@ def policy_env(cfg: EvaluateConfig, policy: str, agent=None):
         here = policy_captioner(cfg.env_id, granularity).version
         raise BadInput(f"model {policy} sees the scene observation captioned {trained}, but {cfg.env_id} "
                        f"captions {here}: evaluate it on {training['env_id']}")
-    env = make_env(cfg.env_id, cfg.max_steps, sim=cfg.sim, actions=actions, policy_obs=policy_obs,
-                   granularity=granularity)
+    return cfg.env_id, cfg.max_steps, cfg.sim, actions, policy_obs, granularity
+
+
+def _check_fits(policy: str, agent, env, policy_obs: str, env_id: str) -> None:
     space = getattr(agent, "observation_space", None)
     if space is not None and tuple(space.shape) != tuple(env.observation_space.shape):
-        env.close()
         raise BadInput(f"model {policy} takes observations of shape {tuple(space.shape)}, but its recorded policy "
-                       f"observation {policy_obs!r} on {cfg.env_id} gives {tuple(env.observation_space.shape)}")
+                       f"observation {policy_obs!r} on {env_id} gives {tuple(env.observation_space.shape)}")
+
+
+def policy_env(cfg: EvaluateConfig, policy: str, agent=None):
+    """A new evaluation env of ``policy`` (``policy_env_args``); BadInput when the model's input does not fit it."""
+    env_id, max_steps, sim, actions, policy_obs, granularity = policy_env_args(cfg, policy)
+    env = make_env(env_id, max_steps, sim=sim, actions=actions, policy_obs=policy_obs, granularity=granularity)
+    try:
+        _check_fits(policy, agent, env, policy_obs, env_id)
+    except BadInput:
+        env.close()
+        raise
     return env
+
+
+def policy_envs(cfg: EvaluateConfig, policy: str, agent, n: int) -> list:
+    """``n`` evaluation envs of ``policy``, this process's (``_ENVS``) where it has them."""
+    env_id, max_steps, sim, actions, policy_obs, granularity = args = policy_env_args(cfg, policy)
+    pool = _ENVS.setdefault(args, [])
+    if not pool:
+        pool.append(policy_env(cfg, policy, agent))
+    _check_fits(policy, agent, pool[0], policy_obs, env_id)
+    while len(pool) < n:
+        pool.append(make_env(env_id, max_steps, sim=sim, actions=actions, policy_obs=policy_obs,
+                             granularity=granularity))
+    return pool[:n]
 
 
 def evaluate_policy(cfg: EvaluateConfig, policy: str, run_id: str, expert: dict[str, int] | None = None) -> list[dict]:
@@ -299,11 +331,8 @@ def evaluate_policy(cfg: EvaluateConfig, policy: str, run_id: str, expert: dict[
 
     torch.set_num_threads(1)
     agent = make_agent(cfg, policy, expert)
-    envs = [policy_env(cfg, policy, agent)]
-    envs += [policy_env(cfg, policy, agent) for _ in range(batch_size(cfg.episodes) - 1)]
+    envs = policy_envs(cfg, policy, agent, batch_size(cfg.episodes))
     results = run_episodes(envs, agent, [cfg.seeds.seed(i) for i in range(cfg.episodes)])
-    for env in envs:
-        env.close()
     return [{"run_id": run_id, "policy": policy, "env_id": cfg.env_id, "max_steps": cfg.max_steps} | r.row()
             | dict(zip(ACTION_COUNT_COLUMNS, r.action_counts))
             for r in results]

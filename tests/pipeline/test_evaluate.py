@@ -52,3 +52,15 @@ def test_retrain_refuses_labels_of_another_captioner(labelled_copy):
     # another env's lanes are another captioner too
     result = llmppo(labelled_copy, "retrain", "-m", "il", "--timesteps", "64", "--env", "highway-v0")
     assert result.exit_code == 2 and "cap2-coarse-4lanes" in result.stderr
+
+
+def test_a_policy_on_envs_another_policy_used_drives_as_on_new_ones(labelled_copy, monkeypatch):
+    """Evaluation envs are kept per process (``_ENVS``): every episode starts from reset(seed), so reuse changes no row."""
+    cfg = evaluate.EvaluateConfig(home=str(labelled_copy), env_id=ENV, episodes=3)
+    monkeypatch.setattr(evaluate, "_ENVS", {})
+    fresh = evaluate.evaluate_policy(cfg, "baseline", "r")
+    ((key, envs),) = evaluate._ENVS.items()
+    elsewhere = evaluate.evaluate_policy(evaluate.replace(cfg, seed_range="validation"), "baseline", "r")
+    assert [r["seed"] for r in elsewhere] != [r["seed"] for r in fresh]  # the same envs, driven on other roads
+    assert evaluate.evaluate_policy(cfg, "baseline", "r") == fresh
+    assert evaluate._ENVS == {key: envs} and len(envs) == 3
