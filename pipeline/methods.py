@@ -131,9 +131,9 @@ class Method:
     """Where it comes from."""
     learner: str = "rl"
     """How the model is trained: rl (the backbone on the env, with the terms), bc (behaviour cloning of
-    the expert labels on the stored trajectory steps: no env step, trainer/algos/bc.py), dagger (bc on the
-    aggregate of labelling rounds with bc as the learner, run by the experiment stage) or kickstart (bc
-    first, then PPO with a value warm-up and a decaying cross-entropy to the teacher, trainer/algos/kickstart.py)."""
+    the expert labels on the stored trajectory steps: no env step, trainer/algos/bc.py) or kickstart (bc
+    first, then PPO with a value warm-up and a decaying cross-entropy to the teacher, trainer/algos/kickstart.py);
+    ``rounds`` says which steps the cloning reads."""
     rounds: bool = False
     """Trained on the aggregate of its own labelling rounds (bc as the rounds' learner), which the experiment
     stage runs before the cell (dagger; dagger+ppo kickstarts PPO from that DAgger policy)."""
@@ -171,7 +171,7 @@ class Method:
     @property
     def clones(self) -> bool:
         """Trained by behaviour cloning alone (no env step in training)."""
-        return self.learner in ("bc", "dagger")
+        return self.learner == "bc"
 
     def check_algo(self, algo: str) -> None:
         """BadInput unless every term of the method is defined on this backbone."""
@@ -214,7 +214,7 @@ METHODS: dict[str, Method] = {
         Method("ellm", "ELLM similarity reward", ("ellm",), "ELLM (Du et al. 2023), PRLL's baseline"),
         Method("bc", "behaviour cloning (bc)", ("clone",), "cross-entropy on the cached expert labels", learner="bc"),
         Method("dagger", "DAgger (bc on its own rounds)", ("clone",),
-               "bc on the rollout's and its own rounds' states, each round labelled (Ross et al. 2011)", learner="dagger",
+               "bc on the rollout's and its own rounds' states, each round labelled (Ross et al. 2011)", learner="bc",
                rounds=True),
         Method("bc+ppo", "kickstarted PPO (bc+ppo)", ("clone", "kickstart"),
                "bc, then PPO with a decaying cross-entropy to the teacher (Schmitt et al. 2018)", learner="kickstart"),

@@ -34,9 +34,9 @@ def rows(datas: list[dict]) -> list[dict]:
         comparison = data.get("teacher_comparison")
         pending = pending_text(data)
         guided = {m: v for m, v in data["seed_scores"].items() if plain_of(m) not in (None, m) and len(v) >= 2}
-        base = next((v for m, v in data["seed_scores"].items() if plain_of(m) == m), None)
         for method, scores in sorted(guided.items(), key=lambda kv: -sum(kv[1]) / len(kv[1])):
             mean, hw = sum(scores) / len(scores), band_half_width(scores)
+            base = data["seed_scores"].get(plain_of(method))  # its own backbone's baseline
             best = comparison is not None and comparison.method == method
             out.append({"experiment": data["experiment"], "method": method, "setup": settings_text(run),
                         "seeds": len(scores), "mean": mean, "half_width": hw, "low": mean - hw,
@@ -72,14 +72,19 @@ def lines(datas: list[dict], heading: str = "##") -> list[str]:
         out.append(f"| `{r['experiment']}` | {registry.display(r['method'])} | {r['setup']} | {r['seeds']} | "
                    f"{r['mean']:.2f} ± {r['half_width']:.2f} | {r['low']:.2f} | {_num(r['baseline'])} | "
                    f"{r['via_labels']:.2f} | {_num(r['every_state'])} | {above} | {p} |")
+    text = summary(found)
+    return out + (["", text] if text else []) + [""]
+
+
+def summary(found: list[dict]) -> str | None:
+    """One sentence: how many finished attempts cleared the bar, and the one with the highest low end."""
     done = [r for r in found if not r["pending"]]
+    if not done:
+        return None
     above = [r for r in done if r["above"]]
-    if done:
-        best = max(done, key=lambda r: r["low"])
-        out += ["", f"{len(above)} of {len(done)} finished attempts are above the teacher via labels beyond their "
-                    f"interval. The highest low end: {registry.display(best['method'])} in `{best['experiment']}` "
-                    f"({best['setup']}), {best['mean']:.2f} ± {best['half_width']:.2f} against "
-                    f"{best['via_labels']:.2f} via labels"
-                    + (f" and {best['every_state']:.2f} on every state" if best["every_state"] is not None else "")
-                    + "."]
-    return out + [""]
+    best = max(done, key=lambda r: r["low"])
+    return (f"{len(above)} of {len(done)} finished attempts are above the teacher via labels beyond their "
+            f"interval. The highest low end: {registry.display(best['method'])} in `{best['experiment']}` "
+            f"({best['setup']}), {best['mean']:.2f} ± {best['half_width']:.2f} against "
+            f"{best['via_labels']:.2f} via labels"
+            + (f" and {best['every_state']:.2f} on every state" if best["every_state"] is not None else "") + ".")

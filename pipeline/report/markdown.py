@@ -96,7 +96,9 @@ def readme_section(reports: list[dict], readme_command: str, base: Path = Path("
 
     In full: the commands behind them, then per experiment its headline, its figures, a link to its report and
     its LLM section. Compact (with ``full_results``, a path relative to ``base``): per experiment the compact
-    headline, SR against speed, and links to ``full_results`` and its report."""
+    headline, SR against speed, and links to ``full_results`` and its report, except, after the first, a
+    teacher-quality curve (its answer) and a protocol with attempts above the teacher (one line on every attempt,
+    the table in ``full_results``)."""
     compact = full_results is not None
     parts = [README_BEGIN, ""] + ([] if compact else _commands_block(reports, readme_command))
     for i, r in enumerate(reports):
@@ -105,6 +107,8 @@ def readme_section(reports: list[dict], readme_command: str, base: Path = Path("
         if compact and i > 0 and answer:  # a teacher-quality curve: its answer, the table is in its report
             parts += [f"### How good must the teacher be? Experiment `{r['data']['experiment']}`", "",
                       f"{answer} The curve, its table and the declared protocol: [{rel}]({rel}).", ""]
+            continue
+        if compact and i > 0 and attempts.rows([r["data"]]):  # an attempt above the teacher: in the attempts line
             continue
         parts += [f"### Experiment `{r['data']['experiment']}`", "", *protocol_lines(r["data"])]
         if compact:
@@ -124,8 +128,12 @@ def readme_section(reports: list[dict], readme_command: str, base: Path = Path("
                   f"PRLL ablation and the teacher cost: [{rel}]({rel}).", ""]
         parts += ["#" + line if line.startswith("##") else line  # one level below the report's
                   for line in llm_lines(r["data"].get("llm") or [], sql=False)]
+    tried = attempts.rows([r["data"] for r in reports])
     if not compact:
         parts += attempts.lines([r["data"] for r in reports], heading="###")
+    elif len(tried) >= 2 and attempts.summary(tried):
+        parts += [f"**Above the teacher, every attempt:** {attempts.summary(tried)} "
+                  f"The table: [{full_results}]({full_results}#above-the-teacher-every-attempt).", ""]
     return "\n".join(parts + [README_END])
 
 

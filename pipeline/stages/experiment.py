@@ -54,7 +54,7 @@ from pipeline.stages.evaluate import EvaluateConfig, eval_run_id, evaluate_polic
 from pipeline.stages.retrain import CurveSpec, RetrainConfig, load_labels, train
 from pipeline.stages.rounds import RoundsConfig, config_id_of, runs_before, trajectory_runs
 from pipeline.stages.rounds import run as run_rounds
-from trainer.algos.hyperparams import PPOConfig
+from trainer.algos.hyperparams import MLP, PPOConfig
 from trainer.envs.factory import DEFAULT_ENV, DEFAULT_POLICY_OBS, DEFAULT_SIM, EPISODE_STEPS
 
 AGREEMENT = "agreement"
@@ -200,6 +200,9 @@ class ExperimentConfig:
         if rounders and others and not self.own_data:
             raise BadInput(f"{rounders[0]} labels the states of its own rounds, and those labels would reach {', '.join(others)}: "
                            f"run {' and '.join(rounders)} as an experiment of its own, in a copy of the home (docs/experiments.md)")
+        if rounders and self.settings.get("extractor", MLP) != MLP:
+            raise BadInput(f"{rounders[0]}'s labelling rounds clone with the MLP: the {self.settings['extractor']} "
+                           "extractor would clone their aggregate with another policy than the one that gathered it")
         if self.teacher_draws not in degraded.DRAWS:
             raise BadInput(f"unknown teacher draws {self.teacher_draws!r}; use {' or '.join(degraded.DRAWS)}")
         for value in self.sweeps.get(AGREEMENT, []):
@@ -449,7 +452,9 @@ def prepare_dagger(cfg: ExperimentConfig, cells: list[Cell], log) -> None:
             continue
         base_run = own_data_run(cfg, cell, Artifacts(cfg.home))["run_id"] if cfg.own_data else None
         # the rounds roll out on the exact core whatever the cells train on: bc itself steps no env
-        point = "" if cell.setting is None else f"-{cell.setting}{cell.value:g}".replace(".", "p")
+        # the rounds' learner is bc under the cell's teacher: only an agreement point (another teacher) has rounds
+        # of its own; a kickstart weight swept on dagger+ppo shares its seed's
+        point = "" if cell.setting != AGREEMENT else f"-{cell.setting}{cell.value:g}".replace(".", "p")
         rc = RoundsConfig(home=cfg.home, rounds=cfg.dagger_rounds, method="bc", env_id=cfg.env_id, timesteps=cfg.timesteps,
                           seed=cell.seed, max_steps=cfg.max_steps, episodes=cfg.dagger_episodes,
                           teacher=cell.retrain.teacher, granularity=cfg.granularity, sim=exact_sim(cfg.sim),

@@ -129,6 +129,7 @@ def identity_config(cfg: RolloutConfig) -> dict:
     """The settings that make a rollout what it is: not where it is stored, not which simulator (the rows are
     the exact core's; a baseline trained on EnvPool has other weights, which the run id hashes)."""
     d = {k: v for k, v in to_jsonable(cfg).items() if k not in ("sim", "policy_obs", "n_envs", "data_seed")} | {"home": None}
+    d["ppo"] = cfg.ppo.to_dict()  # what a card records of it: an MLP's extractor left out, as before the setting
     if cfg.data_seed is not None:  # runs from before the setting keep their ids
         d["data_seed"] = cfg.data_seed
     return d | policy_obs_identity(cfg.policy_obs, cfg.granularity) | cards.omit_unrecorded({"n_envs": cfg.n_envs})

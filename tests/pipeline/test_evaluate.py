@@ -2,6 +2,7 @@
 
 import pytest
 
+from labels.vocab import VALIDATION
 from pipeline.infra.common import BadInput
 from pipeline.records import Store
 from pipeline.stages import evaluate
@@ -61,6 +62,6 @@ def test_a_policy_on_envs_another_policy_used_drives_as_on_new_ones(labelled_cop
     fresh = evaluate.evaluate_policy(cfg, "baseline", "r")
     ((key, envs),) = evaluate._ENVS.items()
     elsewhere = evaluate.evaluate_policy(evaluate.replace(cfg, seed_range="validation"), "baseline", "r")
-    assert [r["seed"] for r in elsewhere] != [r["seed"] for r in fresh]  # the same envs, driven on other roads
+    assert [r["seed"] for r in elsewhere] == [VALIDATION.seed(i) for i in range(3)]  # the same envs, other roads
     assert evaluate.evaluate_policy(cfg, "baseline", "r") == fresh
     assert evaluate._ENVS == {key: envs} and len(envs) == 3

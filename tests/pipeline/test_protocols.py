@@ -365,3 +365,13 @@ def test_a_setting_out_of_range_exits_2_and_writes_nothing(tmp_path):
     assert result.exit_code == 2, result.stderr
     assert len(result.stderr.strip().splitlines()) == 1 and "beta_final must be in [0, 1]" in result.stderr
     assert not home.exists() and not (tmp_path / "results").exists()
+
+
+def test_dagger_with_the_attention_extractor_is_refused(tmp_path):
+    """dagger's rounds clone with the MLP: their aggregate cloned by another policy would not be DAgger."""
+    from pipeline.stages.protocol import experiment_config
+
+    text = with_settings('extractor = "attention"').replace('["baseline", "il"]', '["baseline", "dagger+ppo"]')
+    p = load(write(tmp_path, text))
+    with pytest.raises(BadInput, match="dagger\\+ppo's labelling rounds clone with the MLP"):
+        experiment_config(p, ProtocolRunConfig(file=p.file, home=str(tmp_path / "h"))).validate()

@@ -55,10 +55,18 @@ def test_an_absent_vehicle_is_not_attended_to():
     assert not th.allclose(net(obs), net(present), atol=1e-4)
 
 
-def test_ppo_trains_saves_and_loads_with_attention(tmp_path):
+def test_the_kinematics_observation_is_read_as_its_rows():
+    th.manual_seed(0)
+    net = EgoAttentionExtractor(gym.spaces.Box(-1, 1, (5, 5), np.float32))
+    obs = observations()[:, :KINEMATICS_SIZE]
+    assert net.features_dim == 64 and th.equal(net(obs.reshape(-1, 5, 5)), net(obs))
+
+
+@pytest.mark.parametrize("policy_obs", ["scene", "kinematics"])
+def test_ppo_trains_saves_and_loads_with_attention(tmp_path, policy_obs):
     from stable_baselines3 import PPO
 
-    venv = make_vec_env("highway-fast-v0", seed=0, policy_obs="scene")
+    venv = make_vec_env("highway-fast-v0", seed=0, policy_obs=policy_obs)
     model = make_ppo(venv, seed=0, config=PPOConfig(n_steps=32, batch_size=16, n_epochs=1, extractor="attention"))
     assert isinstance(model.policy.features_extractor, EgoAttentionExtractor)
     model.learn(64)

@@ -14,6 +14,7 @@ a ``scene`` observation's caption slots after it are concatenated to the attende
 from __future__ import annotations
 
 import gymnasium as gym
+import numpy as np
 import torch as th
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
@@ -26,7 +27,7 @@ class EgoAttentionExtractor(BaseFeaturesExtractor):
     """obs (B, 25 [+ slots]) -> (B, feature_size [+ slots]): the ego's attention over the observed vehicles."""
 
     def __init__(self, observation_space: gym.spaces.Box, feature_size: int = 64, heads: int = 2) -> None:
-        size = int(observation_space.shape[0])
+        size = int(np.prod(observation_space.shape))  # kinematics: (5, 5); scene: (25 + slots,)
         if size < KINEMATICS_SIZE or feature_size % heads:
             raise ValueError(f"ego attention needs the {KINEMATICS_SIZE}-float Kinematics head and heads dividing "
                              f"feature_size; got an observation of {size} floats, {feature_size}/{heads}")
@@ -42,6 +43,7 @@ class EgoAttentionExtractor(BaseFeaturesExtractor):
         self.combine = nn.Linear(feature_size, feature_size, bias=False)
 
     def forward(self, obs: th.Tensor) -> th.Tensor:
+        obs = obs.flatten(1)
         rows = obs[:, :KINEMATICS_SIZE].reshape(-1, self.vehicles, self.features)
         batch = rows.shape[0]
         absent = rows[:, :, 0] < 0.5  # the presence feature; the ego (row 0) is always present
