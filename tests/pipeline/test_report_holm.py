@@ -248,3 +248,21 @@ def test_the_protocol_is_named_in_the_report_and_the_readme_section(tmp_path):
         [report], "llmppo report --readme docs/results.md", tmp_path)
     plain = report | {"data": data | {"run": {"eval_seeds": "test"}}}
     assert "Protocol" not in markdown.readme_section([plain], "x", tmp_path, full_results="d.md")
+
+
+def test_a_second_protocol_is_one_line_on_every_attempt_in_the_readme_and_a_table_in_full(tmp_path):
+    protocol = {"name": "transfer", "file": "protocols/transfer.toml", "sha256": "ab" * 32}
+    first, second = _data(protocol), _data(protocol | {"name": "long"})
+    second = second | {"experiment": "long", "run": second["run"] | {"timesteps": 200000}}
+    reports = [{"data": d, "figures": {"sr_speed": "sr_vs_speed.png"}, "commands": [],
+                "path": tmp_path / "reports" / name / "report.md"} for d, name in ((first, ""), (second, "long"))]
+    compact = markdown.readme_section(reports, "x", tmp_path, full_results="docs/results.md")
+    assert "### Experiment `transfer`" in compact and "### Experiment `long`" not in compact
+    assert ("**Above the teacher, every attempt:** 0 of 6 finished attempts are above the teacher via labels beyond "
+            "their interval." in compact and "(docs/results.md#above-the-teacher-every-attempt)" in compact)
+    full = markdown.readme_section(reports, "x", tmp_path)
+    assert "### Experiment `long`" in full and "\n### Above the teacher: every attempt\n" in full
+    assert "| `long` | PPO + imitation (il) | 200k steps | 4 |" in full
+    # an experiment that is no attempt keeps its compact section
+    plain = reports[1] | {"data": second | {"run": {"eval_seeds": "test"}}}
+    assert "### Experiment `long`" in markdown.readme_section([reports[0], plain], "x", tmp_path, full_results="d.md")
