@@ -14,6 +14,15 @@ from pipeline.report.collect import band_half_width, derive, pending_text, plain
 from pipeline.report.tables import p_text
 from pipeline.stages.evaluate import RULES_POLICY, norm_top
 
+TIE = 1e-6
+"""Returns closer than this are one driving (seed scores are rounded to 9 decimals, reference rows are not): a
+student that copies its teacher on every state (dagger) ties with it, it is not above it."""
+
+
+def beyond(low: float, reference: float | None) -> bool:
+    """``low`` is above ``reference`` by more than rounding."""
+    return reference is not None and low - reference > TIE
+
 
 def settings_text(run: dict) -> str:
     """The budget and the declared settings of an experiment's run, in a few words."""
@@ -43,7 +52,7 @@ def rows(datas: list[dict]) -> list[dict]:
                         "baseline": sum(base) / len(base) if base else None,
                         "via_labels": refs[top]["env_return"],
                         "every_state": refs[RULES_POLICY]["env_return"] if RULES_POLICY in refs else None,
-                        "above": mean - hw > refs[top]["env_return"],
+                        "above": beyond(mean - hw, refs[top]["env_return"]),
                         "adjusted_p": comparison.adjusted_p if best else None,
                         "verdict": comparison.verdict if best else None, "pending": pending})
     return out
@@ -82,9 +91,11 @@ def summary(found: list[dict]) -> str | None:
     if not done:
         return None
     above = [r for r in done if r["above"]]
+    every = [r for r in above if beyond(r["low"], r["every_state"])]
     best = max(done, key=lambda r: r["low"])
     return (f"{len(above)} of {len(done)} finished attempts are above the teacher via labels beyond their "
-            f"interval. The highest low end: {registry.display(best['method'])} in `{best['experiment']}` "
+            f"interval, {len(every)} of them also above the rules teacher on every state (which misses no state). "
+            f"The highest low end: {registry.display(best['method'])} in `{best['experiment']}` "
             f"({best['setup']}), {best['mean']:.2f} ± {best['half_width']:.2f} against "
             f"{best['via_labels']:.2f} via labels"
             + (f" and {best['every_state']:.2f} on every state" if best["every_state"] is not None else "") + ".")

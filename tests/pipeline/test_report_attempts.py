@@ -44,7 +44,8 @@ def test_the_section_says_how_many_cleared_the_bar_and_which_reached_highest():
     text = "\n".join(attempts.lines([LONG, ATTN], heading="###"))
     assert text.startswith("### Above the teacher: every attempt")
     assert "| `long` | kickstarted PPO (bc+ppo) | 200k steps, kick_final 0 | 5 | 25.00 ± " in text
-    assert "1 of 3 finished attempts are above the teacher via labels beyond their interval" in text
+    assert ("1 of 3 finished attempts are above the teacher via labels beyond their interval, 1 of them also above "
+            "the rules teacher on every state") in text
     assert "The highest low end: kickstarted PPO (bc+ppo) in `long` (200k steps, kick_final 0)" in text
 
 
@@ -56,3 +57,12 @@ def test_unfinished_and_unprotocolled_experiments():
     free = _data("free", {"baseline": [24.0] * 5, "bc": [25.0, 25.1, 24.9, 25.0, 25.0]}, via=23.6, protocol=False)
     assert attempts.rows([free]) == []  # not on held-out test episodes: no attempt
     assert attempts.lines([free, ATTN]) == []  # one attempt is no comparison of attempts
+
+
+def test_a_student_that_copies_its_teacher_ties_with_it():
+    """dagger drives as the rules on every state: its rounded seed scores differ from the row in the 10th decimal."""
+    every = 24.674974119814543
+    copy = _data("copy", {"baseline": [24.0, 24.2, 23.8, 24.1, 23.9], "dagger": [round(every, 9)] * 5}, via=23.6,
+                 every=every)
+    (row,) = attempts.rows([copy])
+    assert row["above"] and "0 of them also above the rules teacher on every state" in attempts.summary([row])

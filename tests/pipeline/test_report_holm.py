@@ -259,7 +259,7 @@ def test_a_second_protocol_is_one_line_on_every_attempt_in_the_readme_and_a_tabl
     compact = markdown.readme_section(reports, "x", tmp_path, full_results="docs/results.md")
     assert "### Experiment `transfer`" in compact and "### Experiment `long`" not in compact
     assert ("**Above the teacher, every attempt:** 0 of 6 finished attempts are above the teacher via labels beyond "
-            "their interval." in compact and "(docs/results.md#above-the-teacher-every-attempt)" in compact)
+            "their interval, 0 of them also above the rules teacher on every state" in compact and "(docs/results.md#above-the-teacher-every-attempt)" in compact)
     full = markdown.readme_section(reports, "x", tmp_path)
     assert "### Experiment `long`" in full and "\n### Above the teacher: every attempt\n" in full
     assert "| `long` | PPO + imitation (il) | 200k steps | 4 |" in full
