@@ -90,6 +90,12 @@ def env_wait_s(default: float = 0.0) -> float:
     return seconds
 
 
+def stage_wait_s() -> float:
+    """How long a stage's own open of the store waits: ``LLMPPO_STORE_WAIT`` when set (``waiting`` sets it
+    too), else ``STAGE_WAIT_S``; so a user who asks an hour-long experiment to wait longer is heard."""
+    return env_wait_s(STAGE_WAIT_S)
+
+
 @contextmanager
 def waiting(seconds: float = STAGE_WAIT_S, log: Callable[[str], None] | None = None) -> Iterator[float]:
     """Inside it, every open that names no wait of its own waits up to ``seconds`` for another process's

@@ -11,7 +11,7 @@ renamed into place when complete), so it is trained again. Cells run ``jobs`` at
 in worker processes, or as Ray tasks on a cluster (pipeline/infra/backends.py); either way only
 this process writes to the store (one transaction per cell), and the numbers are the same.
 Experiments started together on one home take turns at the store: every open waits while another
-process holds it (labels/store/connection.py ``waiting``), for ``STAGE_WAIT_S`` at most.
+process holds it (labels/store/connection.py ``waiting``), for ``STAGE_WAIT_S`` at most (``LLMPPO_STORE_WAIT`` when set).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from labels.store.connection import STAGE_WAIT_S, waiting
+from labels.store.connection import STAGE_WAIT_S, stage_wait_s, waiting
 from labels.table import MISS_POLICIES
 from labels.teachers import degraded
 from labels.vocab import DEFAULT_GRANULARITY, EVAL_RANGES, EXACT_SIMS, PROTOCOL_ONLY_RANGES, PROTOCOL_SEEDS, exact_sim
@@ -619,7 +619,7 @@ class CellRecorder:
             backends.unpack(art.home, result.pop("files"))
         # waits while another process (another experiment, `llmppo sql`) holds the store: a reader that
         # peeks at it meanwhile must not make an hour-long experiment lose a finished cell
-        with Store(art.store, wait_s=STAGE_WAIT_S, log=self.log) as store:
+        with Store(art.store, wait_s=stage_wait_s(), log=self.log) as store:
             store.record_cell(cell_row(cfg, cell, card, result["eval_run_id"], self.wanted[cell.name]),
                               card["learning_curve"]["points"], result["evaluations"])
         self.trained += result["trained"]
@@ -660,7 +660,7 @@ def run_cells(cfg: ExperimentConfig, art: Artifacts, todo: list[Cell], labels: d
 def record_experiment(cfg: ExperimentConfig, art: Artifacts, cells: list[Cell], todo: list[Cell], wanted: dict,
                       references: dict, started: float, log) -> None:
     """The experiment's ``runs`` row."""
-    with Store(art.store, wait_s=STAGE_WAIT_S, log=log) as store:
+    with Store(art.store, wait_s=stage_wait_s(), log=log) as store:
         store.record_run(f"{Stage.EXPERIMENT}-" + config_hash({"name": cfg.name, "cells": wanted}), Stage.EXPERIMENT,
                          run_row(cfg, len(cells), len(todo), references),
                          datetime.fromtimestamp(started, timezone.utc), "ok", 0)

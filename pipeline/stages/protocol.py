@@ -25,7 +25,7 @@ from contextlib import closing
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from labels.store.connection import STAGE_WAIT_S, waiting
+from labels.store.connection import STAGE_WAIT_S, stage_wait_s, waiting
 from labels.vocab import PPO, TEST, exact_sim
 from pipeline import defaults, methods
 from pipeline.infra.common import Artifacts, BadInput
@@ -285,7 +285,7 @@ def per_seed_teacher(p: Protocol, base, backend, log, policy: str = evaluate.RUL
     calls = [(base, policy, ids[s], subsets[s]) for s in todo]
     with closing(backend.map_unordered(evaluate.evaluate_policy, calls)) as results:
         for rows in results:
-            with Store(art.store, wait_s=STAGE_WAIT_S, log=log) as store:
+            with Store(art.store, wait_s=stage_wait_s(), log=log) as store:
                 store.add_evaluations(rows)
     return [ids[s] for s in p.seeds]
 

@@ -17,7 +17,7 @@ import pytest
 from cli_runner import llmppo
 
 from labels.store import StoreBusyError
-from labels.store.connection import WAIT_ENV, waiting
+from labels.store.connection import STAGE_WAIT_S, WAIT_ENV, stage_wait_s, waiting
 from labels.store.errors import BadSettingError
 from pipeline.records import Store
 
@@ -110,6 +110,15 @@ def test_waiting_is_the_default_inside_and_reaches_workers_through_the_environme
     monkeypatch.setenv(WAIT_ENV, "soon")
     with pytest.raises(BadSettingError, match=f"{WAIT_ENV} must be a number of seconds >= 0, got 'soon'"):
         Store(path)
+
+
+def test_a_stage_waits_as_long_as_the_user_says(monkeypatch):
+    monkeypatch.delenv(WAIT_ENV, raising=False)
+    assert stage_wait_s() == STAGE_WAIT_S
+    monkeypatch.setenv(WAIT_ENV, "900")  # an hour-long protocol beside `make readme`: its records wait 900 s
+    assert stage_wait_s() == 900
+    with waiting(STAGE_WAIT_S):
+        assert stage_wait_s() == 900
 
 
 def test_a_bad_wait_setting_is_bad_input(path, monkeypatch):
