@@ -297,12 +297,17 @@ def _check_fits(policy: str, agent, env, policy_obs: str, env_id: str) -> None:
                        f"observation {policy_obs!r} on {env_id} gives {tuple(env.observation_space.shape)}")
 
 
+def _new_env(args: tuple):
+    env_id, max_steps, sim, actions, policy_obs, granularity = args
+    return make_env(env_id, max_steps, sim=sim, actions=actions, policy_obs=policy_obs, granularity=granularity)
+
+
 def policy_env(cfg: EvaluateConfig, policy: str, agent=None):
     """A new evaluation env of ``policy`` (``policy_env_args``); BadInput when the model's input does not fit it."""
-    env_id, max_steps, sim, actions, policy_obs, granularity = policy_env_args(cfg, policy)
-    env = make_env(env_id, max_steps, sim=sim, actions=actions, policy_obs=policy_obs, granularity=granularity)
+    args = policy_env_args(cfg, policy)
+    env = _new_env(args)
     try:
-        _check_fits(policy, agent, env, policy_obs, env_id)
+        _check_fits(policy, agent, env, args[4], args[0])
     except BadInput:
         env.close()
         raise
@@ -310,15 +315,15 @@ def policy_env(cfg: EvaluateConfig, policy: str, agent=None):
 
 
 def policy_envs(cfg: EvaluateConfig, policy: str, agent, n: int) -> list:
-    """``n`` evaluation envs of ``policy``, this process's (``_ENVS``) where it has them."""
-    env_id, max_steps, sim, actions, policy_obs, granularity = args = policy_env_args(cfg, policy)
+    """``n`` evaluation envs of ``policy``, this process's (``_ENVS``) where it has them; BadInput when the
+    model's input does not fit them (its card is read once)."""
+    args = policy_env_args(cfg, policy)
     pool = _ENVS.setdefault(args, [])
     if not pool:
-        pool.append(policy_env(cfg, policy, agent))
-    _check_fits(policy, agent, pool[0], policy_obs, env_id)
+        pool.append(_new_env(args))
+    _check_fits(policy, agent, pool[0], args[4], args[0])
     while len(pool) < n:
-        pool.append(make_env(env_id, max_steps, sim=sim, actions=actions, policy_obs=policy_obs,
-                             granularity=granularity))
+        pool.append(_new_env(args))
     return pool[:n]
 
 
