@@ -201,10 +201,13 @@ class Method:
         return wrap
 
 
+BASELINE = "baseline"
+"""The plain-PPO method: every grid's and protocol's reference cell."""
+
 METHODS: dict[str, Method] = {
     m.name: m
     for m in (
-        Method("baseline", "PPO baseline", (), "PPO on the env reward"),
+        Method(BASELINE, "PPO baseline", (), "PPO on the env reward"),
         Method("rs", "PPO + reward shaping (rs)", ("shaping",), "LLM-PPO Driver eq. 2"),
         Method("il", "PPO + imitation (il)", ("imitation",), "LLM-PPO Driver eq. 1"),
         Method("il+rs", "PPO + imitation + shaping", ("imitation", "shaping"), "LLM-PPO Driver eq. 1 + 2"),
@@ -296,7 +299,7 @@ def display(policy: str) -> str:
     method, algo = parts
     if algo == DEFAULT_ALGO:
         return METHODS[method].display
-    return f"{ALGOS[algo].display} baseline" if method == "baseline" else f"{METHODS[method].display} ({ALGOS[algo].display})"
+    return f"{ALGOS[algo].display} baseline" if method == BASELINE else f"{METHODS[method].display} ({ALGOS[algo].display})"
 
 
 def rank(policy: str) -> tuple:

@@ -144,7 +144,7 @@ def _check(p: Protocol, stem: str) -> None:
     unknown = [m for m in p.methods if m not in methods.METHODS]
     if unknown or not p.methods:
         raise _bad("methods", f"unknown {', '.join(unknown) or '(none)'}; use {', '.join(methods.METHODS)}")
-    if len(set(p.methods)) != len(p.methods) or "baseline" not in p.methods:
+    if len(set(p.methods)) != len(p.methods) or methods.BASELINE not in p.methods:
         raise _bad("methods", "must be distinct and include baseline (every comparison is against it)")
     if len(set(p.seeds)) != len(p.seeds) or not all(isinstance(s, int) and s in PROTOCOL_SEEDS for s in p.seeds):
         raise _bad("seeds", f"must be distinct integers in {PROTOCOL_SEEDS.start}..{PROTOCOL_SEEDS.stop - 1} "

@@ -85,7 +85,7 @@ def teacher_rows(data: dict) -> dict[str, dict]:
 def baseline_scores(data: dict) -> list[float]:
     """The baseline's per-seed env returns (its default cells)."""
     return [c["env_return"] for c in data["cells"]
-            if c["method"] == registry.model_name("baseline", registry.DEFAULT_ALGO) and c["setting"] is None]
+            if c["method"] == registry.model_name(registry.BASELINE, registry.DEFAULT_ALGO) and c["setting"] is None]
 
 
 def baseline_return(data: dict) -> tuple[float, float] | None:

@@ -8,7 +8,8 @@ For every training seed s of protocols/<name>.toml (pipeline/protocols.py):
 3. the teacher's labels for it (the store asks each state once, whoever's rollout saw it);
 4. the methods, each cell of seed s on the labels of its own rollout's keys only (its own
    ``labels_digest``) and, for bc, its steps; dagger on rounds of its own (experiment.py ``own_data``);
-   seed by seed, so that a run stopped early leaves whole seeds with every method;
+   a few seeds at a time (``seed_groups``: one, or as many as keep every job busy), so that a run
+   stopped early leaves whole seeds with every method;
 5. the reference rows on the same held-out test episodes (50000+i): always-SLOWER, always-IDLE,
    random, the rules teacher on every state, the rules teacher via each seed's own labels (with its
    miss share) and the look-ahead planner as a ceiling on the first ``planner_episodes``.
@@ -109,14 +110,14 @@ def check_unchanged(p: Protocol, cfg: ProtocolRunConfig) -> None:
 def ensure_baselines(ecfg: ExperimentConfig, log) -> None:
     """Step 1: every seed's baseline cell, trained and evaluated like any cell (references come at the end; no run
     row, so the experiment's latest run row is always one with its reference rows)."""
-    run_experiment(replace(ecfg, methods=["baseline"], sweeps={}), log=log, references=lambda *args: {}, record=False)
+    run_experiment(replace(ecfg, methods=[methods.BASELINE], sweeps={}), log=log, references=lambda *args: {}, record=False)
 
 
 def baseline_model(ecfg: ExperimentConfig, seed: int, log):
     """Seed ``seed``'s baseline model and its card; trained again (the same config, so the same weights on
     this machine) when its cell came from a results file without the model."""
     art = Artifacts(ecfg.home)
-    cell = next(c for c in plan(replace(ecfg, methods=["baseline"], seeds=[seed], sweeps={})))
+    cell = next(c for c in plan(replace(ecfg, methods=[methods.BASELINE], seeds=[seed], sweeps={})))
     name = cell.retrain.model_name
     if not art.model(name).exists():
         log(f"protocol: {name} is recorded but its model is not here; training it again to roll it out")
@@ -290,6 +291,16 @@ def per_seed_teacher(p: Protocol, base, backend, log, policy: str = evaluate.RUL
     return [ids[s] for s in p.seeds]
 
 
+def seed_groups(ecfg: ExperimentConfig) -> list[list[int]]:
+    """The seeds whose method cells run together in step 4: consecutive seeds, one at a time where a seed has
+    at least ``jobs`` cells besides its baseline (trained in step 1), else as many as keep every job busy
+    (a 200k-step protocol of one method would otherwise train one cell at a time on a pool of two)."""
+    first = replace(ecfg, seeds=ecfg.seeds[:1])
+    per_seed = sum(1 for c in plan(first) if c.method != methods.BASELINE)
+    size = max(1, -(-ecfg.jobs // max(per_seed, 1)))
+    return [ecfg.seeds[i:i + size] for i in range(0, len(ecfg.seeds), size)]
+
+
 def run(cfg: ProtocolRunConfig, log=print) -> dict:
     """Run the protocol's every missing step, then write results/<name>.json; return the experiment's counts."""
     p = load(cfg.file)
@@ -309,8 +320,8 @@ def run(cfg: ProtocolRunConfig, log=print) -> dict:
             base = evaluate.EvaluateConfig(home=cfg.home, env_id=p.env, granularity=p.granularity)
             ecfg = replace(ecfg, teacher_quality=teacher_quality(p, base))
         references = reference_rows(p, cfg.home)
-        for seed in p.seeds:  # seed by seed: a run stopped early leaves whole seeds, every method compared
-            run_experiment(replace(ecfg, seeds=[seed]), log=log, references=references)
+        for seeds in seed_groups(ecfg):  # a run stopped early leaves whole seeds, every method compared
+            run_experiment(replace(ecfg, seeds=seeds), log=log, references=references)
         result = run_experiment(ecfg, log=log, references=references)  # all recorded: the run row of the whole
     out = Path(cfg.results) / f"{p.name}.json"
     export(ResultsConfig(home=cfg.home, experiment=p.name, path=str(out)), log=log)

@@ -230,7 +230,7 @@ class RetrainConfig:
     def training_config(self) -> dict:
         algo = methods.algo_identity(self.algo)
         seen = policy_obs_identity(self.policy_obs, self.granularity)
-        if self.method == "baseline":  # the rollout's baseline's identity, so either reuses the other's model
+        if self.method == methods.BASELINE:  # the rollout's baseline's identity, so either reuses the other's model
             return cards.baseline_identity(env_id=self.env_id, timesteps=self.timesteps, seed=self.seed,
                                            max_steps=self.max_steps, algo=self.algo, algo_config=getattr(self, self.algo),
                                            policy_obs_identity=seen, n_envs=self.n_envs_used,

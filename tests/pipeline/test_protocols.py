@@ -13,7 +13,7 @@ from labels import vocab
 from pipeline.infra.common import BadInput
 from pipeline.protocols import load
 from pipeline.stages import experiment
-from pipeline.stages.protocol import ProtocolRunConfig, check_unchanged
+from pipeline.stages.protocol import ProtocolRunConfig, check_unchanged, experiment_config, seed_groups
 from pipeline.stages.rollout import RolloutConfig, identity_config
 from tests.cli_runner import llmppo
 
@@ -208,6 +208,19 @@ def test_each_protocol_seed_rolls_out_on_its_own_seed_range():
     assert identity_config(RolloutConfig(data_seed=100))["data_seed"] == 100
     with pytest.raises(BadInput, match="not a protocol seed"):
         RolloutConfig(data_seed=7).validate()
+
+
+@pytest.mark.parametrize("name, jobs, groups", [
+    ("above-teacher-long", 2, [[100, 101], [102, 103], [104]]),  # one method cell a seed: two seeds keep 2 jobs busy
+    ("above-teacher-long", 1, [[100], [101], [102], [103], [104]]),
+    ("above-teacher-long", 3, [[100, 101, 102], [103, 104]]),
+    ("quality-rs", 2, [[100], [101], [102], [103], [104]]),  # rs and four noisy teachers: five cells a seed
+    ("above-teacher-dagger", 2, [[100], [101], [102], [103], [104]]),
+])
+def test_seeds_run_together_only_where_one_seed_leaves_jobs_idle(name, jobs, groups):
+    p = load(REPO / "protocols" / f"{name}.toml")
+    ecfg = experiment_config(p, ProtocolRunConfig(file=str(p.file), jobs=jobs))
+    assert seed_groups(ecfg) == groups
 
 
 def test_the_toml_and_the_fields_table_agree():
