@@ -101,12 +101,17 @@ def readme_section(reports: list[dict], readme_command: str, base: Path = Path("
     the table in ``full_results``)."""
     compact = full_results is not None
     parts = [README_BEGIN, ""] + ([] if compact else _commands_block(reports, readme_command))
+    curves = [r for i, r in enumerate(reports) if compact and i > 0 and quality.points(r["data"])]
     for i, r in enumerate(reports):
         rel, folder = _links(r, base)
         answer = quality.answer(r["data"])
-        if compact and i > 0 and answer:  # a teacher-quality curve: its answer, the table is in its report
-            parts += [f"### How good must the teacher be? Experiment `{r['data']['experiment']}`", "",
-                      f"{answer} The curve, its table and the declared protocol: [{rel}]({rel}).", ""]
+        if r in curves:  # teacher-quality curves: one answer over them all, at the first; their tables in their reports
+            if r is curves[0]:
+                names = " ".join(f"`{c['data']['experiment']}`" for c in curves)
+                links = ", ".join(f"[{_links(c, base)[0]}]({_links(c, base)[0]})" for c in curves)
+                parts += [f"### How good must the teacher be? Experiment{'s' * (len(curves) > 1)} {names}", "",
+                          f"{quality.combined_answer([c['data'] for c in curves])} Each curve, its table and its "
+                          f"declared protocol: {links}.", ""]
             continue
         if compact and i > 0 and attempts.rows([r["data"]]):  # an attempt above the teacher: in the attempts line
             continue

@@ -143,44 +143,83 @@ def pending(data: dict) -> str | None:
     return None if few >= 2 and len(baseline_scores(data)) >= 2 else f"pending (a point has {few} seed{'s' * (few != 1)})"
 
 
-def answer(data: dict) -> str | None:
-    """The curve's answer in one sentence, from the numbers; None without an agreement sweep."""
+def findings(data: dict) -> dict:
+    """One finished curve's verdicts per method: the agreement it helps down to and is worse up to (None: at
+    none), its point at the curve's lowest agreement every method has, and the Holm family's size."""
     curve = points(data)
-    if not curve:
-        return None
-    if pending(data):
-        return f"The teacher-quality curve is {pending(data)}: no answer before every declared seed is in."
     judged = verdicts(data)
-    family = len(judged)
-    helped = {m: helps_down_to(rows, {a: c for (mm, a), c in judged.items() if mm == m}) for m, rows in curve.items()}
+    per_method = {m: {a: c for (mm, a), c in judged.items() if mm == m} for m in curve}
+    low = min(set.intersection(*({r["declared"] for r in rows} for rows in curve.values())))
+    return {"family": len(judged),
+            "helped": {m: helps_down_to(rows, per_method[m]) for m, rows in curve.items()},
+            "worse": {m: worse_up_to(rows, per_method[m]) for m, rows in curve.items()},
+            "at_low": {m: next(r for r in rows if r["declared"] == low) for m, rows in curve.items()},
+            "placed": [t for t in teachers(data) if t["placed"]]}
+
+
+def _verdict_clauses(helped: dict, worse: dict, placed: list[dict], correction: str) -> str:
+    """"Better ... down to ...; worse ... up to ...; <placed teacher>'s labels lie in that range for ..." """
     if any(v is not None for v in helped.values()):
-        needs = "; ".join(f"{m} down to agreement {v:.2f}" for m, v in helped.items() if v is not None)
-        first = (f"Better than the baseline (Welch, Holm-corrected across the curve's {family} points) at every agreement "
-                 f"from the teacher's own down to: {needs}")
+        first = (f"Better than the baseline ({correction}) at every agreement from the teacher's own down to: "
+                 + "; ".join(f"{m} down to agreement {v:.2f}" for m, v in helped.items() if v is not None))
         none = [m for m, v in helped.items() if v is None]
         first += f" ({', '.join(none)}: not even with the teacher itself)" if none else ""
     else:
-        first = (f"No method is better than the baseline (Welch, Holm-corrected across the curve's {family} points), "
-                 "not even with the teacher itself")
-    per_method = {m: {a: c for (mm, a), c in judged.items() if mm == m} for m in curve}
-    worse = {m: worse_up_to(rows, per_method[m]) for m, rows in curve.items()}
+        first = f"No method is better than the baseline ({correction}), not even with the teacher itself"
     if any(v is not None for v in worse.values()):
         first += "; worse than the baseline at every agreement up to: " + "; ".join(
             f"{m} {v:.2f}" for m, v in worse.items() if v is not None)
         spared = [m for m, v in worse.items() if v is None]
         first += f" ({', '.join(spared)}: worse at none)" if spared else ""
-        for t in teachers(data):
-            hurt = [m for m, v in worse.items() if v is not None and t["placed"] and t["measured"] <= v]
+        for t in placed:
+            hurt = [m for m, v in worse.items() if v is not None and t["measured"] <= v]
             if hurt:
                 first += f"; {t['teacher']}'s labels (measured agreement {t['measured']:.2f}) lie in that range for {', '.join(hurt)}"
-    common = set.intersection(*({r["declared"] for r in rows} for rows in curve.values()))
-    low = min(common)
-    at_low = {m: next(r for r in rows if r["declared"] == low) for m, rows in curve.items()}
+    return first
+
+
+def _point_text(r: dict) -> str:
+    return f"{r['env_return']:.2f} ± {r['half_width']:.2f}, SR {r['sr']:.0f}%"
+
+
+def answer(data: dict) -> str | None:
+    """The curve's answer in one sentence, from the numbers; None without an agreement sweep."""
+    if not points(data):
+        return None
+    if pending(data):
+        return f"The teacher-quality curve is {pending(data)}: no answer before every declared seed is in."
+    f = findings(data)
+    first = _verdict_clauses(f["helped"], f["worse"], f["placed"],
+                             f"Welch, Holm-corrected across the curve's {f['family']} points")
+    at_low = f["at_low"]
     top = max(at_low, key=lambda m: at_low[m]["env_return"])
     r = at_low[top]
     agreement = f"{r['x']:.2f}" + ("" if r["measured"] is not None else " declared")
     return (f"{first}; at the lowest agreement every method has ({agreement}) {top} has the highest mean "
-            f"({r['env_return']:.2f} ± {r['half_width']:.2f}, SR {r['sr']:.0f}%).")
+            f"({_point_text(r)}).")
+
+
+def combined_answer(datas: list[dict]) -> str | None:
+    """One answer over several declared curves (a protocol each, so each its own baseline seeds and Holm family,
+    as declared): the verdicts of every method, and every method's mean at its curve's lowest agreement, best
+    first, which says who tolerates a bad teacher best. A curve still pending is named and left out."""
+    curves = [d for d in datas if points(d)]
+    if len(curves) <= 1:
+        return answer(curves[0]) if curves else None
+    waiting = [f"`{d['experiment']}` is {pending(d)}" for d in curves if pending(d)]
+    found = {d["experiment"]: findings(d) for d in curves if not pending(d)}
+    if not found:
+        return f"The teacher-quality curves are pending ({'; '.join(waiting)}): no answer before every declared seed is in."
+    helped = {m: v for f in found.values() for m, v in f["helped"].items()}
+    worse = {m: v for f in found.values() for m, v in f["worse"].items()}
+    placed = list({t["teacher"]: t for f in found.values() for t in f["placed"]}.values())
+    held = "; ".join(f"`{e}` {', '.join(f['helped'])}" for e, f in found.items())
+    first = _verdict_clauses(helped, worse, placed,
+                             f"Welch against each curve's own baseline, Holm-corrected within each curve ({held})")
+    at_low = sorted(((m, r) for f in found.values() for m, r in f["at_low"].items()), key=lambda mr: -mr[1]["env_return"])
+    lows = "; ".join(f"{m} {_point_text(r)} (agreement {r['x']:.2f})" for m, r in at_low)
+    later = f" Not in this answer yet: {'; '.join(waiting)}." if waiting else ""
+    return f"{first}. At each curve's lowest agreement, best first: {lows}.{later}"
 
 
 def lines(data: dict, figures: dict[str, str]) -> list[str]:

@@ -92,3 +92,49 @@ def test_a_pending_curve_shows_no_verdict_and_a_single_seed_point_is_not_tested(
     assert ("bc", 0.2) not in quality.verdicts(data) and ("bc", 0.6) in quality.verdicts(data)
     rows = [line for line in quality.lines(data, {}) if line.startswith("| bc | ")]
     assert rows and all(line.endswith("| pending (a point has 1 seed) |") for line in rows)
+
+
+def _dagger_curve() -> dict:
+    """A second declared curve, of one method: dagger worse at 0.6 and 0.2, never better."""
+    data = _data()
+    dagger = {1.0: [24.1, 24.0, 23.9, 24.2], 0.6: [20.0, 20.5, 20.2, 20.1], 0.2: [14.0, 15.0, 14.5, 14.2]}
+    data["cells"] = [c for c in data["cells"] if c["method"] == "baseline"]
+    data["cells"] += [_cell("dagger", i, r, a) for a, rs in dagger.items() for i, r in enumerate(rs)]
+    return data | {"experiment": "quality-dagger"}
+
+
+def test_several_curves_give_one_answer_with_every_method_ranked_at_the_lowest_agreement():
+    first, second = _data() | {"experiment": "quality"}, _dagger_curve()
+    text = quality.combined_answer([first, second])
+    assert text.startswith("Better than the baseline (Welch against each curve's own baseline, Holm-corrected within "
+                           "each curve (`quality` il, bc; `quality-dagger` dagger)) at every agreement from the "
+                           "teacher's own down to: bc down to agreement 0.63 (il, dagger: not even with the teacher "
+                           "itself); worse than the baseline at every agreement up to: bc 0.19; dagger 0.63 (il: "
+                           "worse at none); http:gemma-3-270m's labels (measured agreement 0.25) lie in that range "
+                           "for dagger."), text
+    lows = text.split("At each curve's lowest agreement, best first: ")[1]
+    assert lows.startswith("il 24.05 ± ") and lows.index("bc 21.43") < lows.index("dagger 14.43"), lows
+    assert "Not in this answer" not in text
+    second["run"]["protocol"] = {"name": "quality-dagger", "seeds": [100, 101, 102, 103, 104]}
+    second["methods"] = [{"seeds": 4}]
+    text = quality.combined_answer([first, second])
+    assert "dagger" not in text.split(" Not in this answer yet")[0]  # a pending curve gives no verdict
+    assert text.endswith("Not in this answer yet: `quality-dagger` is pending (4 of 5 declared seeds).")
+    assert quality.combined_answer([first]) == quality.answer(first)
+    assert quality.combined_answer([]) is None
+
+
+def test_the_compact_readme_has_one_teacher_quality_paragraph_for_every_curve(tmp_path):
+    from pipeline.report import markdown
+    from tests.pipeline.test_report_holm import _data as headline_data
+
+    headline = headline_data()
+    extra = {"methods": [], "iqms": {}}  # no attempt above the teacher: attempts.rows reads nothing of them
+    datas = [headline, _data() | {"experiment": "quality"} | extra, _dagger_curve() | extra]
+    reports = [{"data": d, "figures": {"sr_speed": "s.png"}, "commands": [],
+                "path": tmp_path / "reports" / d["experiment"] / "report.md"} for d in datas]
+    compact = markdown.readme_section(reports, "x", tmp_path, full_results="docs/results.md")
+    assert compact.count("How good must the teacher be?") == 1
+    assert "### How good must the teacher be? Experiments `quality` `quality-dagger`" in compact
+    assert quality.combined_answer(datas[1:]) in compact
+    assert "(reports/quality/report.md), [reports/quality-dagger/report.md]" in compact
