@@ -20,7 +20,7 @@ from pipeline.report import queries, stats
 from pipeline.report.commands import pipeline_commands
 from pipeline.report.llm import collect_llm
 from pipeline.stages.evaluate import anchors, norm_top
-from pipeline.stages.experiment import swept_value
+from pipeline.stages.experiment import is_dagger_series, swept_value
 from trainer.envs.factory import POLICY_FREQUENCY
 
 ABLATION = [("prll", "PRLL (PR + RS)"), ("prll-rs", "without PR (prll-rs)"), ("prll-pr", "without RS (prll-pr)"),
@@ -74,12 +74,24 @@ def collect(store: Store, experiment: str) -> dict:
         # one from before migration 9 no gated count
         "coverage": (rows(store, queries.coverage_sql(experiment, has_gated=store.schema_version() >= 9))
                      if store.schema_version() >= 8 else []),
-        "rounds": rows(store, queries.ROUNDS_SQL) if store.schema_version() >= 7 else [],
+        "rounds": own_rounds(rows(store, queries.ROUNDS_SQL), experiment) if store.schema_version() >= 7 else [],
         "retrain_calls": store.query(queries.RETRAIN_CALLS_SQL)[1][0][0],
         "run": run,
         "runs": [json.loads(r[0]) for r in store.query(queries.experiment_runs_sql(experiment))[1]],
-        "pipeline": pipeline_commands(store),
+        "pipeline": pipeline_commands(store, placed_teachers(run) if (run or {}).get("protocol") else None),
     })
+
+
+def own_rounds(rounds: list[dict], experiment: str) -> list[dict]:
+    """The labelling rounds of the experiment's own dagger series (pipeline/stages/experiment.py names them
+    ``dagger_series``) where it has any, else every round of the home (``llmppo rounds``)."""
+    own = [r for r in rounds if is_dagger_series(r["series"], experiment)]
+    return own or rounds
+
+
+def placed_teachers(run: dict | None) -> set[str]:
+    """The teachers an experiment's run placed on its teacher-quality curve by their labels alone."""
+    return {t for t, q in ((run or {}).get("teacher_quality") or {}).items() if q.get("placed")}
 
 
 def derive(data: dict) -> dict:

@@ -25,12 +25,16 @@ def experiment_commands(runs: list[dict]) -> list[str]:
     return list(dict.fromkeys(filter(None, map(experiment_command, kept))))
 
 
-def pipeline_commands(store: Store) -> list[str]:
-    """The rollout and label commands behind the store's trajectories and labels (from ``runs``)."""
+def pipeline_commands(store: Store, teachers: set[str] | None = None) -> list[str]:
+    """The rollout and label commands behind the store's trajectories and labels (from ``runs``); with
+    ``teachers``, only the label commands of those teachers (a declared protocol rolls out and labels its
+    seeds itself: what it needs from outside is the labels of the teachers it places on its curve)."""
     commands: list[str] = []
     _, rows = store.query(PIPELINE_RUNS_SQL)
     for stage, config in rows:
         c = json.loads(config)
+        if teachers is not None and (stage == Stage.ROLLOUT or label_teacher(c) not in teachers):
+            continue
         cmd = _rollout_command(c) if stage == Stage.ROLLOUT else _label_command(c)
         if cmd is not None and cmd not in commands:
             commands.append(cmd)
@@ -46,6 +50,11 @@ def _rollout_command(c: dict) -> str | None:
             f"--seed {c['seed']} --granularity {c['granularity']}"
             + (f" --policy-obs {seen}" if seen != DEFAULT_POLICY_OBS else "")
             + n_envs_option(cards.recorded(c, "n_envs"), [PPO]))  # the rollout's baseline is PPO
+
+
+def label_teacher(c: dict) -> str:
+    """The teacher name a label run's config stored its labels under (an http teacher: ``http:<model>``)."""
+    return f"http:{(c.get('http') or {}).get('model')}" if c.get("teacher") == "http" else c.get("teacher", "")
 
 
 def _label_command(c: dict) -> str | None:

@@ -9,6 +9,7 @@ from pipeline import methods as registry
 from pipeline.report import stats
 from pipeline.report.collect import ABLATION, backbone_systems, derive, pending_text, plain_of, sample_efficiency, teacher_cost
 from pipeline.stages.evaluate import PAPER_TABLE1, TEACHER_PREFIX, policy_label
+from pipeline.stages.experiment import is_dagger_series
 
 SHORT_ACTIONS = [a.replace("LANE_", "") for a in ACTION_NAMES]
 CEILING = "ref:planner"
@@ -272,7 +273,9 @@ def coverage_lines(data: dict) -> list[str]:
         lines.append(f"| {r['method']} | {r['cells_counted']} | {num_text(r['hit_rate'])} | {num_text(r['nearest_rate'])} | "
                      f"{r['hits'] + r['nearest'] + r['misses']} | {gated} |")
     if data.get("rounds"):
-        lines += ["", "Labelling rounds in this home (`llmppo rounds`): round r trains on the labels of rounds "
+        own = all(is_dagger_series(r["series"], data["experiment"]) for r in data["rounds"])
+        lines += ["", ("Labelling rounds of this experiment's dagger cells" if own else
+                       "Labelling rounds in this home (`llmppo rounds`)") + ": round r trains on the labels of rounds "
                   "0..r-1, then labels the new keys of its training and its rollout.", ""]
         lines += rounds_table(data["rounds"])
     else:

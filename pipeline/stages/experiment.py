@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
 import sys
 import tempfile
@@ -80,6 +81,17 @@ def swept_teacher(cfg_teacher: str, agreement: float, seed: int = degraded.DEFAU
 def draw_seed(draws: str, training_seed: int) -> int:
     """The hash seed of a training seed's noisy teachers."""
     return training_seed if draws == degraded.PER_SEED else degraded.DEFAULT_SEED
+
+
+def dagger_series(experiment: str, seed: int, point: str = "") -> str:
+    """The rounds series of an experiment's dagger cells of one seed (``point``: an agreement point's suffix)."""
+    return f"{experiment}-dagger-s{seed}{point}"
+
+
+def is_dagger_series(series: str, experiment: str) -> bool:
+    """Whether ``series`` is one of ``experiment``'s own (``dagger_series``; not another experiment's whose name
+    begins with this one's, e.g. quality-dagger's beside quality's)."""
+    return re.fullmatch(re.escape(f"{experiment}-dagger-s") + r"\d+(-.*)?", series) is not None
 
 
 def parse_sweep(text: str) -> tuple[str, list[float]]:
@@ -458,7 +470,7 @@ def prepare_dagger(cfg: ExperimentConfig, cells: list[Cell], log) -> None:
         rc = RoundsConfig(home=cfg.home, rounds=cfg.dagger_rounds, method="bc", env_id=cfg.env_id, timesteps=cfg.timesteps,
                           seed=cell.seed, max_steps=cfg.max_steps, episodes=cfg.dagger_episodes,
                           teacher=cell.retrain.teacher, granularity=cfg.granularity, sim=exact_sim(cfg.sim),
-                          policy_obs=cfg.policy_obs, name=f"{cfg.name}-dagger-s{cell.seed}{point}",
+                          policy_obs=cfg.policy_obs, name=dagger_series(cfg.name, cell.seed, point),
                           data_seed=cell.seed if cfg.own_data else None,
                           base_run=base_run)
         run_rounds(rc, log=log)

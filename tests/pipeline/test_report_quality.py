@@ -138,3 +138,35 @@ def test_the_compact_readme_has_one_teacher_quality_paragraph_for_every_curve(tm
     assert "### How good must the teacher be? Experiments `quality` `quality-dagger`" in compact
     assert quality.combined_answer(datas[1:]) in compact
     assert "(reports/quality/report.md), [reports/quality-dagger/report.md]" in compact
+
+
+def test_a_protocols_commands_name_only_the_labels_of_the_teachers_it_places(tmp_path):
+    from datetime import datetime, timezone
+
+    from pipeline.records import Store
+    from pipeline.report.collect import placed_teachers
+    from pipeline.report.commands import pipeline_commands
+
+    now = datetime.now(timezone.utc)
+    rollout = {"env_id": "highway-v0", "timesteps": 256, "episodes": 2, "seed": 0, "granularity": "coarse"}
+    rules = {"teacher": "rules", "tasks": ["expert"]}
+    gemma = {"teacher": "http", "http": {"model": "gemma-3-270m", "prompts": "base"}, "for_methods": ["il"]}
+    with Store(tmp_path / "labels.duckdb") as store:
+        for i, (stage, config) in enumerate((("rollout", rollout), ("label", rules), ("label", gemma))):
+            store.record_run(f"{stage}-{i}", stage, config, now, "ok")
+        everything = pipeline_commands(store)
+        placed = pipeline_commands(store, placed_teachers(_data()["run"]))
+        none = pipeline_commands(store, placed_teachers({"protocol": {"name": "p"}}))
+    assert len(everything) == 3 and everything[1] == "llmppo label --teacher rules --tasks expert"
+    assert placed == ["llmppo label --teacher http --model gemma-3-270m --prompts base --for il"]
+    assert none == []
+
+
+def test_an_experiment_with_dagger_series_of_its_own_lists_only_their_rounds():
+    from pipeline.report.collect import own_rounds
+
+    rounds = [{"series": s, "round": 0} for s in ("default", "quality-dagger-dagger-s100", "quality-dagger-s101",
+                                                    "quality-dagger-s102-agreement0p2", "above-teacher-dagger-s100")]
+    assert [r["series"] for r in own_rounds(rounds, "quality")] == ["quality-dagger-s101", "quality-dagger-s102-agreement0p2"]
+    assert [r["series"] for r in own_rounds(rounds, "quality-dagger")] == ["quality-dagger-dagger-s100"]
+    assert own_rounds(rounds, "main") == rounds  # no series of its own: the home's `llmppo rounds`
