@@ -96,12 +96,12 @@ report: setup
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(LLMPPO) report --experiment $(EXPERIMENT) --out reports
 
 # rewrite the results sections from the store: docs/results.md every experiment of README_EXPERIMENTS,
-# README.md the headline ones (the first: the headline table; quality: the teacher-quality answer; the
-# above-teacher protocols: one line on every attempt, their table in docs/results.md). Their
+# README.md the headline ones (the first: the headline table; the quality curves: one teacher-quality answer
+# over them all; the above-teacher protocols: one line on every attempt, their table in docs/results.md). Their
 # finished cells are committed as results/<name>.json and imported first (a no-op for cells the store
 # has), so a fresh clone regenerates the numbers; the first experiment's report goes to reports/, the
 # others' to reports/<name>/
-HEADLINE_EXPERIMENTS ?= heldout-transfer quality above-teacher-dagger above-teacher-attention
+HEADLINE_EXPERIMENTS ?= heldout-transfer quality quality-dagger above-teacher-dagger above-teacher-attention
 HEADLINE_EXPERIMENT = $(firstword $(HEADLINE_EXPERIMENTS))
 README_EXPERIMENTS ?= main main25k backbones25k transfer transfer-kinematics transfer-shuffled transfer-kinematics-shuffled obs-scene obs-kinematics select-scene select-ellm select-nenvs select-nenvs2 select-nenvs1 llm heldout-transfer quality quality-dagger above-teacher-dagger above-teacher-attention
 readme: setup

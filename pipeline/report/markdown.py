@@ -96,9 +96,10 @@ def readme_section(reports: list[dict], readme_command: str, base: Path = Path("
 
     In full: the commands behind them, then per experiment its headline, its figures, a link to its report and
     its LLM section. Compact (with ``full_results``, a path relative to ``base``): per experiment the compact
-    headline, SR against speed, and links to ``full_results`` and its report, except, after the first, a
-    teacher-quality curve (its answer) and a protocol with attempts above the teacher (one line on every attempt,
-    the table in ``full_results``)."""
+    headline, SR against speed, and links to ``full_results`` and its report, except, after the first, the
+    teacher-quality curves (one answer over them all, at the first of them) and a protocol with attempts above the
+    teacher (one line on every attempt, the table in ``full_results``). A first experiment with a curve keeps its
+    own answer in its section."""
     compact = full_results is not None
     parts = [README_BEGIN, ""] + ([] if compact else _commands_block(reports, readme_command))
     curves = [r for i, r in enumerate(reports) if compact and i > 0 and quality.points(r["data"])]
@@ -106,10 +107,13 @@ def readme_section(reports: list[dict], readme_command: str, base: Path = Path("
         rel, folder = _links(r, base)
         answer = quality.answer(r["data"])
         if r in curves:  # teacher-quality curves: one answer over them all, at the first; their tables in their reports
-            if r is curves[0]:
+            if r is curves[0] and len(curves) == 1:
+                parts += [f"### How good must the teacher be? Experiment `{r['data']['experiment']}`", "",
+                          f"{answer} The curve, its table and the declared protocol: [{rel}]({rel}).", ""]
+            elif r is curves[0]:
                 names = " ".join(f"`{c['data']['experiment']}`" for c in curves)
                 links = ", ".join(f"[{_links(c, base)[0]}]({_links(c, base)[0]})" for c in curves)
-                parts += [f"### How good must the teacher be? Experiment{'s' * (len(curves) > 1)} {names}", "",
+                parts += [f"### How good must the teacher be? Experiments {names}", "",
                           f"{quality.combined_answer([c['data'] for c in curves])} Each curve, its table and its "
                           f"declared protocol: {links}.", ""]
             continue

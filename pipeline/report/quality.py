@@ -157,8 +157,9 @@ def findings(data: dict) -> dict:
             "placed": [t for t in teachers(data) if t["placed"]]}
 
 
-def _verdict_clauses(helped: dict, worse: dict, placed: list[dict], correction: str) -> str:
-    """"Better ... down to ...; worse ... up to ...; <placed teacher>'s labels lie in that range for ..." """
+def _verdict_clauses(helped: dict, worse: dict, placed: list[tuple[dict, list[str]]], correction: str) -> str:
+    """"Better ... down to ...; worse ... up to ...; <placed teacher>'s labels lie in that range for ...": ``helped``
+    and ``worse`` by method label; ``placed``: each placed teacher with the labels of the methods on its curve."""
     if any(v is not None for v in helped.values()):
         first = (f"Better than the baseline ({correction}) at every agreement from the teacher's own down to: "
                  + "; ".join(f"{m} down to agreement {v:.2f}" for m, v in helped.items() if v is not None))
@@ -171,8 +172,8 @@ def _verdict_clauses(helped: dict, worse: dict, placed: list[dict], correction: 
             f"{m} {v:.2f}" for m, v in worse.items() if v is not None)
         spared = [m for m, v in worse.items() if v is None]
         first += f" ({', '.join(spared)}: worse at none)" if spared else ""
-        for t in placed:
-            hurt = [m for m, v in worse.items() if v is not None and t["measured"] <= v]
+        for t, on_its_curve in placed:
+            hurt = [m for m in on_its_curve if worse[m] is not None and t["measured"] <= worse[m]]
             if hurt:
                 first += f"; {t['teacher']}'s labels (measured agreement {t['measured']:.2f}) lie in that range for {', '.join(hurt)}"
     return first
@@ -182,6 +183,10 @@ def _point_text(r: dict) -> str:
     return f"{r['env_return']:.2f} ± {r['half_width']:.2f}, SR {r['sr']:.0f}%"
 
 
+def _agreement_text(r: dict) -> str:
+    return f"{r['x']:.2f}" + ("" if r["measured"] is not None else " declared")
+
+
 def answer(data: dict) -> str | None:
     """The curve's answer in one sentence, from the numbers; None without an agreement sweep."""
     if not points(data):
@@ -189,35 +194,41 @@ def answer(data: dict) -> str | None:
     if pending(data):
         return f"The teacher-quality curve is {pending(data)}: no answer before every declared seed is in."
     f = findings(data)
-    first = _verdict_clauses(f["helped"], f["worse"], f["placed"],
+    first = _verdict_clauses(f["helped"], f["worse"], [(t, list(f["worse"])) for t in f["placed"]],
                              f"Welch, Holm-corrected across the curve's {f['family']} points")
     at_low = f["at_low"]
     top = max(at_low, key=lambda m: at_low[m]["env_return"])
     r = at_low[top]
-    agreement = f"{r['x']:.2f}" + ("" if r["measured"] is not None else " declared")
-    return (f"{first}; at the lowest agreement every method has ({agreement}) {top} has the highest mean "
+    return (f"{first}; at the lowest agreement every method has ({_agreement_text(r)}) {top} has the highest mean "
             f"({_point_text(r)}).")
 
 
 def combined_answer(datas: list[dict]) -> str | None:
     """One answer over several declared curves (a protocol each, so each its own baseline seeds and Holm family,
     as declared): the verdicts of every method, and every method's mean at its curve's lowest agreement, best
-    first, which says who tolerates a bad teacher best. A curve still pending is named and left out."""
+    first, which says who tolerates a bad teacher best. A placed teacher is read against its own curve's methods
+    only; a method on several curves is named with its curve's; a curve still pending is named and left out."""
     curves = [d for d in datas if points(d)]
     if len(curves) <= 1:
         return answer(curves[0]) if curves else None
     waiting = [f"`{d['experiment']}` is {pending(d)}" for d in curves if pending(d)]
     found = {d["experiment"]: findings(d) for d in curves if not pending(d)}
     if not found:
-        return f"The teacher-quality curves are pending ({'; '.join(waiting)}): no answer before every declared seed is in."
-    helped = {m: v for f in found.values() for m, v in f["helped"].items()}
-    worse = {m: v for f in found.values() for m, v in f["worse"].items()}
-    placed = list({t["teacher"]: t for f in found.values() for t in f["placed"]}.values())
-    held = "; ".join(f"`{e}` {', '.join(f['helped'])}" for e, f in found.items())
+        return f"The teacher-quality curves are not finished: {'; '.join(waiting)}; no answer before every declared seed is in."
+    on_curves = [m for f in found.values() for m in f["helped"]]
+
+    def label(e: str, m: str) -> str:
+        return f"{m} (`{e}`)" if on_curves.count(m) > 1 else m
+
+    helped = {label(e, m): v for e, f in found.items() for m, v in f["helped"].items()}
+    worse = {label(e, m): v for e, f in found.items() for m, v in f["worse"].items()}
+    placed = [(t, [label(e, m) for m in f["worse"]]) for e, f in found.items() for t in f["placed"]]
+    held = "; ".join(f"`{e}`: {', '.join(f['helped'])} over {f['family']} points" for e, f in found.items())
     first = _verdict_clauses(helped, worse, placed,
-                             f"Welch against each curve's own baseline, Holm-corrected within each curve ({held})")
-    at_low = sorted(((m, r) for f in found.values() for m, r in f["at_low"].items()), key=lambda mr: -mr[1]["env_return"])
-    lows = "; ".join(f"{m} {_point_text(r)} (agreement {r['x']:.2f})" for m, r in at_low)
+                             f"Welch against each curve's own baseline, Holm-corrected within each curve: {held}")
+    at_low = sorted(((label(e, m), r) for e, f in found.items() for m, r in f["at_low"].items()),
+                    key=lambda mr: -mr[1]["env_return"])
+    lows = "; ".join(f"{m} {_point_text(r)} (agreement {_agreement_text(r)})" for m, r in at_low)
     later = f" Not in this answer yet: {'; '.join(waiting)}." if waiting else ""
     return f"{first}. At each curve's lowest agreement, best first: {lows}.{later}"
 

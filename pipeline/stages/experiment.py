@@ -11,7 +11,7 @@ renamed into place when complete), so it is trained again. Cells run ``jobs`` at
 in worker processes, or as Ray tasks on a cluster (pipeline/infra/backends.py); either way only
 this process writes to the store (one transaction per cell), and the numbers are the same.
 Experiments started together on one home take turns at the store: every open waits while another
-process holds it (labels/store/connection.py ``waiting``), for ``STAGE_WAIT_S`` at most (``LLMPPO_STORE_WAIT`` when set).
+process holds it (labels/store/connection.py ``waiting``), for ``STAGE_WAIT_S`` at most (longer where ``LLMPPO_STORE_WAIT`` says).
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ For every training seed s of protocols/<name>.toml (pipeline/protocols.py):
 4. the methods, each cell of seed s on the labels of its own rollout's keys only (its own
    ``labels_digest``) and, for bc, its steps; dagger on rounds of its own (experiment.py ``own_data``);
    a few seeds at a time (``seed_groups``: one, or as many as keep every job busy), so that a run
-   stopped early leaves whole seeds with every method;
+   stopped early leaves whole groups of seeds with every method;
 5. the reference rows on the same held-out test episodes (50000+i): always-SLOWER, always-IDLE,
    random, the rules teacher on every state, the rules teacher via each seed's own labels (with its
    miss share) and the look-ahead planner as a ceiling on the first ``planner_episodes``.
@@ -294,9 +294,10 @@ def per_seed_teacher(p: Protocol, base, backend, log, policy: str = evaluate.RUL
 def seed_groups(ecfg: ExperimentConfig) -> list[list[int]]:
     """The seeds whose method cells run together in step 4: consecutive seeds, one at a time where a seed has
     at least ``jobs`` cells besides its baseline (trained in step 1), else as many as keep every job busy
-    (a 200k-step protocol of one method would otherwise train one cell at a time on a pool of two)."""
+    (a 200k-step protocol of one method would otherwise train one cell at a time on a pool of two). Sized by
+    ``jobs``, also on Ray, where the cluster may run more at once."""
     first = replace(ecfg, seeds=ecfg.seeds[:1])
-    per_seed = sum(1 for c in plan(first) if c.method != methods.BASELINE)
+    per_seed = sum(1 for c in plan(first) if c.retrain.method != methods.BASELINE)
     size = max(1, -(-ecfg.jobs // max(per_seed, 1)))
     return [ecfg.seeds[i:i + size] for i in range(0, len(ecfg.seeds), size)]
 
@@ -320,7 +321,7 @@ def run(cfg: ProtocolRunConfig, log=print) -> dict:
             base = evaluate.EvaluateConfig(home=cfg.home, env_id=p.env, granularity=p.granularity)
             ecfg = replace(ecfg, teacher_quality=teacher_quality(p, base))
         references = reference_rows(p, cfg.home)
-        for seeds in seed_groups(ecfg):  # a run stopped early leaves whole seeds, every method compared
+        for seeds in seed_groups(ecfg):  # a run stopped early leaves whole groups, every method compared
             run_experiment(replace(ecfg, seeds=seeds), log=log, references=references)
         result = run_experiment(ecfg, log=log, references=references)  # all recorded: the run row of the whole
     out = Path(cfg.results) / f"{p.name}.json"

@@ -95,11 +95,12 @@ def test_a_pending_curve_shows_no_verdict_and_a_single_seed_point_is_not_tested(
 
 
 def _dagger_curve() -> dict:
-    """A second declared curve, of one method: dagger worse at 0.6 and 0.2, never better."""
+    """A second declared curve, of one method and no placed teacher: dagger worse at 0.6 and 0.2, never better."""
     data = _data()
     dagger = {1.0: [24.1, 24.0, 23.9, 24.2], 0.6: [20.0, 20.5, 20.2, 20.1], 0.2: [14.0, 15.0, 14.5, 14.2]}
     data["cells"] = [c for c in data["cells"] if c["method"] == "baseline"]
     data["cells"] += [_cell("dagger", i, r, a) for a, rs in dagger.items() for i, r in enumerate(rs)]
+    data["run"]["teacher_quality"].pop("http:gemma-3-270m")
     return data | {"experiment": "quality-dagger"}
 
 
@@ -107,14 +108,20 @@ def test_several_curves_give_one_answer_with_every_method_ranked_at_the_lowest_a
     first, second = _data() | {"experiment": "quality"}, _dagger_curve()
     text = quality.combined_answer([first, second])
     assert text.startswith("Better than the baseline (Welch against each curve's own baseline, Holm-corrected within "
-                           "each curve (`quality` il, bc; `quality-dagger` dagger)) at every agreement from the "
-                           "teacher's own down to: bc down to agreement 0.63 (il, dagger: not even with the teacher "
-                           "itself); worse than the baseline at every agreement up to: bc 0.19; dagger 0.63 (il: "
-                           "worse at none); http:gemma-3-270m's labels (measured agreement 0.25) lie in that range "
-                           "for dagger."), text
+                           "each curve: `quality`: il, bc over 6 points; `quality-dagger`: dagger over 3 points) at "
+                           "every agreement from the teacher's own down to: bc down to agreement 0.63 (il, dagger: not "
+                           "even with the teacher itself); worse than the baseline at every agreement up to: bc 0.19; "
+                           "dagger 0.63 (il: worse at none). At each curve's lowest agreement"), text
+    assert "gemma" not in text  # placed on quality's curve only, where bc is worse below its 0.25 alone
     lows = text.split("At each curve's lowest agreement, best first: ")[1]
     assert lows.startswith("il 24.05 ± ") and lows.index("bc 21.43") < lows.index("dagger 14.43"), lows
+    placed = _dagger_curve()
+    placed["run"]["teacher_quality"]["http:gemma-3-270m"] = {"declared": None, "measured": 0.3, "keys": 90, "placed": True}
+    assert text.replace("(il: worse at none)", "(il: worse at none); http:gemma-3-270m's labels (measured agreement "
+                        "0.30) lie in that range for dagger") == quality.combined_answer([first, placed])
     assert "Not in this answer" not in text
+    twice = quality.combined_answer([first, _data() | {"experiment": "quality-long"}])  # one method on two curves
+    assert "bc (`quality`) down to agreement 0.63; bc (`quality-long`) down to agreement 0.63" in twice
     second["run"]["protocol"] = {"name": "quality-dagger", "seeds": [100, 101, 102, 103, 104]}
     second["methods"] = [{"seeds": 4}]
     text = quality.combined_answer([first, second])
