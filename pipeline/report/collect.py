@@ -74,7 +74,8 @@ def collect(store: Store, experiment: str) -> dict:
         # one from before migration 9 no gated count
         "coverage": (rows(store, queries.coverage_sql(experiment, has_gated=store.schema_version() >= 9))
                      if store.schema_version() >= 8 else []),
-        "rounds": own_rounds(rows(store, queries.ROUNDS_SQL), experiment) if store.schema_version() >= 7 else [],
+        "rounds": own_rounds(rows(store, queries.ROUNDS_SQL), experiment, cells, bool((run or {}).get("protocol")))
+                  if store.schema_version() >= 7 else [],
         "retrain_calls": store.query(queries.RETRAIN_CALLS_SQL)[1][0][0],
         "run": run,
         "runs": [json.loads(r[0]) for r in store.query(queries.experiment_runs_sql(experiment))[1]],
@@ -82,11 +83,13 @@ def collect(store: Store, experiment: str) -> dict:
     })
 
 
-def own_rounds(rounds: list[dict], experiment: str) -> list[dict]:
+def own_rounds(rounds: list[dict], experiment: str, cells: list[dict], protocol: bool) -> list[dict]:
     """The labelling rounds of the experiment's own dagger series (pipeline/stages/experiment.py names them
-    ``dagger_series``) where it has any, else every round of the home (``llmppo rounds``)."""
-    own = [r for r in rounds if is_dagger_series(r["series"], experiment)]
-    return own or rounds
+    ``dagger_series``) while it has cells that train on rounds. Without any, a grid's report shows every round
+    of the home (``llmppo rounds``, whose labels its cells may read); a protocol's none (it labels its own data)."""
+    trains_on_rounds = any(registry.METHODS[c["method"]].rounds for c in cells if c["method"] in registry.METHODS)
+    own = [r for r in rounds if is_dagger_series(r["series"], experiment)] if trains_on_rounds else []
+    return own if own or protocol else rounds
 
 
 def placed_teachers(run: dict | None) -> set[str]:

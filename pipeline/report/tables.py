@@ -278,6 +278,8 @@ def coverage_lines(data: dict) -> list[str]:
                        "Labelling rounds in this home (`llmppo rounds`)") + ": round r trains on the labels of rounds "
                   "0..r-1, then labels the new keys of its training and its rollout.", ""]
         lines += rounds_table(data["rounds"])
+    elif (data.get("run") or {}).get("protocol"):
+        lines += ["", "No labelling rounds: no cell of this protocol trains on rounds of its own."]
     else:
         lines += ["", "No labelling rounds in this home (`llmppo rounds`, `make rounds`)."]
     return lines

@@ -174,6 +174,9 @@ def test_an_experiment_with_dagger_series_of_its_own_lists_only_their_rounds():
 
     rounds = [{"series": s, "round": 0} for s in ("default", "quality-dagger-dagger-s100", "quality-dagger-s101",
                                                     "quality-dagger-s102-agreement0p2", "above-teacher-dagger-s100")]
-    assert [r["series"] for r in own_rounds(rounds, "quality")] == ["quality-dagger-s101", "quality-dagger-s102-agreement0p2"]
-    assert [r["series"] for r in own_rounds(rounds, "quality-dagger")] == ["quality-dagger-dagger-s100"]
-    assert own_rounds(rounds, "main") == rounds  # no series of its own: the home's `llmppo rounds`
+    dagger, il = [{"method": "dagger"}], [{"method": "il"}]
+    assert ([r["series"] for r in own_rounds(rounds, "quality", dagger, True)]
+            == ["quality-dagger-s101", "quality-dagger-s102-agreement0p2"])
+    assert [r["series"] for r in own_rounds(rounds, "quality-dagger", dagger, True)] == ["quality-dagger-dagger-s100"]
+    assert own_rounds(rounds, "quality", il, True) == []  # series left by dagger cells it no longer has
+    assert own_rounds(rounds, "main", il, False) == rounds  # a grid without series: the home's `llmppo rounds`
