@@ -101,9 +101,9 @@ report: setup
 # finished cells are committed as results/<name>.json and imported first (a no-op for cells the store
 # has), so a fresh clone regenerates the numbers; the first experiment's report goes to reports/, the
 # others' to reports/<name>/
-HEADLINE_EXPERIMENTS ?= heldout-transfer quality quality-dagger quality-rs above-teacher-dagger above-teacher-attention
+HEADLINE_EXPERIMENTS ?= heldout-transfer quality quality-dagger quality-rs above-teacher-dagger above-teacher-attention above-teacher-long
 HEADLINE_EXPERIMENT = $(firstword $(HEADLINE_EXPERIMENTS))
-README_EXPERIMENTS ?= main main25k backbones25k transfer transfer-kinematics transfer-shuffled transfer-kinematics-shuffled obs-scene obs-kinematics select-scene select-ellm select-nenvs select-nenvs2 select-nenvs1 llm heldout-transfer quality quality-dagger quality-rs above-teacher-dagger above-teacher-attention
+README_EXPERIMENTS ?= main main25k backbones25k transfer transfer-kinematics transfer-shuffled transfer-kinematics-shuffled obs-scene obs-kinematics select-scene select-ellm select-nenvs select-nenvs2 select-nenvs1 llm heldout-transfer quality quality-dagger quality-rs above-teacher-dagger above-teacher-attention above-teacher-long
 readme: setup
 	for e in $(README_EXPERIMENTS); do $(LLMPPO) results import results/$$e.json || exit 1; done
 	MPLCONFIGDIR=$${TMPDIR:-/tmp}/llmppo-mpl $(LLMPPO) report $(foreach e,$(README_EXPERIMENTS),--experiment $(e)) \
