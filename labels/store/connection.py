@@ -91,9 +91,9 @@ def env_wait_s(default: float = 0.0) -> float:
 
 
 def stage_wait_s() -> float:
-    """How long a stage's record of finished work waits for the store: ``STAGE_WAIT_S``, or longer where
-    ``LLMPPO_STORE_WAIT`` says so; never shorter (a 0 set for ``llmppo sql`` must not lose an hour's cell)."""
-    return max(STAGE_WAIT_S, env_wait_s(0.0))
+    """How long a stage's record of finished work waits for the store: ``LLMPPO_STORE_WAIT`` when set (as every
+    other open, ``waiting``: the user's setting wins), else ``STAGE_WAIT_S``."""
+    return env_wait_s(STAGE_WAIT_S)
 
 
 @contextmanager

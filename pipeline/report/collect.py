@@ -74,7 +74,7 @@ def collect(store: Store, experiment: str) -> dict:
         # one from before migration 9 no gated count
         "coverage": (rows(store, queries.coverage_sql(experiment, has_gated=store.schema_version() >= 9))
                      if store.schema_version() >= 8 else []),
-        "rounds": own_rounds(rows(store, queries.ROUNDS_SQL), experiment, cells, bool((run or {}).get("protocol")))
+        "rounds": own_rounds(rows(store, queries.ROUNDS_SQL), experiment, cells, run)
                   if store.schema_version() >= 7 else [],
         "retrain_calls": store.query(queries.RETRAIN_CALLS_SQL)[1][0][0],
         "run": run,
@@ -83,13 +83,18 @@ def collect(store: Store, experiment: str) -> dict:
     })
 
 
-def own_rounds(rounds: list[dict], experiment: str, cells: list[dict], protocol: bool) -> list[dict]:
+def trains_on_rounds(cells: list[dict], run: dict | None) -> bool:
+    """Whether a cell of the experiment, finished or declared (its run row's methods), trains on rounds of its own."""
+    names = {c["method"] for c in cells} | set((run or {}).get("methods") or [])
+    return any(registry.method_of(n).rounds for n in names if registry.split_name(n))
+
+
+def own_rounds(rounds: list[dict], experiment: str, cells: list[dict], run: dict | None) -> list[dict]:
     """The labelling rounds of the experiment's own dagger series (pipeline/stages/experiment.py names them
     ``dagger_series``) while it has cells that train on rounds. Without any, a grid's report shows every round
     of the home (``llmppo rounds``, whose labels its cells may read); a protocol's none (it labels its own data)."""
-    trains_on_rounds = any(registry.METHODS[c["method"]].rounds for c in cells if c["method"] in registry.METHODS)
-    own = [r for r in rounds if is_dagger_series(r["series"], experiment)] if trains_on_rounds else []
-    return own if own or protocol else rounds
+    own = [r for r in rounds if is_dagger_series(r["series"], experiment)] if trains_on_rounds(cells, run) else []
+    return own if own or (run or {}).get("protocol") else rounds
 
 
 def placed_teachers(run: dict | None) -> set[str]:

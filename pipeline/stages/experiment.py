@@ -11,7 +11,7 @@ renamed into place when complete), so it is trained again. Cells run ``jobs`` at
 in worker processes, or as Ray tasks on a cluster (pipeline/infra/backends.py); either way only
 this process writes to the store (one transaction per cell), and the numbers are the same.
 Experiments started together on one home take turns at the store: every open waits while another
-process holds it (labels/store/connection.py ``waiting``), for ``STAGE_WAIT_S`` at most (longer where ``LLMPPO_STORE_WAIT`` says).
+process holds it (labels/store/connection.py ``waiting``), for ``STAGE_WAIT_S`` at most (``LLMPPO_STORE_WAIT`` says otherwise).
 """
 
 from __future__ import annotations
@@ -91,7 +91,7 @@ def dagger_series(experiment: str, seed: int, point: str = "") -> str:
 def is_dagger_series(series: str, experiment: str) -> bool:
     """Whether ``series`` is one of ``experiment``'s own (``dagger_series``; not another experiment's whose name
     begins with this one's, e.g. quality-dagger's beside quality's)."""
-    return re.fullmatch(re.escape(f"{experiment}-dagger-s") + r"\d+(-.*)?", series) is not None
+    return re.fullmatch(re.escape(f"{experiment}-dagger-s") + r"\d+(-[a-z_]+[0-9pe+-]*)?", series) is not None
 
 
 def parse_sweep(text: str) -> tuple[str, list[float]]:

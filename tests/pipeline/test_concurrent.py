@@ -119,8 +119,6 @@ def test_a_stage_waits_as_long_as_the_user_says(monkeypatch):
     assert stage_wait_s() == 900
     with waiting(STAGE_WAIT_S):
         assert stage_wait_s() == 900
-    monkeypatch.setenv(WAIT_ENV, "0")  # set for `llmppo sql` in the same shell: a finished cell still waits
-    assert stage_wait_s() == STAGE_WAIT_S
 
 
 def test_a_bad_wait_setting_is_bad_input(path, monkeypatch):

@@ -171,12 +171,36 @@ def test_a_protocols_commands_name_only_the_labels_of_the_teachers_it_places(tmp
 
 def test_an_experiment_with_dagger_series_of_its_own_lists_only_their_rounds():
     from pipeline.report.collect import own_rounds
+    from pipeline.report.tables import coverage_lines
 
     rounds = [{"series": s, "round": 0} for s in ("default", "quality-dagger-dagger-s100", "quality-dagger-s101",
-                                                    "quality-dagger-s102-agreement0p2", "above-teacher-dagger-s100")]
-    dagger, il = [{"method": "dagger"}], [{"method": "il"}]
-    assert ([r["series"] for r in own_rounds(rounds, "quality", dagger, True)]
+                                                    "quality-dagger-s102-agreement0p2", "above-teacher-dagger-s100",
+                                                    "quality-dagger-s1-dagger-s100")]
+    dagger, il, protocol = [{"method": "dagger"}], [{"method": "il"}], {"protocol": {"name": "q"}}
+    assert ([r["series"] for r in own_rounds(rounds, "quality", dagger, protocol)]
             == ["quality-dagger-s101", "quality-dagger-s102-agreement0p2"])
-    assert [r["series"] for r in own_rounds(rounds, "quality-dagger", dagger, True)] == ["quality-dagger-dagger-s100"]
-    assert own_rounds(rounds, "quality", il, True) == []  # series left by dagger cells it no longer has
-    assert own_rounds(rounds, "main", il, False) == rounds  # a grid without series: the home's `llmppo rounds`
+    assert [r["series"] for r in own_rounds(rounds, "quality-dagger", dagger, protocol)] == ["quality-dagger-dagger-s100"]
+    assert own_rounds(rounds, "quality", il, protocol) == []  # series left by dagger cells it no longer has
+    assert own_rounds(rounds, "quality", [], protocol | {"methods": ["baseline", "dagger"]})  # declared, not finished
+    assert own_rounds(rounds, "main", il, {}) == rounds  # a grid without series: the home's `llmppo rounds`
+
+    def text(cells, run):
+        return " ".join(coverage_lines({"experiment": "quality", "cells": cells, "run": run, "rounds": [],
+                                        "coverage": []}))
+
+    assert "rounds are not in this home: results files carry no rounds" in text(dagger, protocol)  # a fresh clone
+    assert "no cell of this protocol trains on rounds of its own" in text(il, protocol)
+    assert "No labelling rounds in this home" in text(il, {})
+
+
+def test_a_derived_teacher_placed_on_a_curve_keeps_its_label_command(tmp_path):
+    from datetime import datetime, timezone
+
+    from pipeline.records import Store
+    from pipeline.report.commands import pipeline_commands
+
+    shuffled = {"teacher": "shuffled", "teacher_name": "shuffled:rules", "source": "rules", "tasks": ["expert"]}
+    with Store(tmp_path / "labels.duckdb") as store:
+        store.record_run("label-0", "label", shuffled, datetime.now(timezone.utc), "ok")
+        assert pipeline_commands(store, {"shuffled:rules"}) == ["llmppo label --teacher shuffled --from rules"]
+        assert pipeline_commands(store, {"rules"}) == []
