@@ -53,11 +53,8 @@ def _rollout_command(c: dict) -> str | None:
 
 
 def label_teacher(c: dict) -> str:
-    """The teacher name a label run's config stored its labels under (an http teacher: ``http:<model>``; a derived
-    one, shuffled or noisy, records its own ``teacher_name``)."""
-    if c.get("teacher_name"):
-        return c["teacher_name"]
-    return f"http:{(c.get('http') or {}).get('model')}" if c.get("teacher") == "http" else c.get("teacher", "")
+    """The teacher name a label run stored its labels under, as every label, shuffle and degrade run records it."""
+    return c.get("teacher_name", "")
 
 
 def _label_command(c: dict) -> str | None:

@@ -112,7 +112,7 @@ def readme_section(reports: list[dict], readme_command: str, base: Path = Path("
                           f"{answer} The curve, its table and the declared protocol: [{rel}]({rel}).", ""]
             elif r is curves[0]:
                 names = " ".join(f"`{c['data']['experiment']}`" for c in curves)
-                links = ", ".join(f"[{_links(c, base)[0]}]({_links(c, base)[0]})" for c in curves)
+                links = ", ".join(f"[{link}]({link})" for link in (_links(c, base)[0] for c in curves))
                 parts += [f"### How good must the teacher be? Experiments {names}", "",
                           f"{quality.combined_answer([c['data'] for c in curves])} Each curve, its table and its "
                           f"declared protocol: {links}.", ""]
@@ -129,7 +129,6 @@ def readme_section(reports: list[dict], readme_command: str, base: Path = Path("
                       f"[{rel}]({rel}).", ""]
             continue
         verdicts = ["#" + line if line.startswith("##") else line for line in tables.verdict_lines(r["data"])]
-        answer = quality.answer(r["data"])
         verdicts += [f"**How good must the teacher be?** {answer}", ""] if answer else []
         table = "\n".join(headline(r["data"])[2:] + figure_lines(r["figures"], folder) + verdicts).strip()
         parts += [table, "",

@@ -7,9 +7,17 @@ import math
 from labels.vocab import ACTION_NAMES, CURVE, PAPER_ENV
 from pipeline import methods as registry
 from pipeline.report import stats
-from pipeline.report.collect import ABLATION, backbone_systems, derive, pending_text, plain_of, sample_efficiency, teacher_cost
+from pipeline.report.collect import (
+    ABLATION,
+    backbone_systems,
+    derive,
+    pending_text,
+    plain_of,
+    sample_efficiency,
+    teacher_cost,
+    trains_on_rounds,
+)
 from pipeline.stages.evaluate import PAPER_TABLE1, TEACHER_PREFIX, policy_label
-from pipeline.report.collect import trains_on_rounds
 from pipeline.stages.experiment import is_dagger_series
 
 SHORT_ACTIONS = [a.replace("LANE_", "") for a in ACTION_NAMES]
@@ -279,11 +287,11 @@ def coverage_lines(data: dict) -> list[str]:
                        "Labelling rounds in this home (`llmppo rounds`)") + ": round r trains on the labels of rounds "
                   "0..r-1, then labels the new keys of its training and its rollout.", ""]
         lines += rounds_table(data["rounds"])
-    elif (data.get("run") or {}).get("protocol") and trains_on_rounds(data["cells"], data.get("run")):
+    elif not (data.get("run") or {}).get("protocol"):
+        lines += ["", "No labelling rounds in this home (`llmppo rounds`, `make rounds`)."]
+    elif trains_on_rounds(data["cells"], data.get("run")):
         lines += ["", "Its dagger cells' labelling rounds are not in this home: results files carry no rounds "
                   "(`llmppo experiment --protocol` makes them)."]
-    elif (data.get("run") or {}).get("protocol"):
-        lines += ["", "No labelling rounds: no cell of this protocol trains on rounds of its own."]
     else:
-        lines += ["", "No labelling rounds in this home (`llmppo rounds`, `make rounds`)."]
+        lines += ["", "No labelling rounds: no cell of this protocol trains on rounds of its own."]
     return lines

@@ -304,10 +304,10 @@ def _new_env(args: tuple):
 
 def policy_env(cfg: EvaluateConfig, policy: str, agent=None):
     """A new evaluation env of ``policy`` (``policy_env_args``); BadInput when the model's input does not fit it."""
-    args = policy_env_args(cfg, policy)
+    env_id, *_, policy_obs, _ = args = policy_env_args(cfg, policy)
     env = _new_env(args)
     try:
-        _check_fits(policy, agent, env, args[4], args[0])
+        _check_fits(policy, agent, env, policy_obs, env_id)
     except BadInput:
         env.close()
         raise
@@ -317,11 +317,11 @@ def policy_env(cfg: EvaluateConfig, policy: str, agent=None):
 def policy_envs(cfg: EvaluateConfig, policy: str, agent, n: int) -> list:
     """``n`` evaluation envs of ``policy``, this process's (``_ENVS``) where it has them; BadInput when the
     model's input does not fit them (its card is read once)."""
-    args = policy_env_args(cfg, policy)
+    env_id, *_, policy_obs, _ = args = policy_env_args(cfg, policy)
     pool = _ENVS.setdefault(args, [])
     if not pool:
         pool.append(_new_env(args))
-    _check_fits(policy, agent, pool[0], args[4], args[0])
+    _check_fits(policy, agent, pool[0], policy_obs, env_id)
     while len(pool) < n:
         pool.append(_new_env(args))
     return pool[:n]

@@ -156,8 +156,9 @@ def test_a_protocols_commands_name_only_the_labels_of_the_teachers_it_places(tmp
 
     now = datetime.now(timezone.utc)
     rollout = {"env_id": "highway-v0", "timesteps": 256, "episodes": 2, "seed": 0, "granularity": "coarse"}
-    rules = {"teacher": "rules", "tasks": ["expert"]}
-    gemma = {"teacher": "http", "http": {"model": "gemma-3-270m", "prompts": "base"}, "for_methods": ["il"]}
+    rules = {"teacher": "rules", "teacher_name": "rules", "tasks": ["expert"]}  # every label run records its name
+    gemma = {"teacher": "http", "teacher_name": "http:gemma-3-270m", "http": {"model": "gemma-3-270m", "prompts": "base"},
+             "for_methods": ["il"]}
     with Store(tmp_path / "labels.duckdb") as store:
         for i, (stage, config) in enumerate((("rollout", rollout), ("label", rules), ("label", gemma))):
             store.record_run(f"{stage}-{i}", stage, config, now, "ok")
